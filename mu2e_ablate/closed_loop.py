@@ -1,0 +1,64 @@
+"""Closed-loop simulation of B spills under a controller, differentiable end to end.
+
+Timing within one control step t (the same in the gymnasium env):
+
+1. the controller sees the features built from the observations up to x_{t-1},
+2. it issues a_t, which the actuator applies after the latency,
+3. the model integrates the step and the monitor reports x_t.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import torch
+
+from mu2e_ablate import features as feat
+from mu2e_ablate.metrics import sdf
+from mu2e_ablate.sim import Disturbance, ReducedSpillModel
+
+Controller = Callable[[feat.FeatureState], torch.Tensor]
+"""Maps the feature state of B spills to commands a_t of shape (B,)."""
+
+
+@dataclass
+class SpillTrace:
+    """What happened in B spills, each tensor of shape (B, n_steps).
+
+    Attributes:
+        delivered: spill rate reaching the experiment (no monitor noise) [nominal rate].
+        observed: spill rate the monitor reported, x_t [nominal rate].
+        command: commands issued, a_t in [-1, 1].
+    """
+
+    delivered: torch.Tensor
+    observed: torch.Tensor
+    command: torch.Tensor
+
+    def sdf(self, fill_bins: int) -> torch.Tensor:
+        """SDF of each delivered spill, shape (B,)."""
+        return sdf(self.delivered, fill_bins)
+
+
+def unregulated(state: feat.FeatureState) -> torch.Tensor:
+    """The "Noise" baseline: no regulation, command 0."""
+    return torch.zeros_like(state.error)
+
+
+def run_closed_loop(model: ReducedSpillModel, disturbance: Disturbance, controller: Controller) -> SpillTrace:
+    """Simulate whole spills of the batch under ``controller``."""
+    cfg = model.cfg
+    batch = disturbance.batch_size
+    state = model.initial_state(disturbance)
+    features = feat.initial_features(batch, model.dtype, model.device)
+    delivered, observed, commands = [], [], []
+    for _ in range(cfg.n_steps):
+        command = torch.clamp(controller(features), -1.0, 1.0)
+        features = feat.act(features, command)
+        state, rate, obs = model.step(state, command, disturbance)
+        features = feat.observe(features, obs, cfg.fill_bins)
+        delivered.append(rate)
+        observed.append(obs)
+        commands.append(command)
+    return SpillTrace(torch.stack(delivered, 1), torch.stack(observed, 1), torch.stack(commands, 1))

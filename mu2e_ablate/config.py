@@ -1,0 +1,265 @@
+"""Configuration schemas: one dataclass per Hydra config group, registered in the ConfigStore.
+
+Every parameter of a run is defined here once, with its unit and meaning. The YAML files
+under ``conf/`` only choose values; they are merged onto these typed schemas, so a typo'd
+key or a wrong type fails at compose time. Range checks live in ``__post_init__`` and run
+when a composed config is turned into these objects (``to_run_config``); they raise
+``ConfigError`` with a one-line message naming the key and what is accepted.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+from hydra.core.config_store import ConfigStore
+from omegaconf import MISSING, DictConfig, OmegaConf
+
+
+class ConfigError(ValueError):
+    """A configuration value is invalid; the message is one line naming key and accepted values."""
+
+
+def _require(ok: bool, key: str, accepted: str, value: Any) -> None:
+    if not ok:
+        raise ConfigError(f"{key}={value!r} is invalid: accepted {accepted}")
+
+
+@dataclass
+class SimConfig:
+    """Reduced resonant-extraction model of the Mu2e Delivery Ring spill (see ``mu2e_ablate.sim``)."""
+
+    name: str = "mu2e"
+    """Preset name (for records only)."""
+    backend: str = "reduced"
+    """Simulator backend: ``reduced`` (differentiable torch model)."""
+    n_steps: int = 430
+    """Control steps per spill (one step = ``step_ms``)."""
+    step_ms: float = 0.1
+    """Control step and spill-rate bin width [ms] (10 kHz loop)."""
+    substeps: int = 10
+    """Integration sub-steps per control step."""
+    initial_circulating: float = 0.999
+    """F0: beam fraction inside the stable triangle at the start of the spill."""
+    extracted_fraction: float = 0.95
+    """Fraction of the beam the ramp extracts, linearly in time, over the spill."""
+    triangle_factor: float = 372.0
+    """c: stable-triangle size per unit tune distance, R = c * |delta| [sigma per unit tune]."""
+    ripple_hz: list[float] = field(default_factory=lambda: [60.0, 120.0, 180.0, 360.0, 720.0])
+    """Frequencies of the power-supply ripple lines [Hz]."""
+    ripple_tune: list[float] = field(
+        default_factory=lambda: [2.1e-4, 7.9e-5, 4.1e-5, 1.7e-5, 5.8e-6]
+    )
+    """Median tune amplitude of each ripple line [unit tune]."""
+    ripple_line_sigma: float = 0.35
+    """Log-normal spread of each line's amplitude between setting seeds [ln units]."""
+    ripple_overall_sigma: float = 0.30
+    """Log-normal spread common to all lines between setting seeds [ln units]."""
+    episode_amplitude_jitter: float = 0.10
+    """Relative rms jitter of each line's amplitude from spill to spill."""
+    episode_phase_jitter: float = 0.2
+    """Rms jitter of each line's phase from spill to spill [rad]."""
+    episode_timing_jitter_ms: float = 0.05
+    """Rms jitter of the spill start relative to the mains phase, common to all lines [ms]."""
+    noise_tune_rms: float = 1.7e-5
+    """Rms of the coloured tune noise [unit tune]."""
+    noise_tau_ms: float = 0.5
+    """Correlation time of the coloured noise (OU process, then a first-order low-pass) [ms]."""
+    actuator_gain: float = 8e-4
+    """g: tune shift per unit normalised quad-current command [unit tune]."""
+    screening_cutoff_hz: float = 2000.0
+    """f_c: first-order cutoff of the beam-pipe eddy-current screening [Hz]."""
+    latency_steps: int = 1
+    """L: control steps between a command and its application."""
+    transit_delay_ms: float = 0.15
+    """Pure delay from the septum to the spill monitor [ms]."""
+    transit_tail_ms: float = 0.07
+    """Time constant of the exponential tail of the transit-time kernel [ms]."""
+    monitor_noise: float = 0.02
+    """Rms additive noise of the spill monitor, in units of the nominal spill rate."""
+    fill_bins: int = 5
+    """Bins at the spill start excluded from the SDF and from the error signal (transit fill-up)."""
+    dtype: str = "float32"
+    """Torch dtype of the simulation: ``float32`` or ``float64``."""
+
+    def __post_init__(self) -> None:
+        _require(self.backend in ("reduced",), "sim.backend", "one of: reduced", self.backend)
+        _require(self.n_steps >= 2, "sim.n_steps", "an integer >= 2", self.n_steps)
+        _require(self.step_ms > 0, "sim.step_ms", "a value > 0 [ms]", self.step_ms)
+        _require(self.substeps >= 1, "sim.substeps", "an integer >= 1", self.substeps)
+        _require(
+            0 < self.initial_circulating < 1,
+            "sim.initial_circulating",
+            "a fraction in (0, 1)",
+            self.initial_circulating,
+        )
+        _require(
+            0 < self.extracted_fraction < self.initial_circulating,
+            "sim.extracted_fraction",
+            f"a fraction in (0, initial_circulating={self.initial_circulating})",
+            self.extracted_fraction,
+        )
+        _require(self.triangle_factor > 0, "sim.triangle_factor", "a value > 0", self.triangle_factor)
+        _require(
+            len(self.ripple_hz) == len(self.ripple_tune),
+            "sim.ripple_tune",
+            f"a list as long as sim.ripple_hz ({len(self.ripple_hz)})",
+            list(self.ripple_tune),
+        )
+        _require(all(f > 0 for f in self.ripple_hz), "sim.ripple_hz", "frequencies > 0 [Hz]", list(self.ripple_hz))
+        _require(all(a >= 0 for a in self.ripple_tune), "sim.ripple_tune", "amplitudes >= 0", list(self.ripple_tune))
+        for key in (
+            "ripple_line_sigma",
+            "ripple_overall_sigma",
+            "episode_amplitude_jitter",
+            "episode_phase_jitter",
+            "episode_timing_jitter_ms",
+            "noise_tune_rms",
+            "monitor_noise",
+            "transit_delay_ms",
+        ):
+            value = getattr(self, key)
+            _require(value >= 0 and math.isfinite(value), f"sim.{key}", "a finite value >= 0", value)
+        _require(self.noise_tau_ms > 0, "sim.noise_tau_ms", "a value > 0 [ms]", self.noise_tau_ms)
+        _require(self.transit_tail_ms > 0, "sim.transit_tail_ms", "a value > 0 [ms]", self.transit_tail_ms)
+        _require(self.actuator_gain > 0, "sim.actuator_gain", "a value > 0 [unit tune]", self.actuator_gain)
+        _require(
+            self.screening_cutoff_hz > 0,
+            "sim.screening_cutoff_hz",
+            "a value > 0 [Hz]",
+            self.screening_cutoff_hz,
+        )
+        _require(self.latency_steps >= 0, "sim.latency_steps", "an integer >= 0", self.latency_steps)
+        _require(
+            0 <= self.fill_bins < self.n_steps - 1,
+            "sim.fill_bins",
+            f"an integer in [0, n_steps-1={self.n_steps - 1})",
+            self.fill_bins,
+        )
+        _require(self.dtype in ("float32", "float64"), "sim.dtype", "float32 or float64", self.dtype)
+
+
+STATE_FEATURES = ("P", "I", "D", "Act", "CD", "Over1")
+
+
+@dataclass
+class StateConfig:
+    """Which state features the controller observes (see ``mu2e_ablate.features``)."""
+
+    name: str = "pid_act"
+    """Preset name (for records and tables)."""
+    features: list[str] = field(default_factory=lambda: ["P", "I", "D", "Act"])
+    """Ordered feature names, from: P, I, D, Act, CD, Over1."""
+
+    def __post_init__(self) -> None:
+        bad = [f for f in self.features if f not in STATE_FEATURES]
+        _require(not bad and len(self.features) > 0, "state.features", f"a non-empty list from {list(STATE_FEATURES)}", list(self.features))
+        _require(len(set(self.features)) == len(self.features), "state.features", "names without repeats", list(self.features))
+
+
+@dataclass
+class RewardConfig:
+    """Per-step reward (see ``mu2e_ablate.rewards``)."""
+
+    kind: str = "ema"
+    """``ema``: reward -EMA_t of |e|; ``sum``: reward minus the running sum of |e|."""
+    alpha: float = 0.5
+    """EMA weight of the newest |e| (``ema`` only), in [0, 1]."""
+
+    def __post_init__(self) -> None:
+        _require(self.kind in ("ema", "sum"), "reward.kind", "one of: ema, sum", self.kind)
+        _require(0.0 <= self.alpha <= 1.0, "reward.alpha", "a value in [0, 1]", self.alpha)
+
+
+@dataclass
+class EvalConfig:
+    """Held-out evaluation."""
+
+    episodes: int = 32
+    """Held-out spills per setting seed."""
+    setting_seeds: list[int] = field(default_factory=lambda: list(range(9)))
+    """Setting seeds evaluated by ``make table`` and used to tune the PID."""
+
+    def __post_init__(self) -> None:
+        _require(self.episodes >= 1, "eval.episodes", "an integer >= 1", self.episodes)
+        _require(len(self.setting_seeds) >= 1 and all(s >= 0 for s in self.setting_seeds), "eval.setting_seeds", "a non-empty list of integers >= 0", list(self.setting_seeds))
+
+
+@dataclass
+class PidConfig:
+    """Discrete PID baseline and its gradient tuning (see ``mu2e_ablate.controllers.pid``)."""
+
+    kp: float = 0.0
+    """Untuned starting K_P [command per unit error]."""
+    ki: float = 0.02
+    """Untuned starting K_I [command per unit error per step]."""
+    kd: float = 0.0
+    """Untuned starting K_D [command per unit error change per step]."""
+    gains_file: str = "${results_dir}/pid/gains.yaml"
+    """Where ``tune-pid`` writes the tuned gains and evaluation reads them."""
+    tune_iterations: int = 150
+    """Adam iterations of the gradient tuning."""
+    tune_episodes: int = 16
+    """Spills per setting seed in each tuning batch (fresh tuning episodes every iteration)."""
+    tune_lr: float = 0.05
+    """Adam learning rate on the scaled gains."""
+
+    def __post_init__(self) -> None:
+        _require(self.tune_iterations >= 1, "pid.tune_iterations", "an integer >= 1", self.tune_iterations)
+        _require(self.tune_episodes >= 1, "pid.tune_episodes", "an integer >= 1", self.tune_episodes)
+        _require(self.tune_lr > 0, "pid.tune_lr", "a value > 0", self.tune_lr)
+
+
+@dataclass
+class BatchConfig:
+    """Batched simulation."""
+
+    spills: int = 64
+    """B: spills simulated at once by the vectorised environment."""
+
+    def __post_init__(self) -> None:
+        _require(self.spills >= 1, "batch.spills", "an integer >= 1 (B)", self.spills)
+
+
+@dataclass
+class RunConfig:
+    """Top-level schema of ``conf/config.yaml``."""
+
+    sim: SimConfig = MISSING
+    state: StateConfig = MISSING
+    reward: RewardConfig = MISSING
+    eval: EvalConfig = field(default_factory=EvalConfig)
+    pid: PidConfig = field(default_factory=PidConfig)
+    batch: BatchConfig = field(default_factory=BatchConfig)
+    seed: int = 0
+    """Setting seed of the run (fixes the ripple spectrum) and the training seed."""
+    results_dir: str = "results"
+    """Root of everything a run writes."""
+
+    def __post_init__(self) -> None:
+        _require(self.seed >= 0, "seed", "an integer >= 0", self.seed)
+
+
+def register_configs() -> None:
+    """Store the schemas so YAML files are validated against them at compose time."""
+    cs = ConfigStore.instance()
+    cs.store(name="run_schema", node=RunConfig)
+    cs.store(group="sim", name="sim_schema", node=SimConfig)
+    cs.store(group="state", name="state_schema", node=StateConfig)
+    cs.store(group="reward", name="reward_schema", node=RewardConfig)
+
+
+def to_run_config(cfg: DictConfig) -> RunConfig:
+    """Turn a composed config into typed objects, running every range check."""
+    try:
+        obj = OmegaConf.to_object(cfg)
+    except ConfigError:
+        raise
+    except Exception as err:  # omegaconf wraps __post_init__ errors
+        cause = err.__cause__ or err.__context__
+        if isinstance(cause, ConfigError):
+            raise cause from None
+        raise ConfigError(str(err).splitlines()[0]) from None
+    assert isinstance(obj, RunConfig)
+    return obj

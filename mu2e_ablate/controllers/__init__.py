@@ -1,0 +1,1 @@
+"""Spill regulators that are not learned by RL: the discrete PID baseline."""

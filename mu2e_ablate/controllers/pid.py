@@ -1,0 +1,73 @@
+"""Discrete PID spill regulator, vectorised over the batch, and its gain files.
+
+    a_t = K_P e_t + K_I sum_{s<=t} e_s + K_D (e_t - e_{t-1}) / dt,
+
+with dt one control step (so K_I is per step and K_D in steps) and e the error of
+``mu2e_ablate.features``. The controller reads the same feature state as every other
+controller, so PID, env and neuralized-PID policy agree on what P, I and D are.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import torch
+import yaml
+
+from mu2e_ablate import features as feat
+
+GAIN_SCALES = {"kp": 0.1, "ki": 0.01, "kd": 0.1}
+"""Typical size of each gain; tuning works on gain / scale so Adam sees order-1 numbers."""
+
+
+@dataclass(frozen=True)
+class PidGains:
+    """PID gains: K_P [command / unit error], K_I [command / unit error / step], K_D [command * step / unit error]."""
+
+    kp: float
+    ki: float
+    kd: float
+
+    def as_tensor(self, dtype: torch.dtype = torch.float64) -> torch.Tensor:
+        return torch.tensor([self.kp, self.ki, self.kd], dtype=dtype)
+
+    @classmethod
+    def from_tensor(cls, gains: torch.Tensor) -> PidGains:
+        kp, ki, kd = (float(v) for v in gains.detach().cpu())
+        return cls(kp, ki, kd)
+
+
+class PidController:
+    """PID over the feature state; ``gains`` may be a tensor that requires grad (tuning)."""
+
+    def __init__(self, gains: PidGains | torch.Tensor) -> None:
+        self.gains = gains.as_tensor() if isinstance(gains, PidGains) else gains
+
+    def __call__(self, state: feat.FeatureState) -> torch.Tensor:
+        gains = self.gains.to(state.error.dtype)
+        return (
+            gains[0] * feat.raw_feature(state, "P")
+            + gains[1] * feat.raw_feature(state, "I")
+            + gains[2] * feat.raw_feature(state, "D")
+        )
+
+
+def write_gains(path: Path, gains: PidGains, meta: dict) -> None:
+    """Write a gains file atomically (temp file + rename)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(path.suffix + ".tmp")
+    tmp.write_text(yaml.safe_dump({"gains": asdict(gains), **meta}, sort_keys=False))
+    tmp.replace(path)
+
+
+def read_gains(path: Path) -> tuple[PidGains, dict]:
+    """Read a gains file; a corrupt or incomplete file raises ValueError naming it."""
+    try:
+        data = yaml.safe_load(path.read_text())
+        gains = PidGains(**{k: float(data["gains"][k]) for k in ("kp", "ki", "kd")})
+    except FileNotFoundError:
+        raise
+    except Exception as err:
+        raise ValueError(f"PID gains file {path} is corrupt ({err}); delete it and rerun tune-pid") from None
+    return gains, data

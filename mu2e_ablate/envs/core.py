@@ -1,0 +1,93 @@
+"""The batched spill-regulation task shared by the gymnasium env and the SB3 VecEnv.
+
+One object steps B spills of the reduced model together: it turns commands into
+observations (the chosen state features), rewards and spill rates, using the one
+definition of features (``mu2e_ablate.features``) and rewards (``mu2e_ablate.rewards``).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import torch
+
+from mu2e_ablate import features as feat
+from mu2e_ablate import rewards
+from mu2e_ablate.config import RewardConfig, SimConfig, StateConfig
+from mu2e_ablate.sim import Episode, ReducedSpillModel, draw_disturbance
+
+
+class NonFiniteError(FloatingPointError):
+    """A NaN or infinity appeared in a command or an observation."""
+
+
+@dataclass
+class StepResult:
+    """Outcome of one step of B spills (tensors of shape (B,) unless noted)."""
+
+    observation: torch.Tensor
+    """Scaled state features, shape (B, n_features)."""
+    reward: torch.Tensor
+    spill_rate: torch.Tensor
+    """x_t, the observed normalised spill rate of the step just taken."""
+    delivered_rate: torch.Tensor
+    """The delivered rate of that step (no monitor noise)."""
+    truncated: bool
+    """True on the last step of the spill (all B spills end together)."""
+
+
+class SpillTask:
+    """B synchronised spills under regulation."""
+
+    def __init__(self, sim: SimConfig, state: StateConfig, reward: RewardConfig) -> None:
+        self.sim_cfg, self.state_cfg, self.reward_cfg = sim, state, reward
+        self.model = ReducedSpillModel(sim)
+        self.feature_names: list[str] = list(state.features)
+        self._disturbance = None
+        self._state = None
+        self._features: feat.FeatureState | None = None
+        self._reward: rewards.RewardState | None = None
+
+    @property
+    def n_features(self) -> int:
+        return len(self.feature_names)
+
+    @property
+    def n_steps(self) -> int:
+        return self.sim_cfg.n_steps
+
+    def reset(self, episodes: Sequence[Episode]) -> torch.Tensor:
+        """Start the spills ``episodes``; returns the first observation, shape (B, n_features)."""
+        self._disturbance = draw_disturbance(self.sim_cfg, episodes)
+        self._state = self.model.initial_state(self._disturbance)
+        batch = len(episodes)
+        self._features = feat.initial_features(batch, self.model.dtype, self.model.device)
+        self._reward = rewards.initial_reward(batch, self.model.dtype, self.model.device)
+        return feat.feature_vector(self._features, self.feature_names)
+
+    @property
+    def step_index(self) -> int:
+        return 0 if self._state is None else self._state.step
+
+    def step(self, command: torch.Tensor) -> StepResult:
+        """Apply commands a_t (shape (B,), clipped to [-1, 1]) and advance one step."""
+        if self._state is None or self._features is None or self._reward is None:
+            raise RuntimeError("call reset() before step()")
+        if not bool(torch.isfinite(command).all()):
+            raise NonFiniteError(f"non-finite command at step {self._state.step}: {command[~torch.isfinite(command)][:3].tolist()}")
+        command = torch.clamp(command.to(self.model.dtype), -1.0, 1.0)
+        self._features = feat.act(self._features, command)
+        self._state, delivered, observed = self.model.step(self._state, command, self._disturbance)
+        self._features = feat.observe(self._features, observed, self.sim_cfg.fill_bins)
+        self._reward, reward = rewards.reward_step(self.reward_cfg, self._reward, self._features.error)
+        observation = feat.feature_vector(self._features, self.feature_names)
+        if not bool(torch.isfinite(observation).all()):
+            raise NonFiniteError(f"non-finite observation at step {self._state.step - 1}")
+        return StepResult(
+            observation=observation,
+            reward=reward,
+            spill_rate=observed,
+            delivered_rate=delivered,
+            truncated=self._state.step >= self.sim_cfg.n_steps,
+        )

@@ -1,0 +1,98 @@
+"""``Mu2eSpill-v0``: regulate one Mu2e spill with the tune-ramp quadrupoles.
+
+## Description
+Third-integer resonant slow extraction from the Delivery Ring over a 43 ms spill, as
+simulated by ``mu2e_ablate.sim`` (reduced model). Power-supply ripple at harmonics of
+60 Hz and coloured tune noise modulate the extracted rate; the agent shifts the tune
+every 0.1 ms to keep the spill rate at its nominal value.
+
+## Action space
+``Box(-1, 1, (1,), float32)``: the normalised quad-current command a_t, held for one
+0.1 ms step, applied after ``sim.latency_steps`` steps, low-passed by the beam-pipe
+screening, and scaled by ``sim.actuator_gain`` [unit tune]. Positive slows the spill.
+
+## Observation space
+``Box(-inf, inf, (n,), float32)``: the chosen state features, scaled as documented in
+``mu2e_ablate.features`` (P, I, D, Act, CD, Over1; default P, I, D, Act).
+
+## Rewards
+``reward="ema"``: -EMA_t with ``EMA_t = alpha |e_t| + (1 - alpha) EMA_{t-1}``;
+``reward="sum"``: minus the running sum of |e_t|. ``e_t = x_t - 1`` (0 during fill-up).
+
+## Episode end
+Truncated after ``sim.n_steps`` = 430 steps (the spill is over); never terminated.
+
+## Info
+``info["spill_rate"]``: x_t, the observed normalised spill rate of the step just taken;
+``info["delivered_rate"]``: the same without monitor noise.
+
+## Arguments
+``setting_seed`` (ripple spectrum), ``preset`` (``conf/sim/<preset>.yaml``), ``state``
+(a ``conf/state`` name or a list of features), ``reward`` (``ema`` or ``sum``), ``alpha``,
+``sim_overrides`` (dict of ``SimConfig`` fields), ``purpose`` (episode stream).
+
+## Seeding
+``reset(seed=s)`` seeds ``self.np_random``, from which the episode index is drawn; or pass
+``options={"episode": k}`` to run episode k of the stream. Same seed, same spill.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch
+from gymnasium import spaces
+
+from mu2e_ablate.config import RewardConfig, StateConfig
+from mu2e_ablate.envs.core import SpillTask
+from mu2e_ablate.envs.presets import resolve_state
+from mu2e_ablate.seeding import Purpose
+from mu2e_ablate.sim import Episode, load_sim_config
+
+
+class Mu2eSpillEnv(gym.Env):
+    """One spill, one step per 0.1 ms control tick (see module docstring)."""
+
+    metadata = {"render_modes": []}
+
+    def __init__(
+        self,
+        setting_seed: int = 0,
+        preset: str = "mu2e",
+        state: str | list[str] = "pid_act",
+        reward: str = "ema",
+        alpha: float = 0.5,
+        sim_overrides: dict[str, Any] | None = None,
+        purpose: Purpose | int = Purpose.TRAIN,
+    ) -> None:
+        super().__init__()
+        self.setting_seed = int(setting_seed)
+        self.purpose = Purpose(purpose)
+        sim_cfg = load_sim_config(preset, **(sim_overrides or {}))
+        state_cfg: StateConfig = resolve_state(state)
+        self.task = SpillTask(sim_cfg, state_cfg, RewardConfig(kind=reward, alpha=alpha))
+        self.observation_space = spaces.Box(-np.inf, np.inf, (self.task.n_features,), np.float32)
+        self.action_space = spaces.Box(-1.0, 1.0, (1,), np.float32)
+        self.episode: Episode | None = None
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        super().reset(seed=seed)
+        if options and "episode" in options:
+            index = int(options["episode"])
+        else:
+            index = int(self.np_random.integers(0, 2**31 - 1))
+        self.episode = Episode(self.setting_seed, self.purpose, index)
+        obs = self.task.reset([self.episode])
+        return obs[0].numpy().astype(np.float32), {"episode": index}
+
+    def step(self, action):
+        command = torch.as_tensor(np.asarray(action, dtype=np.float64).reshape(1))
+        result = self.task.step(command)
+        info = {
+            "spill_rate": float(result.spill_rate[0]),
+            "delivered_rate": float(result.delivered_rate[0]),
+        }
+        obs = result.observation[0].numpy().astype(np.float32)
+        return obs, float(result.reward[0]), False, result.truncated, info

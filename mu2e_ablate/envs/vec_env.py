@@ -1,0 +1,124 @@
+"""Batched stable-baselines3 ``VecEnv`` over the reduced simulator.
+
+All B spills advance in one tensor operation per step: training never loops over
+environments in Python. The spills are synchronised (they start and end together), so
+on the last step every env reports ``done`` with ``TimeLimit.truncated`` and its
+``terminal_observation``, and the batch restarts on fresh episodes.
+
+Episodes: the k-th spill drawn is episode ``base + k // episode_reuse`` of the setting's
+training stream, so ``episode_reuse = K`` replays each disturbance for K spills (the
+paper changed its disturbance seed only every so many spills). ``seed(s)`` sets the
+base to ``s * 2**20`` for the next reset.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import torch
+from gymnasium import spaces
+from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices, VecEnvStepReturn
+
+from mu2e_ablate.config import RewardConfig, SimConfig, StateConfig
+from mu2e_ablate.envs.core import SpillTask
+from mu2e_ablate.seeding import Purpose
+from mu2e_ablate.sim import Episode
+
+
+class Mu2eSpillVecEnv(VecEnv):
+    """B synchronised Mu2e spills as one SB3 VecEnv."""
+
+    render_mode = None
+
+    def __init__(
+        self,
+        sim: SimConfig,
+        state: StateConfig,
+        reward: RewardConfig,
+        setting_seed: int,
+        num_envs: int,
+        purpose: Purpose = Purpose.TRAIN,
+        episode_reuse: int = 1,
+    ) -> None:
+        if num_envs < 1:
+            raise ValueError(f"num_envs={num_envs} is invalid: accepted an integer >= 1")
+        if episode_reuse < 1:
+            raise ValueError(f"episode_reuse={episode_reuse} is invalid: accepted an integer >= 1")
+        self.task = SpillTask(sim, state, reward)
+        self.setting_seed = int(setting_seed)
+        self.purpose = purpose
+        self.episode_reuse = int(episode_reuse)
+        self._episode_base = 0
+        self._spills_drawn = 0
+        self._actions: np.ndarray | None = None
+        self._episode_returns = np.zeros(num_envs)
+        obs_space = spaces.Box(-np.inf, np.inf, (self.task.n_features,), np.float32)
+        act_space = spaces.Box(-1.0, 1.0, (1,), np.float32)
+        super().__init__(num_envs, obs_space, act_space)
+
+    def _next_episodes(self) -> list[Episode]:
+        first = self._spills_drawn
+        self._spills_drawn += self.num_envs
+        return [
+            Episode(self.setting_seed, self.purpose, self._episode_base + k // self.episode_reuse)
+            for k in range(first, first + self.num_envs)
+        ]
+
+    def reset(self) -> np.ndarray:
+        if self._seeds[0] is not None:
+            self._episode_base = int(self._seeds[0]) * 2**20
+            self._spills_drawn = 0
+        self._reset_seeds()
+        self._reset_options()
+        self._episode_returns[:] = 0.0
+        return self.task.reset(self._next_episodes()).numpy().astype(np.float32)
+
+    def step_async(self, actions: np.ndarray) -> None:
+        self._actions = np.asarray(actions, dtype=np.float64).reshape(self.num_envs)
+
+    def step_wait(self) -> VecEnvStepReturn:
+        assert self._actions is not None, "step_async must come first"
+        result = self.task.step(torch.from_numpy(self._actions))
+        obs = result.observation.numpy().astype(np.float32)
+        rewards = result.reward.numpy().astype(np.float32)
+        self._episode_returns += rewards
+        spill_rate = result.spill_rate.numpy()
+        infos: list[dict[str, Any]] = [{"spill_rate": float(r)} for r in spill_rate]
+        dones = np.full(self.num_envs, result.truncated)
+        if result.truncated:
+            for i, info in enumerate(infos):
+                info["terminal_observation"] = obs[i]
+                info["TimeLimit.truncated"] = True
+                info["episode"] = {"r": float(self._episode_returns[i]), "l": self.task.n_steps}
+            self._episode_returns[:] = 0.0
+            obs = self.task.reset(self._next_episodes()).numpy().astype(np.float32)
+        return obs, rewards, dones, infos
+
+    def close(self) -> None:
+        pass
+
+    def _indices(self, indices: VecEnvIndices) -> Sequence[int]:
+        if indices is None:
+            return range(self.num_envs)
+        if isinstance(indices, int):
+            return [indices]
+        return indices
+
+    def get_attr(self, attr_name: str, indices: VecEnvIndices = None) -> list[Any]:
+        if attr_name == "render_mode":
+            return [None for _ in self._indices(indices)]
+        value = getattr(self, attr_name)
+        return [value for _ in self._indices(indices)]
+
+    def set_attr(self, attr_name: str, value: Any, indices: VecEnvIndices = None) -> None:
+        setattr(self, attr_name, value)
+
+    def env_method(self, method_name: str, *method_args, indices: VecEnvIndices = None, **method_kwargs) -> list[Any]:
+        method = getattr(self, method_name)
+        return [method(*method_args, **method_kwargs) for _ in self._indices(indices)]
+
+    def env_is_wrapped(self, wrapper_class: type[gym.Wrapper], indices: VecEnvIndices = None) -> list[bool]:
+        return [False for _ in self._indices(indices)]

@@ -1,0 +1,38 @@
+"""Per-step rewards of the spill regulator: the one definition used by env and tests.
+
+- ``ema``: ``EMA_t = alpha |e_t| + (1 - alpha) EMA_{t-1}`` (EMA_{-1} = 0), reward ``-EMA_t``.
+- ``sum``: reward ``-sum_{s<=t} |e_s|``, minus the running sum of absolute errors.
+
+``e_t`` is the error of ``mu2e_ablate.features`` (zero during transit fill-up).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+from mu2e_ablate.config import RewardConfig
+
+
+@dataclass
+class RewardState:
+    """Running quantity of the reward (EMA or sum of |e|), shape (B,)."""
+
+    accumulator: torch.Tensor
+
+
+def initial_reward(batch: int, dtype: torch.dtype = torch.float32, device: torch.device | str = "cpu") -> RewardState:
+    return RewardState(torch.zeros(batch, dtype=dtype, device=device))
+
+
+def reward_step(cfg: RewardConfig, state: RewardState, error: torch.Tensor) -> tuple[RewardState, torch.Tensor]:
+    """Advance the reward by one step; returns (new state, reward of shape (B,))."""
+    magnitude = error.abs()
+    if cfg.kind == "ema":
+        acc = cfg.alpha * magnitude + (1.0 - cfg.alpha) * state.accumulator
+    elif cfg.kind == "sum":
+        acc = state.accumulator + magnitude
+    else:
+        raise ValueError(f"reward.kind={cfg.kind!r} is invalid: accepted ema, sum")
+    return RewardState(acc), -acc

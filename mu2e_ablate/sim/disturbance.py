@@ -1,0 +1,152 @@
+"""Disturbances of the spill: power-supply ripple, coloured tune noise, monitor noise.
+
+The tune seen by the beam is ``delta = delta_ramp + delta_ripple + delta_noise + delta_ctrl``.
+This module owns the two random parts, drawn in batch with numpy before a spill is
+simulated (generating them inside the control loop would cost more than the physics).
+
+Ripple (per *setting seed*): lines at harmonics of 60 Hz,
+
+    delta_ripple(t) = sum_k A_k sin(2 pi f_k (t + tau) + phi_k),
+
+with ``A_k = A0_k exp(sigma_line z_k + sigma_all z_0)`` (log-normal spread between
+settings) and ``phi_k`` uniform. Each *episode* jitters the amplitudes by a relative
+``episode_amplitude_jitter``, the phases by ``episode_phase_jitter`` [rad] and the start of
+the spill relative to the mains by a common ``tau`` of rms ``episode_timing_jitter_ms``.
+
+Coloured noise (per episode): an Ornstein-Uhlenbeck process u of correlation time tau_n,
+then a first-order low-pass v with the same time constant. A plain OU path is not
+differentiable in time, and the spill follows the tune *velocity*, so the second stage is
+what gives the noise a finite spill response. In discrete time with ``a = exp(-h/tau_n)``:
+
+    u_n = a u_{n-1} + sqrt(1 - a^2) sigma_u xi_n,   v_n = a v_{n-1} + (1 - a) u_{n-1},
+
+whose stationary variance is ``var v = sigma_u^2 (1 + a^2) / (1 + a)^2``; sigma_u is chosen
+so that rms(v) = ``noise_tune_rms``, and (u_0, v_0) is drawn from the stationary joint law
+so every spill starts in steady state.
+
+Monitor noise: additive Gaussian, rms ``monitor_noise`` in units of the nominal spill rate.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from scipy.signal import lfilter
+
+from mu2e_ablate.config import SimConfig
+from mu2e_ablate.seeding import Purpose, episode_rng, setting_rng
+
+
+@dataclass(frozen=True)
+class Episode:
+    """Identity of one spill: its setting, its stream and its index in that stream."""
+
+    setting_seed: int
+    purpose: Purpose
+    index: int
+
+
+@dataclass
+class Disturbance:
+    """Pre-drawn disturbance of a batch of B spills.
+
+    Attributes:
+        tune: tune disturbance (ripple + coloured noise) on the sub-step grid, shape
+            (B, n_steps * substeps + 1); column 0 is the spill start, column j the end of
+            sub-step j [unit tune].
+        monitor_noise: additive monitor noise per control step, shape (B, n_steps)
+            [nominal spill rate].
+    """
+
+    tune: torch.Tensor
+    monitor_noise: torch.Tensor
+
+    @property
+    def batch_size(self) -> int:
+        return int(self.tune.shape[0])
+
+
+def substep_times_ms(cfg: SimConfig) -> np.ndarray:
+    """Times of the sub-step grid, spill start included, shape (n_steps*substeps + 1,) [ms]."""
+    h = cfg.step_ms / cfg.substeps
+    return np.arange(cfg.n_steps * cfg.substeps + 1) * h
+
+
+def setting_ripple(cfg: SimConfig, setting_seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """Ripple amplitudes [unit tune] and phases [rad] of one machine setting, shape (K,) each."""
+    rng = setting_rng(setting_seed)
+    n_lines = len(cfg.ripple_hz)
+    z_lines = rng.standard_normal(n_lines)
+    z_all = rng.standard_normal()
+    amplitudes = np.asarray(cfg.ripple_tune) * np.exp(
+        cfg.ripple_line_sigma * z_lines + cfg.ripple_overall_sigma * z_all
+    )
+    phases = rng.uniform(0.0, 2.0 * np.pi, n_lines)
+    return amplitudes, phases
+
+
+def _coloured_noise(cfg: SimConfig, rng: np.random.Generator, n_samples: int) -> np.ndarray:
+    """Second-order coloured noise path (OU then low-pass), stationary from sample 0 [unit tune]."""
+    h = cfg.step_ms / cfg.substeps
+    a = float(np.exp(-h / cfg.noise_tau_ms))
+    sigma_u = cfg.noise_tune_rms * (1.0 + a) / np.sqrt(1.0 + a * a)
+    xi = rng.standard_normal(n_samples)
+    zeta = rng.standard_normal()
+    drive = np.sqrt(1.0 - a * a) * sigma_u * xi
+    drive[0] = sigma_u * xi[0]
+    u = lfilter([1.0], [1.0, -a], drive)
+    var_v = sigma_u**2 * (1.0 + a * a) / (1.0 + a) ** 2
+    cov_uv = a * sigma_u**2 / (1.0 + a)
+    v0 = cov_uv / sigma_u**2 * u[0] + np.sqrt(max(var_v - cov_uv**2 / sigma_u**2, 0.0)) * zeta
+    lowpass_in = np.empty(n_samples)
+    lowpass_in[0] = v0
+    lowpass_in[1:] = (1.0 - a) * u[:-1]
+    return lfilter([1.0], [1.0, -a], lowpass_in)
+
+
+def draw_disturbance(
+    cfg: SimConfig,
+    episodes: Sequence[Episode],
+    dtype: torch.dtype | None = None,
+) -> Disturbance:
+    """Draw the disturbance of a batch of spills, one row per episode.
+
+    The result is a pure function of ``cfg`` and ``episodes``: each row depends only on its
+    own ``Episode`` (not on its position in the batch or on the other rows).
+    """
+    if len(episodes) == 0:
+        raise ValueError("draw_disturbance needs at least one episode")
+    t_ms = substep_times_ms(cfg)
+    n_samples = t_ms.size
+    freqs_per_ms = np.asarray(cfg.ripple_hz) * 1e-3
+    n_lines = freqs_per_ms.size
+    batch = len(episodes)
+    amplitudes = np.empty((batch, n_lines))
+    phases = np.empty((batch, n_lines))
+    timing_ms = np.empty(batch)
+    tune = np.empty((batch, n_samples))
+    monitor = np.empty((batch, cfg.n_steps))
+    setting_cache: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+    for row, ep in enumerate(episodes):
+        if ep.setting_seed not in setting_cache:
+            setting_cache[ep.setting_seed] = setting_ripple(cfg, ep.setting_seed)
+        amp0, phase0 = setting_cache[ep.setting_seed]
+        rng = episode_rng(ep.setting_seed, ep.purpose, ep.index)
+        amplitudes[row] = amp0 * (1.0 + cfg.episode_amplitude_jitter * rng.standard_normal(n_lines))
+        phases[row] = phase0 + cfg.episode_phase_jitter * rng.standard_normal(n_lines)
+        timing_ms[row] = cfg.episode_timing_jitter_ms * rng.standard_normal()
+        tune[row] = _coloured_noise(cfg, rng, n_samples)
+        monitor[row] = cfg.monitor_noise * rng.standard_normal(cfg.n_steps)
+    shifted = t_ms[None, :] + timing_ms[:, None]
+    for k in range(n_lines):
+        tune += amplitudes[:, k, None] * np.sin(
+            2.0 * np.pi * freqs_per_ms[k] * shifted + phases[:, k, None]
+        )
+    torch_dtype = dtype if dtype is not None else getattr(torch, cfg.dtype)
+    return Disturbance(
+        tune=torch.as_tensor(tune, dtype=torch_dtype),
+        monitor_noise=torch.as_tensor(monitor, dtype=torch_dtype),
+    )
