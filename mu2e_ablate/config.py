@@ -196,11 +196,13 @@ class PidConfig:
     """Untuned starting K_I [command per unit error per step]."""
     kd: float = 0.0
     """Untuned starting K_D [command per unit error change per step]."""
-    gains_file: str = "${results_dir}/pid/gains.yaml"
-    """Where ``tune-pid`` writes the tuned gains and evaluation reads them."""
-    tune_iterations: int = 150
+    gains_file: str = "auto"
+    """Gains file that ``tune-pid`` writes and evaluation reads; ``auto`` =
+    ``<results_dir>/pid/<sim.name>-<hash of the sim config>.yaml``, so a changed simulator
+    never reuses gains tuned for another."""
+    tune_iterations: int = 80
     """Adam iterations of the gradient tuning."""
-    tune_episodes: int = 16
+    tune_episodes: int = 12
     """Spills per setting seed in each tuning batch (fresh tuning episodes every iteration)."""
     tune_lr: float = 0.05
     """Adam learning rate on the scaled gains."""
@@ -245,15 +247,14 @@ def register_configs() -> None:
     """Store the schemas so YAML files are validated against them at compose time."""
     cs = ConfigStore.instance()
     cs.store(name="run_schema", node=RunConfig)
-    cs.store(group="sim", name="sim_schema", node=SimConfig)
-    cs.store(group="state", name="state_schema", node=StateConfig)
-    cs.store(group="reward", name="reward_schema", node=RewardConfig)
 
 
 def to_run_config(cfg: DictConfig) -> RunConfig:
     """Turn a composed config into typed objects, running every range check."""
     try:
-        obj = OmegaConf.to_object(cfg)
+        # Merging onto a fresh schema rejects keys added with "+key=..." as well.
+        plain = {k: v for k, v in OmegaConf.to_container(cfg, resolve=True).items() if k != "hydra"}
+        obj = OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(RunConfig), plain))
     except ConfigError:
         raise
     except Exception as err:  # omegaconf wraps __post_init__ errors

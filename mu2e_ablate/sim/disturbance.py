@@ -88,23 +88,26 @@ def setting_ripple(cfg: SimConfig, setting_seed: int) -> tuple[np.ndarray, np.nd
     return amplitudes, phases
 
 
-def _coloured_noise(cfg: SimConfig, rng: np.random.Generator, n_samples: int) -> np.ndarray:
-    """Second-order coloured noise path (OU then low-pass), stationary from sample 0 [unit tune]."""
+def _coloured_noise(cfg: SimConfig, xi: np.ndarray, zeta: np.ndarray) -> np.ndarray:
+    """Second-order coloured noise (OU then low-pass), stationary from sample 0 [unit tune].
+
+    Args:
+        xi: unit normal draws, shape (B, n_samples); zeta: unit normal draws, shape (B,).
+    """
+    if cfg.noise_tune_rms == 0.0:
+        return np.zeros_like(xi)
     h = cfg.step_ms / cfg.substeps
     a = float(np.exp(-h / cfg.noise_tau_ms))
     sigma_u = cfg.noise_tune_rms * (1.0 + a) / np.sqrt(1.0 + a * a)
-    xi = rng.standard_normal(n_samples)
-    zeta = rng.standard_normal()
     drive = np.sqrt(1.0 - a * a) * sigma_u * xi
-    drive[0] = sigma_u * xi[0]
-    u = lfilter([1.0], [1.0, -a], drive)
+    drive[:, 0] = sigma_u * xi[:, 0]
+    u = lfilter([1.0], [1.0, -a], drive, axis=1)
     var_v = sigma_u**2 * (1.0 + a * a) / (1.0 + a) ** 2
     cov_uv = a * sigma_u**2 / (1.0 + a)
-    v0 = cov_uv / sigma_u**2 * u[0] + np.sqrt(max(var_v - cov_uv**2 / sigma_u**2, 0.0)) * zeta
-    lowpass_in = np.empty(n_samples)
-    lowpass_in[0] = v0
-    lowpass_in[1:] = (1.0 - a) * u[:-1]
-    return lfilter([1.0], [1.0, -a], lowpass_in)
+    lowpass_in = np.empty_like(u)
+    lowpass_in[:, 0] = cov_uv / sigma_u**2 * u[:, 0] + np.sqrt(max(var_v - cov_uv**2 / sigma_u**2, 0.0)) * zeta
+    lowpass_in[:, 1:] = (1.0 - a) * u[:, :-1]
+    return lfilter([1.0], [1.0, -a], lowpass_in, axis=1)
 
 
 def draw_disturbance(
@@ -127,7 +130,8 @@ def draw_disturbance(
     amplitudes = np.empty((batch, n_lines))
     phases = np.empty((batch, n_lines))
     timing_ms = np.empty(batch)
-    tune = np.empty((batch, n_samples))
+    xi = np.empty((batch, n_samples))
+    zeta = np.empty(batch)
     monitor = np.empty((batch, cfg.n_steps))
     setting_cache: dict[int, tuple[np.ndarray, np.ndarray]] = {}
     for row, ep in enumerate(episodes):
@@ -138,13 +142,16 @@ def draw_disturbance(
         amplitudes[row] = amp0 * (1.0 + cfg.episode_amplitude_jitter * rng.standard_normal(n_lines))
         phases[row] = phase0 + cfg.episode_phase_jitter * rng.standard_normal(n_lines)
         timing_ms[row] = cfg.episode_timing_jitter_ms * rng.standard_normal()
-        tune[row] = _coloured_noise(cfg, rng, n_samples)
+        xi[row] = rng.standard_normal(n_samples)
+        zeta[row] = rng.standard_normal()
         monitor[row] = cfg.monitor_noise * rng.standard_normal(cfg.n_steps)
-    shifted = t_ms[None, :] + timing_ms[:, None]
-    for k in range(n_lines):
-        tune += amplitudes[:, k, None] * np.sin(
-            2.0 * np.pi * freqs_per_ms[k] * shifted + phases[:, k, None]
-        )
+    # sin(w (t + tau) + phi) = sin(w t) cos(w tau + phi) + cos(w t) sin(w tau + phi):
+    # the whole batch's ripple is one matrix product over the lines' sin/cos tables.
+    omega_t = 2.0 * np.pi * freqs_per_ms[:, None] * t_ms[None, :]
+    shift = 2.0 * np.pi * freqs_per_ms[None, :] * timing_ms[:, None] + phases
+    coefficients = np.concatenate([amplitudes * np.cos(shift), amplitudes * np.sin(shift)], axis=1)
+    tables = np.concatenate([np.sin(omega_t), np.cos(omega_t)], axis=0)
+    tune = _coloured_noise(cfg, xi, zeta) + coefficients @ tables
     torch_dtype = dtype if dtype is not None else getattr(torch, cfg.dtype)
     return Disturbance(
         tune=torch.as_tensor(tune, dtype=torch_dtype),

@@ -56,22 +56,22 @@ class SpillState:
         extracted: E, fraction of the beam extracted so far (running maximum), shape (B,).
         screened_command: actuator output after the screening low-pass [command], (B,).
         pending: commands issued but not yet applied, oldest first, shape (B, L).
-        transit: flux per sub-step of the last K control steps still in transit to the
-            monitor, oldest first, shape (B, K, substeps) [fraction of the beam].
+        arrivals: flux already extracted that will reach the monitor in the current and
+            the next K-1 bins, shape (B, K) [fraction of the beam].
     """
 
     step: int
     extracted: torch.Tensor
     screened_command: torch.Tensor
     pending: torch.Tensor
-    transit: torch.Tensor
+    arrivals: torch.Tensor
 
 
 def _transit_weights(cfg: SimConfig) -> torch.Tensor:
-    """Share of the flux of each sub-step of the last K steps that arrives in the current bin.
+    """Share of the flux of each sub-step of a step that arrives k bins later.
 
-    Shape (K, substeps), oldest step first; each column sums to 1 (the kernel is truncated
-    where its tail is below 1e-6 and renormalised).
+    Shape (substeps, K), k = 0 .. K-1; each row sums to 1 (the kernel is truncated where
+    its tail is below 1e-6 and renormalised).
     """
     dt = cfg.step_ms
     h = dt / cfg.substeps
@@ -85,7 +85,7 @@ def _transit_weights(cfg: SimConfig) -> torch.Tensor:
     emitted = (torch.arange(cfg.substeps, dtype=torch.float64)[None, :] + 0.5) * h
     weights = cdf((lag + 1.0) * dt - emitted) - cdf(lag * dt - emitted)
     weights = weights / weights.sum(dim=0, keepdim=True)
-    return weights.flip(0)
+    return weights.T.contiguous()
 
 
 class ReducedSpillModel:
@@ -128,9 +128,7 @@ class ReducedSpillModel:
             extracted=self._extracted_in(tune0),
             screened_command=zeros,
             pending=torch.zeros(batch, self.cfg.latency_steps, device=self.device, dtype=self.dtype),
-            transit=torch.zeros(
-                batch, self.transit_weights.shape[0], self.cfg.substeps, device=self.device, dtype=self.dtype
-            ),
+            arrivals=torch.zeros(batch, self.transit_weights.shape[1], device=self.device, dtype=self.dtype),
         )
 
     def step(
@@ -165,14 +163,16 @@ class ReducedSpillModel:
         extracted_in = self._extracted_in(tune)
         running = torch.cummax(torch.cat([state.extracted[:, None], extracted_in], dim=1), dim=1).values
         flux = running[:, 1:] - running[:, :-1]
-        transit = torch.cat([state.transit[:, 1:], flux[:, None, :]], dim=1)
-        delivered = (transit * self.transit_weights).sum(dim=(1, 2)) / self.nominal_bin
+        # Spread this step's flux over the bins it will reach, then deliver the current bin.
+        arrivals = state.arrivals + flux @ self.transit_weights
+        delivered = arrivals[:, 0] / self.nominal_bin
+        arrivals = torch.nn.functional.pad(arrivals[:, 1:], (0, 1))
         observed = delivered + disturbance.monitor_noise[:, t]
         next_state = SpillState(
             step=t + 1,
             extracted=running[:, -1],
             screened_command=screened[:, -1],
             pending=pending,
-            transit=transit,
+            arrivals=arrivals,
         )
         return next_state, delivered, observed

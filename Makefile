@@ -1,0 +1,38 @@
+# mu2e-ablate. Every target that needs Python bootstraps .venv first.
+PYTHON ?= python3
+VENV := .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed-stamp
+OVERRIDES ?=
+
+.DEFAULT_GOAL := help
+.PHONY: help install test bench lint table tune-pid figures clean
+
+help: ## list the targets
+	@grep -E '^[a-zA-Z_-]+:.*?## ' $(MAKEFILE_LIST) | awk 'BEGIN {FS = ":.*?## "}; {printf "  make %-10s %s\n", $$1, $$2}'
+
+$(STAMP): pyproject.toml
+	test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet --upgrade pip
+	$(PY) -m pip install --quiet -e '.[dev]'
+	touch $(STAMP)
+
+install: $(STAMP) ## make .venv and install the package into it (idempotent)
+
+test: $(STAMP) ## run the test suite
+	$(PY) -m pytest -q
+
+bench: $(STAMP) ## performance benchmark -> results/bench/bench.json
+	$(PY) -m mu2e_ablate bench $(OVERRIDES)
+
+lint: $(STAMP) ## ruff
+	$(PY) -m ruff check mu2e_ablate tests
+
+table: $(STAMP) ## main job: noise vs tuned PID on setting seeds 0..8, table + spill figure
+	$(PY) -m mu2e_ablate baseline $(OVERRIDES)
+
+tune-pid: $(STAMP) ## gradient-tune the PID gains through the simulator
+	$(PY) -m mu2e_ablate tune-pid $(OVERRIDES)
+
+clean: ## remove generated results (keeps .venv)
+	rm -rf results

@@ -1,0 +1,26 @@
+# mu2e-ablate: one run. Every key is typed and documented in mu2e_ablate/config.py.
+defaults:
+  - run_schema          # the typed schema (ConfigStore): unknown keys fail at compose time
+  - sim: mu2e           # simulator preset: mu2e | pathological
+  - state: pid_act      # controller state features: pid_act | pid | cd_over1
+  - reward: ema         # reward: ema | sum
+  - _self_
+
+seed: 0                 # setting seed of the run (ripple spectrum) and training seed
+results_dir: results    # everything a run writes goes below this directory
+
+# Hydra writes nothing of its own: no output dir, no log file, no working-dir change.
+hydra:
+  run:
+    dir: .
+  output_subdir: null
+  job:
+    chdir: false
+  job_logging:
+    version: 1
+    root:
+      level: WARNING
+  hydra_logging:
+    version: 1
+    root:
+      level: WARNING

@@ -1,0 +1,86 @@
+"""Compose and validate a run's config from command-line overrides, with one-line errors.
+
+Hydra's own messages for a bad override span several lines and mention its search path;
+users need the key and what would be accepted. ``compose_run`` composes with Hydra's
+compose API (the same config tree as ``python -m mu2e_ablate``), then checks types and
+ranges, and turns every failure into a ``ConfigError`` with one line.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import typing
+from collections.abc import Sequence
+
+from hydra import compose, initialize_config_dir
+from hydra.core.global_hydra import GlobalHydra
+from hydra.errors import ConfigCompositionException, MissingConfigException
+from omegaconf import DictConfig
+from omegaconf.errors import OmegaConfBaseException
+
+from mu2e_ablate.config import ConfigError, RunConfig, register_configs, to_run_config
+from mu2e_ablate.paths import CONF_DIR
+
+
+def _field_types(path: str) -> dict[str, str]:
+    """Field name -> type name of the schema node at dotted ``path`` ("" = top level)."""
+    node: type = RunConfig
+    for part in [p for p in path.split(".") if p]:
+        hints = typing.get_type_hints(node) if dataclasses.is_dataclass(node) else {}
+        if part not in hints:
+            return {}
+        node = hints[part]
+    if not dataclasses.is_dataclass(node):
+        return {}
+    return {
+        name: getattr(hint, "__name__", str(hint))
+        for name, hint in typing.get_type_hints(node).items()
+    }
+
+
+def _keys_under(path: str) -> list[str]:
+    """Field names of the schema node at dotted ``path``."""
+    return sorted(_field_types(path))
+
+
+def explain(err: Exception, overrides: Sequence[str]) -> ConfigError:
+    """A one-line ``ConfigError`` for a Hydra/OmegaConf composition failure."""
+    if isinstance(err, ConfigError):
+        return err
+    if isinstance(err, MissingConfigException):
+        options = sorted(o for o in (err.options or []) if not o.endswith("_schema"))
+        group = (err.missing_cfg_file or "").split("/")[0]
+        given = next((o for o in overrides if o.split("=")[0].lstrip("+~") == group), group)
+        return ConfigError(f"{given} is unknown: accepted {group}={{{','.join(options)}}}")
+    message = str(err).splitlines()[0] if str(err) else type(err).__name__
+    if message.startswith("Could not override '"):
+        key = message.split("'")[1]
+        parent = key.rpartition(".")[0]
+        accepted = _keys_under(parent)
+        where = f"under '{parent}'" if parent else "at the top level"
+        return ConfigError(f"unknown config key '{key}': accepted keys {where}: {', '.join(accepted)}")
+    cause = err.__cause__
+    if message.startswith("Error merging override "):
+        override = message.removeprefix("Error merging override ")
+        key = override.split("=")[0].lstrip("+~")
+        parent, _, leaf = key.rpartition(".")
+        expected = _field_types(parent).get(leaf)
+        accepted = f"a value of type {expected}" if expected else "a value of the schema's type"
+        return ConfigError(f"{override} is invalid: accepted {accepted}")
+    if isinstance(cause, OmegaConfBaseException):
+        detail = str(cause).splitlines()[0]
+        return ConfigError(f"{message}: {detail}")
+    return ConfigError(message)
+
+
+def compose_run(overrides: Sequence[str] = ()) -> tuple[DictConfig, RunConfig]:
+    """Compose ``conf/config.yaml`` with ``overrides``; returns (DictConfig, typed RunConfig)."""
+    register_configs()
+    if GlobalHydra.instance().is_initialized():
+        GlobalHydra.instance().clear()
+    try:
+        with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
+            cfg = compose("config", overrides=list(overrides))
+        return cfg, to_run_config(cfg)
+    except (ConfigCompositionException, MissingConfigException, OmegaConfBaseException, ConfigError) as err:
+        raise explain(err, overrides) from None

@@ -1,0 +1,89 @@
+"""Mu2eSpill-v0 and the batched VecEnv: API checkers, determinism, agreement."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env as gym_check_env
+from stable_baselines3.common.env_checker import check_env as sb3_check_env
+
+import mu2e_ablate  # noqa: F401  (registers the env)
+from mu2e_ablate.config import RewardConfig, StateConfig
+from mu2e_ablate.envs import Mu2eSpillEnv, Mu2eSpillVecEnv
+from mu2e_ablate.seeding import Purpose
+
+
+@pytest.mark.filterwarnings("ignore:.*Box observation space.*")
+def test_env_passes_gymnasium_and_sb3_checkers():
+    env = gym.make("Mu2eSpill-v0", setting_seed=3, preset="mu2e", state="pid_act", reward="ema")
+    gym_check_env(env.unwrapped)
+    sb3_check_env(env.unwrapped)
+
+
+@pytest.mark.parametrize("state, n", [("pid_act", 4), ("pid", 3), ("cd_over1", 4)])
+def test_observation_is_float32_box_of_the_chosen_features(state, n):
+    env = gym.make("Mu2eSpill-v0", setting_seed=0, state=state)
+    obs, _ = env.reset(seed=0)
+    assert obs.shape == (n,) and obs.dtype == np.float32
+    assert env.action_space == gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
+
+
+def rollout(env, seed, actions):
+    obs, _ = env.reset(seed=seed)
+    out = [obs]
+    rates, rewards = [], []
+    for a in actions:
+        obs, r, term, trunc, info = env.step(np.array([a], dtype=np.float32))
+        out.append(obs)
+        rates.append(info["spill_rate"])
+        rewards.append(r)
+    return np.array(out), np.array(rates), np.array(rewards), term, trunc
+
+
+def test_truncated_after_430_steps_with_spill_rate_info():
+    env = gym.make("Mu2eSpill-v0", setting_seed=1, preset="pathological", reward="sum")
+    actions = np.zeros(430)
+    _, rates, rewards, term, trunc = rollout(env, 0, actions)
+    assert trunc and not term
+    assert rates.shape == (430,) and 0.5 < rates[10:].mean() < 1.5
+    assert np.all(np.diff(rewards[6:]) <= 0)  # -SUM can only fall
+
+
+def test_same_seed_same_trajectory_other_seed_differs():
+    rng = np.random.default_rng(0)
+    actions = rng.uniform(-0.3, 0.3, 430)
+    env = gym.make("Mu2eSpill-v0", setting_seed=2)
+    a = rollout(env, 11, actions)
+    b = rollout(gym.make("Mu2eSpill-v0", setting_seed=2), 11, actions)
+    c = rollout(env, 12, actions)
+    assert np.array_equal(a[0], b[0]) and np.array_equal(a[1], b[1]) and np.array_equal(a[2], b[2])
+    assert not np.array_equal(a[1], c[1])
+
+
+def test_vec_env_steps_all_spills_and_matches_single_env():
+    sim = mu2e_ablate.sim.load_sim_config("mu2e")
+    vec = Mu2eSpillVecEnv(sim, StateConfig(), RewardConfig(), setting_seed=4, num_envs=8)
+    obs = vec.reset()
+    assert obs.shape == (8, 4) and obs.dtype == np.float32
+    actions = np.random.default_rng(1).uniform(-0.2, 0.2, (430, 8, 1)).astype(np.float32)
+    rates = []
+    for t in range(430):
+        obs, rew, done, infos = vec.step(actions[t])
+        rates.append([i["spill_rate"] for i in infos])
+    assert done.all() and all(i["TimeLimit.truncated"] for i in infos)
+    assert infos[0]["terminal_observation"].shape == (4,)
+    # spill 3 of the batch is training episode 3 of setting 4
+    single = Mu2eSpillEnv(setting_seed=4, purpose=Purpose.TRAIN)
+    single.reset(options={"episode": 3})
+    single_rates = [single.step(actions[t, 3])[4]["spill_rate"] for t in range(430)]
+    assert np.allclose(np.array(rates)[:, 3], single_rates, atol=1e-6)
+    # the next batch is on fresh spills
+    assert vec.task.step_index == 0
+
+
+def test_vec_env_episode_reuse_replays_disturbances():
+    sim = mu2e_ablate.sim.load_sim_config("mu2e")
+    vec = Mu2eSpillVecEnv(sim, StateConfig(), RewardConfig(), setting_seed=0, num_envs=4, episode_reuse=2)
+    episodes = vec._next_episodes()
+    assert [e.index for e in episodes] == [0, 0, 1, 1]

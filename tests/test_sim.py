@@ -1,0 +1,90 @@
+"""The reduced spill model: flat without disturbance, calibrated, batched, deterministic."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from mu2e_ablate.closed_loop import run_closed_loop, unregulated
+from mu2e_ablate.evaluate import heldout_sdf, simulate
+from mu2e_ablate.seeding import Purpose
+from mu2e_ablate.sim import Episode, ReducedSpillModel, draw_disturbance, load_sim_config
+
+
+def test_spill_is_flat_without_ripple_and_noise():
+    cfg = load_sim_config("mu2e", ripple_tune=[0.0] * 5, noise_tune_rms=0.0, monitor_noise=0.0)
+    trace = simulate(cfg, [Episode(0, Purpose.EVAL, 0)], unregulated)
+    rate = trace.delivered[0, cfg.fill_bins:].double().numpy()
+    assert np.allclose(rate, 1.0, atol=5e-3), rate[:20]
+    assert float(trace.sdf(cfg.fill_bins)[0]) > 0.999
+
+
+def test_transit_conserves_the_extracted_beam():
+    """Counts delivered plus counts still in transit equal the beam extracted by the triangle."""
+    cfg = load_sim_config("mu2e", dtype="float64")
+    model = ReducedSpillModel(cfg)
+    dist = draw_disturbance(cfg, [Episode(2, Purpose.EVAL, 1)])
+    state = model.initial_state(dist)
+    start = float(state.extracted[0])
+    delivered = 0.0
+    for _ in range(cfg.n_steps):
+        state, rate, _ = model.step(state, torch.zeros(1, dtype=torch.float64), dist)
+        delivered += float(rate[0]) * model.nominal_bin
+    in_transit = float(state.arrivals.sum())
+    assert abs(delivered + in_transit - (float(state.extracted[0]) - start)) < 1e-9
+
+
+def test_calibration_normal_preset():
+    cfg = load_sim_config("mu2e")
+    per_seed = heldout_sdf(cfg, range(9), 32, unregulated).mean(axis=1)
+    assert 0.55 <= np.median(per_seed) <= 0.65, per_seed
+    assert np.all((per_seed >= 0.40) & (per_seed <= 0.80)), per_seed
+
+
+def test_calibration_pathological_preset():
+    cfg = load_sim_config("pathological")
+    per_seed = heldout_sdf(cfg, range(9), 32, unregulated).mean(axis=1)
+    assert 0.45 <= np.median(per_seed) <= 0.55, per_seed
+
+
+def test_each_spill_depends_only_on_its_episode(sim_cfg):
+    episodes = [Episode(s, Purpose.TRAIN, i) for s, i in [(0, 0), (3, 7), (8, 2)]]
+    batch = simulate(sim_cfg, episodes, unregulated).delivered
+    alone = simulate(sim_cfg, [episodes[1]], unregulated).delivered
+    assert torch.equal(batch[1], alone[0])
+
+
+def test_same_episode_same_spill_and_streams_differ(sim_cfg):
+    a = draw_disturbance(sim_cfg, [Episode(1, Purpose.TRAIN, 5)])
+    b = draw_disturbance(sim_cfg, [Episode(1, Purpose.TRAIN, 5)])
+    c = draw_disturbance(sim_cfg, [Episode(1, Purpose.EVAL, 5)])
+    assert torch.equal(a.tune, b.tune) and torch.equal(a.monitor_noise, b.monitor_noise)
+    assert not torch.equal(a.tune, c.tune)
+
+
+def test_float64_matches_float32(sim_cfg):
+    cfg64 = load_sim_config("mu2e", dtype="float64")
+    episodes = [Episode(4, Purpose.EVAL, i) for i in range(4)]
+    sdf32 = simulate(sim_cfg, episodes, unregulated).sdf(sim_cfg.fill_bins)
+    sdf64 = simulate(cfg64, episodes, unregulated).sdf(cfg64.fill_bins)
+    assert sdf64.dtype == torch.float64
+    assert torch.allclose(sdf32.double(), sdf64, atol=2e-3)
+
+
+@pytest.mark.parametrize("latency", [0, 2])
+def test_latency_delays_the_command(latency):
+    """A step command moves the spill only after the latency."""
+    cfg = load_sim_config("mu2e", ripple_tune=[0.0] * 5, noise_tune_rms=0.0, monitor_noise=0.0,
+                          latency_steps=latency, transit_delay_ms=0.0, transit_tail_ms=0.01)
+    model = ReducedSpillModel(cfg)
+    dist = draw_disturbance(cfg, [Episode(0, Purpose.EVAL, 0)])
+    kick_at = 50
+
+    def kick(state):
+        return torch.full_like(state.error, 0.5 if state.step >= kick_at else 0.0)
+
+    base = run_closed_loop(model, dist, unregulated).delivered[0]
+    kicked = run_closed_loop(model, dist, kick).delivered[0]
+    moved = torch.nonzero((kicked - base).abs() > 1e-3).flatten()
+    assert int(moved[0]) == kick_at + latency
