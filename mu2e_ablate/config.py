@@ -28,59 +28,60 @@ def _require(ok: bool, key: str, accepted: str, value: Any) -> None:
 
 @dataclass
 class SimConfig:
-    """Reduced resonant-extraction model of the Mu2e Delivery Ring spill (see ``mu2e_ablate.sim``)."""
+    """Reduced resonant-extraction model of the Mu2e Delivery Ring spill (see ``mu2e_ablate.sim``).
 
-    name: str = "mu2e"
+    No field has a default here: the values live once, in ``conf/sim/<preset>.yaml``.
+    """
+
+    name: str
     """Preset name (for records only)."""
-    backend: str = "reduced"
+    backend: str
     """Simulator backend: ``reduced`` (differentiable torch model)."""
-    n_steps: int = 430
+    n_steps: int
     """Control steps per spill (one step = ``step_ms``)."""
-    step_ms: float = 0.1
+    step_ms: float
     """Control step and spill-rate bin width [ms] (10 kHz loop)."""
-    substeps: int = 10
+    substeps: int
     """Integration sub-steps per control step."""
-    initial_circulating: float = 0.999
+    initial_circulating: float
     """F0: beam fraction inside the stable triangle at the start of the spill."""
-    extracted_fraction: float = 0.95
+    extracted_fraction: float
     """Fraction of the beam the ramp extracts, linearly in time, over the spill."""
-    triangle_factor: float = 372.0
+    triangle_factor: float
     """c: stable-triangle size per unit tune distance, R = c * |delta| [sigma per unit tune]."""
-    ripple_hz: list[float] = field(default_factory=lambda: [60.0, 120.0, 180.0, 360.0, 720.0])
+    ripple_hz: list[float]
     """Frequencies of the power-supply ripple lines [Hz]."""
-    ripple_tune: list[float] = field(
-        default_factory=lambda: [2.1e-4, 7.9e-5, 4.1e-5, 1.7e-5, 5.8e-6]
-    )
+    ripple_tune: list[float]
     """Median tune amplitude of each ripple line [unit tune]."""
-    ripple_line_sigma: float = 0.35
+    ripple_line_sigma: float
     """Log-normal spread of each line's amplitude between setting seeds [ln units]."""
-    ripple_overall_sigma: float = 0.30
+    ripple_overall_sigma: float
     """Log-normal spread common to all lines between setting seeds [ln units]."""
-    episode_amplitude_jitter: float = 0.10
+    episode_amplitude_jitter: float
     """Relative rms jitter of each line's amplitude from spill to spill."""
-    episode_phase_jitter: float = 0.2
+    episode_phase_jitter: float
     """Rms jitter of each line's phase from spill to spill [rad]."""
-    episode_timing_jitter_ms: float = 0.05
+    episode_timing_jitter_ms: float
     """Rms jitter of the spill start relative to the mains phase, common to all lines [ms]."""
-    noise_tune_rms: float = 1.7e-5
+    noise_tune_rms: float
     """Rms of the coloured tune noise [unit tune]."""
-    noise_tau_ms: float = 0.5
+    noise_tau_ms: float
     """Correlation time of the coloured noise (OU process, then a first-order low-pass) [ms]."""
-    actuator_gain: float = 8e-4
+    actuator_gain: float
     """g: tune shift per unit normalised quad-current command [unit tune]."""
-    screening_cutoff_hz: float = 2000.0
+    screening_cutoff_hz: float
     """f_c: first-order cutoff of the beam-pipe eddy-current screening [Hz]."""
-    latency_steps: int = 1
+    latency_steps: int
     """L: control steps between a command and its application."""
-    transit_delay_ms: float = 0.15
+    transit_delay_ms: float
     """Pure delay from the septum to the spill monitor [ms]."""
-    transit_tail_ms: float = 0.07
+    transit_tail_ms: float
     """Time constant of the exponential tail of the transit-time kernel [ms]."""
-    monitor_noise: float = 0.02
+    monitor_noise: float
     """Rms additive noise of the spill monitor, in units of the nominal spill rate."""
-    fill_bins: int = 5
+    fill_bins: int
     """Bins at the spill start excluded from the SDF and from the error signal (transit fill-up)."""
-    dtype: str = "float32"
+    dtype: str
     """Torch dtype of the simulation: ``float32`` or ``float64``."""
 
     def __post_init__(self) -> None:

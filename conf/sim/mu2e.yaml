@@ -1,5 +1,7 @@
 # Reduced resonant-extraction model, calibrated so the unregulated spill over setting
-# seeds 0..8 has a median SDF near 0.6 (the "normal" Mu2e reference spill).
+# seeds 0..8 has a median SDF near 0.6 and the spill variance by frequency band matches
+# the "normal" Mu2e reference spill (<100 Hz 0.64 vs 0.66, 100-200 Hz 0.12, 200-500 Hz
+# 0.13, 500-1000 Hz 0.08 vs 0.07, >1 kHz 0.02 vs 0.03).
 # Units and meaning of every key: mu2e_ablate/config.py, class SimConfig.
 name: mu2e
 backend: reduced
@@ -10,7 +12,7 @@ initial_circulating: 0.999    # F0: triangle starts at 3.7 sigma
 extracted_fraction: 0.95      # the ramp extracts 95 % of the beam, linearly in time
 triangle_factor: 372.0        # c [sigma per unit tune]: R = c |delta|
 ripple_hz: [60.0, 120.0, 180.0, 360.0, 720.0]            # [Hz] mains harmonics
-ripple_tune: [2.1e-4, 7.9e-5, 4.1e-5, 1.7e-5, 5.8e-6]    # [unit tune] median line amplitudes
+ripple_tune: [2.6e-4, 3.5e-5, 2.0e-5, 1.5e-5, 5.0e-6]    # [unit tune] median line amplitudes
 ripple_line_sigma: 0.35       # log-normal spread per line between setting seeds
 ripple_overall_sigma: 0.30    # log-normal spread common to all lines
 episode_amplitude_jitter: 0.10    # relative, spill to spill

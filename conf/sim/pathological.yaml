@@ -1,7 +1,9 @@
-# A pathological setting, resembling the bad Mu2e reference spill (SDF ~0.5): the higher
-# harmonics are larger, so more of the spill's variance sits above 200 Hz.
+# A pathological setting, resembling the bad Mu2e reference spill (SDF ~0.5): a weaker
+# 60 Hz line but strong 120-360 Hz lines and more broadband noise, so most of the spill's
+# variance sits above 100 Hz (band shares fitted to the reference spill, see README).
 defaults:
   - mu2e
   - _self_
 name: pathological
-ripple_tune: [2.1e-4, 8.0e-5, 8.0e-5, 3.5e-5, 1.1e-5]    # [unit tune]
+ripple_tune: [1.6e-4, 5.5e-5, 6.0e-5, 5.5e-5, 1.1e-5]    # [unit tune]
+noise_tune_rms: 2.5e-5                                   # [unit tune]
