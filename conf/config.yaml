@@ -4,10 +4,14 @@ defaults:
   - sim: mu2e           # simulator preset: mu2e | pathological
   - state: pid_act      # controller state features: pid_act | pid | cd_over1
   - reward: ema         # reward: ema | sum
+  - policy: pid         # actor: pid (neuralized PID, one linear layer) | nn (MLP)
+  - algo: ppo           # RL algorithm: ppo | sac
+  - experiment: null            # a table row: ema01 | nn | ema09 | sum | no_act | cd_over1 | sac | headline
   - _self_
 
 seed: 0                 # setting seed of the run (ripple spectrum) and training seed
 results_dir: results    # everything a run writes goes below this directory
+logger: none            # none | tensorboard
 
 # Hydra writes nothing of its own: no output dir, no log file, no working-dir change.
 hydra:

@@ -193,7 +193,7 @@ class PidConfig:
 
     kp: float = 0.0
     """Untuned starting K_P [command per unit error]."""
-    ki: float = 0.02
+    ki: float = 0.005
     """Untuned starting K_I [command per unit error per step]."""
     kd: float = 0.0
     """Untuned starting K_D [command per unit error change per step]."""
@@ -205,7 +205,7 @@ class PidConfig:
     """Adam iterations of the gradient tuning."""
     tune_episodes: int = 12
     """Spills per setting seed in each tuning batch (fresh tuning episodes every iteration)."""
-    tune_lr: float = 0.05
+    tune_lr: float = 0.1
     """Adam learning rate on the scaled gains."""
 
     def __post_init__(self) -> None:
@@ -226,12 +226,113 @@ class BatchConfig:
 
 
 @dataclass
+class PolicyConfig:
+    """Actor of the RL agent (see ``mu2e_ablate.agents.policies``)."""
+
+    kind: str = "pid"
+    """``pid``: neuralized PID, one linear layer a = K . features + b; ``nn``: MLP actor."""
+    init: str = "pid"
+    """Initial actor weights of the ``pid`` policy: ``pid`` (the tuned PID gains) or ``zero``."""
+    actor_hidden: list[int] = field(default_factory=lambda: [64, 64])
+    """Hidden layers of the ``nn`` actor (ignored by ``pid``)."""
+    critic_hidden: list[int] = field(default_factory=lambda: [64, 64])
+    """Hidden layers of the critic (value function for PPO, Q-functions for SAC)."""
+    log_std_init: float = -2.5
+    """Initial log standard deviation of the Gaussian exploration noise [ln command]."""
+
+    def __post_init__(self) -> None:
+        _require(self.kind in ("pid", "nn"), "policy.kind", "one of: pid, nn", self.kind)
+        _require(self.init in ("pid", "zero"), "policy.init", "one of: pid, zero", self.init)
+        _require(all(h >= 1 for h in self.actor_hidden), "policy.actor_hidden", "layer widths >= 1", list(self.actor_hidden))
+        _require(len(self.critic_hidden) >= 1 and all(h >= 1 for h in self.critic_hidden), "policy.critic_hidden", "a non-empty list of widths >= 1", list(self.critic_hidden))
+        _require(math.isfinite(self.log_std_init), "policy.log_std_init", "a finite value", self.log_std_init)
+
+
+@dataclass
+class AlgoConfig:
+    """RL algorithm from stable-baselines3 and its settings (each used by the named algorithm)."""
+
+    name: str = "ppo"
+    """``ppo`` or ``sac``."""
+    learning_rate: float = 1e-4
+    """Adam learning rate (the paper's 1e-4)."""
+    gamma: float = 0.99
+    """Discount factor per control step."""
+    n_steps: int = 430
+    """PPO: steps per env per rollout (430 = one spill per env)."""
+    batch_size: int = 1720
+    """Minibatch size (PPO: of the rollout; SAC: of the replay buffer)."""
+    n_epochs: int = 10
+    """PPO: passes over each rollout."""
+    gae_lambda: float = 0.95
+    """PPO: GAE lambda."""
+    clip_range: float = 0.2
+    """PPO: policy-ratio clip."""
+    ent_coef: float = 0.0
+    """PPO: entropy coefficient (SAC tunes its own, ``auto``)."""
+    buffer_size: int = 300000
+    """SAC: replay buffer size [transitions]."""
+    learning_starts: int = 4300
+    """SAC: transitions collected before learning starts."""
+    tau: float = 0.005
+    """SAC: target-network soft-update coefficient."""
+    train_freq: int = 1
+    """SAC: vec-env steps between updates."""
+    gradient_steps: int = 4
+    """SAC: gradient steps per update."""
+
+    def __post_init__(self) -> None:
+        _require(self.name in ("ppo", "sac"), "algo.name", "one of: ppo, sac", self.name)
+        _require(self.learning_rate > 0, "algo.learning_rate", "a value > 0", self.learning_rate)
+        _require(0 < self.gamma <= 1, "algo.gamma", "a value in (0, 1]", self.gamma)
+        _require(self.n_steps >= 1, "algo.n_steps", "an integer >= 1", self.n_steps)
+        _require(self.batch_size >= 2, "algo.batch_size", "an integer >= 2", self.batch_size)
+        _require(self.n_epochs >= 1, "algo.n_epochs", "an integer >= 1", self.n_epochs)
+        _require(0 <= self.gae_lambda <= 1, "algo.gae_lambda", "a value in [0, 1]", self.gae_lambda)
+        _require(self.clip_range > 0, "algo.clip_range", "a value > 0", self.clip_range)
+        _require(self.ent_coef >= 0, "algo.ent_coef", "a value >= 0", self.ent_coef)
+        _require(self.buffer_size >= 1, "algo.buffer_size", "an integer >= 1", self.buffer_size)
+        _require(self.learning_starts >= 0, "algo.learning_starts", "an integer >= 0", self.learning_starts)
+        _require(0 < self.tau <= 1, "algo.tau", "a value in (0, 1]", self.tau)
+        _require(self.train_freq >= 1, "algo.train_freq", "an integer >= 1", self.train_freq)
+        _require(self.gradient_steps >= 1, "algo.gradient_steps", "an integer >= 1", self.gradient_steps)
+
+
+@dataclass
+class TrainConfig:
+    """Training budget and data."""
+
+    timesteps: int = 1_000_000
+    """Budget in env-steps (control steps summed over all spills)."""
+    spills: int = 64
+    """B: spills stepped together by the batched VecEnv."""
+    episode_reuse: int = 1
+    """Spills that share one disturbance episode (the paper rotated its seed every 1000)."""
+    curve_every: int = 55040
+    """Env-steps between learning-curve points (eval SDF on ``curve_episodes`` spills)."""
+    curve_episodes: int = 16
+    """Spills of the curve stream (disjoint from the held-out evaluation spills)."""
+    progress_bar: bool = True
+    """Show a progress bar while training."""
+
+    def __post_init__(self) -> None:
+        _require(self.timesteps >= 1, "train.timesteps", "an integer >= 1", self.timesteps)
+        _require(self.spills >= 1, "train.spills", "an integer >= 1 (B)", self.spills)
+        _require(self.episode_reuse >= 1, "train.episode_reuse", "an integer >= 1", self.episode_reuse)
+        _require(self.curve_every >= 1, "train.curve_every", "an integer >= 1", self.curve_every)
+        _require(self.curve_episodes >= 1, "train.curve_episodes", "an integer >= 1", self.curve_episodes)
+
+
+@dataclass
 class RunConfig:
     """Top-level schema of ``conf/config.yaml``."""
 
     sim: SimConfig = MISSING
     state: StateConfig = MISSING
     reward: RewardConfig = MISSING
+    policy: PolicyConfig = MISSING
+    algo: AlgoConfig = MISSING
+    train: TrainConfig = field(default_factory=TrainConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
     pid: PidConfig = field(default_factory=PidConfig)
     batch: BatchConfig = field(default_factory=BatchConfig)
@@ -239,9 +340,12 @@ class RunConfig:
     """Setting seed of the run (fixes the ripple spectrum) and the training seed."""
     results_dir: str = "results"
     """Root of everything a run writes."""
+    logger: str = "none"
+    """Training logger: ``none`` or ``tensorboard`` (event files under the run directory)."""
 
     def __post_init__(self) -> None:
         _require(self.seed >= 0, "seed", "an integer >= 0", self.seed)
+        _require(self.logger in ("none", "tensorboard"), "logger", "one of: none, tensorboard", self.logger)
 
 
 def register_configs() -> None:

@@ -1,28 +1,122 @@
-"""One run of the configured job."""
+"""One run: train the agent of a config on setting ``seed``, evaluate it against the tuned
+PID and the unregulated spill on the same held-out spills, write the record.
+
+A run whose ``run_id`` already has a ``done`` record is not repeated: its record is
+returned as it is.
+"""
 
 from __future__ import annotations
 
-import torch
+import csv
+import io
+import traceback
+from dataclasses import asdict
+from typing import Any
 
+import torch
+import yaml
+
+from mu2e_ablate.agents.controller import PolicyController
 from mu2e_ablate.closed_loop import unregulated
 from mu2e_ablate.config import RunConfig
 from mu2e_ablate.controllers.baseline import tuned_gains
 from mu2e_ablate.controllers.pid import PidController
 from mu2e_ablate.evaluate import heldout_sdf
-from mu2e_ablate.metrics import vs_noise
+from mu2e_ablate.metrics import vs_noise, vs_pid
+from mu2e_ablate.provenance import utc_now, versions
+from mu2e_ablate.records import done_record, run_dir, run_id, write_record, write_text_atomic
+from mu2e_ablate.training import train_agent
+
+
+class RunFailed(RuntimeError):
+    """A run stopped with an error; its record says ``failed``."""
+
+
+def _identity(cfg: RunConfig) -> dict[str, Any]:
+    return {
+        "run_id": run_id(cfg),
+        "seed": cfg.seed,
+        "policy": cfg.policy.kind,
+        "policy_init": cfg.policy.init if cfg.policy.kind == "pid" else None,
+        "reward": cfg.reward.kind,
+        "alpha": cfg.reward.alpha if cfg.reward.kind == "ema" else None,
+        "algo": cfg.algo.name,
+        "state": cfg.state.name,
+        "features": list(cfg.state.features),
+        "sim": cfg.sim.name,
+    }
+
+
+def _curve_csv(points: list[tuple[int, float]]) -> str:
+    out = io.StringIO()
+    writer = csv.writer(out)
+    writer.writerow(["timesteps", "eval_sdf"])
+    writer.writerows(points)
+    return out.getvalue()
+
+
+def execute(cfg: RunConfig) -> dict[str, Any]:
+    """Train and evaluate one run (or return its done record); returns the record."""
+    torch.set_num_threads(1)
+    existing = done_record(cfg)
+    if existing is not None:
+        return {**existing, "skipped": True}
+    directory = run_dir(cfg)
+    gains = tuned_gains(cfg, show_progress=cfg.train.progress_bar)
+    directory.mkdir(parents=True, exist_ok=True)
+    write_text_atomic(directory / "config.yaml", yaml.safe_dump(asdict(cfg), sort_keys=False))
+    try:
+        result = train_agent(cfg, gains, directory)
+        write_text_atomic(directory / "curve.csv", _curve_csv(result.curve))
+        tmp_model = directory / "model.partial.zip"
+        result.model.save(tmp_model)
+        tmp_model.replace(directory / "model.zip")
+        seeds, n = [cfg.seed], cfg.eval.episodes
+        agent = PolicyController(result.model.policy, cfg.state.features)
+        sdf_agent = float(heldout_sdf(cfg.sim, seeds, n, agent).mean())
+        sdf_pid = float(heldout_sdf(cfg.sim, seeds, n, PidController(gains)).mean())
+        sdf_noise = float(heldout_sdf(cfg.sim, seeds, n, unregulated).mean())
+        if not all(map(torch.isfinite, map(torch.tensor, (sdf_agent, sdf_pid, sdf_noise)))):
+            raise FloatingPointError(f"non-finite SDF: agent {sdf_agent}, PID {sdf_pid}, noise {sdf_noise}")
+    except Exception as err:
+        record = {
+            **_identity(cfg), "status": "failed", "error": f"{type(err).__name__}: {err}",
+            "traceback": traceback.format_exc(limit=8), "versions": versions(), "created": utc_now(),
+        }
+        write_record(directory, record)
+        raise RunFailed(f"run {run_id(cfg)} failed: {type(err).__name__}: {err}") from err
+    record = {
+        **_identity(cfg),
+        "status": "done",
+        "sdf_agent": sdf_agent,
+        "sdf_pid": sdf_pid,
+        "sdf_noise": sdf_noise,
+        "vs_pid": vs_pid(sdf_agent, sdf_pid),
+        "vs_noise": vs_noise(sdf_agent, sdf_noise),
+        "eval_episodes": n,
+        "pid_gains": asdict(gains),
+        "timesteps": int(result.model.num_timesteps),
+        "train_seconds": result.train_seconds,
+        "curve_final_sdf": result.curve[-1][1] if result.curve else None,
+        "versions": versions(),
+        "created": utc_now(),
+    }
+    write_record(directory, record)
+    return record
+
+
+def summary_line(record: dict[str, Any]) -> str:
+    alpha = f" alpha={record['alpha']}" if record.get("alpha") is not None else ""
+    how = "skipped (done before)" if record.get("skipped") else f"trained {record['timesteps']:,} steps in {record['train_seconds']:.0f} s"
+    return (
+        f"run {record['run_id']} seed {record['seed']} [{record['policy']}/{record['reward']}{alpha}/"
+        f"{record['algo']}/{record['state']}]: SDF agent {record['sdf_agent']:.4f}, PID {record['sdf_pid']:.4f}, "
+        f"noise {record['sdf_noise']:.4f}; vs_pid {record['vs_pid']:+.2f} %, vs_noise {record['vs_noise']:+.1f} %; {how}"
+    )
 
 
 def run(cfg: RunConfig) -> float:
-    """Evaluate noise and the tuned PID on the held-out spills of setting ``cfg.seed``.
-
-    Returns the PID's mean held-out SDF.
-    """
-    torch.set_num_threads(1)
-    gains = tuned_gains(cfg)
-    noise = float(heldout_sdf(cfg.sim, [cfg.seed], cfg.eval.episodes, unregulated).mean())
-    pid = float(heldout_sdf(cfg.sim, [cfg.seed], cfg.eval.episodes, PidController(gains)).mean())
-    print(
-        f"seed {cfg.seed} [{cfg.sim.name}]: SDF noise {noise:.3f}, PID {pid:.3f} "
-        f"(vs_noise {vs_noise(pid, noise):+.1f} %), {cfg.eval.episodes} held-out spills"
-    )
-    return pid
+    """The Hydra job: one run, a one-line summary; returns the agent's held-out SDF."""
+    record = execute(cfg)
+    print(summary_line(record), flush=True)
+    return float(record["sdf_agent"])

@@ -17,7 +17,7 @@ import yaml
 
 from mu2e_ablate import features as feat
 
-GAIN_SCALES = {"kp": 0.1, "ki": 0.01, "kd": 0.1}
+GAIN_SCALES = {"kp": 0.01, "ki": 0.005, "kd": 0.01}
 """Typical size of each gain; tuning works on gain / scale so Adam sees order-1 numbers."""
 
 

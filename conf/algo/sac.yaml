@@ -1,0 +1,10 @@
+# SAC (stable-baselines3), entropy coefficient tuned automatically.
+name: sac
+learning_rate: 1.0e-4
+gamma: 0.99
+batch_size: 256
+buffer_size: 300000
+learning_starts: 4300
+tau: 0.005
+train_freq: 1
+gradient_steps: 4

@@ -1,0 +1,10 @@
+# @package _global_
+# Table row "sac": PID policy, -EMA alpha=0.5, SAC, state P,I,D,Act
+defaults:
+  - override /policy: pid
+  - override /reward: ema
+  - override /algo: sac
+  - override /state: pid_act
+
+reward:
+  alpha: 0.5

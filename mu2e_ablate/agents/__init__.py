@@ -1,0 +1,1 @@
+"""RL agents: stable-baselines3 PPO and SAC with neuralized-PID or MLP actors."""

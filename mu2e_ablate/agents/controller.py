@@ -1,0 +1,24 @@
+"""A trained SB3 policy as a closed-loop controller of the batched simulator."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+from stable_baselines3.common.policies import BasePolicy
+
+from mu2e_ablate import features as feat
+
+
+class PolicyController:
+    """Deterministic action of ``policy`` on the scaled features ``feature_names``."""
+
+    def __init__(self, policy: BasePolicy, feature_names: Sequence[str]) -> None:
+        self.policy = policy
+        self.feature_names = list(feature_names)
+
+    @torch.no_grad()
+    def __call__(self, state: feat.FeatureState) -> torch.Tensor:
+        obs = feat.feature_vector(state, self.feature_names).to(torch.float32)
+        action = self.policy._predict(obs, deterministic=True)
+        return action.reshape(-1).to(state.error.dtype)

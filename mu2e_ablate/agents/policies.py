@@ -1,0 +1,73 @@
+"""Actors for stable-baselines3: the neuralized PID and the MLP.
+
+Neuralized PID: the actor has no hidden layer; its mean action is one linear layer over
+the (scaled) state features, ``a = K . f + b``. With P, I, D and Act this is a learnable
+PID plus a linear term in the previous action. ``init=pid`` sets K from the tuned PID
+gains (``K_P``, ``K_I * INTEGRAL_SCALE``, ``K_D``; 0 for other features) and b = 0, so
+the untrained agent *is* the tuned PID.
+
+- PPO: ``NeuralizedPidPolicy`` subclasses ``ActorCriticPolicy`` with ``net_arch =
+  dict(pi=[], vf=critic)``: SB3's ``action_net`` is then the single linear layer. Its
+  initial weights are a constructor argument, so save/load rebuilds the same structure
+  (the loaded state dict then replaces them). ``ortho_init=False`` keeps them.
+- SAC: ``NeuralizedPidSacPolicy`` subclasses ``SACPolicy`` with ``net_arch =
+  dict(pi=[], qf=critic)``: the actor's mean ``mu`` is the single linear layer, squashed
+  by SAC's tanh (so a = tanh(K . f + b), equal to the PID to O(a^3) where |a| is small).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+import torch
+from stable_baselines3.common.policies import ActorCriticPolicy
+from stable_baselines3.sac.policies import SACPolicy
+
+from mu2e_ablate.controllers.pid import PidGains
+from mu2e_ablate.features import FEATURE_SCALES
+
+
+def pid_feature_weights(gains: PidGains, feature_names: Sequence[str]) -> list[float]:
+    """Weights K of the linear actor that reproduce the PID on scaled features."""
+    raw = {"P": gains.kp, "I": gains.ki, "D": gains.kd}
+    return [raw.get(name, 0.0) * FEATURE_SCALES[name] for name in feature_names]
+
+
+def _set_linear(layer: torch.nn.Linear, weights: Sequence[float], bias: float) -> None:
+    with torch.no_grad():
+        layer.weight.copy_(torch.as_tensor([list(weights)], dtype=layer.weight.dtype))
+        layer.bias.fill_(bias)
+
+
+class NeuralizedPidPolicy(ActorCriticPolicy):
+    """PPO policy whose actor is one linear layer over the state features."""
+
+    def __init__(self, *args: Any, initial_weights: Sequence[float] | None = None, **kwargs: Any) -> None:
+        self.initial_weights = None if initial_weights is None else [float(w) for w in initial_weights]
+        kwargs.setdefault("ortho_init", False)
+        super().__init__(*args, **kwargs)
+        weights = self.initial_weights or [0.0] * self.action_net.in_features
+        _set_linear(self.action_net, weights, 0.0)
+
+    def _get_constructor_parameters(self) -> dict[str, Any]:
+        data = super()._get_constructor_parameters()
+        data.update(initial_weights=self.initial_weights)
+        return data
+
+
+class NeuralizedPidSacPolicy(SACPolicy):
+    """SAC policy whose actor mean is one linear layer over the state features."""
+
+    def __init__(self, *args: Any, initial_weights: Sequence[float] | None = None, **kwargs: Any) -> None:
+        self.initial_weights = None if initial_weights is None else [float(w) for w in initial_weights]
+        super().__init__(*args, **kwargs)
+        weights = self.initial_weights or [0.0] * self.actor.mu.in_features
+        _set_linear(self.actor.mu, weights, 0.0)
+        # Start with the configured exploration noise, independent of the state.
+        _set_linear(self.actor.log_std, [0.0] * self.actor.log_std.in_features, self.actor.log_std_init)
+
+    def _get_constructor_parameters(self) -> dict[str, Any]:
+        data = super()._get_constructor_parameters()
+        data.update(initial_weights=self.initial_weights)
+        return data

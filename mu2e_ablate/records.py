@@ -1,0 +1,91 @@
+"""Run records: identity (run_id), directory layout, atomic writes, validated reads.
+
+``DIR/runs/<run_id>/`` holds ``config.yaml`` (the resolved config), ``curve.csv``,
+``model.zip`` and ``record.json``. ``record.json`` is written last and atomically (temp
+file + rename), so a record that exists is complete; a killed run leaves none, or a
+``failed`` one, and never a ``done`` one.
+
+``run_id`` is a hash of the resolved config without what only moves output or changes
+how a run is watched (``results_dir``, ``logger``, ``train.progress_bar``): the same
+experiment gets the same id wherever its results go.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any
+
+from mu2e_ablate.config import RunConfig
+from mu2e_ablate.provenance import stable_hash
+
+RECORD = "record.json"
+REQUIRED_KEYS = (
+    "run_id", "status", "seed", "policy", "reward", "alpha", "algo", "state",
+    "sdf_agent", "sdf_pid", "sdf_noise", "vs_pid", "vs_noise", "timesteps", "train_seconds",
+    "versions", "created",
+)
+
+
+class RecordError(ValueError):
+    """A run record is unreadable or incomplete; the message names the file."""
+
+
+def identity_payload(run: RunConfig) -> dict[str, Any]:
+    payload = asdict(run)
+    for key in ("results_dir", "logger"):
+        payload.pop(key)
+    payload["train"].pop("progress_bar")
+    return payload
+
+
+def run_id(run: RunConfig) -> str:
+    """Stable 12-hex-digit id of the experiment the config describes."""
+    return stable_hash(identity_payload(run), 12)
+
+
+def run_dir(run: RunConfig) -> Path:
+    return Path(run.results_dir) / "runs" / run_id(run)
+
+
+def write_text_atomic(path: Path, text: str) -> None:
+    """Write ``text`` to ``path`` via a temp file in the same directory and a rename."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    with open(tmp, "w") as handle:
+        handle.write(text)
+        handle.flush()
+        os.fsync(handle.fileno())
+    tmp.replace(path)
+
+
+def write_record(directory: Path, record: dict[str, Any]) -> Path:
+    path = directory / RECORD
+    write_text_atomic(path, json.dumps(record, indent=2, sort_keys=False) + "\n")
+    return path
+
+
+def read_record(path: Path) -> dict[str, Any]:
+    """Read and check a record; a corrupt or incomplete file raises ``RecordError`` naming it."""
+    try:
+        record = json.loads(Path(path).read_text())
+    except json.JSONDecodeError as err:
+        raise RecordError(f"run record {path} is corrupt (not JSON: {err.msg} at line {err.lineno}); delete it to rerun the run") from None
+    if not isinstance(record, dict) or "status" not in record:
+        raise RecordError(f"run record {path} is corrupt (no 'status'); delete it to rerun the run")
+    if record["status"] == "done":
+        missing = [k for k in REQUIRED_KEYS if k not in record]
+        if missing:
+            raise RecordError(f"run record {path} is incomplete (missing {missing}); delete it to rerun the run")
+    return record
+
+
+def done_record(run: RunConfig) -> dict[str, Any] | None:
+    """The run's record if it is done, else None."""
+    path = run_dir(run) / RECORD
+    if not path.is_file():
+        return None
+    record = read_record(path)
+    return record if record["status"] == "done" else None

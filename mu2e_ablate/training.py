@@ -1,0 +1,90 @@
+"""Training of one agent on the batched VecEnv, with a learning curve.
+
+The agent trains on spills of setting ``run.seed`` drawn from the training stream; the
+learning curve scores the deterministic policy on ``train.curve_episodes`` spills of a
+separate stream (not the held-out evaluation spills, so nothing is selected on them).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from stable_baselines3.common.base_class import BaseAlgorithm
+from stable_baselines3.common.callbacks import BaseCallback
+
+from mu2e_ablate.agents.build import build_model
+from mu2e_ablate.agents.controller import PolicyController
+from mu2e_ablate.closed_loop import run_closed_loop
+from mu2e_ablate.config import RunConfig
+from mu2e_ablate.controllers.pid import PidGains
+from mu2e_ablate.envs import Mu2eSpillVecEnv
+from mu2e_ablate.seeding import Purpose
+from mu2e_ablate.sim import Episode, ReducedSpillModel, draw_disturbance
+
+
+@dataclass
+class TrainingResult:
+    model: BaseAlgorithm
+    curve: list[tuple[int, float]]
+    """(timesteps, mean SDF of the curve spills) pairs."""
+    train_seconds: float
+
+
+class LearningCurve(BaseCallback):
+    """Scores the deterministic policy every ``every`` env-steps on fixed curve spills."""
+
+    def __init__(self, run: RunConfig, every: int) -> None:
+        super().__init__()
+        self.run = run
+        self.every = every
+        self.model_sim = ReducedSpillModel(run.sim)
+        episodes = [Episode(run.seed, Purpose.CURVE, i) for i in range(run.train.curve_episodes)]
+        self.disturbance = draw_disturbance(run.sim, episodes)
+        self.points: list[tuple[int, float]] = []
+        self._next = 0
+
+    def score(self) -> float:
+        controller = PolicyController(self.model.policy, self.run.state.features)
+        with torch.no_grad():
+            trace = run_closed_loop(self.model_sim, self.disturbance, controller)
+        value = float(trace.sdf(self.run.sim.fill_bins).mean())
+        if not np.isfinite(value):
+            raise FloatingPointError(f"learning-curve SDF is {value} at {self.num_timesteps} timesteps")
+        return value
+
+    def _record(self) -> None:
+        value = self.score()
+        self.points.append((int(self.num_timesteps), value))
+        self.logger.record("eval/sdf", value)
+
+    def _on_training_start(self) -> None:
+        self._record()
+        self._next = self.every
+
+    def _on_step(self) -> bool:
+        if self.num_timesteps >= self._next:
+            self._record()
+            self._next += self.every
+        return True
+
+    def _on_training_end(self) -> None:
+        if not self.points or self.points[-1][0] != self.num_timesteps:
+            self._record()
+
+
+def train_agent(run: RunConfig, gains: PidGains | None, directory: Path) -> TrainingResult:
+    """Train the run's agent; returns the model, its learning curve and the wall time."""
+    env = Mu2eSpillVecEnv(
+        run.sim, run.state, run.reward, setting_seed=run.seed, num_envs=run.train.spills,
+        purpose=Purpose.TRAIN, episode_reuse=run.train.episode_reuse,
+    )
+    tensorboard_log = str(directory / "tensorboard") if run.logger == "tensorboard" else None
+    model = build_model(run, env, gains, tensorboard_log)
+    curve = LearningCurve(run, run.train.curve_every)
+    start = time.perf_counter()
+    model.learn(total_timesteps=run.train.timesteps, callback=curve, progress_bar=run.train.progress_bar)
+    return TrainingResult(model, curve.points, time.perf_counter() - start)
