@@ -61,4 +61,10 @@ def run_closed_loop(model: ReducedSpillModel, disturbance: Disturbance, controll
         delivered.append(rate)
         observed.append(obs)
         commands.append(command)
-    return SpillTrace(torch.stack(delivered, 1), torch.stack(observed, 1), torch.stack(commands, 1))
+    trace = SpillTrace(torch.stack(delivered, 1), torch.stack(observed, 1), torch.stack(commands, 1))
+    for name in ("observed", "command"):
+        finite = torch.isfinite(getattr(trace, name).detach())
+        if not bool(finite.all()):
+            step = int(torch.nonzero(~finite)[0, 1])
+            raise FloatingPointError(f"non-finite {name} at step {step} of the closed loop")
+    return trace

@@ -238,7 +238,13 @@ class PolicyConfig:
     critic_hidden: list[int] = field(default_factory=lambda: [64, 64])
     """Hidden layers of the critic (value function for PPO, Q-functions for SAC)."""
     log_std_init: float = -2.5
-    """Initial log standard deviation of the Gaussian exploration noise [ln command]."""
+    """Initial log standard deviation of the exploration noise: of the command [ln command],
+    or with ``sde`` of the noise weights per (scaled) feature."""
+    sde: bool = False
+    """Generalised state-dependent exploration: noise = features . W_noise, W_noise drawn
+    every ``sde_sample_freq`` steps; for the linear actor this is noise on the gains."""
+    sde_sample_freq: int = -1
+    """Steps between redraws of W_noise (-1: once per rollout, i.e. per spill with PPO)."""
 
     def __post_init__(self) -> None:
         _require(self.kind in ("pid", "nn"), "policy.kind", "one of: pid, nn", self.kind)
@@ -280,6 +286,9 @@ class AlgoConfig:
     """SAC: vec-env steps between updates."""
     gradient_steps: int = 4
     """SAC: gradient steps per update."""
+    target_entropy: float = -4.0
+    """SAC: entropy target of the automatic entropy tuning [nats]; SB3's default -dim(A) = -1
+    asks for a command noise of ~0.1, which alone ruins the spill."""
 
     def __post_init__(self) -> None:
         _require(self.name in ("ppo", "sac"), "algo.name", "one of: ppo, sac", self.name)
@@ -302,16 +311,21 @@ class AlgoConfig:
 class TrainConfig:
     """Training budget and data."""
 
-    timesteps: int = 1_000_000
-    """Budget in env-steps (control steps summed over all spills)."""
+    timesteps: int = 330_240
+    """Budget in env-steps (control steps summed over all spills); 330,240 = 768 spills = 12
+    PPO rollouts of 64 spills. The headline learning curve is flat at the PID level from
+    the first rollout to 1.1 M steps (see the README), so more buys nothing."""
     spills: int = 64
     """B: spills stepped together by the batched VecEnv."""
     episode_reuse: int = 1
     """Spills that share one disturbance episode (the paper rotated its seed every 1000)."""
-    curve_every: int = 55040
+    curve_every: int = 27520
     """Env-steps between learning-curve points (eval SDF on ``curve_episodes`` spills)."""
     curve_episodes: int = 16
     """Spills of the curve stream (disjoint from the held-out evaluation spills)."""
+    actor_warmup: int = 0
+    """Env-steps at the start during which only the critic learns (the actor is frozen), so
+    a PID-initialised actor is not pushed around by an untrained critic."""
     progress_bar: bool = True
     """Show a progress bar while training."""
 
@@ -321,6 +335,7 @@ class TrainConfig:
         _require(self.episode_reuse >= 1, "train.episode_reuse", "an integer >= 1", self.episode_reuse)
         _require(self.curve_every >= 1, "train.curve_every", "an integer >= 1", self.curve_every)
         _require(self.curve_episodes >= 1, "train.curve_episodes", "an integer >= 1", self.curve_episodes)
+        _require(self.actor_warmup >= 0, "train.actor_warmup", "an integer >= 0", self.actor_warmup)
 
 
 @dataclass

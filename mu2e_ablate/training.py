@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import torch
 from stable_baselines3.common.base_class import BaseAlgorithm
-from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.callbacks import BaseCallback, CallbackList
 
 from mu2e_ablate.agents.build import build_model
 from mu2e_ablate.agents.controller import PolicyController
@@ -76,6 +76,38 @@ class LearningCurve(BaseCallback):
             self._record()
 
 
+def actor_parameters(model: BaseAlgorithm) -> list[torch.nn.Parameter]:
+    """Parameters of the actor alone (mean, noise and, for the MLP, its hidden layers)."""
+    policy = model.policy
+    if hasattr(policy, "actor"):  # SAC
+        return list(policy.actor.parameters())
+    params = list(policy.action_net.parameters()) + list(policy.mlp_extractor.policy_net.parameters())
+    return params + [policy.log_std]
+
+
+class ActorWarmup(BaseCallback):
+    """Freezes the actor for the first ``steps`` env-steps while the critic learns."""
+
+    def __init__(self, steps: int) -> None:
+        super().__init__()
+        self.steps = steps
+        self.frozen = False
+
+    def _set(self, frozen: bool) -> None:
+        for param in actor_parameters(self.model):
+            param.requires_grad_(not frozen)
+        self.frozen = frozen
+
+    def _on_training_start(self) -> None:
+        if self.steps > 0:
+            self._set(True)
+
+    def _on_step(self) -> bool:
+        if self.frozen and self.num_timesteps >= self.steps:
+            self._set(False)
+        return True
+
+
 def train_agent(run: RunConfig, gains: PidGains | None, directory: Path) -> TrainingResult:
     """Train the run's agent; returns the model, its learning curve and the wall time."""
     env = Mu2eSpillVecEnv(
@@ -85,6 +117,7 @@ def train_agent(run: RunConfig, gains: PidGains | None, directory: Path) -> Trai
     tensorboard_log = str(directory / "tensorboard") if run.logger == "tensorboard" else None
     model = build_model(run, env, gains, tensorboard_log)
     curve = LearningCurve(run, run.train.curve_every)
+    callbacks = CallbackList([curve, ActorWarmup(run.train.actor_warmup)])
     start = time.perf_counter()
-    model.learn(total_timesteps=run.train.timesteps, callback=curve, progress_bar=run.train.progress_bar)
+    model.learn(total_timesteps=run.train.timesteps, callback=callbacks, progress_bar=run.train.progress_bar)
     return TrainingResult(model, curve.points, time.perf_counter() - start)

@@ -15,6 +15,10 @@ BAD = [
     (["reward.alpha=1.5"], "reward.alpha"),
     (["batch.spills=0"], "batch.spills"),
     (["seed=abc"], "seed"),
+    (["algo=ppo2"], "algo"),
+    (["policy.init=bar"], "policy.init"),
+    (["experiment=foo"], "experiment"),
+    (["train.timesteps=0"], "train.timesteps"),
 ]
 
 

@@ -8,3 +8,4 @@ learning_starts: 4300
 tau: 0.005
 train_freq: 1
 gradient_steps: 4
+target_entropy: -4.0

@@ -4,4 +4,6 @@ kind: pid
 init: pid
 actor_hidden: []
 critic_hidden: [64, 64]
-log_std_init: -2.5
+log_std_init: -4.0
+sde: true             # exploration noise on the gains (gSDE), redrawn every spill
+sde_sample_freq: -1

@@ -44,6 +44,7 @@ def build_model(run: RunConfig, env: VecEnv, gains: PidGains | None, tensorboard
     common: dict[str, Any] = dict(
         policy=policy, env=env, learning_rate=a.learning_rate, gamma=a.gamma, seed=run.seed,
         policy_kwargs=policy_kwargs, device="cpu", verbose=0, tensorboard_log=tensorboard_log,
+        use_sde=run.policy.sde, sde_sample_freq=run.policy.sde_sample_freq,
     )
     if a.name == "ppo":
         return PPO(
@@ -52,5 +53,5 @@ def build_model(run: RunConfig, env: VecEnv, gains: PidGains | None, tensorboard
         )
     return SAC(
         buffer_size=a.buffer_size, batch_size=a.batch_size, learning_starts=a.learning_starts, tau=a.tau,
-        train_freq=a.train_freq, gradient_steps=a.gradient_steps, **common,
+        train_freq=a.train_freq, gradient_steps=a.gradient_steps, target_entropy=a.target_entropy, **common,
     )

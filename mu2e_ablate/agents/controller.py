@@ -8,6 +8,7 @@ import torch
 from stable_baselines3.common.policies import BasePolicy
 
 from mu2e_ablate import features as feat
+from mu2e_ablate.envs.core import NonFiniteError
 
 
 class PolicyController:
@@ -20,5 +21,7 @@ class PolicyController:
     @torch.no_grad()
     def __call__(self, state: feat.FeatureState) -> torch.Tensor:
         obs = feat.feature_vector(state, self.feature_names).to(torch.float32)
+        if not bool(torch.isfinite(obs).all()):
+            raise NonFiniteError(f"non-finite observation at step {state.step}: {obs[~torch.isfinite(obs)][:3].tolist()}")
         action = self.policy._predict(obs, deterministic=True)
         return action.reshape(-1).to(state.error.dtype)

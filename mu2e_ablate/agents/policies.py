@@ -40,6 +40,15 @@ def _set_linear(layer: torch.nn.Linear, weights: Sequence[float], bias: float) -
         layer.bias.fill_(bias)
 
 
+def mean_layer(policy: ActorCriticPolicy | SACPolicy) -> torch.nn.Linear:
+    """The last linear layer of the actor's mean (the only one for the neuralized PID)."""
+    head = policy.action_net if isinstance(policy, ActorCriticPolicy) else policy.actor.mu
+    if isinstance(head, torch.nn.Sequential):  # SAC with gSDE: Linear then Hardtanh
+        head = head[0]
+    assert isinstance(head, torch.nn.Linear)
+    return head
+
+
 class NeuralizedPidPolicy(ActorCriticPolicy):
     """PPO policy whose actor is one linear layer over the state features."""
 
@@ -62,10 +71,11 @@ class NeuralizedPidSacPolicy(SACPolicy):
     def __init__(self, *args: Any, initial_weights: Sequence[float] | None = None, **kwargs: Any) -> None:
         self.initial_weights = None if initial_weights is None else [float(w) for w in initial_weights]
         super().__init__(*args, **kwargs)
-        weights = self.initial_weights or [0.0] * self.actor.mu.in_features
-        _set_linear(self.actor.mu, weights, 0.0)
-        # Start with the configured exploration noise, independent of the state.
-        _set_linear(self.actor.log_std, [0.0] * self.actor.log_std.in_features, self.actor.log_std_init)
+        mean = mean_layer(self)
+        _set_linear(mean, self.initial_weights or [0.0] * mean.in_features, 0.0)
+        if isinstance(self.actor.log_std, torch.nn.Linear):
+            # Without gSDE: start with the configured noise, independent of the state.
+            _set_linear(self.actor.log_std, [0.0] * self.actor.log_std.in_features, self.actor.log_std_init)
 
     def _get_constructor_parameters(self) -> dict[str, Any]:
         data = super()._get_constructor_parameters()
