@@ -7,6 +7,7 @@ defaults:
   - policy: pid         # actor: pid (neuralized PID, one linear layer) | nn (MLP)
   - algo: ppo           # RL algorithm: ppo | sac
   - experiment: null            # a table row: ema01 | nn | ema09 | sum | no_act | cd_over1 | sac | headline
+  - override hydra/launcher: joblib   # multirun: parallel over the local cores (submitit_slurm for SLURM)
   - _self_
 
 seed: 0                 # setting seed of the run (ripple spectrum) and training seed
@@ -17,6 +18,11 @@ logger: none            # none | tensorboard
 hydra:
   run:
     dir: .
+  sweep:
+    dir: ${results_dir}/multirun
+    subdir: ${hydra.job.num}
+  launcher:
+    n_jobs: -1          # joblib: one job per core (each run uses one torch thread)
   output_subdir: null
   job:
     chdir: false

@@ -5,10 +5,13 @@ from __future__ import annotations
 import sys
 
 import hydra
+from hydra.core.hydra_config import HydraConfig
+from hydra.types import RunMode
 from omegaconf import DictConfig
 
 from mu2e_ablate.config import register_configs, to_run_config
 from mu2e_ablate.paths import CONF_DIR
+from mu2e_ablate.locks import RunLocked
 from mu2e_ablate.run import RunFailed, run
 
 register_configs()
@@ -19,7 +22,10 @@ def app(cfg: DictConfig) -> float:
     """Run one configured job; returns the metric a sweeper would optimise."""
     try:
         return run(to_run_config(cfg))
-    except RunFailed as err:
-        # The record says "failed" with the traceback; the user gets one line.
-        print(f"mu2e-ablate: error: {err}", file=sys.stderr)
+    except (RunFailed, RunLocked) as err:
+        # The record says "failed" with the traceback; the user gets one line. In a sweep
+        # the other jobs go on and the sweep reports the failures at its end.
+        print(f"mu2e-ablate: error: {err}", file=sys.stderr, flush=True)
+        if HydraConfig.get().mode == RunMode.MULTIRUN:
+            return float("nan")
         raise SystemExit(1) from None

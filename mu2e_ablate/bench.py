@@ -108,6 +108,61 @@ def write_bench(path: Path, section: str, figures: dict[str, Any]) -> dict[str, 
     return data
 
 
+def bench_training(run: RunConfig, plain_timesteps: int = 4096) -> dict[str, Any]:
+    """Training throughput of the headline config vs plain SB3 on the single gymnasium env.
+
+    Ours: PPO with the run's settings on the batched VecEnv (B = ``train.spills``), one
+    rollout plus update timed. Plain: ``make_vec_env("Mu2eSpill-v0", n_envs=1)`` with
+    SB3's default PPO settings. Both on one torch thread, in this process, one after the other.
+    Then one whole headline run at the default budget (train + evaluation) in a temp dir.
+    """
+    import tempfile
+
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.env_util import make_vec_env
+
+    from mu2e_ablate.agents.build import build_model
+    from mu2e_ablate.compose import compose_run
+    from mu2e_ablate.controllers.baseline import tuned_gains
+    from mu2e_ablate.envs import Mu2eSpillVecEnv
+    from mu2e_ablate.run import execute
+
+    _, headline = compose_run(["experiment=headline", f"results_dir={run.results_dir}", "train.progress_bar=false"])
+    gains = tuned_gains(headline, show_progress=False)
+    env = Mu2eSpillVecEnv(headline.sim, headline.state, headline.reward, setting_seed=0, num_envs=headline.train.spills)
+    ours_steps = 2 * headline.algo.n_steps * headline.train.spills
+    model = build_model(headline, env, gains)
+    start = time.perf_counter()
+    model.learn(total_timesteps=ours_steps)
+    ours = model.num_timesteps / (time.perf_counter() - start)
+
+    plain_env = make_vec_env("Mu2eSpill-v0", n_envs=1, env_kwargs={"setting_seed": 0})
+    plain = PPO("MlpPolicy", plain_env, seed=0, device="cpu", verbose=0)
+    start = time.perf_counter()
+    plain.learn(total_timesteps=plain_timesteps)
+    plain_rate = plain.num_timesteps / (time.perf_counter() - start)
+
+    with tempfile.TemporaryDirectory() as tmp:
+        (Path(tmp) / "pid").mkdir()
+        for f in (Path(run.results_dir) / "pid").glob("*.yaml"):
+            (Path(tmp) / "pid" / f.name).write_text(f.read_text())
+        _, timed = compose_run(["experiment=headline", f"results_dir={tmp}", "train.progress_bar=false"])
+        start = time.perf_counter()
+        record = execute(timed)
+        wall = time.perf_counter() - start
+    return {
+        "headline_batched_env_steps_per_s": ours,
+        "plain_sb3_default_ppo_env_steps_per_s": plain_rate,
+        "speedup_vs_plain_sb3": ours / plain_rate,
+        "target_speedup": 20.0,
+        "target_headline_env_steps_per_s": 30_000,
+        "headline_run_wall_s": wall,
+        "headline_run_timesteps": record["timesteps"],
+        "headline_run_sdf_agent": record["sdf_agent"],
+        "headline_run_sdf_pid": record["sdf_pid"],
+    }
+
+
 def run_bench(run: RunConfig) -> dict[str, Any]:
     torch.set_num_threads(1)
     figures: dict[str, Any] = {"simulator": {}, "task_env_steps_per_s": {}}
@@ -131,5 +186,13 @@ def run_bench(run: RunConfig) -> dict[str, Any]:
         )
     print(f"gymnasium env (B=1): {figures['gym_env_steps_per_s']:,.0f} env-steps/s; "
           f"batched B=1024 is {figures['speedup_batched_B1024_vs_gym_env']:.0f}x")
+    training = bench_training(run)
+    write_bench(path, "training", training)
+    print(
+        f"training (headline PPO): {training['headline_batched_env_steps_per_s']:,.0f} env-steps/s batched vs "
+        f"{training['plain_sb3_default_ppo_env_steps_per_s']:,.0f} plain SB3 (n_envs=1, default PPO): "
+        f"{training['speedup_vs_plain_sb3']:.1f}x; one headline run at the default budget "
+        f"({training['headline_run_timesteps']:,} steps) {training['headline_run_wall_s']:.0f} s"
+    )
     print(f"wrote {path}")
-    return figures
+    return {**figures, "training": training}

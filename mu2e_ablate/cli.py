@@ -5,7 +5,13 @@ multirun). Subcommands take the same ``key=value`` overrides:
 
 - ``tune-pid``: gradient-tune the PID gains and write the gains file,
 - ``baseline``: noise vs tuned PID on setting seeds 0..8, table and spill figure,
-- ``bench``: the performance benchmark, written to ``<results_dir>/bench/bench.json``.
+- ``bench``: the performance benchmark, written to ``<results_dir>/bench/bench.json``,
+- ``sweep NAME``: run what is missing of ``sweeps/NAME.yaml``, then ``table`` and ``figures``,
+- ``table``: aggregate the run records into ``tables/ablation.{csv,tex}``,
+- ``figures``: draw the figures of the run records into ``figures/``.
+
+``-m key=a,b ...`` is a multirun: every combination, over setting seeds 0..8 unless
+``seed=`` is given, each run skipped if its record is already done.
 
 Overrides are validated before anything runs; a bad one prints one line naming the key
 and what is accepted, exits with status 2, and writes nothing.
@@ -20,7 +26,7 @@ import torch
 
 from mu2e_ablate.config import ConfigError, RunConfig
 
-SUBCOMMANDS = ("tune-pid", "baseline", "bench")
+SUBCOMMANDS = ("tune-pid", "baseline", "bench", "sweep", "table", "figures")
 
 
 def _tune_pid(run: RunConfig) -> None:
@@ -57,11 +63,90 @@ def fail(message: str) -> int:
     return 2
 
 
+def multirun(args: list[str]) -> int:
+    """Validate every run of the sweep, launch it through Hydra, report; 1 if any run failed."""
+    from mu2e_ablate.sweep import (
+        SweepMonitor, ensure_pid_gains, hydra_sweep_dir_override, plan_sweep, status_of, with_default_seeds,
+    )
+
+    sweep = with_default_seeds([a for a in args if a not in ("-m", "--multirun")])
+    try:
+        plan = plan_sweep(sweep)
+    except ConfigError as err:
+        return fail(str(err))
+    ensure_pid_gains(plan)
+    from mu2e_ablate.app import app
+
+    before = status_of(plan)
+    print(f"sweep: {len(plan.runs)} runs, {len(before.done)} already done", flush=True)
+    with SweepMonitor(plan, enabled=sys.stderr.isatty() or "MU2E_PROGRESS" in __import__("os").environ):
+        sys.argv = [sys.argv[0], "-m", *sweep, *hydra_sweep_dir_override(plan)]
+        app()
+    after = status_of(plan)
+    trained = len(set(after.done) - set(before.done))
+    print(
+        f"sweep: {len(after.done)} done ({trained} trained, {len(before.done)} skipped), "
+        f"{len(after.failed)} failed, {len(after.missing)} missing",
+        flush=True,
+    )
+    if after.failed or after.missing:
+        names = ", ".join(after.failed + after.missing)
+        print(f"mu2e-ablate: error: runs not done: {names} (rerun the same command to retry them)", file=sys.stderr)
+        return 1
+    return 0
+
+
+def named_sweep_command(args: list[str]) -> int:
+    """``sweep NAME [overrides]``: run what is missing of ``sweeps/NAME.yaml``, then table and figures."""
+    from mu2e_ablate.sweep import named_sweep, sweep_args
+
+    if not args or "=" in args[0]:
+        return fail("sweep needs a name: accepted a file name in sweeps/ (e.g. paper_table) or a .yaml path")
+    try:
+        spec = named_sweep(args[0])
+    except ConfigError as err:
+        return fail(str(err))
+    status = multirun(sweep_args(spec, args[1:]))
+    if status == 2:
+        return status
+    results_dir = next((a.split("=", 1)[1] for a in args[1:] if a.startswith("results_dir=")), "results")
+    report = report_command([f"results_dir={results_dir}"])
+    return status or report
+
+
+def report_command(args: list[str], figures: bool = True, table: bool = True) -> int:
+    """``table`` / ``figures``: aggregate the run records under results_dir."""
+    from mu2e_ablate.records import RecordError
+
+    bad = [a for a in args if not a.startswith("results_dir=")]
+    if bad:
+        return fail(f"unknown argument {bad[0]!r}: accepted results_dir=DIR")
+    results_dir = next((a.split("=", 1)[1] for a in args if a.startswith("results_dir=")), "results")
+    try:
+        if table:
+            from mu2e_ablate.table import write_tables
+
+            write_tables(results_dir)
+        if figures:
+            from mu2e_ablate.sweep_figures import write_figures
+
+            write_figures(results_dir)
+    except (RecordError, FileNotFoundError) as err:
+        return fail(str(err))
+    return 0
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     args = list(sys.argv[1:] if argv is None else argv)
     torch.set_num_threads(1)
     from mu2e_ablate.compose import compose_run
 
+    if args and args[0] == "sweep":
+        return named_sweep_command(args[1:])
+    if args and args[0] == "table":
+        return report_command(args[1:], figures=False)
+    if args and args[0] == "figures":
+        return report_command(args[1:], table=False)
     if args and args[0] in COMMANDS:
         try:
             _, run = compose_run(args[1:])
@@ -71,8 +156,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 0
     if args and not args[0].startswith("-") and "=" not in args[0]:
         return fail(f"unknown subcommand {args[0]!r}: accepted {', '.join(SUBCOMMANDS)} or key=value overrides")
-    multirun = any(a in ("-m", "--multirun") for a in args)
-    if not multirun and not any(a.startswith("-") for a in args):
+    if any(a in ("-m", "--multirun") for a in args):
+        return multirun(args)
+    if not any(a.startswith("-") for a in args):
         try:
             compose_run(args)
         except ConfigError as err:

@@ -46,6 +46,13 @@ def run_id(run: RunConfig) -> str:
     return stable_hash(identity_payload(run), 12)
 
 
+def group_id(run: RunConfig) -> str:
+    """Id of the run's configuration without its seed: runs of one table row share it."""
+    payload = identity_payload(run)
+    payload.pop("seed")
+    return stable_hash(payload, 12)
+
+
 def run_dir(run: RunConfig) -> Path:
     return Path(run.results_dir) / "runs" / run_id(run)
 

@@ -11,6 +11,7 @@ import csv
 import io
 import traceback
 from dataclasses import asdict
+from pathlib import Path
 from typing import Any
 
 import torch
@@ -20,11 +21,12 @@ from mu2e_ablate.agents.controller import PolicyController
 from mu2e_ablate.closed_loop import unregulated
 from mu2e_ablate.config import RunConfig
 from mu2e_ablate.controllers.baseline import tuned_gains
-from mu2e_ablate.controllers.pid import PidController
+from mu2e_ablate.controllers.pid import PidController, PidGains
 from mu2e_ablate.evaluate import heldout_sdf
+from mu2e_ablate.locks import RunLock
 from mu2e_ablate.metrics import vs_noise, vs_pid
 from mu2e_ablate.provenance import utc_now, versions
-from mu2e_ablate.records import done_record, run_dir, run_id, write_record, write_text_atomic
+from mu2e_ablate.records import done_record, group_id, run_dir, run_id, write_record, write_text_atomic
 from mu2e_ablate.training import train_agent
 
 
@@ -44,6 +46,8 @@ def _identity(cfg: RunConfig) -> dict[str, Any]:
         "state": cfg.state.name,
         "features": list(cfg.state.features),
         "sim": cfg.sim.name,
+        "group_id": group_id(cfg),
+        "config": asdict(cfg),
     }
 
 
@@ -63,7 +67,14 @@ def execute(cfg: RunConfig) -> dict[str, Any]:
         return {**existing, "skipped": True}
     directory = run_dir(cfg)
     gains = tuned_gains(cfg, show_progress=cfg.train.progress_bar)
-    directory.mkdir(parents=True, exist_ok=True)
+    with RunLock(directory):
+        existing = done_record(cfg)  # finished by another process while we waited
+        if existing is not None:
+            return {**existing, "skipped": True}
+        return _train_evaluate_record(cfg, gains, directory)
+
+
+def _train_evaluate_record(cfg: RunConfig, gains: PidGains, directory: Path) -> dict[str, Any]:
     write_text_atomic(directory / "config.yaml", yaml.safe_dump(asdict(cfg), sort_keys=False))
     try:
         result = train_agent(cfg, gains, directory)

@@ -8,3 +8,5 @@ defaults:
 
 reward:
   alpha: 0.5
+train:
+  timesteps: 88064   # SAC is ~10x slower per env-step than PPO here; 205 spills of data, each reused by 4 gradient steps per 64

@@ -30,7 +30,8 @@ from mu2e_ablate.features import FEATURE_SCALES
 
 def pid_feature_weights(gains: PidGains, feature_names: Sequence[str]) -> list[float]:
     """Weights K of the linear actor that reproduce the PID on scaled features."""
-    raw = {"P": gains.kp, "I": gains.ki, "D": gains.kd}
+    # CD (x_t - x_{t-1}) equals D after fill-up, so it takes the derivative gain.
+    raw = {"P": gains.kp, "I": gains.ki, "D": gains.kd, "CD": gains.kd}
     return [raw.get(name, 0.0) * FEATURE_SCALES[name] for name in feature_names]
 
 

@@ -1,0 +1,137 @@
+"""Figures of a results directory, drawn from its run records (and the headline models).
+
+- ``spill_agent``: one held-out spill of the headline's first seed, noise vs PID vs agent;
+- ``learning_curves``: eval SDF against training steps per seed, with each seed's PID level;
+- ``forest``: vs_pid and vs_noise with 95 % CIs per table row;
+- ``sdf_vs_alpha``: agent, PID and noise SDF against the EMA weight alpha.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+import pandas as pd  # noqa: E402
+
+from mu2e_ablate.figures import COLOURS, plot_spills  # noqa: E402
+from mu2e_ablate.table import PAPER_ROWS, aggregate, load_records  # noqa: E402
+
+
+def _save(fig: plt.Figure, path: Path) -> list[Path]:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    out = []
+    for suffix in (".png", ".pdf"):
+        fig.savefig(path.with_suffix(suffix), dpi=130)
+        out.append(path.with_suffix(suffix))
+    plt.close(fig)
+    return out
+
+
+def forest(frame: pd.DataFrame, path: Path) -> list[Path]:
+    fig, axes = plt.subplots(1, 2, figsize=(9, 0.45 * len(frame) + 1.4), sharey=True)
+    y = np.arange(len(frame))[::-1]
+    for ax, metric, label in ((axes[0], "vs_pid", "v.s. PID [%]"), (axes[1], "vs_noise", "v.s. Noise [%]")):
+        mean = frame[f"{metric}_mean"].to_numpy()
+        low = frame[f"{metric}_ci_low"].to_numpy()
+        high = frame[f"{metric}_ci_high"].to_numpy()
+        err = np.vstack([mean - np.where(np.isfinite(low), low, mean), np.where(np.isfinite(high), high, mean) - mean])
+        for i, row in enumerate(frame["row"]):
+            colour = "tab:red" if row == "headline" else "tab:blue"
+            ax.errorbar(mean[i], y[i], xerr=err[:, i : i + 1], fmt="o", color=colour, capsize=3)
+        ax.axvline(0.0, color="k", lw=0.7, ls=":")
+        ax.set_xlabel(label)
+    axes[0].set_yticks(y, [f"{r} (n={n})" for r, n in zip(frame["row"], frame["n_seeds"])])
+    fig.suptitle("Ablation: mean over seeds with 95 % bootstrap CI")
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def learning_curves(results_dir: Path, records: list[dict], path: Path) -> list[Path]:
+    fig, ax = plt.subplots(figsize=(8, 4.2))
+    cmap = plt.get_cmap("viridis")
+    seeds = sorted({r["seed"] for r in records})
+    for record in sorted(records, key=lambda r: r["seed"]):
+        curve_path = results_dir / "runs" / record["run_id"] / "curve.csv"
+        if not curve_path.is_file():
+            continue
+        curve = pd.read_csv(curve_path)
+        colour = cmap(seeds.index(record["seed"]) / max(len(seeds) - 1, 1))
+        ax.plot(curve["timesteps"], curve["eval_sdf"], color=colour, lw=1.2, label=f"seed {record['seed']}")
+        ax.axhline(record["sdf_pid"], color=colour, lw=0.8, ls="--")
+    ax.set_xlabel("training env-steps")
+    ax.set_ylabel("eval SDF (curve spills)")
+    ax.set_title("Headline agent: learning curves (dashed: tuned PID, held-out spills)")
+    ax.legend(fontsize=7, ncol=3, frameon=False)
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def sdf_vs_alpha(frame: pd.DataFrame, path: Path) -> list[Path] | None:
+    ema = frame[(frame["reward"] == "ema") & (frame["policy"] == "pid") & (frame["algo"] == "ppo")
+                & (frame["state"] == "pid_act")].sort_values("alpha")
+    if ema["alpha"].nunique() < 2:
+        return None
+    fig, ax = plt.subplots(figsize=(6, 4))
+    ax.plot(ema["alpha"], ema["sdf_agent_mean"], "o-", color=COLOURS["Agent"], label="agent")
+    ax.plot(ema["alpha"], ema["sdf_pid_mean"], "s--", color=COLOURS["PID"], label="tuned PID")
+    ax.plot(ema["alpha"], ema["sdf_noise_mean"], "^:", color=COLOURS["Noise"], label="noise")
+    ax.set_xlabel(r"EMA weight $\alpha$ of the reward")
+    ax.set_ylabel("mean held-out SDF over seeds")
+    ax.legend(frameon=False)
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def spill_agent(results_dir: Path, record: dict, path: Path) -> list[Path]:
+    from stable_baselines3 import PPO, SAC
+
+    from mu2e_ablate.agents.controller import PolicyController
+    from mu2e_ablate.closed_loop import unregulated
+    from mu2e_ablate.compose import compose_run
+    from mu2e_ablate.controllers.baseline import tuned_gains
+    from mu2e_ablate.controllers.pid import PidController
+    from mu2e_ablate.evaluate import simulate
+    from mu2e_ablate.seeding import Purpose
+    from mu2e_ablate.sim import Episode
+
+    _, run = compose_run([f"results_dir={results_dir}"])
+    from mu2e_ablate.config import SimConfig, StateConfig
+
+    sim = SimConfig(**record["config"]["sim"])
+    state = StateConfig(**record["config"]["state"])
+    algo = PPO if record["algo"] == "ppo" else SAC
+    model = algo.load(results_dir / "runs" / record["run_id"] / "model.zip", device="cpu")
+    run.sim = sim
+    gains = tuned_gains(run, show_progress=False)
+    episode = [Episode(record["seed"], Purpose.FIGURE, 0)]
+    traces = {
+        "Noise": simulate(sim, episode, unregulated),
+        "PID": simulate(sim, episode, PidController(gains)),
+        "Agent": simulate(sim, episode, PolicyController(model.policy, state.features)),
+    }
+    return plot_spills(traces, sim.step_ms, sim.fill_bins, f"Held-out spill, setting seed {record['seed']}: {record['algo'].upper()} agent", path)
+
+
+def write_figures(results_dir: str | Path) -> list[Path]:
+    results_dir = Path(results_dir)
+    records = load_records(results_dir)
+    frame = aggregate(records)
+    out = results_dir / "figures"
+    written = forest(frame, out / "forest")
+    headline_id = frame.loc[frame["row"] == "headline", "group_id"]
+    group = headline_id.iloc[0] if len(headline_id) else frame["group_id"].iloc[-1]
+    recs = [r for r in records.done if r["group_id"] == group]
+    written += learning_curves(results_dir, recs, out / "learning_curves")
+    alpha = sdf_vs_alpha(frame, out / "sdf_vs_alpha")
+    written += alpha or []
+    first = min(recs, key=lambda r: r["seed"])
+    written += spill_agent(results_dir, first, out / "spill_agent")
+    print(f"wrote {len([w for w in written if w.suffix == '.png'])} figures (PNG + PDF) under {out}")
+    return written
+
+
+__all__ = ["PAPER_ROWS", "write_figures"]
