@@ -6,7 +6,7 @@ STAMP := $(VENV)/.installed-stamp
 OVERRIDES ?=
 
 .DEFAULT_GOAL := help
-.PHONY: help install test bench lint table tune-pid figures clean
+.PHONY: help install test bench lint table tune tune-pid figures baseline clean
 
 help: ## list the targets
 	@grep -E '^[a-zA-Z_-]+:.*?## ' $(MAKEFILE_LIST) | awk 'BEGIN {FS = ":.*?## "}; {printf "  make %-10s %s\n", $$1, $$2}'
@@ -28,8 +28,20 @@ bench: $(STAMP) ## performance benchmark -> results/bench/bench.json
 lint: $(STAMP) ## ruff
 	$(PY) -m ruff check mu2e_ablate tests
 
-table: $(STAMP) ## main job: noise vs tuned PID on setting seeds 0..8, table + spill figure
+SEEDS ?=
+SEED_ARG := $(if $(SEEDS),seed=$(SEEDS),)
+
+table: $(STAMP) ## main job: run what is missing of sweeps/paper_table.yaml, then table + figures (SEEDS=0,1 OVERRIDES="...")
+	$(PY) -m mu2e_ablate sweep paper_table $(SEED_ARG) $(OVERRIDES)
+
+figures: $(STAMP) ## redraw the figures from the run records (OVERRIDES="results_dir=...")
+	$(PY) -m mu2e_ablate figures $(OVERRIDES)
+
+baseline: $(STAMP) ## noise vs tuned PID on setting seeds 0..8 (no RL), table + spill figure
 	$(PY) -m mu2e_ablate baseline $(OVERRIDES)
+
+tune: $(STAMP) ## Optuna search over the PID gains (TARGET=agent OVERRIDES="experiment=headline" for RL settings)
+	$(PY) -m mu2e_ablate.tune target=$(or $(TARGET),pid) $(OVERRIDES)
 
 tune-pid: $(STAMP) ## gradient-tune the PID gains through the simulator
 	$(PY) -m mu2e_ablate tune-pid $(OVERRIDES)

@@ -6,8 +6,9 @@ defaults:
   - reward: ema         # reward: ema | sum
   - policy: pid         # actor: pid (neuralized PID, one linear layer) | nn (MLP)
   - algo: ppo           # RL algorithm: ppo | sac
+  - pid: gradient       # PID baseline gains: gradient (tuned through the simulator) | optuna
   - experiment: null            # a table row: ema01 | nn | ema09 | sum | no_act | cd_over1 | sac | headline
-  - override hydra/launcher: joblib   # multirun: parallel over the local cores (submitit_slurm for SLURM)
+  - override hydra/launcher: joblib   # multirun: one job per core (hydra.launcher.n_jobs=N); submitit_slurm for SLURM
   - _self_
 
 seed: 0                 # setting seed of the run (ripple spectrum) and training seed
@@ -21,8 +22,6 @@ hydra:
   sweep:
     dir: ${results_dir}/multirun
     subdir: ${hydra.job.num}
-  launcher:
-    n_jobs: -1          # joblib: one job per core (each run uses one torch thread)
   output_subdir: null
   job:
     chdir: false

@@ -10,8 +10,8 @@ from hydra.types import RunMode
 from omegaconf import DictConfig
 
 from mu2e_ablate.config import register_configs, to_run_config
-from mu2e_ablate.paths import CONF_DIR
 from mu2e_ablate.locks import RunLocked
+from mu2e_ablate.paths import CONF_DIR
 from mu2e_ablate.run import RunFailed, run
 
 register_configs()

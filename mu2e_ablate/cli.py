@@ -66,7 +66,12 @@ def fail(message: str) -> int:
 def multirun(args: list[str]) -> int:
     """Validate every run of the sweep, launch it through Hydra, report; 1 if any run failed."""
     from mu2e_ablate.sweep import (
-        SweepMonitor, ensure_pid_gains, hydra_sweep_dir_override, plan_sweep, status_of, with_default_seeds,
+        SweepMonitor,
+        ensure_pid_gains,
+        hydra_sweep_dir_override,
+        plan_sweep,
+        status_of,
+        with_default_seeds,
     )
 
     sweep = with_default_seeds([a for a in args if a not in ("-m", "--multirun")])
@@ -106,22 +111,43 @@ def named_sweep_command(args: list[str]) -> int:
         spec = named_sweep(args[0])
     except ConfigError as err:
         return fail(str(err))
-    status = multirun(sweep_args(spec, args[1:]))
+    import time
+
+    start = time.perf_counter()
+    args_full = sweep_args(spec, args[1:])
+    status = multirun(args_full)
     if status == 2:
         return status
-    results_dir = next((a.split("=", 1)[1] for a in args[1:] if a.startswith("results_dir=")), "results")
-    report = report_command([f"results_dir={results_dir}"])
+    _record_sweep_wall(args[0], args_full, time.perf_counter() - start)
+    report = report_command([a for a in args[1:] if a.startswith("results_dir=")])
     return status or report
+
+
+def _record_sweep_wall(name: str, args: list[str], seconds: float) -> None:
+    """Put the sweep's wall time (runs trained and skipped) into the results' bench.json."""
+    from pathlib import Path
+
+    from mu2e_ablate.bench import write_bench
+    from mu2e_ablate.sweep import plan_sweep, status_of
+
+    plan = plan_sweep(args)
+    results_dir = plan.runs[0].results_dir
+    write_bench(Path(results_dir) / "bench" / "bench.json", f"sweep_{Path(name).stem}", {
+        "wall_s": seconds, "runs": len(plan.runs), "done": len(status_of(plan).done), "args": args,
+        "target_wall_s_full_paper_table": 900,
+    })
 
 
 def report_command(args: list[str], figures: bool = True, table: bool = True) -> int:
     """``table`` / ``figures``: aggregate the run records under results_dir."""
+    from mu2e_ablate.compose import compose_run
     from mu2e_ablate.records import RecordError
 
-    bad = [a for a in args if not a.startswith("results_dir=")]
-    if bad:
-        return fail(f"unknown argument {bad[0]!r}: accepted results_dir=DIR")
-    results_dir = next((a.split("=", 1)[1] for a in args if a.startswith("results_dir=")), "results")
+    try:
+        # Other overrides (as passed to a sweep) are validated but only results_dir matters.
+        results_dir = compose_run([a for a in args if "," not in a])[1].results_dir
+    except ConfigError as err:
+        return fail(str(err))
     try:
         if table:
             from mu2e_ablate.table import write_tables

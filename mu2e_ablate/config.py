@@ -189,40 +189,32 @@ class EvalConfig:
 
 @dataclass
 class PidConfig:
-    """Discrete PID baseline and its gradient tuning (see ``mu2e_ablate.controllers.pid``)."""
+    """Discrete PID baseline and its gradient tuning (see ``mu2e_ablate.controllers.pid``).
 
-    kp: float = 0.0
+    Values live in ``conf/pid/gradient.yaml``.
+    """
+
+    kp: float
     """Untuned starting K_P [command per unit error]."""
-    ki: float = 0.005
+    ki: float
     """Untuned starting K_I [command per unit error per step]."""
-    kd: float = 0.0
+    kd: float
     """Untuned starting K_D [command per unit error change per step]."""
-    gains_file: str = "auto"
+    gains_file: str
     """Gains file that ``tune-pid`` writes and evaluation reads; ``auto`` =
     ``<results_dir>/pid/<sim.name>-<hash of the sim config>.yaml``, so a changed simulator
     never reuses gains tuned for another."""
-    tune_iterations: int = 80
+    tune_iterations: int
     """Adam iterations of the gradient tuning."""
-    tune_episodes: int = 12
+    tune_episodes: int
     """Spills per setting seed in each tuning batch (fresh tuning episodes every iteration)."""
-    tune_lr: float = 0.1
+    tune_lr: float
     """Adam learning rate on the scaled gains."""
 
     def __post_init__(self) -> None:
         _require(self.tune_iterations >= 1, "pid.tune_iterations", "an integer >= 1", self.tune_iterations)
         _require(self.tune_episodes >= 1, "pid.tune_episodes", "an integer >= 1", self.tune_episodes)
         _require(self.tune_lr > 0, "pid.tune_lr", "a value > 0", self.tune_lr)
-
-
-@dataclass
-class BatchConfig:
-    """Batched simulation."""
-
-    spills: int = 64
-    """B: spills simulated at once by the vectorised environment."""
-
-    def __post_init__(self) -> None:
-        _require(self.spills >= 1, "batch.spills", "an integer >= 1 (B)", self.spills)
 
 
 @dataclass
@@ -339,6 +331,47 @@ class TrainConfig:
 
 
 @dataclass
+class TuneConfig:
+    """Optuna search (``python -m mu2e_ablate.tune``); not part of a run's identity."""
+
+    target: str = "pid"
+    """``pid``: K_P, K_I, K_D on closed-loop spills; ``agent``: RL hyperparameters."""
+    n_trials: int = 50
+    """Trials this invocation adds to the study."""
+    total_trials: int = 0
+    """If > 0: stop when the study holds this many complete trials (for several workers)."""
+    storage: str = ""
+    """Optuna storage: empty = SQLite file ``<results_dir>/tune/<target>/study.db``; an RDB URL
+    (``postgresql://...``, ``mysql://...``, ``sqlite:///...``) or ``journal:<path>``."""
+    study_name: str = ""
+    """Study name; empty = ``<target>-<hash of the base config>``."""
+    sampler_seed: int = 0
+    """Seed of the TPE sampler."""
+    pruner: str = "median"
+    """Agent target: ``median``, ``hyperband`` or ``none``."""
+    seeds: list[int] = field(default_factory=lambda: [0, 1])
+    """Agent target: setting seeds each trial trains on (its value is their mean)."""
+    reports: int = 4
+    """Agent target: intermediate evaluations per trial (pruning points)."""
+    pid_episodes: int = 8
+    """PID target: tuning spills per setting seed scored by each trial."""
+    heartbeat_s: int = 10
+    """Heartbeat interval on RDB storages: a trial whose worker died is failed and retried."""
+
+    def __post_init__(self) -> None:
+        _require(self.target in ("pid", "agent"), "tune.target", "one of: pid, agent", self.target)
+        _require(self.n_trials >= 1, "tune.n_trials", "an integer >= 1", self.n_trials)
+        _require(self.total_trials >= 0, "tune.total_trials", "an integer >= 0", self.total_trials)
+        _require(self.pruner in ("median", "hyperband", "none"), "tune.pruner", "one of: median, hyperband, none", self.pruner)
+        _require(len(self.seeds) >= 1, "tune.seeds", "a non-empty list of setting seeds", list(self.seeds))
+        _require(self.reports >= 1, "tune.reports", "an integer >= 1", self.reports)
+        _require(self.pid_episodes >= 1, "tune.pid_episodes", "an integer >= 1", self.pid_episodes)
+        _require(self.heartbeat_s >= 1, "tune.heartbeat_s", "an integer >= 1 [s]", self.heartbeat_s)
+        ok = not self.storage or self.storage.startswith("journal:") or "://" in self.storage
+        _require(ok, "tune.storage", "empty, an RDB URL (dialect://...) or journal:<path>", self.storage)
+
+
+@dataclass
 class RunConfig:
     """Top-level schema of ``conf/config.yaml``."""
 
@@ -349,8 +382,8 @@ class RunConfig:
     algo: AlgoConfig = MISSING
     train: TrainConfig = field(default_factory=TrainConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
-    pid: PidConfig = field(default_factory=PidConfig)
-    batch: BatchConfig = field(default_factory=BatchConfig)
+    pid: PidConfig = MISSING
+    tune: TuneConfig = field(default_factory=TuneConfig)
     seed: int = 0
     """Setting seed of the run (fixes the ripple spectrum) and the training seed."""
     results_dir: str = "results"

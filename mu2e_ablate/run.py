@@ -26,7 +26,14 @@ from mu2e_ablate.evaluate import heldout_sdf
 from mu2e_ablate.locks import RunLock
 from mu2e_ablate.metrics import vs_noise, vs_pid
 from mu2e_ablate.provenance import utc_now, versions
-from mu2e_ablate.records import done_record, group_id, run_dir, run_id, write_record, write_text_atomic
+from mu2e_ablate.records import (
+    done_record,
+    group_id,
+    run_dir,
+    run_id,
+    write_record,
+    write_text_atomic,
+)
 from mu2e_ablate.training import train_agent
 
 

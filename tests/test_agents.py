@@ -8,6 +8,7 @@ import shutil
 import numpy as np
 import pytest
 import torch
+from budgets import TINY
 from stable_baselines3 import PPO, SAC
 
 from mu2e_ablate import features as feat
@@ -23,12 +24,6 @@ from mu2e_ablate.run import RunFailed, execute
 from mu2e_ablate.sim import ReducedSpillModel
 
 EXPERIMENTS = ["ema01", "nn", "ema09", "sum", "no_act", "cd_over1", "sac", "headline"]
-TINY = [
-    "train.timesteps=3440", "train.spills=8", "train.curve_every=1720", "train.curve_episodes=2",
-    "train.progress_bar=false", "eval.episodes=4", "algo.n_steps=430", "algo.batch_size=430",
-    "algo.n_epochs=2", "algo.learning_starts=860", "algo.buffer_size=10000", "algo.gradient_steps=1",
-    "pid.tune_iterations=3", "pid.tune_episodes=1",
-]
 
 
 @pytest.fixture(scope="module")
@@ -71,8 +66,8 @@ def test_pid_initialised_actor_acts_like_the_pid(tmp_path, pid_results, algo, at
     agent = PolicyController(model_of(run).policy, run.state.features)
     pid = PidController(gains)
     sim = ReducedSpillModel(run.sim)
-    from mu2e_ablate.sim import Episode, draw_disturbance
     from mu2e_ablate.seeding import Purpose
+    from mu2e_ablate.sim import Episode, draw_disturbance
 
     dist = draw_disturbance(run.sim, [Episode(0, Purpose.EVAL, i) for i in range(4)])
     state = sim.initial_state(dist)

@@ -9,7 +9,11 @@ from stable_baselines3 import PPO, SAC
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.vec_env import VecEnv
 
-from mu2e_ablate.agents.policies import NeuralizedPidPolicy, NeuralizedPidSacPolicy, pid_feature_weights
+from mu2e_ablate.agents.policies import (
+    NeuralizedPidPolicy,
+    NeuralizedPidSacPolicy,
+    pid_feature_weights,
+)
 from mu2e_ablate.config import RunConfig
 from mu2e_ablate.controllers.pid import PidGains
 

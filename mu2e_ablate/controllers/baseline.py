@@ -57,6 +57,8 @@ def tune_and_write(run: RunConfig, show_progress: bool = True) -> tuple[PidGains
 def tuned_gains(run: RunConfig, show_progress: bool = True) -> PidGains:
     """The run's tuned PID gains: read from the gains file, tuned first if it is missing."""
     path = gains_path(run)
+    if run.pid.gains_file != "auto" and not path.is_file():
+        raise FileNotFoundError(f"PID gains file {path} does not exist: run the study that writes it (make tune) or use pid=gradient")
     if path.is_file():
         gains, meta = read_gains(path)
         if run.pid.gains_file == "auto" and meta.get("sim_hash") != sim_hash(run.sim):

@@ -1,0 +1,309 @@
+"""Optuna search over the PID gains or the RL hyperparameters: ``python -m mu2e_ablate.tune``.
+
+``target=pid``: K_P, K_I, K_D maximising the mean SDF of closed-loop tuning spills
+(``Purpose.TUNE``, ``tune.pid_episodes`` per setting seed of ``eval.setting_seeds``); the
+best gains are then scored on the held-out spills, beside the gradient-tuned ones.
+
+``target=agent``: learning rate and the few settings that matter (PPO: rollout length,
+minibatch size, entropy coefficient; SAC: minibatch size, tau), each trial training on
+every seed of ``tune.seeds``; its value is their mean curve SDF, reported
+``tune.reports`` times so the median or Hyperband pruner can stop a poor trial early.
+
+Each trial's config is composed from the same Hydra groups as a run. The study lives in
+``tune.storage`` (default: SQLite under ``<results_dir>/tune/<target>/``); rerunning the
+same command adds ``tune.n_trials`` trials to it. On RDB storages a heartbeat marks a
+trial whose worker died as failed and the retry callback queues it again, so several
+workers (``tune.total_trials=N`` on each) finish N trials between them.
+
+Outputs under ``<results_dir>/tune/<target>/``: ``best.yaml`` (for runs: ``pid=optuna``
+reads the PID one; the agent one lists the overrides to add), ``trials.csv``,
+``history.png`` and ``importances.png``.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+import warnings
+from collections.abc import Sequence
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any
+
+import optuna
+import torch
+import yaml
+from optuna.storages import JournalStorage, RDBStorage, RetryFailedTrialCallback
+from optuna.storages.journal import JournalFileBackend
+from optuna.study import MaxTrialsCallback
+from optuna.trial import TrialState
+
+from mu2e_ablate.config import ConfigError, RunConfig
+from mu2e_ablate.provenance import stable_hash, utc_now, versions
+from mu2e_ablate.records import identity_payload, write_text_atomic
+
+PID_SPACE = {"kp": (-0.02, 0.02), "ki": (0.0, 0.04), "kd": (-0.01, 0.05)}
+"""Search box of the PID gains (units of ``PidGains``); the gradient optimum lies inside."""
+
+
+def tune_dir(run: RunConfig) -> Path:
+    return Path(run.results_dir) / "tune" / run.tune.target
+
+
+def make_storage(run: RunConfig) -> optuna.storages.BaseStorage:
+    """The study's storage; RDB storages get a heartbeat and retry of stale trials."""
+    url = run.tune.storage
+    if url.startswith("journal:"):
+        path = Path(url.removeprefix("journal:"))
+        path.parent.mkdir(parents=True, exist_ok=True)
+        return JournalStorage(JournalFileBackend(str(path)))
+    if not url:
+        directory = tune_dir(run)
+        directory.mkdir(parents=True, exist_ok=True)
+        url = f"sqlite:///{directory / 'study.db'}"
+    return RDBStorage(
+        url,
+        engine_kwargs={"connect_args": {"timeout": 60}} if url.startswith("sqlite") else None,
+        heartbeat_interval=run.tune.heartbeat_s,
+        grace_period=3 * run.tune.heartbeat_s,
+        failed_trial_callback=RetryFailedTrialCallback(max_retry=3),
+    )
+
+
+def study_name(run: RunConfig, base_overrides: Sequence[str]) -> str:
+    if run.tune.study_name:
+        return run.tune.study_name
+    payload = identity_payload(run)
+    payload.pop("seed")
+    if run.tune.target == "pid":  # only the simulator and the scored spills matter
+        payload = {"sim": payload["sim"], "eval": payload["eval"], "pid_episodes": run.tune.pid_episodes}
+    else:
+        payload["tune_seeds"] = list(run.tune.seeds)
+    return f"{run.tune.target}-{stable_hash(payload, 10)}"
+
+
+# ---------------------------------------------------------------- PID target
+
+
+class PidObjective:
+    """Mean tuning-spill SDF of a PID with the trial's gains (closed loop, no gradients)."""
+
+    def __init__(self, run: RunConfig) -> None:
+        from mu2e_ablate.seeding import Purpose
+        from mu2e_ablate.sim import Episode, ReducedSpillModel, draw_disturbance
+
+        self.run = run
+        self.model = ReducedSpillModel(run.sim)
+        episodes = [Episode(s, Purpose.TUNE, i) for s in run.eval.setting_seeds for i in range(run.tune.pid_episodes)]
+        self.disturbance = draw_disturbance(run.sim, episodes)
+
+    def __call__(self, trial: optuna.Trial) -> float:
+        from mu2e_ablate.closed_loop import run_closed_loop
+        from mu2e_ablate.controllers.pid import PidController, PidGains
+
+        gains = PidGains(*(trial.suggest_float(k, lo, hi) for k, (lo, hi) in PID_SPACE.items()))
+        with torch.no_grad():
+            try:
+                trace = run_closed_loop(self.model, self.disturbance, PidController(gains))
+            except FloatingPointError:
+                return math.nan  # Optuna fails the trial and goes on
+        return float(trace.sdf(self.run.sim.fill_bins).mean())
+
+
+def finish_pid(run: RunConfig, study: optuna.Study) -> dict[str, Any]:
+    from mu2e_ablate.controllers.baseline import tuned_gains
+    from mu2e_ablate.controllers.pid import PidController, PidGains, write_gains
+    from mu2e_ablate.evaluate import heldout_sdf
+
+    best = PidGains(**{k: float(study.best_params[k]) for k in PID_SPACE})
+    seeds, n = run.eval.setting_seeds, run.eval.episodes
+    optuna_heldout = float(heldout_sdf(run.sim, seeds, n, PidController(best)).mean())
+    gradient = tuned_gains(run, show_progress=False)
+    gradient_heldout = float(heldout_sdf(run.sim, seeds, n, PidController(gradient)).mean())
+    meta = {
+        "method": "optuna",
+        "study": study.study_name,
+        "tuning_sdf": float(study.best_value),
+        "heldout_sdf": optuna_heldout,
+        "gradient_gains": asdict(gradient),
+        "gradient_heldout_sdf": gradient_heldout,
+        "complete_trials": len(study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,))),
+        "sim": asdict(run.sim),
+        "versions": versions(),
+        "created": utc_now(),
+    }
+    write_gains(tune_dir(run) / "best.yaml", best, meta)
+    return {"best": asdict(best), **meta}
+
+
+# ---------------------------------------------------------------- agent target
+
+
+def agent_overrides(trial: optuna.Trial, run: RunConfig) -> list[str]:
+    """The trial's hyperparameters as config overrides."""
+    lr = trial.suggest_float("learning_rate", 1e-5, 1e-3, log=True)
+    out = [f"algo.learning_rate={lr}"]
+    if run.algo.name == "ppo":
+        n_steps = trial.suggest_categorical("n_steps", [215, 430, 860])
+        minibatches = trial.suggest_categorical("minibatches", [4, 16, 64])
+        ent = trial.suggest_float("ent_coef", 1e-8, 1e-2, log=True)
+        batch = max(2, n_steps * run.train.spills // minibatches)
+        out += [f"algo.n_steps={n_steps}", f"algo.batch_size={batch}", f"algo.ent_coef={ent}"]
+    else:
+        batch = trial.suggest_categorical("batch_size", [64, 256, 1024])
+        tau = trial.suggest_float("tau", 1e-3, 5e-2, log=True)
+        out += [f"algo.batch_size={batch}", f"algo.tau={tau}"]
+    return out
+
+
+class AgentObjective:
+    """Mean curve SDF over ``tune.seeds`` of agents trained with the trial's settings."""
+
+    def __init__(self, base_overrides: Sequence[str], run: RunConfig) -> None:
+        self.base = list(base_overrides)
+        self.run = run
+
+    def __call__(self, trial: optuna.Trial) -> float:
+        from mu2e_ablate.agents.build import build_model
+        from mu2e_ablate.compose import compose_run
+        from mu2e_ablate.controllers.baseline import tuned_gains
+        from mu2e_ablate.envs import Mu2eSpillVecEnv
+        from mu2e_ablate.training import LearningCurve
+
+        overrides = agent_overrides(trial, self.run)
+        trial.set_user_attr("overrides", overrides)
+        agents = []
+        for seed in self.run.tune.seeds:
+            cfg = compose_run([*self.base, *overrides, f"seed={seed}"])[1]
+            env = Mu2eSpillVecEnv(cfg.sim, cfg.state, cfg.reward, setting_seed=seed, num_envs=cfg.train.spills)
+            model = build_model(cfg, env, tuned_gains(cfg, show_progress=False))
+            curve = LearningCurve(cfg, every=cfg.train.timesteps + 1)
+            curve.init_callback(model)
+            agents.append((model, curve))
+        chunk = max(1, self.run.train.timesteps // self.run.tune.reports)
+        value = math.nan
+        for step in range(self.run.tune.reports):
+            scores = []
+            for model, curve in agents:
+                model.learn(total_timesteps=chunk, reset_num_timesteps=False)
+                scores.append(curve.score())
+            value = sum(scores) / len(scores)
+            if not math.isfinite(value):
+                return math.nan
+            trial.report(value, step)
+            if trial.should_prune():
+                raise optuna.TrialPruned()
+        return value
+
+
+def finish_agent(run: RunConfig, study: optuna.Study) -> dict[str, Any]:
+    best = study.best_trial
+    data = {
+        "method": "optuna",
+        "study": study.study_name,
+        "value": float(best.value),
+        "params": best.params,
+        "overrides": best.user_attrs.get("overrides", []),
+        "usage": "python -m mu2e_ablate <the same experiment> " + " ".join(best.user_attrs.get("overrides", [])),
+        "complete_trials": len(study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,))),
+        "versions": versions(),
+        "created": utc_now(),
+    }
+    write_text_atomic(tune_dir(run) / "best.yaml", yaml.safe_dump(data, sort_keys=False))
+    return data
+
+
+# ---------------------------------------------------------------- study
+
+
+def write_study_outputs(run: RunConfig, study: optuna.Study) -> None:
+    """trials.csv and the history / importance plots (matplotlib)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from optuna.visualization import matplotlib as ovm
+
+    warnings.filterwarnings("ignore", category=optuna.exceptions.ExperimentalWarning)
+    directory = tune_dir(run)
+    write_text_atomic(directory / "trials.csv", study.trials_dataframe().to_csv(index=False))
+    plots = {"history": ovm.plot_optimization_history, "importances": ovm.plot_param_importances}
+    for name, plot in plots.items():
+        try:
+            ax = plot(study)
+        except (ValueError, RuntimeError) as err:  # importances need >= 2 complete trials
+            print(f"tune: no {name} plot ({err})", file=sys.stderr)
+            continue
+        fig = ax.figure if hasattr(ax, "figure") else ax[0].figure
+        fig.set_size_inches(7, 4.2)
+        fig.tight_layout()
+        fig.savefig(directory / f"{name}.png", dpi=120)
+        plt.close(fig)
+
+
+def tune(run: RunConfig, base_overrides: Sequence[str] = ()) -> dict[str, Any]:
+    """Add ``tune.n_trials`` trials to the study, then write its outputs; returns best.yaml's content."""
+    torch.set_num_threads(1)
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    t = run.tune
+    if t.target == "pid":
+        from mu2e_ablate.controllers.baseline import tuned_gains
+
+        tuned_gains(run)  # the gradient-tuned reference, before the study
+        objective: Any = PidObjective(run)
+        pruner: optuna.pruners.BasePruner = optuna.pruners.NopPruner()
+    else:
+        objective = AgentObjective(base_overrides, run)
+        pruner = {
+            "median": optuna.pruners.MedianPruner(n_startup_trials=3, n_warmup_steps=1),
+            "hyperband": optuna.pruners.HyperbandPruner(min_resource=1, max_resource=t.reports),
+            "none": optuna.pruners.NopPruner(),
+        }[t.pruner]
+    study = optuna.create_study(
+        storage=make_storage(run), study_name=study_name(run, base_overrides), direction="maximize",
+        sampler=optuna.samplers.TPESampler(seed=t.sampler_seed), pruner=pruner, load_if_exists=True,
+    )
+    callbacks = []
+    if t.total_trials > 0:
+        callbacks.append(MaxTrialsCallback(t.total_trials, states=(TrialState.COMPLETE,)))
+        done = len(study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,)))
+        if done >= t.total_trials:
+            print(f"tune: study {study.study_name} already has {done} complete trials")
+    study.optimize(objective, n_trials=t.n_trials, callbacks=callbacks, catch=(FloatingPointError,),
+                   show_progress_bar=sys.stderr.isatty())
+    result = finish_pid(run, study) if t.target == "pid" else finish_agent(run, study)
+    write_study_outputs(run, study)
+    return result
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    from mu2e_ablate.compose import compose_run
+
+    args = list(sys.argv[1:] if argv is None else argv)
+    # ``target=`` is short for ``tune.target=``.
+    args = [f"tune.{a}" if a.startswith("target=") else a for a in args]
+    try:
+        _, run = compose_run(args)
+    except ConfigError as err:
+        print(f"mu2e-ablate.tune: error: {err}", file=sys.stderr)
+        return 2
+    base = [a for a in args if not a.startswith("tune.")]
+    result = tune(run, base)
+    directory = tune_dir(run)
+    if run.tune.target == "pid":
+        b = result["best"]
+        print(
+            f"tune pid: {result['complete_trials']} complete trials; best K_P={b['kp']:.5g} K_I={b['ki']:.5g} "
+            f"K_D={b['kd']:.5g}: tuning SDF {result['tuning_sdf']:.4f}, held-out SDF {result['heldout_sdf']:.4f} "
+            f"(gradient-tuned {result['gradient_heldout_sdf']:.4f}); wrote {directory}"
+        )
+    else:
+        print(f"tune agent: {result['complete_trials']} complete trials; best mean curve SDF {result['value']:.4f} "
+              f"with {' '.join(result['overrides'])}; wrote {directory}")
+    return 0
+
+
+__all__ = ["main", "tune"]
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,132 @@
+"""Sweeps end to end: the tiny paper sweep, kill -9 and resume, failures, locks, SLURM-style launcher."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pandas as pd
+import pytest
+from budgets import TINY
+
+from mu2e_ablate.locks import RunLock, RunLocked
+
+CSV_COLUMNS = [
+    "row", "policy", "reward", "alpha", "algo", "state", "n_seeds", "vs_pid_mean", "vs_pid_ci_low",
+    "vs_pid_ci_high", "vs_noise_mean", "vs_noise_ci_low", "vs_noise_ci_high", "sdf_agent_mean",
+    "sdf_pid_mean", "sdf_noise_mean", "p_vs_headline",
+]
+ROWS = ["ema01", "nn", "ema09", "sum", "no_act", "cd_over1", "sac", "headline"]
+
+
+def cli(*args: str, **kwargs) -> subprocess.CompletedProcess:
+    env = {**os.environ, "PYTHONWARNINGS": "ignore"}
+    return subprocess.run([sys.executable, "-m", "mu2e_ablate", *args], capture_output=True, text=True,
+                          timeout=900, env=env, **kwargs)
+
+
+def done_records(results: Path) -> list[dict]:
+    out = []
+    for path in results.glob("runs/*/record.json"):
+        record = json.loads(path.read_text())
+        if record["status"] == "done":
+            out.append(record)
+    return out
+
+
+@pytest.fixture(scope="module")
+def paper_sweep(tmp_path_factory) -> Path:
+    """An uninterrupted tiny paper sweep over seeds 0 and 1."""
+    results = tmp_path_factory.mktemp("paper") / "results"
+    proc = cli("sweep", "paper_table", "seed=0,1", f"results_dir={results}", *TINY)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    return results
+
+
+@pytest.mark.slow
+def test_tiny_paper_sweep_writes_16_records_a_table_and_figures(paper_sweep):
+    records = done_records(paper_sweep)
+    assert len(records) == 16
+    assert sorted({r["seed"] for r in records}) == [0, 1]
+    table = pd.read_csv(paper_sweep / "tables" / "ablation.csv")
+    assert list(table.columns[: len(CSV_COLUMNS)]) == CSV_COLUMNS
+    assert list(table["row"]) == ROWS and (table["n_seeds"] == 2).all()
+    tex = (paper_sweep / "tables" / "ablation.tex").read_text()
+    assert r"\toprule" in tex and r"\bottomrule" in tex
+    body = [line for line in tex.splitlines() if line.endswith(r"\\") and "&" in line][1:]
+    assert len(body) == 8 and r"\textbf" in body[-1] and r"\textbf" not in "".join(body[:-1])
+    for name in ("forest", "learning_curves", "sdf_vs_alpha", "spill_agent"):
+        assert (paper_sweep / "figures" / f"{name}.png").stat().st_size > 10_000
+        assert (paper_sweep / "figures" / f"{name}.pdf").is_file()
+
+
+@pytest.mark.slow
+def test_kill_9_then_rerun_trains_only_the_missing_runs(paper_sweep, tmp_path):
+    results = tmp_path / "results"
+    args = [sys.executable, "-m", "mu2e_ablate", "sweep", "paper_table", "seed=0,1", f"results_dir={results}", *TINY]
+    proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    deadline = time.time() + 600
+    while len(done_records(results)) < 4 and time.time() < deadline and proc.poll() is None:
+        time.sleep(0.2)
+    os.killpg(proc.pid, signal.SIGKILL)  # the sweep and all its workers, as a crash would
+    proc.wait()
+    before = {r["run_id"] for r in done_records(results)}
+    assert 4 <= len(before) < 16
+    rerun = cli("sweep", "paper_table", "seed=0,1", f"results_dir={results}", *TINY)
+    assert rerun.returncode == 0, rerun.stderr[-3000:]
+    assert f"16 done ({16 - len(before)} trained, {len(before)} skipped)" in rerun.stdout
+    after = {r["run_id"]: r for r in done_records(results)}
+    assert len(after) == 16 and all(after[i]["created"] for i in before)
+    uninterrupted = pd.read_csv(paper_sweep / "tables" / "ablation.csv")
+    resumed = pd.read_csv(results / "tables" / "ablation.csv")
+    pd.testing.assert_frame_equal(uninterrupted, resumed)
+
+
+def test_corrupt_record_is_named_in_one_line(tmp_path):
+    path = tmp_path / "runs" / "abc123" / "record.json"
+    path.parent.mkdir(parents=True)
+    path.write_text('{"run_id": "abc123", "status": "do')
+    proc = cli("table", f"results_dir={tmp_path}")
+    assert proc.returncode == 2
+    assert str(path) in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
+
+
+@pytest.mark.slow
+def test_a_failing_job_is_recorded_the_sweep_goes_on_and_exits_nonzero(tmp_path):
+    # One spill with one step per rollout is a PPO configuration SB3 rejects at run time.
+    args = ["-m", "experiment=headline", "seed=0", "train.spills=1,8", "algo.n_steps=1", "algo.batch_size=2",
+            f"results_dir={tmp_path}", *[a for a in TINY if not a.startswith(("train.spills", "algo.n_steps", "algo.batch_size"))]]
+    proc = cli(*args)
+    assert proc.returncode == 1
+    records = [json.loads(p.read_text()) for p in tmp_path.glob("runs/*/record.json")]
+    assert sorted(r["status"] for r in records) == ["done", "failed"]
+    failed = next(r for r in records if r["status"] == "failed")
+    assert failed["run_id"] in proc.stderr and failed["error"]
+    again = cli(*args)  # a rerun retries the failed run only
+    assert again.returncode == 1 and "1 done (0 trained, 1 skipped), 1 failed" in again.stdout
+
+
+@pytest.mark.slow
+def test_submitit_local_launcher_runs_a_small_sweep(tmp_path):
+    proc = cli("-m", "experiment=headline", "seed=0,1", "hydra/launcher=submitit_local",
+               f"results_dir={tmp_path}", *TINY)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert len(done_records(tmp_path)) == 2
+
+
+def test_run_lock_excludes_a_second_owner_and_breaks_a_stale_lock(tmp_path):
+    with RunLock(tmp_path):
+        with pytest.raises(RunLocked):
+            RunLock(tmp_path).acquire()
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    import socket
+
+    (tmp_path / ".lock").write_text(json.dumps({"host": socket.gethostname(), "pid": int(dead.stdout), "started": time.time()}))
+    with RunLock(tmp_path):  # the owner is gone: the lock is stale and taken over
+        assert json.loads((tmp_path / ".lock").read_text())["pid"] == os.getpid()
+    assert not (tmp_path / ".lock").exists()

@@ -1,0 +1,120 @@
+"""Optuna studies: improve on the starting gains, resume, share one storage, survive kill -9."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import optuna
+import pytest
+import torch
+import yaml
+from optuna.trial import TrialState
+
+from mu2e_ablate.compose import compose_run
+from mu2e_ablate.controllers.pid import PidController, PidGains
+from mu2e_ablate.tune import PidObjective, make_storage, study_name, tune
+
+FAST = ["tune.target=pid", "tune.pid_episodes=2", "pid.tune_iterations=3", "pid.tune_episodes=1", "eval.episodes=4"]
+
+
+def load(run) -> optuna.Study:
+    return optuna.load_study(study_name=study_name(run, []), storage=make_storage(run))
+
+
+def states(study: optuna.Study) -> dict[TrialState, int]:
+    out: dict[TrialState, int] = {}
+    for trial in study.get_trials(deepcopy=False):
+        out[trial.state] = out.get(trial.state, 0) + 1
+    return out
+
+
+def test_pid_study_improves_on_the_starting_gains_and_reruns_add_trials(tmp_path):
+    _, run = compose_run([f"results_dir={tmp_path}", *FAST, "tune.n_trials=25"])
+    result = tune(run)
+    objective = PidObjective(run)
+    from mu2e_ablate.closed_loop import run_closed_loop
+
+    with torch.no_grad():
+        start = run_closed_loop(objective.model, objective.disturbance,
+                                PidController(PidGains(run.pid.kp, run.pid.ki, run.pid.kd)))
+    start_sdf = float(start.sdf(run.sim.fill_bins).mean())
+    assert result["tuning_sdf"] > start_sdf + 0.01, (result["tuning_sdf"], start_sdf)
+    best = yaml.safe_load((tmp_path / "tune" / "pid" / "best.yaml").read_text())
+    assert set(best["gains"]) == {"kp", "ki", "kd"} and best["heldout_sdf"] > 0.6
+    for name in ("trials.csv", "history.png", "importances.png"):
+        assert (tmp_path / "tune" / "pid" / name).is_file()
+    _, again = compose_run([f"results_dir={tmp_path}", *FAST, "tune.n_trials=5"])
+    tune(again)
+    assert len(load(again).trials) == 30
+
+
+def test_best_pid_file_is_usable_by_runs(tmp_path):
+    _, run = compose_run([f"results_dir={tmp_path}", *FAST, "tune.n_trials=3"])
+    tune(run)
+    from mu2e_ablate.controllers.baseline import tuned_gains
+
+    _, user = compose_run([f"results_dir={tmp_path}", "pid=optuna"])
+    best = yaml.safe_load((tmp_path / "tune" / "pid" / "best.yaml").read_text())["gains"]
+    assert tuned_gains(user, show_progress=False) == PidGains(**best)
+
+
+def worker(tmp_path: Path, *extra: str) -> subprocess.Popen:
+    args = [sys.executable, "-m", "mu2e_ablate.tune", f"results_dir={tmp_path}", *FAST, *extra]
+    return subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+
+
+@pytest.mark.slow
+def test_two_workers_on_one_storage_finish_n_trials_without_duplicates(tmp_path):
+    _, run = compose_run([f"results_dir={tmp_path}", *FAST])
+    tune(compose_run([f"results_dir={tmp_path}", *FAST, "tune.n_trials=1"])[1])  # create study, tune gradient PID
+    n = 24
+    procs = [worker(tmp_path, f"tune.n_trials={n}", f"tune.total_trials={n}", f"tune.sampler_seed={i}") for i in (1, 2)]
+    for p in procs:
+        _, err = p.communicate(timeout=600)
+        assert p.returncode == 0, err[-2000:]
+    study = load(run)
+    complete = [t for t in study.trials if t.state == TrialState.COMPLETE]
+    # Each worker stops once N trials are complete; the other may be finishing one more.
+    assert n <= len(complete) <= n + 1
+    assert len({t.number for t in study.trials}) == len(study.trials)
+    assert states(study).get(TrialState.RUNNING, 0) == 0
+
+
+@pytest.mark.slow
+def test_kill_9_of_a_worker_leaves_a_failed_or_retried_trial_and_the_study_reaches_n(tmp_path):
+    slow = ["tune.pid_episodes=24", "tune.heartbeat_s=1"]
+    _, run = compose_run([f"results_dir={tmp_path}", *FAST, *slow])
+    tune(compose_run([f"results_dir={tmp_path}", *FAST, *slow, "tune.n_trials=1"])[1])
+    study = load(run)
+    first = worker(tmp_path, *slow, "tune.n_trials=100")
+    deadline = time.time() + 300
+    while time.time() < deadline:
+        if len(study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,))) >= 3:
+            break
+        time.sleep(0.05)
+    time.sleep(0.2)
+    os.killpg(first.pid, signal.SIGKILL)
+    first.wait()
+    n = 10
+    second = worker(tmp_path, *slow, f"tune.n_trials={n + 5}", f"tune.total_trials={n}")
+    _, err = second.communicate(timeout=600)
+    assert second.returncode == 0, err[-2000:]
+    study = load(run)
+    counts = states(study)
+    assert counts.get(TrialState.COMPLETE, 0) >= n
+    assert counts.get(TrialState.RUNNING, 0) == 0  # the killed worker's trial did not stay running
+    failed = [t for t in study.trials if t.state == TrialState.FAIL]
+    retried = {t.system_attrs.get("failed_trial") for t in study.trials}
+    assert all(t.number in retried for t in failed)
+
+
+def test_bad_tune_input_is_one_line(tmp_path):
+    proc = subprocess.run([sys.executable, "-m", "mu2e_ablate.tune", "target=pidd", f"results_dir={tmp_path}/r"],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2 and "tune.target" in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
+    assert not (tmp_path / "r").exists()
