@@ -163,6 +163,34 @@ def bench_training(run: RunConfig, plain_timesteps: int = 4096) -> dict[str, Any
     }
 
 
+def bench_tune(run: RunConfig, trials: int = 200, workers: int = 2) -> dict[str, Any]:
+    """Wall time of ``trials`` Optuna PID trials shared by ``workers`` processes on one SQLite study."""
+    import shutil
+    import subprocess
+    import sys
+    import tempfile
+
+    import optuna
+
+    with tempfile.TemporaryDirectory() as tmp:
+        shutil.copytree(Path(run.results_dir) / "pid", Path(tmp) / "pid", dirs_exist_ok=True)
+        args = [sys.executable, "-m", "mu2e_ablate.tune", "target=pid", f"results_dir={tmp}",
+                f"tune.n_trials={trials}", f"tune.total_trials={trials}"]
+        start = time.perf_counter()
+        procs = [subprocess.Popen([*args, f"tune.sampler_seed={i}"], stdout=subprocess.DEVNULL,
+                                  stderr=subprocess.DEVNULL) for i in range(workers)]
+        codes = [p.wait() for p in procs]
+        wall = time.perf_counter() - start
+        storage = f"sqlite:///{Path(tmp) / 'tune' / 'pid' / 'study.db'}"
+        summaries = optuna.get_all_study_summaries(storage)
+        complete = sum(
+            1 for s in summaries for t in optuna.load_study(study_name=s.study_name, storage=storage).trials
+            if t.state == optuna.trial.TrialState.COMPLETE
+        )
+    return {"pid_trials_wall_s": wall, "trials": trials, "complete": complete, "workers": workers,
+            "exit_codes": codes, "target_wall_s": 60.0}
+
+
 def run_bench(run: RunConfig) -> dict[str, Any]:
     torch.set_num_threads(1)
     figures: dict[str, Any] = {"simulator": {}, "task_env_steps_per_s": {}}
@@ -194,5 +222,9 @@ def run_bench(run: RunConfig) -> dict[str, Any]:
         f"{training['speedup_vs_plain_sb3']:.1f}x; one headline run at the default budget "
         f"({training['headline_run_timesteps']:,} steps) {training['headline_run_wall_s']:.0f} s"
     )
+    tune = bench_tune(run)
+    write_bench(path, "tune", tune)
+    print(f"optuna: {tune['complete']} PID trials by {tune['workers']} workers on one SQLite study "
+          f"in {tune['pid_trials_wall_s']:.1f} s (target <= 60 s)")
     print(f"wrote {path}")
-    return {**figures, "training": training}
+    return {**figures, "training": training, "tune": tune}

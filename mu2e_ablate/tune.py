@@ -22,6 +22,7 @@ reads the PID one; the agent one lists the overrides to add), ``trials.csv``,
 
 from __future__ import annotations
 
+import inspect
 import math
 import sys
 import warnings
@@ -61,12 +62,15 @@ def make_storage(run: RunConfig) -> optuna.storages.BaseStorage:
         directory = tune_dir(run)
         directory.mkdir(parents=True, exist_ok=True)
         url = f"sqlite:///{directory / 'study.db'}"
+    # The retry hook was renamed in Optuna 5 (failed_trial_callback is deprecated there).
+    params = inspect.signature(RDBStorage.__init__).parameters
+    hook = "heartbeat_stale_trial_callback" if "heartbeat_stale_trial_callback" in params else "failed_trial_callback"
     return RDBStorage(
         url,
         engine_kwargs={"connect_args": {"timeout": 60}} if url.startswith("sqlite") else None,
         heartbeat_interval=run.tune.heartbeat_s,
         grace_period=3 * run.tune.heartbeat_s,
-        failed_trial_callback=RetryFailedTrialCallback(max_retry=3),
+        **{hook: RetryFailedTrialCallback(max_retry=3)},
     )
 
 

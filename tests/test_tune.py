@@ -100,7 +100,9 @@ def test_kill_9_of_a_worker_leaves_a_failed_or_retried_trial_and_the_study_reach
     time.sleep(0.2)
     os.killpg(first.pid, signal.SIGKILL)
     first.wait()
-    n = 10
+    # A trial is stale once its heartbeat is older than the grace period (3 heartbeats).
+    time.sleep(4.0)
+    n = len(study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,))) + 6
     second = worker(tmp_path, *slow, f"tune.n_trials={n + 5}", f"tune.total_trials={n}")
     _, err = second.communicate(timeout=600)
     assert second.returncode == 0, err[-2000:]
@@ -118,3 +120,19 @@ def test_bad_tune_input_is_one_line(tmp_path):
                           capture_output=True, text=True, timeout=120)
     assert proc.returncode == 2 and "tune.target" in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
     assert not (tmp_path / "r").exists()
+
+
+@pytest.mark.slow
+def test_agent_study_trains_over_two_seeds_with_pruning_and_writes_usable_overrides(tmp_path):
+    from budgets import TINY
+
+    base = ["experiment=headline", f"results_dir={tmp_path}", *TINY]
+    _, run = compose_run([*base, "tune.target=agent", "tune.n_trials=4", "tune.reports=2", "tune.seeds=[0,1]"])
+    result = tune(run, base)
+    study = optuna.load_study(study_name=study_name(run, base), storage=make_storage(run))
+    assert len(study.trials) == 4
+    assert {t.state for t in study.trials} <= {TrialState.COMPLETE, TrialState.PRUNED}
+    assert all(len(t.intermediate_values) >= 1 for t in study.trials)
+    assert 0 < result["value"] <= 1
+    _, tuned = compose_run([*base, *result["overrides"]])  # the overrides compose into a valid run
+    assert tuned.algo.learning_rate == pytest.approx(result["params"]["learning_rate"])
