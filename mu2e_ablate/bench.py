@@ -191,6 +191,18 @@ def bench_tune(run: RunConfig, trials: int = 200, workers: int = 2) -> dict[str,
             "exit_codes": codes, "target_wall_s": 60.0}
 
 
+def bench_tracking(run: RunConfig, particles: int = 20000) -> dict[str, Any]:
+    """Wall time of one unregulated tracked spill with ``particles`` macro-particles, one core."""
+    from dataclasses import replace
+
+    from mu2e_ablate.closed_loop import unregulated
+    from mu2e_ablate.evaluate import simulate
+
+    sim = replace(run.sim, backend="tracking", tracking_particles=particles)
+    seconds = best_of(2, lambda: simulate(sim, [Episode(0, Purpose.BENCH, 0)], unregulated))
+    return {"one_spill_s": seconds, "particles": particles, "target_s": 5.0}
+
+
 def run_bench(run: RunConfig) -> dict[str, Any]:
     torch.set_num_threads(1)
     figures: dict[str, Any] = {"simulator": {}, "task_env_steps_per_s": {}}
@@ -226,5 +238,8 @@ def run_bench(run: RunConfig) -> dict[str, Any]:
     write_bench(path, "tune", tune)
     print(f"optuna: {tune['complete']} PID trials by {tune['workers']} workers on one SQLite study "
           f"in {tune['pid_trials_wall_s']:.1f} s (target <= 60 s)")
+    tracking = bench_tracking(run)
+    write_bench(path, "tracking", tracking)
+    print(f"tracking: one spill with {tracking['particles']:,} macro-particles in {tracking['one_spill_s']:.2f} s (target <= 5 s)")
     print(f"wrote {path}")
-    return {**figures, "training": training, "tune": tune}
+    return {**figures, "training": training, "tune": tune, "tracking": tracking}

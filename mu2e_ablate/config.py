@@ -36,7 +36,8 @@ class SimConfig:
     name: str
     """Preset name (for records only)."""
     backend: str
-    """Simulator backend: ``reduced`` (differentiable torch model)."""
+    """Simulator backend: ``reduced`` (differentiable torch model) or ``tracking``
+    (macro-particles through a Henon-type one-turn map; slower, for validation)."""
     n_steps: int
     """Control steps per spill (one step = ``step_ms``)."""
     step_ms: float
@@ -83,9 +84,24 @@ class SimConfig:
     """Bins at the spill start excluded from the SDF and from the error signal (transit fill-up)."""
     dtype: str
     """Torch dtype of the simulation: ``float32`` or ``float64``."""
+    revolution_us: float
+    """Tracking: Delivery Ring revolution period [us]."""
+    tracking_particles: int
+    """Tracking: macro-particles per spill."""
+    sextupole_strength: float
+    """Tracking: normalised thin-sextupole kick S, p <- p + S x^2 [1 / sigma]."""
+    septum_sigma: float
+    """Tracking: septum position; a particle with x beyond it is extracted [sigma]."""
+    tracking_prep_turns: int
+    """Tracking: turns at the initial tune before the spill, to let the unstable tail leave."""
 
     def __post_init__(self) -> None:
-        _require(self.backend in ("reduced",), "sim.backend", "one of: reduced", self.backend)
+        _require(self.backend in ("reduced", "tracking"), "sim.backend", "one of: reduced, tracking", self.backend)
+        _require(self.revolution_us > 0, "sim.revolution_us", "a value > 0 [us]", self.revolution_us)
+        _require(self.tracking_particles >= 1, "sim.tracking_particles", "an integer >= 1", self.tracking_particles)
+        _require(self.sextupole_strength > 0, "sim.sextupole_strength", "a value > 0", self.sextupole_strength)
+        _require(self.septum_sigma > 0, "sim.septum_sigma", "a value > 0 [sigma]", self.septum_sigma)
+        _require(self.tracking_prep_turns >= 0, "sim.tracking_prep_turns", "an integer >= 0", self.tracking_prep_turns)
         _require(self.n_steps >= 2, "sim.n_steps", "an integer >= 2", self.n_steps)
         _require(self.step_ms > 0, "sim.step_ms", "a value > 0 [ms]", self.step_ms)
         _require(self.substeps >= 1, "sim.substeps", "an integer >= 1", self.substeps)
@@ -181,9 +197,13 @@ class EvalConfig:
     """Held-out spills per setting seed."""
     setting_seeds: list[int] = field(default_factory=lambda: list(range(9)))
     """Setting seeds evaluated by ``make table`` and used to tune the PID."""
+    backend: str = "sim"
+    """Simulator of the held-out evaluation: ``sim`` (as ``sim.backend``), ``reduced`` or
+    ``tracking`` (macro-particles; ~1 s per spill, for final tables)."""
 
     def __post_init__(self) -> None:
         _require(self.episodes >= 1, "eval.episodes", "an integer >= 1", self.episodes)
+        _require(self.backend in ("sim", "reduced", "tracking"), "eval.backend", "one of: sim, reduced, tracking", self.backend)
         _require(len(self.setting_seeds) >= 1 and all(s >= 0 for s in self.setting_seeds), "eval.setting_seeds", "a non-empty list of integers >= 0", list(self.setting_seeds))
 
 
@@ -372,6 +392,22 @@ class TuneConfig:
 
 
 @dataclass
+class ValidateConfig:
+    """Tracking validation (``python -m mu2e_ablate.validate``); not part of a run's identity."""
+
+    particles: int = 100000
+    """Macro-particles per tracked spill (counting noise per bin ~ 1/sqrt(particles/430))."""
+    setting_seed: int = 0
+    """Setting whose disturbance both backends get."""
+    episodes: int = 3
+    """Spills of that setting compared (open loop), and run in closed loop with the PID."""
+
+    def __post_init__(self) -> None:
+        _require(self.particles >= 1000, "validate.particles", "an integer >= 1000", self.particles)
+        _require(self.episodes >= 1, "validate.episodes", "an integer >= 1", self.episodes)
+
+
+@dataclass
 class RunConfig:
     """Top-level schema of ``conf/config.yaml``."""
 
@@ -384,6 +420,7 @@ class RunConfig:
     eval: EvalConfig = field(default_factory=EvalConfig)
     pid: PidConfig = MISSING
     tune: TuneConfig = field(default_factory=TuneConfig)
+    validate: ValidateConfig = field(default_factory=ValidateConfig)
     seed: int = 0
     """Setting seed of the run (fixes the ripple spectrum) and the training seed."""
     results_dir: str = "results"

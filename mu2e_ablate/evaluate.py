@@ -10,7 +10,7 @@ import torch
 from mu2e_ablate.closed_loop import Controller, SpillTrace, run_closed_loop
 from mu2e_ablate.config import SimConfig
 from mu2e_ablate.seeding import Purpose
-from mu2e_ablate.sim import Episode, ReducedSpillModel, draw_disturbance
+from mu2e_ablate.sim import Episode, draw_disturbance, make_model
 
 
 def heldout_episodes(setting_seeds: Sequence[int], episodes: int) -> list[Episode]:
@@ -21,7 +21,7 @@ def heldout_episodes(setting_seeds: Sequence[int], episodes: int) -> list[Episod
 @torch.no_grad()
 def simulate(sim: SimConfig, episodes: Sequence[Episode], controller: Controller) -> SpillTrace:
     """Closed-loop traces of ``episodes`` under ``controller`` (no gradients)."""
-    model = ReducedSpillModel(sim)
+    model = make_model(sim)
     return run_closed_loop(model, draw_disturbance(sim, episodes), controller)
 
 

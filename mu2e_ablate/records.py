@@ -6,7 +6,7 @@ file + rename), so a record that exists is complete; a killed run leaves none, o
 ``failed`` one, and never a ``done`` one.
 
 ``run_id`` is a hash of the resolved config without what only moves output or changes
-how a run is watched (``results_dir``, ``logger``, ``train.progress_bar``, ``tune``): the same
+how a run is watched (``results_dir``, ``logger``, ``train.progress_bar``, ``tune``, ``validate``): the same
 experiment gets the same id wherever its results go.
 """
 
@@ -35,7 +35,7 @@ class RecordError(ValueError):
 
 def identity_payload(run: RunConfig) -> dict[str, Any]:
     payload = asdict(run)
-    for key in ("results_dir", "logger", "tune"):
+    for key in ("results_dir", "logger", "tune", "validate"):
         payload.pop(key)
     payload["train"].pop("progress_bar")
     return payload

@@ -10,7 +10,7 @@ from __future__ import annotations
 import csv
 import io
 import traceback
-from dataclasses import asdict
+from dataclasses import asdict, replace
 from pathlib import Path
 from typing import Any
 
@@ -90,10 +90,11 @@ def _train_evaluate_record(cfg: RunConfig, gains: PidGains, directory: Path) -> 
         result.model.save(tmp_model)
         tmp_model.replace(directory / "model.zip")
         seeds, n = [cfg.seed], cfg.eval.episodes
+        sim = cfg.sim if cfg.eval.backend == "sim" else replace(cfg.sim, backend=cfg.eval.backend)
         agent = PolicyController(result.model.policy, cfg.state.features)
-        sdf_agent = float(heldout_sdf(cfg.sim, seeds, n, agent).mean())
-        sdf_pid = float(heldout_sdf(cfg.sim, seeds, n, PidController(gains)).mean())
-        sdf_noise = float(heldout_sdf(cfg.sim, seeds, n, unregulated).mean())
+        sdf_agent = float(heldout_sdf(sim, seeds, n, agent).mean())
+        sdf_pid = float(heldout_sdf(sim, seeds, n, PidController(gains)).mean())
+        sdf_noise = float(heldout_sdf(sim, seeds, n, unregulated).mean())
         if not all(map(torch.isfinite, map(torch.tensor, (sdf_agent, sdf_pid, sdf_noise)))):
             raise FloatingPointError(f"non-finite SDF: agent {sdf_agent}, PID {sdf_pid}, noise {sdf_noise}")
     except Exception as err:
@@ -112,6 +113,7 @@ def _train_evaluate_record(cfg: RunConfig, gains: PidGains, directory: Path) -> 
         "vs_pid": vs_pid(sdf_agent, sdf_pid),
         "vs_noise": vs_noise(sdf_agent, sdf_noise),
         "eval_episodes": n,
+        "eval_backend": sim.backend,
         "pid_gains": asdict(gains),
         "timesteps": int(result.model.num_timesteps),
         "train_seconds": result.train_seconds,

@@ -28,3 +28,9 @@ transit_tail_ms: 0.07         # [ms] exponential tail of the transit kernel
 monitor_noise: 0.02           # [nominal rate] counting and electronics
 fill_bins: 5                  # first bins excluded from SDF and error signal
 dtype: float32
+# Tracking backend (sim.backend=tracking): macro-particles through a Henon-type map.
+revolution_us: 1.695          # [us] one Delivery Ring turn: 25,369 turns per 43 ms spill
+tracking_particles: 20000     # macro-particles per spill
+sextupole_strength: 0.042     # S [1/sigma]: p <- p + S x^2; gives triangle_factor ~372 (see sim/tracking.py)
+septum_sigma: 8.0             # [sigma] septum position in x
+tracking_prep_turns: 600      # turns at the initial tune before the spill starts

@@ -15,7 +15,7 @@ import torch
 from mu2e_ablate import features as feat
 from mu2e_ablate import rewards
 from mu2e_ablate.config import RewardConfig, SimConfig, StateConfig
-from mu2e_ablate.sim import Episode, ReducedSpillModel, draw_disturbance
+from mu2e_ablate.sim import Episode, draw_disturbance, make_model
 
 
 class NonFiniteError(FloatingPointError):
@@ -42,7 +42,7 @@ class SpillTask:
 
     def __init__(self, sim: SimConfig, state: StateConfig, reward: RewardConfig) -> None:
         self.sim_cfg, self.state_cfg, self.reward_cfg = sim, state, reward
-        self.model = ReducedSpillModel(sim)
+        self.model = make_model(sim)
         self.feature_names: list[str] = list(state.features)
         self._disturbance = None
         self._state = None

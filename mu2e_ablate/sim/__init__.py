@@ -18,6 +18,7 @@ from mu2e_ablate.sim.reduced import ReducedSpillModel, SpillState
 
 __all__ = [
     "Disturbance",
+    "make_model",
     "Episode",
     "ReducedSpillModel",
     "SpillState",
@@ -25,6 +26,15 @@ __all__ = [
     "draw_disturbance",
     "load_sim_config",
 ]
+
+
+def make_model(cfg: SimConfig, device=None):
+    """The simulator of ``cfg.backend``: ``ReducedSpillModel`` or ``TrackingSpillModel``."""
+    if cfg.backend == "tracking":
+        from mu2e_ablate.sim.tracking import TrackingSpillModel
+
+        return TrackingSpillModel(cfg, device)
+    return ReducedSpillModel(cfg, device)
 
 
 def available_presets() -> list[str]:

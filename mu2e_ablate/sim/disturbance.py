@@ -59,10 +59,12 @@ class Disturbance:
             sub-step j [unit tune].
         monitor_noise: additive monitor noise per control step, shape (B, n_steps)
             [nominal spill rate].
+        episodes: the spills' identities (the tracking backend seeds its particles from them).
     """
 
     tune: torch.Tensor
     monitor_noise: torch.Tensor
+    episodes: tuple[Episode, ...] = ()
 
     @property
     def batch_size(self) -> int:
@@ -156,4 +158,5 @@ def draw_disturbance(
     return Disturbance(
         tune=torch.as_tensor(tune, dtype=torch_dtype),
         monitor_noise=torch.as_tensor(monitor, dtype=torch_dtype),
+        episodes=tuple(episodes),
     )

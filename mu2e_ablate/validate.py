@@ -1,0 +1,127 @@
+"""Validate the reduced model against macro-particle tracking: ``python -m mu2e_ablate.validate``.
+
+For ``validate.episodes`` spills of setting ``validate.setting_seed`` at the default
+ripple, both backends get the same disturbance. Written to
+``<results_dir>/validation/tracking.json``:
+
+- ``correlation``: Pearson correlation of the 0.1 ms bins (after fill-up) of the reduced
+  and the tracked unregulated spill, mean over the spills (target >= 0.85);
+- ``sdf_reduced``, ``sdf_tracking``: their mean SDFs (target: within 0.05);
+- ``fitted``: the reduced model's constants measured from tracking (triangle factor from
+  the static extracted fraction, transit kernel from the response to a tune step), and
+  ``correlation_fitted``: the correlation with those constants put into the reduced model;
+- ``closed_loop``: SDF of the tracked spills unregulated and under the tuned PID.
+
+and ``tracking.png``/``.pdf`` overlaying the spills of the first episode.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from collections.abc import Sequence
+from dataclasses import asdict, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from mu2e_ablate.closed_loop import unregulated
+from mu2e_ablate.config import ConfigError, RunConfig
+from mu2e_ablate.provenance import utc_now, versions
+from mu2e_ablate.records import write_text_atomic
+from mu2e_ablate.seeding import Purpose
+from mu2e_ablate.sim import Episode
+
+
+def _pearson(a: np.ndarray, b: np.ndarray) -> float:
+    return float(np.corrcoef(a, b)[0, 1])
+
+
+def validate(run: RunConfig) -> dict[str, Any]:
+    from mu2e_ablate.controllers.baseline import tuned_gains
+    from mu2e_ablate.controllers.pid import PidController
+    from mu2e_ablate.evaluate import simulate
+    from mu2e_ablate.figures import plot_spills
+    from mu2e_ablate.sim.tracking import fit_transit, fit_triangle_factor
+
+    v = run.validate
+    reduced = replace(run.sim, backend="reduced")
+    tracking = replace(run.sim, backend="tracking", tracking_particles=v.particles)
+    episodes = [Episode(v.setting_seed, Purpose.FIGURE, i) for i in range(v.episodes)]
+    fill = run.sim.fill_bins
+    start = time.perf_counter()
+    tracked = simulate(tracking, episodes, unregulated)
+    tracking_s = (time.perf_counter() - start) / len(episodes)
+    modelled = simulate(reduced, episodes, unregulated)
+    fitted = {**fit_triangle_factor(run.sim), **fit_transit(run.sim)}
+    refit = replace(reduced, triangle_factor=fitted["triangle_factor"],
+                    transit_delay_ms=fitted["transit_delay_ms"], transit_tail_ms=fitted["transit_tail_ms"])
+    modelled_fit = simulate(refit, episodes, unregulated)
+    a = modelled.delivered[:, fill:].double().numpy()
+    b = tracked.delivered[:, fill:].double().numpy()
+    c = modelled_fit.delivered[:, fill:].double().numpy()
+    gains = tuned_gains(run)
+    pid_tracked = simulate(tracking, episodes, PidController(gains))
+    result = {
+        "correlation": float(np.mean([_pearson(a[i], b[i]) for i in range(len(episodes))])),
+        "correlation_per_spill": [_pearson(a[i], b[i]) for i in range(len(episodes))],
+        "sdf_reduced": float(modelled.sdf(fill).mean()),
+        "sdf_tracking": float(tracked.sdf(fill).mean()),
+        "correlation_fitted": float(np.mean([_pearson(c[i], b[i]) for i in range(len(episodes))])),
+        "sdf_reduced_fitted": float(modelled_fit.sdf(fill).mean()),
+        "fitted": fitted,
+        "preset": {k: getattr(run.sim, k) for k in ("triangle_factor", "transit_delay_ms", "transit_tail_ms")},
+        "closed_loop": {
+            "sdf_tracking_noise": float(tracked.sdf(fill).mean()),
+            "sdf_tracking_pid": float(pid_tracked.sdf(fill).mean()),
+            "pid_gains": asdict(gains),
+        },
+        "targets": {"correlation_min": 0.85, "sdf_abs_diff_max": 0.05},
+        "setting_seed": v.setting_seed, "episodes": v.episodes, "particles": v.particles,
+        "tracking_seconds_per_spill": tracking_s, "sim": asdict(run.sim),
+        "versions": versions(), "created": utc_now(),
+    }
+    out = Path(run.results_dir) / "validation"
+    write_text_atomic(out / "tracking.json", json.dumps(result, indent=2) + "\n")
+    first = [episodes[0]]
+    traces = {
+        "Noise": simulate(reduced, first, unregulated),
+        "PID": simulate(tracking, first, unregulated),
+    }
+    # Reuse the spill plot: "Noise" colour for the reduced model, "PID" colour for tracking.
+    plot_spills({"reduced model": traces["Noise"], f"tracking ({v.particles:,} particles)": traces["PID"]},
+                run.sim.step_ms, fill, f"Unregulated spill, setting seed {v.setting_seed}: reduced vs tracking",
+                out / "tracking")
+    return result
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    from mu2e_ablate.compose import compose_run
+
+    args = list(sys.argv[1:] if argv is None else argv)
+    try:
+        _, run = compose_run(args)
+    except ConfigError as err:
+        print(f"mu2e-ablate.validate: error: {err}", file=sys.stderr)
+        return 2
+    r = validate(run)
+    ok_corr = r["correlation"] >= r["targets"]["correlation_min"]
+    ok_sdf = abs(r["sdf_reduced"] - r["sdf_tracking"]) <= r["targets"]["sdf_abs_diff_max"]
+    cl = r["closed_loop"]
+    print(
+        f"validation (setting {r['setting_seed']}, {r['episodes']} spills, {r['particles']:,} particles): "
+        f"correlation {r['correlation']:.3f} ({'ok' if ok_corr else 'BELOW 0.85'}), SDF reduced "
+        f"{r['sdf_reduced']:.3f} vs tracking {r['sdf_tracking']:.3f} ({'ok' if ok_sdf else 'OFF by > 0.05'}); "
+        f"fitted c {r['fitted']['triangle_factor']:.0f} (preset {r['preset']['triangle_factor']:.0f}), transit "
+        f"{r['fitted']['transit_delay_ms']:.2f} + {r['fitted']['transit_tail_ms']:.2f} ms (preset "
+        f"{r['preset']['transit_delay_ms']:.2f} + {r['preset']['transit_tail_ms']:.2f}), correlation with them "
+        f"{r['correlation_fitted']:.3f}; tracked PID {cl['sdf_tracking_pid']:.3f} vs noise {cl['sdf_tracking_noise']:.3f}; "
+        f"wrote {Path(run.results_dir) / 'validation'}"
+    )
+    return 0 if ok_corr and ok_sdf else 1
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,65 @@
+"""The macro-particle tracking backend agrees with the reduced model it validates."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from dataclasses import replace
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import mu2e_ablate  # noqa: F401
+from mu2e_ablate.closed_loop import unregulated
+from mu2e_ablate.evaluate import simulate
+from mu2e_ablate.seeding import Purpose
+from mu2e_ablate.sim import Episode, load_sim_config
+from mu2e_ablate.sim.tracking import fit_triangle_factor, one_turn
+
+
+def test_small_amplitudes_rotate_by_the_tune():
+    """Far inside the triangle the map is a rotation by 2 pi (1/3 + delta): period 3."""
+    x, p = np.array([1e-4]), np.array([0.0])
+    for _ in range(3):
+        x, p = one_turn(x, p, 0.0, 0.042)
+    assert np.allclose([x[0], p[0]], [1e-4, 0.0], atol=1e-8)
+
+
+def test_tracked_spill_correlates_with_the_reduced_model():
+    cfg = load_sim_config("mu2e")
+    episode = [Episode(0, Purpose.FIGURE, 1)]
+    tracked = simulate(replace(cfg, backend="tracking", tracking_particles=20000), episode, unregulated)
+    reduced = simulate(cfg, episode, unregulated)
+    a = reduced.delivered[0, cfg.fill_bins:].double().numpy()
+    b = tracked.delivered[0, cfg.fill_bins:].double().numpy()
+    assert np.corrcoef(a, b)[0, 1] > 0.85
+    assert abs(float(reduced.sdf(cfg.fill_bins)[0]) - float(tracked.sdf(cfg.fill_bins)[0])) < 0.05
+
+
+def test_fitted_triangle_factor_is_near_the_preset():
+    cfg = load_sim_config("mu2e")
+    fit = fit_triangle_factor(cfg, deltas=np.array([2e-3, 4e-3]))
+    assert abs(fit["triangle_factor"] - cfg.triangle_factor) / cfg.triangle_factor < 0.1
+
+
+def test_env_runs_on_the_tracking_backend():
+    env = gym.make("Mu2eSpill-v0", setting_seed=1, sim_overrides={"backend": "tracking", "tracking_particles": 3000})
+    env.reset(seed=0)
+    rates = [env.step(np.zeros(1, dtype=np.float32))[4]["spill_rate"] for _ in range(60)]
+    assert 0.3 < np.mean(rates[10:]) < 2.0
+
+
+@pytest.mark.slow
+def test_validate_command_writes_the_comparison(tmp_path):
+    proc = subprocess.run(
+        [sys.executable, "-m", "mu2e_ablate.validate", f"results_dir={tmp_path}", "validate.particles=20000",
+         "validate.episodes=1", "pid.tune_iterations=10", "pid.tune_episodes=2"],
+        capture_output=True, text=True, timeout=600,
+    )
+    result = json.loads((tmp_path / "validation" / "tracking.json").read_text())
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert result["correlation"] >= 0.85 and abs(result["sdf_reduced"] - result["sdf_tracking"]) <= 0.05
+    assert result["closed_loop"]["sdf_tracking_pid"] > result["closed_loop"]["sdf_tracking_noise"]
+    assert (tmp_path / "validation" / "tracking.png").is_file()
