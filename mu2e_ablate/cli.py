@@ -113,29 +113,39 @@ def named_sweep_command(args: list[str]) -> int:
         return fail(str(err))
     import time
 
+    from mu2e_ablate.sweep import plan_sweep, status_of
+
     start = time.perf_counter()
     args_full = sweep_args(spec, args[1:])
+    try:
+        done_before = len(status_of(plan_sweep(args_full)).done)
+    except ConfigError as err:
+        return fail(str(err))
     status = multirun(args_full)
     if status == 2:
         return status
-    _record_sweep_wall(args[0], args_full, time.perf_counter() - start)
+    _record_sweep_wall(args[0], args_full, time.perf_counter() - start, done_before)
     report = report_command([a for a in args[1:] if a.startswith("results_dir=")])
     return status or report
 
 
-def _record_sweep_wall(name: str, args: list[str], seconds: float) -> None:
-    """Put the sweep's wall time (runs trained and skipped) into the results' bench.json."""
+def _record_sweep_wall(name: str, args: list[str], seconds: float, done_before: int) -> None:
+    """Put the sweep's wall time into the results' bench.json (also as ``..._from_empty``
+    when nothing was done before it)."""
     from pathlib import Path
 
     from mu2e_ablate.bench import write_bench
     from mu2e_ablate.sweep import plan_sweep, status_of
 
     plan = plan_sweep(args)
-    results_dir = plan.runs[0].results_dir
-    write_bench(Path(results_dir) / "bench" / "bench.json", f"sweep_{Path(name).stem}", {
-        "wall_s": seconds, "runs": len(plan.runs), "done": len(status_of(plan).done), "args": args,
-        "target_wall_s_full_paper_table": 900,
-    })
+    path = Path(plan.runs[0].results_dir) / "bench" / "bench.json"
+    figures = {
+        "wall_s": seconds, "runs": len(plan.runs), "done_before": done_before,
+        "done_after": len(status_of(plan).done), "args": args, "target_wall_s_full_paper_table": 900,
+    }
+    write_bench(path, f"sweep_{Path(name).stem}", figures)
+    if done_before == 0:
+        write_bench(path, f"sweep_{Path(name).stem}_from_empty", figures)
 
 
 def report_command(args: list[str], figures: bool = True, table: bool = True) -> int:

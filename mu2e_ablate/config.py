@@ -287,7 +287,8 @@ class AlgoConfig:
     clip_range: float = 0.2
     """PPO: policy-ratio clip."""
     ent_coef: float = 0.0
-    """PPO: entropy coefficient (SAC tunes its own, ``auto``)."""
+    """PPO: entropy coefficient. SAC: initial value of its automatically tuned coefficient
+    (SB3 starts at 1.0, which next to rewards of ~-0.4 per step swamps the reward)."""
     buffer_size: int = 300000
     """SAC: replay buffer size [transitions]."""
     learning_starts: int = 4300
@@ -312,6 +313,8 @@ class AlgoConfig:
         _require(0 <= self.gae_lambda <= 1, "algo.gae_lambda", "a value in [0, 1]", self.gae_lambda)
         _require(self.clip_range > 0, "algo.clip_range", "a value > 0", self.clip_range)
         _require(self.ent_coef >= 0, "algo.ent_coef", "a value >= 0", self.ent_coef)
+        if self.name == "sac":
+            _require(self.ent_coef > 0, "algo.ent_coef", "a value > 0 for SAC (initial entropy coefficient)", self.ent_coef)
         _require(self.buffer_size >= 1, "algo.buffer_size", "an integer >= 1", self.buffer_size)
         _require(self.learning_starts >= 0, "algo.learning_starts", "an integer >= 0", self.learning_starts)
         _require(0 < self.tau <= 1, "algo.tau", "a value in (0, 1]", self.tau)

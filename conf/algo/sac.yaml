@@ -1,7 +1,7 @@
 # SAC (stable-baselines3), entropy coefficient tuned automatically.
 name: sac
 learning_rate: 1.0e-4
-gamma: 0.99
+gamma: 0.9          # shorter horizon: the critic of a 430-step spill learns far faster (see README)
 batch_size: 256
 buffer_size: 300000
 learning_starts: 4300
@@ -9,3 +9,4 @@ tau: 0.005
 train_freq: 1
 gradient_steps: 4
 target_entropy: -4.0
+ent_coef: 0.001      # initial value of the auto-tuned entropy coefficient

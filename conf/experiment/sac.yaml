@@ -9,4 +9,5 @@ defaults:
 reward:
   alpha: 0.5
 train:
-  timesteps: 88064   # SAC is ~10x slower per env-step than PPO here; 205 spills of data, each reused by 4 gradient steps per 64
+  timesteps: 88064     # SAC is ~10x slower per env-step than PPO here (4 gradient steps per 64 transitions)
+  actor_warmup: 44032  # the critic learns alone for the first half: an untrained critic wrecks the PID init

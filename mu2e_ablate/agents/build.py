@@ -57,5 +57,6 @@ def build_model(run: RunConfig, env: VecEnv, gains: PidGains | None, tensorboard
         )
     return SAC(
         buffer_size=a.buffer_size, batch_size=a.batch_size, learning_starts=a.learning_starts, tau=a.tau,
-        train_freq=a.train_freq, gradient_steps=a.gradient_steps, target_entropy=a.target_entropy, **common,
+        train_freq=a.train_freq, gradient_steps=a.gradient_steps, target_entropy=a.target_entropy,
+        ent_coef=f"auto_{a.ent_coef}", **common,
     )
