@@ -27,7 +27,7 @@ from typing import Any
 
 import numpy as np
 
-from mu2e_ablate.closed_loop import unregulated
+from mu2e_ablate.closed_loop import SpillTrace, unregulated
 from mu2e_ablate.config import ConfigError, RunConfig
 from mu2e_ablate.provenance import utc_now, versions
 from mu2e_ablate.records import write_text_atomic
@@ -85,15 +85,14 @@ def validate(run: RunConfig) -> dict[str, Any]:
     }
     out = Path(run.results_dir) / "validation"
     write_text_atomic(out / "tracking.json", json.dumps(result, indent=2) + "\n")
-    first = [episodes[0]]
-    traces = {
-        "Noise": simulate(reduced, first, unregulated),
-        "PID": simulate(tracking, first, unregulated),
-    }
-    # Reuse the spill plot: "Noise" colour for the reduced model, "PID" colour for tracking.
-    plot_spills({"reduced model": traces["Noise"], f"tracking ({v.particles:,} particles)": traces["PID"]},
-                run.sim.step_ms, fill, f"Unregulated spill, setting seed {v.setting_seed}: reduced vs tracking",
-                out / "tracking")
+    def first_spill(trace: SpillTrace) -> SpillTrace:
+        return SpillTrace(trace.delivered[:1], trace.observed[:1], trace.command[:1])
+
+    plot_spills(
+        {"reduced model": first_spill(modelled), f"tracking ({v.particles:,} particles)": first_spill(tracked)},
+        run.sim.step_ms, fill, f"Unregulated spill, setting seed {v.setting_seed}: reduced vs tracking",
+        out / "tracking",
+    )
     return result
 
 
