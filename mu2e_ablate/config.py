@@ -326,10 +326,10 @@ class AlgoConfig:
 class TrainConfig:
     """Training budget and data."""
 
-    timesteps: int = 330_240
-    """Budget in env-steps (control steps summed over all spills); 330,240 = 768 spills = 12
-    PPO rollouts of 64 spills. The headline learning curve is flat at the PID level from
-    the first rollout to 1.1 M steps (see the README), so more buys nothing."""
+    timesteps: int = 550_400
+    """Budget in env-steps (control steps summed over all spills); 550,400 = 1,280 spills = 20
+    PPO rollouts of 64 spills. Checked on seeds 0, 1, 4 to 1.1 M steps: the headline curve
+    dips in the first 100-330 k steps, is back by ~550 k and flat from there to 1.1 M."""
     spills: int = 64
     """B: spills stepped together by the batched VecEnv."""
     episode_reuse: int = 1
