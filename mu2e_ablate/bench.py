@@ -131,16 +131,25 @@ def bench_training(run: RunConfig, plain_timesteps: int = 4096) -> dict[str, Any
     gains = tuned_gains(headline, show_progress=False)
     env = Mu2eSpillVecEnv(headline.sim, headline.state, headline.reward, setting_seed=0, num_envs=headline.train.spills)
     ours_steps = 2 * headline.algo.n_steps * headline.train.spills
-    model = build_model(headline, env, gains)
-    start = time.perf_counter()
-    model.learn(total_timesteps=ours_steps)
-    ours = model.num_timesteps / (time.perf_counter() - start)
-
     plain_env = make_vec_env("Mu2eSpill-v0", n_envs=1, env_kwargs={"setting_seed": 0})
-    plain = PPO("MlpPolicy", plain_env, seed=0, device="cpu", verbose=0)
-    start = time.perf_counter()
-    plain.learn(total_timesteps=plain_timesteps)
-    plain_rate = plain.num_timesteps / (time.perf_counter() - start)
+
+    def ours_rate() -> float:
+        model = build_model(headline, env, gains)
+        start = time.perf_counter()
+        model.learn(total_timesteps=ours_steps)
+        return model.num_timesteps / (time.perf_counter() - start)
+
+    def plain_rate_once() -> float:
+        plain = PPO("MlpPolicy", plain_env, seed=0, device="cpu", verbose=0)
+        start = time.perf_counter()
+        plain.learn(total_timesteps=plain_timesteps)
+        return plain.num_timesteps / (time.perf_counter() - start)
+
+    # Alternate the two and keep each one's best, so a burst of other load hits both alike.
+    ours, plain_rate = 0.0, 0.0
+    for _ in range(2):
+        ours = max(ours, ours_rate())
+        plain_rate = max(plain_rate, plain_rate_once())
 
     with tempfile.TemporaryDirectory() as tmp:
         (Path(tmp) / "pid").mkdir()
