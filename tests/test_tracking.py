@@ -63,3 +63,16 @@ def test_validate_command_writes_the_comparison(tmp_path):
     assert result["correlation"] >= 0.85 and abs(result["sdf_reduced"] - result["sdf_tracking"]) <= 0.05
     assert result["closed_loop"]["sdf_tracking_pid"] > result["closed_loop"]["sdf_tracking_noise"]
     assert (tmp_path / "validation" / "tracking.png").is_file()
+
+
+def test_a_run_can_be_scored_on_tracked_spills(tmp_path):
+    from budgets import TINY
+
+    from mu2e_ablate.compose import compose_run
+    from mu2e_ablate.run import execute
+
+    _, run = compose_run([f"results_dir={tmp_path}", "experiment=headline", *TINY, "eval.backend=tracking",
+                          "eval.episodes=1", "sim.tracking_particles=5000"])
+    record = execute(run)
+    assert record["status"] == "done" and record["eval_backend"] == "tracking"
+    assert 0 < record["sdf_noise"] < record["sdf_pid"] <= 1
