@@ -6,11 +6,12 @@ from pathlib import Path
 
 import pandas as pd
 
+from mu2e_ablate.atomic import write_text_atomic
 from mu2e_ablate.closed_loop import unregulated
 from mu2e_ablate.config import RunConfig
 from mu2e_ablate.controllers.baseline import tuned_gains
 from mu2e_ablate.controllers.pid import PidController
-from mu2e_ablate.evaluate import heldout_sdf, simulate
+from mu2e_ablate.evaluate import heldout_sdfs, simulate
 from mu2e_ablate.figures import plot_spills
 from mu2e_ablate.metrics import vs_noise
 from mu2e_ablate.seeding import Purpose
@@ -21,8 +22,8 @@ def baseline_table(run: RunConfig, show_progress: bool = True) -> pd.DataFrame:
     """Mean held-out SDF of noise and tuned PID per setting seed, with ``vs_noise`` [%]."""
     gains = tuned_gains(run, show_progress)
     seeds = list(run.eval.setting_seeds)
-    noise = heldout_sdf(run.sim, seeds, run.eval.episodes, unregulated).mean(axis=1)
-    pid = heldout_sdf(run.sim, seeds, run.eval.episodes, PidController(gains)).mean(axis=1)
+    scores = heldout_sdfs(run.sim, seeds, run.eval.episodes, {"noise": unregulated, "pid": PidController(gains)})
+    noise, pid = scores["noise"].mean(axis=1), scores["pid"].mean(axis=1)
     table = pd.DataFrame({"setting_seed": seeds, "sdf_noise": noise, "sdf_pid": pid})
     table["vs_noise"] = [vs_noise(p, n) for p, n in zip(pid, noise)]
     return table
@@ -44,11 +45,8 @@ def write_baseline_report(run: RunConfig, show_progress: bool = True) -> pd.Data
     """Print and write ``tables/baseline.csv`` and ``figures/spill_noise_pid`` under results_dir."""
     table = baseline_table(run, show_progress)
     out = Path(run.results_dir)
-    (out / "tables").mkdir(parents=True, exist_ok=True)
     csv = out / "tables" / "baseline.csv"
-    tmp = csv.with_suffix(".csv.tmp")
-    table.to_csv(tmp, index=False)
-    tmp.replace(csv)
+    write_text_atomic(csv, table.to_csv(index=False))
     figures = spill_figure(run, run.eval.setting_seeds[0], out / "figures" / "spill_noise_pid")
     summary = table[["sdf_noise", "sdf_pid", "vs_noise"]].agg(["mean", "median"])
     print(table.to_string(index=False, float_format=lambda v: f"{v:.3f}"))

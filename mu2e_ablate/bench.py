@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 import os
 import platform
+import shutil
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -18,6 +19,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from mu2e_ablate.atomic import write_text_atomic
 from mu2e_ablate.closed_loop import run_closed_loop
 from mu2e_ablate.config import RunConfig
 from mu2e_ablate.controllers.pid import PidController, PidGains
@@ -90,9 +92,13 @@ def bench_gym_env(run: RunConfig, repeats: int) -> float:
     return run.sim.n_steps / best_of(repeats, spill)
 
 
+def copy_pid_gains(run: RunConfig, results_dir: Path) -> None:
+    """Give a scratch results dir the tuned PID gains, so timed work does not include tuning."""
+    shutil.copytree(Path(run.results_dir) / "pid", results_dir / "pid", dirs_exist_ok=True)
+
+
 def write_bench(path: Path, section: str, figures: dict[str, Any]) -> dict[str, Any]:
     """Merge ``figures`` under ``section`` into the bench file (atomic replace)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
     data: dict[str, Any] = {}
     if path.is_file():
         try:
@@ -102,9 +108,7 @@ def write_bench(path: Path, section: str, figures: dict[str, Any]) -> dict[str, 
     data[section] = {**figures, "measured": utc_now()}
     data["versions"] = versions()
     data["machine"] = {"cpus": os.cpu_count(), "platform": platform.platform(), "torch_threads": torch.get_num_threads()}
-    tmp = path.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(data, indent=2))
-    tmp.replace(path)
+    write_text_atomic(path, json.dumps(data, indent=2))
     return data
 
 
@@ -152,9 +156,7 @@ def bench_training(run: RunConfig, plain_timesteps: int = 4096) -> dict[str, Any
         plain_rate = max(plain_rate, plain_rate_once())
 
     with tempfile.TemporaryDirectory() as tmp:
-        (Path(tmp) / "pid").mkdir()
-        for f in (Path(run.results_dir) / "pid").glob("*.yaml"):
-            (Path(tmp) / "pid" / f.name).write_text(f.read_text())
+        copy_pid_gains(run, Path(tmp))
         _, timed = compose_run(["experiment=headline", f"results_dir={tmp}", "train.progress_bar=false"])
         start = time.perf_counter()
         record = execute(timed)
@@ -174,7 +176,6 @@ def bench_training(run: RunConfig, plain_timesteps: int = 4096) -> dict[str, Any
 
 def bench_tune(run: RunConfig, trials: int = 200, workers: int = 2) -> dict[str, Any]:
     """Wall time of ``trials`` Optuna PID trials shared by ``workers`` processes on one SQLite study."""
-    import shutil
     import subprocess
     import sys
     import tempfile
@@ -182,7 +183,7 @@ def bench_tune(run: RunConfig, trials: int = 200, workers: int = 2) -> dict[str,
     import optuna
 
     with tempfile.TemporaryDirectory() as tmp:
-        shutil.copytree(Path(run.results_dir) / "pid", Path(tmp) / "pid", dirs_exist_ok=True)
+        copy_pid_gains(run, Path(tmp))
         args = [sys.executable, "-m", "mu2e_ablate.tune", "target=pid", f"results_dir={tmp}",
                 f"tune.n_trials={trials}", f"tune.total_trials={trials}"]
         start = time.perf_counter()

@@ -19,14 +19,22 @@ and what is accepted, exits with status 2, and writes nothing.
 
 from __future__ import annotations
 
+import os
 import sys
+import time
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING
 
 import torch
 
 from mu2e_ablate.config import ConfigError, RunConfig
 
-SUBCOMMANDS = ("tune-pid", "baseline", "bench", "sweep", "table", "figures")
+if TYPE_CHECKING:
+    from mu2e_ablate.sweep import SweepPlan
+
+REPORT_SUBCOMMANDS = ("sweep", "table", "figures")
 
 
 def _tune_pid(run: RunConfig) -> None:
@@ -63,12 +71,21 @@ def fail(message: str) -> int:
     return 2
 
 
-def multirun(args: list[str]) -> int:
-    """Validate every run of the sweep, launch it through Hydra, report; 1 if any run failed."""
+@dataclass
+class SweepOutcome:
+    """Exit code of a sweep and its runs' status before and after (None if it never started)."""
+
+    code: int
+    plan: SweepPlan | None = None
+    done_before: int = 0
+    done_after: int = 0
+
+
+def run_sweep(args: list[str]) -> SweepOutcome:
+    """Validate every run of the sweep, launch it through Hydra, report; code 1 if any run failed."""
     from mu2e_ablate.sweep import (
         SweepMonitor,
         ensure_pid_gains,
-        hydra_sweep_dir_override,
         plan_sweep,
         status_of,
         with_default_seeds,
@@ -78,14 +95,15 @@ def multirun(args: list[str]) -> int:
     try:
         plan = plan_sweep(sweep)
     except ConfigError as err:
-        return fail(str(err))
+        return SweepOutcome(fail(str(err)))
     ensure_pid_gains(plan)
     from mu2e_ablate.app import app
 
     before = status_of(plan)
     print(f"sweep: {len(plan.runs)} runs, {len(before.done)} already done", flush=True)
-    with SweepMonitor(plan, enabled=sys.stderr.isatty() or "MU2E_PROGRESS" in __import__("os").environ):
-        sys.argv = [sys.argv[0], "-m", *sweep, *hydra_sweep_dir_override(plan)]
+    # Hydra's multirun bookkeeping goes to hydra.sweep.dir = <results_dir>/multirun (config.yaml).
+    with SweepMonitor(plan, enabled=sys.stderr.isatty() or "MU2E_PROGRESS" in os.environ):
+        sys.argv = [sys.argv[0], "-m", *sweep]
         app()
     after = status_of(plan)
     trained = len(set(after.done) - set(before.done))
@@ -94,11 +112,12 @@ def multirun(args: list[str]) -> int:
         f"{len(after.failed)} failed, {len(after.missing)} missing",
         flush=True,
     )
+    code = 0
     if after.failed or after.missing:
         names = ", ".join(after.failed + after.missing)
         print(f"mu2e-ablate: error: runs not done: {names} (rerun the same command to retry them)", file=sys.stderr)
-        return 1
-    return 0
+        code = 1
+    return SweepOutcome(code, plan, len(before.done), len(after.done))
 
 
 def named_sweep_command(args: list[str]) -> int:
@@ -111,40 +130,29 @@ def named_sweep_command(args: list[str]) -> int:
         spec = named_sweep(args[0])
     except ConfigError as err:
         return fail(str(err))
-    import time
-
-    from mu2e_ablate.sweep import plan_sweep, status_of
-
     start = time.perf_counter()
-    args_full = sweep_args(spec, args[1:])
-    try:
-        done_before = len(status_of(plan_sweep(args_full)).done)
-    except ConfigError as err:
-        return fail(str(err))
-    status = multirun(args_full)
-    if status == 2:
-        return status
-    _record_sweep_wall(args[0], args_full, time.perf_counter() - start, done_before)
+    outcome = run_sweep(sweep_args(spec, args[1:]))
+    if outcome.plan is None:
+        return outcome.code
+    _record_sweep_wall(args[0], outcome, time.perf_counter() - start)
     report = report_command([a for a in args[1:] if a.startswith("results_dir=")])
-    return status or report
+    return outcome.code or report
 
 
-def _record_sweep_wall(name: str, args: list[str], seconds: float, done_before: int) -> None:
+def _record_sweep_wall(name: str, outcome: SweepOutcome, seconds: float) -> None:
     """Put the sweep's wall time into the results' bench.json (also as ``..._from_empty``
     when nothing was done before it)."""
-    from pathlib import Path
-
     from mu2e_ablate.bench import write_bench
-    from mu2e_ablate.sweep import plan_sweep, status_of
 
-    plan = plan_sweep(args)
+    assert outcome.plan is not None
+    plan = outcome.plan
     path = Path(plan.runs[0].results_dir) / "bench" / "bench.json"
     figures = {
-        "wall_s": seconds, "runs": len(plan.runs), "done_before": done_before,
-        "done_after": len(status_of(plan).done), "args": args, "target_wall_s_full_paper_table": 900,
+        "wall_s": seconds, "runs": len(plan.runs), "done_before": outcome.done_before,
+        "done_after": outcome.done_after, "args": plan.args, "target_wall_s_full_paper_table": 900,
     }
     write_bench(path, f"sweep_{Path(name).stem}", figures)
-    if done_before == 0:
+    if outcome.done_before == 0:
         write_bench(path, f"sweep_{Path(name).stem}_from_empty", figures)
 
 
@@ -191,9 +199,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         COMMANDS[args[0]](run)
         return 0
     if args and not args[0].startswith("-") and "=" not in args[0]:
-        return fail(f"unknown subcommand {args[0]!r}: accepted {', '.join(SUBCOMMANDS)} or key=value overrides")
+        accepted = ", ".join([*COMMANDS, *REPORT_SUBCOMMANDS])
+        return fail(f"unknown subcommand {args[0]!r}: accepted {accepted} or key=value overrides")
     if any(a in ("-m", "--multirun") for a in args):
-        return multirun(args)
+        return run_sweep(args).code
     if not any(a.startswith("-") for a in args):
         try:
             compose_run(args)

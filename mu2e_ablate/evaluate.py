@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 
 import numpy as np
 import torch
@@ -25,9 +25,23 @@ def simulate(sim: SimConfig, episodes: Sequence[Episode], controller: Controller
     return run_closed_loop(model, draw_disturbance(sim, episodes), controller)
 
 
+@torch.no_grad()
+def heldout_sdfs(
+    sim: SimConfig, setting_seeds: Sequence[int], episodes: int, controllers: Mapping[str, Controller]
+) -> dict[str, np.ndarray]:
+    """SDF per held-out spill of each controller on the same spills, each of shape
+    (len(setting_seeds), episodes); the disturbance is drawn once for all of them."""
+    model = make_model(sim)
+    disturbance = draw_disturbance(sim, heldout_episodes(setting_seeds, episodes))
+    shape = (len(setting_seeds), episodes)
+    return {
+        name: run_closed_loop(model, disturbance, controller).sdf(sim.fill_bins).double().numpy().reshape(shape)
+        for name, controller in controllers.items()
+    }
+
+
 def heldout_sdf(
     sim: SimConfig, setting_seeds: Sequence[int], episodes: int, controller: Controller
 ) -> np.ndarray:
     """SDF per held-out spill, shape (len(setting_seeds), episodes)."""
-    trace = simulate(sim, heldout_episodes(setting_seeds, episodes), controller)
-    return trace.sdf(sim.fill_bins).double().numpy().reshape(len(setting_seeds), episodes)
+    return heldout_sdfs(sim, setting_seeds, episodes, {"controller": controller})["controller"]

@@ -60,7 +60,10 @@ class RunLock:
                 except FileNotFoundError:
                     continue  # released meanwhile: try again
                 if not stale:
-                    raise RunLocked(f"run {self.path.parent.name} is being trained by another process ({self.path})") from None
+                    raise RunLocked(
+                        f"run {self.path.parent.name} is being trained by another process ({self.path}): "
+                        "let it finish, or delete the lock file if that process is gone"
+                    ) from None
                 self.path.unlink(missing_ok=True)
                 continue
             with os.fdopen(fd, "w") as handle:

@@ -13,11 +13,11 @@ experiment gets the same id wherever its results go.
 from __future__ import annotations
 
 import json
-import os
 from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
+from mu2e_ablate.atomic import write_text_atomic
 from mu2e_ablate.config import RunConfig
 from mu2e_ablate.provenance import stable_hash
 
@@ -55,17 +55,6 @@ def group_id(run: RunConfig) -> str:
 
 def run_dir(run: RunConfig) -> Path:
     return Path(run.results_dir) / "runs" / run_id(run)
-
-
-def write_text_atomic(path: Path, text: str) -> None:
-    """Write ``text`` to ``path`` via a temp file in the same directory and a rename."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    with open(tmp, "w") as handle:
-        handle.write(text)
-        handle.flush()
-        os.fsync(handle.fileno())
-    tmp.replace(path)
 
 
 def write_record(directory: Path, record: dict[str, Any]) -> Path:

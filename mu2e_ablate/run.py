@@ -18,22 +18,16 @@ import torch
 import yaml
 
 from mu2e_ablate.agents.controller import PolicyController
+from mu2e_ablate.atomic import write_text_atomic
 from mu2e_ablate.closed_loop import unregulated
 from mu2e_ablate.config import RunConfig
 from mu2e_ablate.controllers.baseline import tuned_gains
 from mu2e_ablate.controllers.pid import PidController, PidGains
-from mu2e_ablate.evaluate import heldout_sdf
+from mu2e_ablate.evaluate import heldout_sdfs
 from mu2e_ablate.locks import RunLock
 from mu2e_ablate.metrics import vs_noise, vs_pid
 from mu2e_ablate.provenance import utc_now, versions
-from mu2e_ablate.records import (
-    done_record,
-    group_id,
-    run_dir,
-    run_id,
-    write_record,
-    write_text_atomic,
-)
+from mu2e_ablate.records import done_record, group_id, run_dir, run_id, write_record
 from mu2e_ablate.training import train_agent
 
 
@@ -92,9 +86,8 @@ def _train_evaluate_record(cfg: RunConfig, gains: PidGains, directory: Path) -> 
         seeds, n = [cfg.seed], cfg.eval.episodes
         sim = cfg.sim if cfg.eval.backend == "sim" else replace(cfg.sim, backend=cfg.eval.backend)
         agent = PolicyController(result.model.policy, cfg.state.features)
-        sdf_agent = float(heldout_sdf(sim, seeds, n, agent).mean())
-        sdf_pid = float(heldout_sdf(sim, seeds, n, PidController(gains)).mean())
-        sdf_noise = float(heldout_sdf(sim, seeds, n, unregulated).mean())
+        scores = heldout_sdfs(sim, seeds, n, {"agent": agent, "pid": PidController(gains), "noise": unregulated})
+        sdf_agent, sdf_pid, sdf_noise = (float(scores[k].mean()) for k in ("agent", "pid", "noise"))
         if not all(map(torch.isfinite, map(torch.tensor, (sdf_agent, sdf_pid, sdf_noise)))):
             raise FloatingPointError(f"non-finite SDF: agent {sdf_agent}, PID {sdf_pid}, noise {sdf_noise}")
     except Exception as err:

@@ -34,12 +34,8 @@ class SweepPlan:
 
     overrides: list[list[str]]
     runs: list[RunConfig]
-    hydra_args: list[str] = field(default_factory=list)
+    args: list[str] = field(default_factory=list)
     """The multirun arguments handed to Hydra (sweep overrides plus hydra/ overrides)."""
-
-    @property
-    def run_ids(self) -> list[str]:
-        return [run_id(r) for r in self.runs]
 
 
 def with_default_seeds(args: Sequence[str]) -> list[str]:
@@ -169,18 +165,6 @@ def ensure_pid_gains(plan: SweepPlan) -> None:
         if path not in seen:
             seen.add(path)
             tuned_gains(run)
-
-
-def resolved_results_dirs(plan: SweepPlan) -> list[str]:
-    return sorted({r.results_dir for r in plan.runs})
-
-
-def hydra_sweep_dir_override(plan: SweepPlan) -> list[str]:
-    """Keep Hydra's multirun bookkeeping under the sweep's results_dir."""
-    if any(a.startswith("hydra.sweep.dir=") for a in plan.hydra_args):
-        return []
-    dirs = resolved_results_dirs(plan)
-    return [f"hydra.sweep.dir={Path(dirs[0]) / 'multirun'}"] if len(dirs) == 1 else []
 
 
 __all__ = [

@@ -18,7 +18,7 @@ import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 
 from mu2e_ablate.figures import COLOURS, plot_spills  # noqa: E402
-from mu2e_ablate.table import PAPER_ROWS, aggregate, load_records  # noqa: E402
+from mu2e_ablate.table import aggregate, load_records  # noqa: E402
 
 
 def _save(fig: plt.Figure, path: Path) -> list[Path]:
@@ -87,33 +87,28 @@ def sdf_vs_alpha(frame: pd.DataFrame, path: Path) -> list[Path] | None:
 
 
 def spill_agent(results_dir: Path, record: dict, path: Path) -> list[Path]:
+    """One figure spill of the record's seed: noise, the PID the run was scored against, its agent."""
     from stable_baselines3 import PPO, SAC
 
     from mu2e_ablate.agents.controller import PolicyController
     from mu2e_ablate.closed_loop import unregulated
-    from mu2e_ablate.compose import compose_run
-    from mu2e_ablate.controllers.baseline import tuned_gains
-    from mu2e_ablate.controllers.pid import PidController
+    from mu2e_ablate.config import SimConfig
+    from mu2e_ablate.controllers.pid import PidController, PidGains
     from mu2e_ablate.evaluate import simulate
     from mu2e_ablate.seeding import Purpose
     from mu2e_ablate.sim import Episode
 
-    _, run = compose_run([f"results_dir={results_dir}"])
-    from mu2e_ablate.config import SimConfig, StateConfig
-
     sim = SimConfig(**record["config"]["sim"])
-    state = StateConfig(**record["config"]["state"])
     algo = PPO if record["algo"] == "ppo" else SAC
     model = algo.load(results_dir / "runs" / record["run_id"] / "model.zip", device="cpu")
-    run.sim = sim
-    gains = tuned_gains(run, show_progress=False)
     episode = [Episode(record["seed"], Purpose.FIGURE, 0)]
     traces = {
         "Noise": simulate(sim, episode, unregulated),
-        "PID": simulate(sim, episode, PidController(gains)),
-        "Agent": simulate(sim, episode, PolicyController(model.policy, state.features)),
+        "PID": simulate(sim, episode, PidController(PidGains(**record["pid_gains"]))),
+        "Agent": simulate(sim, episode, PolicyController(model.policy, record["features"])),
     }
-    return plot_spills(traces, sim.step_ms, sim.fill_bins, f"Held-out spill, setting seed {record['seed']}: {record['algo'].upper()} agent", path)
+    title = f"Held-out spill, setting seed {record['seed']}: {record['algo'].upper()} agent"
+    return plot_spills(traces, sim.step_ms, sim.fill_bins, title, path)
 
 
 def write_figures(results_dir: str | Path) -> list[Path]:
@@ -133,5 +128,3 @@ def write_figures(results_dir: str | Path) -> list[Path]:
     print(f"wrote {len([w for w in written if w.suffix == '.png'])} figures (PNG + PDF) under {out}")
     return written
 
-
-__all__ = ["PAPER_ROWS", "write_figures"]

@@ -26,7 +26,8 @@ import numpy as np
 import pandas as pd
 from scipy import stats
 
-from mu2e_ablate.records import RECORD, read_record, write_text_atomic
+from mu2e_ablate.atomic import write_text_atomic
+from mu2e_ablate.records import RECORD, read_record
 
 PAPER_ROWS: dict[str, tuple[str, str, float | None, str, str]] = {
     "ema01": ("pid", "ema", 0.1, "ppo", "pid_act"),
@@ -73,22 +74,21 @@ def _flatten(node: Any, prefix: str = "") -> dict[str, Any]:
     return {prefix[:-1]: json.dumps(node) if isinstance(node, list) else node}
 
 
+ROW_OF_AXES = {axes: name for name, axes in PAPER_ROWS.items()}
+
+
 def _row_name(record: dict[str, Any]) -> str | None:
-    axes = (record["policy"], record["reward"], record["alpha"], record["algo"], record["state"])
-    for name, row in PAPER_ROWS.items():
-        if name == "headline":
-            continue
-        if axes == row:
-            return name
-    return "headline" if axes == PAPER_ROWS["headline"] else None
+    return ROW_OF_AXES.get(tuple(record[a] for a in AXES))
 
 
 def mean_ci(values: np.ndarray) -> tuple[float, float, float]:
     """Mean and 95 % bootstrap CI over seeds (NaN CI with fewer than 2 seeds)."""
     values = np.asarray(values, dtype=float)
     mean = float(values.mean()) if values.size else math.nan
-    if values.size < 2 or np.allclose(values, values[0]):
-        return mean, (mean if values.size >= 2 else math.nan), (mean if values.size >= 2 else math.nan)
+    if values.size < 2:
+        return mean, math.nan, math.nan
+    if np.allclose(values, values[0]):  # no spread: the bootstrap is degenerate
+        return mean, mean, mean
     for method in ("BCa", "percentile"):
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
@@ -121,7 +121,7 @@ def aggregate(records: Records) -> pd.DataFrame:
     for record in records.failed:
         failed_by_group[record.get("group_id", "?")].append(record.get("seed"))
     if not groups:
-        raise FileNotFoundError("no done run records to aggregate")
+        raise FileNotFoundError(f"no done run records to aggregate ({len(records.failed)} failed): rerun the sweep to retry them")
     flat = {gid: _flatten({k: v for k, v in recs[0]["config"].items() if k not in ("seed", "results_dir")})
             for gid, recs in groups.items()}
     keys = sorted({k for f in flat.values() for k in f})

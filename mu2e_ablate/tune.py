@@ -39,9 +39,10 @@ from optuna.storages.journal import JournalFileBackend
 from optuna.study import MaxTrialsCallback
 from optuna.trial import TrialState
 
+from mu2e_ablate.atomic import write_text_atomic
 from mu2e_ablate.config import ConfigError, RunConfig
 from mu2e_ablate.provenance import stable_hash, utc_now, versions
-from mu2e_ablate.records import identity_payload, write_text_atomic
+from mu2e_ablate.records import identity_payload
 
 PID_SPACE = {"kp": (-0.02, 0.02), "ki": (0.0, 0.04), "kd": (-0.01, 0.05)}
 """Search box of the PID gains (units of ``PidGains``); the gradient optimum lies inside."""
@@ -74,7 +75,8 @@ def make_storage(run: RunConfig) -> optuna.storages.BaseStorage:
     )
 
 
-def study_name(run: RunConfig, base_overrides: Sequence[str]) -> str:
+def study_name(run: RunConfig) -> str:
+    """The study of a target and base config (the experiment is part of ``run``)."""
     if run.tune.study_name:
         return run.tune.study_name
     payload = identity_payload(run)
@@ -117,13 +119,13 @@ class PidObjective:
 def finish_pid(run: RunConfig, study: optuna.Study) -> dict[str, Any]:
     from mu2e_ablate.controllers.baseline import tuned_gains
     from mu2e_ablate.controllers.pid import PidController, PidGains, write_gains
-    from mu2e_ablate.evaluate import heldout_sdf
+    from mu2e_ablate.evaluate import heldout_sdfs
 
     best = PidGains(**{k: float(study.best_params[k]) for k in PID_SPACE})
     seeds, n = run.eval.setting_seeds, run.eval.episodes
-    optuna_heldout = float(heldout_sdf(run.sim, seeds, n, PidController(best)).mean())
     gradient = tuned_gains(run, show_progress=False)
-    gradient_heldout = float(heldout_sdf(run.sim, seeds, n, PidController(gradient)).mean())
+    scores = heldout_sdfs(run.sim, seeds, n, {"optuna": PidController(best), "gradient": PidController(gradient)})
+    optuna_heldout, gradient_heldout = float(scores["optuna"].mean()), float(scores["gradient"].mean())
     meta = {
         "method": "optuna",
         "study": study.study_name,
@@ -264,7 +266,7 @@ def tune(run: RunConfig, base_overrides: Sequence[str] = ()) -> dict[str, Any]:
             "none": optuna.pruners.NopPruner(),
         }[t.pruner]
     study = optuna.create_study(
-        storage=make_storage(run), study_name=study_name(run, base_overrides), direction="maximize",
+        storage=make_storage(run), study_name=study_name(run), direction="maximize",
         sampler=optuna.samplers.TPESampler(seed=t.sampler_seed), pruner=pruner, load_if_exists=True,
     )
     callbacks = []

@@ -27,10 +27,10 @@ from typing import Any
 
 import numpy as np
 
+from mu2e_ablate.atomic import write_text_atomic
 from mu2e_ablate.closed_loop import SpillTrace, unregulated
 from mu2e_ablate.config import ConfigError, RunConfig
 from mu2e_ablate.provenance import utc_now, versions
-from mu2e_ablate.records import write_text_atomic
 from mu2e_ablate.seeding import Purpose
 from mu2e_ablate.sim import Episode
 

@@ -75,13 +75,14 @@ def test_kill_9_then_rerun_trains_only_the_missing_runs(paper_sweep, tmp_path):
         time.sleep(0.2)
     os.killpg(proc.pid, signal.SIGKILL)  # the sweep and all its workers, as a crash would
     proc.wait()
-    before = {r["run_id"] for r in done_records(results)}
+    before = {r["run_id"]: r["created"] for r in done_records(results)}
     assert 4 <= len(before) < 16
     rerun = cli("sweep", "paper_table", "seed=0,1", f"results_dir={results}", *TINY)
     assert rerun.returncode == 0, rerun.stderr[-3000:]
     assert f"16 done ({16 - len(before)} trained, {len(before)} skipped)" in rerun.stdout
     after = {r["run_id"]: r for r in done_records(results)}
-    assert len(after) == 16 and all(after[i]["created"] for i in before)
+    # the runs done before the kill were not trained again: their records are untouched
+    assert len(after) == 16 and all(after[i]["created"] == created for i, created in before.items())
     uninterrupted = pd.read_csv(paper_sweep / "tables" / "ablation.csv")
     resumed = pd.read_csv(results / "tables" / "ablation.csv")
     pd.testing.assert_frame_equal(uninterrupted, resumed)

@@ -23,7 +23,7 @@ FAST = ["tune.target=pid", "tune.pid_episodes=2", "pid.tune_iterations=3", "pid.
 
 
 def load(run) -> optuna.Study:
-    return optuna.load_study(study_name=study_name(run, []), storage=make_storage(run))
+    return optuna.load_study(study_name=study_name(run), storage=make_storage(run))
 
 
 def states(study: optuna.Study) -> dict[TrialState, int]:
@@ -129,7 +129,7 @@ def test_agent_study_trains_over_two_seeds_with_pruning_and_writes_usable_overri
     base = ["experiment=headline", f"results_dir={tmp_path}", *TINY]
     _, run = compose_run([*base, "tune.target=agent", "tune.n_trials=4", "tune.reports=2", "tune.seeds=[0,1]"])
     result = tune(run, base)
-    study = optuna.load_study(study_name=study_name(run, base), storage=make_storage(run))
+    study = optuna.load_study(study_name=study_name(run), storage=make_storage(run))
     assert len(study.trials) == 4
     assert {t.state for t in study.trials} <= {TrialState.COMPLETE, TrialState.PRUNED}
     assert all(len(t.intermediate_values) >= 1 for t in study.trials)

@@ -16,6 +16,7 @@ import torch
 import yaml
 
 from mu2e_ablate import features as feat
+from mu2e_ablate.atomic import write_text_atomic
 
 GAIN_SCALES = {"kp": 0.01, "ki": 0.005, "kd": 0.01}
 """Typical size of each gain; tuning works on gain / scale so Adam sees order-1 numbers."""
@@ -55,10 +56,7 @@ class PidController:
 
 def write_gains(path: Path, gains: PidGains, meta: dict) -> None:
     """Write a gains file atomically (temp file + rename)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(path.suffix + ".tmp")
-    tmp.write_text(yaml.safe_dump({"gains": asdict(gains), **meta}, sort_keys=False))
-    tmp.replace(path)
+    write_text_atomic(path, yaml.safe_dump({"gains": asdict(gains), **meta}, sort_keys=False))
 
 
 def read_gains(path: Path) -> tuple[PidGains, dict]:
