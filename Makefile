@@ -41,10 +41,10 @@ baseline: $(STAMP) ## noise vs tuned PID on setting seeds 0..8 (no RL), table + 
 	$(PY) -m mu2e_ablate baseline $(OVERRIDES)
 
 tune: $(STAMP) ## Optuna search over the PID gains (TARGET=agent OVERRIDES="experiment=headline" for RL settings)
-	$(PY) -m mu2e_ablate.tune target=$(or $(TARGET),pid) $(OVERRIDES)
+	$(PY) -m mu2e_ablate.studies.optuna target=$(or $(TARGET),pid) $(OVERRIDES)
 
 validate: $(STAMP) ## reduced model vs macro-particle tracking -> results/validation/
-	$(PY) -m mu2e_ablate.validate $(OVERRIDES)
+	$(PY) -m mu2e_ablate.studies.validate $(OVERRIDES)
 
 tune-pid: $(STAMP) ## gradient-tune the PID gains through the simulator
 	$(PY) -m mu2e_ablate tune-pid $(OVERRIDES)

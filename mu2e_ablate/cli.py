@@ -29,16 +29,16 @@ from typing import TYPE_CHECKING
 
 import torch
 
-from mu2e_ablate.config import ConfigError, RunConfig
+from mu2e_ablate.config.schema import ConfigError, RunConfig
 
 if TYPE_CHECKING:
-    from mu2e_ablate.sweep import SweepPlan
+    from mu2e_ablate.experiment.sweep import SweepPlan
 
 REPORT_SUBCOMMANDS = ("sweep", "table", "figures")
 
 
 def _tune_pid(run: RunConfig) -> None:
-    from mu2e_ablate.controllers.baseline import gains_path, tune_and_write
+    from mu2e_ablate.controllers.gains import gains_path, tune_and_write
 
     gains, meta = tune_and_write(run)
     print(
@@ -48,13 +48,13 @@ def _tune_pid(run: RunConfig) -> None:
 
 
 def _baseline(run: RunConfig) -> None:
-    from mu2e_ablate.baseline_report import write_baseline_report
+    from mu2e_ablate.report.baseline import write_baseline_report
 
     write_baseline_report(run)
 
 
 def _bench(run: RunConfig) -> None:
-    from mu2e_ablate.bench import run_bench
+    from mu2e_ablate.studies.bench import run_bench
 
     run_bench(run)
 
@@ -83,7 +83,7 @@ class SweepOutcome:
 
 def run_sweep(args: list[str]) -> SweepOutcome:
     """Validate every run of the sweep, launch it through Hydra, report; code 1 if any run failed."""
-    from mu2e_ablate.sweep import (
+    from mu2e_ablate.experiment.sweep import (
         SweepMonitor,
         ensure_pid_gains,
         plan_sweep,
@@ -97,7 +97,7 @@ def run_sweep(args: list[str]) -> SweepOutcome:
     except ConfigError as err:
         return SweepOutcome(fail(str(err)))
     ensure_pid_gains(plan)
-    from mu2e_ablate.app import app
+    from mu2e_ablate.experiment.app import app
 
     before = status_of(plan)
     print(f"sweep: {len(plan.runs)} runs, {len(before.done)} already done", flush=True)
@@ -122,7 +122,7 @@ def run_sweep(args: list[str]) -> SweepOutcome:
 
 def named_sweep_command(args: list[str]) -> int:
     """``sweep NAME [overrides]``: run what is missing of ``sweeps/NAME.yaml``, then table and figures."""
-    from mu2e_ablate.sweep import named_sweep, sweep_args
+    from mu2e_ablate.experiment.sweep import named_sweep, sweep_args
 
     if not args or "=" in args[0]:
         return fail("sweep needs a name: accepted a file name in sweeps/ (e.g. paper_table) or a .yaml path")
@@ -142,7 +142,7 @@ def named_sweep_command(args: list[str]) -> int:
 def _record_sweep_wall(name: str, outcome: SweepOutcome, seconds: float) -> None:
     """Put the sweep's wall time into the results' bench.json (also as ``..._from_empty``
     when nothing was done before it)."""
-    from mu2e_ablate.bench import write_bench
+    from mu2e_ablate.studies.bench import write_bench
 
     assert outcome.plan is not None
     plan = outcome.plan
@@ -158,8 +158,8 @@ def _record_sweep_wall(name: str, outcome: SweepOutcome, seconds: float) -> None
 
 def report_command(args: list[str], figures: bool = True, table: bool = True) -> int:
     """``table`` / ``figures``: aggregate the run records under results_dir."""
-    from mu2e_ablate.compose import compose_run
-    from mu2e_ablate.records import RecordError
+    from mu2e_ablate.config.compose import compose_run
+    from mu2e_ablate.experiment.records import RecordError
 
     try:
         # Other overrides (as passed to a sweep) are validated but only results_dir matters.
@@ -168,11 +168,11 @@ def report_command(args: list[str], figures: bool = True, table: bool = True) ->
         return fail(str(err))
     try:
         if table:
-            from mu2e_ablate.table import write_tables
+            from mu2e_ablate.report.table import write_tables
 
             write_tables(results_dir)
         if figures:
-            from mu2e_ablate.sweep_figures import write_figures
+            from mu2e_ablate.report.figures import write_figures
 
             write_figures(results_dir)
     except (RecordError, FileNotFoundError) as err:
@@ -183,7 +183,7 @@ def report_command(args: list[str], figures: bool = True, table: bool = True) ->
 def main(argv: Sequence[str] | None = None) -> int:
     args = list(sys.argv[1:] if argv is None else argv)
     torch.set_num_threads(1)
-    from mu2e_ablate.compose import compose_run
+    from mu2e_ablate.config.compose import compose_run
 
     if args and args[0] == "sweep":
         return named_sweep_command(args[1:])
@@ -208,7 +208,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             compose_run(args)
         except ConfigError as err:
             return fail(str(err))
-    from mu2e_ablate.app import app
+    from mu2e_ablate.experiment.app import app
 
     sys.argv = [sys.argv[0], *args]
     app()

@@ -11,16 +11,16 @@ import torch
 from budgets import TINY
 from stable_baselines3 import PPO, SAC
 
-from mu2e_ablate import features as feat
+from mu2e_ablate.task import features as feat
 from mu2e_ablate.agents.build import build_model
 from mu2e_ablate.agents.controller import PolicyController
 from mu2e_ablate.agents.policies import mean_layer
-from mu2e_ablate.compose import compose_run
-from mu2e_ablate.controllers.baseline import tuned_gains
+from mu2e_ablate.config.compose import compose_run
+from mu2e_ablate.controllers.gains import tuned_gains
 from mu2e_ablate.controllers.pid import PidController
 from mu2e_ablate.envs import Mu2eSpillVecEnv
-from mu2e_ablate.records import REQUIRED_KEYS, read_record, run_dir
-from mu2e_ablate.run import RunFailed, execute
+from mu2e_ablate.experiment.records import REQUIRED_KEYS, read_record, run_dir
+from mu2e_ablate.experiment.run import RunFailed, execute
 from mu2e_ablate.sim import ReducedSpillModel
 
 EXPERIMENTS = ["ema01", "nn", "ema09", "sum", "no_act", "cd_over1", "sac", "headline"]
@@ -66,7 +66,7 @@ def test_pid_initialised_actor_acts_like_the_pid(tmp_path, pid_results, algo, at
     agent = PolicyController(model_of(run).policy, run.state.features)
     pid = PidController(gains)
     sim = ReducedSpillModel(run.sim)
-    from mu2e_ablate.seeding import Purpose
+    from mu2e_ablate.sim.seeding import Purpose
     from mu2e_ablate.sim import Episode, draw_disturbance
 
     dist = draw_disturbance(run.sim, [Episode(0, Purpose.EVAL, i) for i in range(4)])

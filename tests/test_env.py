@@ -9,9 +9,9 @@ from gymnasium.utils.env_checker import check_env as gym_check_env
 from stable_baselines3.common.env_checker import check_env as sb3_check_env
 
 import mu2e_ablate  # noqa: F401  (registers the env)
-from mu2e_ablate.config import RewardConfig, StateConfig
+from mu2e_ablate.config.schema import RewardConfig, StateConfig
 from mu2e_ablate.envs import Mu2eSpillEnv, Mu2eSpillVecEnv
-from mu2e_ablate.seeding import Purpose
+from mu2e_ablate.sim.seeding import Purpose
 
 
 @pytest.mark.filterwarnings("ignore:.*Box observation space.*")

@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 import torch
 
-from mu2e_ablate import features as feat
-from mu2e_ablate.config import RewardConfig
-from mu2e_ablate.metrics import band_variance_shares, sdf, vs_noise, vs_pid
-from mu2e_ablate.rewards import initial_reward, reward_step
+from mu2e_ablate.task import features as feat
+from mu2e_ablate.config.schema import RewardConfig
+from mu2e_ablate.task.metrics import band_variance_shares, sdf, vs_noise, vs_pid
+from mu2e_ablate.task.rewards import initial_reward, reward_step
 
 RATES = [0.0, 0.5, 1.2, 0.9, 1.1, 1.0]
 

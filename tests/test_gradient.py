@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 
 from mu2e_ablate.controllers.tuning import mean_sdf_of_gains
-from mu2e_ablate.seeding import Purpose
+from mu2e_ablate.sim.seeding import Purpose
 from mu2e_ablate.sim import Episode, ReducedSpillModel, draw_disturbance, load_sim_config
 
 

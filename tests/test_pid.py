@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from mu2e_ablate.closed_loop import unregulated
-from mu2e_ablate.compose import compose_run
-from mu2e_ablate.controllers.baseline import gains_path, tuned_gains
+from mu2e_ablate.task.closed_loop import unregulated
+from mu2e_ablate.config.compose import compose_run
+from mu2e_ablate.controllers.gains import gains_path, tuned_gains
 from mu2e_ablate.controllers.pid import PidController, read_gains
-from mu2e_ablate.evaluate import heldout_sdf
+from mu2e_ablate.task.evaluate import heldout_sdf
 
 
 def test_tuned_pid_beats_noise_on_every_setting_seed(tmp_path):
@@ -24,7 +24,7 @@ def test_tuned_pid_beats_noise_on_every_setting_seed(tmp_path):
 def test_pid_output_is_the_discrete_pid_formula():
     import torch
 
-    from mu2e_ablate import features as feat
+    from mu2e_ablate.task import features as feat
 
     state = feat.initial_features(2, torch.float64)
     for x in ([1.2, 0.9], [0.8, 1.1], [1.05, 1.0]):

@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 import torch
 
-from mu2e_ablate.closed_loop import run_closed_loop, unregulated
-from mu2e_ablate.evaluate import heldout_sdf, simulate
-from mu2e_ablate.seeding import Purpose
+from mu2e_ablate.task.closed_loop import run_closed_loop, unregulated
+from mu2e_ablate.task.evaluate import heldout_sdf, simulate
+from mu2e_ablate.sim.seeding import Purpose
 from mu2e_ablate.sim import Episode, ReducedSpillModel, draw_disturbance, load_sim_config
 
 

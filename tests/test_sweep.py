@@ -14,7 +14,7 @@ import pandas as pd
 import pytest
 from budgets import TINY
 
-from mu2e_ablate.locks import RunLock, RunLocked
+from mu2e_ablate.experiment.locks import RunLock, RunLocked
 
 CSV_COLUMNS = [
     "row", "policy", "reward", "alpha", "algo", "state", "n_seeds", "vs_pid_mean", "vs_pid_ci_low",

@@ -12,9 +12,9 @@ import numpy as np
 import pytest
 
 import mu2e_ablate  # noqa: F401
-from mu2e_ablate.closed_loop import unregulated
-from mu2e_ablate.evaluate import simulate
-from mu2e_ablate.seeding import Purpose
+from mu2e_ablate.task.closed_loop import unregulated
+from mu2e_ablate.task.evaluate import simulate
+from mu2e_ablate.sim.seeding import Purpose
 from mu2e_ablate.sim import Episode, load_sim_config
 from mu2e_ablate.sim.tracking import fit_triangle_factor, one_turn
 
@@ -54,7 +54,7 @@ def test_env_runs_on_the_tracking_backend():
 @pytest.mark.slow
 def test_validate_command_writes_the_comparison(tmp_path):
     proc = subprocess.run(
-        [sys.executable, "-m", "mu2e_ablate.validate", f"results_dir={tmp_path}", "validate.particles=20000",
+        [sys.executable, "-m", "mu2e_ablate.studies.validate", f"results_dir={tmp_path}", "validate.particles=20000",
          "validate.episodes=1", "pid.tune_iterations=10", "pid.tune_episodes=2"],
         capture_output=True, text=True, timeout=600,
     )
@@ -68,8 +68,8 @@ def test_validate_command_writes_the_comparison(tmp_path):
 def test_a_run_can_be_scored_on_tracked_spills(tmp_path):
     from budgets import TINY
 
-    from mu2e_ablate.compose import compose_run
-    from mu2e_ablate.run import execute
+    from mu2e_ablate.config.compose import compose_run
+    from mu2e_ablate.experiment.run import execute
 
     _, run = compose_run([f"results_dir={tmp_path}", "experiment=headline", *TINY, "eval.backend=tracking",
                           "eval.episodes=1", "sim.tracking_particles=5000"])

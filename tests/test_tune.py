@@ -15,9 +15,9 @@ import torch
 import yaml
 from optuna.trial import TrialState
 
-from mu2e_ablate.compose import compose_run
+from mu2e_ablate.config.compose import compose_run
 from mu2e_ablate.controllers.pid import PidController, PidGains
-from mu2e_ablate.tune import PidObjective, make_storage, study_name, tune
+from mu2e_ablate.studies.optuna import PidObjective, make_storage, study_name, tune
 
 FAST = ["tune.target=pid", "tune.pid_episodes=2", "pid.tune_iterations=3", "pid.tune_episodes=1", "eval.episodes=4"]
 
@@ -37,7 +37,7 @@ def test_pid_study_improves_on_the_starting_gains_and_reruns_add_trials(tmp_path
     _, run = compose_run([f"results_dir={tmp_path}", *FAST, "tune.n_trials=25"])
     result = tune(run)
     objective = PidObjective(run)
-    from mu2e_ablate.closed_loop import run_closed_loop
+    from mu2e_ablate.task.closed_loop import run_closed_loop
 
     with torch.no_grad():
         start = run_closed_loop(objective.model, objective.disturbance,
@@ -56,7 +56,7 @@ def test_pid_study_improves_on_the_starting_gains_and_reruns_add_trials(tmp_path
 def test_best_pid_file_is_usable_by_runs(tmp_path):
     _, run = compose_run([f"results_dir={tmp_path}", *FAST, "tune.n_trials=3"])
     tune(run)
-    from mu2e_ablate.controllers.baseline import tuned_gains
+    from mu2e_ablate.controllers.gains import tuned_gains
 
     _, user = compose_run([f"results_dir={tmp_path}", "pid=optuna"])
     best = yaml.safe_load((tmp_path / "tune" / "pid" / "best.yaml").read_text())["gains"]
@@ -64,7 +64,7 @@ def test_best_pid_file_is_usable_by_runs(tmp_path):
 
 
 def worker(tmp_path: Path, *extra: str) -> subprocess.Popen:
-    args = [sys.executable, "-m", "mu2e_ablate.tune", f"results_dir={tmp_path}", *FAST, *extra]
+    args = [sys.executable, "-m", "mu2e_ablate.studies.optuna", f"results_dir={tmp_path}", *FAST, *extra]
     return subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
 
 
@@ -116,7 +116,7 @@ def test_kill_9_of_a_worker_leaves_a_failed_or_retried_trial_and_the_study_reach
 
 
 def test_bad_tune_input_is_one_line(tmp_path):
-    proc = subprocess.run([sys.executable, "-m", "mu2e_ablate.tune", "target=pidd", f"results_dir={tmp_path}/r"],
+    proc = subprocess.run([sys.executable, "-m", "mu2e_ablate.studies.optuna", "target=pidd", f"results_dir={tmp_path}/r"],
                           capture_output=True, text=True, timeout=120)
     assert proc.returncode == 2 and "tune.target" in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
     assert not (tmp_path / "r").exists()

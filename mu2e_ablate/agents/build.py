@@ -14,7 +14,7 @@ from mu2e_ablate.agents.policies import (
     NeuralizedPidSacPolicy,
     pid_feature_weights,
 )
-from mu2e_ablate.config import RunConfig
+from mu2e_ablate.config.schema import RunConfig
 from mu2e_ablate.controllers.pid import PidGains
 
 ALGORITHMS: dict[str, type[BaseAlgorithm]] = {"ppo": PPO, "sac": SAC}

@@ -7,8 +7,8 @@ from collections.abc import Sequence
 import torch
 from stable_baselines3.common.policies import BasePolicy
 
-from mu2e_ablate import features as feat
-from mu2e_ablate.envs.core import NonFiniteError
+from mu2e_ablate.task import features as feat
+from mu2e_ablate.task.spill_task import NonFiniteError
 
 
 class PolicyController:

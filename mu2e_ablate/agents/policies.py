@@ -25,7 +25,7 @@ from stable_baselines3.common.policies import ActorCriticPolicy
 from stable_baselines3.sac.policies import SACPolicy
 
 from mu2e_ablate.controllers.pid import PidGains
-from mu2e_ablate.features import FEATURE_SCALES
+from mu2e_ablate.task.features import FEATURE_SCALES
 
 
 def pid_feature_weights(gains: PidGains, feature_names: Sequence[str]) -> list[float]:

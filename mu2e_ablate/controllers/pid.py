@@ -3,7 +3,7 @@
     a_t = K_P e_t + K_I sum_{s<=t} e_s + K_D (e_t - e_{t-1}) / dt,
 
 with dt one control step (so K_I is per step and K_D in steps) and e the error of
-``mu2e_ablate.features``. The controller reads the same feature state as every other
+``mu2e_ablate.task.features``. The controller reads the same feature state as every other
 controller, so PID, env and neuralized-PID policy agree on what P, I and D are.
 """
 
@@ -15,8 +15,8 @@ from pathlib import Path
 import torch
 import yaml
 
-from mu2e_ablate import features as feat
-from mu2e_ablate.atomic import write_text_atomic
+from mu2e_ablate.task import features as feat
+from mu2e_ablate.util.atomic import write_text_atomic
 
 GAIN_SCALES = {"kp": 0.01, "ki": 0.005, "kd": 0.01}
 """Typical size of each gain; tuning works on gain / scale so Adam sees order-1 numbers."""

@@ -1,6 +1,6 @@
 """Gymnasium and stable-baselines3 environments of the spill-regulation task."""
 
-from mu2e_ablate.envs.core import NonFiniteError, SpillTask
+from mu2e_ablate.task.spill_task import NonFiniteError, SpillTask
 from mu2e_ablate.envs.spill_env import Mu2eSpillEnv
 from mu2e_ablate.envs.vec_env import Mu2eSpillVecEnv
 

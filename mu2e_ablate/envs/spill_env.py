@@ -13,7 +13,7 @@ screening, and scaled by ``sim.actuator_gain`` [unit tune]. Positive slows the s
 
 ## Observation space
 ``Box(-inf, inf, (n,), float32)``: the chosen state features, scaled as documented in
-``mu2e_ablate.features`` (P, I, D, Act, CD, Over1; default P, I, D, Act).
+``mu2e_ablate.task.features`` (P, I, D, Act, CD, Over1; default P, I, D, Act).
 
 ## Rewards
 ``reward="ema"``: -EMA_t with ``EMA_t = alpha |e_t| + (1 - alpha) EMA_{t-1}``;
@@ -45,10 +45,10 @@ import numpy as np
 import torch
 from gymnasium import spaces
 
-from mu2e_ablate.config import RewardConfig, StateConfig
-from mu2e_ablate.envs.core import SpillTask
-from mu2e_ablate.envs.presets import resolve_state
-from mu2e_ablate.seeding import Purpose
+from mu2e_ablate.config.schema import RewardConfig, StateConfig
+from mu2e_ablate.task.spill_task import SpillTask
+from mu2e_ablate.config.presets import resolve_state
+from mu2e_ablate.sim.seeding import Purpose
 from mu2e_ablate.sim import Episode, load_sim_config
 
 

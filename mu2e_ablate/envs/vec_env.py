@@ -22,9 +22,9 @@ import torch
 from gymnasium import spaces
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices, VecEnvStepReturn
 
-from mu2e_ablate.config import RewardConfig, SimConfig, StateConfig
-from mu2e_ablate.envs.core import SpillTask
-from mu2e_ablate.seeding import Purpose
+from mu2e_ablate.config.schema import RewardConfig, SimConfig, StateConfig
+from mu2e_ablate.task.spill_task import SpillTask
+from mu2e_ablate.sim.seeding import Purpose
 from mu2e_ablate.sim import Episode
 
 

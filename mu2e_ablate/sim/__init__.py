@@ -11,8 +11,8 @@ from typing import Any
 
 from omegaconf import OmegaConf
 
-from mu2e_ablate.config import ConfigError, SimConfig
-from mu2e_ablate.paths import CONF_DIR
+from mu2e_ablate.config.schema import ConfigError, SimConfig
+from mu2e_ablate.config.paths import CONF_DIR
 from mu2e_ablate.sim.disturbance import Disturbance, Episode, draw_disturbance
 from mu2e_ablate.sim.reduced import ReducedSpillModel, SpillState
 

@@ -36,8 +36,8 @@ import numpy as np
 import torch
 from scipy.signal import lfilter
 
-from mu2e_ablate.config import SimConfig
-from mu2e_ablate.seeding import Purpose, episode_rng, setting_rng
+from mu2e_ablate.config.schema import SimConfig
+from mu2e_ablate.sim.seeding import Purpose, episode_rng, setting_rng
 
 
 @dataclass(frozen=True)

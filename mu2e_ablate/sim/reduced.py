@@ -43,7 +43,7 @@ from dataclasses import dataclass
 
 import torch
 
-from mu2e_ablate.config import SimConfig
+from mu2e_ablate.config.schema import SimConfig
 from mu2e_ablate.sim.disturbance import Disturbance
 
 

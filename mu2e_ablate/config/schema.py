@@ -162,7 +162,7 @@ STATE_FEATURES = ("P", "I", "D", "Act", "CD", "Over1")
 
 @dataclass
 class StateConfig:
-    """Which state features the controller observes (see ``mu2e_ablate.features``)."""
+    """Which state features the controller observes (see ``mu2e_ablate.task.features``)."""
 
     name: str = "pid_act"
     """Preset name (for records and tables)."""
@@ -177,7 +177,7 @@ class StateConfig:
 
 @dataclass
 class RewardConfig:
-    """Per-step reward (see ``mu2e_ablate.rewards``)."""
+    """Per-step reward (see ``mu2e_ablate.task.rewards``)."""
 
     kind: str = "ema"
     """``ema``: reward -EMA_t of |e|; ``sum``: reward minus the running sum of |e|."""
@@ -355,7 +355,7 @@ class TrainConfig:
 
 @dataclass
 class TuneConfig:
-    """Optuna search (``python -m mu2e_ablate.tune``); not part of a run's identity."""
+    """Optuna search (``python -m mu2e_ablate.studies.optuna``); not part of a run's identity."""
 
     target: str = "pid"
     """``pid``: K_P, K_I, K_D on closed-loop spills; ``agent``: RL hyperparameters."""
@@ -396,7 +396,7 @@ class TuneConfig:
 
 @dataclass
 class ValidateConfig:
-    """Tracking validation (``python -m mu2e_ablate.validate``); not part of a run's identity."""
+    """Tracking validation (``python -m mu2e_ablate.studies.validate``); not part of a run's identity."""
 
     particles: int = 100000
     """Macro-particles per tracked spill (counting noise per bin ~ 1/sqrt(particles/430))."""

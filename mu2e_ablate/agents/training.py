@@ -18,11 +18,11 @@ from stable_baselines3.common.callbacks import BaseCallback, CallbackList
 
 from mu2e_ablate.agents.build import build_model
 from mu2e_ablate.agents.controller import PolicyController
-from mu2e_ablate.closed_loop import run_closed_loop
-from mu2e_ablate.config import RunConfig
+from mu2e_ablate.task.closed_loop import run_closed_loop
+from mu2e_ablate.config.schema import RunConfig
 from mu2e_ablate.controllers.pid import PidGains
 from mu2e_ablate.envs import Mu2eSpillVecEnv
-from mu2e_ablate.seeding import Purpose
+from mu2e_ablate.sim.seeding import Purpose
 from mu2e_ablate.sim import Episode, ReducedSpillModel, draw_disturbance
 
 

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 from omegaconf import OmegaConf
 
-from mu2e_ablate.config import ConfigError, StateConfig
-from mu2e_ablate.paths import CONF_DIR
+from mu2e_ablate.config.schema import ConfigError, StateConfig
+from mu2e_ablate.config.paths import CONF_DIR
 
 
 def available_states() -> list[str]:

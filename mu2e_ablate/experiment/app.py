@@ -9,10 +9,10 @@ from hydra.core.hydra_config import HydraConfig
 from hydra.types import RunMode
 from omegaconf import DictConfig
 
-from mu2e_ablate.config import register_configs, to_run_config
-from mu2e_ablate.locks import RunLocked
-from mu2e_ablate.paths import CONF_DIR
-from mu2e_ablate.run import RunFailed, run
+from mu2e_ablate.config.schema import register_configs, to_run_config
+from mu2e_ablate.experiment.locks import RunLocked
+from mu2e_ablate.config.paths import CONF_DIR
+from mu2e_ablate.experiment.run import RunFailed, run
 
 register_configs()
 

@@ -18,8 +18,8 @@ from hydra.errors import ConfigCompositionException, MissingConfigException
 from omegaconf import DictConfig
 from omegaconf.errors import OmegaConfBaseException
 
-from mu2e_ablate.config import ConfigError, RunConfig, register_configs, to_run_config
-from mu2e_ablate.paths import CONF_DIR
+from mu2e_ablate.config.schema import ConfigError, RunConfig, register_configs, to_run_config
+from mu2e_ablate.config.paths import CONF_DIR
 
 
 def _field_types(path: str) -> dict[str, str]:

@@ -18,17 +18,17 @@ import torch
 import yaml
 
 from mu2e_ablate.agents.controller import PolicyController
-from mu2e_ablate.atomic import write_text_atomic
-from mu2e_ablate.closed_loop import unregulated
-from mu2e_ablate.config import RunConfig
-from mu2e_ablate.controllers.baseline import tuned_gains
+from mu2e_ablate.util.atomic import write_text_atomic
+from mu2e_ablate.task.closed_loop import unregulated
+from mu2e_ablate.config.schema import RunConfig
+from mu2e_ablate.controllers.gains import tuned_gains
 from mu2e_ablate.controllers.pid import PidController, PidGains
-from mu2e_ablate.evaluate import heldout_sdfs
-from mu2e_ablate.locks import RunLock
-from mu2e_ablate.metrics import vs_noise, vs_pid
-from mu2e_ablate.provenance import utc_now, versions
-from mu2e_ablate.records import done_record, group_id, run_dir, run_id, write_record
-from mu2e_ablate.training import train_agent
+from mu2e_ablate.task.evaluate import heldout_sdfs
+from mu2e_ablate.experiment.locks import RunLock
+from mu2e_ablate.task.metrics import vs_noise, vs_pid
+from mu2e_ablate.util.provenance import utc_now, versions
+from mu2e_ablate.experiment.records import done_record, group_id, run_dir, run_id, write_record
+from mu2e_ablate.agents.training import train_agent
 
 
 class RunFailed(RuntimeError):

@@ -11,8 +11,8 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from mu2e_ablate.closed_loop import SpillTrace  # noqa: E402
-from mu2e_ablate.metrics import sdf_numpy  # noqa: E402
+from mu2e_ablate.task.closed_loop import SpillTrace  # noqa: E402
+from mu2e_ablate.task.metrics import sdf_numpy  # noqa: E402
 
 COLOURS = {"Noise": "0.55", "PID": "tab:blue", "Agent": "tab:red"}
 

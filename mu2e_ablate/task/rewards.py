@@ -3,7 +3,7 @@
 - ``ema``: ``EMA_t = alpha |e_t| + (1 - alpha) EMA_{t-1}`` (EMA_{-1} = 0), reward ``-EMA_t``.
 - ``sum``: reward ``-sum_{s<=t} |e_s|``, minus the running sum of absolute errors.
 
-``e_t`` is the error of ``mu2e_ablate.features`` (zero during transit fill-up).
+``e_t`` is the error of ``mu2e_ablate.task.features`` (zero during transit fill-up).
 """
 
 from __future__ import annotations
@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import torch
 
-from mu2e_ablate.config import RewardConfig
+from mu2e_ablate.config.schema import RewardConfig
 
 
 @dataclass

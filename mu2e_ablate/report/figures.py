@@ -17,8 +17,8 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 
-from mu2e_ablate.figures import COLOURS, plot_spills  # noqa: E402
-from mu2e_ablate.table import aggregate, load_records  # noqa: E402
+from mu2e_ablate.report.spills import COLOURS, plot_spills  # noqa: E402
+from mu2e_ablate.report.table import aggregate, load_records  # noqa: E402
 
 
 def _save(fig: plt.Figure, path: Path) -> list[Path]:
@@ -91,11 +91,11 @@ def spill_agent(results_dir: Path, record: dict, path: Path) -> list[Path]:
     from stable_baselines3 import PPO, SAC
 
     from mu2e_ablate.agents.controller import PolicyController
-    from mu2e_ablate.closed_loop import unregulated
-    from mu2e_ablate.config import SimConfig
+    from mu2e_ablate.task.closed_loop import unregulated
+    from mu2e_ablate.config.schema import SimConfig
     from mu2e_ablate.controllers.pid import PidController, PidGains
-    from mu2e_ablate.evaluate import simulate
-    from mu2e_ablate.seeding import Purpose
+    from mu2e_ablate.task.evaluate import simulate
+    from mu2e_ablate.sim.seeding import Purpose
     from mu2e_ablate.sim import Episode
 
     sim = SimConfig(**record["config"]["sim"])

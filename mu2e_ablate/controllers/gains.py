@@ -5,11 +5,11 @@ from __future__ import annotations
 from dataclasses import asdict
 from pathlib import Path
 
-from mu2e_ablate.config import RunConfig, SimConfig
+from mu2e_ablate.config.schema import RunConfig, SimConfig
 from mu2e_ablate.controllers.pid import PidGains, read_gains, write_gains
 from mu2e_ablate.controllers.tuning import tune_pid_gradient
-from mu2e_ablate.progress import progress_bar
-from mu2e_ablate.provenance import stable_hash, utc_now, versions
+from mu2e_ablate.util.progress import progress_bar
+from mu2e_ablate.util.provenance import stable_hash, utc_now, versions
 
 
 def sim_hash(sim: SimConfig) -> str:

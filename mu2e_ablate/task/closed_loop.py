@@ -14,8 +14,8 @@ from dataclasses import dataclass
 
 import torch
 
-from mu2e_ablate import features as feat
-from mu2e_ablate.metrics import sdf
+from mu2e_ablate.task import features as feat
+from mu2e_ablate.task.metrics import sdf
 from mu2e_ablate.sim import Disturbance, ReducedSpillModel
 
 Controller = Callable[[feat.FeatureState], torch.Tensor]

@@ -19,13 +19,13 @@ from typing import Any
 import numpy as np
 import torch
 
-from mu2e_ablate.atomic import write_text_atomic
-from mu2e_ablate.closed_loop import run_closed_loop
-from mu2e_ablate.config import RunConfig
+from mu2e_ablate.util.atomic import write_text_atomic
+from mu2e_ablate.task.closed_loop import run_closed_loop
+from mu2e_ablate.config.schema import RunConfig
 from mu2e_ablate.controllers.pid import PidController, PidGains
 from mu2e_ablate.envs import Mu2eSpillEnv, SpillTask
-from mu2e_ablate.provenance import utc_now, versions
-from mu2e_ablate.seeding import Purpose
+from mu2e_ablate.util.provenance import utc_now, versions
+from mu2e_ablate.sim.seeding import Purpose
 from mu2e_ablate.sim import Episode, ReducedSpillModel, draw_disturbance
 
 BENCH_GAINS = PidGains(0.0, 0.02, 0.02)
@@ -126,10 +126,10 @@ def bench_training(run: RunConfig, plain_timesteps: int = 4096) -> dict[str, Any
     from stable_baselines3.common.env_util import make_vec_env
 
     from mu2e_ablate.agents.build import build_model
-    from mu2e_ablate.compose import compose_run
-    from mu2e_ablate.controllers.baseline import tuned_gains
+    from mu2e_ablate.config.compose import compose_run
+    from mu2e_ablate.controllers.gains import tuned_gains
     from mu2e_ablate.envs import Mu2eSpillVecEnv
-    from mu2e_ablate.run import execute
+    from mu2e_ablate.experiment.run import execute
 
     _, headline = compose_run(["experiment=headline", f"results_dir={run.results_dir}", "train.progress_bar=false"])
     gains = tuned_gains(headline, show_progress=False)
@@ -184,7 +184,7 @@ def bench_tune(run: RunConfig, trials: int = 200, workers: int = 2) -> dict[str,
 
     with tempfile.TemporaryDirectory() as tmp:
         copy_pid_gains(run, Path(tmp))
-        args = [sys.executable, "-m", "mu2e_ablate.tune", "target=pid", f"results_dir={tmp}",
+        args = [sys.executable, "-m", "mu2e_ablate.studies.optuna", "target=pid", f"results_dir={tmp}",
                 f"tune.n_trials={trials}", f"tune.total_trials={trials}"]
         start = time.perf_counter()
         procs = [subprocess.Popen([*args, f"tune.sampler_seed={i}"], stdout=subprocess.DEVNULL,
@@ -205,8 +205,8 @@ def bench_tracking(run: RunConfig, particles: int = 20000) -> dict[str, Any]:
     """Wall time of one unregulated tracked spill with ``particles`` macro-particles, one core."""
     from dataclasses import replace
 
-    from mu2e_ablate.closed_loop import unregulated
-    from mu2e_ablate.evaluate import simulate
+    from mu2e_ablate.task.closed_loop import unregulated
+    from mu2e_ablate.task.evaluate import simulate
 
     sim = replace(run.sim, backend="tracking", tracking_particles=particles)
     seconds = best_of(2, lambda: simulate(sim, [Episode(0, Purpose.BENCH, 0)], unregulated))

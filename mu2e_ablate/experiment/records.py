@@ -17,9 +17,9 @@ from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
-from mu2e_ablate.atomic import write_text_atomic
-from mu2e_ablate.config import RunConfig
-from mu2e_ablate.provenance import stable_hash
+from mu2e_ablate.util.atomic import write_text_atomic
+from mu2e_ablate.config.schema import RunConfig
+from mu2e_ablate.util.provenance import stable_hash
 
 RECORD = "record.json"
 REQUIRED_KEYS = (

@@ -2,7 +2,7 @@
 
 One object steps B spills of the reduced model together: it turns commands into
 observations (the chosen state features), rewards and spill rates, using the one
-definition of features (``mu2e_ablate.features``) and rewards (``mu2e_ablate.rewards``).
+definition of features (``mu2e_ablate.task.features``) and rewards (``mu2e_ablate.task.rewards``).
 """
 
 from __future__ import annotations
@@ -12,9 +12,9 @@ from dataclasses import dataclass
 
 import torch
 
-from mu2e_ablate import features as feat
-from mu2e_ablate import rewards
-from mu2e_ablate.config import RewardConfig, SimConfig, StateConfig
+from mu2e_ablate.task import features as feat
+from mu2e_ablate.task import rewards
+from mu2e_ablate.config.schema import RewardConfig, SimConfig, StateConfig
 from mu2e_ablate.sim import Episode, draw_disturbance, make_model
 
 

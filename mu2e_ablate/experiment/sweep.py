@@ -19,12 +19,11 @@ import yaml
 from hydra.core.override_parser.overrides_parser import OverridesParser
 from tqdm.auto import tqdm
 
-from mu2e_ablate.compose import compose_run
-from mu2e_ablate.config import ConfigError, EvalConfig, RunConfig
-from mu2e_ablate.paths import PROJECT_DIR
-from mu2e_ablate.records import RECORD, read_record, run_dir, run_id
+from mu2e_ablate.config.compose import compose_run
+from mu2e_ablate.config.schema import ConfigError, EvalConfig, RunConfig
+from mu2e_ablate.config.paths import SWEEPS_DIR
+from mu2e_ablate.experiment.records import RECORD, read_record, run_dir, run_id
 
-SWEEPS_DIR = PROJECT_DIR / "sweeps"
 DEFAULT_SEEDS = EvalConfig().setting_seeds
 
 
@@ -157,7 +156,7 @@ class SweepMonitor:
 
 def ensure_pid_gains(plan: SweepPlan) -> None:
     """Tune the PID once per simulator before the jobs start, not once per parallel job."""
-    from mu2e_ablate.controllers.baseline import gains_path, tuned_gains
+    from mu2e_ablate.controllers.gains import gains_path, tuned_gains
 
     seen: set[Path] = set()
     for run in plan.runs:

@@ -1,4 +1,4 @@
-"""Optuna search over the PID gains or the RL hyperparameters: ``python -m mu2e_ablate.tune``.
+"""Optuna search over the PID gains or the RL hyperparameters: ``python -m mu2e_ablate.studies.optuna``.
 
 ``target=pid``: K_P, K_I, K_D maximising the mean SDF of closed-loop tuning spills
 (``Purpose.TUNE``, ``tune.pid_episodes`` per setting seed of ``eval.setting_seeds``); the
@@ -39,10 +39,10 @@ from optuna.storages.journal import JournalFileBackend
 from optuna.study import MaxTrialsCallback
 from optuna.trial import TrialState
 
-from mu2e_ablate.atomic import write_text_atomic
-from mu2e_ablate.config import ConfigError, RunConfig
-from mu2e_ablate.provenance import stable_hash, utc_now, versions
-from mu2e_ablate.records import identity_payload
+from mu2e_ablate.util.atomic import write_text_atomic
+from mu2e_ablate.config.schema import ConfigError, RunConfig
+from mu2e_ablate.util.provenance import stable_hash, utc_now, versions
+from mu2e_ablate.experiment.records import identity_payload
 
 PID_SPACE = {"kp": (-0.02, 0.02), "ki": (0.0, 0.04), "kd": (-0.01, 0.05)}
 """Search box of the PID gains (units of ``PidGains``); the gradient optimum lies inside."""
@@ -95,7 +95,7 @@ class PidObjective:
     """Mean tuning-spill SDF of a PID with the trial's gains (closed loop, no gradients)."""
 
     def __init__(self, run: RunConfig) -> None:
-        from mu2e_ablate.seeding import Purpose
+        from mu2e_ablate.sim.seeding import Purpose
         from mu2e_ablate.sim import Episode, ReducedSpillModel, draw_disturbance
 
         self.run = run
@@ -104,7 +104,7 @@ class PidObjective:
         self.disturbance = draw_disturbance(run.sim, episodes)
 
     def __call__(self, trial: optuna.Trial) -> float:
-        from mu2e_ablate.closed_loop import run_closed_loop
+        from mu2e_ablate.task.closed_loop import run_closed_loop
         from mu2e_ablate.controllers.pid import PidController, PidGains
 
         gains = PidGains(*(trial.suggest_float(k, lo, hi) for k, (lo, hi) in PID_SPACE.items()))
@@ -117,9 +117,9 @@ class PidObjective:
 
 
 def finish_pid(run: RunConfig, study: optuna.Study) -> dict[str, Any]:
-    from mu2e_ablate.controllers.baseline import tuned_gains
+    from mu2e_ablate.controllers.gains import tuned_gains
     from mu2e_ablate.controllers.pid import PidController, PidGains, write_gains
-    from mu2e_ablate.evaluate import heldout_sdfs
+    from mu2e_ablate.task.evaluate import heldout_sdfs
 
     best = PidGains(**{k: float(study.best_params[k]) for k in PID_SPACE})
     seeds, n = run.eval.setting_seeds, run.eval.episodes
@@ -171,10 +171,10 @@ class AgentObjective:
 
     def __call__(self, trial: optuna.Trial) -> float:
         from mu2e_ablate.agents.build import build_model
-        from mu2e_ablate.compose import compose_run
-        from mu2e_ablate.controllers.baseline import tuned_gains
+        from mu2e_ablate.config.compose import compose_run
+        from mu2e_ablate.controllers.gains import tuned_gains
         from mu2e_ablate.envs import Mu2eSpillVecEnv
-        from mu2e_ablate.training import LearningCurve
+        from mu2e_ablate.agents.training import LearningCurve
 
         overrides = agent_overrides(trial, self.run)
         trial.set_user_attr("overrides", overrides)
@@ -253,7 +253,7 @@ def tune(run: RunConfig, base_overrides: Sequence[str] = ()) -> dict[str, Any]:
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     t = run.tune
     if t.target == "pid":
-        from mu2e_ablate.controllers.baseline import tuned_gains
+        from mu2e_ablate.controllers.gains import tuned_gains
 
         tuned_gains(run)  # the gradient-tuned reference, before the study
         objective: Any = PidObjective(run)
@@ -283,7 +283,7 @@ def tune(run: RunConfig, base_overrides: Sequence[str] = ()) -> dict[str, Any]:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    from mu2e_ablate.compose import compose_run
+    from mu2e_ablate.config.compose import compose_run
 
     args = list(sys.argv[1:] if argv is None else argv)
     # ``target=`` is short for ``tune.target=``.

@@ -10,7 +10,7 @@ from datetime import UTC, datetime
 from functools import lru_cache
 from typing import Any
 
-from mu2e_ablate.paths import PROJECT_DIR
+from mu2e_ablate.config.paths import PACKAGE_DIR
 
 
 @lru_cache(maxsize=1)
@@ -18,11 +18,11 @@ def git_commit() -> str:
     """Commit of the checkout (suffix ``-dirty`` with uncommitted changes), or ``unknown``."""
     try:
         commit = subprocess.run(
-            ["git", "rev-parse", "HEAD"], cwd=PROJECT_DIR, capture_output=True, text=True, check=True
+            ["git", "rev-parse", "HEAD"], cwd=PACKAGE_DIR, capture_output=True, text=True, check=True
         ).stdout.strip()
         dirty = subprocess.run(
             ["git", "status", "--porcelain", "--untracked-files=no"],
-            cwd=PROJECT_DIR, capture_output=True, text=True, check=True,
+            cwd=PACKAGE_DIR, capture_output=True, text=True, check=True,
         ).stdout.strip()
         return commit + ("-dirty" if dirty else "")
     except (OSError, subprocess.CalledProcessError):

@@ -1,4 +1,4 @@
-"""Validate the reduced model against macro-particle tracking: ``python -m mu2e_ablate.validate``.
+"""Validate the reduced model against macro-particle tracking: ``python -m mu2e_ablate.studies.validate``.
 
 For ``validate.episodes`` spills of setting ``validate.setting_seed`` at the default
 ripple, both backends get the same disturbance. Written to
@@ -27,11 +27,11 @@ from typing import Any
 
 import numpy as np
 
-from mu2e_ablate.atomic import write_text_atomic
-from mu2e_ablate.closed_loop import SpillTrace, unregulated
-from mu2e_ablate.config import ConfigError, RunConfig
-from mu2e_ablate.provenance import utc_now, versions
-from mu2e_ablate.seeding import Purpose
+from mu2e_ablate.util.atomic import write_text_atomic
+from mu2e_ablate.task.closed_loop import SpillTrace, unregulated
+from mu2e_ablate.config.schema import ConfigError, RunConfig
+from mu2e_ablate.util.provenance import utc_now, versions
+from mu2e_ablate.sim.seeding import Purpose
 from mu2e_ablate.sim import Episode
 
 
@@ -40,10 +40,10 @@ def _pearson(a: np.ndarray, b: np.ndarray) -> float:
 
 
 def validate(run: RunConfig) -> dict[str, Any]:
-    from mu2e_ablate.controllers.baseline import tuned_gains
+    from mu2e_ablate.controllers.gains import tuned_gains
     from mu2e_ablate.controllers.pid import PidController
-    from mu2e_ablate.evaluate import simulate
-    from mu2e_ablate.figures import plot_spills
+    from mu2e_ablate.task.evaluate import simulate
+    from mu2e_ablate.report.spills import plot_spills
     from mu2e_ablate.sim.tracking import fit_transit, fit_triangle_factor
 
     v = run.validate
@@ -97,7 +97,7 @@ def validate(run: RunConfig) -> dict[str, Any]:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    from mu2e_ablate.compose import compose_run
+    from mu2e_ablate.config.compose import compose_run
 
     args = list(sys.argv[1:] if argv is None else argv)
     try:

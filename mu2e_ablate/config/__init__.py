@@ -1,0 +1,1 @@
+"""Configuration: one typed schema per config-group option, composition, one-line errors."""

@@ -1,0 +1,1 @@
+"""Reports from run records: the ablation table and the figures."""

@@ -1,0 +1,1 @@
+"""Studies around the runs: Optuna searches, tracking validation, the benchmark."""
