@@ -13,8 +13,5 @@ except PackageNotFoundError:  # running from a checkout without installation
     __version__ = "0.0.0+unknown"
 
 if "Mu2eSpill-v0" not in gym.registry:
-    gym.register(
-        id="Mu2eSpill-v0",
-        entry_point="mu2e_ablate.envs.spill_env:Mu2eSpillEnv",
-        max_episode_steps=430,
-    )
+    # No max_episode_steps: the env truncates itself after sim.n_steps, whatever that is.
+    gym.register(id="Mu2eSpill-v0", entry_point="mu2e_ablate.envs.spill_env:Mu2eSpillEnv")

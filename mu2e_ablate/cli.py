@@ -1,219 +1,208 @@
-"""Command line: ``mu2e-ablate [SUBCOMMAND] [key=value ...]``.
+"""The one command line: ``mu2e-ablate <command> [key=value ...]`` = ``python -m mu2e_ablate``.
 
-Without a subcommand the arguments go to the Hydra app (one run, or ``-m`` for a
-multirun). Subcommands take the same ``key=value`` overrides:
+Every command takes the same ``key=value`` overrides of the Hydra config tree in
+``mu2e_ablate/conf``; they are validated before any work starts. ``run`` is the default
+command, so ``mu2e-ablate experiment=headline seed=3`` is one run and
+``mu2e-ablate -m policy=pid,nn`` a multirun over setting seeds 0..8.
 
-- ``tune-pid``: gradient-tune the PID gains and write the gains file,
-- ``baseline``: noise vs tuned PID on setting seeds 0..8, table and spill figure,
-- ``bench``: the performance benchmark, written to ``<results_dir>/bench/bench.json``,
-- ``sweep NAME``: run what is missing of ``sweeps/NAME.yaml``, then ``table`` and ``figures``,
-- ``table``: aggregate the run records into ``tables/ablation.{csv,tex}``,
-- ``figures``: draw the figures of the run records into ``figures/``.
-
-``-m key=a,b ...`` is a multirun: every combination, over setting seeds 0..8 unless
-``seed=`` is given, each run skipped if its record is already done.
-
-Overrides are validated before anything runs; a bad one prints one line naming the key
-and what is accepted, exits with status 2, and writes nothing.
+Exit codes: 0 done; 1 some runs of a sweep failed or are missing (rerun the same command
+to retry them), or a run failed (its record says why); 2 bad input or an expected failure
+(bad override, corrupt record or gains file, missing study, held lock, simulator
+mismatch), with one line ``mu2e-ablate: error: ...`` and nothing changed; 130 interrupted.
 """
 
 from __future__ import annotations
 
-import os
 import sys
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
-from pathlib import Path
-from typing import TYPE_CHECKING
 
-import torch
-
-from mu2e_ablate.config.schema import ConfigError, RunConfig
-
-if TYPE_CHECKING:
-    from mu2e_ablate.experiment.sweep import SweepPlan
-
-REPORT_SUBCOMMANDS = ("sweep", "table", "figures")
+EXIT_OK, EXIT_RUNS_FAILED, EXIT_BAD_INPUT, EXIT_INTERRUPTED = 0, 1, 2, 130
 
 
-def _tune_pid(run: RunConfig) -> None:
+class UsageError(ValueError):
+    """A command line that names no known command; one-line message."""
+
+
+@dataclass(frozen=True)
+class Command:
+    """One entry of the command registry."""
+
+    name: str
+    summary: str
+    handler: Callable[[list[str]], int]
+
+
+def _compose(args: Sequence[str]):
+    from mu2e_ablate.config.compose import compose_run
+
+    return compose_run(list(args))[1]
+
+
+def _run(args: list[str]) -> int:
+    """One run (or ``-m``: a multirun over seeds)."""
+    if any(a in ("-m", "--multirun") for a in args):
+        from mu2e_ablate.experiment.sweep import run_sweep
+
+        return run_sweep([a for a in args if a not in ("-m", "--multirun")]).code
+    from mu2e_ablate.experiment.app import launch
+
+    _compose(args)  # validate first: one line and exit 2 on a bad override
+    return launch(args, multirun=False)
+
+
+def _sweep(args: list[str]) -> int:
+    from mu2e_ablate.experiment.sweep import named_sweep_command
+
+    if not args or "=" in args[0]:
+        raise UsageError("sweep needs a name: accepted a file name in sweeps/ (e.g. paper_table) or a .yaml path")
+    return named_sweep_command(args[0], args[1:])
+
+
+def _table(args: list[str]) -> int:
+    from mu2e_ablate.report.table import write_tables
+
+    write_tables(_compose(args).results_dir)
+    return EXIT_OK
+
+
+def _figures(args: list[str]) -> int:
+    from mu2e_ablate.report.figures import write_figures
+
+    write_figures(_compose(args).results_dir)
+    return EXIT_OK
+
+
+def _baseline(args: list[str]) -> int:
+    from mu2e_ablate.report.baseline import write_baseline_report
+
+    write_baseline_report(_compose(args))
+    return EXIT_OK
+
+
+def _tune_pid(args: list[str]) -> int:
     from mu2e_ablate.controllers.gains import gains_path, tune_and_write
 
+    run = _compose(args)
     gains, meta = tune_and_write(run)
     print(
         f"PID gains K_P={gains.kp:.5g} K_I={gains.ki:.5g} K_D={gains.kd:.5g}: tuning-set SDF "
         f"{meta['tuning_sdf_start']:.4f} -> {meta['tuning_sdf']:.4f}; wrote {gains_path(run)}"
     )
+    return EXIT_OK
 
 
-def _baseline(run: RunConfig) -> None:
-    from mu2e_ablate.report.baseline import write_baseline_report
+def _optuna(args: list[str]) -> int:
+    from mu2e_ablate.studies.optuna import optuna_command
 
-    write_baseline_report(run)
+    # ``target=`` is short for ``tune.target=``.
+    args = [f"tune.{a}" if a.startswith("target=") else a for a in args]
+    return optuna_command(_compose(args), [a for a in args if not a.startswith("tune.")])
 
 
-def _bench(run: RunConfig) -> None:
+def _validate(args: list[str]) -> int:
+    from mu2e_ablate.studies.validate import validate_command
+
+    return validate_command(_compose(args))
+
+
+def _bench(args: list[str]) -> int:
     from mu2e_ablate.studies.bench import run_bench
 
-    run_bench(run)
+    run_bench(_compose(args))
+    return EXIT_OK
 
 
-COMMANDS: dict[str, Callable[[RunConfig], None]] = {
-    "tune-pid": _tune_pid,
-    "baseline": _baseline,
-    "bench": _bench,
+COMMANDS: dict[str, Command] = {
+    c.name: c
+    for c in (
+        Command("run", "train and evaluate one run, write its record (the default; -m: a multirun)", _run),
+        Command("sweep", "sweep NAME: run what is missing of sweeps/NAME.yaml, then table and figures", _sweep),
+        Command("table", "aggregate the run records -> tables/ablation.{csv,tex}", _table),
+        Command("figures", "draw the figures of the run records -> figures/", _figures),
+        Command("baseline", "noise vs tuned PID (and PID+R) on the setting seeds, no RL", _baseline),
+        Command("tune-pid", "gradient-tune the PID gains through the simulator -> pid/", _tune_pid),
+        Command("optuna", "Optuna study: target=pid (PID gains) or target=agent (RL settings)", _optuna),
+        Command("validate", "reduced model vs macro-particle tracking -> validation/", _validate),
+        Command("bench", "performance benchmark -> bench/bench.json", _bench),
+    )
 }
 
 
-def fail(message: str) -> int:
-    print(f"mu2e-ablate: error: {message}", file=sys.stderr)
-    return 2
+def help_text() -> str:
+    """``--help``: the commands, the exit codes and the config groups with their options."""
+    from mu2e_ablate.config.paths import CONF_DIR
+
+    lines = [
+        "usage: mu2e-ablate [COMMAND] [key=value ...]   (also: python -m mu2e_ablate ...)",
+        "",
+        "commands:",
+        *(f"  {c.name:<10} {c.summary}" for c in COMMANDS.values()),
+        "",
+        "config groups (choose with group=option; any key can be overridden, e.g. train.timesteps=1e6):",
+    ]
+    for group in sorted(p for p in CONF_DIR.iterdir() if p.is_dir()):
+        options = sorted(f.stem for f in group.glob("*.yaml"))
+        lines.append(f"  {group.name:<10} {', '.join(options)}")
+    lines += [
+        "",
+        "exit codes: 0 done; 1 runs failed or missing (rerun to retry); 2 bad input or an",
+        "expected failure (one line, nothing changed); 130 interrupted.",
+    ]
+    return "\n".join(lines)
 
 
-@dataclass
-class SweepOutcome:
-    """Exit code of a sweep and its runs' status before and after (None if it never started)."""
-
-    code: int
-    plan: SweepPlan | None = None
-    done_before: int = 0
-    done_after: int = 0
-
-
-def run_sweep(args: list[str]) -> SweepOutcome:
-    """Validate every run of the sweep, launch it through Hydra, report; code 1 if any run failed."""
-    from mu2e_ablate.experiment.sweep import (
-        SweepMonitor,
-        ensure_pid_gains,
-        plan_sweep,
-        status_of,
-        with_default_seeds,
-    )
-
-    sweep = with_default_seeds([a for a in args if a not in ("-m", "--multirun")])
-    try:
-        plan = plan_sweep(sweep)
-    except ConfigError as err:
-        return SweepOutcome(fail(str(err)))
-    ensure_pid_gains(plan)
-    from mu2e_ablate.experiment.app import app
-
-    before = status_of(plan)
-    print(f"sweep: {len(plan.runs)} runs, {len(before.done)} already done", flush=True)
-    # Hydra's multirun bookkeeping goes to hydra.sweep.dir = <results_dir>/multirun (config.yaml).
-    with SweepMonitor(plan, enabled=sys.stderr.isatty() or "MU2E_PROGRESS" in os.environ):
-        sys.argv = [sys.argv[0], "-m", *sweep]
-        app()
-    after = status_of(plan)
-    trained = len(set(after.done) - set(before.done))
-    print(
-        f"sweep: {len(after.done)} done ({trained} trained, {len(before.done)} skipped), "
-        f"{len(after.failed)} failed, {len(after.missing)} missing",
-        flush=True,
-    )
-    code = 0
-    if after.failed or after.missing:
-        names = ", ".join(after.failed + after.missing)
-        print(f"mu2e-ablate: error: runs not done: {names} (rerun the same command to retry them)", file=sys.stderr)
-        code = 1
-    return SweepOutcome(code, plan, len(before.done), len(after.done))
-
-
-def named_sweep_command(args: list[str]) -> int:
-    """``sweep NAME [overrides]``: run what is missing of ``sweeps/NAME.yaml``, then table and figures."""
-    from mu2e_ablate.experiment.sweep import named_sweep, sweep_args
-
-    if not args or "=" in args[0]:
-        return fail("sweep needs a name: accepted a file name in sweeps/ (e.g. paper_table) or a .yaml path")
-    try:
-        spec = named_sweep(args[0])
-    except ConfigError as err:
-        return fail(str(err))
-    start = time.perf_counter()
-    outcome = run_sweep(sweep_args(spec, args[1:]))
-    if outcome.plan is None:
-        return outcome.code
-    _record_sweep_wall(args[0], outcome, time.perf_counter() - start)
-    report = report_command([a for a in args[1:] if a.startswith("results_dir=")])
-    return outcome.code or report
-
-
-def _record_sweep_wall(name: str, outcome: SweepOutcome, seconds: float) -> None:
-    """Put the sweep's wall time into the results' bench.json (also as ``..._from_empty``
-    when nothing was done before it)."""
-    from mu2e_ablate.studies.bench import write_bench
-
-    assert outcome.plan is not None
-    plan = outcome.plan
-    path = Path(plan.runs[0].results_dir) / "bench" / "bench.json"
-    figures = {
-        "wall_s": seconds, "runs": len(plan.runs), "done_before": outcome.done_before,
-        "done_after": outcome.done_after, "args": plan.args, "target_wall_s_full_paper_table": 900,
-    }
-    write_bench(path, f"sweep_{Path(name).stem}", figures)
-    if outcome.done_before == 0:
-        write_bench(path, f"sweep_{Path(name).stem}_from_empty", figures)
-
-
-def report_command(args: list[str], figures: bool = True, table: bool = True) -> int:
-    """``table`` / ``figures``: aggregate the run records under results_dir."""
-    from mu2e_ablate.config.compose import compose_run
+def _expected_errors() -> tuple[type[BaseException], ...]:
+    """Failures a user can cause and fix: reported in one line with exit code 2."""
+    from mu2e_ablate.config.schema import ConfigError
+    from mu2e_ablate.controllers.gains import GainsError
+    from mu2e_ablate.experiment.locks import RunLocked
     from mu2e_ablate.experiment.records import RecordError
+    from mu2e_ablate.studies.errors import StudyError
 
-    try:
-        # Other overrides (as passed to a sweep) are validated but only results_dir matters.
-        results_dir = compose_run([a for a in args if "," not in a])[1].results_dir
-    except ConfigError as err:
-        return fail(str(err))
-    try:
-        if table:
-            from mu2e_ablate.report.table import write_tables
+    return (UsageError, ConfigError, GainsError, RecordError, RunLocked, StudyError)
 
-            write_tables(results_dir)
-        if figures:
-            from mu2e_ablate.report.figures import write_figures
 
-            write_figures(results_dir)
-    except (RecordError, FileNotFoundError) as err:
-        return fail(str(err))
-    return 0
+def dispatch(args: list[str]) -> int:
+    """Run the command named by ``args[0]`` (``run`` when it is an override or a flag)."""
+    if args and args[0] in ("-h", "--help", "help"):
+        print(help_text())
+        return EXIT_OK
+    if args and args[0] in COMMANDS:
+        return COMMANDS[args[0]].handler(args[1:])
+    if args and not args[0].startswith("-") and "=" not in args[0]:
+        raise UsageError(f"unknown command {args[0]!r}: accepted {', '.join(COMMANDS)} or key=value overrides (--help)")
+    return COMMANDS["run"].handler(args)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    args = list(sys.argv[1:] if argv is None else argv)
+    """Entry point of ``mu2e-ablate`` and ``python -m mu2e_ablate``; returns the exit code."""
+    import torch
+
+    # One torch thread per process: parallel jobs share the cores without oversubscription.
     torch.set_num_threads(1)
-    from mu2e_ablate.config.compose import compose_run
+    args = list(sys.argv[1:] if argv is None else argv)
+    from mu2e_ablate.experiment.run import RunFailed
 
-    if args and args[0] == "sweep":
-        return named_sweep_command(args[1:])
-    if args and args[0] == "table":
-        return report_command(args[1:], figures=False)
-    if args and args[0] == "figures":
-        return report_command(args[1:], table=False)
-    if args and args[0] in COMMANDS:
-        try:
-            _, run = compose_run(args[1:])
-        except ConfigError as err:
-            return fail(str(err))
-        COMMANDS[args[0]](run)
-        return 0
-    if args and not args[0].startswith("-") and "=" not in args[0]:
-        accepted = ", ".join([*COMMANDS, *REPORT_SUBCOMMANDS])
-        return fail(f"unknown subcommand {args[0]!r}: accepted {accepted} or key=value overrides")
-    if any(a in ("-m", "--multirun") for a in args):
-        return run_sweep(args).code
-    if not any(a.startswith("-") for a in args):
-        try:
-            compose_run(args)
-        except ConfigError as err:
-            return fail(str(err))
-    from mu2e_ablate.experiment.app import app
+    expected = _expected_errors()
+    started = time.perf_counter()
+    try:
+        return dispatch(args)
+    except expected as err:
+        print(f"mu2e-ablate: error: {err}", file=sys.stderr, flush=True)
+        return EXIT_BAD_INPUT
+    except RunFailed as err:
+        print(f"mu2e-ablate: error: {err}", file=sys.stderr, flush=True)
+        return EXIT_RUNS_FAILED
+    except KeyboardInterrupt:
+        elapsed = time.perf_counter() - started
+        print(f"mu2e-ablate: interrupted after {elapsed:.0f} s; done records are kept, rerun to resume",
+              file=sys.stderr, flush=True)
+        return EXIT_INTERRUPTED
 
-    sys.argv = [sys.argv[0], *args]
-    app()
-    return 0
 
+__all__ = ["COMMANDS", "main", "help_text"]
 
 if __name__ == "__main__":
     raise SystemExit(main())

@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from mu2e_ablate.sim import load_sim_config
+from mu2e_ablate.config.presets import load_sim_config
 
 torch.set_num_threads(1)
 

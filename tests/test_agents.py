@@ -11,7 +11,6 @@ import torch
 from budgets import TINY
 from stable_baselines3 import PPO, SAC
 
-from mu2e_ablate.task import features as feat
 from mu2e_ablate.agents.build import build_model
 from mu2e_ablate.agents.controller import PolicyController
 from mu2e_ablate.agents.policies import mean_layer
@@ -22,6 +21,7 @@ from mu2e_ablate.envs import Mu2eSpillVecEnv
 from mu2e_ablate.experiment.records import REQUIRED_KEYS, read_record, run_dir
 from mu2e_ablate.experiment.run import RunFailed, execute
 from mu2e_ablate.sim import ReducedSpillModel
+from mu2e_ablate.task import features as feat
 
 EXPERIMENTS = ["ema01", "nn", "ema09", "sum", "no_act", "cd_over1", "sac", "headline"]
 
@@ -66,8 +66,8 @@ def test_pid_initialised_actor_acts_like_the_pid(tmp_path, pid_results, algo, at
     agent = PolicyController(model_of(run).policy, run.state.features)
     pid = PidController(gains)
     sim = ReducedSpillModel(run.sim)
-    from mu2e_ablate.sim.seeding import Purpose
     from mu2e_ablate.sim import Episode, draw_disturbance
+    from mu2e_ablate.sim.seeding import Purpose
 
     dist = draw_disturbance(run.sim, [Episode(0, Purpose.EVAL, i) for i in range(4)])
     state = sim.initial_state(dist)

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 import torch
 
+from mu2e_ablate.config.schema import EmaReward, SumReward
 from mu2e_ablate.task import features as feat
-from mu2e_ablate.config.schema import RewardConfig
 from mu2e_ablate.task.metrics import band_variance_shares, sdf, vs_noise, vs_pid
 from mu2e_ablate.task.rewards import initial_reward, reward_step
 
@@ -38,7 +38,7 @@ def test_features_follow_their_definitions():
 
 def test_ema_and_sum_rewards():
     errors = torch.tensor([[0.5], [-0.2], [0.1]], dtype=torch.float64)
-    for cfg in (RewardConfig("ema", 0.3), RewardConfig("sum", 0.5)):
+    for cfg in (EmaReward(alpha=0.3), SumReward()):
         state, got = initial_reward(1, torch.float64), []
         for e in errors:
             state, r = reward_step(cfg, state, e)

@@ -4,9 +4,10 @@ from __future__ import annotations
 
 import torch
 
+from mu2e_ablate.config.presets import load_sim_config
 from mu2e_ablate.controllers.tuning import mean_sdf_of_gains
+from mu2e_ablate.sim import Episode, ReducedSpillModel, draw_disturbance
 from mu2e_ablate.sim.seeding import Purpose
-from mu2e_ablate.sim import Episode, ReducedSpillModel, draw_disturbance, load_sim_config
 
 
 def test_autograd_gradient_of_sdf_wrt_kp_matches_central_difference():

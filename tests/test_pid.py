@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from mu2e_ablate.task.closed_loop import unregulated
 from mu2e_ablate.config.compose import compose_run
-from mu2e_ablate.controllers.gains import gains_path, tuned_gains
-from mu2e_ablate.controllers.pid import PidController, read_gains
+from mu2e_ablate.controllers.gains import gains_path, read_gains, tuned_gains
+from mu2e_ablate.controllers.pid import PidController
+from mu2e_ablate.task.closed_loop import unregulated
 from mu2e_ablate.task.evaluate import heldout_sdf
 
 

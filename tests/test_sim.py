@@ -6,10 +6,11 @@ import numpy as np
 import pytest
 import torch
 
+from mu2e_ablate.config.presets import load_sim_config
+from mu2e_ablate.sim import Episode, ReducedSpillModel, draw_disturbance
+from mu2e_ablate.sim.seeding import Purpose
 from mu2e_ablate.task.closed_loop import run_closed_loop, unregulated
 from mu2e_ablate.task.evaluate import heldout_sdf, simulate
-from mu2e_ablate.sim.seeding import Purpose
-from mu2e_ablate.sim import Episode, ReducedSpillModel, draw_disturbance, load_sim_config
 
 
 def test_spill_is_flat_without_ripple_and_noise():

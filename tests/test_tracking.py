@@ -12,11 +12,12 @@ import numpy as np
 import pytest
 
 import mu2e_ablate  # noqa: F401
+from mu2e_ablate.config.presets import load_sim_config
+from mu2e_ablate.sim import Episode
+from mu2e_ablate.sim.seeding import Purpose
+from mu2e_ablate.sim.tracking import fit_triangle_factor, one_turn
 from mu2e_ablate.task.closed_loop import unregulated
 from mu2e_ablate.task.evaluate import simulate
-from mu2e_ablate.sim.seeding import Purpose
-from mu2e_ablate.sim import Episode, load_sim_config
-from mu2e_ablate.sim.tracking import fit_triangle_factor, one_turn
 
 
 def test_small_amplitudes_rotate_by_the_tune():

@@ -14,7 +14,7 @@ from mu2e_ablate.agents.policies import (
     NeuralizedPidSacPolicy,
     pid_feature_weights,
 )
-from mu2e_ablate.config.schema import RunConfig
+from mu2e_ablate.config.schema import MlpPolicy, PidPolicy, PpoConfig, RunConfig
 from mu2e_ablate.controllers.pid import PidGains
 
 ALGORITHMS: dict[str, type[BaseAlgorithm]] = {"ppo": PPO, "sac": SAC}
@@ -24,7 +24,7 @@ def policy_spec(run: RunConfig, gains: PidGains | None) -> tuple[Any, dict[str, 
     """(policy class or name, policy_kwargs) for the run's algorithm and actor."""
     critic = list(run.policy.critic_hidden)
     algo = run.algo.name
-    if run.policy.kind == "pid":
+    if isinstance(run.policy, PidPolicy):
         weights = None
         if run.policy.init == "pid":
             if gains is None:
@@ -35,6 +35,7 @@ def policy_spec(run: RunConfig, gains: PidGains | None) -> tuple[Any, dict[str, 
             return NeuralizedPidPolicy, kwargs
         kwargs = dict(net_arch=dict(pi=[], qf=critic), initial_weights=weights, log_std_init=run.policy.log_std_init)
         return NeuralizedPidSacPolicy, kwargs
+    assert isinstance(run.policy, MlpPolicy)
     actor = list(run.policy.actor_hidden)
     if algo == "ppo":
         return "MlpPolicy", dict(net_arch=dict(pi=actor, vf=critic), log_std_init=run.policy.log_std_init, activation_fn=torch.nn.Tanh)
@@ -50,7 +51,7 @@ def build_model(run: RunConfig, env: VecEnv, gains: PidGains | None, tensorboard
         policy_kwargs=policy_kwargs, device="cpu", verbose=0, tensorboard_log=tensorboard_log,
         use_sde=run.policy.sde, sde_sample_freq=run.policy.sde_sample_freq,
     )
-    if a.name == "ppo":
+    if isinstance(a, PpoConfig):
         return PPO(
             n_steps=a.n_steps, batch_size=a.batch_size, n_epochs=a.n_epochs, gae_lambda=a.gae_lambda,
             clip_range=a.clip_range, ent_coef=a.ent_coef, **common,

@@ -18,12 +18,13 @@ from stable_baselines3.common.callbacks import BaseCallback, CallbackList
 
 from mu2e_ablate.agents.build import build_model
 from mu2e_ablate.agents.controller import PolicyController
-from mu2e_ablate.task.closed_loop import run_closed_loop
 from mu2e_ablate.config.schema import RunConfig
 from mu2e_ablate.controllers.pid import PidGains
 from mu2e_ablate.envs import Mu2eSpillVecEnv
+from mu2e_ablate.sim import Episode, draw_disturbance, make_model
 from mu2e_ablate.sim.seeding import Purpose
-from mu2e_ablate.sim import Episode, ReducedSpillModel, draw_disturbance
+from mu2e_ablate.task.closed_loop import run_closed_loop
+from mu2e_ablate.util.progress import Progress
 
 
 @dataclass
@@ -41,7 +42,8 @@ class LearningCurve(BaseCallback):
         super().__init__()
         self.run = run
         self.every = every
-        self.model_sim = ReducedSpillModel(run.sim)
+        # The run's own backend: a tracking run's curve is scored on tracked spills too.
+        self.model_sim = make_model(run.sim)
         episodes = [Episode(run.seed, Purpose.CURVE, i) for i in range(run.train.curve_episodes)]
         self.disturbance = draw_disturbance(run.sim, episodes)
         self.points: list[tuple[int, float]] = []
@@ -99,8 +101,8 @@ class ActorWarmup(BaseCallback):
         self.frozen = frozen
 
     def _on_training_start(self) -> None:
-        if self.steps > 0:
-            self._set(True)
+        # learn() may be called in chunks (Optuna trials): freeze only while in the warm-up.
+        self._set(self.num_timesteps < self.steps)
 
     def _on_step(self) -> bool:
         if self.frozen and self.num_timesteps >= self.steps:
@@ -108,16 +110,58 @@ class ActorWarmup(BaseCallback):
         return True
 
 
-def train_agent(run: RunConfig, gains: PidGains | None, directory: Path) -> TrainingResult:
-    """Train the run's agent; returns the model, its learning curve and the wall time."""
-    env = Mu2eSpillVecEnv(
+class TrainingProgress(BaseCallback):
+    """Progress of the env-steps of one training (``util.progress``: a bar or log lines)."""
+
+    def __init__(self, total: int, desc: str, enabled: bool) -> None:
+        super().__init__()
+        self.bar = Progress(total, desc, enabled)
+
+    def _on_step(self) -> bool:
+        self.bar.set(int(self.num_timesteps))
+        return True
+
+    def _on_training_end(self) -> None:
+        self.bar.close()
+
+
+def make_training_env(run: RunConfig) -> Mu2eSpillVecEnv:
+    """The batched training env of a run: B spills of setting ``run.seed``, training stream."""
+    return Mu2eSpillVecEnv(
         run.sim, run.state, run.reward, setting_seed=run.seed, num_envs=run.train.spills,
         purpose=Purpose.TRAIN, episode_reuse=run.train.episode_reuse,
     )
-    tensorboard_log = str(directory / "tensorboard") if run.logger == "tensorboard" else None
+
+
+@dataclass
+class TrainingSession:
+    """An agent ready to learn, with the callbacks every training of the project uses."""
+
+    model: BaseAlgorithm
+    curve: LearningCurve
+    callbacks: CallbackList
+
+    def learn(self, timesteps: int) -> None:
+        """Train for ``timesteps`` more env-steps (the count continues across calls)."""
+        self.model.learn(total_timesteps=timesteps, callback=self.callbacks, reset_num_timesteps=False)
+
+
+def start_training(run: RunConfig, gains: PidGains | None, directory: Path | None = None,
+                   show_progress: bool = False) -> TrainingSession:
+    """Model, learning curve, actor warm-up and progress of the run's agent, nothing trained yet."""
+    env = make_training_env(run)
+    tensorboard_log = str(directory / "tensorboard") if directory is not None and run.logger == "tensorboard" else None
     model = build_model(run, env, gains, tensorboard_log)
     curve = LearningCurve(run, run.train.curve_every)
-    callbacks = CallbackList([curve, ActorWarmup(run.train.actor_warmup)])
+    callbacks: list[BaseCallback] = [curve, ActorWarmup(run.train.actor_warmup)]
+    if show_progress:
+        callbacks.append(TrainingProgress(run.train.timesteps, f"train {run.algo.name} seed {run.seed}", True))
+    return TrainingSession(model, curve, CallbackList(callbacks))
+
+
+def train_agent(run: RunConfig, gains: PidGains | None, directory: Path) -> TrainingResult:
+    """Train the run's agent; returns the model, its learning curve and the wall time."""
+    session = start_training(run, gains, directory, show_progress=run.train.progress_bar)
     start = time.perf_counter()
-    model.learn(total_timesteps=run.train.timesteps, callback=callbacks, progress_bar=run.train.progress_bar)
-    return TrainingResult(model, curve.points, time.perf_counter() - start)
+    session.learn(run.train.timesteps)
+    return TrainingResult(session.model, session.curve.points, time.perf_counter() - start)

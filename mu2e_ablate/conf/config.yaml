@@ -1,4 +1,4 @@
-# mu2e-ablate: one run. Every key is typed and documented in mu2e_ablate/config.py.
+# mu2e-ablate: one run. Every key is typed and documented in mu2e_ablate/config/schema.py.
 defaults:
   - run_schema          # the typed schema (ConfigStore): unknown keys fail at compose time
   - sim: mu2e           # simulator preset: mu2e | pathological
@@ -9,13 +9,18 @@ defaults:
   - pid: gradient       # PID baseline gains: gradient (tuned through the simulator) | optuna
   - experiment: null            # a table row: ema01 | nn | ema09 | sum | no_act | cd_over1 | sac | headline
   - override hydra/launcher: joblib   # multirun: one job per core (hydra.launcher.n_jobs=N); submitit_slurm for SLURM
+  # Hydra configures no logging of its own: no log file, Python's default (warnings to stderr).
+  # (Overriding hydra.job_logging keys would merge into Hydra's default, whose file handler
+  # would survive and write <cwd>/<job>.log.)
+  - override hydra/job_logging: none
+  - override hydra/hydra_logging: none
   - _self_
 
 seed: 0                 # setting seed of the run (ripple spectrum) and training seed
 results_dir: results    # everything a run writes goes below this directory
 logger: none            # none | tensorboard
 
-# Hydra writes nothing of its own: no output dir, no log file, no working-dir change.
+# Hydra writes nothing of its own into the working directory: no output dir, no working-dir change.
 hydra:
   run:
     dir: .
@@ -25,11 +30,3 @@ hydra:
   output_subdir: null
   job:
     chdir: false
-  job_logging:
-    version: 1
-    root:
-      level: WARNING
-  hydra_logging:
-    version: 1
-    root:
-      level: WARNING

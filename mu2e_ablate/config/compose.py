@@ -15,32 +15,48 @@ from collections.abc import Sequence
 from hydra import compose, initialize_config_dir
 from hydra.core.global_hydra import GlobalHydra
 from hydra.errors import ConfigCompositionException, MissingConfigException
-from omegaconf import DictConfig
+from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
-from mu2e_ablate.config.schema import ConfigError, RunConfig, register_configs, to_run_config
 from mu2e_ablate.config.paths import CONF_DIR
+from mu2e_ablate.config.schema import ConfigError, RunConfig, register_configs, to_run_config
 
 
-def _field_types(path: str) -> dict[str, str]:
-    """Field name -> type name of the schema node at dotted ``path`` ("" = top level)."""
-    node: type = RunConfig
+def _schema_at(path: str, cfg: DictConfig | None) -> type | None:
+    """The dataclass behind the config node at dotted ``path`` ("" = top level): taken from
+    the composed ``cfg`` where given (option groups hold their option's schema), else from
+    the type hints of ``RunConfig``."""
+    if cfg is not None:
+        node = OmegaConf.select(cfg, path) if path else cfg
+        if isinstance(node, DictConfig):
+            schema = OmegaConf.get_type(node)
+            if isinstance(schema, type) and dataclasses.is_dataclass(schema):
+                return schema
+    node_type: type = RunConfig
     for part in [p for p in path.split(".") if p]:
-        hints = typing.get_type_hints(node) if dataclasses.is_dataclass(node) else {}
-        if part not in hints:
-            return {}
-        node = hints[part]
-    if not dataclasses.is_dataclass(node):
+        hints = typing.get_type_hints(node_type) if dataclasses.is_dataclass(node_type) else {}
+        if part not in hints or not isinstance(hints[part], type):
+            return None
+        node_type = hints[part]
+    return node_type if dataclasses.is_dataclass(node_type) else None
+
+
+def _field_types(path: str, cfg: DictConfig | None = None) -> dict[str, str]:
+    """Field name -> type name of the schema node at dotted ``path``."""
+    schema = _schema_at(path, cfg)
+    if schema is None:
         return {}
-    return {
-        name: getattr(hint, "__name__", str(hint))
-        for name, hint in typing.get_type_hints(node).items()
-    }
+    return {name: getattr(hint, "__name__", str(hint)) for name, hint in typing.get_type_hints(schema).items()}
 
 
-def _keys_under(path: str) -> list[str]:
-    """Field names of the schema node at dotted ``path``."""
-    return sorted(_field_types(path))
+def _compose_without(overrides: Sequence[str], key: str) -> DictConfig | None:
+    """The config composed without the overrides of ``key`` (to tell what it accepts)."""
+    rest = [o for o in overrides if o.split("=")[0].lstrip("+~") != key]
+    try:
+        with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
+            return compose("config", overrides=rest)
+    except Exception:
+        return None
 
 
 def explain(err: Exception, overrides: Sequence[str]) -> ConfigError:
@@ -56,7 +72,10 @@ def explain(err: Exception, overrides: Sequence[str]) -> ConfigError:
     if message.startswith("Could not override '"):
         key = message.split("'")[1]
         parent = key.rpartition(".")[0]
-        accepted = _keys_under(parent)
+        accepted = sorted(_field_types(parent, _compose_without(overrides, key)))
+        while parent and not accepted:  # 'foo.bar' with no node 'foo': name the nearest real node
+            parent = parent.rpartition(".")[0]
+            accepted = sorted(_field_types(parent))
         where = f"under '{parent}'" if parent else "at the top level"
         return ConfigError(f"unknown config key '{key}': accepted keys {where}: {', '.join(accepted)}")
     cause = err.__cause__
@@ -64,7 +83,7 @@ def explain(err: Exception, overrides: Sequence[str]) -> ConfigError:
         override = message.removeprefix("Error merging override ")
         key = override.split("=")[0].lstrip("+~")
         parent, _, leaf = key.rpartition(".")
-        expected = _field_types(parent).get(leaf)
+        expected = _field_types(parent, _compose_without(overrides, key)).get(leaf)
         accepted = f"a value of type {expected}" if expected else "a value of the schema's type"
         return ConfigError(f"{override} is invalid: accepted {accepted}")
     if isinstance(cause, OmegaConfBaseException):

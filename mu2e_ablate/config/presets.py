@@ -1,14 +1,56 @@
-"""Named state-feature sets of ``conf/state/*.yaml``, readable without Hydra."""
+"""Named presets of ``conf/sim`` and ``conf/state``, readable without Hydra (the gymnasium
+env and the tests build configs from them; composing inside a running Hydra job would
+reset Hydra's global state)."""
 
 from __future__ import annotations
 
+from pathlib import Path
+from typing import Any
+
 from omegaconf import OmegaConf
 
-from mu2e_ablate.config.schema import ConfigError, StateConfig
 from mu2e_ablate.config.paths import CONF_DIR
+from mu2e_ablate.config.schema import ConfigError, SimConfig, StateConfig
+
+
+def available_presets() -> list[str]:
+    """Names of the ``conf/sim/*.yaml`` presets."""
+    return sorted(p.stem for p in (CONF_DIR / "sim").glob("*.yaml"))
+
+
+def _load_preset(name: str) -> dict[str, Any]:
+    path = CONF_DIR / "sim" / f"{name}.yaml"
+    if not path.is_file():
+        raise ConfigError(f"sim preset {name!r} is unknown: accepted {available_presets()}")
+    node = OmegaConf.to_container(OmegaConf.load(path))
+    assert isinstance(node, dict)
+    merged: dict[str, Any] = {}
+    own = {k: v for k, v in node.items() if k != "defaults"}
+    # Hydra-style defaults list within the group: base presets first, then _self_.
+    for entry in node.get("defaults", ["_self_"]):
+        if entry == "_self_":
+            merged.update(own)
+        else:
+            merged.update(_load_preset(Path(str(entry)).name))
+    if "_self_" not in node.get("defaults", ["_self_"]):
+        merged.update(own)
+    return merged
+
+
+def load_sim_config(preset: str = "mu2e", **overrides: Any) -> SimConfig:
+    """The ``SimConfig`` of a preset, with keyword overrides, validated."""
+    values = _load_preset(preset)
+    unknown = set(overrides) - set(SimConfig.__dataclass_fields__)
+    if unknown:
+        raise ConfigError(
+            f"sim keys {sorted(unknown)} are unknown: accepted {sorted(SimConfig.__dataclass_fields__)}"
+        )
+    values.update(overrides)
+    return SimConfig(**values)
 
 
 def available_states() -> list[str]:
+    """Names of the ``conf/state/*.yaml`` presets."""
     return sorted(p.stem for p in (CONF_DIR / "state").glob("*.yaml"))
 
 
@@ -22,5 +64,5 @@ def resolve_state(state: str | list[str] | StateConfig) -> StateConfig:
             raise ConfigError(f"state={state!r} is unknown: accepted {available_states()}")
         node = OmegaConf.to_container(OmegaConf.load(path))
         assert isinstance(node, dict)
-        return StateConfig(name=str(node.get("name", state)), features=list(node["features"]))
+        return StateConfig(**{str(k): v for k, v in node.items() if k != "defaults"})
     return StateConfig(name="custom", features=list(state))

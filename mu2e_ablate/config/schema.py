@@ -9,6 +9,7 @@ when a composed config is turned into these objects (``to_run_config``); they ra
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 from typing import Any
@@ -176,20 +177,6 @@ class StateConfig:
 
 
 @dataclass
-class RewardConfig:
-    """Per-step reward (see ``mu2e_ablate.task.rewards``)."""
-
-    kind: str = "ema"
-    """``ema``: reward -EMA_t of |e|; ``sum``: reward minus the running sum of |e|."""
-    alpha: float = 0.5
-    """EMA weight of the newest |e| (``ema`` only), in [0, 1]."""
-
-    def __post_init__(self) -> None:
-        _require(self.kind in ("ema", "sum"), "reward.kind", "one of: ema, sum", self.kind)
-        _require(0.0 <= self.alpha <= 1.0, "reward.alpha", "a value in [0, 1]", self.alpha)
-
-
-@dataclass
 class EvalConfig:
     """Held-out evaluation."""
 
@@ -238,15 +225,38 @@ class PidConfig:
 
 
 @dataclass
-class PolicyConfig:
-    """Actor of the RL agent (see ``mu2e_ablate.agents.policies``)."""
+class EmaReward:
+    """Reward ``-EMA_t``, ``EMA_t = alpha |e_t| + (1 - alpha) EMA_{t-1}`` (see ``task.rewards``)."""
 
-    kind: str = "pid"
-    """``pid``: neuralized PID, one linear layer a = K . features + b; ``nn``: MLP actor."""
-    init: str = "pid"
-    """Initial actor weights of the ``pid`` policy: ``pid`` (the tuned PID gains) or ``zero``."""
-    actor_hidden: list[int] = field(default_factory=lambda: [64, 64])
-    """Hidden layers of the ``nn`` actor (ignored by ``pid``)."""
+    kind: str = "ema"
+    """Discriminator of the reward group."""
+    alpha: float = 0.5
+    """EMA weight of the newest |e|, in [0, 1]."""
+
+    def __post_init__(self) -> None:
+        _require(self.kind == "ema", "reward.kind", "ema for this schema", self.kind)
+        _require(0.0 <= self.alpha <= 1.0, "reward.alpha", "a value in [0, 1]", self.alpha)
+
+
+@dataclass
+class SumReward:
+    """Reward minus the running sum of |e| (see ``task.rewards``); it has no parameter."""
+
+    kind: str = "sum"
+    """Discriminator of the reward group."""
+
+    def __post_init__(self) -> None:
+        _require(self.kind == "sum", "reward.kind", "sum for this schema", self.kind)
+
+
+RewardConfig = EmaReward | SumReward
+"""A reward option: the schema named by ``reward.kind``."""
+
+
+@dataclass
+class _ActorCritic:
+    """Fields every actor shares: the critic and the exploration noise."""
+
     critic_hidden: list[int] = field(default_factory=lambda: [64, 64])
     """Hidden layers of the critic (value function for PPO, Q-functions for SAC)."""
     log_std_init: float = -2.5
@@ -258,53 +268,73 @@ class PolicyConfig:
     sde_sample_freq: int = -1
     """Steps between redraws of W_noise (-1: once per rollout, i.e. per spill with PPO)."""
 
-    def __post_init__(self) -> None:
-        _require(self.kind in ("pid", "nn"), "policy.kind", "one of: pid, nn", self.kind)
-        _require(self.init in ("pid", "zero"), "policy.init", "one of: pid, zero", self.init)
-        _require(all(h >= 1 for h in self.actor_hidden), "policy.actor_hidden", "layer widths >= 1", list(self.actor_hidden))
-        _require(len(self.critic_hidden) >= 1 and all(h >= 1 for h in self.critic_hidden), "policy.critic_hidden", "a non-empty list of widths >= 1", list(self.critic_hidden))
+    def _check_common(self) -> None:
+        widths = list(self.critic_hidden)
+        _require(len(widths) >= 1 and all(h >= 1 for h in widths), "policy.critic_hidden", "a non-empty list of widths >= 1", widths)
         _require(math.isfinite(self.log_std_init), "policy.log_std_init", "a finite value", self.log_std_init)
 
 
 @dataclass
-class AlgoConfig:
-    """RL algorithm from stable-baselines3 and its settings (each used by the named algorithm)."""
+class PidPolicy(_ActorCritic):
+    """Neuralized PID: the actor is one linear layer over the state features, a = K . f + b."""
+
+    kind: str = "pid"
+    """Discriminator of the policy group."""
+    init: str = "pid"
+    """Initial actor weights: ``pid`` (the tuned PID gains; other features 0) or ``zero``."""
+
+    def __post_init__(self) -> None:
+        _require(self.kind == "pid", "policy.kind", "pid for this schema", self.kind)
+        _require(self.init in ("pid", "zero"), "policy.init", "one of: pid, zero", self.init)
+        self._check_common()
+
+
+@dataclass
+class MlpPolicy(_ActorCritic):
+    """MLP actor over the state features (tanh hidden units with PPO, ReLU with SAC: SB3's
+    defaults for each), randomly initialised."""
+
+    kind: str = "nn"
+    """Discriminator of the policy group."""
+    actor_hidden: list[int] = field(default_factory=lambda: [64, 64])
+    """Hidden layers of the actor."""
+
+    def __post_init__(self) -> None:
+        _require(self.kind == "nn", "policy.kind", "nn for this schema", self.kind)
+        widths = list(self.actor_hidden)
+        _require(len(widths) >= 1 and all(h >= 1 for h in widths), "policy.actor_hidden", "a non-empty list of widths >= 1", widths)
+        self._check_common()
+
+
+PolicyConfig = PidPolicy | MlpPolicy
+"""A policy option: the schema named by ``policy.kind``."""
+
+
+@dataclass
+class PpoConfig:
+    """PPO from stable-baselines3. One rollout = ``n_steps`` steps of each of the B spills."""
 
     name: str = "ppo"
-    """``ppo`` or ``sac``."""
+    """Discriminator of the algo group."""
     learning_rate: float = 1e-4
     """Adam learning rate (the paper's 1e-4)."""
     gamma: float = 0.99
     """Discount factor per control step."""
     n_steps: int = 430
-    """PPO: steps per env per rollout (430 = one spill per env)."""
+    """Steps per env per rollout (430 = one spill per env)."""
     batch_size: int = 1720
-    """Minibatch size (PPO: of the rollout; SAC: of the replay buffer)."""
+    """Minibatch size of the rollout."""
     n_epochs: int = 10
-    """PPO: passes over each rollout."""
+    """Passes over each rollout."""
     gae_lambda: float = 0.95
-    """PPO: GAE lambda."""
+    """GAE lambda."""
     clip_range: float = 0.2
-    """PPO: policy-ratio clip."""
+    """Policy-ratio clip."""
     ent_coef: float = 0.0
-    """PPO: entropy coefficient. SAC: initial value of its automatically tuned coefficient
-    (SB3 starts at 1.0, which next to rewards of ~-0.4 per step swamps the reward)."""
-    buffer_size: int = 300000
-    """SAC: replay buffer size [transitions]."""
-    learning_starts: int = 4300
-    """SAC: transitions collected before learning starts."""
-    tau: float = 0.005
-    """SAC: target-network soft-update coefficient."""
-    train_freq: int = 1
-    """SAC: vec-env steps between updates."""
-    gradient_steps: int = 4
-    """SAC: gradient steps per update."""
-    target_entropy: float = -4.0
-    """SAC: entropy target of the automatic entropy tuning [nats]; SB3's default -dim(A) = -1
-    asks for a command noise of ~0.1, which alone ruins the spill."""
+    """Entropy coefficient."""
 
     def __post_init__(self) -> None:
-        _require(self.name in ("ppo", "sac"), "algo.name", "one of: ppo, sac", self.name)
+        _require(self.name == "ppo", "algo.name", "ppo for this schema", self.name)
         _require(self.learning_rate > 0, "algo.learning_rate", "a value > 0", self.learning_rate)
         _require(0 < self.gamma <= 1, "algo.gamma", "a value in (0, 1]", self.gamma)
         _require(self.n_steps >= 1, "algo.n_steps", "an integer >= 1", self.n_steps)
@@ -313,13 +343,53 @@ class AlgoConfig:
         _require(0 <= self.gae_lambda <= 1, "algo.gae_lambda", "a value in [0, 1]", self.gae_lambda)
         _require(self.clip_range > 0, "algo.clip_range", "a value > 0", self.clip_range)
         _require(self.ent_coef >= 0, "algo.ent_coef", "a value >= 0", self.ent_coef)
-        if self.name == "sac":
-            _require(self.ent_coef > 0, "algo.ent_coef", "a value > 0 for SAC (initial entropy coefficient)", self.ent_coef)
+
+
+@dataclass
+class SacConfig:
+    """SAC from stable-baselines3 with the entropy coefficient tuned automatically."""
+
+    name: str = "sac"
+    """Discriminator of the algo group."""
+    learning_rate: float = 1e-4
+    """Adam learning rate."""
+    gamma: float = 0.99
+    """Discount factor per control step."""
+    batch_size: int = 256
+    """Minibatch size of the replay buffer."""
+    buffer_size: int = 300000
+    """Replay buffer size [transitions]."""
+    learning_starts: int = 4300
+    """Transitions collected before learning starts."""
+    tau: float = 0.005
+    """Target-network soft-update coefficient."""
+    train_freq: int = 1
+    """Vec-env steps between updates."""
+    gradient_steps: int = 4
+    """Gradient steps per update."""
+    target_entropy: float = -4.0
+    """Entropy target of the automatic entropy tuning [nats]; SB3's default -dim(A) = -1
+    asks for a command noise of ~0.1, which alone ruins the spill."""
+    ent_coef: float = 1e-3
+    """Initial value of the automatically tuned entropy coefficient (SB3 starts at 1.0,
+    which next to rewards of ~-0.4 per step swamps the reward)."""
+
+    def __post_init__(self) -> None:
+        _require(self.name == "sac", "algo.name", "sac for this schema", self.name)
+        _require(self.learning_rate > 0, "algo.learning_rate", "a value > 0", self.learning_rate)
+        _require(0 < self.gamma <= 1, "algo.gamma", "a value in (0, 1]", self.gamma)
+        _require(self.batch_size >= 2, "algo.batch_size", "an integer >= 2", self.batch_size)
         _require(self.buffer_size >= 1, "algo.buffer_size", "an integer >= 1", self.buffer_size)
         _require(self.learning_starts >= 0, "algo.learning_starts", "an integer >= 0", self.learning_starts)
         _require(0 < self.tau <= 1, "algo.tau", "a value in (0, 1]", self.tau)
         _require(self.train_freq >= 1, "algo.train_freq", "an integer >= 1", self.train_freq)
         _require(self.gradient_steps >= 1, "algo.gradient_steps", "an integer >= 1", self.gradient_steps)
+        _require(math.isfinite(self.target_entropy), "algo.target_entropy", "a finite value [nats]", self.target_entropy)
+        _require(self.ent_coef > 0, "algo.ent_coef", "a value > 0 (initial entropy coefficient)", self.ent_coef)
+
+
+AlgoConfig = PpoConfig | SacConfig
+"""An algo option: the schema named by ``algo.name``."""
 
 
 @dataclass
@@ -412,13 +482,20 @@ class ValidateConfig:
 
 @dataclass
 class RunConfig:
-    """Top-level schema of ``conf/config.yaml``."""
+    """Top-level schema of ``conf/config.yaml``.
+
+    ``reward``, ``policy`` and ``algo`` hold the schema of the chosen option (``EmaReward``
+    or ``SumReward``, ``PidPolicy`` or ``MlpPolicy``, ``PpoConfig`` or ``SacConfig``): each
+    group YAML names its schema in its defaults list, so a key the option does not read is
+    rejected at compose time and never enters the run's identity. OmegaConf has no unions
+    of structured types, hence ``Any`` here; ``to_run_config`` builds the typed object.
+    """
 
     sim: SimConfig = MISSING
     state: StateConfig = MISSING
-    reward: RewardConfig = MISSING
-    policy: PolicyConfig = MISSING
-    algo: AlgoConfig = MISSING
+    reward: Any = MISSING
+    policy: Any = MISSING
+    algo: Any = MISSING
     train: TrainConfig = field(default_factory=TrainConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
     pid: PidConfig = MISSING
@@ -430,24 +507,38 @@ class RunConfig:
     """Root of everything a run writes."""
     logger: str = "none"
     """Training logger: ``none`` or ``tensorboard`` (event files under the run directory)."""
+    row: str = ""
+    """Table row the run belongs to, set by ``conf/experiment/<row>.yaml``; a label for the
+    table, not part of the run's identity."""
 
     def __post_init__(self) -> None:
         _require(self.seed >= 0, "seed", "an integer >= 0", self.seed)
         _require(self.logger in ("none", "tensorboard"), "logger", "one of: none, tensorboard", self.logger)
+        _require(bool(self.results_dir.strip()), "results_dir", "a non-empty directory path", self.results_dir)
+
+
+GROUP_OPTIONS: dict[str, tuple[str, dict[str, type]]] = {
+    "reward": ("kind", {"ema": EmaReward, "sum": SumReward}),
+    "policy": ("kind", {"pid": PidPolicy, "nn": MlpPolicy}),
+    "algo": ("name", {"ppo": PpoConfig, "sac": SacConfig}),
+}
+"""Groups with one schema per option: group -> (discriminator key, option -> schema)."""
 
 
 def register_configs() -> None:
     """Store the schemas so YAML files are validated against them at compose time."""
     cs = ConfigStore.instance()
     cs.store(name="run_schema", node=RunConfig)
+    for group, (_, options) in GROUP_OPTIONS.items():
+        for option, schema in options.items():
+            cs.store(group=group, name=f"{option}_schema", node=schema)
 
 
-def to_run_config(cfg: DictConfig) -> RunConfig:
-    """Turn a composed config into typed objects, running every range check."""
+def _build(schema: type, values: dict[str, Any]) -> Any:
+    """``schema`` filled with ``values`` through OmegaConf (type conversion, unknown keys
+    rejected), then instantiated, which runs its range checks."""
     try:
-        # Merging onto a fresh schema rejects keys added with "+key=..." as well.
-        plain = {k: v for k, v in OmegaConf.to_container(cfg, resolve=True).items() if k != "hydra"}
-        obj = OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(RunConfig), plain))
+        return OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(schema), values))
     except ConfigError:
         raise
     except Exception as err:  # omegaconf wraps __post_init__ errors
@@ -455,5 +546,22 @@ def to_run_config(cfg: DictConfig) -> RunConfig:
         if isinstance(cause, ConfigError):
             raise cause from None
         raise ConfigError(str(err).splitlines()[0]) from None
-    assert isinstance(obj, RunConfig)
-    return obj
+
+
+def to_run_config(cfg: DictConfig | dict[str, Any]) -> RunConfig:
+    """Turn a composed config (or its plain-dict form) into typed objects, running every range check."""
+    container = cfg if isinstance(cfg, dict) else OmegaConf.to_container(cfg, resolve=True)
+    assert isinstance(container, dict)
+    plain = {str(k): v for k, v in container.items() if k != "hydra"}
+    typed: dict[str, Any] = {}
+    for group, (key, options) in GROUP_OPTIONS.items():
+        node = plain.pop(group, None)
+        if not isinstance(node, dict):
+            raise ConfigError(f"{group} is missing: accepted {group}={{{','.join(options)}}}")
+        choice = node.get(key)
+        if choice not in options:
+            raise ConfigError(f"{group}.{key}={choice!r} is invalid: accepted one of: {', '.join(options)}")
+        typed[group] = _build(options[choice], node)
+    # The option groups are typed above; an empty placeholder fills RunConfig's Any fields.
+    run = _build(RunConfig, {**plain, **{group: {} for group in GROUP_OPTIONS}})
+    return dataclasses.replace(run, **typed)

@@ -1,18 +1,35 @@
-"""The tuned PID baseline of a run: find its gains file, or tune and write it."""
+"""Gains files of the tuned PID baseline, keyed by the simulator they were tuned on.
+
+A gains file holds the gains and how they were found, with the hash of the simulator
+config (``sim_hash``). Every read checks that hash against the run's simulator, so gains
+tuned on one preset are never used on another: ``pid=gradient`` files are named by the hash
+(``<results_dir>/pid/<sim.name>-<sim_hash>.yaml``, tuned on first use), and a named file
+(``pid=optuna``'s study result, or ``pid.gains_file=PATH``) is refused with one line when
+its hash differs.
+"""
 
 from __future__ import annotations
 
 from dataclasses import asdict
 from pathlib import Path
+from typing import Any
+
+import yaml
 
 from mu2e_ablate.config.schema import RunConfig, SimConfig
-from mu2e_ablate.controllers.pid import PidGains, read_gains, write_gains
+from mu2e_ablate.controllers.pid import PidGains
 from mu2e_ablate.controllers.tuning import tune_pid_gradient
+from mu2e_ablate.util.atomic import write_text_atomic
 from mu2e_ablate.util.progress import progress_bar
 from mu2e_ablate.util.provenance import stable_hash, utc_now, versions
 
 
+class GainsError(ValueError):
+    """A gains file is missing, corrupt or tuned for another simulator (one-line message)."""
+
+
 def sim_hash(sim: SimConfig) -> str:
+    """10-hex-digit hash of a simulator config: gains files are valid for this hash only."""
     return stable_hash(asdict(sim), 10)
 
 
@@ -23,7 +40,34 @@ def gains_path(run: RunConfig) -> Path:
     return Path(run.results_dir) / "pid" / f"{run.sim.name}-{sim_hash(run.sim)}.yaml"
 
 
-def tune_and_write(run: RunConfig, show_progress: bool = True) -> tuple[PidGains, dict]:
+def write_gains(path: Path, gains: PidGains, meta: dict[str, Any]) -> None:
+    """Write a gains file atomically (temp file + rename)."""
+    write_text_atomic(path, yaml.safe_dump({"gains": asdict(gains), **meta}, sort_keys=False))
+
+
+def read_gains(path: Path, sim: SimConfig | None = None) -> tuple[PidGains, dict[str, Any]]:
+    """Read a gains file; with ``sim``, refuse one tuned for another simulator.
+
+    Raises:
+        GainsError: the file is missing, corrupt, or its ``sim_hash`` is not ``sim``'s.
+    """
+    if not path.is_file():
+        raise GainsError(f"PID gains file {path} does not exist: run the study that writes it (make tune) or use pid=gradient")
+    try:
+        data = yaml.safe_load(path.read_text())
+        gains = PidGains(**{k: float(data["gains"][k]) for k in ("kp", "ki", "kd")})
+    except Exception as err:
+        raise GainsError(f"PID gains file {path} is corrupt ({type(err).__name__}); delete it and tune again") from None
+    if sim is not None and data.get("sim_hash") != sim_hash(sim):
+        tuned_for = (data.get("sim") or {}).get("name", "an unknown simulator")
+        raise GainsError(
+            f"PID gains file {path} was tuned for another simulator ({tuned_for}, hash {data.get('sim_hash')}; "
+            f"this run: {sim.name}, hash {sim_hash(sim)}): tune again for this simulator"
+        )
+    return gains, data
+
+
+def tune_and_write(run: RunConfig, show_progress: bool = True) -> tuple[PidGains, dict[str, Any]]:
     """Gradient-tune the PID on the run's simulator and write the gains file."""
     start = PidGains(run.pid.kp, run.pid.ki, run.pid.kd)
     with progress_bar(run.pid.tune_iterations + 1, "tune PID", show_progress) as bar:
@@ -55,14 +99,9 @@ def tune_and_write(run: RunConfig, show_progress: bool = True) -> tuple[PidGains
 
 
 def tuned_gains(run: RunConfig, show_progress: bool = True) -> PidGains:
-    """The run's tuned PID gains: read from the gains file, tuned first if it is missing."""
+    """The run's tuned PID gains: read from the gains file; ``auto`` files are tuned first
+    when missing."""
     path = gains_path(run)
-    if run.pid.gains_file != "auto" and not path.is_file():
-        raise FileNotFoundError(f"PID gains file {path} does not exist: run the study that writes it (make tune) or use pid=gradient")
-    if path.is_file():
-        gains, meta = read_gains(path)
-        if run.pid.gains_file == "auto" and meta.get("sim_hash") != sim_hash(run.sim):
-            raise ValueError(f"PID gains file {path} was tuned for another simulator; delete it")
-        return gains
-    gains, _ = tune_and_write(run, show_progress)
-    return gains
+    if run.pid.gains_file == "auto" and not path.is_file():
+        return tune_and_write(run, show_progress)[0]
+    return read_gains(path, run.sim)[0]

@@ -1,4 +1,4 @@
-"""Discrete PID spill regulator, vectorised over the batch, and its gain files.
+"""Discrete PID spill regulator, vectorised over the batch.
 
     a_t = K_P e_t + K_I sum_{s<=t} e_s + K_D (e_t - e_{t-1}) / dt,
 
@@ -9,14 +9,11 @@ controller, so PID, env and neuralized-PID policy agree on what P, I and D are.
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
-from pathlib import Path
+from dataclasses import dataclass
 
 import torch
-import yaml
 
 from mu2e_ablate.task import features as feat
-from mu2e_ablate.util.atomic import write_text_atomic
 
 GAIN_SCALES = {"kp": 0.01, "ki": 0.005, "kd": 0.01}
 """Typical size of each gain; tuning works on gain / scale so Adam sees order-1 numbers."""
@@ -52,20 +49,3 @@ class PidController:
             + gains[1] * feat.raw_feature(state, "I")
             + gains[2] * feat.raw_feature(state, "D")
         )
-
-
-def write_gains(path: Path, gains: PidGains, meta: dict) -> None:
-    """Write a gains file atomically (temp file + rename)."""
-    write_text_atomic(path, yaml.safe_dump({"gains": asdict(gains), **meta}, sort_keys=False))
-
-
-def read_gains(path: Path) -> tuple[PidGains, dict]:
-    """Read a gains file; a corrupt or incomplete file raises ValueError naming it."""
-    try:
-        data = yaml.safe_load(path.read_text())
-        gains = PidGains(**{k: float(data["gains"][k]) for k in ("kp", "ki", "kd")})
-    except FileNotFoundError:
-        raise
-    except Exception as err:
-        raise ValueError(f"PID gains file {path} is corrupt ({err}); delete it and rerun tune-pid") from None
-    return gains, data

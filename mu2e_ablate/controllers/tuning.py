@@ -12,11 +12,11 @@ from dataclasses import dataclass
 
 import torch
 
-from mu2e_ablate.task.closed_loop import run_closed_loop
 from mu2e_ablate.config.schema import SimConfig
 from mu2e_ablate.controllers.pid import GAIN_SCALES, PidController, PidGains
-from mu2e_ablate.sim.seeding import Purpose
 from mu2e_ablate.sim import Episode, ReducedSpillModel, draw_disturbance
+from mu2e_ablate.sim.seeding import Purpose
+from mu2e_ablate.task.closed_loop import run_closed_loop
 
 
 @dataclass

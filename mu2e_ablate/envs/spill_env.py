@@ -2,7 +2,7 @@
 
 ## Description
 Third-integer resonant slow extraction from the Delivery Ring over a 43 ms spill, as
-simulated by ``mu2e_ablate.sim`` (reduced model). Power-supply ripple at harmonics of
+simulated by ``mu2e_ablate.sim`` (``sim.backend``: reduced model or tracking). Power-supply ripple at harmonics of
 60 Hz and coloured tune noise modulate the extracted rate; the agent shifts the tune
 every 0.1 ms to keep the spill rate at its nominal value.
 
@@ -45,11 +45,20 @@ import numpy as np
 import torch
 from gymnasium import spaces
 
-from mu2e_ablate.config.schema import RewardConfig, StateConfig
-from mu2e_ablate.task.spill_task import SpillTask
-from mu2e_ablate.config.presets import resolve_state
+from mu2e_ablate.config.presets import load_sim_config, resolve_state
+from mu2e_ablate.config.schema import ConfigError, EmaReward, RewardConfig, StateConfig, SumReward
+from mu2e_ablate.sim import Episode
 from mu2e_ablate.sim.seeding import Purpose
-from mu2e_ablate.sim import Episode, load_sim_config
+from mu2e_ablate.task.spill_task import SpillTask
+
+
+def reward_config(reward: str, alpha: float) -> RewardConfig:
+    """The reward schema of the env's ``reward`` and ``alpha`` arguments."""
+    if reward == "ema":
+        return EmaReward(alpha=float(alpha))
+    if reward == "sum":
+        return SumReward()
+    raise ConfigError(f"reward={reward!r} is invalid: accepted one of: ema, sum")
 
 
 class Mu2eSpillEnv(gym.Env):
@@ -72,7 +81,7 @@ class Mu2eSpillEnv(gym.Env):
         self.purpose = Purpose(purpose)
         sim_cfg = load_sim_config(preset, **(sim_overrides or {}))
         state_cfg: StateConfig = resolve_state(state)
-        self.task = SpillTask(sim_cfg, state_cfg, RewardConfig(kind=reward, alpha=alpha))
+        self.task = SpillTask(sim_cfg, state_cfg, reward_config(reward, alpha))
         self.observation_space = spaces.Box(-np.inf, np.inf, (self.task.n_features,), np.float32)
         self.action_space = spaces.Box(-1.0, 1.0, (1,), np.float32)
         self.episode: Episode | None = None

@@ -1,4 +1,4 @@
-"""Batched stable-baselines3 ``VecEnv`` over the reduced simulator.
+"""Batched stable-baselines3 ``VecEnv`` over the spill simulator (``sim.backend``).
 
 All B spills advance in one tensor operation per step: training never loops over
 environments in Python. The spills are synchronised (they start and end together), so
@@ -13,7 +13,6 @@ base to ``s * 2**20`` for the next reset.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
 from typing import Any
 
 import gymnasium as gym
@@ -23,9 +22,9 @@ from gymnasium import spaces
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv, VecEnvIndices, VecEnvStepReturn
 
 from mu2e_ablate.config.schema import RewardConfig, SimConfig, StateConfig
-from mu2e_ablate.task.spill_task import SpillTask
-from mu2e_ablate.sim.seeding import Purpose
 from mu2e_ablate.sim import Episode
+from mu2e_ablate.sim.seeding import Purpose
+from mu2e_ablate.task.spill_task import SpillTask
 
 
 class Mu2eSpillVecEnv(VecEnv):
@@ -55,6 +54,7 @@ class Mu2eSpillVecEnv(VecEnv):
         self._spills_drawn = 0
         self._actions: np.ndarray | None = None
         self._episode_returns = np.zeros(num_envs)
+        self._env_attrs: list[dict[str, Any]] = [{} for _ in range(num_envs)]
         obs_space = spaces.Box(-np.inf, np.inf, (self.task.n_features,), np.float32)
         act_space = spaces.Box(-1.0, 1.0, (1,), np.float32)
         super().__init__(num_envs, obs_space, act_space)
@@ -100,25 +100,42 @@ class Mu2eSpillVecEnv(VecEnv):
     def close(self) -> None:
         pass
 
-    def _indices(self, indices: VecEnvIndices) -> Sequence[int]:
+    def _indices(self, indices: VecEnvIndices) -> list[int]:
         if indices is None:
-            return range(self.num_envs)
-        if isinstance(indices, int):
-            return [indices]
-        return indices
+            return list(range(self.num_envs))
+        chosen = [indices] if isinstance(indices, int) else [int(i) for i in indices]
+        bad = [i for i in chosen if not 0 <= i < self.num_envs]
+        if bad:
+            raise IndexError(f"env indices {bad} are out of range: accepted 0..{self.num_envs - 1}")
+        return chosen
+
+    # The B spills share one Python object, so per-env attributes live in ``_env_attrs``
+    # (SB3's contract: set_attr/get_attr act on the envs ``indices`` name, and only on them).
 
     def get_attr(self, attr_name: str, indices: VecEnvIndices = None) -> list[Any]:
         if attr_name == "render_mode":
             return [None for _ in self._indices(indices)]
-        value = getattr(self, attr_name)
-        return [value for _ in self._indices(indices)]
+        return [
+            self._env_attrs[i][attr_name] if attr_name in self._env_attrs[i] else getattr(self, attr_name)
+            for i in self._indices(indices)
+        ]
 
     def set_attr(self, attr_name: str, value: Any, indices: VecEnvIndices = None) -> None:
-        setattr(self, attr_name, value)
+        chosen = self._indices(indices)
+        if len(chosen) == self.num_envs:  # every env: the shared attribute itself
+            setattr(self, attr_name, value)
+            for attrs in self._env_attrs:
+                attrs.pop(attr_name, None)
+            return
+        for i in chosen:
+            self._env_attrs[i][attr_name] = value
 
     def env_method(self, method_name: str, *method_args, indices: VecEnvIndices = None, **method_kwargs) -> list[Any]:
-        method = getattr(self, method_name)
-        return [method(*method_args, **method_kwargs) for _ in self._indices(indices)]
+        """Call the method once (all envs are this one object) and give each env of
+        ``indices`` its result."""
+        chosen = self._indices(indices)
+        result = getattr(self, method_name)(*method_args, **method_kwargs)
+        return [result for _ in chosen]
 
     def env_is_wrapped(self, wrapper_class: type[gym.Wrapper], indices: VecEnvIndices = None) -> list[bool]:
         return [False for _ in self._indices(indices)]

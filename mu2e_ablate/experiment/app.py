@@ -1,17 +1,20 @@
-"""The Hydra application behind ``python -m mu2e_ablate``: thin, it only calls ``run``."""
+"""The Hydra application behind ``mu2e-ablate run``: thin, it only calls ``run``."""
 
 from __future__ import annotations
 
 import sys
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
 
 import hydra
+import torch
 from hydra.core.hydra_config import HydraConfig
 from hydra.types import RunMode
 from omegaconf import DictConfig
 
+from mu2e_ablate.config.paths import CONF_DIR
 from mu2e_ablate.config.schema import register_configs, to_run_config
 from mu2e_ablate.experiment.locks import RunLocked
-from mu2e_ablate.config.paths import CONF_DIR
 from mu2e_ablate.experiment.run import RunFailed, run
 
 register_configs()
@@ -20,6 +23,8 @@ register_configs()
 @hydra.main(config_path=str(CONF_DIR), config_name="config", version_base="1.3")
 def app(cfg: DictConfig) -> float:
     """Run one configured job; returns the metric a sweeper would optimise."""
+    # A job is an entry point of its own (a joblib or SLURM worker process): one torch thread.
+    torch.set_num_threads(1)
     try:
         return run(to_run_config(cfg))
     except (RunFailed, RunLocked) as err:
@@ -28,4 +33,28 @@ def app(cfg: DictConfig) -> float:
         print(f"mu2e-ablate: error: {err}", file=sys.stderr, flush=True)
         if HydraConfig.get().mode == RunMode.MULTIRUN:
             return float("nan")
+        # SystemExit passes through Hydra's error reporting (it would print a traceback
+        # for an ordinary exception); ``launch`` turns it back into an exit code.
         raise SystemExit(1) from None
+
+
+@contextmanager
+def _hydra_argv(args: Sequence[str]) -> Iterator[None]:
+    """Hydra's decorated main reads its overrides from ``sys.argv`` only; hand them over
+    for the call and put the caller's ``sys.argv`` back afterwards."""
+    saved = sys.argv
+    sys.argv = [saved[0] if saved else "mu2e-ablate", *args]
+    try:
+        yield
+    finally:
+        sys.argv = saved
+
+
+def launch(args: Sequence[str], multirun: bool) -> int:
+    """Run the Hydra app on ``args`` (``-m``: through the configured launcher); exit code."""
+    with _hydra_argv(["-m", *args] if multirun else list(args)):
+        try:
+            app()
+        except SystemExit as stop:
+            return stop.code if isinstance(stop.code, int) else 1
+    return 0

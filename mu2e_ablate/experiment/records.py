@@ -17,8 +17,8 @@ from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
-from mu2e_ablate.util.atomic import write_text_atomic
 from mu2e_ablate.config.schema import RunConfig
+from mu2e_ablate.util.atomic import write_text_atomic
 from mu2e_ablate.util.provenance import stable_hash
 
 RECORD = "record.json"
@@ -34,10 +34,17 @@ class RecordError(ValueError):
 
 
 def identity_payload(run: RunConfig) -> dict[str, Any]:
+    """What defines the experiment: the resolved config without output paths, labels and
+    the settings of other commands; with a named gains file (``pid=optuna``), the gains in it,
+    so a re-tuned study makes new runs instead of changing the PID under done ones."""
+    from mu2e_ablate.controllers.gains import gains_path, read_gains
+
     payload = asdict(run)
-    for key in ("results_dir", "logger", "tune", "validate"):
+    for key in ("results_dir", "logger", "tune", "validate", "row"):
         payload.pop(key)
     payload["train"].pop("progress_bar")
+    if run.pid.gains_file != "auto":
+        payload["pid"]["gains"] = asdict(read_gains(gains_path(run), run.sim)[0])
     return payload
 
 

@@ -18,17 +18,17 @@ import torch
 import yaml
 
 from mu2e_ablate.agents.controller import PolicyController
-from mu2e_ablate.util.atomic import write_text_atomic
-from mu2e_ablate.task.closed_loop import unregulated
+from mu2e_ablate.agents.training import train_agent
 from mu2e_ablate.config.schema import RunConfig
 from mu2e_ablate.controllers.gains import tuned_gains
 from mu2e_ablate.controllers.pid import PidController, PidGains
-from mu2e_ablate.task.evaluate import heldout_sdfs
 from mu2e_ablate.experiment.locks import RunLock
-from mu2e_ablate.task.metrics import vs_noise, vs_pid
-from mu2e_ablate.util.provenance import utc_now, versions
 from mu2e_ablate.experiment.records import done_record, group_id, run_dir, run_id, write_record
-from mu2e_ablate.agents.training import train_agent
+from mu2e_ablate.task.closed_loop import unregulated
+from mu2e_ablate.task.evaluate import heldout_sdfs
+from mu2e_ablate.task.metrics import vs_noise, vs_pid
+from mu2e_ablate.util.atomic import write_text_atomic
+from mu2e_ablate.util.provenance import utc_now, versions
 
 
 class RunFailed(RuntimeError):
@@ -38,11 +38,12 @@ class RunFailed(RuntimeError):
 def _identity(cfg: RunConfig) -> dict[str, Any]:
     return {
         "run_id": run_id(cfg),
+        "row": cfg.row,
         "seed": cfg.seed,
         "policy": cfg.policy.kind,
-        "policy_init": cfg.policy.init if cfg.policy.kind == "pid" else None,
+        "policy_init": getattr(cfg.policy, "init", None),
         "reward": cfg.reward.kind,
-        "alpha": cfg.reward.alpha if cfg.reward.kind == "ema" else None,
+        "alpha": getattr(cfg.reward, "alpha", None),
         "algo": cfg.algo.name,
         "state": cfg.state.name,
         "features": list(cfg.state.features),
@@ -62,7 +63,6 @@ def _curve_csv(points: list[tuple[int, float]]) -> str:
 
 def execute(cfg: RunConfig) -> dict[str, Any]:
     """Train and evaluate one run (or return its done record); returns the record."""
-    torch.set_num_threads(1)
     existing = done_record(cfg)
     if existing is not None:
         return {**existing, "skipped": True}

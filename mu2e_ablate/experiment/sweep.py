@@ -9,6 +9,7 @@ whichever launcher ran them, and a rerun trains only what has no ``done`` record
 from __future__ import annotations
 
 import itertools
+import sys
 import threading
 import time
 from collections.abc import Sequence
@@ -17,12 +18,12 @@ from pathlib import Path
 
 import yaml
 from hydra.core.override_parser.overrides_parser import OverridesParser
-from tqdm.auto import tqdm
 
 from mu2e_ablate.config.compose import compose_run
-from mu2e_ablate.config.schema import ConfigError, EvalConfig, RunConfig
 from mu2e_ablate.config.paths import SWEEPS_DIR
+from mu2e_ablate.config.schema import ConfigError, EvalConfig, RunConfig
 from mu2e_ablate.experiment.records import RECORD, read_record, run_dir, run_id
+from mu2e_ablate.util.progress import progress_bar
 
 DEFAULT_SEEDS = EvalConfig().setting_seeds
 
@@ -116,7 +117,7 @@ def status_of(plan: SweepPlan) -> SweepStatus:
 
 
 class SweepMonitor:
-    """Progress bar of a sweep (done / skipped / failed / remaining, ETA) from the records."""
+    """Progress of a sweep (done / skipped / failed / remaining) read from the records."""
 
     def __init__(self, plan: SweepPlan, interval_s: float = 2.0, enabled: bool = True) -> None:
         self.plan = plan
@@ -125,7 +126,6 @@ class SweepMonitor:
         self.skipped = set(status_of(plan).done)
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._watch, daemon=True)
-        self.started = time.time()
 
     def __enter__(self) -> SweepMonitor:
         if self.enabled:
@@ -139,19 +139,16 @@ class SweepMonitor:
 
     def _watch(self) -> None:
         total = len(self.plan.runs)
-        bar = tqdm(total=total, initial=len(self.skipped), desc="sweep", unit="run", dynamic_ncols=True)
-        while True:
-            status = status_of(self.plan)
-            finished = len(status.done) + len(status.failed)
-            bar.n = finished
-            bar.set_postfix(
-                done=len(status.done) - len(self.skipped), skipped=len(self.skipped),
-                failed=len(status.failed), remaining=total - finished, refresh=False,
-            )
-            bar.refresh()
-            if self._stop.wait(self.interval_s):
-                break
-        bar.close()
+        with progress_bar(total, "sweep") as bar:
+            while True:
+                status = status_of(self.plan)
+                finished = len(status.done) + len(status.failed)
+                bar.set(
+                    finished, done=len(status.done) - len(self.skipped), skipped=len(self.skipped),
+                    failed=len(status.failed), remaining=total - finished,
+                )
+                if self._stop.wait(self.interval_s):
+                    break
 
 
 def ensure_pid_gains(plan: SweepPlan) -> None:
@@ -166,7 +163,72 @@ def ensure_pid_gains(plan: SweepPlan) -> None:
             tuned_gains(run)
 
 
+@dataclass
+class SweepOutcome:
+    """Exit code of a sweep and its runs' status before and after (None if it never started)."""
+
+    code: int
+    plan: SweepPlan | None = None
+    done_before: int = 0
+    done_after: int = 0
+
+
+def run_sweep(args: Sequence[str]) -> SweepOutcome:
+    """Validate every run of the sweep, launch it through Hydra, report; code 1 if any run failed."""
+    from mu2e_ablate.experiment.app import launch
+
+    sweep = with_default_seeds(args)
+    plan = plan_sweep(sweep)
+    ensure_pid_gains(plan)
+    before = status_of(plan)
+    print(f"sweep: {len(plan.runs)} runs, {len(before.done)} already done", flush=True)
+    # Hydra's multirun bookkeeping goes to hydra.sweep.dir = <results_dir>/multirun (config.yaml).
+    with SweepMonitor(plan):
+        launch(sweep, multirun=True)
+    after = status_of(plan)
+    trained = len(set(after.done) - set(before.done))
+    print(
+        f"sweep: {len(after.done)} done ({trained} trained, {len(before.done)} skipped), "
+        f"{len(after.failed)} failed, {len(after.missing)} missing",
+        flush=True,
+    )
+    code = 0
+    if after.failed or after.missing:
+        names = ", ".join(after.failed + after.missing)
+        print(f"mu2e-ablate: error: runs not done: {names} (rerun the same command to retry them)", file=sys.stderr)
+        code = 1
+    return SweepOutcome(code, plan, len(before.done), len(after.done))
+
+
+def named_sweep_command(name: str, extra: Sequence[str]) -> int:
+    """``sweep NAME [overrides]``: run what is missing of ``sweeps/NAME.yaml``, then table and figures."""
+    from mu2e_ablate.report.figures import write_figures
+    from mu2e_ablate.report.table import write_tables
+    from mu2e_ablate.studies.bench import write_bench
+
+    spec = named_sweep(name)
+    start = time.perf_counter()
+    outcome = run_sweep(sweep_args(spec, extra))
+    assert outcome.plan is not None
+    plan = outcome.plan
+    results_dir = Path(plan.runs[0].results_dir)
+    figures = {
+        "wall_s": time.perf_counter() - start, "runs": len(plan.runs), "done_before": outcome.done_before,
+        "done_after": outcome.done_after, "args": plan.args,
+    }
+    section = f"sweep_{Path(name).stem}"
+    write_bench(results_dir / "bench" / "bench.json", section, figures)
+    if outcome.done_before == 0:
+        write_bench(results_dir / "bench" / "bench.json", f"{section}_from_empty", figures)
+    write_tables(results_dir)
+    write_figures(results_dir)
+    return outcome.code
+
+
 __all__ = [
+    "SweepOutcome",
+    "named_sweep_command",
+    "run_sweep",
     "SweepMonitor",
     "SweepPlan",
     "ensure_pid_gains",

@@ -6,16 +6,16 @@ from pathlib import Path
 
 import pandas as pd
 
-from mu2e_ablate.util.atomic import write_text_atomic
-from mu2e_ablate.task.closed_loop import unregulated
 from mu2e_ablate.config.schema import RunConfig
 from mu2e_ablate.controllers.gains import tuned_gains
 from mu2e_ablate.controllers.pid import PidController
-from mu2e_ablate.task.evaluate import heldout_sdfs, simulate
 from mu2e_ablate.report.spills import plot_spills
-from mu2e_ablate.task.metrics import vs_noise
-from mu2e_ablate.sim.seeding import Purpose
 from mu2e_ablate.sim import Episode
+from mu2e_ablate.sim.seeding import Purpose
+from mu2e_ablate.task.closed_loop import unregulated
+from mu2e_ablate.task.evaluate import heldout_sdfs, simulate
+from mu2e_ablate.task.metrics import vs_noise
+from mu2e_ablate.util.atomic import write_text_atomic
 
 
 def baseline_table(run: RunConfig, show_progress: bool = True) -> pd.DataFrame:

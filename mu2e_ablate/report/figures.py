@@ -11,28 +11,17 @@ from __future__ import annotations
 from pathlib import Path
 
 import matplotlib
+import numpy as np
+import pandas as pd
+from matplotlib.figure import Figure
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-import pandas as pd  # noqa: E402
-
-from mu2e_ablate.report.spills import COLOURS, plot_spills  # noqa: E402
-from mu2e_ablate.report.table import aggregate, load_records  # noqa: E402
-
-
-def _save(fig: plt.Figure, path: Path) -> list[Path]:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    out = []
-    for suffix in (".png", ".pdf"):
-        fig.savefig(path.with_suffix(suffix), dpi=130)
-        out.append(path.with_suffix(suffix))
-    plt.close(fig)
-    return out
+from mu2e_ablate.report.spills import COLOURS, plot_spills, save_figure
+from mu2e_ablate.report.table import aggregate, load_records
 
 
 def forest(frame: pd.DataFrame, path: Path) -> list[Path]:
-    fig, axes = plt.subplots(1, 2, figsize=(9, 0.45 * len(frame) + 1.4), sharey=True)
+    fig = Figure(figsize=(9, 0.45 * len(frame) + 1.4))
+    axes = fig.subplots(1, 2, sharey=True)
     y = np.arange(len(frame))[::-1]
     for ax, metric, label in ((axes[0], "vs_pid", "v.s. PID [%]"), (axes[1], "vs_noise", "v.s. Noise [%]")):
         mean = frame[f"{metric}_mean"].to_numpy()
@@ -47,12 +36,13 @@ def forest(frame: pd.DataFrame, path: Path) -> list[Path]:
     axes[0].set_yticks(y, [f"{r} (n={n})" for r, n in zip(frame["row"], frame["n_seeds"])])
     fig.suptitle("Ablation: mean over seeds with 95 % bootstrap CI")
     fig.tight_layout()
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def learning_curves(results_dir: Path, records: list[dict], path: Path) -> list[Path]:
-    fig, ax = plt.subplots(figsize=(8, 4.2))
-    cmap = plt.get_cmap("viridis")
+    fig = Figure(figsize=(8, 4.2))
+    ax = fig.subplots()
+    cmap = matplotlib.colormaps.get_cmap("viridis")
     seeds = sorted({r["seed"] for r in records})
     for record in sorted(records, key=lambda r: r["seed"]):
         curve_path = results_dir / "runs" / record["run_id"] / "curve.csv"
@@ -67,7 +57,7 @@ def learning_curves(results_dir: Path, records: list[dict], path: Path) -> list[
     ax.set_title("Headline agent: learning curves (dashed: tuned PID, held-out spills)")
     ax.legend(fontsize=7, ncol=3, frameon=False)
     fig.tight_layout()
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def sdf_vs_alpha(frame: pd.DataFrame, path: Path) -> list[Path] | None:
@@ -75,7 +65,8 @@ def sdf_vs_alpha(frame: pd.DataFrame, path: Path) -> list[Path] | None:
                 & (frame["state"] == "pid_act")].sort_values("alpha")
     if ema["alpha"].nunique() < 2:
         return None
-    fig, ax = plt.subplots(figsize=(6, 4))
+    fig = Figure(figsize=(6, 4))
+    ax = fig.subplots()
     ax.plot(ema["alpha"], ema["sdf_agent_mean"], "o-", color=COLOURS["Agent"], label="agent")
     ax.plot(ema["alpha"], ema["sdf_pid_mean"], "s--", color=COLOURS["PID"], label="tuned PID")
     ax.plot(ema["alpha"], ema["sdf_noise_mean"], "^:", color=COLOURS["Noise"], label="noise")
@@ -83,7 +74,7 @@ def sdf_vs_alpha(frame: pd.DataFrame, path: Path) -> list[Path] | None:
     ax.set_ylabel("mean held-out SDF over seeds")
     ax.legend(frameon=False)
     fig.tight_layout()
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def spill_agent(results_dir: Path, record: dict, path: Path) -> list[Path]:
@@ -91,12 +82,12 @@ def spill_agent(results_dir: Path, record: dict, path: Path) -> list[Path]:
     from stable_baselines3 import PPO, SAC
 
     from mu2e_ablate.agents.controller import PolicyController
-    from mu2e_ablate.task.closed_loop import unregulated
     from mu2e_ablate.config.schema import SimConfig
     from mu2e_ablate.controllers.pid import PidController, PidGains
-    from mu2e_ablate.task.evaluate import simulate
-    from mu2e_ablate.sim.seeding import Purpose
     from mu2e_ablate.sim import Episode
+    from mu2e_ablate.sim.seeding import Purpose
+    from mu2e_ablate.task.closed_loop import unregulated
+    from mu2e_ablate.task.evaluate import simulate
 
     sim = SimConfig(**record["config"]["sim"])
     algo = PPO if record["algo"] == "ppo" else SAC

@@ -2,17 +2,15 @@
 
 from __future__ import annotations
 
+import os
 from collections.abc import Mapping
 from pathlib import Path
 
-import matplotlib
+import numpy as np
+from matplotlib.figure import Figure
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-
-from mu2e_ablate.task.closed_loop import SpillTrace  # noqa: E402
-from mu2e_ablate.task.metrics import sdf_numpy  # noqa: E402
+from mu2e_ablate.task.closed_loop import SpillTrace
+from mu2e_ablate.task.metrics import sdf_numpy
 
 COLOURS = {"Noise": "0.55", "PID": "tab:blue", "Agent": "tab:red"}
 
@@ -24,9 +22,8 @@ def plot_spills(
 
     Each trace must hold one spill (B = 1). Writes ``path`` as PNG and PDF; returns both.
     """
-    fig, (ax_rate, ax_cmd) = plt.subplots(
-        2, 1, figsize=(8, 4.8), sharex=True, gridspec_kw={"height_ratios": [3, 1.2]}
-    )
+    fig = Figure(figsize=(8, 4.8))
+    (ax_rate, ax_cmd) = fig.subplots(2, 1, sharex=True, gridspec_kw={"height_ratios": [3, 1.2]})
     for label, trace in traces.items():
         rate = trace.delivered[0].double().numpy()
         t_ms = (np.arange(rate.size) + 0.5) * step_ms
@@ -42,11 +39,21 @@ def plot_spills(
     ax_cmd.set_xlabel("time in spill [ms]")
     ax_cmd.set_ylim(-1.05, 1.05)
     fig.tight_layout()
+    return save_figure(fig, path)
+
+
+def save_figure(fig: Figure, path: Path, dpi: int = 130) -> list[Path]:
+    """Write ``fig`` as ``path``.png and .pdf, each atomically (temp file + rename), so a
+    crash or a full disk never leaves a truncated figure under the real name."""
     path.parent.mkdir(parents=True, exist_ok=True)
     written = []
-    for suffix in (".png", ".pdf"):
-        out = path.with_suffix(suffix)
-        fig.savefig(out, dpi=130)
+    for suffix in ("png", "pdf"):
+        out = path.with_suffix(f".{suffix}")
+        tmp = out.with_name(f".{out.name}.{os.getpid()}.tmp")
+        try:
+            fig.savefig(tmp, dpi=dpi, format=suffix)
+            tmp.replace(out)
+        finally:
+            tmp.unlink(missing_ok=True)
         written.append(out)
-    plt.close(fig)
     return written

@@ -26,8 +26,8 @@ import numpy as np
 import pandas as pd
 from scipy import stats
 
-from mu2e_ablate.util.atomic import write_text_atomic
 from mu2e_ablate.experiment.records import RECORD, read_record
+from mu2e_ablate.util.atomic import write_text_atomic
 
 PAPER_ROWS: dict[str, tuple[str, str, float | None, str, str]] = {
     "ema01": ("pid", "ema", 0.1, "ppo", "pid_act"),

@@ -44,6 +44,7 @@ from dataclasses import dataclass
 import torch
 
 from mu2e_ablate.config.schema import SimConfig
+from mu2e_ablate.sim.actuator import delay_command, screened_response, screening_tau_ms
 from mu2e_ablate.sim.disturbance import Disturbance
 
 
@@ -104,7 +105,7 @@ class ReducedSpillModel:
         # delta_ramp inverts E_in: E = exp(-(c delta)^2 / 2).
         ramp = torch.sqrt(-2.0 * torch.log(ramp_extracted)) / cfg.triangle_factor
         self.ramp_tune = ramp.to(self.device, self.dtype)
-        tau_screen_ms = 1e3 / (2.0 * math.pi * cfg.screening_cutoff_hz)
+        tau_screen_ms = screening_tau_ms(cfg)
         steps_in = torch.arange(1, cfg.substeps + 1, dtype=torch.float64) * h
         self.screen_decay = torch.exp(-steps_in / tau_screen_ms).to(self.device, self.dtype)
         self.transit_weights = _transit_weights(cfg).to(self.device, self.dtype)
@@ -150,14 +151,8 @@ class ReducedSpillModel:
         if t >= cfg.n_steps:
             raise IndexError(f"spill is over: step {t} of {cfg.n_steps}")
         command = torch.clamp(command.to(self.dtype), -1.0, 1.0)
-        if cfg.latency_steps > 0:
-            applied = state.pending[:, 0]
-            pending = torch.cat([state.pending[:, 1:], command[:, None]], dim=1)
-        else:
-            applied = command
-            pending = state.pending
-        # Exact first-order response to a command held constant over the step.
-        screened = applied[:, None] + (state.screened_command - applied)[:, None] * self.screen_decay
+        applied, pending = delay_command(state.pending, command)
+        screened = screened_response(applied[:, None], state.screened_command[:, None], self.screen_decay)
         lo, hi = t * cfg.substeps + 1, (t + 1) * cfg.substeps + 1
         tune = self.ramp_tune[lo:hi] + disturbance.tune[:, lo:hi] + cfg.actuator_gain * screened
         extracted_in = self._extracted_in(tune)

@@ -35,6 +35,7 @@ import numpy as np
 import torch
 
 from mu2e_ablate.config.schema import SimConfig
+from mu2e_ablate.sim.actuator import delay_command, screened_response, screening_tau_ms
 from mu2e_ablate.sim.disturbance import Disturbance, substep_times_ms
 
 _PARTICLE_TAG = 0x7AC4
@@ -94,7 +95,7 @@ class TrackingSpillModel:
         self.turn_ms = (np.arange(self.n_turns) + 1.0) * rev_ms
         bins = np.minimum((self.turn_ms / cfg.step_ms).astype(int), cfg.n_steps - 1)
         self.step_turns = [np.flatnonzero(bins == k) for k in range(cfg.n_steps)]
-        self.tau_screen_ms = 1e3 / (2.0 * math.pi * cfg.screening_cutoff_hz)
+        self.tau_screen_ms = screening_tau_ms(cfg)
         self.substep_ms = substep_times_ms(cfg)
 
     @property
@@ -127,11 +128,7 @@ class TrackingSpillModel:
         if t >= cfg.n_steps:
             raise IndexError(f"spill is over: step {t} of {cfg.n_steps}")
         command = torch.clamp(command.detach().to(self.dtype), -1.0, 1.0)
-        if cfg.latency_steps > 0:
-            applied = state.pending[:, 0]
-            pending = torch.cat([state.pending[:, 1:], command[:, None]], dim=1)
-        else:
-            applied, pending = command, state.pending
+        applied, pending = delay_command(state.pending, command)
         turns = self.step_turns[t]
         since_start = self.turn_ms[turns] - t * cfg.step_ms
         decay = np.exp(-since_start / self.tau_screen_ms)
@@ -140,11 +137,11 @@ class TrackingSpillModel:
         xs, ps = list(state.x), list(state.p)
         for row in range(len(xs)):
             u, y0 = float(applied[row]), float(state.screened_command[row])
-            screened = u + (y0 - u) * decay
+            screened = screened_response(u, y0, decay)
             tunes = state.turn_tune[row, turns] + cfg.actuator_gain * screened
             xs[row], ps[row], counts = track(xs[row], ps[row], tunes, cfg.sextupole_strength, cfg.septum_sigma)
             delivered[row] = counts.sum() / (cfg.tracking_particles * self.nominal_bin)
-            screened_end[row] = u + (y0 - u) * math.exp(-cfg.step_ms / self.tau_screen_ms)
+            screened_end[row] = screened_response(u, y0, math.exp(-cfg.step_ms / self.tau_screen_ms))
         rate = torch.as_tensor(delivered, dtype=self.dtype)
         observed = rate + disturbance.monitor_noise[:, t].to(self.dtype)
         nxt = TrackingState(t + 1, xs, ps, torch.as_tensor(screened_end, dtype=self.dtype), pending, state.turn_tune)

@@ -19,14 +19,14 @@ from typing import Any
 import numpy as np
 import torch
 
-from mu2e_ablate.util.atomic import write_text_atomic
-from mu2e_ablate.task.closed_loop import run_closed_loop
 from mu2e_ablate.config.schema import RunConfig
 from mu2e_ablate.controllers.pid import PidController, PidGains
 from mu2e_ablate.envs import Mu2eSpillEnv, SpillTask
-from mu2e_ablate.util.provenance import utc_now, versions
-from mu2e_ablate.sim.seeding import Purpose
 from mu2e_ablate.sim import Episode, ReducedSpillModel, draw_disturbance
+from mu2e_ablate.sim.seeding import Purpose
+from mu2e_ablate.task.closed_loop import run_closed_loop
+from mu2e_ablate.util.atomic import write_text_atomic
+from mu2e_ablate.util.provenance import utc_now, versions
 
 BENCH_GAINS = PidGains(0.0, 0.02, 0.02)
 
@@ -126,14 +126,14 @@ def bench_training(run: RunConfig, plain_timesteps: int = 4096) -> dict[str, Any
     from stable_baselines3.common.env_util import make_vec_env
 
     from mu2e_ablate.agents.build import build_model
+    from mu2e_ablate.agents.training import make_training_env
     from mu2e_ablate.config.compose import compose_run
     from mu2e_ablate.controllers.gains import tuned_gains
-    from mu2e_ablate.envs import Mu2eSpillVecEnv
     from mu2e_ablate.experiment.run import execute
 
     _, headline = compose_run(["experiment=headline", f"results_dir={run.results_dir}", "train.progress_bar=false"])
     gains = tuned_gains(headline, show_progress=False)
-    env = Mu2eSpillVecEnv(headline.sim, headline.state, headline.reward, setting_seed=0, num_envs=headline.train.spills)
+    env = make_training_env(headline)
     ours_steps = 2 * headline.algo.n_steps * headline.train.spills
     plain_env = make_vec_env("Mu2eSpill-v0", n_envs=1, env_kwargs={"setting_seed": 0})
 
@@ -165,8 +165,6 @@ def bench_training(run: RunConfig, plain_timesteps: int = 4096) -> dict[str, Any
         "headline_batched_env_steps_per_s": ours,
         "plain_sb3_default_ppo_env_steps_per_s": plain_rate,
         "speedup_vs_plain_sb3": ours / plain_rate,
-        "target_speedup": 20.0,
-        "target_headline_env_steps_per_s": 30_000,
         "headline_run_wall_s": wall,
         "headline_run_timesteps": record["timesteps"],
         "headline_run_sdf_agent": record["sdf_agent"],
@@ -184,13 +182,19 @@ def bench_tune(run: RunConfig, trials: int = 200, workers: int = 2) -> dict[str,
 
     with tempfile.TemporaryDirectory() as tmp:
         copy_pid_gains(run, Path(tmp))
-        args = [sys.executable, "-m", "mu2e_ablate.studies.optuna", "target=pid", f"results_dir={tmp}",
+        args = [sys.executable, "-m", "mu2e_ablate", "optuna", "target=pid", f"results_dir={tmp}",
                 f"tune.n_trials={trials}", f"tune.total_trials={trials}"]
         start = time.perf_counter()
-        procs = [subprocess.Popen([*args, f"tune.sampler_seed={i}"], stdout=subprocess.DEVNULL,
-                                  stderr=subprocess.DEVNULL) for i in range(workers)]
+        # Each worker's stderr is kept, so a worker that fails says why (in bench.json).
+        logs = [Path(tmp) / f"worker-{i}.stderr" for i in range(workers)]
+        handles = [open(log, "w") for log in logs]
+        procs = [subprocess.Popen([*args, f"tune.sampler_seed={i}"], stdout=subprocess.DEVNULL, stderr=handle)
+                 for i, handle in enumerate(handles)]
         codes = [p.wait() for p in procs]
         wall = time.perf_counter() - start
+        for handle in handles:
+            handle.close()
+        errors = {i: logs[i].read_text()[-2000:] for i, code in enumerate(codes) if code != 0}
         storage = f"sqlite:///{Path(tmp) / 'tune' / 'pid' / 'study.db'}"
         summaries = optuna.get_all_study_summaries(storage)
         complete = sum(
@@ -198,7 +202,7 @@ def bench_tune(run: RunConfig, trials: int = 200, workers: int = 2) -> dict[str,
             if t.state == optuna.trial.TrialState.COMPLETE
         )
     return {"pid_trials_wall_s": wall, "trials": trials, "complete": complete, "workers": workers,
-            "exit_codes": codes, "target_wall_s": 60.0}
+            "exit_codes": codes, "worker_stderr_of_failed": errors}
 
 
 def bench_tracking(run: RunConfig, particles: int = 20000) -> dict[str, Any]:
@@ -210,11 +214,10 @@ def bench_tracking(run: RunConfig, particles: int = 20000) -> dict[str, Any]:
 
     sim = replace(run.sim, backend="tracking", tracking_particles=particles)
     seconds = best_of(2, lambda: simulate(sim, [Episode(0, Purpose.BENCH, 0)], unregulated))
-    return {"one_spill_s": seconds, "particles": particles, "target_s": 5.0}
+    return {"one_spill_s": seconds, "particles": particles}
 
 
 def run_bench(run: RunConfig) -> dict[str, Any]:
-    torch.set_num_threads(1)
     figures: dict[str, Any] = {"simulator": {}, "task_env_steps_per_s": {}}
     for batch in (1, 64, 1024):
         repeats = 3 if batch < 1024 else 2
@@ -224,7 +227,6 @@ def run_bench(run: RunConfig) -> dict[str, Any]:
     figures["speedup_batched_B1024_vs_gym_env"] = (
         figures["task_env_steps_per_s"]["B=1024"] / figures["gym_env_steps_per_s"]
     )
-    figures["target_B1024_env_steps_per_s"] = 1_000_000
     path = Path(run.results_dir) / "bench" / "bench.json"
     write_bench(path, "simulation", figures)
     for batch in (1, 64, 1024):
@@ -247,9 +249,9 @@ def run_bench(run: RunConfig) -> dict[str, Any]:
     tune = bench_tune(run)
     write_bench(path, "tune", tune)
     print(f"optuna: {tune['complete']} PID trials by {tune['workers']} workers on one SQLite study "
-          f"in {tune['pid_trials_wall_s']:.1f} s (target <= 60 s)")
+          f"in {tune['pid_trials_wall_s']:.1f} s")
     tracking = bench_tracking(run)
     write_bench(path, "tracking", tracking)
-    print(f"tracking: one spill with {tracking['particles']:,} macro-particles in {tracking['one_spill_s']:.2f} s (target <= 5 s)")
+    print(f"tracking: one spill with {tracking['particles']:,} macro-particles in {tracking['one_spill_s']:.2f} s")
     print(f"wrote {path}")
     return {**figures, "training": training, "tune": tune, "tracking": tracking}

@@ -1,4 +1,4 @@
-"""Optuna search over the PID gains or the RL hyperparameters: ``python -m mu2e_ablate.studies.optuna``.
+"""Optuna search over the PID gains or the RL hyperparameters: ``mu2e-ablate optuna``.
 
 ``target=pid``: K_P, K_I, K_D maximising the mean SDF of closed-loop tuning spills
 (``Purpose.TUNE``, ``tune.pid_episodes`` per setting seed of ``eval.setting_seeds``); the
@@ -39,10 +39,10 @@ from optuna.storages.journal import JournalFileBackend
 from optuna.study import MaxTrialsCallback
 from optuna.trial import TrialState
 
-from mu2e_ablate.util.atomic import write_text_atomic
-from mu2e_ablate.config.schema import ConfigError, RunConfig
-from mu2e_ablate.util.provenance import stable_hash, utc_now, versions
+from mu2e_ablate.config.schema import RunConfig
 from mu2e_ablate.experiment.records import identity_payload
+from mu2e_ablate.util.atomic import write_text_atomic
+from mu2e_ablate.util.provenance import stable_hash, utc_now, versions
 
 PID_SPACE = {"kp": (-0.02, 0.02), "ki": (0.0, 0.04), "kd": (-0.01, 0.05)}
 """Search box of the PID gains (units of ``PidGains``); the gradient optimum lies inside."""
@@ -95,8 +95,8 @@ class PidObjective:
     """Mean tuning-spill SDF of a PID with the trial's gains (closed loop, no gradients)."""
 
     def __init__(self, run: RunConfig) -> None:
-        from mu2e_ablate.sim.seeding import Purpose
         from mu2e_ablate.sim import Episode, ReducedSpillModel, draw_disturbance
+        from mu2e_ablate.sim.seeding import Purpose
 
         self.run = run
         self.model = ReducedSpillModel(run.sim)
@@ -104,8 +104,8 @@ class PidObjective:
         self.disturbance = draw_disturbance(run.sim, episodes)
 
     def __call__(self, trial: optuna.Trial) -> float:
-        from mu2e_ablate.task.closed_loop import run_closed_loop
         from mu2e_ablate.controllers.pid import PidController, PidGains
+        from mu2e_ablate.task.closed_loop import run_closed_loop
 
         gains = PidGains(*(trial.suggest_float(k, lo, hi) for k, (lo, hi) in PID_SPACE.items()))
         with torch.no_grad():
@@ -117,8 +117,8 @@ class PidObjective:
 
 
 def finish_pid(run: RunConfig, study: optuna.Study) -> dict[str, Any]:
-    from mu2e_ablate.controllers.gains import tuned_gains
-    from mu2e_ablate.controllers.pid import PidController, PidGains, write_gains
+    from mu2e_ablate.controllers.gains import sim_hash, tuned_gains, write_gains
+    from mu2e_ablate.controllers.pid import PidController, PidGains
     from mu2e_ablate.task.evaluate import heldout_sdfs
 
     best = PidGains(**{k: float(study.best_params[k]) for k in PID_SPACE})
@@ -134,6 +134,7 @@ def finish_pid(run: RunConfig, study: optuna.Study) -> dict[str, Any]:
         "gradient_gains": asdict(gradient),
         "gradient_heldout_sdf": gradient_heldout,
         "complete_trials": len(study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,))),
+        "sim_hash": sim_hash(run.sim),
         "sim": asdict(run.sim),
         "versions": versions(),
         "created": utc_now(),
@@ -170,29 +171,24 @@ class AgentObjective:
         self.run = run
 
     def __call__(self, trial: optuna.Trial) -> float:
-        from mu2e_ablate.agents.build import build_model
+        from mu2e_ablate.agents.training import start_training
         from mu2e_ablate.config.compose import compose_run
         from mu2e_ablate.controllers.gains import tuned_gains
-        from mu2e_ablate.envs import Mu2eSpillVecEnv
-        from mu2e_ablate.agents.training import LearningCurve
 
         overrides = agent_overrides(trial, self.run)
         trial.set_user_attr("overrides", overrides)
-        agents = []
+        # The same training as a run's (env, episode reuse, actor warm-up), learned in chunks.
+        sessions = []
         for seed in self.run.tune.seeds:
             cfg = compose_run([*self.base, *overrides, f"seed={seed}"])[1]
-            env = Mu2eSpillVecEnv(cfg.sim, cfg.state, cfg.reward, setting_seed=seed, num_envs=cfg.train.spills)
-            model = build_model(cfg, env, tuned_gains(cfg, show_progress=False))
-            curve = LearningCurve(cfg, every=cfg.train.timesteps + 1)
-            curve.init_callback(model)
-            agents.append((model, curve))
+            sessions.append(start_training(cfg, tuned_gains(cfg, show_progress=False)))
         chunk = max(1, self.run.train.timesteps // self.run.tune.reports)
         value = math.nan
         for step in range(self.run.tune.reports):
             scores = []
-            for model, curve in agents:
-                model.learn(total_timesteps=chunk, reset_num_timesteps=False)
-                scores.append(curve.score())
+            for session in sessions:
+                session.learn(chunk)
+                scores.append(session.curve.score())
             value = sum(scores) / len(scores)
             if not math.isfinite(value):
                 return math.nan
@@ -224,19 +220,17 @@ def finish_agent(run: RunConfig, study: optuna.Study) -> dict[str, Any]:
 
 def write_study_outputs(run: RunConfig, study: optuna.Study) -> None:
     """trials.csv and the history / importance plots (matplotlib)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     from optuna.visualization import matplotlib as ovm
 
-    warnings.filterwarnings("ignore", category=optuna.exceptions.ExperimentalWarning)
     directory = tune_dir(run)
     write_text_atomic(directory / "trials.csv", study.trials_dataframe().to_csv(index=False))
     plots = {"history": ovm.plot_optimization_history, "importances": ovm.plot_param_importances}
     for name, plot in plots.items():
         try:
-            ax = plot(study)
+            with warnings.catch_warnings():  # optuna marks its matplotlib plots experimental
+                warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
+                ax = plot(study)
         except (ValueError, RuntimeError) as err:  # importances need >= 2 complete trials
             print(f"tune: no {name} plot ({err})", file=sys.stderr)
             continue
@@ -249,7 +243,6 @@ def write_study_outputs(run: RunConfig, study: optuna.Study) -> None:
 
 def tune(run: RunConfig, base_overrides: Sequence[str] = ()) -> dict[str, Any]:
     """Add ``tune.n_trials`` trials to the study, then write its outputs; returns best.yaml's content."""
-    torch.set_num_threads(1)
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     t = run.tune
     if t.target == "pid":
@@ -282,34 +275,21 @@ def tune(run: RunConfig, base_overrides: Sequence[str] = ()) -> dict[str, Any]:
     return result
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    from mu2e_ablate.config.compose import compose_run
-
-    args = list(sys.argv[1:] if argv is None else argv)
-    # ``target=`` is short for ``tune.target=``.
-    args = [f"tune.{a}" if a.startswith("target=") else a for a in args]
-    try:
-        _, run = compose_run(args)
-    except ConfigError as err:
-        print(f"mu2e-ablate.tune: error: {err}", file=sys.stderr)
-        return 2
-    base = [a for a in args if not a.startswith("tune.")]
-    result = tune(run, base)
+def optuna_command(run: RunConfig, base_overrides: Sequence[str]) -> int:
+    """``mu2e-ablate optuna target=pid|agent [overrides]``: add trials, write the outputs."""
+    result = tune(run, base_overrides)
     directory = tune_dir(run)
     if run.tune.target == "pid":
         b = result["best"]
         print(
-            f"tune pid: {result['complete_trials']} complete trials; best K_P={b['kp']:.5g} K_I={b['ki']:.5g} "
+            f"optuna pid: {result['complete_trials']} complete trials; best K_P={b['kp']:.5g} K_I={b['ki']:.5g} "
             f"K_D={b['kd']:.5g}: tuning SDF {result['tuning_sdf']:.4f}, held-out SDF {result['heldout_sdf']:.4f} "
             f"(gradient-tuned {result['gradient_heldout_sdf']:.4f}); wrote {directory}"
         )
     else:
-        print(f"tune agent: {result['complete_trials']} complete trials; best mean curve SDF {result['value']:.4f} "
+        print(f"optuna agent: {result['complete_trials']} complete trials; best mean curve SDF {result['value']:.4f} "
               f"with {' '.join(result['overrides'])}; wrote {directory}")
     return 0
 
 
-__all__ = ["main", "tune"]
-
-if __name__ == "__main__":
-    raise SystemExit(main())
+__all__ = ["optuna_command", "tune"]

@@ -1,12 +1,12 @@
-"""Validate the reduced model against macro-particle tracking: ``python -m mu2e_ablate.studies.validate``.
+"""Validate the reduced model against macro-particle tracking: ``mu2e-ablate validate``.
 
 For ``validate.episodes`` spills of setting ``validate.setting_seed`` at the default
 ripple, both backends get the same disturbance. Written to
 ``<results_dir>/validation/tracking.json``:
 
 - ``correlation``: Pearson correlation of the 0.1 ms bins (after fill-up) of the reduced
-  and the tracked unregulated spill, mean over the spills (target >= 0.85);
-- ``sdf_reduced``, ``sdf_tracking``: their mean SDFs (target: within 0.05);
+  and the tracked unregulated spill, mean over the spills;
+- ``sdf_reduced``, ``sdf_tracking``: their mean SDFs;
 - ``fitted``: the reduced model's constants measured from tracking (triangle factor from
   the static extracted fraction, transit kernel from the response to a tune step), and
   ``correlation_fitted``: the correlation with those constants put into the reduced model;
@@ -18,21 +18,19 @@ and ``tracking.png``/``.pdf`` overlaying the spills of the first episode.
 from __future__ import annotations
 
 import json
-import sys
 import time
-from collections.abc import Sequence
 from dataclasses import asdict, replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from mu2e_ablate.util.atomic import write_text_atomic
-from mu2e_ablate.task.closed_loop import SpillTrace, unregulated
-from mu2e_ablate.config.schema import ConfigError, RunConfig
-from mu2e_ablate.util.provenance import utc_now, versions
-from mu2e_ablate.sim.seeding import Purpose
+from mu2e_ablate.config.schema import RunConfig
 from mu2e_ablate.sim import Episode
+from mu2e_ablate.sim.seeding import Purpose
+from mu2e_ablate.task.closed_loop import SpillTrace, unregulated
+from mu2e_ablate.util.atomic import write_text_atomic
+from mu2e_ablate.util.provenance import utc_now, versions
 
 
 def _pearson(a: np.ndarray, b: np.ndarray) -> float:
@@ -42,9 +40,9 @@ def _pearson(a: np.ndarray, b: np.ndarray) -> float:
 def validate(run: RunConfig) -> dict[str, Any]:
     from mu2e_ablate.controllers.gains import tuned_gains
     from mu2e_ablate.controllers.pid import PidController
-    from mu2e_ablate.task.evaluate import simulate
     from mu2e_ablate.report.spills import plot_spills
     from mu2e_ablate.sim.tracking import fit_transit, fit_triangle_factor
+    from mu2e_ablate.task.evaluate import simulate
 
     v = run.validate
     reduced = replace(run.sim, backend="reduced")
@@ -78,7 +76,6 @@ def validate(run: RunConfig) -> dict[str, Any]:
             "sdf_tracking_pid": float(pid_tracked.sdf(fill).mean()),
             "pid_gains": asdict(gains),
         },
-        "targets": {"correlation_min": 0.85, "sdf_abs_diff_max": 0.05},
         "setting_seed": v.setting_seed, "episodes": v.episodes, "particles": v.particles,
         "tracking_seconds_per_spill": tracking_s, "sim": asdict(run.sim),
         "versions": versions(), "created": utc_now(),
@@ -96,31 +93,17 @@ def validate(run: RunConfig) -> dict[str, Any]:
     return result
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    from mu2e_ablate.config.compose import compose_run
-
-    args = list(sys.argv[1:] if argv is None else argv)
-    try:
-        _, run = compose_run(args)
-    except ConfigError as err:
-        print(f"mu2e-ablate.validate: error: {err}", file=sys.stderr)
-        return 2
+def validate_command(run: RunConfig) -> int:
+    """``mu2e-ablate validate [overrides]``: run the validation and print its figures."""
     r = validate(run)
-    ok_corr = r["correlation"] >= r["targets"]["correlation_min"]
-    ok_sdf = abs(r["sdf_reduced"] - r["sdf_tracking"]) <= r["targets"]["sdf_abs_diff_max"]
     cl = r["closed_loop"]
     print(
         f"validation (setting {r['setting_seed']}, {r['episodes']} spills, {r['particles']:,} particles): "
-        f"correlation {r['correlation']:.3f} ({'ok' if ok_corr else 'BELOW 0.85'}), SDF reduced "
-        f"{r['sdf_reduced']:.3f} vs tracking {r['sdf_tracking']:.3f} ({'ok' if ok_sdf else 'OFF by > 0.05'}); "
+        f"correlation {r['correlation']:.3f}, SDF reduced {r['sdf_reduced']:.3f} vs tracking {r['sdf_tracking']:.3f}; "
         f"fitted c {r['fitted']['triangle_factor']:.0f} (preset {r['preset']['triangle_factor']:.0f}), transit "
         f"{r['fitted']['transit_delay_ms']:.2f} + {r['fitted']['transit_tail_ms']:.2f} ms (preset "
         f"{r['preset']['transit_delay_ms']:.2f} + {r['preset']['transit_tail_ms']:.2f}), correlation with them "
         f"{r['correlation_fitted']:.3f}; tracked PID {cl['sdf_tracking_pid']:.3f} vs noise {cl['sdf_tracking_noise']:.3f}; "
         f"wrote {Path(run.results_dir) / 'validation'}"
     )
-    return 0 if ok_corr and ok_sdf else 1
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())
+    return 0

@@ -11,12 +11,13 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import torch
 
+from mu2e_ablate.sim import Disturbance, SpillModel
 from mu2e_ablate.task import features as feat
 from mu2e_ablate.task.metrics import sdf
-from mu2e_ablate.sim import Disturbance, ReducedSpillModel
 
 Controller = Callable[[feat.FeatureState], torch.Tensor]
 """Maps the feature state of B spills to commands a_t of shape (B,)."""
@@ -46,7 +47,22 @@ def unregulated(state: feat.FeatureState) -> torch.Tensor:
     return torch.zeros_like(state.error)
 
 
-def run_closed_loop(model: ReducedSpillModel, disturbance: Disturbance, controller: Controller) -> SpillTrace:
+def advance(
+    model: SpillModel, state: Any, features: feat.FeatureState, command: torch.Tensor, disturbance: Disturbance
+) -> tuple[Any, feat.FeatureState, torch.Tensor, torch.Tensor]:
+    """One control step of the loop (steps 2 and 3 above) for a command already clipped to
+    [-1, 1]: the one definition of the loop's timing, used here and by ``SpillTask``.
+
+    Returns:
+        (model state, feature state after observing x_t, delivered x_t, observed x_t).
+    """
+    features = feat.act(features, command)
+    state, rate, obs = model.step(state, command, disturbance)
+    features = feat.observe(features, obs, model.cfg.fill_bins)
+    return state, features, rate, obs
+
+
+def run_closed_loop(model: SpillModel, disturbance: Disturbance, controller: Controller) -> SpillTrace:
     """Simulate whole spills of the batch under ``controller``."""
     cfg = model.cfg
     batch = disturbance.batch_size
@@ -55,9 +71,7 @@ def run_closed_loop(model: ReducedSpillModel, disturbance: Disturbance, controll
     delivered, observed, commands = [], [], []
     for _ in range(cfg.n_steps):
         command = torch.clamp(controller(features), -1.0, 1.0)
-        features = feat.act(features, command)
-        state, rate, obs = model.step(state, command, disturbance)
-        features = feat.observe(features, obs, cfg.fill_bins)
+        state, features, rate, obs = advance(model, state, features, command, disturbance)
         delivered.append(rate)
         observed.append(obs)
         commands.append(command)

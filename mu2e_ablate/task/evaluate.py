@@ -7,10 +7,10 @@ from collections.abc import Mapping, Sequence
 import numpy as np
 import torch
 
-from mu2e_ablate.task.closed_loop import Controller, SpillTrace, run_closed_loop
 from mu2e_ablate.config.schema import SimConfig
-from mu2e_ablate.sim.seeding import Purpose
 from mu2e_ablate.sim import Episode, draw_disturbance, make_model
+from mu2e_ablate.sim.seeding import Purpose
+from mu2e_ablate.task.closed_loop import Controller, SpillTrace, run_closed_loop
 
 
 def heldout_episodes(setting_seeds: Sequence[int], episodes: int) -> list[Episode]:

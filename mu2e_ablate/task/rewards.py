@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import torch
 
-from mu2e_ablate.config.schema import RewardConfig
+from mu2e_ablate.config.schema import EmaReward, RewardConfig, SumReward
 
 
 @dataclass
@@ -29,10 +29,10 @@ def initial_reward(batch: int, dtype: torch.dtype = torch.float32, device: torch
 def reward_step(cfg: RewardConfig, state: RewardState, error: torch.Tensor) -> tuple[RewardState, torch.Tensor]:
     """Advance the reward by one step; returns (new state, reward of shape (B,))."""
     magnitude = error.abs()
-    if cfg.kind == "ema":
+    if isinstance(cfg, EmaReward):
         acc = cfg.alpha * magnitude + (1.0 - cfg.alpha) * state.accumulator
-    elif cfg.kind == "sum":
+    elif isinstance(cfg, SumReward):
         acc = state.accumulator + magnitude
     else:
-        raise ValueError(f"reward.kind={cfg.kind!r} is invalid: accepted ema, sum")
+        raise TypeError(f"unknown reward schema {type(cfg).__name__}: accepted EmaReward, SumReward")
     return RewardState(acc), -acc

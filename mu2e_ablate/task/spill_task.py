@@ -1,6 +1,6 @@
 """The batched spill-regulation task shared by the gymnasium env and the SB3 VecEnv.
 
-One object steps B spills of the reduced model together: it turns commands into
+One object steps B spills of the simulator (``sim.backend``) together: it turns commands into
 observations (the chosen state features), rewards and spill rates, using the one
 definition of features (``mu2e_ablate.task.features``) and rewards (``mu2e_ablate.task.rewards``).
 """
@@ -12,10 +12,11 @@ from dataclasses import dataclass
 
 import torch
 
-from mu2e_ablate.task import features as feat
-from mu2e_ablate.task import rewards
 from mu2e_ablate.config.schema import RewardConfig, SimConfig, StateConfig
 from mu2e_ablate.sim import Episode, draw_disturbance, make_model
+from mu2e_ablate.task import features as feat
+from mu2e_ablate.task import rewards
+from mu2e_ablate.task.closed_loop import advance
 
 
 class NonFiniteError(FloatingPointError):
@@ -77,9 +78,9 @@ class SpillTask:
         if not bool(torch.isfinite(command).all()):
             raise NonFiniteError(f"non-finite command at step {self._state.step}: {command[~torch.isfinite(command)][:3].tolist()}")
         command = torch.clamp(command.to(self.model.dtype), -1.0, 1.0)
-        self._features = feat.act(self._features, command)
-        self._state, delivered, observed = self.model.step(self._state, command, self._disturbance)
-        self._features = feat.observe(self._features, observed, self.sim_cfg.fill_bins)
+        self._state, self._features, delivered, observed = advance(
+            self.model, self._state, self._features, command, self._disturbance
+        )
         self._reward, reward = rewards.reward_step(self.reward_cfg, self._reward, self._features.error)
         observation = feat.feature_vector(self._features, self.feature_names)
         if not bool(torch.isfinite(observation).all()):

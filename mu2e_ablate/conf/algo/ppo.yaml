@@ -1,4 +1,7 @@
 # PPO (stable-baselines3). One rollout = one spill of each of the train.spills envs.
+defaults:
+  - ppo_schema   # the typed schema of this option (config/schema.py)
+  - _self_
 name: ppo
 learning_rate: 1.0e-4
 gamma: 0.99

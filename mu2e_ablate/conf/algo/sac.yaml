@@ -1,4 +1,7 @@
 # SAC (stable-baselines3), entropy coefficient tuned automatically.
+defaults:
+  - sac_schema   # the typed schema of this option (config/schema.py)
+  - _self_
 name: sac
 learning_rate: 1.0e-4
 gamma: 0.9          # shorter horizon: the critic of a 430-step spill learns far faster (see README)

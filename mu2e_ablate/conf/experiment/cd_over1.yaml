@@ -8,3 +8,5 @@ defaults:
 
 reward:
   alpha: 0.5
+
+row: cd_over1             # the table row these runs belong to

@@ -8,3 +8,5 @@ defaults:
 
 reward:
   alpha: 0.1
+
+row: ema01             # the table row these runs belong to

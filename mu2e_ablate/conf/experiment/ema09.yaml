@@ -8,3 +8,5 @@ defaults:
 
 reward:
   alpha: 0.9
+
+row: ema09             # the table row these runs belong to

@@ -8,3 +8,5 @@ defaults:
 
 reward:
   alpha: 0.5
+
+row: nn             # the table row these runs belong to

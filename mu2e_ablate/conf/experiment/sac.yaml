@@ -11,3 +11,5 @@ reward:
 train:
   timesteps: 88064     # SAC is ~10x slower per env-step than PPO here (4 gradient steps per 64 transitions)
   actor_warmup: 44032  # the critic learns alone for the first half: an untrained critic wrecks the PID init
+
+row: sac             # the table row these runs belong to

@@ -6,3 +6,4 @@ defaults:
   - override /algo: ppo
   - override /state: pid_act
 
+row: sum             # the table row these runs belong to

@@ -1,3 +1,5 @@
 # reward minus the running sum of |e_t|
+defaults:
+  - sum_schema   # the typed schema of this option (config/schema.py)
+  - _self_
 kind: sum
-alpha: 0.5   # unused by this reward
