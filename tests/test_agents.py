@@ -14,10 +14,10 @@ from stable_baselines3 import PPO, SAC
 from mu2e_ablate.agents.build import build_model
 from mu2e_ablate.agents.controller import PolicyController
 from mu2e_ablate.agents.policies import mean_layer
+from mu2e_ablate.agents.training import make_training_env
 from mu2e_ablate.config.compose import compose_run
 from mu2e_ablate.controllers.gains import tuned_gains
 from mu2e_ablate.controllers.pid import PidController
-from mu2e_ablate.envs import Mu2eSpillVecEnv
 from mu2e_ablate.experiment.records import REQUIRED_KEYS, read_record, run_dir
 from mu2e_ablate.experiment.run import RunFailed, execute
 from mu2e_ablate.sim import ReducedSpillModel
@@ -42,8 +42,7 @@ def tiny_run(tmp_path, pid_results, *overrides):
 
 
 def model_of(run):
-    env = Mu2eSpillVecEnv(run.sim, run.state, run.reward, setting_seed=run.seed, num_envs=run.train.spills)
-    return build_model(run, env, tuned_gains(run, show_progress=False))
+    return build_model(run, make_training_env(run), tuned_gains(run, show_progress=False))
 
 
 @pytest.mark.parametrize("algo", ["ppo", "sac"])

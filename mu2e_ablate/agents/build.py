@@ -16,6 +16,7 @@ from mu2e_ablate.agents.policies import (
 )
 from mu2e_ablate.config.schema import MlpPolicy, PidPolicy, PpoConfig, RunConfig
 from mu2e_ablate.controllers.pid import PidGains
+from mu2e_ablate.task.features import resonator_bank
 
 ALGORITHMS: dict[str, type[BaseAlgorithm]] = {"ppo": PPO, "sac": SAC}
 
@@ -23,13 +24,14 @@ ALGORITHMS: dict[str, type[BaseAlgorithm]] = {"ppo": PPO, "sac": SAC}
 def policy_spec(run: RunConfig, gains: PidGains | None) -> tuple[Any, dict[str, Any]]:
     """(policy class or name, policy_kwargs) for the run's algorithm and actor."""
     critic = list(run.policy.critic_hidden)
-    algo = run.algo.name
+    # BPTT trains the same actor a PPO run has (agents.bptt keeps it in a PPO model).
+    algo = "ppo" if run.algo.name == "bptt" else run.algo.name
     if isinstance(run.policy, PidPolicy):
         weights = None
         if run.policy.init == "pid":
             if gains is None:
                 raise ValueError("policy.init=pid needs the tuned PID gains")
-            weights = pid_feature_weights(gains, run.state.features)
+            weights = pid_feature_weights(gains, run.state.features, resonator_bank(run.state, run.sim))
         if algo == "ppo":
             kwargs = dict(net_arch=dict(pi=[], vf=critic), initial_weights=weights, log_std_init=run.policy.log_std_init)
             return NeuralizedPidPolicy, kwargs

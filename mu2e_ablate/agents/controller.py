@@ -14,9 +14,12 @@ from mu2e_ablate.task.spill_task import NonFiniteError
 class PolicyController:
     """Deterministic action of ``policy`` on the scaled features ``feature_names``."""
 
-    def __init__(self, policy: BasePolicy, feature_names: Sequence[str]) -> None:
+    def __init__(self, policy: BasePolicy, feature_names: Sequence[str],
+                 resonators: feat.ResonatorBank | None = None) -> None:
         self.policy = policy
         self.feature_names = list(feature_names)
+        self.resonators = resonators
+        """The resonators behind a ``Res`` feature (the closed loop builds the feature state with them)."""
 
     @torch.no_grad()
     def __call__(self, state: feat.FeatureState) -> torch.Tensor:

@@ -24,6 +24,7 @@ from mu2e_ablate.envs import Mu2eSpillVecEnv
 from mu2e_ablate.sim import Episode, draw_disturbance, make_model
 from mu2e_ablate.sim.seeding import Purpose
 from mu2e_ablate.task.closed_loop import run_closed_loop
+from mu2e_ablate.task.features import resonator_bank
 from mu2e_ablate.util.progress import Progress
 
 
@@ -46,11 +47,12 @@ class LearningCurve(BaseCallback):
         self.model_sim = make_model(run.sim)
         episodes = [Episode(run.seed, Purpose.CURVE, i) for i in range(run.train.curve_episodes)]
         self.disturbance = draw_disturbance(run.sim, episodes)
+        self.resonators = resonator_bank(run.state, run.sim)
         self.points: list[tuple[int, float]] = []
         self._next = 0
 
     def score(self) -> float:
-        controller = PolicyController(self.model.policy, self.run.state.features)
+        controller = PolicyController(self.model.policy, self.run.state.features, self.resonators)
         with torch.no_grad():
             trace = run_closed_loop(self.model_sim, self.disturbance, controller)
         value = float(trace.sdf(self.run.sim.fill_bins).mean())

@@ -50,8 +50,9 @@ def _field_types(path: str, cfg: DictConfig | None = None) -> dict[str, str]:
 
 
 def _compose_without(overrides: Sequence[str], key: str) -> DictConfig | None:
-    """The config composed without the overrides of ``key`` (to tell what it accepts)."""
-    rest = [o for o in overrides if o.split("=")[0].lstrip("+~") != key]
+    """The config composed from the group choices alone (``algo=sac``, ``experiment=...``),
+    so the node above ``key`` has the schema of the chosen option."""
+    rest = [o for o in overrides if "." not in o.split("=")[0] and o.split("=")[0].lstrip("+~") != key]
     try:
         with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
             return compose("config", overrides=rest)

@@ -66,3 +66,17 @@ def resolve_state(state: str | list[str] | StateConfig) -> StateConfig:
         assert isinstance(node, dict)
         return StateConfig(**{str(k): v for k, v in node.items() if k != "defaults"})
     return StateConfig(name="custom", features=list(state))
+
+
+def load_option(group: str, option: str) -> Any:
+    """The typed schema object of ``conf/<group>/<option>.yaml`` (for a group with one
+    schema per option, e.g. ``load_option("algo", "bptt")``)."""
+    from mu2e_ablate.config.schema import GROUP_OPTIONS, _build
+
+    key, schemas = GROUP_OPTIONS[group]
+    path = CONF_DIR / group / f"{option}.yaml"
+    if not path.is_file() or option not in schemas:
+        raise ConfigError(f"{group}={option} is unknown: accepted {group}={{{','.join(schemas)}}}")
+    node = OmegaConf.to_container(OmegaConf.load(path))
+    assert isinstance(node, dict)
+    return _build(schemas[option], {str(k): v for k, v in node.items() if k != "defaults"})

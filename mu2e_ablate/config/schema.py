@@ -158,7 +158,7 @@ class SimConfig:
         _require(self.dtype in ("float32", "float64"), "sim.dtype", "float32 or float64", self.dtype)
 
 
-STATE_FEATURES = ("P", "I", "D", "Act", "CD", "Over1")
+STATE_FEATURES = ("P", "I", "D", "Act", "CD", "Over1", "Res")
 
 
 @dataclass
@@ -168,9 +168,21 @@ class StateConfig:
     name: str = "pid_act"
     """Preset name (for records and tables)."""
     features: list[str] = field(default_factory=lambda: ["P", "I", "D", "Act"])
-    """Ordered feature names, from: P, I, D, Act, CD, Over1."""
+    """Ordered feature names, from: P, I, D, Act, CD, Over1, Res (``Res`` expands to the
+    2 * len(resonator_hz) resonator taps R<f>a = r_t(f), R<f>b = r_{t-1}(f))."""
+    resonator_hz: list[float] = field(default_factory=lambda: [60.0, 120.0, 180.0, 360.0, 720.0])
+    """Frequencies of the damped resonators on the error behind ``Res`` [Hz]."""
+    resonator_pole: float = 0.995
+    """Pole radius rho of every resonator (decay time step_ms / (1 - rho): 20 ms at 0.995)."""
+    resonator_scale: float = 1.0
+    """Extra divisor of the resonator taps, on top of the documented order-1 scale
+    (``mu2e_ablate.features``); > 1 shrinks the features (and the actor's step on their weights)."""
 
     def __post_init__(self) -> None:
+        _require(len(self.resonator_hz) >= 1 and all(0 < f for f in self.resonator_hz), "state.resonator_hz", "a non-empty list of frequencies > 0 [Hz]", list(self.resonator_hz))
+        _require(len(set(self.resonator_hz)) == len(self.resonator_hz), "state.resonator_hz", "frequencies without repeats", list(self.resonator_hz))
+        _require(0 < self.resonator_pole < 1, "state.resonator_pole", "a pole radius in (0, 1)", self.resonator_pole)
+        _require(self.resonator_scale > 0 and math.isfinite(self.resonator_scale), "state.resonator_scale", "a finite value > 0", self.resonator_scale)
         bad = [f for f in self.features if f not in STATE_FEATURES]
         _require(not bad and len(self.features) > 0, "state.features", f"a non-empty list from {list(STATE_FEATURES)}", list(self.features))
         _require(len(set(self.features)) == len(self.features), "state.features", "names without repeats", list(self.features))
@@ -217,11 +229,18 @@ class PidConfig:
     """Spills per setting seed in each tuning batch (fresh tuning episodes every iteration)."""
     tune_lr: float
     """Adam learning rate on the scaled gains."""
+    pidr_iterations: int
+    """Adam iterations of the PID+R baseline's tuning (PID plus the resonators of the
+    ``pid_act_res`` state preset, one gain set for all settings, on the same tuning spills)."""
+    pidr_lr: float
+    """Adam learning rate on the PID+R weights (cosine decay to 0)."""
 
     def __post_init__(self) -> None:
         _require(self.tune_iterations >= 1, "pid.tune_iterations", "an integer >= 1", self.tune_iterations)
         _require(self.tune_episodes >= 1, "pid.tune_episodes", "an integer >= 1", self.tune_episodes)
         _require(self.tune_lr > 0, "pid.tune_lr", "a value > 0", self.tune_lr)
+        _require(self.pidr_iterations >= 1, "pid.pidr_iterations", "an integer >= 1", self.pidr_iterations)
+        _require(self.pidr_lr > 0, "pid.pidr_lr", "a value > 0", self.pidr_lr)
 
 
 @dataclass
@@ -388,7 +407,36 @@ class SacConfig:
         _require(self.ent_coef > 0, "algo.ent_coef", "a value > 0 (initial entropy coefficient)", self.ent_coef)
 
 
-AlgoConfig = PpoConfig | SacConfig
+@dataclass
+class BpttConfig:
+    """Back-propagation through time: gradient ascent of the mean SDF through the
+    differentiable simulator, on the run's actor (the analytic-gradient method; each actor
+    structure's ceiling). Needs ``sim.backend=reduced``; reads no reward."""
+
+    name: str = "bptt"
+    """Discriminator of the algo group."""
+    learning_rate: float = 2e-3
+    """Adam learning rate on the actor's parameters (cosine decay to 0 over the iterations)."""
+    iterations: int = 60
+    """Adam steps."""
+    spills: int = 32
+    """Training spills per step, fresh ones every step (setting ``seed``, training stream)."""
+    grad_clip: float = 1.0
+    """Largest gradient norm of a step (the closed loop can ring; a clipped step stays sane)."""
+    curve_every: int = 5
+    """Steps between learning-curve points (curve spills, ``train.curve_episodes``); the
+    best point on the curve spills is the actor kept (never the held-out spills)."""
+
+    def __post_init__(self) -> None:
+        _require(self.name == "bptt", "algo.name", "bptt for this schema", self.name)
+        _require(self.learning_rate > 0 and math.isfinite(self.learning_rate), "algo.learning_rate", "a finite value > 0", self.learning_rate)
+        _require(1 <= self.iterations <= 100_000, "algo.iterations", "an integer in [1, 100000]", self.iterations)
+        _require(1 <= self.spills <= 4096, "algo.spills", "an integer in [1, 4096]", self.spills)
+        _require(self.grad_clip > 0 and math.isfinite(self.grad_clip), "algo.grad_clip", "a finite value > 0", self.grad_clip)
+        _require(self.curve_every >= 1, "algo.curve_every", "an integer >= 1", self.curve_every)
+
+
+AlgoConfig = PpoConfig | SacConfig | BpttConfig
 """An algo option: the schema named by ``algo.name``."""
 
 
@@ -513,6 +561,13 @@ class RunConfig:
 
     def __post_init__(self) -> None:
         _require(self.seed >= 0, "seed", "an integer >= 0", self.seed)
+        if isinstance(self.sim, SimConfig) and isinstance(self.state, StateConfig):
+            nyquist = 0.5e3 / self.sim.step_ms
+            _require(max(self.state.resonator_hz) < nyquist, "state.resonator_hz",
+                     f"frequencies below the loop's Nyquist frequency {nyquist:g} Hz", list(self.state.resonator_hz))
+        if isinstance(self.algo, BpttConfig) and isinstance(self.sim, SimConfig):
+            _require(self.sim.backend == "reduced", "sim.backend",
+                     "reduced with algo=bptt (tracking is not differentiable)", self.sim.backend)
         _require(self.logger in ("none", "tensorboard"), "logger", "one of: none, tensorboard", self.logger)
         _require(bool(self.results_dir.strip()), "results_dir", "a non-empty directory path", self.results_dir)
 
@@ -520,7 +575,7 @@ class RunConfig:
 GROUP_OPTIONS: dict[str, tuple[str, dict[str, type]]] = {
     "reward": ("kind", {"ema": EmaReward, "sum": SumReward}),
     "policy": ("kind", {"pid": PidPolicy, "nn": MlpPolicy}),
-    "algo": ("name", {"ppo": PpoConfig, "sac": SacConfig}),
+    "algo": ("name", {"ppo": PpoConfig, "sac": SacConfig, "bptt": BpttConfig}),
 }
 """Groups with one schema per option: group -> (discriminator key, option -> schema)."""
 

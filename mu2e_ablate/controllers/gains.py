@@ -14,9 +14,11 @@ from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
+import torch
 import yaml
 
 from mu2e_ablate.config.schema import RunConfig, SimConfig
+from mu2e_ablate.controllers.linear import LinearController
 from mu2e_ablate.controllers.pid import PidGains
 from mu2e_ablate.controllers.tuning import tune_pid_gradient
 from mu2e_ablate.util.atomic import write_text_atomic
@@ -105,3 +107,47 @@ def tuned_gains(run: RunConfig, show_progress: bool = True) -> PidGains:
     if run.pid.gains_file == "auto" and not path.is_file():
         return tune_and_write(run, show_progress)[0]
     return read_gains(path, run.sim)[0]
+
+
+PIDR_STATE = "pid_act_res"
+"""State preset of the PID+R baseline: P, I, D, Act and the resonators at the mains harmonics."""
+
+
+def pidr_path(run: RunConfig) -> Path:
+    """PID+R weights file of the run's simulator, PID gains and tuning settings."""
+    from mu2e_ablate.config.presets import resolve_state
+
+    key = stable_hash({"sim": asdict(run.sim), "pid": asdict(run.pid), "state": asdict(resolve_state(PIDR_STATE)),
+                       "seeds": list(run.eval.setting_seeds)}, 10)
+    return Path(run.results_dir) / "pid" / f"pidr-{run.sim.name}-{key}.yaml"
+
+
+def tuned_pidr(run: RunConfig, show_progress: bool = True) -> LinearController:
+    """The PID+R baseline of the run's simulator: read, or gradient-tuned over every setting
+    seed on the tuning spills from the tuned PID (resonator weights 0) and written."""
+    from mu2e_ablate.agents.policies import pid_feature_weights
+    from mu2e_ablate.config.presets import resolve_state
+    from mu2e_ablate.controllers.tuning import tune_linear_gradient
+    from mu2e_ablate.task.features import resonator_bank
+
+    state = resolve_state(PIDR_STATE)
+    bank = resonator_bank(state, run.sim)
+    path = pidr_path(run)
+    if path.is_file():
+        try:
+            data = yaml.safe_load(path.read_text())
+            weights, bias = [float(w) for w in data["weights"]], float(data["bias"])
+        except Exception as err:
+            raise GainsError(f"PID+R weights file {path} is corrupt ({type(err).__name__}); delete it and rerun") from None
+    else:
+        gains = tuned_gains(run, show_progress)
+        start = pid_feature_weights(gains, state.features, bank)
+        with progress_bar(run.pid.pidr_iterations + 1, "tune PID+R", show_progress) as bar:
+            weights, bias, start_sdf, best_sdf = tune_linear_gradient(
+                run.sim, state.features, bank, start, run.eval.setting_seeds, run.pid.tune_episodes,
+                run.pid.pidr_iterations, run.pid.pidr_lr, progress=lambda it, value: bar.update(1, sdf=f"{value:.4f}"),
+            )
+        meta = {"method": "gradient", "state": asdict(state), "tuning_sdf_start": start_sdf, "tuning_sdf": best_sdf,
+                "pid_gains": asdict(gains), "sim_hash": sim_hash(run.sim), "versions": versions(), "created": utc_now()}
+        write_text_atomic(path, yaml.safe_dump({"weights": weights, "bias": bias, **meta}, sort_keys=False))
+    return LinearController(torch.tensor(weights), torch.tensor(bias), state.features, bank)

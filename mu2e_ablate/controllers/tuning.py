@@ -1,22 +1,27 @@
-"""Gradient tuning of the PID gains through the differentiable simulator.
+"""Gradient ascent of the spill's SDF through the differentiable simulator.
 
-Maximises the mean SDF of a fixed set of tuning spills (``Purpose.TUNE``: never the
-held-out evaluation spills) over the given setting seeds with Adam on the scaled gains
-``gain / GAIN_SCALES``. One gain set serves every setting, as one SRS regulator must.
+``ascend_sdf`` is the one loop: Adam on a controller's parameters, maximising the mean
+SDF of closed-loop spills, keeping the best iterate. It tunes the PID gains (on the scaled
+gains ``gain / GAIN_SCALES``) and the PID+R baseline on a fixed set of tuning spills
+(``Purpose.TUNE``, never the held-out evaluation spills) over every setting seed, one gain
+set for all settings as one SRS regulator must; ``agents.bptt`` uses it to train an actor.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import torch
 
 from mu2e_ablate.config.schema import SimConfig
+from mu2e_ablate.controllers.linear import LinearController
 from mu2e_ablate.controllers.pid import GAIN_SCALES, PidController, PidGains
-from mu2e_ablate.sim import Episode, ReducedSpillModel, draw_disturbance
+from mu2e_ablate.sim import Disturbance, Episode, ReducedSpillModel, draw_disturbance
 from mu2e_ablate.sim.seeding import Purpose
-from mu2e_ablate.task.closed_loop import run_closed_loop
+from mu2e_ablate.task.closed_loop import Controller, run_closed_loop
+from mu2e_ablate.task.features import ResonatorBank
 
 
 @dataclass
@@ -27,12 +32,83 @@ class TuningResult:
     history: list[float]
 
 
-def mean_sdf_of_gains(
-    model: ReducedSpillModel, disturbance, gains: torch.Tensor
-) -> torch.Tensor:
+def mean_sdf_of_gains(model: ReducedSpillModel, disturbance: Disturbance, gains: torch.Tensor) -> torch.Tensor:
     """Mean SDF of the batch under a PID with ``gains`` (K_P, K_I, K_D), differentiable."""
     trace = run_closed_loop(model, disturbance, PidController(gains))
     return trace.sdf(model.cfg.fill_bins).mean()
+
+
+def tune_linear_gradient(
+    sim_cfg: SimConfig,
+    feature_names: Sequence[str],
+    resonators: ResonatorBank | None,
+    start_weights: Sequence[float],
+    setting_seeds: Sequence[int],
+    episodes_per_seed: int,
+    iterations: int,
+    lr: float,
+    progress: Callable[[int, float], None] | None = None,
+) -> tuple[list[float], float, float, float]:
+    """Adam ascent of the mean tuning-set SDF of a linear controller (w, b) over every
+    setting seed; returns (best weights, best bias, start SDF, best SDF)."""
+    model = ReducedSpillModel(sim_cfg)
+    episodes = [Episode(s, Purpose.TUNE, i) for s in setting_seeds for i in range(episodes_per_seed)]
+    disturbance = draw_disturbance(sim_cfg, episodes)
+    weights = torch.tensor(list(start_weights), dtype=model.dtype, requires_grad=True)
+    bias = torch.zeros((), dtype=model.dtype, requires_grad=True)
+    controller = LinearController(weights, bias, feature_names, resonators)
+    best, history = ascend_sdf(model, lambda it: disturbance, [weights, bias], lambda: controller, iterations,
+                               lr, progress, lr_decay=True)
+    return [float(w) for w in best[0]], float(best[1]), history[0], max(history)
+
+
+def ascend_sdf(
+    model: ReducedSpillModel,
+    batches: Callable[[int], Disturbance],
+    params: Sequence[torch.Tensor],
+    make_controller: Callable[[], Controller],
+    iterations: int,
+    lr: float,
+    progress: Callable[[int, float], None] | None = None,
+    grad_clip: float | None = None,
+    lr_decay: bool = False,
+) -> tuple[list[torch.Tensor], list[float]]:
+    """Adam ascent of the mean SDF of ``batches(it)`` under ``make_controller()`` (built
+    once per iteration from the current ``params``) with respect to ``params``.
+
+    Args:
+        batches: disturbance of iteration ``it`` (a fixed one, or fresh spills each time).
+        grad_clip: largest gradient norm of a step (None: no clipping).
+        lr_decay: cosine decay of the learning rate to 0 over the iterations.
+
+    Returns:
+        (the best iterate's parameter values, objective per iteration); the best is taken
+        on the objective of its own batch.
+    """
+    optimiser = torch.optim.Adam(list(params), lr=lr)
+    schedule = (torch.optim.lr_scheduler.CosineAnnealingLR(optimiser, max(iterations, 1))
+                if lr_decay else None)
+    history: list[float] = []
+    best_sdf, best = -math.inf, [p.detach().clone() for p in params]
+    for it in range(iterations + 1):
+        optimiser.zero_grad()
+        trace = run_closed_loop(model, batches(it), make_controller())
+        objective = trace.sdf(model.cfg.fill_bins).mean()
+        value = float(objective.detach())
+        history.append(value)
+        if value > best_sdf:
+            best_sdf, best = value, [p.detach().clone() for p in params]
+        if progress is not None:
+            progress(it, value)
+        if it == iterations:
+            break
+        (-objective).backward()
+        if grad_clip is not None:
+            torch.nn.utils.clip_grad_norm_(list(params), grad_clip)
+        optimiser.step()
+        if schedule is not None:
+            schedule.step()
+    return best, history
 
 
 def tune_pid_gradient(
@@ -50,20 +126,8 @@ def tune_pid_gradient(
     disturbance = draw_disturbance(sim_cfg, episodes)
     scales = torch.tensor([GAIN_SCALES[k] for k in ("kp", "ki", "kd")], dtype=model.dtype)
     theta = (start.as_tensor(model.dtype) / scales).clone().requires_grad_(True)
-    optimiser = torch.optim.Adam([theta], lr=lr)
-    history: list[float] = []
-    best_sdf, best_theta = -1.0, theta.detach().clone()
-    for it in range(iterations + 1):
-        optimiser.zero_grad()
-        objective = mean_sdf_of_gains(model, disturbance, theta * scales)
-        value = float(objective.detach())
-        history.append(value)
-        if value > best_sdf:
-            best_sdf, best_theta = value, theta.detach().clone()
-        if progress is not None:
-            progress(it, value)
-        if it == iterations:
-            break
-        (-objective).backward()
-        optimiser.step()
+    # Adam works on theta = gain / scale, so it sees order-1 numbers.
+    best, history = ascend_sdf(model, lambda it: disturbance, [theta], lambda: PidController(theta * scales),
+                               iterations, lr, progress)
+    best_theta, best_sdf = best[0], max(history)
     return TuningResult(PidGains.from_tensor(best_theta * scales), history[0], best_sdf, history)

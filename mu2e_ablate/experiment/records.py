@@ -17,14 +17,20 @@ from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
-from mu2e_ablate.config.schema import RunConfig
+from mu2e_ablate.config.schema import BpttConfig, RunConfig
 from mu2e_ablate.util.atomic import write_text_atomic
 from mu2e_ablate.util.provenance import stable_hash
 
 RECORD = "record.json"
+RECORD_SCHEMA_VERSION = 2
+"""Version of the record layout; records without it (written before the per-option
+schemas) are refused with one line saying to rerun."""
+CEILING_ROW = "ceiling"
+"""Row label of a BPTT run planned as another row's ceiling (not a table row of its own)."""
 REQUIRED_KEYS = (
     "run_id", "status", "seed", "policy", "reward", "alpha", "algo", "state",
-    "sdf_agent", "sdf_pid", "sdf_noise", "vs_pid", "vs_noise", "timesteps", "train_seconds",
+    "sdf_agent", "sdf_pid", "sdf_pidr", "sdf_noise", "sdf_ceiling", "vs_pid", "vs_noise", "vs_pidr",
+    "vs_ceiling", "headroom", "headroom_captured", "timesteps", "train_seconds",
     "versions", "created",
 )
 
@@ -43,6 +49,11 @@ def identity_payload(run: RunConfig) -> dict[str, Any]:
     for key in ("results_dir", "logger", "tune", "validate", "row"):
         payload.pop(key)
     payload["train"].pop("progress_bar")
+    if isinstance(run.algo, BpttConfig):
+        # BPTT reads no reward, no RL training settings and no critic: only the actor.
+        payload.pop("reward")
+        payload["train"] = {"curve_episodes": run.train.curve_episodes}
+        payload["policy"] = {k: v for k, v in payload["policy"].items() if k in ("kind", "init", "actor_hidden")}
     if run.pid.gains_file != "auto":
         payload["pid"]["gains"] = asdict(read_gains(gains_path(run), run.sim)[0])
     return payload
@@ -74,10 +85,17 @@ def read_record(path: Path) -> dict[str, Any]:
     """Read and check a record; a corrupt or incomplete file raises ``RecordError`` naming it."""
     try:
         record = json.loads(Path(path).read_text())
+    except UnicodeDecodeError:
+        raise RecordError(f"run record {path} is corrupt (not text); delete it to rerun the run") from None
     except json.JSONDecodeError as err:
         raise RecordError(f"run record {path} is corrupt (not JSON: {err.msg} at line {err.lineno}); delete it to rerun the run") from None
     if not isinstance(record, dict) or "status" not in record:
         raise RecordError(f"run record {path} is corrupt (no 'status'); delete it to rerun the run")
+    if record.get("schema_version") != RECORD_SCHEMA_VERSION:
+        raise RecordError(
+            f"run record {path} was written by another version of mu2e-ablate (schema "
+            f"{record.get('schema_version', 1)}, this one reads {RECORD_SCHEMA_VERSION}); delete it (or its results dir) and rerun"
+        )
     if record["status"] == "done":
         missing = [k for k in REQUIRED_KEYS if k not in record]
         if missing:
@@ -91,4 +109,7 @@ def done_record(run: RunConfig) -> dict[str, Any] | None:
     if not path.is_file():
         return None
     record = read_record(path)
-    return record if record["status"] == "done" else None
+    # A done run needs its model too (figures and evaluation load it): without, it is missing.
+    if record["status"] != "done" or not (path.parent / "model.zip").is_file():
+        return None
+    return record

@@ -9,26 +9,38 @@ from __future__ import annotations
 
 import csv
 import io
+import math
 import traceback
 from dataclasses import asdict, replace
 from pathlib import Path
 from typing import Any
 
-import torch
 import yaml
 
+from mu2e_ablate.agents.bptt import train_bptt
 from mu2e_ablate.agents.controller import PolicyController
 from mu2e_ablate.agents.training import train_agent
-from mu2e_ablate.config.schema import RunConfig
-from mu2e_ablate.controllers.gains import tuned_gains
+from mu2e_ablate.config.presets import load_option
+from mu2e_ablate.config.schema import BpttConfig, RunConfig
+from mu2e_ablate.controllers.gains import tuned_gains, tuned_pidr
+from mu2e_ablate.controllers.linear import LinearController
 from mu2e_ablate.controllers.pid import PidController, PidGains
 from mu2e_ablate.experiment.locks import RunLock
-from mu2e_ablate.experiment.records import done_record, group_id, run_dir, run_id, write_record
+from mu2e_ablate.experiment.records import (
+    CEILING_ROW,
+    RECORD_SCHEMA_VERSION,
+    done_record,
+    group_id,
+    run_dir,
+    run_id,
+    write_record,
+)
 from mu2e_ablate.task.closed_loop import unregulated
 from mu2e_ablate.task.evaluate import heldout_sdfs
-from mu2e_ablate.task.metrics import vs_noise, vs_pid
+from mu2e_ablate.task.features import resonator_bank
+from mu2e_ablate.task.metrics import headroom_captured, vs_noise, vs_pid
 from mu2e_ablate.util.atomic import write_text_atomic
-from mu2e_ablate.util.provenance import utc_now, versions
+from mu2e_ablate.util.provenance import provenance, utc_now, versions
 
 
 class RunFailed(RuntimeError):
@@ -36,14 +48,16 @@ class RunFailed(RuntimeError):
 
 
 def _identity(cfg: RunConfig) -> dict[str, Any]:
+    bptt = isinstance(cfg.algo, BpttConfig)
     return {
         "run_id": run_id(cfg),
+        "schema_version": RECORD_SCHEMA_VERSION,
         "row": cfg.row,
         "seed": cfg.seed,
         "policy": cfg.policy.kind,
         "policy_init": getattr(cfg.policy, "init", None),
-        "reward": cfg.reward.kind,
-        "alpha": getattr(cfg.reward, "alpha", None),
+        "reward": None if bptt else cfg.reward.kind,
+        "alpha": None if bptt else getattr(cfg.reward, "alpha", None),
         "algo": cfg.algo.name,
         "state": cfg.state.name,
         "features": list(cfg.state.features),
@@ -51,6 +65,11 @@ def _identity(cfg: RunConfig) -> dict[str, Any]:
         "group_id": group_id(cfg),
         "config": asdict(cfg),
     }
+
+
+def ceiling_config(cfg: RunConfig) -> RunConfig:
+    """The run's ceiling: BPTT (``conf/algo/bptt.yaml``) on the same actor, state, sim and seed."""
+    return replace(cfg, algo=load_option("algo", "bptt"), row=CEILING_ROW)
 
 
 def _curve_csv(points: list[tuple[int, float]]) -> str:
@@ -62,55 +81,74 @@ def _curve_csv(points: list[tuple[int, float]]) -> str:
 
 
 def execute(cfg: RunConfig) -> dict[str, Any]:
-    """Train and evaluate one run (or return its done record); returns the record."""
+    """Train and evaluate one run (or return its done record); returns the record.
+
+    An RL run needs its ceiling (the BPTT run of its actor): it is trained first when no
+    done record of it exists (a sweep plans ceilings before the RL runs)."""
     existing = done_record(cfg)
     if existing is not None:
         return {**existing, "skipped": True}
+    ceiling = None if isinstance(cfg.algo, BpttConfig) else execute(ceiling_config(cfg))
     directory = run_dir(cfg)
     gains = tuned_gains(cfg, show_progress=cfg.train.progress_bar)
+    pidr = tuned_pidr(cfg, show_progress=cfg.train.progress_bar)
     with RunLock(directory):
         existing = done_record(cfg)  # finished by another process while we waited
         if existing is not None:
             return {**existing, "skipped": True}
-        return _train_evaluate_record(cfg, gains, directory)
+        return _train_evaluate_record(cfg, gains, pidr, ceiling, directory)
 
 
-def _train_evaluate_record(cfg: RunConfig, gains: PidGains, directory: Path) -> dict[str, Any]:
+def _train_evaluate_record(cfg: RunConfig, gains: PidGains, pidr: LinearController, ceiling: dict[str, Any] | None,
+                           directory: Path) -> dict[str, Any]:
+    started = utc_now()
     write_text_atomic(directory / "config.yaml", yaml.safe_dump(asdict(cfg), sort_keys=False))
     try:
-        result = train_agent(cfg, gains, directory)
+        result = train_bptt(cfg, gains) if isinstance(cfg.algo, BpttConfig) else train_agent(cfg, gains, directory)
         write_text_atomic(directory / "curve.csv", _curve_csv(result.curve))
         tmp_model = directory / "model.partial.zip"
         result.model.save(tmp_model)
         tmp_model.replace(directory / "model.zip")
         seeds, n = [cfg.seed], cfg.eval.episodes
         sim = cfg.sim if cfg.eval.backend == "sim" else replace(cfg.sim, backend=cfg.eval.backend)
-        agent = PolicyController(result.model.policy, cfg.state.features)
-        scores = heldout_sdfs(sim, seeds, n, {"agent": agent, "pid": PidController(gains), "noise": unregulated})
-        sdf_agent, sdf_pid, sdf_noise = (float(scores[k].mean()) for k in ("agent", "pid", "noise"))
-        if not all(map(torch.isfinite, map(torch.tensor, (sdf_agent, sdf_pid, sdf_noise)))):
-            raise FloatingPointError(f"non-finite SDF: agent {sdf_agent}, PID {sdf_pid}, noise {sdf_noise}")
+        agent = PolicyController(result.model.policy, cfg.state.features, resonator_bank(cfg.state, cfg.sim))
+        controllers = {"agent": agent, "pid": PidController(gains), "pidr": pidr, "noise": unregulated}
+        scores = {k: float(v.mean()) for k, v in heldout_sdfs(sim, seeds, n, controllers).items()}
+        if not all(math.isfinite(v) for v in scores.values()):
+            raise FloatingPointError(f"non-finite SDF: {scores}")
     except Exception as err:
         record = {
             **_identity(cfg), "status": "failed", "error": f"{type(err).__name__}: {err}",
-            "traceback": traceback.format_exc(limit=8), "versions": versions(), "created": utc_now(),
+            "traceback": traceback.format_exc(limit=8), "provenance": provenance(started),
+            "versions": versions(), "created": utc_now(),
         }
         write_record(directory, record)
         raise RunFailed(f"run {run_id(cfg)} failed: {type(err).__name__}: {err}") from err
+    sdf_agent, sdf_pid = scores["agent"], scores["pid"]
+    # A BPTT run is its own structure's ceiling.
+    sdf_ceiling = sdf_agent if ceiling is None else float(ceiling["sdf_agent"])
     record = {
         **_identity(cfg),
         "status": "done",
         "sdf_agent": sdf_agent,
         "sdf_pid": sdf_pid,
-        "sdf_noise": sdf_noise,
+        "sdf_pidr": scores["pidr"],
+        "sdf_noise": scores["noise"],
+        "sdf_ceiling": sdf_ceiling,
+        "ceiling_run_id": run_id(cfg) if ceiling is None else ceiling["run_id"],
         "vs_pid": vs_pid(sdf_agent, sdf_pid),
-        "vs_noise": vs_noise(sdf_agent, sdf_noise),
+        "vs_noise": vs_noise(sdf_agent, scores["noise"]),
+        "vs_pidr": vs_pid(sdf_agent, scores["pidr"]),
+        "vs_ceiling": vs_pid(sdf_agent, sdf_ceiling),
+        "headroom": sdf_ceiling - sdf_pid,
+        "headroom_captured": headroom_captured(sdf_agent, sdf_pid, sdf_ceiling),
         "eval_episodes": n,
         "eval_backend": sim.backend,
         "pid_gains": asdict(gains),
         "timesteps": int(result.model.num_timesteps),
         "train_seconds": result.train_seconds,
         "curve_final_sdf": result.curve[-1][1] if result.curve else None,
+        "provenance": provenance(started),
         "versions": versions(),
         "created": utc_now(),
     }

@@ -74,9 +74,9 @@ def named_sweep(name: str) -> dict:
         known = sorted(p.stem for p in SWEEPS_DIR.glob("*.yaml"))
         raise ConfigError(f"sweep {name!r} is unknown: accepted {known} or a path to a .yaml file")
     spec = yaml.safe_load(path.read_text()) or {}
-    unknown = set(spec) - {"experiments", "seeds", "overrides", "description"}
+    unknown = set(spec) - {"experiments", "seeds", "overrides", "description", "paper_rows"}
     if unknown:
-        raise ConfigError(f"sweep file {path} has unknown keys {sorted(unknown)}: accepted experiments, seeds, overrides, description")
+        raise ConfigError(f"sweep file {path} has unknown keys {sorted(unknown)}: accepted experiments, seeds, overrides, description, paper_rows")
     return spec
 
 
@@ -152,8 +152,9 @@ class SweepMonitor:
 
 
 def ensure_pid_gains(plan: SweepPlan) -> None:
-    """Tune the PID once per simulator before the jobs start, not once per parallel job."""
-    from mu2e_ablate.controllers.gains import gains_path, tuned_gains
+    """Tune the PID and the PID+R once per simulator before the jobs start, not once per
+    parallel job."""
+    from mu2e_ablate.controllers.gains import gains_path, pidr_path, tuned_gains, tuned_pidr
 
     seen: set[Path] = set()
     for run in plan.runs:
@@ -161,6 +162,10 @@ def ensure_pid_gains(plan: SweepPlan) -> None:
         if path not in seen:
             seen.add(path)
             tuned_gains(run)
+        path = pidr_path(run)
+        if path not in seen:
+            seen.add(path)
+            tuned_pidr(run)
 
 
 @dataclass
@@ -182,8 +187,13 @@ def run_sweep(args: Sequence[str]) -> SweepOutcome:
     ensure_pid_gains(plan)
     before = status_of(plan)
     print(f"sweep: {len(plan.runs)} runs, {len(before.done)} already done", flush=True)
-    # Hydra's multirun bookkeeping goes to hydra.sweep.dir = <results_dir>/multirun (config.yaml).
+    # BPTT runs first (the sweep's own and the RL runs' ceilings), so every RL job finds its
+    # ceiling done and no two jobs train one ceiling. Hydra's multirun bookkeeping goes to
+    # hydra.sweep.dir = <results_dir>/multirun (config.yaml).
+    hydra_args = [a for a in sweep if a.startswith("hydra")]
     with SweepMonitor(plan):
+        for group in ceiling_launches(plan):
+            launch([*group, *hydra_args], multirun=True)
         launch(sweep, multirun=True)
     after = status_of(plan)
     trained = len(set(after.done) - set(before.done))
@@ -198,6 +208,34 @@ def run_sweep(args: Sequence[str]) -> SweepOutcome:
         print(f"mu2e-ablate: error: runs not done: {names} (rerun the same command to retry them)", file=sys.stderr)
         code = 1
     return SweepOutcome(code, plan, len(before.done), len(after.done))
+
+
+def ceiling_launches(plan: SweepPlan) -> list[list[str]]:
+    """Multirun arguments that train the plan's BPTT runs and the ceilings of its RL runs
+    that are not done yet, one launch per config (its seeds together)."""
+    from mu2e_ablate.config.schema import BpttConfig
+    from mu2e_ablate.experiment.records import CEILING_ROW, done_record
+    from mu2e_ablate.experiment.run import ceiling_config
+
+    planned = {run_id(r) for r in plan.runs}
+    wanted: dict[str, list[str]] = {}  # run_id -> overrides, in plan order
+    for overrides, run in zip(plan.overrides, plan.runs):
+        if isinstance(run.algo, BpttConfig):
+            wanted.setdefault(run_id(run), overrides)
+    for overrides, run in zip(plan.overrides, plan.runs):
+        if not isinstance(run.algo, BpttConfig):
+            ceiling = ceiling_config(run)
+            rid = run_id(ceiling)
+            if rid not in planned and rid not in wanted:
+                rest = [o for o in overrides if not o.startswith(("algo=", "row="))]
+                wanted[rid] = [*rest, "algo=bptt", f"row={CEILING_ROW}"]
+    groups: dict[tuple[str, ...], list[str]] = {}
+    for overrides in wanted.values():
+        if done_record(compose_run(overrides)[1]) is not None:
+            continue
+        key = tuple(o for o in overrides if not o.startswith("seed="))
+        groups.setdefault(key, []).extend(o.removeprefix("seed=") for o in overrides if o.startswith("seed="))
+    return [[*key, "seed=" + ",".join(seeds)] for key, seeds in groups.items()]
 
 
 def named_sweep_command(name: str, extra: Sequence[str]) -> int:

@@ -26,25 +26,20 @@ import numpy as np
 import pandas as pd
 from scipy import stats
 
-from mu2e_ablate.experiment.records import RECORD, read_record
+from mu2e_ablate.config.paths import SWEEPS_DIR
+from mu2e_ablate.experiment.records import CEILING_ROW, RECORD, RecordError, read_record
 from mu2e_ablate.util.atomic import write_text_atomic
 
-PAPER_ROWS: dict[str, tuple[str, str, float | None, str, str]] = {
-    "ema01": ("pid", "ema", 0.1, "ppo", "pid_act"),
-    "nn": ("nn", "ema", 0.5, "ppo", "pid_act"),
-    "ema09": ("pid", "ema", 0.9, "ppo", "pid_act"),
-    "sum": ("pid", "sum", None, "ppo", "pid_act"),
-    "no_act": ("pid", "ema", 0.5, "ppo", "pid"),
-    "cd_over1": ("pid", "ema", 0.5, "ppo", "cd_over1"),
-    "sac": ("pid", "ema", 0.5, "sac", "pid_act"),
-    "headline": ("pid", "ema", 0.5, "ppo", "pid_act"),
-}
-LATEX_NAMES = {
-    "policy": {"pid": "PID", "nn": "NN"},
-    "algo": {"ppo": "PPO", "sac": "SAC"},
-    "state": {"pid_act": "P, I, D, Act", "pid": "P, I, D", "cd_over1": "CD, Over-1, P, Act"},
-}
 AXES = ("policy", "reward", "alpha", "algo", "state")
+
+
+def row_order() -> tuple[list[str], int]:
+    """Row names in the order of ``sweeps/paper_table.yaml`` and how many are the paper's."""
+    import yaml
+
+    spec = yaml.safe_load((SWEEPS_DIR / "paper_table.yaml").read_text())
+    rows = list(spec["experiments"])
+    return rows, int(spec.get("paper_rows", len(rows)))
 
 
 @dataclass
@@ -57,7 +52,7 @@ def load_records(results_dir: str | Path) -> Records:
     """All run records under ``results_dir/runs``; a corrupt one raises ``RecordError``."""
     runs = Path(results_dir) / "runs"
     if not runs.is_dir():
-        raise FileNotFoundError(f"no run records under {runs}: run a sweep first (make table)")
+        raise RecordError(f"no run records under {runs}: run a sweep first (make table)")
     done, failed = [], []
     for path in sorted(runs.glob(f"*/{RECORD}")):
         record = read_record(path)
@@ -72,13 +67,6 @@ def _flatten(node: Any, prefix: str = "") -> dict[str, Any]:
             out.update(_flatten(value, f"{prefix}{key}."))
         return out
     return {prefix[:-1]: json.dumps(node) if isinstance(node, list) else node}
-
-
-ROW_OF_AXES = {axes: name for name, axes in PAPER_ROWS.items()}
-
-
-def _row_name(record: dict[str, Any]) -> str | None:
-    return ROW_OF_AXES.get(tuple(record[a] for a in AXES))
 
 
 def mean_ci(values: np.ndarray) -> tuple[float, float, float]:
@@ -112,8 +100,40 @@ def paired_p(row: dict[int, float], headline: dict[int, float]) -> float:
         return float(stats.ttest_rel(a, b).pvalue)
 
 
+def holm(p_values: list[float]) -> list[float]:
+    """Holm-Bonferroni adjusted p-values (NaN entries stay NaN and do not count)."""
+    finite = [(p, i) for i, p in enumerate(p_values) if math.isfinite(p)]
+    out = [math.nan] * len(p_values)
+    running = 0.0
+    for rank, (p, i) in enumerate(sorted(finite)):
+        running = max(running, min(1.0, (len(finite) - rank) * p))
+        out[i] = running
+    return out
+
+
+def sign_flip_p(diff: np.ndarray) -> float:
+    """Exact two-sided sign-flip (paired permutation) test of mean(diff) = 0: the share of
+    the 2^n sign patterns whose |mean| is at least the observed one."""
+    n = diff.size
+    if n < 2:
+        return math.nan
+    signs = np.array(np.meshgrid(*[[-1.0, 1.0]] * n)).reshape(n, -1)
+    means = np.abs((signs * diff[:, None]).mean(axis=0))
+    return float(np.mean(means >= abs(diff.mean()) - 1e-12))
+
+
+def iqm(values: np.ndarray) -> float:
+    """Interquartile mean: the mean of the middle 50 % (scipy.stats.trim_mean, 25 % cut each side)."""
+    return float(stats.trim_mean(values, 0.25)) if values.size else math.nan
+
+
+def _metric(recs: list[dict[str, Any]], key: str) -> np.ndarray:
+    return np.array([r[key] if r.get(key) is not None else math.nan for r in recs], dtype=float)
+
+
 def aggregate(records: Records) -> pd.DataFrame:
-    """One row per group of runs, paper rows first in the paper's order, headline last."""
+    """One row per group of runs: paper rows in the paper's order (headline last of them),
+    then the rows beyond the paper; BPTT runs planned only as ceilings are not rows."""
     groups: dict[str, list[dict[str, Any]]] = defaultdict(list)
     for record in records.done:
         groups[record["group_id"]].append(record)
@@ -121,59 +141,73 @@ def aggregate(records: Records) -> pd.DataFrame:
     for record in records.failed:
         failed_by_group[record.get("group_id", "?")].append(record.get("seed"))
     if not groups:
-        raise FileNotFoundError(f"no done run records to aggregate ({len(records.failed)} failed): rerun the sweep to retry them")
-    flat = {gid: _flatten({k: v for k, v in recs[0]["config"].items() if k not in ("seed", "results_dir")})
+        raise RecordError(f"no done run records to aggregate ({len(records.failed)} failed): rerun the sweep to retry them")
+    # Name each group by its row label (conf/experiment/<row>.yaml); a group without one
+    # by its axes plus the config keys in which it differs from the others.
+    flat = {gid: _flatten({k: v for k, v in recs[0]["config"].items() if k not in ("seed", "results_dir", "row")})
             for gid, recs in groups.items()}
     keys = sorted({k for f in flat.values() for k in f})
     varied = [k for k in keys if len({json.dumps(f.get(k), default=str) for f in flat.values()}) > 1]
-    all_seeds = sorted({r["seed"] for recs in groups.values() for r in recs})
-    rows = []
+    labels = {gid: next((r["row"] for r in recs if r.get("row") and r["row"] != CEILING_ROW), "")
+              for gid, recs in groups.items()}
+    ceiling_only = {gid for gid, recs in groups.items() if all(r.get("row") == CEILING_ROW for r in recs)}
+    counts = defaultdict(int)
+    for label in labels.values():
+        counts[label] += 1
+    names = {}
     for gid, recs in groups.items():
         first = recs[0]
-        name = _row_name(first)
-        rows.append({"group_id": gid, "paper_row": name, "first": first, "recs": recs})
-    # Name groups: the paper row if unique, else the paper row (or axes) plus what differs.
-    counts = defaultdict(int)
-    for row in rows:
-        counts[row["paper_row"]] += 1
-    for row in rows:
-        diff = ", ".join(f"{k}={flat[row['group_id']].get(k)}" for k in varied
-                         if not k.startswith(("policy.", "reward.", "algo.", "state.", "experiment")))
-        base = row["paper_row"] or "/".join(str(row["first"][a]) for a in AXES if row["first"][a] is not None)
-        row["row"] = base if (row["paper_row"] and counts[row["paper_row"]] == 1) or not diff else f"{base} [{diff}]"
-    headline = next((r for r in rows if r["row"] == "headline"), None)
-    headline_vs_pid = {r["seed"]: r["vs_pid"] for r in headline["recs"]} if headline else {}
+        diff = ", ".join(f"{k}={flat[gid].get(k)}" for k in varied
+                         if not k.startswith(("policy.", "reward.", "algo.", "state.", "experiment", "train.", "row")))
+        base = labels[gid] or "/".join(str(first[a]) for a in AXES if first[a] is not None)
+        names[gid] = base if (labels[gid] and counts[labels[gid]] == 1) or not diff else f"{base} [{diff}]"
+    headline = next((gid for gid, name in names.items() if name == "headline"), None)
+    headline_vs_pid = {r["seed"]: r["vs_pid"] for r in groups[headline]} if headline else {}
+    all_seeds = sorted({r["seed"] for recs in groups.values() for r in recs})
     table = []
-    for row in rows:
-        recs = sorted(row["recs"], key=lambda r: r["seed"])
-        first = row["first"]
-        vs_pid = np.array([r["vs_pid"] for r in recs])
-        vs_noise = np.array([r["vs_noise"] for r in recs])
-        p_mean, p_lo, p_hi = mean_ci(vs_pid)
-        n_mean, n_lo, n_hi = mean_ci(vs_noise)
-        seeds = [r["seed"] for r in recs]
-        p = paired_p({r["seed"]: r["vs_pid"] for r in recs}, headline_vs_pid) if row is not headline else math.nan
-        table.append({
-            "row": row["row"], "policy": first["policy"], "reward": first["reward"], "alpha": first["alpha"],
+    for gid, recs in groups.items():
+        if gid in ceiling_only:
+            continue
+        recs = sorted(recs, key=lambda r: r["seed"])
+        first = recs[0]
+        row: dict[str, Any] = {
+            "row": names[gid], "policy": first["policy"], "reward": first["reward"], "alpha": first["alpha"],
             "algo": first["algo"], "state": first["state"], "n_seeds": len(recs),
-            "vs_pid_mean": p_mean, "vs_pid_ci_low": p_lo, "vs_pid_ci_high": p_hi,
-            "vs_noise_mean": n_mean, "vs_noise_ci_low": n_lo, "vs_noise_ci_high": n_hi,
-            "sdf_agent_mean": float(np.mean([r["sdf_agent"] for r in recs])),
-            "sdf_pid_mean": float(np.mean([r["sdf_pid"] for r in recs])),
-            "sdf_noise_mean": float(np.mean([r["sdf_noise"] for r in recs])),
-            "p_vs_headline": p, "significant_vs_headline": bool(p < 0.05) if math.isfinite(p) else False,
-            "seeds": " ".join(map(str, seeds)),
-            "missing_seeds": " ".join(str(s) for s in all_seeds if s not in seeds and s not in failed_by_group.get(row["group_id"], [])),
-            "failed_seeds": " ".join(str(s) for s in sorted(failed_by_group.get(row["group_id"], []))),
+        }
+        for metric in ("vs_pid", "vs_noise", "vs_pidr", "vs_ceiling", "headroom", "headroom_captured"):
+            mean, low, high = mean_ci(_metric(recs, metric)[np.isfinite(_metric(recs, metric))])
+            row.update({f"{metric}_mean": mean, f"{metric}_ci_low": low, f"{metric}_ci_high": high})
+        row["vs_pid_iqm"] = iqm(_metric(recs, "vs_pid"))
+        for sdf in ("agent", "pid", "pidr", "noise", "ceiling"):
+            row[f"sdf_{sdf}_mean"] = float(np.nanmean(_metric(recs, f"sdf_{sdf}")))
+        mine = {r["seed"]: r["vs_pid"] for r in recs}
+        shared = sorted(set(mine) & set(headline_vs_pid))
+        diff_seeds = np.array([mine[s] - headline_vs_pid[s] for s in shared])
+        own = gid == headline
+        d_mean, d_low, d_high = mean_ci(diff_seeds) if not own and diff_seeds.size else (math.nan,) * 3
+        row.update({
+            "p_vs_headline": paired_p(mine, headline_vs_pid) if not own else math.nan,
+            "diff_vs_headline_mean": d_mean, "diff_vs_headline_ci_low": d_low, "diff_vs_headline_ci_high": d_high,
+            "p_signflip_vs_headline": sign_flip_p(diff_seeds) if not own else math.nan,
+            "p_improve_vs_headline": float(np.mean(diff_seeds > 0)) if not own and diff_seeds.size else math.nan,
+            "seeds": " ".join(str(r["seed"]) for r in recs),
+            "missing_seeds": " ".join(str(s) for s in all_seeds
+                                      if s not in mine and s not in failed_by_group.get(gid, [])),
+            "failed_seeds": " ".join(str(s) for s in sorted(failed_by_group.get(gid, []))),
             "timesteps": int(np.mean([r["timesteps"] for r in recs])),
-            "group_id": row["group_id"],
+            "group_id": gid,
         })
-    order = {name: i for i, name in enumerate(PAPER_ROWS)}
+        table.append(row)
     frame = pd.DataFrame(table)
-    # Paper rows in the paper's order, then any other groups, the headline last.
-    frame["_order"] = [100.0 if r == "headline" else order.get(r, 50.0) for r in frame["row"]]
-    frame = frame.sort_values(["_order", "row"]).drop(columns="_order").reset_index(drop=True)
-    return frame
+    frame.insert(frame.columns.get_loc("p_vs_headline") + 1, "p_vs_headline_holm", holm(list(frame["p_vs_headline"])))
+    frame.insert(frame.columns.get_loc("p_vs_headline_holm") + 1, "significant_vs_headline",
+                 [bool(p < 0.05) if math.isfinite(p) else False for p in frame["p_vs_headline_holm"]])
+    order, n_paper = row_order()
+    position = {name: i for i, name in enumerate(order)}
+    # Paper rows in the paper's order with the headline last of them, then the rest.
+    frame["beyond_paper"] = [position.get(r, len(order)) >= n_paper for r in frame["row"]]
+    frame["_order"] = [n_paper - 0.5 if r == "headline" else position.get(r, len(order)) for r in frame["row"]]
+    return frame.sort_values(["_order", "row"]).drop(columns="_order").reset_index(drop=True)
 
 
 def _fmt(mean: float, low: float, high: float, bold: bool) -> str:
@@ -185,35 +219,58 @@ def _fmt(mean: float, low: float, high: float, bold: bool) -> str:
     return f"${body}$" + (rf" {{\scriptsize ${ci}$}}" if ci else "")
 
 
-def to_latex(frame: pd.DataFrame) -> str:
-    """Booktabs table in the paper's layout; headline row last, in bold; dagger = p < 0.05."""
+def _state_name(features: str | list[str]) -> str:
+    """Display name of a state: its features, ``Over1`` as the paper's Over-1, ``Res`` as R."""
+    names = json.loads(features) if isinstance(features, str) else features
+    return ", ".join({"Over1": "Over-1", "Res": "R"}.get(n, n) for n in names)
+
+
+def to_latex(frame: pd.DataFrame, features: dict[str, list[str]] | None = None) -> str:
+    """Booktabs table in the paper's layout plus the PID+R, ceiling and headroom columns;
+    the headline (last of the paper's rows) in bold; rows beyond the paper after a midrule;
+    dagger = Holm-adjusted paired t-test against the headline, p < 0.05."""
+    features = features or {}
     lines = [
-        r"\begin{tabular}{llllll}",
+        r"\begin{tabular}{lllllllll}",
         r"\toprule",
-        r"v.s. PID (\%) & v.s. Noise (\%) & Policy Network & Reward Func. & RL Algorithm & State \\",
+        r"v.s. PID (\%) & v.s. PID+R (\%) & v.s. ceiling (\%) & headroom captured & v.s. Noise (\%) & "
+        r"Policy Network & Reward Func. & Algorithm & State \\",
         r"\midrule",
     ]
+    beyond_started = False
     for _, r in frame.iterrows():
+        if bool(r.get("beyond_paper", False)) and not beyond_started:
+            lines.append(r"\midrule")
+            beyond_started = True
         bold = r["row"] == "headline"
-        reward = r"$-$SUM" if r["reward"] == "sum" else rf"$-$EMA($\alpha={r['alpha']:g}$)"
+        if r["reward"] is None or (isinstance(r["reward"], float) and math.isnan(r["reward"])):
+            reward = "--"
+        else:
+            reward = r"$-$SUM" if r["reward"] == "sum" else rf"$-$EMA($\alpha={r['alpha']:g}$)"
         dagger = r"$^\dagger$" if r["significant_vs_headline"] else ""
+        captured = r["headroom_captured_mean"]
         cells = [
             _fmt(r["vs_pid_mean"], r["vs_pid_ci_low"], r["vs_pid_ci_high"], bold) + dagger,
+            _fmt(r["vs_pidr_mean"], r["vs_pidr_ci_low"], r["vs_pidr_ci_high"], bold),
+            _fmt(r["vs_ceiling_mean"], r["vs_ceiling_ci_low"], r["vs_ceiling_ci_high"], bold),
+            f"${100 * captured:.0f}\\%$" if math.isfinite(captured) else "--",
             _fmt(r["vs_noise_mean"], r["vs_noise_ci_low"], r["vs_noise_ci_high"], bold),
-            LATEX_NAMES["policy"].get(r["policy"], r["policy"]),
+            str(r["policy"]).upper(),
             reward,
-            LATEX_NAMES["algo"].get(r["algo"], r["algo"]),
-            LATEX_NAMES["state"].get(r["state"], r["state"]),
+            str(r["algo"]).upper(),
+            _state_name(features.get(r["group_id"], [str(r["state"])])),
         ]
         if bold:
-            cells[2:] = [rf"\textbf{{{c}}}" for c in cells[2:]]
+            cells[5:] = [rf"\textbf{{{c}}}" for c in cells[5:]]
         lines.append(" & ".join(cells) + r" \\")
     n = int(frame["n_seeds"].max()) if len(frame) else 0
     lines += [
         r"\bottomrule",
         r"\end{tabular}",
-        rf"% mean over up to {n} setting seeds, 95\% bootstrap CI in brackets;",
-        r"% $^\dagger$: paired t-test against the headline row, p < 0.05.",
+        rf"% mean over up to {n} setting seeds, 95\% bootstrap CI in brackets; ceiling = BPTT on the",
+        r"% row's own actor and seed; headroom captured = (SDF_agent - SDF_PID) / (SDF_ceiling - SDF_PID).",
+        r"% $^\dagger$: paired t-test against the headline row, Holm-adjusted p < 0.05.",
+        r"% Rows below the second midrule go beyond the paper (resonator actor, BPTT ceilings).",
     ]
     return "\n".join(lines) + "\n"
 
@@ -224,9 +281,11 @@ def write_tables(results_dir: str | Path) -> pd.DataFrame:
     frame = aggregate(records)
     out = Path(results_dir) / "tables"
     write_text_atomic(out / "ablation.csv", frame.to_csv(index=False))
-    write_text_atomic(out / "ablation.tex", to_latex(frame))
-    shown = frame[["row", "n_seeds", "vs_pid_mean", "vs_pid_ci_low", "vs_pid_ci_high", "vs_noise_mean",
-                   "sdf_agent_mean", "sdf_pid_mean", "sdf_noise_mean", "p_vs_headline"]]
+    features = {r["group_id"]: list(r["features"]) for r in records.done}
+    write_text_atomic(out / "ablation.tex", to_latex(frame, features))
+    shown = frame[["row", "n_seeds", "vs_pid_mean", "vs_pid_ci_low", "vs_pid_ci_high", "vs_pidr_mean",
+                   "vs_ceiling_mean", "headroom_mean", "headroom_captured_mean", "vs_noise_mean",
+                   "sdf_agent_mean", "sdf_pid_mean", "p_vs_headline_holm"]]
     print(shown.to_string(index=False, float_format=lambda v: f"{v:.3f}"))
     for _, r in frame.iterrows():
         if r["missing_seeds"]:

@@ -20,7 +20,9 @@ from mu2e_ablate.task import features as feat
 from mu2e_ablate.task.metrics import sdf
 
 Controller = Callable[[feat.FeatureState], torch.Tensor]
-"""Maps the feature state of B spills to commands a_t of shape (B,)."""
+"""Maps the feature state of B spills to commands a_t of shape (B,). A controller that reads
+resonator features has an attribute ``resonators`` (a ``ResonatorBank``): the closed loop
+builds its feature state with them."""
 
 
 @dataclass
@@ -67,7 +69,8 @@ def run_closed_loop(model: SpillModel, disturbance: Disturbance, controller: Con
     cfg = model.cfg
     batch = disturbance.batch_size
     state = model.initial_state(disturbance)
-    features = feat.initial_features(batch, model.dtype, model.device)
+    resonators = getattr(controller, "resonators", None)
+    features = feat.initial_features(batch, model.dtype, model.device, resonators)
     delivered, observed, commands = [], [], []
     for _ in range(cfg.n_steps):
         command = torch.clamp(controller(features), -1.0, 1.0)

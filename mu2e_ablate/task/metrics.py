@@ -41,6 +41,13 @@ def vs_noise(sdf_agent: float, sdf_noise: float) -> float:
     return 100.0 * (sdf_agent - sdf_noise) / sdf_noise
 
 
+def headroom_captured(sdf_agent: float, sdf_pid: float, sdf_ceiling: float) -> float | None:
+    """Share of the headroom between the PID and the ceiling the agent took:
+    (SDF_agent - SDF_pid) / (SDF_ceiling - SDF_pid); None where the ceiling is not above the PID."""
+    headroom = sdf_ceiling - sdf_pid
+    return (sdf_agent - sdf_pid) / headroom if headroom > 0 else None
+
+
 def band_variance_shares(
     spill_rate: np.ndarray, bin_ms: float, edges_hz: tuple[float, ...] = (100.0, 200.0, 500.0, 1000.0)
 ) -> np.ndarray:

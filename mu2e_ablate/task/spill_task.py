@@ -45,6 +45,7 @@ class SpillTask:
         self.sim_cfg, self.state_cfg, self.reward_cfg = sim, state, reward
         self.model = make_model(sim)
         self.feature_names: list[str] = list(state.features)
+        self.resonators = feat.resonator_bank(state, sim)
         self._disturbance = None
         self._state = None
         self._features: feat.FeatureState | None = None
@@ -52,7 +53,7 @@ class SpillTask:
 
     @property
     def n_features(self) -> int:
-        return len(self.feature_names)
+        return len(feat.feature_columns(self.feature_names, self.resonators))
 
     @property
     def n_steps(self) -> int:
@@ -63,7 +64,7 @@ class SpillTask:
         self._disturbance = draw_disturbance(self.sim_cfg, episodes)
         self._state = self.model.initial_state(self._disturbance)
         batch = len(episodes)
-        self._features = feat.initial_features(batch, self.model.dtype, self.model.device)
+        self._features = feat.initial_features(batch, self.model.dtype, self.model.device, self.resonators)
         self._reward = rewards.initial_reward(batch, self.model.dtype, self.model.device)
         return feat.feature_vector(self._features, self.feature_names)
 

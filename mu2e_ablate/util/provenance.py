@@ -4,10 +4,13 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 import platform
+import socket
 import subprocess
 from datetime import UTC, datetime
 from functools import lru_cache
+from pathlib import Path
 from typing import Any
 
 from mu2e_ablate.config.paths import PACKAGE_DIR
@@ -57,3 +60,33 @@ def stable_hash(payload: Any, length: int = 12) -> str:
 
 def utc_now() -> str:
     return datetime.now(UTC).isoformat(timespec="seconds")
+
+
+@lru_cache(maxsize=1)
+def installed_distributions() -> dict[str, str]:
+    """Every installed distribution with its version (the environment behind a result)."""
+    from importlib.metadata import distributions
+
+    return dict(sorted((d.metadata["Name"] or "?", d.version) for d in distributions()))
+
+
+def cpu_model() -> str:
+    """The CPU's model name (from /proc/cpuinfo where there is one)."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def provenance(started: str) -> dict[str, Any]:
+    """Where and when a result was made: host, CPU, start and finish times [UTC], and the
+    hash of the installed distributions (their list is in ``environment``)."""
+    dists = installed_distributions()
+    return {
+        "host": socket.gethostname(), "pid": os.getpid(), "cpu": cpu_model(), "cpus": os.cpu_count(),
+        "platform": platform.platform(), "started": started, "finished": utc_now(),
+        "environment_hash": stable_hash(dists, 12), "environment": dists,
+    }

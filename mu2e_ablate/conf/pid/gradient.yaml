@@ -7,3 +7,5 @@ gains_file: auto
 tune_iterations: 80
 tune_episodes: 12
 tune_lr: 0.1
+pidr_iterations: 80   # PID+R baseline: PID plus resonators (state preset pid_act_res), one gain set
+pidr_lr: 2.0e-3

@@ -1,0 +1,95 @@
+"""``algo=bptt``: train a run's actor by gradient ascent of the SDF through the simulator.
+
+The actor is the same SB3 policy a PPO run of that config would have (neuralized PID or
+MLP, any state), inside a PPO model that is never used to learn: it only holds the policy
+so the result saves and loads as ``PPO.load`` like any run, and evaluation and figures
+treat it the same. Each Adam step runs ``algo.spills`` fresh training spills of setting
+``seed`` (``Purpose.TRAIN``) in closed loop under the deterministic actor and ascends their
+mean SDF; every ``algo.curve_every`` steps the actor is scored on the curve spills and the
+best one there is kept (the held-out spills are never looked at). This is the
+analytic-gradient method of the differentiable-simulator literature and each actor
+structure's ceiling in the table.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import torch
+from stable_baselines3 import PPO
+from stable_baselines3.common.policies import ActorCriticPolicy
+
+from mu2e_ablate.agents.build import policy_spec
+from mu2e_ablate.agents.controller import PolicyController
+from mu2e_ablate.agents.training import LearningCurve, TrainingResult, make_training_env
+from mu2e_ablate.config.schema import BpttConfig, RunConfig
+from mu2e_ablate.controllers.pid import PidGains
+from mu2e_ablate.controllers.tuning import ascend_sdf
+from mu2e_ablate.sim import Episode, ReducedSpillModel, draw_disturbance
+from mu2e_ablate.sim.seeding import Purpose
+from mu2e_ablate.task import features as feat
+from mu2e_ablate.util.progress import progress_bar
+
+
+class DifferentiableActor(PolicyController):
+    """The policy's deterministic action with gradients (``PolicyController`` has none)."""
+
+    def __call__(self, state: feat.FeatureState) -> torch.Tensor:
+        obs = feat.feature_vector(state, self.feature_names).to(torch.float32)
+        policy = self.policy
+        assert isinstance(policy, ActorCriticPolicy)
+        # The mean action, as the distribution's mode() gives it, without building the
+        # distribution every step (PPO's features extractor is a flatten of these features).
+        latent = policy.mlp_extractor.forward_actor(obs)
+        return policy.action_net(latent).reshape(-1).to(state.error.dtype)
+
+
+def actor_parameters(policy: ActorCriticPolicy) -> list[torch.nn.Parameter]:
+    """The parameters of the actor's mean: ``action_net`` and the actor's hidden layers."""
+    return list(policy.action_net.parameters()) + list(policy.mlp_extractor.policy_net.parameters())
+
+
+def train_bptt(run: RunConfig, gains: PidGains | None, directory: Path | None = None) -> TrainingResult:
+    """Train the run's actor by BPTT; returns the model (a PPO holding it), curve, wall time."""
+    algo = run.algo
+    assert isinstance(algo, BpttConfig)
+    policy_class, policy_kwargs = policy_spec(run, gains)
+    # A PPO model only as the actor's container (never learns): same policy class as a PPO run.
+    model = PPO(policy_class, make_training_env(run), policy_kwargs=policy_kwargs, seed=run.seed,
+                device="cpu", verbose=0, use_sde=run.policy.sde, n_steps=run.sim.n_steps)
+    policy = model.policy
+    assert isinstance(policy, ActorCriticPolicy)
+    sim = ReducedSpillModel(run.sim)
+    resonators = feat.resonator_bank(run.state, run.sim)
+    actor = DifferentiableActor(policy, run.state.features, resonators)
+    params = actor_parameters(policy)
+    curve = LearningCurve(run, every=1)
+    curve.model = model  # the curve scores model.policy; it is not a callback here
+    steps_per_iteration = algo.spills * run.sim.n_steps
+    best_curve, best_state = -float("inf"), None
+    points: list[tuple[int, float]] = []
+
+    def batch(it: int):
+        return draw_disturbance(run.sim, [Episode(run.seed, Purpose.TRAIN, it * algo.spills + k)
+                                          for k in range(algo.spills)])
+
+    start = time.perf_counter()
+    with progress_bar(algo.iterations + 1, f"bptt seed {run.seed}", run.train.progress_bar) as bar:
+
+        def after(it: int, value: float) -> None:
+            nonlocal best_curve, best_state
+            bar.update(1, sdf=f"{value:.4f}")
+            if it % algo.curve_every == 0 or it == algo.iterations:
+                score = curve.score()  # the actor before this iteration's step
+                points.append((it * steps_per_iteration, score))
+                if score > best_curve:
+                    best_curve = score
+                    best_state = {k: v.detach().clone() for k, v in policy.state_dict().items()}
+
+        ascend_sdf(sim, batch, params, lambda: actor, algo.iterations, algo.learning_rate, after,
+                   grad_clip=algo.grad_clip, lr_decay=True)
+    assert best_state is not None
+    policy.load_state_dict(best_state)
+    model.num_timesteps = algo.iterations * steps_per_iteration
+    return TrainingResult(model, points, time.perf_counter() - start)
