@@ -25,8 +25,10 @@ test: $(STAMP) ## run the test suite
 bench: $(STAMP) ## performance benchmark -> results/bench/bench.json
 	$(PY) -m mu2e_ablate bench $(OVERRIDES)
 
-lint: $(STAMP) ## ruff
+lint: $(STAMP) ## ruff (lint + format check) and mypy on the package
 	$(PY) -m ruff check mu2e_ablate tests
+	$(PY) -m ruff format --check mu2e_ablate tests
+	$(PY) -m mypy mu2e_ablate
 
 SEEDS ?=
 SEED_ARG := $(if $(SEEDS),seed=$(SEEDS),)
@@ -41,10 +43,10 @@ baseline: $(STAMP) ## noise vs tuned PID on setting seeds 0..8 (no RL), table + 
 	$(PY) -m mu2e_ablate baseline $(OVERRIDES)
 
 tune: $(STAMP) ## Optuna search over the PID gains (TARGET=agent OVERRIDES="experiment=headline" for RL settings)
-	$(PY) -m mu2e_ablate.studies.optuna target=$(or $(TARGET),pid) $(OVERRIDES)
+	$(PY) -m mu2e_ablate optuna target=$(or $(TARGET),pid) $(OVERRIDES)
 
 validate: $(STAMP) ## reduced model vs macro-particle tracking -> results/validation/
-	$(PY) -m mu2e_ablate.studies.validate $(OVERRIDES)
+	$(PY) -m mu2e_ablate validate $(OVERRIDES)
 
 tune-pid: $(STAMP) ## gradient-tune the PID gains through the simulator
 	$(PY) -m mu2e_ablate tune-pid $(OVERRIDES)

@@ -56,7 +56,9 @@ def _sweep(args: list[str]) -> int:
     from mu2e_ablate.experiment.sweep import named_sweep_command
 
     if not args or "=" in args[0]:
-        raise UsageError("sweep needs a name: accepted a file name in sweeps/ (e.g. paper_table) or a .yaml path")
+        raise UsageError(
+            "sweep needs a name: accepted a file name in sweeps/ (e.g. paper_table) or a .yaml path"
+        )
     return named_sweep_command(args[0], args[1:])
 
 
@@ -117,13 +119,25 @@ def _bench(args: list[str]) -> int:
 COMMANDS: dict[str, Command] = {
     c.name: c
     for c in (
-        Command("run", "train and evaluate one run, write its record (the default; -m: a multirun)", _run),
-        Command("sweep", "sweep NAME: run what is missing of sweeps/NAME.yaml, then table and figures", _sweep),
+        Command(
+            "run",
+            "train and evaluate one run, write its record (the default; -m: a multirun)",
+            _run,
+        ),
+        Command(
+            "sweep",
+            "sweep NAME: run what is missing of sweeps/NAME.yaml, then table and figures",
+            _sweep,
+        ),
         Command("table", "aggregate the run records -> tables/ablation.{csv,tex}", _table),
         Command("figures", "draw the figures of the run records -> figures/", _figures),
-        Command("baseline", "noise vs tuned PID (and PID+R) on the setting seeds, no RL", _baseline),
+        Command(
+            "baseline", "noise vs tuned PID (and PID+R) on the setting seeds, no RL", _baseline
+        ),
         Command("tune-pid", "gradient-tune the PID gains through the simulator -> pid/", _tune_pid),
-        Command("optuna", "Optuna study: target=pid (PID gains) or target=agent (RL settings)", _optuna),
+        Command(
+            "optuna", "Optuna study: target=pid (PID gains) or target=agent (RL settings)", _optuna
+        ),
         Command("validate", "reduced model vs macro-particle tracking -> validation/", _validate),
         Command("bench", "performance benchmark -> bench/bench.json", _bench),
     )
@@ -172,7 +186,9 @@ def dispatch(args: list[str]) -> int:
     if args and args[0] in COMMANDS:
         return COMMANDS[args[0]].handler(args[1:])
     if args and not args[0].startswith("-") and "=" not in args[0]:
-        raise UsageError(f"unknown command {args[0]!r}: accepted {', '.join(COMMANDS)} or key=value overrides (--help)")
+        raise UsageError(
+            f"unknown command {args[0]!r}: accepted {', '.join(COMMANDS)} or key=value overrides (--help)"
+        )
     return COMMANDS["run"].handler(args)
 
 
@@ -197,8 +213,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         return EXIT_RUNS_FAILED
     except KeyboardInterrupt:
         elapsed = time.perf_counter() - started
-        print(f"mu2e-ablate: interrupted after {elapsed:.0f} s; done records are kept, rerun to resume",
-              file=sys.stderr, flush=True)
+        print(
+            f"mu2e-ablate: interrupted after {elapsed:.0f} s; done records are kept, rerun to resume",
+            file=sys.stderr,
+            flush=True,
+        )
         return EXIT_INTERRUPTED
 
 

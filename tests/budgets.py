@@ -5,9 +5,21 @@ alike, and each option's schema refuses keys it does not read); ``TINY_SAC`` add
 """
 
 TINY = [
-    "train.timesteps=3440", "train.spills=8", "train.curve_every=1720", "train.curve_episodes=2",
-    "train.progress_bar=false", "eval.episodes=4",
-    "pid.tune_iterations=3", "pid.tune_episodes=1", "pid.pidr_iterations=3",
+    "train.timesteps=3440",
+    "train.spills=8",
+    "train.curve_every=1720",
+    "train.curve_episodes=2",
+    "train.progress_bar=false",
+    "eval.episodes=4",
+    "pid.tune_iterations=3",
+    "pid.tune_episodes=1",
+    "pid.pidr_iterations=3",
 ]
 TINY_PPO = [*TINY, "algo.batch_size=430", "algo.n_epochs=2"]
-TINY_SAC = [*TINY, "algo.batch_size=430", "algo.learning_starts=860", "algo.buffer_size=10000", "algo.gradient_steps=1"]
+TINY_SAC = [
+    *TINY,
+    "algo.batch_size=430",
+    "algo.learning_starts=860",
+    "algo.buffer_size=10000",
+    "algo.gradient_steps=1",
+]

@@ -92,7 +92,11 @@ def test_save_load_round_trip(tmp_path, pid_results, algo, policy):
     loaded = (PPO if algo == "ppo" else SAC).load(tmp_path / "m.zip", device="cpu")
     obs = np.random.default_rng(0).normal(size=(16, 4)).astype(np.float32)
     assert type(loaded.policy) is type(model.policy)
-    np.testing.assert_allclose(loaded.predict(obs, deterministic=True)[0], model.predict(obs, deterministic=True)[0], atol=1e-7)
+    np.testing.assert_allclose(
+        loaded.predict(obs, deterministic=True)[0],
+        model.predict(obs, deterministic=True)[0],
+        atol=1e-7,
+    )
 
 
 @pytest.mark.slow
@@ -107,8 +111,12 @@ def test_each_experiment_writes_a_valid_record(tmp_path, pid_results, experiment
     assert (directory / "model.zip").is_file() and (directory / "config.yaml").is_file()
     curve = (directory / "curve.csv").read_text().splitlines()
     assert curve[0] == "timesteps,eval_sdf" and len(curve) >= 3
-    assert 0 < record["sdf_agent"] <= 1 and 0 < record["sdf_pid"] <= 1 and 0 < record["sdf_noise"] <= 1
-    assert record["vs_pid"] == pytest.approx(100 * (record["sdf_agent"] - record["sdf_pid"]) / record["sdf_pid"])
+    assert (
+        0 < record["sdf_agent"] <= 1 and 0 < record["sdf_pid"] <= 1 and 0 < record["sdf_noise"] <= 1
+    )
+    assert record["vs_pid"] == pytest.approx(
+        100 * (record["sdf_agent"] - record["sdf_pid"]) / record["sdf_pid"]
+    )
     assert record["timesteps"] >= 3440 and record["versions"]["torch"].startswith("2.13.0")
     # a rerun returns the done record without training
     again = execute(run)
@@ -126,7 +134,9 @@ def test_same_config_same_seed_same_result(tmp_path, pid_results):
     assert results[0]["run_id"] == results[1]["run_id"]  # results_dir is not part of the identity
 
 
-def test_nan_in_observations_stops_the_run_and_leaves_no_done_record(tmp_path, pid_results, monkeypatch):
+def test_nan_in_observations_stops_the_run_and_leaves_no_done_record(
+    tmp_path, pid_results, monkeypatch
+):
     run = tiny_run(tmp_path, pid_results, "experiment=headline")
     original = ReducedSpillModel.step
 

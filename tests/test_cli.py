@@ -27,7 +27,10 @@ def test_bad_override_is_one_line_exit_2_and_writes_nothing(tmp_path, args, key)
     out = tmp_path / "results"
     proc = subprocess.run(
         [sys.executable, "-m", "mu2e_ablate", *args, f"results_dir={out}"],
-        capture_output=True, text=True, cwd=tmp_path, timeout=120,
+        capture_output=True,
+        text=True,
+        cwd=tmp_path,
+        timeout=120,
     )
     assert proc.returncode == 2, proc.stderr
     lines = proc.stderr.strip().splitlines()
@@ -37,13 +40,24 @@ def test_bad_override_is_one_line_exit_2_and_writes_nothing(tmp_path, args, key)
 
 def test_bad_override_of_a_subcommand(tmp_path):
     proc = subprocess.run(
-        [sys.executable, "-m", "mu2e_ablate", "baseline", "reward.alpha=-0.1", f"results_dir={tmp_path}/r"],
-        capture_output=True, text=True, timeout=120,
+        [
+            sys.executable,
+            "-m",
+            "mu2e_ablate",
+            "baseline",
+            "reward.alpha=-0.1",
+            f"results_dir={tmp_path}/r",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
     )
     assert proc.returncode == 2 and "reward.alpha" in proc.stderr
     assert not (tmp_path / "r").exists()
 
 
 def test_unknown_subcommand(tmp_path):
-    proc = subprocess.run([sys.executable, "-m", "mu2e_ablate", "tabel"], capture_output=True, text=True, timeout=120)
+    proc = subprocess.run(
+        [sys.executable, "-m", "mu2e_ablate", "tabel"], capture_output=True, text=True, timeout=120
+    )
     assert proc.returncode == 2 and "tabel" in proc.stderr and "accepted" in proc.stderr

@@ -9,6 +9,7 @@ from gymnasium.utils.env_checker import check_env as gym_check_env
 from stable_baselines3.common.env_checker import check_env as sb3_check_env
 
 import mu2e_ablate  # noqa: F401  (registers the env)
+from mu2e_ablate.config.presets import load_sim_config
 from mu2e_ablate.config.schema import EmaReward, StateConfig
 from mu2e_ablate.envs import Mu2eSpillEnv, Mu2eSpillVecEnv
 from mu2e_ablate.sim.seeding import Purpose
@@ -62,7 +63,7 @@ def test_same_seed_same_trajectory_other_seed_differs():
 
 
 def test_vec_env_steps_all_spills_and_matches_single_env():
-    sim = mu2e_ablate.sim.load_sim_config("mu2e")
+    sim = load_sim_config("mu2e")
     vec = Mu2eSpillVecEnv(sim, StateConfig(), EmaReward(), setting_seed=4, num_envs=8)
     obs = vec.reset()
     assert obs.shape == (8, 4) and obs.dtype == np.float32
@@ -83,7 +84,9 @@ def test_vec_env_steps_all_spills_and_matches_single_env():
 
 
 def test_vec_env_episode_reuse_replays_disturbances():
-    sim = mu2e_ablate.sim.load_sim_config("mu2e")
-    vec = Mu2eSpillVecEnv(sim, StateConfig(), EmaReward(), setting_seed=0, num_envs=4, episode_reuse=2)
+    sim = load_sim_config("mu2e")
+    vec = Mu2eSpillVecEnv(
+        sim, StateConfig(), EmaReward(), setting_seed=0, num_envs=4, episode_reuse=2
+    )
     episodes = vec._next_episodes()
     assert [e.index for e in episodes] == [0, 0, 1, 1]

@@ -33,7 +33,9 @@ def test_features_follow_their_definitions():
     assert values["CD"] == pytest.approx(RATES[-1] - RATES[-2])
     assert values["Over1"] == pytest.approx(3 / 5)
     vec = feat.feature_vector(state, ["I", "P"])
-    assert vec.shape == (1, 2) and float(vec[0, 0]) == pytest.approx(sum(errors) / feat.INTEGRAL_SCALE)
+    assert vec.shape == (1, 2) and float(vec[0, 0]) == pytest.approx(
+        sum(errors) / feat.INTEGRAL_SCALE
+    )
 
 
 def test_ema_and_sum_rewards():

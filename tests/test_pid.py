@@ -12,7 +12,9 @@ from mu2e_ablate.task.evaluate import heldout_sdf
 
 
 def test_tuned_pid_beats_noise_on_every_setting_seed(tmp_path):
-    _, run = compose_run([f"results_dir={tmp_path}", "pid.tune_iterations=25", "pid.tune_episodes=4"])
+    _, run = compose_run(
+        [f"results_dir={tmp_path}", "pid.tune_iterations=25", "pid.tune_episodes=4"]
+    )
     gains = tuned_gains(run, show_progress=False)
     stored, meta = read_gains(gains_path(run))
     assert stored == gains and meta["tuning_sdf"] > meta["tuning_sdf_start"]

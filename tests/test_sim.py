@@ -16,7 +16,7 @@ from mu2e_ablate.task.evaluate import heldout_sdf, simulate
 def test_spill_is_flat_without_ripple_and_noise():
     cfg = load_sim_config("mu2e", ripple_tune=[0.0] * 5, noise_tune_rms=0.0, monitor_noise=0.0)
     trace = simulate(cfg, [Episode(0, Purpose.EVAL, 0)], unregulated)
-    rate = trace.delivered[0, cfg.fill_bins:].double().numpy()
+    rate = trace.delivered[0, cfg.fill_bins :].double().numpy()
     assert np.allclose(rate, 1.0, atol=5e-3), rate[:20]
     assert float(trace.sdf(cfg.fill_bins)[0]) > 0.999
 
@@ -76,8 +76,15 @@ def test_float64_matches_float32(sim_cfg):
 @pytest.mark.parametrize("latency", [0, 2])
 def test_latency_delays_the_command(latency):
     """A step command moves the spill only after the latency."""
-    cfg = load_sim_config("mu2e", ripple_tune=[0.0] * 5, noise_tune_rms=0.0, monitor_noise=0.0,
-                          latency_steps=latency, transit_delay_ms=0.0, transit_tail_ms=0.01)
+    cfg = load_sim_config(
+        "mu2e",
+        ripple_tune=[0.0] * 5,
+        noise_tune_rms=0.0,
+        monitor_noise=0.0,
+        latency_steps=latency,
+        transit_delay_ms=0.0,
+        transit_tail_ms=0.01,
+    )
     model = ReducedSpillModel(cfg)
     dist = draw_disturbance(cfg, [Episode(0, Purpose.EVAL, 0)])
     kick_at = 50

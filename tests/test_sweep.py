@@ -17,17 +17,59 @@ from budgets import TINY
 from mu2e_ablate.experiment.locks import RunLock, RunLocked
 
 CSV_COLUMNS = [
-    "row", "policy", "reward", "alpha", "algo", "state", "n_seeds", "vs_pid_mean", "vs_pid_ci_low",
-    "vs_pid_ci_high", "vs_noise_mean", "vs_noise_ci_low", "vs_noise_ci_high", "sdf_agent_mean",
-    "sdf_pid_mean", "sdf_noise_mean", "p_vs_headline",
+    "row",
+    "policy",
+    "reward",
+    "alpha",
+    "algo",
+    "state",
+    "n_seeds",
+    "vs_pid_mean",
+    "vs_pid_ci_low",
+    "vs_pid_ci_high",
+    "vs_noise_mean",
+    "vs_noise_ci_low",
+    "vs_noise_ci_high",
+    "vs_pidr_mean",
+    "vs_pidr_ci_low",
+    "vs_pidr_ci_high",
+    "vs_ceiling_mean",
+    "vs_ceiling_ci_low",
+    "vs_ceiling_ci_high",
+    "headroom_mean",
+    "headroom_ci_low",
+    "headroom_ci_high",
+    "headroom_captured_mean",
 ]
-ROWS = ["ema01", "nn", "ema09", "sum", "no_act", "cd_over1", "sac", "headline"]
+PAPER_ROWS = ["ema01", "nn", "ema09", "sum", "no_act", "cd_over1", "sac", "headline"]
+ROWS = [*PAPER_ROWS, "resonator", "resonator_sac", "bptt_headline", "bptt_resonator"]
+STATS = [
+    "p_vs_headline",
+    "p_vs_headline_holm",
+    "diff_vs_headline_mean",
+    "p_signflip_vs_headline",
+    "vs_pid_iqm",
+    "p_improve_vs_headline",
+    "sdf_pidr_mean",
+    "sdf_ceiling_mean",
+]
+
+
+TOTAL = 2 * len(ROWS) + 2 * 3
+"""Done runs of the tiny paper sweep on 2 seeds: its rows, plus the ceilings of no_act,
+cd_over1 and nn (the other RL rows' ceilings are the bptt rows)."""
 
 
 def cli(*args: str, **kwargs) -> subprocess.CompletedProcess:
     env = {**os.environ, "PYTHONWARNINGS": "ignore"}
-    return subprocess.run([sys.executable, "-m", "mu2e_ablate", *args], capture_output=True, text=True,
-                          timeout=900, env=env, **kwargs)
+    return subprocess.run(
+        [sys.executable, "-m", "mu2e_ablate", *args],
+        capture_output=True,
+        text=True,
+        timeout=900,
+        env=env,
+        **kwargs,
+    )
 
 
 def done_records(results: Path) -> list[dict]:
@@ -51,15 +93,28 @@ def paper_sweep(tmp_path_factory) -> Path:
 @pytest.mark.slow
 def test_tiny_paper_sweep_writes_16_records_a_table_and_figures(paper_sweep):
     records = done_records(paper_sweep)
-    assert len(records) == 16
+    assert len(records) == TOTAL
     assert sorted({r["seed"] for r in records}) == [0, 1]
     table = pd.read_csv(paper_sweep / "tables" / "ablation.csv")
     assert list(table.columns[: len(CSV_COLUMNS)]) == CSV_COLUMNS
     assert list(table["row"]) == ROWS and (table["n_seeds"] == 2).all()
+    assert set(STATS) <= set(table.columns)
+    # BPTT rows are their own ceiling: headroom fully captured, 0 % below it
+    bptt = table[table["algo"] == "bptt"]
+    assert (bptt["headroom_captured_mean"] == 1.0).all() and (
+        bptt["vs_ceiling_mean"].abs() < 1e-9
+    ).all()
+    # rows that share an actor structure share one ceiling
+    shared = table.set_index("row").loc[
+        ["headline", "ema01", "sum", "sac", "bptt_headline"], "sdf_ceiling_mean"
+    ]
+    assert shared.nunique() == 1
     tex = (paper_sweep / "tables" / "ablation.tex").read_text()
     assert r"\toprule" in tex and r"\bottomrule" in tex
     body = [line for line in tex.splitlines() if line.endswith(r"\\") and "&" in line][1:]
-    assert len(body) == 8 and r"\textbf" in body[-1] and r"\textbf" not in "".join(body[:-1])
+    assert len(body) == len(ROWS) and r"\textbf" in body[len(PAPER_ROWS) - 1]
+    assert r"\textbf" not in "".join(body[: len(PAPER_ROWS) - 1] + body[len(PAPER_ROWS) :])
+    assert tex.count(r"\midrule") == 2  # the rows beyond the paper are set apart
     for name in ("forest", "learning_curves", "sdf_vs_alpha", "spill_agent"):
         assert (paper_sweep / "figures" / f"{name}.png").stat().st_size > 10_000
         assert (paper_sweep / "figures" / f"{name}.pdf").is_file()
@@ -68,21 +123,37 @@ def test_tiny_paper_sweep_writes_16_records_a_table_and_figures(paper_sweep):
 @pytest.mark.slow
 def test_kill_9_then_rerun_trains_only_the_missing_runs(paper_sweep, tmp_path):
     results = tmp_path / "results"
-    args = [sys.executable, "-m", "mu2e_ablate", "sweep", "paper_table", "seed=0,1", f"results_dir={results}", *TINY]
-    proc = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    args = [
+        sys.executable,
+        "-m",
+        "mu2e_ablate",
+        "sweep",
+        "paper_table",
+        "seed=0,1",
+        f"results_dir={results}",
+        *TINY,
+    ]
+    proc = subprocess.Popen(
+        args, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True
+    )
     deadline = time.time() + 600
     while len(done_records(results)) < 4 and time.time() < deadline and proc.poll() is None:
         time.sleep(0.2)
-    os.killpg(proc.pid, signal.SIGKILL)  # the sweep and all its workers, as a crash would
+    try:
+        os.killpg(proc.pid, signal.SIGKILL)  # the sweep and all its workers, as a crash would
+    except ProcessLookupError:  # it already ended (a fast machine): nothing left to kill
+        pass
     proc.wait()
     before = {r["run_id"]: r["created"] for r in done_records(results)}
-    assert 4 <= len(before) < 16
+    assert 4 <= len(before) < TOTAL
     rerun = cli("sweep", "paper_table", "seed=0,1", f"results_dir={results}", *TINY)
     assert rerun.returncode == 0, rerun.stderr[-3000:]
-    assert f"16 done ({16 - len(before)} trained, {len(before)} skipped)" in rerun.stdout
+    assert f"{TOTAL} done ({TOTAL - len(before)} trained, {len(before)} skipped)" in rerun.stdout
     after = {r["run_id"]: r for r in done_records(results)}
     # the runs done before the kill were not trained again: their records are untouched
-    assert len(after) == 16 and all(after[i]["created"] == created for i, created in before.items())
+    assert len(after) == TOTAL and all(
+        after[i]["created"] == created for i, created in before.items()
+    )
     uninterrupted = pd.read_csv(paper_sweep / "tables" / "ablation.csv")
     resumed = pd.read_csv(results / "tables" / "ablation.csv")
     pd.testing.assert_frame_equal(uninterrupted, resumed)
@@ -100,11 +171,20 @@ def test_corrupt_record_is_named_in_one_line(tmp_path):
 @pytest.mark.slow
 def test_a_failing_job_is_recorded_the_sweep_goes_on_and_exits_nonzero(tmp_path):
     # One spill with one step per rollout is a PPO configuration SB3 rejects at run time.
-    args = ["-m", "experiment=headline", "seed=0", "train.spills=1,8", "algo.n_steps=1", "algo.batch_size=2",
-            f"results_dir={tmp_path}", *[a for a in TINY if not a.startswith(("train.spills", "algo.n_steps", "algo.batch_size"))]]
+    args = [
+        "-m",
+        "experiment=headline",
+        "seed=0",
+        "train.spills=1,8",
+        "algo.n_steps=1",
+        "algo.batch_size=2",
+        f"results_dir={tmp_path}",
+        *[a for a in TINY if not a.startswith(("train.spills", "algo.n_steps", "algo.batch_size"))],
+    ]
     proc = cli(*args)
     assert proc.returncode == 1
     records = [json.loads(p.read_text()) for p in tmp_path.glob("runs/*/record.json")]
+    records = [r for r in records if r["algo"] == "ppo"]  # not the ceiling the sweep trained first
     assert sorted(r["status"] for r in records) == ["done", "failed"]
     failed = next(r for r in records if r["status"] == "failed")
     assert failed["run_id"] in proc.stderr and failed["error"]
@@ -114,8 +194,14 @@ def test_a_failing_job_is_recorded_the_sweep_goes_on_and_exits_nonzero(tmp_path)
 
 @pytest.mark.slow
 def test_submitit_local_launcher_runs_a_small_sweep(tmp_path):
-    proc = cli("-m", "experiment=headline", "seed=0,1", "hydra/launcher=submitit_local",
-               f"results_dir={tmp_path}", *TINY)
+    proc = cli(
+        "-m",
+        "experiment=headline",
+        "seed=0,1",
+        "hydra/launcher=submitit_local",
+        f"results_dir={tmp_path}",
+        *TINY,
+    )
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert len(done_records(tmp_path)) == 2
 
@@ -124,10 +210,14 @@ def test_run_lock_excludes_a_second_owner_and_breaks_a_stale_lock(tmp_path):
     with RunLock(tmp_path):
         with pytest.raises(RunLocked):
             RunLock(tmp_path).acquire()
-    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    dead = subprocess.run(
+        [sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True
+    )
     import socket
 
-    (tmp_path / ".lock").write_text(json.dumps({"host": socket.gethostname(), "pid": int(dead.stdout), "started": time.time()}))
+    (tmp_path / ".lock").write_text(
+        json.dumps({"host": socket.gethostname(), "pid": int(dead.stdout), "started": time.time()})
+    )
     with RunLock(tmp_path):  # the owner is gone: the lock is stale and taken over
         assert json.loads((tmp_path / ".lock").read_text())["pid"] == os.getpid()
     assert not (tmp_path / ".lock").exists()

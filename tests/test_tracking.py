@@ -31,10 +31,12 @@ def test_small_amplitudes_rotate_by_the_tune():
 def test_tracked_spill_correlates_with_the_reduced_model():
     cfg = load_sim_config("mu2e")
     episode = [Episode(0, Purpose.FIGURE, 1)]
-    tracked = simulate(replace(cfg, backend="tracking", tracking_particles=20000), episode, unregulated)
+    tracked = simulate(
+        replace(cfg, backend="tracking", tracking_particles=20000), episode, unregulated
+    )
     reduced = simulate(cfg, episode, unregulated)
-    a = reduced.delivered[0, cfg.fill_bins:].double().numpy()
-    b = tracked.delivered[0, cfg.fill_bins:].double().numpy()
+    a = reduced.delivered[0, cfg.fill_bins :].double().numpy()
+    b = tracked.delivered[0, cfg.fill_bins :].double().numpy()
     assert np.corrcoef(a, b)[0, 1] > 0.85
     assert abs(float(reduced.sdf(cfg.fill_bins)[0]) - float(tracked.sdf(cfg.fill_bins)[0])) < 0.05
 
@@ -46,7 +48,11 @@ def test_fitted_triangle_factor_is_near_the_preset():
 
 
 def test_env_runs_on_the_tracking_backend():
-    env = gym.make("Mu2eSpill-v0", setting_seed=1, sim_overrides={"backend": "tracking", "tracking_particles": 3000})
+    env = gym.make(
+        "Mu2eSpill-v0",
+        setting_seed=1,
+        sim_overrides={"backend": "tracking", "tracking_particles": 3000},
+    )
     env.reset(seed=0)
     rates = [env.step(np.zeros(1, dtype=np.float32))[4]["spill_rate"] for _ in range(60)]
     assert 0.3 < np.mean(rates[10:]) < 2.0
@@ -55,13 +61,26 @@ def test_env_runs_on_the_tracking_backend():
 @pytest.mark.slow
 def test_validate_command_writes_the_comparison(tmp_path):
     proc = subprocess.run(
-        [sys.executable, "-m", "mu2e_ablate.studies.validate", f"results_dir={tmp_path}", "validate.particles=20000",
-         "validate.episodes=1", "pid.tune_iterations=10", "pid.tune_episodes=2"],
-        capture_output=True, text=True, timeout=600,
+        [
+            sys.executable,
+            "-m",
+            "mu2e_ablate.studies.validate",
+            f"results_dir={tmp_path}",
+            "validate.particles=20000",
+            "validate.episodes=1",
+            "pid.tune_iterations=10",
+            "pid.tune_episodes=2",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=600,
     )
     result = json.loads((tmp_path / "validation" / "tracking.json").read_text())
     assert proc.returncode == 0, proc.stderr[-2000:]
-    assert result["correlation"] >= 0.85 and abs(result["sdf_reduced"] - result["sdf_tracking"]) <= 0.05
+    assert (
+        result["correlation"] >= 0.85
+        and abs(result["sdf_reduced"] - result["sdf_tracking"]) <= 0.05
+    )
     assert result["closed_loop"]["sdf_tracking_pid"] > result["closed_loop"]["sdf_tracking_noise"]
     assert (tmp_path / "validation" / "tracking.png").is_file()
 
@@ -72,8 +91,16 @@ def test_a_run_can_be_scored_on_tracked_spills(tmp_path):
     from mu2e_ablate.config.compose import compose_run
     from mu2e_ablate.experiment.run import execute
 
-    _, run = compose_run([f"results_dir={tmp_path}", "experiment=headline", *TINY, "eval.backend=tracking",
-                          "eval.episodes=1", "sim.tracking_particles=5000"])
+    _, run = compose_run(
+        [
+            f"results_dir={tmp_path}",
+            "experiment=headline",
+            *TINY,
+            "eval.backend=tracking",
+            "eval.episodes=1",
+            "sim.tracking_particles=5000",
+        ]
+    )
     record = execute(run)
     assert record["status"] == "done" and record["eval_backend"] == "tracking"
     assert 0 < record["sdf_noise"] < record["sdf_pid"] <= 1

@@ -19,7 +19,13 @@ from mu2e_ablate.config.compose import compose_run
 from mu2e_ablate.controllers.pid import PidController, PidGains
 from mu2e_ablate.studies.optuna import PidObjective, make_storage, study_name, tune
 
-FAST = ["tune.target=pid", "tune.pid_episodes=2", "pid.tune_iterations=3", "pid.tune_episodes=1", "eval.episodes=4"]
+FAST = [
+    "tune.target=pid",
+    "tune.pid_episodes=2",
+    "pid.tune_iterations=3",
+    "pid.tune_episodes=1",
+    "eval.episodes=4",
+]
 
 
 def load(run) -> optuna.Study:
@@ -40,8 +46,11 @@ def test_pid_study_improves_on_the_starting_gains_and_reruns_add_trials(tmp_path
     from mu2e_ablate.task.closed_loop import run_closed_loop
 
     with torch.no_grad():
-        start = run_closed_loop(objective.model, objective.disturbance,
-                                PidController(PidGains(run.pid.kp, run.pid.ki, run.pid.kd)))
+        start = run_closed_loop(
+            objective.model,
+            objective.disturbance,
+            PidController(PidGains(run.pid.kp, run.pid.ki, run.pid.kd)),
+        )
     start_sdf = float(start.sdf(run.sim.fill_bins).mean())
     assert result["tuning_sdf"] > start_sdf + 0.01, (result["tuning_sdf"], start_sdf)
     best = yaml.safe_load((tmp_path / "tune" / "pid" / "best.yaml").read_text())
@@ -64,16 +73,30 @@ def test_best_pid_file_is_usable_by_runs(tmp_path):
 
 
 def worker(tmp_path: Path, *extra: str) -> subprocess.Popen:
-    args = [sys.executable, "-m", "mu2e_ablate.studies.optuna", f"results_dir={tmp_path}", *FAST, *extra]
-    return subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    args = [
+        sys.executable,
+        "-m",
+        "mu2e_ablate.studies.optuna",
+        f"results_dir={tmp_path}",
+        *FAST,
+        *extra,
+    ]
+    return subprocess.Popen(
+        args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True
+    )
 
 
 @pytest.mark.slow
 def test_two_workers_on_one_storage_finish_n_trials_without_duplicates(tmp_path):
     _, run = compose_run([f"results_dir={tmp_path}", *FAST])
-    tune(compose_run([f"results_dir={tmp_path}", *FAST, "tune.n_trials=1"])[1])  # create study, tune gradient PID
+    tune(
+        compose_run([f"results_dir={tmp_path}", *FAST, "tune.n_trials=1"])[1]
+    )  # create study, tune gradient PID
     n = 24
-    procs = [worker(tmp_path, f"tune.n_trials={n}", f"tune.total_trials={n}", f"tune.sampler_seed={i}") for i in (1, 2)]
+    procs = [
+        worker(tmp_path, f"tune.n_trials={n}", f"tune.total_trials={n}", f"tune.sampler_seed={i}")
+        for i in (1, 2)
+    ]
     for p in procs:
         _, err = p.communicate(timeout=600)
         assert p.returncode == 0, err[-2000:]
@@ -116,9 +139,23 @@ def test_kill_9_of_a_worker_leaves_a_failed_or_retried_trial_and_the_study_reach
 
 
 def test_bad_tune_input_is_one_line(tmp_path):
-    proc = subprocess.run([sys.executable, "-m", "mu2e_ablate.studies.optuna", "target=pidd", f"results_dir={tmp_path}/r"],
-                          capture_output=True, text=True, timeout=120)
-    assert proc.returncode == 2 and "tune.target" in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "mu2e_ablate.studies.optuna",
+            "target=pidd",
+            f"results_dir={tmp_path}/r",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert (
+        proc.returncode == 2
+        and "tune.target" in proc.stderr
+        and len(proc.stderr.strip().splitlines()) == 1
+    )
     assert not (tmp_path / "r").exists()
 
 
@@ -127,7 +164,9 @@ def test_agent_study_trains_over_two_seeds_with_pruning_and_writes_usable_overri
     from budgets import TINY
 
     base = ["experiment=headline", f"results_dir={tmp_path}", *TINY]
-    _, run = compose_run([*base, "tune.target=agent", "tune.n_trials=4", "tune.reports=2", "tune.seeds=[0,1]"])
+    _, run = compose_run(
+        [*base, "tune.target=agent", "tune.n_trials=4", "tune.reports=2", "tune.seeds=[0,1]"]
+    )
     result = tune(run, base)
     study = optuna.load_study(study_name=study_name(run), storage=make_storage(run))
     assert len(study.trials) == 4

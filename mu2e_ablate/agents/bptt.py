@@ -50,14 +50,24 @@ def actor_parameters(policy: ActorCriticPolicy) -> list[torch.nn.Parameter]:
     return list(policy.action_net.parameters()) + list(policy.mlp_extractor.policy_net.parameters())
 
 
-def train_bptt(run: RunConfig, gains: PidGains | None, directory: Path | None = None) -> TrainingResult:
+def train_bptt(
+    run: RunConfig, gains: PidGains | None, directory: Path | None = None
+) -> TrainingResult:
     """Train the run's actor by BPTT; returns the model (a PPO holding it), curve, wall time."""
     algo = run.algo
     assert isinstance(algo, BpttConfig)
     policy_class, policy_kwargs = policy_spec(run, gains)
     # A PPO model only as the actor's container (never learns): same policy class as a PPO run.
-    model = PPO(policy_class, make_training_env(run), policy_kwargs=policy_kwargs, seed=run.seed,
-                device="cpu", verbose=0, use_sde=run.policy.sde, n_steps=run.sim.n_steps)
+    model = PPO(
+        policy_class,
+        make_training_env(run),
+        policy_kwargs=policy_kwargs,
+        seed=run.seed,
+        device="cpu",
+        verbose=0,
+        use_sde=run.policy.sde,
+        n_steps=run.sim.n_steps,
+    )
     policy = model.policy
     assert isinstance(policy, ActorCriticPolicy)
     sim = ReducedSpillModel(run.sim)
@@ -71,8 +81,10 @@ def train_bptt(run: RunConfig, gains: PidGains | None, directory: Path | None = 
     points: list[tuple[int, float]] = []
 
     def batch(it: int):
-        return draw_disturbance(run.sim, [Episode(run.seed, Purpose.TRAIN, it * algo.spills + k)
-                                          for k in range(algo.spills)])
+        return draw_disturbance(
+            run.sim,
+            [Episode(run.seed, Purpose.TRAIN, it * algo.spills + k) for k in range(algo.spills)],
+        )
 
     start = time.perf_counter()
     with progress_bar(algo.iterations + 1, f"bptt seed {run.seed}", run.train.progress_bar) as bar:
@@ -87,8 +99,17 @@ def train_bptt(run: RunConfig, gains: PidGains | None, directory: Path | None = 
                     best_curve = score
                     best_state = {k: v.detach().clone() for k, v in policy.state_dict().items()}
 
-        ascend_sdf(sim, batch, params, lambda: actor, algo.iterations, algo.learning_rate, after,
-                   grad_clip=algo.grad_clip, lr_decay=True)
+        ascend_sdf(
+            sim,
+            batch,
+            params,
+            lambda: actor,
+            algo.iterations,
+            algo.learning_rate,
+            after,
+            grad_clip=algo.grad_clip,
+            lr_decay=True,
+        )
     assert best_state is not None
     policy.load_state_dict(best_state)
     model.num_timesteps = algo.iterations * steps_per_iteration

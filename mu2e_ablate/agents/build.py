@@ -31,35 +31,72 @@ def policy_spec(run: RunConfig, gains: PidGains | None) -> tuple[Any, dict[str, 
         if run.policy.init == "pid":
             if gains is None:
                 raise ValueError("policy.init=pid needs the tuned PID gains")
-            weights = pid_feature_weights(gains, run.state.features, resonator_bank(run.state, run.sim))
+            weights = pid_feature_weights(
+                gains, run.state.features, resonator_bank(run.state, run.sim)
+            )
         if algo == "ppo":
-            kwargs = dict(net_arch=dict(pi=[], vf=critic), initial_weights=weights, log_std_init=run.policy.log_std_init)
+            kwargs = dict(
+                net_arch=dict(pi=[], vf=critic),
+                initial_weights=weights,
+                log_std_init=run.policy.log_std_init,
+            )
             return NeuralizedPidPolicy, kwargs
-        kwargs = dict(net_arch=dict(pi=[], qf=critic), initial_weights=weights, log_std_init=run.policy.log_std_init)
+        kwargs = dict(
+            net_arch=dict(pi=[], qf=critic),
+            initial_weights=weights,
+            log_std_init=run.policy.log_std_init,
+        )
         return NeuralizedPidSacPolicy, kwargs
     assert isinstance(run.policy, MlpPolicy)
     actor = list(run.policy.actor_hidden)
     if algo == "ppo":
-        return "MlpPolicy", dict(net_arch=dict(pi=actor, vf=critic), log_std_init=run.policy.log_std_init, activation_fn=torch.nn.Tanh)
-    return "MlpPolicy", dict(net_arch=dict(pi=actor, qf=critic), log_std_init=run.policy.log_std_init)
+        return "MlpPolicy", dict(
+            net_arch=dict(pi=actor, vf=critic),
+            log_std_init=run.policy.log_std_init,
+            activation_fn=torch.nn.Tanh,
+        )
+    return "MlpPolicy", dict(
+        net_arch=dict(pi=actor, qf=critic), log_std_init=run.policy.log_std_init
+    )
 
 
-def build_model(run: RunConfig, env: VecEnv, gains: PidGains | None, tensorboard_log: str | None = None) -> BaseAlgorithm:
+def build_model(
+    run: RunConfig, env: VecEnv, gains: PidGains | None, tensorboard_log: str | None = None
+) -> BaseAlgorithm:
     """The SB3 model of the run, seeded with ``run.seed``."""
     policy, policy_kwargs = policy_spec(run, gains)
     a = run.algo
     common: dict[str, Any] = dict(
-        policy=policy, env=env, learning_rate=a.learning_rate, gamma=a.gamma, seed=run.seed,
-        policy_kwargs=policy_kwargs, device="cpu", verbose=0, tensorboard_log=tensorboard_log,
-        use_sde=run.policy.sde, sde_sample_freq=run.policy.sde_sample_freq,
+        policy=policy,
+        env=env,
+        learning_rate=a.learning_rate,
+        gamma=a.gamma,
+        seed=run.seed,
+        policy_kwargs=policy_kwargs,
+        device="cpu",
+        verbose=0,
+        tensorboard_log=tensorboard_log,
+        use_sde=run.policy.sde,
+        sde_sample_freq=run.policy.sde_sample_freq,
     )
     if isinstance(a, PpoConfig):
         return PPO(
-            n_steps=a.n_steps, batch_size=a.batch_size, n_epochs=a.n_epochs, gae_lambda=a.gae_lambda,
-            clip_range=a.clip_range, ent_coef=a.ent_coef, **common,
+            n_steps=a.n_steps,
+            batch_size=a.batch_size,
+            n_epochs=a.n_epochs,
+            gae_lambda=a.gae_lambda,
+            clip_range=a.clip_range,
+            ent_coef=a.ent_coef,
+            **common,
         )
     return SAC(
-        buffer_size=a.buffer_size, batch_size=a.batch_size, learning_starts=a.learning_starts, tau=a.tau,
-        train_freq=a.train_freq, gradient_steps=a.gradient_steps, target_entropy=a.target_entropy,
-        ent_coef=f"auto_{a.ent_coef}", **common,
+        buffer_size=a.buffer_size,
+        batch_size=a.batch_size,
+        learning_starts=a.learning_starts,
+        tau=a.tau,
+        train_freq=a.train_freq,
+        gradient_steps=a.gradient_steps,
+        target_entropy=a.target_entropy,
+        ent_coef=f"auto_{a.ent_coef}",
+        **common,
     )

@@ -14,8 +14,12 @@ from mu2e_ablate.task.spill_task import NonFiniteError
 class PolicyController:
     """Deterministic action of ``policy`` on the scaled features ``feature_names``."""
 
-    def __init__(self, policy: BasePolicy, feature_names: Sequence[str],
-                 resonators: feat.ResonatorBank | None = None) -> None:
+    def __init__(
+        self,
+        policy: BasePolicy,
+        feature_names: Sequence[str],
+        resonators: feat.ResonatorBank | None = None,
+    ) -> None:
         self.policy = policy
         self.feature_names = list(feature_names)
         self.resonators = resonators
@@ -25,6 +29,8 @@ class PolicyController:
     def __call__(self, state: feat.FeatureState) -> torch.Tensor:
         obs = feat.feature_vector(state, self.feature_names).to(torch.float32)
         if not bool(torch.isfinite(obs).all()):
-            raise NonFiniteError(f"non-finite observation at step {state.step}: {obs[~torch.isfinite(obs)][:3].tolist()}")
+            raise NonFiniteError(
+                f"non-finite observation at step {state.step}: {obs[~torch.isfinite(obs)][:3].tolist()}"
+            )
         action = self.policy._predict(obs, deterministic=True)
         return action.reshape(-1).to(state.error.dtype)

@@ -60,12 +60,17 @@ def mean_layer(policy: ActorCriticPolicy | SACPolicy) -> torch.nn.Linear:
 class NeuralizedPidPolicy(ActorCriticPolicy):
     """PPO policy whose actor is one linear layer over the state features."""
 
-    def __init__(self, *args: Any, initial_weights: Sequence[float] | None = None, **kwargs: Any) -> None:
-        self.initial_weights = None if initial_weights is None else [float(w) for w in initial_weights]
+    def __init__(
+        self, *args: Any, initial_weights: Sequence[float] | None = None, **kwargs: Any
+    ) -> None:
+        self.initial_weights = (
+            None if initial_weights is None else [float(w) for w in initial_weights]
+        )
         kwargs.setdefault("ortho_init", False)
         super().__init__(*args, **kwargs)
-        weights = self.initial_weights or [0.0] * self.action_net.in_features
-        _set_linear(self.action_net, weights, 0.0)
+        head = self.action_net
+        assert isinstance(head, torch.nn.Linear)
+        _set_linear(head, self.initial_weights or [0.0] * head.in_features, 0.0)
 
     def _get_constructor_parameters(self) -> dict[str, Any]:
         data = super()._get_constructor_parameters()
@@ -76,14 +81,20 @@ class NeuralizedPidPolicy(ActorCriticPolicy):
 class NeuralizedPidSacPolicy(SACPolicy):
     """SAC policy whose actor mean is one linear layer over the state features."""
 
-    def __init__(self, *args: Any, initial_weights: Sequence[float] | None = None, **kwargs: Any) -> None:
-        self.initial_weights = None if initial_weights is None else [float(w) for w in initial_weights]
+    def __init__(
+        self, *args: Any, initial_weights: Sequence[float] | None = None, **kwargs: Any
+    ) -> None:
+        self.initial_weights = (
+            None if initial_weights is None else [float(w) for w in initial_weights]
+        )
         super().__init__(*args, **kwargs)
         mean = mean_layer(self)
         _set_linear(mean, self.initial_weights or [0.0] * mean.in_features, 0.0)
         if isinstance(self.actor.log_std, torch.nn.Linear):
             # Without gSDE: start with the configured noise, independent of the state.
-            _set_linear(self.actor.log_std, [0.0] * self.actor.log_std.in_features, self.actor.log_std_init)
+            _set_linear(
+                self.actor.log_std, [0.0] * self.actor.log_std.in_features, self.actor.log_std_init
+            )
 
     def _get_constructor_parameters(self) -> dict[str, Any]:
         data = super()._get_constructor_parameters()

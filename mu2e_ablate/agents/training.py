@@ -10,6 +10,7 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -57,7 +58,9 @@ class LearningCurve(BaseCallback):
             trace = run_closed_loop(self.model_sim, self.disturbance, controller)
         value = float(trace.sdf(self.run.sim.fill_bins).mean())
         if not np.isfinite(value):
-            raise FloatingPointError(f"learning-curve SDF is {value} at {self.num_timesteps} timesteps")
+            raise FloatingPointError(
+                f"learning-curve SDF is {value} at {self.num_timesteps} timesteps"
+            )
         return value
 
     def _record(self) -> None:
@@ -82,10 +85,12 @@ class LearningCurve(BaseCallback):
 
 def actor_parameters(model: BaseAlgorithm) -> list[torch.nn.Parameter]:
     """Parameters of the actor alone (mean, noise and, for the MLP, its hidden layers)."""
-    policy = model.policy
+    policy: Any = model.policy  # PPO's ActorCriticPolicy or SAC's SACPolicy
     if hasattr(policy, "actor"):  # SAC
         return list(policy.actor.parameters())
-    params = list(policy.action_net.parameters()) + list(policy.mlp_extractor.policy_net.parameters())
+    params = list(policy.action_net.parameters()) + list(
+        policy.mlp_extractor.policy_net.parameters()
+    )
     return params + [policy.log_std]
 
 
@@ -130,8 +135,13 @@ class TrainingProgress(BaseCallback):
 def make_training_env(run: RunConfig) -> Mu2eSpillVecEnv:
     """The batched training env of a run: B spills of setting ``run.seed``, training stream."""
     return Mu2eSpillVecEnv(
-        run.sim, run.state, run.reward, setting_seed=run.seed, num_envs=run.train.spills,
-        purpose=Purpose.TRAIN, episode_reuse=run.train.episode_reuse,
+        run.sim,
+        run.state,
+        run.reward,
+        setting_seed=run.seed,
+        num_envs=run.train.spills,
+        purpose=Purpose.TRAIN,
+        episode_reuse=run.train.episode_reuse,
     )
 
 
@@ -145,19 +155,31 @@ class TrainingSession:
 
     def learn(self, timesteps: int) -> None:
         """Train for ``timesteps`` more env-steps (the count continues across calls)."""
-        self.model.learn(total_timesteps=timesteps, callback=self.callbacks, reset_num_timesteps=False)
+        self.model.learn(
+            total_timesteps=timesteps, callback=self.callbacks, reset_num_timesteps=False
+        )
 
 
-def start_training(run: RunConfig, gains: PidGains | None, directory: Path | None = None,
-                   show_progress: bool = False) -> TrainingSession:
+def start_training(
+    run: RunConfig,
+    gains: PidGains | None,
+    directory: Path | None = None,
+    show_progress: bool = False,
+) -> TrainingSession:
     """Model, learning curve, actor warm-up and progress of the run's agent, nothing trained yet."""
     env = make_training_env(run)
-    tensorboard_log = str(directory / "tensorboard") if directory is not None and run.logger == "tensorboard" else None
+    tensorboard_log = (
+        str(directory / "tensorboard")
+        if directory is not None and run.logger == "tensorboard"
+        else None
+    )
     model = build_model(run, env, gains, tensorboard_log)
     curve = LearningCurve(run, run.train.curve_every)
     callbacks: list[BaseCallback] = [curve, ActorWarmup(run.train.actor_warmup)]
     if show_progress:
-        callbacks.append(TrainingProgress(run.train.timesteps, f"train {run.algo.name} seed {run.seed}", True))
+        callbacks.append(
+            TrainingProgress(run.train.timesteps, f"train {run.algo.name} seed {run.seed}", True)
+        )
     return TrainingSession(model, curve, CallbackList(callbacks))
 
 

@@ -46,13 +46,18 @@ def _field_types(path: str, cfg: DictConfig | None = None) -> dict[str, str]:
     schema = _schema_at(path, cfg)
     if schema is None:
         return {}
-    return {name: getattr(hint, "__name__", str(hint)) for name, hint in typing.get_type_hints(schema).items()}
+    return {
+        name: getattr(hint, "__name__", str(hint))
+        for name, hint in typing.get_type_hints(schema).items()
+    }
 
 
 def _compose_without(overrides: Sequence[str], key: str) -> DictConfig | None:
     """The config composed from the group choices alone (``algo=sac``, ``experiment=...``),
     so the node above ``key`` has the schema of the chosen option."""
-    rest = [o for o in overrides if "." not in o.split("=")[0] and o.split("=")[0].lstrip("+~") != key]
+    rest = [
+        o for o in overrides if "." not in o.split("=")[0] and o.split("=")[0].lstrip("+~") != key
+    ]
     try:
         with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
             return compose("config", overrides=rest)
@@ -73,20 +78,22 @@ def explain(err: Exception, overrides: Sequence[str]) -> ConfigError:
     if message.startswith("Could not override '"):
         key = message.split("'")[1]
         parent = key.rpartition(".")[0]
-        accepted = sorted(_field_types(parent, _compose_without(overrides, key)))
+        accepted: list[str] = sorted(_field_types(parent, _compose_without(overrides, key)))
         while parent and not accepted:  # 'foo.bar' with no node 'foo': name the nearest real node
             parent = parent.rpartition(".")[0]
             accepted = sorted(_field_types(parent))
         where = f"under '{parent}'" if parent else "at the top level"
-        return ConfigError(f"unknown config key '{key}': accepted keys {where}: {', '.join(accepted)}")
+        return ConfigError(
+            f"unknown config key '{key}': accepted keys {where}: {', '.join(accepted)}"
+        )
     cause = err.__cause__
     if message.startswith("Error merging override "):
         override = message.removeprefix("Error merging override ")
         key = override.split("=")[0].lstrip("+~")
         parent, _, leaf = key.rpartition(".")
         expected = _field_types(parent, _compose_without(overrides, key)).get(leaf)
-        accepted = f"a value of type {expected}" if expected else "a value of the schema's type"
-        return ConfigError(f"{override} is invalid: accepted {accepted}")
+        wanted = f"a value of type {expected}" if expected else "a value of the schema's type"
+        return ConfigError(f"{override} is invalid: accepted {wanted}")
     if isinstance(cause, OmegaConfBaseException):
         detail = str(cause).splitlines()[0]
         return ConfigError(f"{message}: {detail}")
@@ -102,5 +109,10 @@ def compose_run(overrides: Sequence[str] = ()) -> tuple[DictConfig, RunConfig]:
         with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
             cfg = compose("config", overrides=list(overrides))
         return cfg, to_run_config(cfg)
-    except (ConfigCompositionException, MissingConfigException, OmegaConfBaseException, ConfigError) as err:
+    except (
+        ConfigCompositionException,
+        MissingConfigException,
+        OmegaConfBaseException,
+        ConfigError,
+    ) as err:
         raise explain(err, overrides) from None

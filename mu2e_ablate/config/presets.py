@@ -25,7 +25,7 @@ def _load_preset(name: str) -> dict[str, Any]:
     node = OmegaConf.to_container(OmegaConf.load(path))
     assert isinstance(node, dict)
     merged: dict[str, Any] = {}
-    own = {k: v for k, v in node.items() if k != "defaults"}
+    own = {str(k): v for k, v in node.items() if k != "defaults"}
     # Hydra-style defaults list within the group: base presets first, then _self_.
     for entry in node.get("defaults", ["_self_"]):
         if entry == "_self_":

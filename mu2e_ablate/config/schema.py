@@ -97,12 +97,36 @@ class SimConfig:
     """Tracking: turns at the initial tune before the spill, to let the unstable tail leave."""
 
     def __post_init__(self) -> None:
-        _require(self.backend in ("reduced", "tracking"), "sim.backend", "one of: reduced, tracking", self.backend)
-        _require(self.revolution_us > 0, "sim.revolution_us", "a value > 0 [us]", self.revolution_us)
-        _require(self.tracking_particles >= 1, "sim.tracking_particles", "an integer >= 1", self.tracking_particles)
-        _require(self.sextupole_strength > 0, "sim.sextupole_strength", "a value > 0", self.sextupole_strength)
-        _require(self.septum_sigma > 0, "sim.septum_sigma", "a value > 0 [sigma]", self.septum_sigma)
-        _require(self.tracking_prep_turns >= 0, "sim.tracking_prep_turns", "an integer >= 0", self.tracking_prep_turns)
+        _require(
+            self.backend in ("reduced", "tracking"),
+            "sim.backend",
+            "one of: reduced, tracking",
+            self.backend,
+        )
+        _require(
+            self.revolution_us > 0, "sim.revolution_us", "a value > 0 [us]", self.revolution_us
+        )
+        _require(
+            self.tracking_particles >= 1,
+            "sim.tracking_particles",
+            "an integer >= 1",
+            self.tracking_particles,
+        )
+        _require(
+            self.sextupole_strength > 0,
+            "sim.sextupole_strength",
+            "a value > 0",
+            self.sextupole_strength,
+        )
+        _require(
+            self.septum_sigma > 0, "sim.septum_sigma", "a value > 0 [sigma]", self.septum_sigma
+        )
+        _require(
+            self.tracking_prep_turns >= 0,
+            "sim.tracking_prep_turns",
+            "an integer >= 0",
+            self.tracking_prep_turns,
+        )
         _require(self.n_steps >= 2, "sim.n_steps", "an integer >= 2", self.n_steps)
         _require(self.step_ms > 0, "sim.step_ms", "a value > 0 [ms]", self.step_ms)
         _require(self.substeps >= 1, "sim.substeps", "an integer >= 1", self.substeps)
@@ -118,15 +142,27 @@ class SimConfig:
             f"a fraction in (0, initial_circulating={self.initial_circulating})",
             self.extracted_fraction,
         )
-        _require(self.triangle_factor > 0, "sim.triangle_factor", "a value > 0", self.triangle_factor)
+        _require(
+            self.triangle_factor > 0, "sim.triangle_factor", "a value > 0", self.triangle_factor
+        )
         _require(
             len(self.ripple_hz) == len(self.ripple_tune),
             "sim.ripple_tune",
             f"a list as long as sim.ripple_hz ({len(self.ripple_hz)})",
             list(self.ripple_tune),
         )
-        _require(all(f > 0 for f in self.ripple_hz), "sim.ripple_hz", "frequencies > 0 [Hz]", list(self.ripple_hz))
-        _require(all(a >= 0 for a in self.ripple_tune), "sim.ripple_tune", "amplitudes >= 0", list(self.ripple_tune))
+        _require(
+            all(f > 0 for f in self.ripple_hz),
+            "sim.ripple_hz",
+            "frequencies > 0 [Hz]",
+            list(self.ripple_hz),
+        )
+        _require(
+            all(a >= 0 for a in self.ripple_tune),
+            "sim.ripple_tune",
+            "amplitudes >= 0",
+            list(self.ripple_tune),
+        )
         for key in (
             "ripple_line_sigma",
             "ripple_overall_sigma",
@@ -138,24 +174,40 @@ class SimConfig:
             "transit_delay_ms",
         ):
             value = getattr(self, key)
-            _require(value >= 0 and math.isfinite(value), f"sim.{key}", "a finite value >= 0", value)
+            _require(
+                value >= 0 and math.isfinite(value), f"sim.{key}", "a finite value >= 0", value
+            )
         _require(self.noise_tau_ms > 0, "sim.noise_tau_ms", "a value > 0 [ms]", self.noise_tau_ms)
-        _require(self.transit_tail_ms > 0, "sim.transit_tail_ms", "a value > 0 [ms]", self.transit_tail_ms)
-        _require(self.actuator_gain > 0, "sim.actuator_gain", "a value > 0 [unit tune]", self.actuator_gain)
+        _require(
+            self.transit_tail_ms > 0,
+            "sim.transit_tail_ms",
+            "a value > 0 [ms]",
+            self.transit_tail_ms,
+        )
+        _require(
+            self.actuator_gain > 0,
+            "sim.actuator_gain",
+            "a value > 0 [unit tune]",
+            self.actuator_gain,
+        )
         _require(
             self.screening_cutoff_hz > 0,
             "sim.screening_cutoff_hz",
             "a value > 0 [Hz]",
             self.screening_cutoff_hz,
         )
-        _require(self.latency_steps >= 0, "sim.latency_steps", "an integer >= 0", self.latency_steps)
+        _require(
+            self.latency_steps >= 0, "sim.latency_steps", "an integer >= 0", self.latency_steps
+        )
         _require(
             0 <= self.fill_bins < self.n_steps - 1,
             "sim.fill_bins",
             f"an integer in [0, n_steps-1={self.n_steps - 1})",
             self.fill_bins,
         )
-        _require(self.dtype in ("float32", "float64"), "sim.dtype", "float32 or float64", self.dtype)
+        _require(
+            self.dtype in ("float32", "float64"), "sim.dtype", "float32 or float64", self.dtype
+        )
 
 
 STATE_FEATURES = ("P", "I", "D", "Act", "CD", "Over1", "Res")
@@ -179,13 +231,43 @@ class StateConfig:
     (``mu2e_ablate.features``); > 1 shrinks the features (and the actor's step on their weights)."""
 
     def __post_init__(self) -> None:
-        _require(len(self.resonator_hz) >= 1 and all(0 < f for f in self.resonator_hz), "state.resonator_hz", "a non-empty list of frequencies > 0 [Hz]", list(self.resonator_hz))
-        _require(len(set(self.resonator_hz)) == len(self.resonator_hz), "state.resonator_hz", "frequencies without repeats", list(self.resonator_hz))
-        _require(0 < self.resonator_pole < 1, "state.resonator_pole", "a pole radius in (0, 1)", self.resonator_pole)
-        _require(self.resonator_scale > 0 and math.isfinite(self.resonator_scale), "state.resonator_scale", "a finite value > 0", self.resonator_scale)
+        _require(
+            len(self.resonator_hz) >= 1 and all(0 < f for f in self.resonator_hz),
+            "state.resonator_hz",
+            "a non-empty list of frequencies > 0 [Hz]",
+            list(self.resonator_hz),
+        )
+        _require(
+            len(set(self.resonator_hz)) == len(self.resonator_hz),
+            "state.resonator_hz",
+            "frequencies without repeats",
+            list(self.resonator_hz),
+        )
+        _require(
+            0 < self.resonator_pole < 1,
+            "state.resonator_pole",
+            "a pole radius in (0, 1)",
+            self.resonator_pole,
+        )
+        _require(
+            self.resonator_scale > 0 and math.isfinite(self.resonator_scale),
+            "state.resonator_scale",
+            "a finite value > 0",
+            self.resonator_scale,
+        )
         bad = [f for f in self.features if f not in STATE_FEATURES]
-        _require(not bad and len(self.features) > 0, "state.features", f"a non-empty list from {list(STATE_FEATURES)}", list(self.features))
-        _require(len(set(self.features)) == len(self.features), "state.features", "names without repeats", list(self.features))
+        _require(
+            not bad and len(self.features) > 0,
+            "state.features",
+            f"a non-empty list from {list(STATE_FEATURES)}",
+            list(self.features),
+        )
+        _require(
+            len(set(self.features)) == len(self.features),
+            "state.features",
+            "names without repeats",
+            list(self.features),
+        )
 
 
 @dataclass
@@ -202,8 +284,18 @@ class EvalConfig:
 
     def __post_init__(self) -> None:
         _require(self.episodes >= 1, "eval.episodes", "an integer >= 1", self.episodes)
-        _require(self.backend in ("sim", "reduced", "tracking"), "eval.backend", "one of: sim, reduced, tracking", self.backend)
-        _require(len(self.setting_seeds) >= 1 and all(s >= 0 for s in self.setting_seeds), "eval.setting_seeds", "a non-empty list of integers >= 0", list(self.setting_seeds))
+        _require(
+            self.backend in ("sim", "reduced", "tracking"),
+            "eval.backend",
+            "one of: sim, reduced, tracking",
+            self.backend,
+        )
+        _require(
+            len(self.setting_seeds) >= 1 and all(s >= 0 for s in self.setting_seeds),
+            "eval.setting_seeds",
+            "a non-empty list of integers >= 0",
+            list(self.setting_seeds),
+        )
 
 
 @dataclass
@@ -236,10 +328,22 @@ class PidConfig:
     """Adam learning rate on the PID+R weights (cosine decay to 0)."""
 
     def __post_init__(self) -> None:
-        _require(self.tune_iterations >= 1, "pid.tune_iterations", "an integer >= 1", self.tune_iterations)
-        _require(self.tune_episodes >= 1, "pid.tune_episodes", "an integer >= 1", self.tune_episodes)
+        _require(
+            self.tune_iterations >= 1,
+            "pid.tune_iterations",
+            "an integer >= 1",
+            self.tune_iterations,
+        )
+        _require(
+            self.tune_episodes >= 1, "pid.tune_episodes", "an integer >= 1", self.tune_episodes
+        )
         _require(self.tune_lr > 0, "pid.tune_lr", "a value > 0", self.tune_lr)
-        _require(self.pidr_iterations >= 1, "pid.pidr_iterations", "an integer >= 1", self.pidr_iterations)
+        _require(
+            self.pidr_iterations >= 1,
+            "pid.pidr_iterations",
+            "an integer >= 1",
+            self.pidr_iterations,
+        )
         _require(self.pidr_lr > 0, "pid.pidr_lr", "a value > 0", self.pidr_lr)
 
 
@@ -289,8 +393,18 @@ class _ActorCritic:
 
     def _check_common(self) -> None:
         widths = list(self.critic_hidden)
-        _require(len(widths) >= 1 and all(h >= 1 for h in widths), "policy.critic_hidden", "a non-empty list of widths >= 1", widths)
-        _require(math.isfinite(self.log_std_init), "policy.log_std_init", "a finite value", self.log_std_init)
+        _require(
+            len(widths) >= 1 and all(h >= 1 for h in widths),
+            "policy.critic_hidden",
+            "a non-empty list of widths >= 1",
+            widths,
+        )
+        _require(
+            math.isfinite(self.log_std_init),
+            "policy.log_std_init",
+            "a finite value",
+            self.log_std_init,
+        )
 
 
 @dataclass
@@ -321,7 +435,12 @@ class MlpPolicy(_ActorCritic):
     def __post_init__(self) -> None:
         _require(self.kind == "nn", "policy.kind", "nn for this schema", self.kind)
         widths = list(self.actor_hidden)
-        _require(len(widths) >= 1 and all(h >= 1 for h in widths), "policy.actor_hidden", "a non-empty list of widths >= 1", widths)
+        _require(
+            len(widths) >= 1 and all(h >= 1 for h in widths),
+            "policy.actor_hidden",
+            "a non-empty list of widths >= 1",
+            widths,
+        )
         self._check_common()
 
 
@@ -399,12 +518,29 @@ class SacConfig:
         _require(0 < self.gamma <= 1, "algo.gamma", "a value in (0, 1]", self.gamma)
         _require(self.batch_size >= 2, "algo.batch_size", "an integer >= 2", self.batch_size)
         _require(self.buffer_size >= 1, "algo.buffer_size", "an integer >= 1", self.buffer_size)
-        _require(self.learning_starts >= 0, "algo.learning_starts", "an integer >= 0", self.learning_starts)
+        _require(
+            self.learning_starts >= 0,
+            "algo.learning_starts",
+            "an integer >= 0",
+            self.learning_starts,
+        )
         _require(0 < self.tau <= 1, "algo.tau", "a value in (0, 1]", self.tau)
         _require(self.train_freq >= 1, "algo.train_freq", "an integer >= 1", self.train_freq)
-        _require(self.gradient_steps >= 1, "algo.gradient_steps", "an integer >= 1", self.gradient_steps)
-        _require(math.isfinite(self.target_entropy), "algo.target_entropy", "a finite value [nats]", self.target_entropy)
-        _require(self.ent_coef > 0, "algo.ent_coef", "a value > 0 (initial entropy coefficient)", self.ent_coef)
+        _require(
+            self.gradient_steps >= 1, "algo.gradient_steps", "an integer >= 1", self.gradient_steps
+        )
+        _require(
+            math.isfinite(self.target_entropy),
+            "algo.target_entropy",
+            "a finite value [nats]",
+            self.target_entropy,
+        )
+        _require(
+            self.ent_coef > 0,
+            "algo.ent_coef",
+            "a value > 0 (initial entropy coefficient)",
+            self.ent_coef,
+        )
 
 
 @dataclass
@@ -429,10 +565,25 @@ class BpttConfig:
 
     def __post_init__(self) -> None:
         _require(self.name == "bptt", "algo.name", "bptt for this schema", self.name)
-        _require(self.learning_rate > 0 and math.isfinite(self.learning_rate), "algo.learning_rate", "a finite value > 0", self.learning_rate)
-        _require(1 <= self.iterations <= 100_000, "algo.iterations", "an integer in [1, 100000]", self.iterations)
+        _require(
+            self.learning_rate > 0 and math.isfinite(self.learning_rate),
+            "algo.learning_rate",
+            "a finite value > 0",
+            self.learning_rate,
+        )
+        _require(
+            1 <= self.iterations <= 100_000,
+            "algo.iterations",
+            "an integer in [1, 100000]",
+            self.iterations,
+        )
         _require(1 <= self.spills <= 4096, "algo.spills", "an integer in [1, 4096]", self.spills)
-        _require(self.grad_clip > 0 and math.isfinite(self.grad_clip), "algo.grad_clip", "a finite value > 0", self.grad_clip)
+        _require(
+            self.grad_clip > 0 and math.isfinite(self.grad_clip),
+            "algo.grad_clip",
+            "a finite value > 0",
+            self.grad_clip,
+        )
         _require(self.curve_every >= 1, "algo.curve_every", "an integer >= 1", self.curve_every)
 
 
@@ -465,9 +616,13 @@ class TrainConfig:
     def __post_init__(self) -> None:
         _require(self.timesteps >= 1, "train.timesteps", "an integer >= 1", self.timesteps)
         _require(self.spills >= 1, "train.spills", "an integer >= 1 (B)", self.spills)
-        _require(self.episode_reuse >= 1, "train.episode_reuse", "an integer >= 1", self.episode_reuse)
+        _require(
+            self.episode_reuse >= 1, "train.episode_reuse", "an integer >= 1", self.episode_reuse
+        )
         _require(self.curve_every >= 1, "train.curve_every", "an integer >= 1", self.curve_every)
-        _require(self.curve_episodes >= 1, "train.curve_episodes", "an integer >= 1", self.curve_episodes)
+        _require(
+            self.curve_episodes >= 1, "train.curve_episodes", "an integer >= 1", self.curve_episodes
+        )
         _require(self.actor_warmup >= 0, "train.actor_warmup", "an integer >= 0", self.actor_warmup)
 
 
@@ -503,13 +658,25 @@ class TuneConfig:
         _require(self.target in ("pid", "agent"), "tune.target", "one of: pid, agent", self.target)
         _require(self.n_trials >= 1, "tune.n_trials", "an integer >= 1", self.n_trials)
         _require(self.total_trials >= 0, "tune.total_trials", "an integer >= 0", self.total_trials)
-        _require(self.pruner in ("median", "hyperband", "none"), "tune.pruner", "one of: median, hyperband, none", self.pruner)
-        _require(len(self.seeds) >= 1, "tune.seeds", "a non-empty list of setting seeds", list(self.seeds))
+        _require(
+            self.pruner in ("median", "hyperband", "none"),
+            "tune.pruner",
+            "one of: median, hyperband, none",
+            self.pruner,
+        )
+        _require(
+            len(self.seeds) >= 1,
+            "tune.seeds",
+            "a non-empty list of setting seeds",
+            list(self.seeds),
+        )
         _require(self.reports >= 1, "tune.reports", "an integer >= 1", self.reports)
         _require(self.pid_episodes >= 1, "tune.pid_episodes", "an integer >= 1", self.pid_episodes)
         _require(self.heartbeat_s >= 1, "tune.heartbeat_s", "an integer >= 1 [s]", self.heartbeat_s)
         ok = not self.storage or self.storage.startswith("journal:") or "://" in self.storage
-        _require(ok, "tune.storage", "empty, an RDB URL (dialect://...) or journal:<path>", self.storage)
+        _require(
+            ok, "tune.storage", "empty, an RDB URL (dialect://...) or journal:<path>", self.storage
+        )
 
 
 @dataclass
@@ -563,13 +730,31 @@ class RunConfig:
         _require(self.seed >= 0, "seed", "an integer >= 0", self.seed)
         if isinstance(self.sim, SimConfig) and isinstance(self.state, StateConfig):
             nyquist = 0.5e3 / self.sim.step_ms
-            _require(max(self.state.resonator_hz) < nyquist, "state.resonator_hz",
-                     f"frequencies below the loop's Nyquist frequency {nyquist:g} Hz", list(self.state.resonator_hz))
+            _require(
+                max(self.state.resonator_hz) < nyquist,
+                "state.resonator_hz",
+                f"frequencies below the loop's Nyquist frequency {nyquist:g} Hz",
+                list(self.state.resonator_hz),
+            )
         if isinstance(self.algo, BpttConfig) and isinstance(self.sim, SimConfig):
-            _require(self.sim.backend == "reduced", "sim.backend",
-                     "reduced with algo=bptt (tracking is not differentiable)", self.sim.backend)
-        _require(self.logger in ("none", "tensorboard"), "logger", "one of: none, tensorboard", self.logger)
-        _require(bool(self.results_dir.strip()), "results_dir", "a non-empty directory path", self.results_dir)
+            _require(
+                self.sim.backend == "reduced",
+                "sim.backend",
+                "reduced with algo=bptt (tracking is not differentiable)",
+                self.sim.backend,
+            )
+        _require(
+            self.logger in ("none", "tensorboard"),
+            "logger",
+            "one of: none, tensorboard",
+            self.logger,
+        )
+        _require(
+            bool(self.results_dir.strip()),
+            "results_dir",
+            "a non-empty directory path",
+            self.results_dir,
+        )
 
 
 GROUP_OPTIONS: dict[str, tuple[str, dict[str, type]]] = {
@@ -615,7 +800,9 @@ def to_run_config(cfg: DictConfig | dict[str, Any]) -> RunConfig:
             raise ConfigError(f"{group} is missing: accepted {group}={{{','.join(options)}}}")
         choice = node.get(key)
         if choice not in options:
-            raise ConfigError(f"{group}.{key}={choice!r} is invalid: accepted one of: {', '.join(options)}")
+            raise ConfigError(
+                f"{group}.{key}={choice!r} is invalid: accepted one of: {', '.join(options)}"
+            )
         typed[group] = _build(options[choice], node)
     # The option groups are typed above; an empty placeholder fills RunConfig's Any fields.
     run = _build(RunConfig, {**plain, **{group: {} for group in GROUP_OPTIONS}})

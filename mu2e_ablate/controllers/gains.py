@@ -54,12 +54,16 @@ def read_gains(path: Path, sim: SimConfig | None = None) -> tuple[PidGains, dict
         GainsError: the file is missing, corrupt, or its ``sim_hash`` is not ``sim``'s.
     """
     if not path.is_file():
-        raise GainsError(f"PID gains file {path} does not exist: run the study that writes it (make tune) or use pid=gradient")
+        raise GainsError(
+            f"PID gains file {path} does not exist: run the study that writes it (make tune) or use pid=gradient"
+        )
     try:
         data = yaml.safe_load(path.read_text())
         gains = PidGains(**{k: float(data["gains"][k]) for k in ("kp", "ki", "kd")})
     except Exception as err:
-        raise GainsError(f"PID gains file {path} is corrupt ({type(err).__name__}); delete it and tune again") from None
+        raise GainsError(
+            f"PID gains file {path} is corrupt ({type(err).__name__}); delete it and tune again"
+        ) from None
     if sim is not None and data.get("sim_hash") != sim_hash(sim):
         tuned_for = (data.get("sim") or {}).get("name", "an unknown simulator")
         raise GainsError(
@@ -117,8 +121,15 @@ def pidr_path(run: RunConfig) -> Path:
     """PID+R weights file of the run's simulator, PID gains and tuning settings."""
     from mu2e_ablate.config.presets import resolve_state
 
-    key = stable_hash({"sim": asdict(run.sim), "pid": asdict(run.pid), "state": asdict(resolve_state(PIDR_STATE)),
-                       "seeds": list(run.eval.setting_seeds)}, 10)
+    key = stable_hash(
+        {
+            "sim": asdict(run.sim),
+            "pid": asdict(run.pid),
+            "state": asdict(resolve_state(PIDR_STATE)),
+            "seeds": list(run.eval.setting_seeds),
+        },
+        10,
+    )
     return Path(run.results_dir) / "pid" / f"pidr-{run.sim.name}-{key}.yaml"
 
 
@@ -138,16 +149,35 @@ def tuned_pidr(run: RunConfig, show_progress: bool = True) -> LinearController:
             data = yaml.safe_load(path.read_text())
             weights, bias = [float(w) for w in data["weights"]], float(data["bias"])
         except Exception as err:
-            raise GainsError(f"PID+R weights file {path} is corrupt ({type(err).__name__}); delete it and rerun") from None
+            raise GainsError(
+                f"PID+R weights file {path} is corrupt ({type(err).__name__}); delete it and rerun"
+            ) from None
     else:
         gains = tuned_gains(run, show_progress)
         start = pid_feature_weights(gains, state.features, bank)
         with progress_bar(run.pid.pidr_iterations + 1, "tune PID+R", show_progress) as bar:
             weights, bias, start_sdf, best_sdf = tune_linear_gradient(
-                run.sim, state.features, bank, start, run.eval.setting_seeds, run.pid.tune_episodes,
-                run.pid.pidr_iterations, run.pid.pidr_lr, progress=lambda it, value: bar.update(1, sdf=f"{value:.4f}"),
+                run.sim,
+                state.features,
+                bank,
+                start,
+                run.eval.setting_seeds,
+                run.pid.tune_episodes,
+                run.pid.pidr_iterations,
+                run.pid.pidr_lr,
+                progress=lambda it, value: bar.update(1, sdf=f"{value:.4f}"),
             )
-        meta = {"method": "gradient", "state": asdict(state), "tuning_sdf_start": start_sdf, "tuning_sdf": best_sdf,
-                "pid_gains": asdict(gains), "sim_hash": sim_hash(run.sim), "versions": versions(), "created": utc_now()}
-        write_text_atomic(path, yaml.safe_dump({"weights": weights, "bias": bias, **meta}, sort_keys=False))
+        meta = {
+            "method": "gradient",
+            "state": asdict(state),
+            "tuning_sdf_start": start_sdf,
+            "tuning_sdf": best_sdf,
+            "pid_gains": asdict(gains),
+            "sim_hash": sim_hash(run.sim),
+            "versions": versions(),
+            "created": utc_now(),
+        }
+        write_text_atomic(
+            path, yaml.safe_dump({"weights": weights, "bias": bias, **meta}, sort_keys=False)
+        )
     return LinearController(torch.tensor(weights), torch.tensor(bias), state.features, bank)

@@ -13,8 +13,13 @@ from mu2e_ablate.task import features as feat
 class LinearController:
     """``a = w . feature_vector(state, names) + b``; ``weights``/``bias`` may require grad."""
 
-    def __init__(self, weights: torch.Tensor, bias: torch.Tensor, feature_names: Sequence[str],
-                 resonators: feat.ResonatorBank | None) -> None:
+    def __init__(
+        self,
+        weights: torch.Tensor,
+        bias: torch.Tensor,
+        feature_names: Sequence[str],
+        resonators: feat.ResonatorBank | None,
+    ) -> None:
         self.weights, self.bias = weights, bias
         self.feature_names = list(feature_names)
         self.resonators = resonators

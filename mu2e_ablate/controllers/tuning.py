@@ -32,7 +32,9 @@ class TuningResult:
     history: list[float]
 
 
-def mean_sdf_of_gains(model: ReducedSpillModel, disturbance: Disturbance, gains: torch.Tensor) -> torch.Tensor:
+def mean_sdf_of_gains(
+    model: ReducedSpillModel, disturbance: Disturbance, gains: torch.Tensor
+) -> torch.Tensor:
     """Mean SDF of the batch under a PID with ``gains`` (K_P, K_I, K_D), differentiable."""
     trace = run_closed_loop(model, disturbance, PidController(gains))
     return trace.sdf(model.cfg.fill_bins).mean()
@@ -52,13 +54,23 @@ def tune_linear_gradient(
     """Adam ascent of the mean tuning-set SDF of a linear controller (w, b) over every
     setting seed; returns (best weights, best bias, start SDF, best SDF)."""
     model = ReducedSpillModel(sim_cfg)
-    episodes = [Episode(s, Purpose.TUNE, i) for s in setting_seeds for i in range(episodes_per_seed)]
+    episodes = [
+        Episode(s, Purpose.TUNE, i) for s in setting_seeds for i in range(episodes_per_seed)
+    ]
     disturbance = draw_disturbance(sim_cfg, episodes)
     weights = torch.tensor(list(start_weights), dtype=model.dtype, requires_grad=True)
     bias = torch.zeros((), dtype=model.dtype, requires_grad=True)
     controller = LinearController(weights, bias, feature_names, resonators)
-    best, history = ascend_sdf(model, lambda it: disturbance, [weights, bias], lambda: controller, iterations,
-                               lr, progress, lr_decay=True)
+    best, history = ascend_sdf(
+        model,
+        lambda it: disturbance,
+        [weights, bias],
+        lambda: controller,
+        iterations,
+        lr,
+        progress,
+        lr_decay=True,
+    )
     return [float(w) for w in best[0]], float(best[1]), history[0], max(history)
 
 
@@ -86,8 +98,11 @@ def ascend_sdf(
         on the objective of its own batch.
     """
     optimiser = torch.optim.Adam(list(params), lr=lr)
-    schedule = (torch.optim.lr_scheduler.CosineAnnealingLR(optimiser, max(iterations, 1))
-                if lr_decay else None)
+    schedule = (
+        torch.optim.lr_scheduler.CosineAnnealingLR(optimiser, max(iterations, 1))
+        if lr_decay
+        else None
+    )
     history: list[float] = []
     best_sdf, best = -math.inf, [p.detach().clone() for p in params]
     for it in range(iterations + 1):
@@ -122,12 +137,21 @@ def tune_pid_gradient(
 ) -> TuningResult:
     """Adam ascent of the mean tuning-set SDF with respect to (K_P, K_I, K_D)."""
     model = ReducedSpillModel(sim_cfg)
-    episodes = [Episode(s, Purpose.TUNE, i) for s in setting_seeds for i in range(episodes_per_seed)]
+    episodes = [
+        Episode(s, Purpose.TUNE, i) for s in setting_seeds for i in range(episodes_per_seed)
+    ]
     disturbance = draw_disturbance(sim_cfg, episodes)
     scales = torch.tensor([GAIN_SCALES[k] for k in ("kp", "ki", "kd")], dtype=model.dtype)
     theta = (start.as_tensor(model.dtype) / scales).clone().requires_grad_(True)
     # Adam works on theta = gain / scale, so it sees order-1 numbers.
-    best, history = ascend_sdf(model, lambda it: disturbance, [theta], lambda: PidController(theta * scales),
-                               iterations, lr, progress)
+    best, history = ascend_sdf(
+        model,
+        lambda it: disturbance,
+        [theta],
+        lambda: PidController(theta * scales),
+        iterations,
+        lr,
+        progress,
+    )
     best_theta, best_sdf = best[0], max(history)
     return TuningResult(PidGains.from_tensor(best_theta * scales), history[0], best_sdf, history)

@@ -116,7 +116,9 @@ class Mu2eSpillVecEnv(VecEnv):
         if attr_name == "render_mode":
             return [None for _ in self._indices(indices)]
         return [
-            self._env_attrs[i][attr_name] if attr_name in self._env_attrs[i] else getattr(self, attr_name)
+            self._env_attrs[i][attr_name]
+            if attr_name in self._env_attrs[i]
+            else getattr(self, attr_name)
             for i in self._indices(indices)
         ]
 
@@ -130,12 +132,16 @@ class Mu2eSpillVecEnv(VecEnv):
         for i in chosen:
             self._env_attrs[i][attr_name] = value
 
-    def env_method(self, method_name: str, *method_args, indices: VecEnvIndices = None, **method_kwargs) -> list[Any]:
+    def env_method(
+        self, method_name: str, *method_args, indices: VecEnvIndices = None, **method_kwargs
+    ) -> list[Any]:
         """Call the method once (all envs are this one object) and give each env of
         ``indices`` its result."""
         chosen = self._indices(indices)
         result = getattr(self, method_name)(*method_args, **method_kwargs)
         return [result for _ in chosen]
 
-    def env_is_wrapped(self, wrapper_class: type[gym.Wrapper], indices: VecEnvIndices = None) -> list[bool]:
+    def env_is_wrapped(
+        self, wrapper_class: type[gym.Wrapper], indices: VecEnvIndices = None
+    ) -> list[bool]:
         return [False for _ in self._indices(indices)]

@@ -67,7 +67,10 @@ class RunLock:
                 self.path.unlink(missing_ok=True)
                 continue
             with os.fdopen(fd, "w") as handle:
-                json.dump({"host": socket.gethostname(), "pid": os.getpid(), "started": time.time()}, handle)
+                json.dump(
+                    {"host": socket.gethostname(), "pid": os.getpid(), "started": time.time()},
+                    handle,
+                )
             return
         raise RunLocked(f"could not take the lock {self.path}")
 

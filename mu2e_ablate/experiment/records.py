@@ -28,10 +28,29 @@ schemas) are refused with one line saying to rerun."""
 CEILING_ROW = "ceiling"
 """Row label of a BPTT run planned as another row's ceiling (not a table row of its own)."""
 REQUIRED_KEYS = (
-    "run_id", "status", "seed", "policy", "reward", "alpha", "algo", "state",
-    "sdf_agent", "sdf_pid", "sdf_pidr", "sdf_noise", "sdf_ceiling", "vs_pid", "vs_noise", "vs_pidr",
-    "vs_ceiling", "headroom", "headroom_captured", "timesteps", "train_seconds",
-    "versions", "created",
+    "run_id",
+    "status",
+    "seed",
+    "policy",
+    "reward",
+    "alpha",
+    "algo",
+    "state",
+    "sdf_agent",
+    "sdf_pid",
+    "sdf_pidr",
+    "sdf_noise",
+    "sdf_ceiling",
+    "vs_pid",
+    "vs_noise",
+    "vs_pidr",
+    "vs_ceiling",
+    "headroom",
+    "headroom_captured",
+    "timesteps",
+    "train_seconds",
+    "versions",
+    "created",
 )
 
 
@@ -53,7 +72,9 @@ def identity_payload(run: RunConfig) -> dict[str, Any]:
         # BPTT reads no reward, no RL training settings and no critic: only the actor.
         payload.pop("reward")
         payload["train"] = {"curve_episodes": run.train.curve_episodes}
-        payload["policy"] = {k: v for k, v in payload["policy"].items() if k in ("kind", "init", "actor_hidden")}
+        payload["policy"] = {
+            k: v for k, v in payload["policy"].items() if k in ("kind", "init", "actor_hidden")
+        }
     if run.pid.gains_file != "auto":
         payload["pid"]["gains"] = asdict(read_gains(gains_path(run), run.sim)[0])
     return payload
@@ -86,9 +107,13 @@ def read_record(path: Path) -> dict[str, Any]:
     try:
         record = json.loads(Path(path).read_text())
     except UnicodeDecodeError:
-        raise RecordError(f"run record {path} is corrupt (not text); delete it to rerun the run") from None
+        raise RecordError(
+            f"run record {path} is corrupt (not text); delete it to rerun the run"
+        ) from None
     except json.JSONDecodeError as err:
-        raise RecordError(f"run record {path} is corrupt (not JSON: {err.msg} at line {err.lineno}); delete it to rerun the run") from None
+        raise RecordError(
+            f"run record {path} is corrupt (not JSON: {err.msg} at line {err.lineno}); delete it to rerun the run"
+        ) from None
     if not isinstance(record, dict) or "status" not in record:
         raise RecordError(f"run record {path} is corrupt (no 'status'); delete it to rerun the run")
     if record.get("schema_version") != RECORD_SCHEMA_VERSION:
@@ -99,7 +124,9 @@ def read_record(path: Path) -> dict[str, Any]:
     if record["status"] == "done":
         missing = [k for k in REQUIRED_KEYS if k not in record]
         if missing:
-            raise RecordError(f"run record {path} is incomplete (missing {missing}); delete it to rerun the run")
+            raise RecordError(
+                f"run record {path} is incomplete (missing {missing}); delete it to rerun the run"
+            )
     return record
 
 

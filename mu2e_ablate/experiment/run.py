@@ -35,7 +35,7 @@ from mu2e_ablate.experiment.records import (
     run_id,
     write_record,
 )
-from mu2e_ablate.task.closed_loop import unregulated
+from mu2e_ablate.task.closed_loop import Controller, unregulated
 from mu2e_ablate.task.evaluate import heldout_sdfs
 from mu2e_ablate.task.features import resonator_bank
 from mu2e_ablate.task.metrics import headroom_captured, vs_noise, vs_pid
@@ -99,28 +99,48 @@ def execute(cfg: RunConfig) -> dict[str, Any]:
         return _train_evaluate_record(cfg, gains, pidr, ceiling, directory)
 
 
-def _train_evaluate_record(cfg: RunConfig, gains: PidGains, pidr: LinearController, ceiling: dict[str, Any] | None,
-                           directory: Path) -> dict[str, Any]:
+def _train_evaluate_record(
+    cfg: RunConfig,
+    gains: PidGains,
+    pidr: LinearController,
+    ceiling: dict[str, Any] | None,
+    directory: Path,
+) -> dict[str, Any]:
     started = utc_now()
     write_text_atomic(directory / "config.yaml", yaml.safe_dump(asdict(cfg), sort_keys=False))
     try:
-        result = train_bptt(cfg, gains) if isinstance(cfg.algo, BpttConfig) else train_agent(cfg, gains, directory)
+        result = (
+            train_bptt(cfg, gains)
+            if isinstance(cfg.algo, BpttConfig)
+            else train_agent(cfg, gains, directory)
+        )
         write_text_atomic(directory / "curve.csv", _curve_csv(result.curve))
         tmp_model = directory / "model.partial.zip"
         result.model.save(tmp_model)
         tmp_model.replace(directory / "model.zip")
         seeds, n = [cfg.seed], cfg.eval.episodes
         sim = cfg.sim if cfg.eval.backend == "sim" else replace(cfg.sim, backend=cfg.eval.backend)
-        agent = PolicyController(result.model.policy, cfg.state.features, resonator_bank(cfg.state, cfg.sim))
-        controllers = {"agent": agent, "pid": PidController(gains), "pidr": pidr, "noise": unregulated}
+        agent = PolicyController(
+            result.model.policy, cfg.state.features, resonator_bank(cfg.state, cfg.sim)
+        )
+        controllers: dict[str, Controller] = {
+            "agent": agent,
+            "pid": PidController(gains),
+            "pidr": pidr,
+            "noise": unregulated,
+        }
         scores = {k: float(v.mean()) for k, v in heldout_sdfs(sim, seeds, n, controllers).items()}
         if not all(math.isfinite(v) for v in scores.values()):
             raise FloatingPointError(f"non-finite SDF: {scores}")
     except Exception as err:
         record = {
-            **_identity(cfg), "status": "failed", "error": f"{type(err).__name__}: {err}",
-            "traceback": traceback.format_exc(limit=8), "provenance": provenance(started),
-            "versions": versions(), "created": utc_now(),
+            **_identity(cfg),
+            "status": "failed",
+            "error": f"{type(err).__name__}: {err}",
+            "traceback": traceback.format_exc(limit=8),
+            "provenance": provenance(started),
+            "versions": versions(),
+            "created": utc_now(),
         }
         write_record(directory, record)
         raise RunFailed(f"run {run_id(cfg)} failed: {type(err).__name__}: {err}") from err
@@ -158,7 +178,11 @@ def _train_evaluate_record(cfg: RunConfig, gains: PidGains, pidr: LinearControll
 
 def summary_line(record: dict[str, Any]) -> str:
     alpha = f" alpha={record['alpha']}" if record.get("alpha") is not None else ""
-    how = "skipped (done before)" if record.get("skipped") else f"trained {record['timesteps']:,} steps in {record['train_seconds']:.0f} s"
+    how = (
+        "skipped (done before)"
+        if record.get("skipped")
+        else f"trained {record['timesteps']:,} steps in {record['train_seconds']:.0f} s"
+    )
     return (
         f"run {record['run_id']} seed {record['seed']} [{record['policy']}/{record['reward']}{alpha}/"
         f"{record['algo']}/{record['state']}]: SDF agent {record['sdf_agent']:.4f}, PID {record['sdf_pid']:.4f}, "

@@ -61,7 +61,7 @@ def plan_sweep(args: Sequence[str]) -> SweepPlan:
         if override.is_sweep_override():
             axes.append([f"{key}={v}" for v in override.sweep_string_iterator()])
         else:
-            axes.append([override.input_line])
+            axes.append([str(override.input_line)])
     overrides = [list(combo) for combo in itertools.product(*axes)]
     runs = [compose_run(o)[1] for o in overrides]
     return SweepPlan(overrides, runs, list(args))
@@ -76,7 +76,9 @@ def named_sweep(name: str) -> dict:
     spec = yaml.safe_load(path.read_text()) or {}
     unknown = set(spec) - {"experiments", "seeds", "overrides", "description", "paper_rows"}
     if unknown:
-        raise ConfigError(f"sweep file {path} has unknown keys {sorted(unknown)}: accepted experiments, seeds, overrides, description, paper_rows")
+        raise ConfigError(
+            f"sweep file {path} has unknown keys {sorted(unknown)}: accepted experiments, seeds, overrides, description, paper_rows"
+        )
     return spec
 
 
@@ -144,8 +146,11 @@ class SweepMonitor:
                 status = status_of(self.plan)
                 finished = len(status.done) + len(status.failed)
                 bar.set(
-                    finished, done=len(status.done) - len(self.skipped), skipped=len(self.skipped),
-                    failed=len(status.failed), remaining=total - finished,
+                    finished,
+                    done=len(status.done) - len(self.skipped),
+                    skipped=len(self.skipped),
+                    failed=len(status.failed),
+                    remaining=total - finished,
                 )
                 if self._stop.wait(self.interval_s):
                     break
@@ -205,7 +210,10 @@ def run_sweep(args: Sequence[str]) -> SweepOutcome:
     code = 0
     if after.failed or after.missing:
         names = ", ".join(after.failed + after.missing)
-        print(f"mu2e-ablate: error: runs not done: {names} (rerun the same command to retry them)", file=sys.stderr)
+        print(
+            f"mu2e-ablate: error: runs not done: {names} (rerun the same command to retry them)",
+            file=sys.stderr,
+        )
         code = 1
     return SweepOutcome(code, plan, len(before.done), len(after.done))
 
@@ -234,7 +242,9 @@ def ceiling_launches(plan: SweepPlan) -> list[list[str]]:
         if done_record(compose_run(overrides)[1]) is not None:
             continue
         key = tuple(o for o in overrides if not o.startswith("seed="))
-        groups.setdefault(key, []).extend(o.removeprefix("seed=") for o in overrides if o.startswith("seed="))
+        groups.setdefault(key, []).extend(
+            o.removeprefix("seed=") for o in overrides if o.startswith("seed=")
+        )
     return [[*key, "seed=" + ",".join(seeds)] for key, seeds in groups.items()]
 
 
@@ -251,8 +261,11 @@ def named_sweep_command(name: str, extra: Sequence[str]) -> int:
     plan = outcome.plan
     results_dir = Path(plan.runs[0].results_dir)
     figures = {
-        "wall_s": time.perf_counter() - start, "runs": len(plan.runs), "done_before": outcome.done_before,
-        "done_after": outcome.done_after, "args": plan.args,
+        "wall_s": time.perf_counter() - start,
+        "runs": len(plan.runs),
+        "done_before": outcome.done_before,
+        "done_after": outcome.done_after,
+        "args": plan.args,
     }
     section = f"sweep_{Path(name).stem}"
     write_bench(results_dir / "bench" / "bench.json", section, figures)

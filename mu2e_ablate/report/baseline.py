@@ -22,7 +22,9 @@ def baseline_table(run: RunConfig, show_progress: bool = True) -> pd.DataFrame:
     """Mean held-out SDF of noise and tuned PID per setting seed, with ``vs_noise`` [%]."""
     gains = tuned_gains(run, show_progress)
     seeds = list(run.eval.setting_seeds)
-    scores = heldout_sdfs(run.sim, seeds, run.eval.episodes, {"noise": unregulated, "pid": PidController(gains)})
+    scores = heldout_sdfs(
+        run.sim, seeds, run.eval.episodes, {"noise": unregulated, "pid": PidController(gains)}
+    )
     noise, pid = scores["noise"].mean(axis=1), scores["pid"].mean(axis=1)
     table = pd.DataFrame({"setting_seed": seeds, "sdf_noise": noise, "sdf_pid": pid})
     table["vs_noise"] = [vs_noise(p, n) for p, n in zip(pid, noise)]

@@ -23,11 +23,19 @@ def forest(frame: pd.DataFrame, path: Path) -> list[Path]:
     fig = Figure(figsize=(9, 0.45 * len(frame) + 1.4))
     axes = fig.subplots(1, 2, sharey=True)
     y = np.arange(len(frame))[::-1]
-    for ax, metric, label in ((axes[0], "vs_pid", "v.s. PID [%]"), (axes[1], "vs_noise", "v.s. Noise [%]")):
+    for ax, metric, label in (
+        (axes[0], "vs_pid", "v.s. PID [%]"),
+        (axes[1], "vs_noise", "v.s. Noise [%]"),
+    ):
         mean = frame[f"{metric}_mean"].to_numpy()
         low = frame[f"{metric}_ci_low"].to_numpy()
         high = frame[f"{metric}_ci_high"].to_numpy()
-        err = np.vstack([mean - np.where(np.isfinite(low), low, mean), np.where(np.isfinite(high), high, mean) - mean])
+        err = np.vstack(
+            [
+                mean - np.where(np.isfinite(low), low, mean),
+                np.where(np.isfinite(high), high, mean) - mean,
+            ]
+        )
         for i, row in enumerate(frame["row"]):
             colour = "tab:red" if row == "headline" else "tab:blue"
             ax.errorbar(mean[i], y[i], xerr=err[:, i : i + 1], fmt="o", color=colour, capsize=3)
@@ -50,7 +58,13 @@ def learning_curves(results_dir: Path, records: list[dict], path: Path) -> list[
             continue
         curve = pd.read_csv(curve_path)
         colour = cmap(seeds.index(record["seed"]) / max(len(seeds) - 1, 1))
-        ax.plot(curve["timesteps"], curve["eval_sdf"], color=colour, lw=1.2, label=f"seed {record['seed']}")
+        ax.plot(
+            curve["timesteps"],
+            curve["eval_sdf"],
+            color=colour,
+            lw=1.2,
+            label=f"seed {record['seed']}",
+        )
         ax.axhline(record["sdf_pid"], color=colour, lw=0.8, ls="--")
     ax.set_xlabel("training env-steps")
     ax.set_ylabel("eval SDF (curve spills)")
@@ -61,8 +75,12 @@ def learning_curves(results_dir: Path, records: list[dict], path: Path) -> list[
 
 
 def sdf_vs_alpha(frame: pd.DataFrame, path: Path) -> list[Path] | None:
-    ema = frame[(frame["reward"] == "ema") & (frame["policy"] == "pid") & (frame["algo"] == "ppo")
-                & (frame["state"] == "pid_act")].sort_values("alpha")
+    ema = frame[
+        (frame["reward"] == "ema")
+        & (frame["policy"] == "pid")
+        & (frame["algo"] == "ppo")
+        & (frame["state"] == "pid_act")
+    ].sort_values("alpha")
     if ema["alpha"].nunique() < 2:
         return None
     fig = Figure(figsize=(6, 4))
@@ -116,6 +134,7 @@ def write_figures(results_dir: str | Path) -> list[Path]:
     written += alpha or []
     first = min(recs, key=lambda r: r["seed"])
     written += spill_agent(results_dir, first, out / "spill_agent")
-    print(f"wrote {len([w for w in written if w.suffix == '.png'])} figures (PNG + PDF) under {out}")
+    print(
+        f"wrote {len([w for w in written if w.suffix == '.png'])} figures (PNG + PDF) under {out}"
+    )
     return written
-

@@ -53,7 +53,8 @@ def load_records(results_dir: str | Path) -> Records:
     runs = Path(results_dir) / "runs"
     if not runs.is_dir():
         raise RecordError(f"no run records under {runs}: run a sweep first (make table)")
-    done, failed = [], []
+    done: list[dict[str, Any]] = []
+    failed: list[dict[str, Any]] = []
     for path in sorted(runs.glob(f"*/{RECORD}")):
         record = read_record(path)
         (done if record["status"] == "done" else failed).append(record)
@@ -80,8 +81,14 @@ def mean_ci(values: np.ndarray) -> tuple[float, float, float]:
     for method in ("BCa", "percentile"):
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            res = stats.bootstrap((values,), np.mean, confidence_level=0.95, n_resamples=9999,
-                                  method=method, rng=np.random.default_rng(0))
+            res = stats.bootstrap(
+                (values,),
+                np.mean,
+                confidence_level=0.95,
+                n_resamples=9999,
+                method=method,
+                rng=np.random.default_rng(0),
+            )
         low, high = float(res.confidence_interval.low), float(res.confidence_interval.high)
         if math.isfinite(low) and math.isfinite(high):
             return mean, low, high
@@ -139,28 +146,47 @@ def aggregate(records: Records) -> pd.DataFrame:
         groups[record["group_id"]].append(record)
     failed_by_group: dict[str, list[int]] = defaultdict(list)
     for record in records.failed:
-        failed_by_group[record.get("group_id", "?")].append(record.get("seed"))
+        failed_by_group[record.get("group_id", "?")].append(int(record.get("seed", -1)))
     if not groups:
-        raise RecordError(f"no done run records to aggregate ({len(records.failed)} failed): rerun the sweep to retry them")
+        raise RecordError(
+            f"no done run records to aggregate ({len(records.failed)} failed): rerun the sweep to retry them"
+        )
     # Name each group by its row label (conf/experiment/<row>.yaml); a group without one
     # by its axes plus the config keys in which it differs from the others.
-    flat = {gid: _flatten({k: v for k, v in recs[0]["config"].items() if k not in ("seed", "results_dir", "row")})
-            for gid, recs in groups.items()}
+    flat = {
+        gid: _flatten(
+            {k: v for k, v in recs[0]["config"].items() if k not in ("seed", "results_dir", "row")}
+        )
+        for gid, recs in groups.items()
+    }
     keys = sorted({k for f in flat.values() for k in f})
-    varied = [k for k in keys if len({json.dumps(f.get(k), default=str) for f in flat.values()}) > 1]
-    labels = {gid: next((r["row"] for r in recs if r.get("row") and r["row"] != CEILING_ROW), "")
-              for gid, recs in groups.items()}
-    ceiling_only = {gid for gid, recs in groups.items() if all(r.get("row") == CEILING_ROW for r in recs)}
-    counts = defaultdict(int)
+    varied = [
+        k for k in keys if len({json.dumps(f.get(k), default=str) for f in flat.values()}) > 1
+    ]
+    labels = {
+        gid: next((r["row"] for r in recs if r.get("row") and r["row"] != CEILING_ROW), "")
+        for gid, recs in groups.items()
+    }
+    ceiling_only = {
+        gid for gid, recs in groups.items() if all(r.get("row") == CEILING_ROW for r in recs)
+    }
+    counts: dict[str, int] = defaultdict(int)
     for label in labels.values():
         counts[label] += 1
     names = {}
     for gid, recs in groups.items():
         first = recs[0]
-        diff = ", ".join(f"{k}={flat[gid].get(k)}" for k in varied
-                         if not k.startswith(("policy.", "reward.", "algo.", "state.", "experiment", "train.", "row")))
+        diff = ", ".join(
+            f"{k}={flat[gid].get(k)}"
+            for k in varied
+            if not k.startswith(
+                ("policy.", "reward.", "algo.", "state.", "experiment", "train.", "row")
+            )
+        )
         base = labels[gid] or "/".join(str(first[a]) for a in AXES if first[a] is not None)
-        names[gid] = base if (labels[gid] and counts[labels[gid]] == 1) or not diff else f"{base} [{diff}]"
+        names[gid] = (
+            base if (labels[gid] and counts[labels[gid]] == 1) or not diff else f"{base} [{diff}]"
+        )
     headline = next((gid for gid, name in names.items() if name == "headline"), None)
     headline_vs_pid = {r["seed"]: r["vs_pid"] for r in groups[headline]} if headline else {}
     all_seeds = sorted({r["seed"] for recs in groups.values() for r in recs})
@@ -171,10 +197,22 @@ def aggregate(records: Records) -> pd.DataFrame:
         recs = sorted(recs, key=lambda r: r["seed"])
         first = recs[0]
         row: dict[str, Any] = {
-            "row": names[gid], "policy": first["policy"], "reward": first["reward"], "alpha": first["alpha"],
-            "algo": first["algo"], "state": first["state"], "n_seeds": len(recs),
+            "row": names[gid],
+            "policy": first["policy"],
+            "reward": first["reward"],
+            "alpha": first["alpha"],
+            "algo": first["algo"],
+            "state": first["state"],
+            "n_seeds": len(recs),
         }
-        for metric in ("vs_pid", "vs_noise", "vs_pidr", "vs_ceiling", "headroom", "headroom_captured"):
+        for metric in (
+            "vs_pid",
+            "vs_noise",
+            "vs_pidr",
+            "vs_ceiling",
+            "headroom",
+            "headroom_captured",
+        ):
             mean, low, high = mean_ci(_metric(recs, metric)[np.isfinite(_metric(recs, metric))])
             row.update({f"{metric}_mean": mean, f"{metric}_ci_low": low, f"{metric}_ci_high": high})
         row["vs_pid_iqm"] = iqm(_metric(recs, "vs_pid"))
@@ -184,29 +222,49 @@ def aggregate(records: Records) -> pd.DataFrame:
         shared = sorted(set(mine) & set(headline_vs_pid))
         diff_seeds = np.array([mine[s] - headline_vs_pid[s] for s in shared])
         own = gid == headline
-        d_mean, d_low, d_high = mean_ci(diff_seeds) if not own and diff_seeds.size else (math.nan,) * 3
-        row.update({
-            "p_vs_headline": paired_p(mine, headline_vs_pid) if not own else math.nan,
-            "diff_vs_headline_mean": d_mean, "diff_vs_headline_ci_low": d_low, "diff_vs_headline_ci_high": d_high,
-            "p_signflip_vs_headline": sign_flip_p(diff_seeds) if not own else math.nan,
-            "p_improve_vs_headline": float(np.mean(diff_seeds > 0)) if not own and diff_seeds.size else math.nan,
-            "seeds": " ".join(str(r["seed"]) for r in recs),
-            "missing_seeds": " ".join(str(s) for s in all_seeds
-                                      if s not in mine and s not in failed_by_group.get(gid, [])),
-            "failed_seeds": " ".join(str(s) for s in sorted(failed_by_group.get(gid, []))),
-            "timesteps": int(np.mean([r["timesteps"] for r in recs])),
-            "group_id": gid,
-        })
+        d_mean, d_low, d_high = (
+            mean_ci(diff_seeds) if not own and diff_seeds.size else (math.nan,) * 3
+        )
+        row.update(
+            {
+                "p_vs_headline": paired_p(mine, headline_vs_pid) if not own else math.nan,
+                "diff_vs_headline_mean": d_mean,
+                "diff_vs_headline_ci_low": d_low,
+                "diff_vs_headline_ci_high": d_high,
+                "p_signflip_vs_headline": sign_flip_p(diff_seeds) if not own else math.nan,
+                "p_improve_vs_headline": float(np.mean(diff_seeds > 0))
+                if not own and diff_seeds.size
+                else math.nan,
+                "seeds": " ".join(str(r["seed"]) for r in recs),
+                "missing_seeds": " ".join(
+                    str(s)
+                    for s in all_seeds
+                    if s not in mine and s not in failed_by_group.get(gid, [])
+                ),
+                "failed_seeds": " ".join(str(s) for s in sorted(failed_by_group.get(gid, []))),
+                "timesteps": int(np.mean([r["timesteps"] for r in recs])),
+                "group_id": gid,
+            }
+        )
         table.append(row)
     frame = pd.DataFrame(table)
-    frame.insert(frame.columns.get_loc("p_vs_headline") + 1, "p_vs_headline_holm", holm(list(frame["p_vs_headline"])))
-    frame.insert(frame.columns.get_loc("p_vs_headline_holm") + 1, "significant_vs_headline",
-                 [bool(p < 0.05) if math.isfinite(p) else False for p in frame["p_vs_headline_holm"]])
+    frame.insert(
+        frame.columns.get_loc("p_vs_headline") + 1,
+        "p_vs_headline_holm",
+        holm(list(frame["p_vs_headline"])),
+    )
+    frame.insert(
+        frame.columns.get_loc("p_vs_headline_holm") + 1,
+        "significant_vs_headline",
+        [bool(p < 0.05) if math.isfinite(p) else False for p in frame["p_vs_headline_holm"]],
+    )
     order, n_paper = row_order()
     position = {name: i for i, name in enumerate(order)}
     # Paper rows in the paper's order with the headline last of them, then the rest.
     frame["beyond_paper"] = [position.get(r, len(order)) >= n_paper for r in frame["row"]]
-    frame["_order"] = [n_paper - 0.5 if r == "headline" else position.get(r, len(order)) for r in frame["row"]]
+    frame["_order"] = [
+        n_paper - 0.5 if r == "headline" else position.get(r, len(order)) for r in frame["row"]
+    ]
     return frame.sort_values(["_order", "row"]).drop(columns="_order").reset_index(drop=True)
 
 
@@ -283,14 +341,30 @@ def write_tables(results_dir: str | Path) -> pd.DataFrame:
     write_text_atomic(out / "ablation.csv", frame.to_csv(index=False))
     features = {r["group_id"]: list(r["features"]) for r in records.done}
     write_text_atomic(out / "ablation.tex", to_latex(frame, features))
-    shown = frame[["row", "n_seeds", "vs_pid_mean", "vs_pid_ci_low", "vs_pid_ci_high", "vs_pidr_mean",
-                   "vs_ceiling_mean", "headroom_mean", "headroom_captured_mean", "vs_noise_mean",
-                   "sdf_agent_mean", "sdf_pid_mean", "p_vs_headline_holm"]]
+    shown = frame[
+        [
+            "row",
+            "n_seeds",
+            "vs_pid_mean",
+            "vs_pid_ci_low",
+            "vs_pid_ci_high",
+            "vs_pidr_mean",
+            "vs_ceiling_mean",
+            "headroom_mean",
+            "headroom_captured_mean",
+            "vs_noise_mean",
+            "sdf_agent_mean",
+            "sdf_pid_mean",
+            "p_vs_headline_holm",
+        ]
+    ]
     print(shown.to_string(index=False, float_format=lambda v: f"{v:.3f}"))
     for _, r in frame.iterrows():
         if r["missing_seeds"]:
             print(f"missing: row {r['row']} seeds {r['missing_seeds']}")
     for record in records.failed:
-        print(f"failed: run {record['run_id']} seed {record.get('seed')}: {record.get('error', '?')}")
+        print(
+            f"failed: run {record['run_id']} seed {record.get('seed')}: {record.get('error', '?')}"
+        )
     print(f"wrote {out / 'ablation.csv'} and {out / 'ablation.tex'}")
     return frame

@@ -38,7 +38,9 @@ class SpillModel(Protocol):
         """State of the batch's spills at t = 0."""
         ...
 
-    def step(self, state: Any, command: torch.Tensor, disturbance: Disturbance) -> tuple[Any, torch.Tensor, torch.Tensor]:
+    def step(
+        self, state: Any, command: torch.Tensor, disturbance: Disturbance
+    ) -> tuple[Any, torch.Tensor, torch.Tensor]:
         """Advance one control step: (next state, delivered x_t, observed x_t), rates (B,)."""
         ...
 

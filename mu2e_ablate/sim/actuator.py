@@ -23,7 +23,9 @@ def screening_tau_ms(cfg: SimConfig) -> float:
     return 1e3 / (2.0 * math.pi * cfg.screening_cutoff_hz)
 
 
-def delay_command(pending: torch.Tensor, command: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+def delay_command(
+    pending: torch.Tensor, command: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
     """Push ``command`` (B,) into the latency queue ``pending`` (B, L), oldest first.
 
     Returns:

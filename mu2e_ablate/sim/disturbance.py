@@ -107,7 +107,9 @@ def _coloured_noise(cfg: SimConfig, xi: np.ndarray, zeta: np.ndarray) -> np.ndar
     var_v = sigma_u**2 * (1.0 + a * a) / (1.0 + a) ** 2
     cov_uv = a * sigma_u**2 / (1.0 + a)
     lowpass_in = np.empty_like(u)
-    lowpass_in[:, 0] = cov_uv / sigma_u**2 * u[:, 0] + np.sqrt(max(var_v - cov_uv**2 / sigma_u**2, 0.0)) * zeta
+    lowpass_in[:, 0] = (
+        cov_uv / sigma_u**2 * u[:, 0] + np.sqrt(max(var_v - cov_uv**2 / sigma_u**2, 0.0)) * zeta
+    )
     lowpass_in[:, 1:] = (1.0 - a) * u[:, :-1]
     return lfilter([1.0], [1.0, -a], lowpass_in, axis=1)
 

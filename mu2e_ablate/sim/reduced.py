@@ -128,8 +128,12 @@ class ReducedSpillModel:
             step=0,
             extracted=self._extracted_in(tune0),
             screened_command=zeros,
-            pending=torch.zeros(batch, self.cfg.latency_steps, device=self.device, dtype=self.dtype),
-            arrivals=torch.zeros(batch, self.transit_weights.shape[1], device=self.device, dtype=self.dtype),
+            pending=torch.zeros(
+                batch, self.cfg.latency_steps, device=self.device, dtype=self.dtype
+            ),
+            arrivals=torch.zeros(
+                batch, self.transit_weights.shape[1], device=self.device, dtype=self.dtype
+            ),
         )
 
     def step(
@@ -152,11 +156,15 @@ class ReducedSpillModel:
             raise IndexError(f"spill is over: step {t} of {cfg.n_steps}")
         command = torch.clamp(command.to(self.dtype), -1.0, 1.0)
         applied, pending = delay_command(state.pending, command)
-        screened = screened_response(applied[:, None], state.screened_command[:, None], self.screen_decay)
+        screened = screened_response(
+            applied[:, None], state.screened_command[:, None], self.screen_decay
+        )
         lo, hi = t * cfg.substeps + 1, (t + 1) * cfg.substeps + 1
         tune = self.ramp_tune[lo:hi] + disturbance.tune[:, lo:hi] + cfg.actuator_gain * screened
         extracted_in = self._extracted_in(tune)
-        running = torch.cummax(torch.cat([state.extracted[:, None], extracted_in], dim=1), dim=1).values
+        running = torch.cummax(
+            torch.cat([state.extracted[:, None], extracted_in], dim=1), dim=1
+        ).values
         flux = running[:, 1:] - running[:, :-1]
         # Spread this step's flux over the bins it will reach, then deliver the current bin.
         arrivals = state.arrivals + flux @ self.transit_weights

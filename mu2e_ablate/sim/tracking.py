@@ -54,7 +54,9 @@ class TrackingState:
     """Ramp + disturbance tune per turn of the spill, shape (B, n_turns) [unit tune]."""
 
 
-def one_turn(x: np.ndarray, p: np.ndarray, delta: float, strength: float) -> tuple[np.ndarray, np.ndarray]:
+def one_turn(
+    x: np.ndarray, p: np.ndarray, delta: float, strength: float
+) -> tuple[np.ndarray, np.ndarray]:
     """Rotation by 2 pi (1/3 + delta), then the thin sextupole kick."""
     mu = 2.0 * math.pi * (1.0 / 3.0 + delta)
     c, s = math.cos(mu), math.sin(mu)
@@ -63,7 +65,9 @@ def one_turn(x: np.ndarray, p: np.ndarray, delta: float, strength: float) -> tup
     return x, p
 
 
-def track(x: np.ndarray, p: np.ndarray, tunes: np.ndarray, strength: float, septum: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def track(
+    x: np.ndarray, p: np.ndarray, tunes: np.ndarray, strength: float, septum: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Track particles through ``len(tunes)`` turns; returns (x, p, extracted per turn)."""
     counts = np.zeros(len(tunes), dtype=np.int64)
     for turn, delta in enumerate(tunes):
@@ -119,7 +123,14 @@ class TrackingSpillModel:
             ps.append(p)
         batch = disturbance.batch_size
         zeros = torch.zeros(batch, dtype=self.dtype)
-        return TrackingState(0, xs, ps, zeros, torch.zeros(batch, cfg.latency_steps, dtype=self.dtype), np.stack(turn_tunes))
+        return TrackingState(
+            0,
+            xs,
+            ps,
+            zeros,
+            torch.zeros(batch, cfg.latency_steps, dtype=self.dtype),
+            np.stack(turn_tunes),
+        )
 
     def step(self, state: TrackingState, command: torch.Tensor, disturbance: Disturbance):
         """Track every spill through the turns of one control step (see ``ReducedSpillModel.step``)."""
@@ -139,16 +150,24 @@ class TrackingSpillModel:
             u, y0 = float(applied[row]), float(state.screened_command[row])
             screened = screened_response(u, y0, decay)
             tunes = state.turn_tune[row, turns] + cfg.actuator_gain * screened
-            xs[row], ps[row], counts = track(xs[row], ps[row], tunes, cfg.sextupole_strength, cfg.septum_sigma)
+            xs[row], ps[row], counts = track(
+                xs[row], ps[row], tunes, cfg.sextupole_strength, cfg.septum_sigma
+            )
             delivered[row] = counts.sum() / (cfg.tracking_particles * self.nominal_bin)
-            screened_end[row] = screened_response(u, y0, math.exp(-cfg.step_ms / self.tau_screen_ms))
+            screened_end[row] = screened_response(
+                u, y0, math.exp(-cfg.step_ms / self.tau_screen_ms)
+            )
         rate = torch.as_tensor(delivered, dtype=self.dtype)
         observed = rate + disturbance.monitor_noise[:, t].to(self.dtype)
-        nxt = TrackingState(t + 1, xs, ps, torch.as_tensor(screened_end, dtype=self.dtype), pending, state.turn_tune)
+        nxt = TrackingState(
+            t + 1, xs, ps, torch.as_tensor(screened_end, dtype=self.dtype), pending, state.turn_tune
+        )
         return nxt, rate, observed
 
 
-def surviving_fraction(cfg: SimConfig, delta: float, particles: int = 40000, turns: int = 3000, seed: int = 0) -> float:
+def surviving_fraction(
+    cfg: SimConfig, delta: float, particles: int = 40000, turns: int = 3000, seed: int = 0
+) -> float:
     """Share of a Gaussian beam still circulating after ``turns`` turns at a fixed tune distance."""
     rng = np.random.default_rng([_PARTICLE_TAG, 0xF17, seed])
     x, p = rng.standard_normal(particles), rng.standard_normal(particles)
@@ -176,7 +195,9 @@ def fit_triangle_factor(cfg: SimConfig, deltas: np.ndarray | None = None) -> dic
     }
 
 
-def fit_transit(cfg: SimConfig, delta: float = 2.5e-3, step: float = 2e-4, particles: int = 40000) -> dict[str, float]:
+def fit_transit(
+    cfg: SimConfig, delta: float = 2.5e-3, step: float = 2e-4, particles: int = 40000
+) -> dict[str, float]:
     """Delay and exponential tail of the septum crossing after a sudden tune step.
 
     A beam settled at ``delta`` is moved to ``delta - step``; the turns until each newly
@@ -186,12 +207,17 @@ def fit_transit(cfg: SimConfig, delta: float = 2.5e-3, step: float = 2e-4, parti
     rng = np.random.default_rng([_PARTICLE_TAG, 0x7A5, 0])
     x, p = rng.standard_normal(particles), rng.standard_normal(particles)
     x, p, _ = track(x, p, np.full(3000, delta), cfg.sextupole_strength, cfg.septum_sigma)
-    _, _, counts = track(x, p, np.full(3000, delta - step), cfg.sextupole_strength, cfg.septum_sigma)
+    _, _, counts = track(
+        x, p, np.full(3000, delta - step), cfg.sextupole_strength, cfg.septum_sigma
+    )
     turns = np.repeat(np.arange(counts.size) + 1, counts)
     rev_ms = cfg.revolution_us * 1e-3
     delay = float(np.percentile(turns, 5)) * rev_ms
     return {
-        "delta": delta, "step": step, "released": int(counts.sum()),
-        "transit_delay_ms": delay, "transit_tail_ms": float(turns.mean()) * rev_ms - delay,
+        "delta": delta,
+        "step": step,
+        "released": int(counts.sum()),
+        "transit_delay_ms": delay,
+        "transit_tail_ms": float(turns.mean()) * rev_ms - delay,
         "median_ms": float(np.median(turns)) * rev_ms,
     }

@@ -57,9 +57,12 @@ def bench_simulator(run: RunConfig, batch: int, repeats: int) -> dict[str, float
 
     out = {"forward_steps_per_s": steps / best_of(repeats, forward)}
     if batch >= 64:
+
         def forward_backward() -> None:
             gains = BENCH_GAINS.as_tensor(model.dtype).requires_grad_(True)
-            run_closed_loop(model, dist, PidController(gains)).sdf(run.sim.fill_bins).mean().backward()
+            run_closed_loop(model, dist, PidController(gains)).sdf(
+                run.sim.fill_bins
+            ).mean().backward()
 
         out["forward_backward_steps_per_s"] = steps / best_of(repeats, forward_backward)
     out["disturbance_draw_s"] = best_of(repeats, lambda: draw_disturbance(run.sim, episodes(batch)))
@@ -107,7 +110,11 @@ def write_bench(path: Path, section: str, figures: dict[str, Any]) -> dict[str, 
             data = {}
     data[section] = {**figures, "measured": utc_now()}
     data["versions"] = versions()
-    data["machine"] = {"cpus": os.cpu_count(), "platform": platform.platform(), "torch_threads": torch.get_num_threads()}
+    data["machine"] = {
+        "cpus": os.cpu_count(),
+        "platform": platform.platform(),
+        "torch_threads": torch.get_num_threads(),
+    }
     write_text_atomic(path, json.dumps(data, indent=2))
     return data
 
@@ -131,7 +138,9 @@ def bench_training(run: RunConfig, plain_timesteps: int = 4096) -> dict[str, Any
     from mu2e_ablate.controllers.gains import tuned_gains
     from mu2e_ablate.experiment.run import execute
 
-    _, headline = compose_run(["experiment=headline", f"results_dir={run.results_dir}", "train.progress_bar=false"])
+    _, headline = compose_run(
+        ["experiment=headline", f"results_dir={run.results_dir}", "train.progress_bar=false"]
+    )
     gains = tuned_gains(headline, show_progress=False)
     env = make_training_env(headline)
     ours_steps = 2 * headline.algo.n_steps * headline.train.spills
@@ -157,7 +166,9 @@ def bench_training(run: RunConfig, plain_timesteps: int = 4096) -> dict[str, Any
 
     with tempfile.TemporaryDirectory() as tmp:
         copy_pid_gains(run, Path(tmp))
-        _, timed = compose_run(["experiment=headline", f"results_dir={tmp}", "train.progress_bar=false"])
+        _, timed = compose_run(
+            ["experiment=headline", f"results_dir={tmp}", "train.progress_bar=false"]
+        )
         start = time.perf_counter()
         record = execute(timed)
         wall = time.perf_counter() - start
@@ -182,14 +193,26 @@ def bench_tune(run: RunConfig, trials: int = 200, workers: int = 2) -> dict[str,
 
     with tempfile.TemporaryDirectory() as tmp:
         copy_pid_gains(run, Path(tmp))
-        args = [sys.executable, "-m", "mu2e_ablate", "optuna", "target=pid", f"results_dir={tmp}",
-                f"tune.n_trials={trials}", f"tune.total_trials={trials}"]
+        args = [
+            sys.executable,
+            "-m",
+            "mu2e_ablate",
+            "optuna",
+            "target=pid",
+            f"results_dir={tmp}",
+            f"tune.n_trials={trials}",
+            f"tune.total_trials={trials}",
+        ]
         start = time.perf_counter()
         # Each worker's stderr is kept, so a worker that fails says why (in bench.json).
         logs = [Path(tmp) / f"worker-{i}.stderr" for i in range(workers)]
         handles = [open(log, "w") for log in logs]
-        procs = [subprocess.Popen([*args, f"tune.sampler_seed={i}"], stdout=subprocess.DEVNULL, stderr=handle)
-                 for i, handle in enumerate(handles)]
+        procs = [
+            subprocess.Popen(
+                [*args, f"tune.sampler_seed={i}"], stdout=subprocess.DEVNULL, stderr=handle
+            )
+            for i, handle in enumerate(handles)
+        ]
         codes = [p.wait() for p in procs]
         wall = time.perf_counter() - start
         for handle in handles:
@@ -198,11 +221,19 @@ def bench_tune(run: RunConfig, trials: int = 200, workers: int = 2) -> dict[str,
         storage = f"sqlite:///{Path(tmp) / 'tune' / 'pid' / 'study.db'}"
         summaries = optuna.get_all_study_summaries(storage)
         complete = sum(
-            1 for s in summaries for t in optuna.load_study(study_name=s.study_name, storage=storage).trials
+            1
+            for s in summaries
+            for t in optuna.load_study(study_name=s.study_name, storage=storage).trials
             if t.state == optuna.trial.TrialState.COMPLETE
         )
-    return {"pid_trials_wall_s": wall, "trials": trials, "complete": complete, "workers": workers,
-            "exit_codes": codes, "worker_stderr_of_failed": errors}
+    return {
+        "pid_trials_wall_s": wall,
+        "trials": trials,
+        "complete": complete,
+        "workers": workers,
+        "exit_codes": codes,
+        "worker_stderr_of_failed": errors,
+    }
 
 
 def bench_tracking(run: RunConfig, particles: int = 20000) -> dict[str, Any]:
@@ -231,13 +262,19 @@ def run_bench(run: RunConfig) -> dict[str, Any]:
     write_bench(path, "simulation", figures)
     for batch in (1, 64, 1024):
         sim = figures["simulator"][f"B={batch}"]
-        extra = f", fwd+bwd {sim['forward_backward_steps_per_s']:,.0f}" if "forward_backward_steps_per_s" in sim else ""
+        extra = (
+            f", fwd+bwd {sim['forward_backward_steps_per_s']:,.0f}"
+            if "forward_backward_steps_per_s" in sim
+            else ""
+        )
         print(
             f"B={batch:5d}: simulator fwd {sim['forward_steps_per_s']:,.0f} steps/s{extra}; "
             f"task (with resets) {figures['task_env_steps_per_s'][f'B={batch}']:,.0f} env-steps/s"
         )
-    print(f"gymnasium env (B=1): {figures['gym_env_steps_per_s']:,.0f} env-steps/s; "
-          f"batched B=1024 is {figures['speedup_batched_B1024_vs_gym_env']:.0f}x")
+    print(
+        f"gymnasium env (B=1): {figures['gym_env_steps_per_s']:,.0f} env-steps/s; "
+        f"batched B=1024 is {figures['speedup_batched_B1024_vs_gym_env']:.0f}x"
+    )
     training = bench_training(run)
     write_bench(path, "training", training)
     print(
@@ -248,10 +285,14 @@ def run_bench(run: RunConfig) -> dict[str, Any]:
     )
     tune = bench_tune(run)
     write_bench(path, "tune", tune)
-    print(f"optuna: {tune['complete']} PID trials by {tune['workers']} workers on one SQLite study "
-          f"in {tune['pid_trials_wall_s']:.1f} s")
+    print(
+        f"optuna: {tune['complete']} PID trials by {tune['workers']} workers on one SQLite study "
+        f"in {tune['pid_trials_wall_s']:.1f} s"
+    )
     tracking = bench_tracking(run)
     write_bench(path, "tracking", tracking)
-    print(f"tracking: one spill with {tracking['particles']:,} macro-particles in {tracking['one_spill_s']:.2f} s")
+    print(
+        f"tracking: one spill with {tracking['particles']:,} macro-particles in {tracking['one_spill_s']:.2f} s"
+    )
     print(f"wrote {path}")
     return {**figures, "training": training, "tune": tune, "tracking": tracking}

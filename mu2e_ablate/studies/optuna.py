@@ -65,13 +65,18 @@ def make_storage(run: RunConfig) -> optuna.storages.BaseStorage:
         url = f"sqlite:///{directory / 'study.db'}"
     # The retry hook was renamed in Optuna 5 (failed_trial_callback is deprecated there).
     params = inspect.signature(RDBStorage.__init__).parameters
-    hook = "heartbeat_stale_trial_callback" if "heartbeat_stale_trial_callback" in params else "failed_trial_callback"
+    hook: str = (
+        "heartbeat_stale_trial_callback"
+        if "heartbeat_stale_trial_callback" in params
+        else "failed_trial_callback"
+    )
+    retry: dict[str, Any] = {hook: RetryFailedTrialCallback(max_retry=3)}
     return RDBStorage(
         url,
         engine_kwargs={"connect_args": {"timeout": 60}} if url.startswith("sqlite") else None,
         heartbeat_interval=run.tune.heartbeat_s,
         grace_period=3 * run.tune.heartbeat_s,
-        **{hook: RetryFailedTrialCallback(max_retry=3)},
+        **retry,
     )
 
 
@@ -82,7 +87,11 @@ def study_name(run: RunConfig) -> str:
     payload = identity_payload(run)
     payload.pop("seed")
     if run.tune.target == "pid":  # only the simulator and the scored spills matter
-        payload = {"sim": payload["sim"], "eval": payload["eval"], "pid_episodes": run.tune.pid_episodes}
+        payload = {
+            "sim": payload["sim"],
+            "eval": payload["eval"],
+            "pid_episodes": run.tune.pid_episodes,
+        }
     else:
         payload["tune_seeds"] = list(run.tune.seeds)
     return f"{run.tune.target}-{stable_hash(payload, 10)}"
@@ -100,7 +109,11 @@ class PidObjective:
 
         self.run = run
         self.model = ReducedSpillModel(run.sim)
-        episodes = [Episode(s, Purpose.TUNE, i) for s in run.eval.setting_seeds for i in range(run.tune.pid_episodes)]
+        episodes = [
+            Episode(s, Purpose.TUNE, i)
+            for s in run.eval.setting_seeds
+            for i in range(run.tune.pid_episodes)
+        ]
         self.disturbance = draw_disturbance(run.sim, episodes)
 
     def __call__(self, trial: optuna.Trial) -> float:
@@ -124,8 +137,13 @@ def finish_pid(run: RunConfig, study: optuna.Study) -> dict[str, Any]:
     best = PidGains(**{k: float(study.best_params[k]) for k in PID_SPACE})
     seeds, n = run.eval.setting_seeds, run.eval.episodes
     gradient = tuned_gains(run, show_progress=False)
-    scores = heldout_sdfs(run.sim, seeds, n, {"optuna": PidController(best), "gradient": PidController(gradient)})
-    optuna_heldout, gradient_heldout = float(scores["optuna"].mean()), float(scores["gradient"].mean())
+    scores = heldout_sdfs(
+        run.sim, seeds, n, {"optuna": PidController(best), "gradient": PidController(gradient)}
+    )
+    optuna_heldout, gradient_heldout = (
+        float(scores["optuna"].mean()),
+        float(scores["gradient"].mean()),
+    )
     meta = {
         "method": "optuna",
         "study": study.study_name,
@@ -203,10 +221,11 @@ def finish_agent(run: RunConfig, study: optuna.Study) -> dict[str, Any]:
     data = {
         "method": "optuna",
         "study": study.study_name,
-        "value": float(best.value),
+        "value": float(best.value if best.value is not None else math.nan),
         "params": best.params,
         "overrides": best.user_attrs.get("overrides", []),
-        "usage": "python -m mu2e_ablate <the same experiment> " + " ".join(best.user_attrs.get("overrides", [])),
+        "usage": "python -m mu2e_ablate <the same experiment> "
+        + " ".join(best.user_attrs.get("overrides", [])),
         "complete_trials": len(study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,))),
         "versions": versions(),
         "created": utc_now(),
@@ -225,7 +244,10 @@ def write_study_outputs(run: RunConfig, study: optuna.Study) -> None:
 
     directory = tune_dir(run)
     write_text_atomic(directory / "trials.csv", study.trials_dataframe().to_csv(index=False))
-    plots = {"history": ovm.plot_optimization_history, "importances": ovm.plot_param_importances}
+    plots: dict[str, Any] = {
+        "history": ovm.plot_optimization_history,
+        "importances": ovm.plot_param_importances,
+    }
     for name, plot in plots.items():
         try:
             with warnings.catch_warnings():  # optuna marks its matplotlib plots experimental
@@ -259,8 +281,12 @@ def tune(run: RunConfig, base_overrides: Sequence[str] = ()) -> dict[str, Any]:
             "none": optuna.pruners.NopPruner(),
         }[t.pruner]
     study = optuna.create_study(
-        storage=make_storage(run), study_name=study_name(run), direction="maximize",
-        sampler=optuna.samplers.TPESampler(seed=t.sampler_seed), pruner=pruner, load_if_exists=True,
+        storage=make_storage(run),
+        study_name=study_name(run),
+        direction="maximize",
+        sampler=optuna.samplers.TPESampler(seed=t.sampler_seed),
+        pruner=pruner,
+        load_if_exists=True,
     )
     callbacks = []
     if t.total_trials > 0:
@@ -268,8 +294,13 @@ def tune(run: RunConfig, base_overrides: Sequence[str] = ()) -> dict[str, Any]:
         done = len(study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,)))
         if done >= t.total_trials:
             print(f"tune: study {study.study_name} already has {done} complete trials")
-    study.optimize(objective, n_trials=t.n_trials, callbacks=callbacks, catch=(FloatingPointError,),
-                   show_progress_bar=sys.stderr.isatty())
+    study.optimize(
+        objective,
+        n_trials=t.n_trials,
+        callbacks=callbacks,
+        catch=(FloatingPointError,),
+        show_progress_bar=sys.stderr.isatty(),
+    )
     result = finish_pid(run, study) if t.target == "pid" else finish_agent(run, study)
     write_study_outputs(run, study)
     return result
@@ -287,8 +318,10 @@ def optuna_command(run: RunConfig, base_overrides: Sequence[str]) -> int:
             f"(gradient-tuned {result['gradient_heldout_sdf']:.4f}); wrote {directory}"
         )
     else:
-        print(f"optuna agent: {result['complete_trials']} complete trials; best mean curve SDF {result['value']:.4f} "
-              f"with {' '.join(result['overrides'])}; wrote {directory}")
+        print(
+            f"optuna agent: {result['complete_trials']} complete trials; best mean curve SDF {result['value']:.4f} "
+            f"with {' '.join(result['overrides'])}; wrote {directory}"
+        )
     return 0
 
 

@@ -54,8 +54,13 @@ def validate(run: RunConfig) -> dict[str, Any]:
     tracking_s = (time.perf_counter() - start) / len(episodes)
     modelled = simulate(reduced, episodes, unregulated)
     fitted = {**fit_triangle_factor(run.sim), **fit_transit(run.sim)}
-    refit = replace(reduced, triangle_factor=fitted["triangle_factor"],
-                    transit_delay_ms=fitted["transit_delay_ms"], transit_tail_ms=fitted["transit_tail_ms"])
+    fit: dict[str, Any] = fitted
+    refit = replace(
+        reduced,
+        triangle_factor=float(fit["triangle_factor"]),
+        transit_delay_ms=float(fit["transit_delay_ms"]),
+        transit_tail_ms=float(fit["transit_tail_ms"]),
+    )
     modelled_fit = simulate(refit, episodes, unregulated)
     a = modelled.delivered[:, fill:].double().numpy()
     b = tracked.delivered[:, fill:].double().numpy()
@@ -70,24 +75,37 @@ def validate(run: RunConfig) -> dict[str, Any]:
         "correlation_fitted": float(np.mean([_pearson(c[i], b[i]) for i in range(len(episodes))])),
         "sdf_reduced_fitted": float(modelled_fit.sdf(fill).mean()),
         "fitted": fitted,
-        "preset": {k: getattr(run.sim, k) for k in ("triangle_factor", "transit_delay_ms", "transit_tail_ms")},
+        "preset": {
+            k: getattr(run.sim, k)
+            for k in ("triangle_factor", "transit_delay_ms", "transit_tail_ms")
+        },
         "closed_loop": {
             "sdf_tracking_noise": float(tracked.sdf(fill).mean()),
             "sdf_tracking_pid": float(pid_tracked.sdf(fill).mean()),
             "pid_gains": asdict(gains),
         },
-        "setting_seed": v.setting_seed, "episodes": v.episodes, "particles": v.particles,
-        "tracking_seconds_per_spill": tracking_s, "sim": asdict(run.sim),
-        "versions": versions(), "created": utc_now(),
+        "setting_seed": v.setting_seed,
+        "episodes": v.episodes,
+        "particles": v.particles,
+        "tracking_seconds_per_spill": tracking_s,
+        "sim": asdict(run.sim),
+        "versions": versions(),
+        "created": utc_now(),
     }
     out = Path(run.results_dir) / "validation"
     write_text_atomic(out / "tracking.json", json.dumps(result, indent=2) + "\n")
+
     def first_spill(trace: SpillTrace) -> SpillTrace:
         return SpillTrace(trace.delivered[:1], trace.observed[:1], trace.command[:1])
 
     plot_spills(
-        {"reduced model": first_spill(modelled), f"tracking ({v.particles:,} particles)": first_spill(tracked)},
-        run.sim.step_ms, fill, f"Unregulated spill, setting seed {v.setting_seed}: reduced vs tracking",
+        {
+            "reduced model": first_spill(modelled),
+            f"tracking ({v.particles:,} particles)": first_spill(tracked),
+        },
+        run.sim.step_ms,
+        fill,
+        f"Unregulated spill, setting seed {v.setting_seed}: reduced vs tracking",
         out / "tracking",
     )
     return result

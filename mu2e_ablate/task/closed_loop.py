@@ -50,7 +50,11 @@ def unregulated(state: feat.FeatureState) -> torch.Tensor:
 
 
 def advance(
-    model: SpillModel, state: Any, features: feat.FeatureState, command: torch.Tensor, disturbance: Disturbance
+    model: SpillModel,
+    state: Any,
+    features: feat.FeatureState,
+    command: torch.Tensor,
+    disturbance: Disturbance,
 ) -> tuple[Any, feat.FeatureState, torch.Tensor, torch.Tensor]:
     """One control step of the loop (steps 2 and 3 above) for a command already clipped to
     [-1, 1]: the one definition of the loop's timing, used here and by ``SpillTask``.
@@ -64,7 +68,9 @@ def advance(
     return state, features, rate, obs
 
 
-def run_closed_loop(model: SpillModel, disturbance: Disturbance, controller: Controller) -> SpillTrace:
+def run_closed_loop(
+    model: SpillModel, disturbance: Disturbance, controller: Controller
+) -> SpillTrace:
     """Simulate whole spills of the batch under ``controller``."""
     cfg = model.cfg
     batch = disturbance.batch_size
@@ -78,7 +84,9 @@ def run_closed_loop(model: SpillModel, disturbance: Disturbance, controller: Con
         delivered.append(rate)
         observed.append(obs)
         commands.append(command)
-    trace = SpillTrace(torch.stack(delivered, 1), torch.stack(observed, 1), torch.stack(commands, 1))
+    trace = SpillTrace(
+        torch.stack(delivered, 1), torch.stack(observed, 1), torch.stack(commands, 1)
+    )
     for name in ("observed", "command"):
         finite = torch.isfinite(getattr(trace, name).detach())
         if not bool(finite.all()):

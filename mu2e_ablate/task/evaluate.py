@@ -27,7 +27,10 @@ def simulate(sim: SimConfig, episodes: Sequence[Episode], controller: Controller
 
 @torch.no_grad()
 def heldout_sdfs(
-    sim: SimConfig, setting_seeds: Sequence[int], episodes: int, controllers: Mapping[str, Controller]
+    sim: SimConfig,
+    setting_seeds: Sequence[int],
+    episodes: int,
+    controllers: Mapping[str, Controller],
 ) -> dict[str, np.ndarray]:
     """SDF per held-out spill of each controller on the same spills, each of shape
     (len(setting_seeds), episodes); the disturbance is drawn once for all of them."""
@@ -35,7 +38,11 @@ def heldout_sdfs(
     disturbance = draw_disturbance(sim, heldout_episodes(setting_seeds, episodes))
     shape = (len(setting_seeds), episodes)
     return {
-        name: run_closed_loop(model, disturbance, controller).sdf(sim.fill_bins).double().numpy().reshape(shape)
+        name: run_closed_loop(model, disturbance, controller)
+        .sdf(sim.fill_bins)
+        .double()
+        .numpy()
+        .reshape(shape)
         for name, controller in controllers.items()
     }
 

@@ -80,11 +80,16 @@ class ResonatorBank:
 
     def feedback(self) -> list[float]:
         """2 rho cos(2 pi f dt) per resonator."""
-        return [2.0 * self.pole * math.cos(2.0 * math.pi * f * self.step_ms * 1e-3) for f in self.hz]
+        return [
+            2.0 * self.pole * math.cos(2.0 * math.pi * f * self.step_ms * 1e-3) for f in self.hz
+        ]
 
     def divisors(self) -> list[float]:
         """Divisor of both taps of each resonator (see module doc)."""
-        return [RESONATOR_LINE_AMPLITUDE * self.scale * resonator_gain(f, self.pole, self.step_ms) for f in self.hz]
+        return [
+            RESONATOR_LINE_AMPLITUDE * self.scale * resonator_gain(f, self.pole, self.step_ms)
+            for f in self.hz
+        ]
 
     def columns(self) -> list[str]:
         return [f"R{f:g}{tap}" for f in self.hz for tap in ("a", "b")]
@@ -95,8 +100,10 @@ def resonator_bank(state_cfg, sim_cfg) -> ResonatorBank | None:
     if RESONATOR_TOKEN not in state_cfg.features:
         return None
     return ResonatorBank(
-        tuple(float(f) for f in state_cfg.resonator_hz), float(state_cfg.resonator_pole),
-        float(sim_cfg.step_ms), float(getattr(state_cfg, "resonator_scale", 1.0)),
+        tuple(float(f) for f in state_cfg.resonator_hz),
+        float(state_cfg.resonator_pole),
+        float(sim_cfg.step_ms),
+        float(getattr(state_cfg, "resonator_scale", 1.0)),
     )
 
 
@@ -159,8 +166,17 @@ def observe(state: FeatureState, spill_rate: torch.Tensor, fill_bins: int) -> Fe
     over = state.over_one + (spill_rate >= 1.0).to(spill_rate.dtype) if live else state.over_one
     resonance, prev_resonance = state.resonance, state.prev_resonance
     if state.bank is not None:
+        assert (
+            state.feedback is not None
+            and state.resonance is not None
+            and state.prev_resonance is not None
+        )
         pole = state.bank.pole
-        resonance = state.feedback * state.resonance - (pole * pole) * state.prev_resonance + error.unsqueeze(-1)
+        resonance = (
+            state.feedback * state.resonance
+            - (pole * pole) * state.prev_resonance
+            + error.unsqueeze(-1)
+        )
         prev_resonance = state.resonance
     return FeatureState(
         step=state.step + 1,
@@ -198,14 +214,20 @@ def raw_feature(state: FeatureState, name: str) -> torch.Tensor:
         return state.rate - state.prev_rate
     if name == "Over1":
         return state.over_one / max(state.counted, 1)
-    raise KeyError(f"unknown state feature {name!r}: accepted {list(FEATURE_SCALES) + [RESONATOR_TOKEN]}")
+    raise KeyError(
+        f"unknown state feature {name!r}: accepted {list(FEATURE_SCALES) + [RESONATOR_TOKEN]}"
+    )
 
 
 def resonator_taps(state: FeatureState) -> torch.Tensor:
     """Scaled resonator columns [r_t(f1), r_{t-1}(f1), r_t(f2), ...], shape (B, 2K)."""
-    if state.bank is None:
-        raise ValueError("feature 'Res' needs the feature state built with a ResonatorBank (initial_features(..., resonators=))")
-    divisor = torch.tensor(state.bank.divisors(), dtype=state.resonance.dtype, device=state.resonance.device)
+    if state.bank is None or state.resonance is None or state.prev_resonance is None:
+        raise ValueError(
+            "feature 'Res' needs the feature state built with a ResonatorBank (initial_features(..., resonators=))"
+        )
+    divisor = torch.tensor(
+        state.bank.divisors(), dtype=state.resonance.dtype, device=state.resonance.device
+    )
     taps = torch.stack([state.resonance / divisor, state.prev_resonance / divisor], dim=-1)
     return taps.reshape(taps.shape[0], -1)
 
@@ -213,7 +235,9 @@ def resonator_taps(state: FeatureState) -> torch.Tensor:
 def feature_vector(state: FeatureState, names: Sequence[str]) -> torch.Tensor:
     """Scaled features in the order ``names``, shape (B, len(feature_columns(names)))."""
     parts = [
-        resonator_taps(state) if n == RESONATOR_TOKEN else (raw_feature(state, n) / FEATURE_SCALES[n]).unsqueeze(-1)
+        resonator_taps(state)
+        if n == RESONATOR_TOKEN
+        else (raw_feature(state, n) / FEATURE_SCALES[n]).unsqueeze(-1)
         for n in names
     ]
     return torch.cat(parts, dim=-1)

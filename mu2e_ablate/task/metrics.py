@@ -49,7 +49,9 @@ def headroom_captured(sdf_agent: float, sdf_pid: float, sdf_ceiling: float) -> f
 
 
 def band_variance_shares(
-    spill_rate: np.ndarray, bin_ms: float, edges_hz: tuple[float, ...] = (100.0, 200.0, 500.0, 1000.0)
+    spill_rate: np.ndarray,
+    bin_ms: float,
+    edges_hz: tuple[float, ...] = (100.0, 200.0, 500.0, 1000.0),
 ) -> np.ndarray:
     """Share of the spill's variance per frequency band (periodogram of x - mean).
 
@@ -61,7 +63,10 @@ def band_variance_shares(
     freqs = np.fft.rfftfreq(x.shape[-1], d=bin_ms * 1e-3)
     bounds = (0.0, *edges_hz, np.inf)
     shares = np.stack(
-        [power[..., (freqs >= lo) & (freqs < hi)].sum(axis=-1) for lo, hi in zip(bounds[:-1], bounds[1:])],
+        [
+            power[..., (freqs >= lo) & (freqs < hi)].sum(axis=-1)
+            for lo, hi in zip(bounds[:-1], bounds[1:])
+        ],
         axis=-1,
     )
     return shares / shares.sum(axis=-1, keepdims=True)

@@ -22,11 +22,15 @@ class RewardState:
     accumulator: torch.Tensor
 
 
-def initial_reward(batch: int, dtype: torch.dtype = torch.float32, device: torch.device | str = "cpu") -> RewardState:
+def initial_reward(
+    batch: int, dtype: torch.dtype = torch.float32, device: torch.device | str = "cpu"
+) -> RewardState:
     return RewardState(torch.zeros(batch, dtype=dtype, device=device))
 
 
-def reward_step(cfg: RewardConfig, state: RewardState, error: torch.Tensor) -> tuple[RewardState, torch.Tensor]:
+def reward_step(
+    cfg: RewardConfig, state: RewardState, error: torch.Tensor
+) -> tuple[RewardState, torch.Tensor]:
     """Advance the reward by one step; returns (new state, reward of shape (B,))."""
     magnitude = error.abs()
     if isinstance(cfg, EmaReward):
@@ -34,5 +38,7 @@ def reward_step(cfg: RewardConfig, state: RewardState, error: torch.Tensor) -> t
     elif isinstance(cfg, SumReward):
         acc = state.accumulator + magnitude
     else:
-        raise TypeError(f"unknown reward schema {type(cfg).__name__}: accepted EmaReward, SumReward")
+        raise TypeError(
+            f"unknown reward schema {type(cfg).__name__}: accepted EmaReward, SumReward"
+        )
     return RewardState(acc), -acc

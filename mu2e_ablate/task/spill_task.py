@@ -9,11 +9,12 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import torch
 
 from mu2e_ablate.config.schema import RewardConfig, SimConfig, StateConfig
-from mu2e_ablate.sim import Episode, draw_disturbance, make_model
+from mu2e_ablate.sim import Disturbance, Episode, draw_disturbance, make_model
 from mu2e_ablate.task import features as feat
 from mu2e_ablate.task import rewards
 from mu2e_ablate.task.closed_loop import advance
@@ -46,8 +47,8 @@ class SpillTask:
         self.model = make_model(sim)
         self.feature_names: list[str] = list(state.features)
         self.resonators = feat.resonator_bank(state, sim)
-        self._disturbance = None
-        self._state = None
+        self._disturbance: Disturbance | None = None
+        self._state: Any = None
         self._features: feat.FeatureState | None = None
         self._reward: rewards.RewardState | None = None
 
@@ -64,7 +65,9 @@ class SpillTask:
         self._disturbance = draw_disturbance(self.sim_cfg, episodes)
         self._state = self.model.initial_state(self._disturbance)
         batch = len(episodes)
-        self._features = feat.initial_features(batch, self.model.dtype, self.model.device, self.resonators)
+        self._features = feat.initial_features(
+            batch, self.model.dtype, self.model.device, self.resonators
+        )
         self._reward = rewards.initial_reward(batch, self.model.dtype, self.model.device)
         return feat.feature_vector(self._features, self.feature_names)
 
@@ -74,15 +77,24 @@ class SpillTask:
 
     def step(self, command: torch.Tensor) -> StepResult:
         """Apply commands a_t (shape (B,), clipped to [-1, 1]) and advance one step."""
-        if self._state is None or self._features is None or self._reward is None:
+        if (
+            self._state is None
+            or self._features is None
+            or self._reward is None
+            or self._disturbance is None
+        ):
             raise RuntimeError("call reset() before step()")
         if not bool(torch.isfinite(command).all()):
-            raise NonFiniteError(f"non-finite command at step {self._state.step}: {command[~torch.isfinite(command)][:3].tolist()}")
+            raise NonFiniteError(
+                f"non-finite command at step {self._state.step}: {command[~torch.isfinite(command)][:3].tolist()}"
+            )
         command = torch.clamp(command.to(self.model.dtype), -1.0, 1.0)
         self._state, self._features, delivered, observed = advance(
             self.model, self._state, self._features, command, self._disturbance
         )
-        self._reward, reward = rewards.reward_step(self.reward_cfg, self._reward, self._features.error)
+        self._reward, reward = rewards.reward_step(
+            self.reward_cfg, self._reward, self._features.error
+        )
         observation = feat.feature_vector(self._features, self.feature_names)
         if not bool(torch.isfinite(observation).all()):
             raise NonFiniteError(f"non-finite observation at step {self._state.step - 1}")

@@ -22,8 +22,14 @@ LOG_INTERVAL_S = 5.0
 class Progress:
     """Counts units of work and shows them (see module docstring); ``enabled=False``: silent."""
 
-    def __init__(self, total: int, desc: str, enabled: bool = True, stream: TextIO | None = None,
-                 interval_s: float = LOG_INTERVAL_S) -> None:
+    def __init__(
+        self,
+        total: int,
+        desc: str,
+        enabled: bool = True,
+        stream: TextIO | None = None,
+        interval_s: float = LOG_INTERVAL_S,
+    ) -> None:
         self.total, self.desc, self.enabled = total, desc, enabled
         self.stream = stream if stream is not None else sys.stderr
         self.interval_s = interval_s
@@ -33,7 +39,9 @@ class Progress:
         self._last_line = -float("inf")
         self._bar = None
         if enabled and self.stream.isatty():
-            self._bar = tqdm(total=total, desc=desc, dynamic_ncols=True, leave=False, file=self.stream)
+            self._bar = tqdm(
+                total=total, desc=desc, dynamic_ncols=True, leave=False, file=self.stream
+            )
 
     def update(self, n: int = 1, **postfix: Any) -> None:
         """Add ``n`` units of work done; ``postfix`` (name=value) is shown beside the count."""
@@ -47,7 +55,11 @@ class Progress:
                 self._bar.set_postfix(self.postfix, refresh=False)
             self._bar.update(n - self.n)
         self.n = n
-        if self._bar is None and self.enabled and time.monotonic() - self._last_line >= self.interval_s:
+        if (
+            self._bar is None
+            and self.enabled
+            and time.monotonic() - self._last_line >= self.interval_s
+        ):
             self._line()
 
     def _line(self) -> None:
@@ -55,7 +67,11 @@ class Progress:
         share = f" ({100.0 * self.n / self.total:.0f} %)" if self.total else ""
         extra = "".join(f" {k}={v}" for k, v in self.postfix.items())
         elapsed = time.monotonic() - self._started
-        print(f"{self.desc}: {self.n}/{self.total}{share}{extra} [{elapsed:.0f} s]", file=self.stream, flush=True)
+        print(
+            f"{self.desc}: {self.n}/{self.total}{share}{extra} [{elapsed:.0f} s]",
+            file=self.stream,
+            flush=True,
+        )
 
     def close(self) -> None:
         if self._bar is not None:

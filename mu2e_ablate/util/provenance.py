@@ -21,11 +21,18 @@ def git_commit() -> str:
     """Commit of the checkout (suffix ``-dirty`` with uncommitted changes), or ``unknown``."""
     try:
         commit = subprocess.run(
-            ["git", "rev-parse", "HEAD"], cwd=PACKAGE_DIR, capture_output=True, text=True, check=True
+            ["git", "rev-parse", "HEAD"],
+            cwd=PACKAGE_DIR,
+            capture_output=True,
+            text=True,
+            check=True,
         ).stdout.strip()
         dirty = subprocess.run(
             ["git", "status", "--porcelain", "--untracked-files=no"],
-            cwd=PACKAGE_DIR, capture_output=True, text=True, check=True,
+            cwd=PACKAGE_DIR,
+            capture_output=True,
+            text=True,
+            check=True,
         ).stdout.strip()
         return commit + ("-dirty" if dirty else "")
     except (OSError, subprocess.CalledProcessError):
@@ -86,7 +93,13 @@ def provenance(started: str) -> dict[str, Any]:
     hash of the installed distributions (their list is in ``environment``)."""
     dists = installed_distributions()
     return {
-        "host": socket.gethostname(), "pid": os.getpid(), "cpu": cpu_model(), "cpus": os.cpu_count(),
-        "platform": platform.platform(), "started": started, "finished": utc_now(),
-        "environment_hash": stable_hash(dists, 12), "environment": dists,
+        "host": socket.gethostname(),
+        "pid": os.getpid(),
+        "cpu": cpu_model(),
+        "cpus": os.cpu_count(),
+        "platform": platform.platform(),
+        "started": started,
+        "finished": utc_now(),
+        "environment_hash": stable_hash(dists, 12),
+        "environment": dists,
     }
