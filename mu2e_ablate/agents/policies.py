@@ -3,8 +3,8 @@
 Neuralized PID: the actor has no hidden layer; its mean action is one linear layer over
 the (scaled) state features, ``a = K . f + b``. With P, I, D and Act this is a learnable
 PID plus a linear term in the previous action. ``init=pid`` sets K from the tuned PID
-gains (``K_P``, ``K_I * INTEGRAL_SCALE``, ``K_D``; 0 for other features, among them
-every resonator tap of ``Res``) and b = 0, so
+gains (``K_P``, ``K_I * INTEGRAL_SCALE``, ``K_D``, and ``K_D`` for CD, which equals D after
+fill-up; 0 for Act, Over1 and every resonator tap of ``Res``) and b = 0, so
 the untrained agent *is* the tuned PID.
 
 - PPO: ``NeuralizedPidPolicy`` subclasses ``ActorCriticPolicy`` with ``net_arch =
