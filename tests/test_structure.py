@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-import shutil
 import subprocess
 import sys
 
@@ -143,14 +142,12 @@ def test_identity_hashes_only_what_the_run_reads():
 def test_gains_tuned_for_another_simulator_are_refused(tmp_path):
     _, mu2e = compose_run([f"results_dir={tmp_path}", *TINY])
     tuned_gains(mu2e, show_progress=False)
-    _, patho = compose_run([f"results_dir={tmp_path}", "sim=pathological", *TINY])
     gains, meta = read_gains(gains_path(mu2e))
     optuna_file = tmp_path / "tune" / "pid" / "best.yaml"
     write_gains(optuna_file, gains, meta)  # a study of the mu2e preset
     _, run = compose_run([f"results_dir={tmp_path}", "sim=pathological", "pid=optuna", *TINY])
     with pytest.raises(GainsError, match="another simulator"):
         tuned_gains(run)
-    assert patho.sim.name == "pathological"
 
 
 def test_env_method_reaches_the_batch_once_and_set_attr_honours_indices():
@@ -179,7 +176,6 @@ def test_env_runs_a_longer_spill_than_430_steps():
 def test_a_run_writes_no_log_file_into_the_working_directory(tmp_path):
     work = tmp_path / "cwd"
     work.mkdir()
-    shutil.rmtree(work / "results", ignore_errors=True)
     proc = subprocess.run(
         [
             sys.executable,

@@ -148,7 +148,12 @@ def test_kill_9_then_rerun_trains_only_the_missing_runs(paper_sweep, tmp_path):
     assert 4 <= len(before) < TOTAL
     rerun = cli("sweep", "paper_table", "seed=0,1", f"results_dir={results}", *TINY)
     assert rerun.returncode == 0, rerun.stderr[-3000:]
-    assert f"{TOTAL} done ({TOTAL - len(before)} trained, {len(before)} skipped)" in rerun.stdout
+    # the summary counts the sweep's own runs (its 12 rows x 2 seeds), not the extra ceilings
+    planned = sum(
+        1 for r in done_records(results) if r["row"] != "ceiling" and r["run_id"] in before
+    )
+    rows = 2 * len(ROWS)
+    assert f"{rows} done ({rows - planned} trained, {planned} skipped)" in rerun.stdout
     after = {r["run_id"]: r for r in done_records(results)}
     # the runs done before the kill were not trained again: their records are untouched
     assert len(after) == TOTAL and all(
@@ -203,7 +208,13 @@ def test_submitit_local_launcher_runs_a_small_sweep(tmp_path):
         *TINY,
     )
     assert proc.returncode == 0, proc.stderr[-3000:]
-    assert len(done_records(tmp_path)) == 2
+    rows = sorted(r["row"] for r in done_records(tmp_path))
+    assert rows == [
+        "ceiling",
+        "ceiling",
+        "headline",
+        "headline",
+    ]  # ceilings go through the launcher too
 
 
 def test_run_lock_excludes_a_second_owner_and_breaks_a_stale_lock(tmp_path):

@@ -64,7 +64,8 @@ def test_validate_command_writes_the_comparison(tmp_path):
         [
             sys.executable,
             "-m",
-            "mu2e_ablate.studies.validate",
+            "mu2e_ablate",
+            "validate",
             f"results_dir={tmp_path}",
             "validate.particles=20000",
             "validate.episodes=1",

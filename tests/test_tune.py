@@ -76,7 +76,8 @@ def worker(tmp_path: Path, *extra: str) -> subprocess.Popen:
     args = [
         sys.executable,
         "-m",
-        "mu2e_ablate.studies.optuna",
+        "mu2e_ablate",
+        "optuna",
         f"results_dir={tmp_path}",
         *FAST,
         *extra,
@@ -143,7 +144,8 @@ def test_bad_tune_input_is_one_line(tmp_path):
         [
             sys.executable,
             "-m",
-            "mu2e_ablate.studies.optuna",
+            "mu2e_ablate",
+            "optuna",
             "target=pidd",
             f"results_dir={tmp_path}/r",
         ],

@@ -74,8 +74,7 @@ def train_bptt(
     resonators = feat.resonator_bank(run.state, run.sim)
     actor = DifferentiableActor(policy, run.state.features, resonators)
     params = actor_parameters(policy)
-    curve = LearningCurve(run, every=1)
-    curve.model = model  # the curve scores model.policy; it is not a callback here
+    curve = LearningCurve(run, every=1)  # its spills and scoring only; not a callback here
     steps_per_iteration = algo.spills * run.sim.n_steps
     best_curve, best_state = -float("inf"), None
     points: list[tuple[int, float]] = []
@@ -93,7 +92,7 @@ def train_bptt(
             nonlocal best_curve, best_state
             bar.update(1, sdf=f"{value:.4f}")
             if it % algo.curve_every == 0 or it == algo.iterations:
-                score = curve.score()  # the actor before this iteration's step
+                score = curve.score(policy)  # the actor before this iteration's step
                 points.append((it * steps_per_iteration, score))
                 if score > best_curve:
                     best_curve = score

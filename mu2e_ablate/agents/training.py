@@ -16,6 +16,7 @@ import numpy as np
 import torch
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList
+from stable_baselines3.common.policies import BasePolicy
 
 from mu2e_ablate.agents.build import build_model
 from mu2e_ablate.agents.controller import PolicyController
@@ -52,8 +53,10 @@ class LearningCurve(BaseCallback):
         self.points: list[tuple[int, float]] = []
         self._next = 0
 
-    def score(self) -> float:
-        controller = PolicyController(self.model.policy, self.run.state.features, self.resonators)
+    def score(self, policy: BasePolicy | None = None) -> float:
+        """Mean SDF of the curve spills under ``policy`` (default: the model's) [1]."""
+        policy = self.model.policy if policy is None else policy
+        controller = PolicyController(policy, self.run.state.features, self.resonators)
         with torch.no_grad():
             trace = run_closed_loop(self.model_sim, self.disturbance, controller)
         value = float(trace.sdf(self.run.sim.fill_bins).mean())

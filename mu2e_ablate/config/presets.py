@@ -71,7 +71,7 @@ def resolve_state(state: str | list[str] | StateConfig) -> StateConfig:
 def load_option(group: str, option: str) -> Any:
     """The typed schema object of ``conf/<group>/<option>.yaml`` (for a group with one
     schema per option, e.g. ``load_option("algo", "bptt")``)."""
-    from mu2e_ablate.config.schema import GROUP_OPTIONS, _build
+    from mu2e_ablate.config.schema import GROUP_OPTIONS, build_schema
 
     key, schemas = GROUP_OPTIONS[group]
     path = CONF_DIR / group / f"{option}.yaml"
@@ -79,4 +79,4 @@ def load_option(group: str, option: str) -> Any:
         raise ConfigError(f"{group}={option} is unknown: accepted {group}={{{','.join(schemas)}}}")
     node = OmegaConf.to_container(OmegaConf.load(path))
     assert isinstance(node, dict)
-    return _build(schemas[option], {str(k): v for k, v in node.items() if k != "defaults"})
+    return build_schema(schemas[option], {str(k): v for k, v in node.items() if k != "defaults"})

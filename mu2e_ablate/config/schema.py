@@ -449,15 +449,25 @@ PolicyConfig = PidPolicy | MlpPolicy
 
 
 @dataclass
-class PpoConfig:
-    """PPO from stable-baselines3. One rollout = ``n_steps`` steps of each of the B spills."""
+class _RlAlgo:
+    """Fields both stable-baselines3 algorithms read."""
 
-    name: str = "ppo"
-    """Discriminator of the algo group."""
     learning_rate: float = 1e-4
     """Adam learning rate (the paper's 1e-4)."""
     gamma: float = 0.99
     """Discount factor per control step."""
+
+    def _check_common(self) -> None:
+        _require(self.learning_rate > 0, "algo.learning_rate", "a value > 0", self.learning_rate)
+        _require(0 < self.gamma <= 1, "algo.gamma", "a value in (0, 1]", self.gamma)
+
+
+@dataclass
+class PpoConfig(_RlAlgo):
+    """PPO from stable-baselines3. One rollout = ``n_steps`` steps of each of the B spills."""
+
+    name: str = "ppo"
+    """Discriminator of the algo group."""
     n_steps: int = 430
     """Steps per env per rollout (430 = one spill per env)."""
     batch_size: int = 1720
@@ -473,8 +483,7 @@ class PpoConfig:
 
     def __post_init__(self) -> None:
         _require(self.name == "ppo", "algo.name", "ppo for this schema", self.name)
-        _require(self.learning_rate > 0, "algo.learning_rate", "a value > 0", self.learning_rate)
-        _require(0 < self.gamma <= 1, "algo.gamma", "a value in (0, 1]", self.gamma)
+        self._check_common()
         _require(self.n_steps >= 1, "algo.n_steps", "an integer >= 1", self.n_steps)
         _require(self.batch_size >= 2, "algo.batch_size", "an integer >= 2", self.batch_size)
         _require(self.n_epochs >= 1, "algo.n_epochs", "an integer >= 1", self.n_epochs)
@@ -484,15 +493,11 @@ class PpoConfig:
 
 
 @dataclass
-class SacConfig:
+class SacConfig(_RlAlgo):
     """SAC from stable-baselines3 with the entropy coefficient tuned automatically."""
 
     name: str = "sac"
     """Discriminator of the algo group."""
-    learning_rate: float = 1e-4
-    """Adam learning rate."""
-    gamma: float = 0.99
-    """Discount factor per control step."""
     batch_size: int = 256
     """Minibatch size of the replay buffer."""
     buffer_size: int = 300000
@@ -514,8 +519,7 @@ class SacConfig:
 
     def __post_init__(self) -> None:
         _require(self.name == "sac", "algo.name", "sac for this schema", self.name)
-        _require(self.learning_rate > 0, "algo.learning_rate", "a value > 0", self.learning_rate)
-        _require(0 < self.gamma <= 1, "algo.gamma", "a value in (0, 1]", self.gamma)
+        self._check_common()
         _require(self.batch_size >= 2, "algo.batch_size", "an integer >= 2", self.batch_size)
         _require(self.buffer_size >= 1, "algo.buffer_size", "an integer >= 1", self.buffer_size)
         _require(
@@ -774,7 +778,7 @@ def register_configs() -> None:
             cs.store(group=group, name=f"{option}_schema", node=schema)
 
 
-def _build(schema: type, values: dict[str, Any]) -> Any:
+def build_schema(schema: type, values: dict[str, Any]) -> Any:
     """``schema`` filled with ``values`` through OmegaConf (type conversion, unknown keys
     rejected), then instantiated, which runs its range checks."""
     try:
@@ -803,7 +807,7 @@ def to_run_config(cfg: DictConfig | dict[str, Any]) -> RunConfig:
             raise ConfigError(
                 f"{group}.{key}={choice!r} is invalid: accepted one of: {', '.join(options)}"
             )
-        typed[group] = _build(options[choice], node)
+        typed[group] = build_schema(options[choice], node)
     # The option groups are typed above; an empty placeholder fills RunConfig's Any fields.
-    run = _build(RunConfig, {**plain, **{group: {} for group in GROUP_OPTIONS}})
+    run = build_schema(RunConfig, {**plain, **{group: {} for group in GROUP_OPTIONS}})
     return dataclasses.replace(run, **typed)

@@ -10,6 +10,7 @@ its hash differs.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import asdict
 from pathlib import Path
 from typing import Any
@@ -22,7 +23,7 @@ from mu2e_ablate.controllers.linear import LinearController
 from mu2e_ablate.controllers.pid import PidGains
 from mu2e_ablate.controllers.tuning import tune_pid_gradient
 from mu2e_ablate.util.atomic import write_text_atomic
-from mu2e_ablate.util.progress import progress_bar
+from mu2e_ablate.util.progress import Progress, progress_bar
 from mu2e_ablate.util.provenance import stable_hash, utc_now, versions
 
 
@@ -62,15 +63,26 @@ def read_gains(path: Path, sim: SimConfig | None = None) -> tuple[PidGains, dict
         gains = PidGains(**{k: float(data["gains"][k]) for k in ("kp", "ki", "kd")})
     except Exception as err:
         raise GainsError(
-            f"PID gains file {path} is corrupt ({type(err).__name__}); delete it and tune again"
+            f"PID gains file {path} is corrupt ({type(err).__name__}); delete it, then rerun (pid=gradient tunes it anew)"
         ) from None
     if sim is not None and data.get("sim_hash") != sim_hash(sim):
         tuned_for = (data.get("sim") or {}).get("name", "an unknown simulator")
         raise GainsError(
             f"PID gains file {path} was tuned for another simulator ({tuned_for}, hash {data.get('sim_hash')}; "
-            f"this run: {sim.name}, hash {sim_hash(sim)}): tune again for this simulator"
+            f"this run: {sim.name}, hash {sim_hash(sim)}): tune for this simulator (make tune "
+            f"OVERRIDES='sim={sim.name}') or use pid=gradient"
         )
     return gains, data
+
+
+def _show_sdf(bar: Progress) -> Callable[[int, float], None]:
+    """Progress callback of a gradient tuning: one unit per iteration, the SDF beside it."""
+    return lambda it, value: bar.update(1, sdf=f"{value:.4f}")
+
+
+def _stamp(run: RunConfig) -> dict[str, Any]:
+    """What every tuned-gains file records of its making: simulator hash, versions, time."""
+    return {"sim_hash": sim_hash(run.sim), "versions": versions(), "created": utc_now()}
 
 
 def tune_and_write(run: RunConfig, show_progress: bool = True) -> tuple[PidGains, dict[str, Any]]:
@@ -84,7 +96,7 @@ def tune_and_write(run: RunConfig, show_progress: bool = True) -> tuple[PidGains
             run.pid.tune_episodes,
             run.pid.tune_iterations,
             run.pid.tune_lr,
-            progress=lambda it, value: bar.update(1, sdf=f"{value:.4f}"),
+            progress=_show_sdf(bar),
         )
     meta = {
         "method": "gradient",
@@ -94,10 +106,8 @@ def tune_and_write(run: RunConfig, show_progress: bool = True) -> tuple[PidGains
         "tune_episodes": run.pid.tune_episodes,
         "tune_iterations": run.pid.tune_iterations,
         "start_gains": asdict(start),
-        "sim_hash": sim_hash(run.sim),
         "sim": asdict(run.sim),
-        "versions": versions(),
-        "created": utc_now(),
+        **_stamp(run),
     }
     path = gains_path(run)
     write_gains(path, result.gains, meta)
@@ -150,7 +160,7 @@ def tuned_pidr(run: RunConfig, show_progress: bool = True) -> LinearController:
             weights, bias = [float(w) for w in data["weights"]], float(data["bias"])
         except Exception as err:
             raise GainsError(
-                f"PID+R weights file {path} is corrupt ({type(err).__name__}); delete it and rerun"
+                f"PID+R weights file {path} is corrupt ({type(err).__name__}); delete it and rerun (it is tuned anew)"
             ) from None
     else:
         gains = tuned_gains(run, show_progress)
@@ -165,7 +175,7 @@ def tuned_pidr(run: RunConfig, show_progress: bool = True) -> LinearController:
                 run.pid.tune_episodes,
                 run.pid.pidr_iterations,
                 run.pid.pidr_lr,
-                progress=lambda it, value: bar.update(1, sdf=f"{value:.4f}"),
+                progress=_show_sdf(bar),
             )
         meta = {
             "method": "gradient",
@@ -173,9 +183,7 @@ def tuned_pidr(run: RunConfig, show_progress: bool = True) -> LinearController:
             "tuning_sdf_start": start_sdf,
             "tuning_sdf": best_sdf,
             "pid_gains": asdict(gains),
-            "sim_hash": sim_hash(run.sim),
-            "versions": versions(),
-            "created": utc_now(),
+            **_stamp(run),
         }
         write_text_atomic(
             path, yaml.safe_dump({"weights": weights, "bias": bias, **meta}, sort_keys=False)

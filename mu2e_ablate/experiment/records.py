@@ -27,31 +27,15 @@ RECORD_SCHEMA_VERSION = 2
 schemas) are refused with one line saying to rerun."""
 CEILING_ROW = "ceiling"
 """Row label of a BPTT run planned as another row's ceiling (not a table row of its own)."""
+SDF_KEYS = ("sdf_agent", "sdf_pid", "sdf_pidr", "sdf_noise", "sdf_ceiling")
+"""Held-out SDFs of a done record: the agent and its baselines on the same spills."""
+COMPARISON_KEYS = ("vs_pid", "vs_noise", "vs_pidr", "vs_ceiling", "headroom", "headroom_captured")
+"""The agent against them: relative improvements [%], headroom [SDF] and its captured share."""
 REQUIRED_KEYS = (
-    "run_id",
-    "status",
-    "seed",
-    "policy",
-    "reward",
-    "alpha",
-    "algo",
-    "state",
-    "sdf_agent",
-    "sdf_pid",
-    "sdf_pidr",
-    "sdf_noise",
-    "sdf_ceiling",
-    "vs_pid",
-    "vs_noise",
-    "vs_pidr",
-    "vs_ceiling",
-    "headroom",
-    "headroom_captured",
-    "timesteps",
-    "train_seconds",
-    "versions",
-    "created",
-)
+    "run_id", "status", "seed", "policy", "reward", "alpha", "algo", "state",
+    *SDF_KEYS, *COMPARISON_KEYS,
+    "timesteps", "train_seconds", "versions", "created",
+)  # fmt: skip
 
 
 class RecordError(ValueError):

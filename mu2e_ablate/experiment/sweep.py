@@ -226,20 +226,30 @@ def ceiling_launches(plan: SweepPlan) -> list[list[str]]:
     from mu2e_ablate.experiment.run import ceiling_config
 
     planned = {run_id(r) for r in plan.runs}
-    wanted: dict[str, list[str]] = {}  # run_id -> overrides, in plan order
+    wanted: dict[str, tuple[list[str], RunConfig]] = {}  # run_id -> (overrides, config), plan order
     for overrides, run in zip(plan.overrides, plan.runs):
         if isinstance(run.algo, BpttConfig):
-            wanted.setdefault(run_id(run), overrides)
+            wanted.setdefault(run_id(run), (overrides, run))
     for overrides, run in zip(plan.overrides, plan.runs):
-        if not isinstance(run.algo, BpttConfig):
-            ceiling = ceiling_config(run)
-            rid = run_id(ceiling)
-            if rid not in planned and rid not in wanted:
-                rest = [o for o in overrides if not o.startswith(("algo=", "row="))]
-                wanted[rid] = [*rest, "algo=bptt", f"row={CEILING_ROW}"]
+        if isinstance(run.algo, BpttConfig):
+            continue
+        ceiling = ceiling_config(run)
+        rid = run_id(ceiling)
+        if rid in planned or rid in wanted:
+            continue
+        # The ceiling takes conf/algo/bptt.yaml as it is: the RL run's algo.* settings are
+        # not BPTT's (and most are not even keys of its schema).
+        rest = [o for o in overrides if not o.startswith(("algo=", "algo.", "row="))]
+        launched = [*rest, "algo=bptt", f"row={CEILING_ROW}"]
+        if run_id(compose_run(launched)[1]) != rid:
+            raise ConfigError(
+                f"the ceiling of {' '.join(overrides)} cannot be expressed as overrides "
+                f"({' '.join(launched)} is another run): set its bptt settings in conf/algo/bptt.yaml"
+            )
+        wanted[rid] = (launched, ceiling)
     groups: dict[tuple[str, ...], list[str]] = {}
-    for overrides in wanted.values():
-        if done_record(compose_run(overrides)[1]) is not None:
+    for overrides, cfg in wanted.values():
+        if done_record(cfg) is not None:
             continue
         key = tuple(o for o in overrides if not o.startswith("seed="))
         groups.setdefault(key, []).extend(

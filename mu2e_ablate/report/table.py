@@ -27,7 +27,14 @@ import pandas as pd
 from scipy import stats
 
 from mu2e_ablate.config.paths import SWEEPS_DIR
-from mu2e_ablate.experiment.records import CEILING_ROW, RECORD, RecordError, read_record
+from mu2e_ablate.experiment.records import (
+    CEILING_ROW,
+    COMPARISON_KEYS,
+    RECORD,
+    SDF_KEYS,
+    RecordError,
+    read_record,
+)
 from mu2e_ablate.util.atomic import write_text_atomic
 
 AXES = ("policy", "reward", "alpha", "algo", "state")
@@ -205,19 +212,13 @@ def aggregate(records: Records) -> pd.DataFrame:
             "state": first["state"],
             "n_seeds": len(recs),
         }
-        for metric in (
-            "vs_pid",
-            "vs_noise",
-            "vs_pidr",
-            "vs_ceiling",
-            "headroom",
-            "headroom_captured",
-        ):
-            mean, low, high = mean_ci(_metric(recs, metric)[np.isfinite(_metric(recs, metric))])
+        for metric in COMPARISON_KEYS:
+            values = _metric(recs, metric)
+            mean, low, high = mean_ci(values[np.isfinite(values)])  # headroom_captured may be None
             row.update({f"{metric}_mean": mean, f"{metric}_ci_low": low, f"{metric}_ci_high": high})
         row["vs_pid_iqm"] = iqm(_metric(recs, "vs_pid"))
-        for sdf in ("agent", "pid", "pidr", "noise", "ceiling"):
-            row[f"sdf_{sdf}_mean"] = float(np.nanmean(_metric(recs, f"sdf_{sdf}")))
+        for key in SDF_KEYS:
+            row[f"{key}_mean"] = float(np.nanmean(_metric(recs, key)))
         mine = {r["seed"]: r["vs_pid"] for r in recs}
         shared = sorted(set(mine) & set(headline_vs_pid))
         diff_seeds = np.array([mine[s] - headline_vs_pid[s] for s in shared])

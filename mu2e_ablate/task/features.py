@@ -120,6 +120,28 @@ def feature_columns(names: Sequence[str], bank: ResonatorBank | None = None) -> 
     return out
 
 
+@dataclass(frozen=True)
+class ResonatorFilters:
+    """A ``ResonatorBank`` as the tensors one step needs: feedback 2 rho cos(2 pi f dt),
+    rho^2, and the divisor of both taps, each of shape (K,) or a scalar."""
+
+    bank: ResonatorBank
+    feedback: torch.Tensor
+    pole_squared: float
+    divisor: torch.Tensor
+
+    @classmethod
+    def of(
+        cls, bank: ResonatorBank, dtype: torch.dtype, device: torch.device | str
+    ) -> ResonatorFilters:
+        return cls(
+            bank,
+            torch.tensor(bank.feedback(), dtype=dtype, device=device),
+            bank.pole * bank.pole,
+            torch.tensor(bank.divisors(), dtype=dtype, device=device),
+        )
+
+
 @dataclass
 class FeatureState:
     """Running quantities behind the features of B spills (tensors of shape (B,))."""
@@ -137,9 +159,12 @@ class FeatureState:
     """r_t of each resonator, shape (B, K) (None: no resonators)."""
     prev_resonance: torch.Tensor | None = None
     """r_{t-1}, shape (B, K)."""
-    feedback: torch.Tensor | None = None
-    """2 rho cos(2 pi f dt), shape (K,)."""
-    bank: ResonatorBank | None = None
+    filters: ResonatorFilters | None = None
+    """The resonators' constants as tensors (made once per loop, not per step)."""
+
+    @property
+    def bank(self) -> ResonatorBank | None:
+        return None if self.filters is None else self.filters.bank
 
 
 def initial_features(
@@ -154,8 +179,8 @@ def initial_features(
     if resonators is None:
         return state
     res = torch.zeros(batch, resonators.size, dtype=dtype, device=device)
-    feedback = torch.tensor(resonators.feedback(), dtype=dtype, device=device)
-    return replace(state, resonance=res, prev_resonance=res, feedback=feedback, bank=resonators)
+    filters = ResonatorFilters.of(resonators, dtype, device)
+    return replace(state, resonance=res, prev_resonance=res, filters=filters)
 
 
 def observe(state: FeatureState, spill_rate: torch.Tensor, fill_bins: int) -> FeatureState:
@@ -165,16 +190,12 @@ def observe(state: FeatureState, spill_rate: torch.Tensor, fill_bins: int) -> Fe
     rate = spill_rate if live else torch.zeros_like(spill_rate)
     over = state.over_one + (spill_rate >= 1.0).to(spill_rate.dtype) if live else state.over_one
     resonance, prev_resonance = state.resonance, state.prev_resonance
-    if state.bank is not None:
-        assert (
-            state.feedback is not None
-            and state.resonance is not None
-            and state.prev_resonance is not None
-        )
-        pole = state.bank.pole
+    filters = state.filters
+    if filters is not None:
+        assert state.resonance is not None and state.prev_resonance is not None
         resonance = (
-            state.feedback * state.resonance
-            - (pole * pole) * state.prev_resonance
+            filters.feedback * state.resonance
+            - filters.pole_squared * state.prev_resonance
             + error.unsqueeze(-1)
         )
         prev_resonance = state.resonance
@@ -190,8 +211,7 @@ def observe(state: FeatureState, spill_rate: torch.Tensor, fill_bins: int) -> Fe
         counted=state.counted + int(live),
         resonance=resonance,
         prev_resonance=prev_resonance,
-        feedback=state.feedback,
-        bank=state.bank,
+        filters=filters,
     )
 
 
@@ -221,13 +241,11 @@ def raw_feature(state: FeatureState, name: str) -> torch.Tensor:
 
 def resonator_taps(state: FeatureState) -> torch.Tensor:
     """Scaled resonator columns [r_t(f1), r_{t-1}(f1), r_t(f2), ...], shape (B, 2K)."""
-    if state.bank is None or state.resonance is None or state.prev_resonance is None:
+    if state.filters is None or state.resonance is None or state.prev_resonance is None:
         raise ValueError(
             "feature 'Res' needs the feature state built with a ResonatorBank (initial_features(..., resonators=))"
         )
-    divisor = torch.tensor(
-        state.bank.divisors(), dtype=state.resonance.dtype, device=state.resonance.device
-    )
+    divisor = state.filters.divisor
     taps = torch.stack([state.resonance / divisor, state.prev_resonance / divisor], dim=-1)
     return taps.reshape(taps.shape[0], -1)
 
