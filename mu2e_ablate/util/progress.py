@@ -48,9 +48,12 @@ class Progress:
         self.set(self.n + n, **postfix)
 
     def set(self, n: int, **postfix: Any) -> None:
-        """Set the count of units done to ``n``."""
+        """Set the count of units done to ``n`` (a total that proves short grows with it:
+        PPO, say, finishes its last rollout past the budget)."""
+        self.total = max(self.total, n)
         self.postfix.update(postfix)
         if self._bar is not None:
+            self._bar.total = self.total
             if postfix:
                 self._bar.set_postfix(self.postfix, refresh=False)
             self._bar.update(n - self.n)
