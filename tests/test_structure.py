@@ -116,6 +116,8 @@ BAD = [
     (["algo=bptt", "sim.backend=tracking"], "sim.backend"),
     (["algo=bptt", "algo.iterations=0"], "algo.iterations"),
     (["algo=bptt", "algo.learning_rate=-1"], "algo.learning_rate"),
+    (["algo=bptt", "algo.warmup=-1"], "algo.warmup"),
+    (["algo=bptt", "algo.mlp_learning_rate=0"], "algo.mlp_learning_rate"),
     (["reward=sum", "reward.alpha=0.3"], "reward.alpha"),
     (["algo.tau=0.1"], "algo.tau"),
 ]

@@ -23,7 +23,7 @@ from stable_baselines3.common.policies import ActorCriticPolicy
 from mu2e_ablate.agents.build import policy_spec
 from mu2e_ablate.agents.controller import PolicyController
 from mu2e_ablate.agents.training import LearningCurve, TrainingResult, make_training_env
-from mu2e_ablate.config.schema import BpttConfig, RunConfig
+from mu2e_ablate.config.schema import BpttConfig, MlpPolicy, RunConfig
 from mu2e_ablate.controllers.pid import PidGains
 from mu2e_ablate.controllers.tuning import ascend_sdf
 from mu2e_ablate.sim import Episode, ReducedSpillModel, draw_disturbance
@@ -104,10 +104,11 @@ def train_bptt(
             params,
             lambda: actor,
             algo.iterations,
-            algo.learning_rate,
+            algo.mlp_learning_rate if isinstance(run.policy, MlpPolicy) else algo.learning_rate,
             after,
             grad_clip=algo.grad_clip,
             lr_decay=True,
+            warmup=algo.warmup,
         )
     assert best_state is not None
     policy.load_state_dict(best_state)

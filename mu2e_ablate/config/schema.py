@@ -555,26 +555,29 @@ class BpttConfig:
 
     name: str = "bptt"
     """Discriminator of the algo group."""
-    learning_rate: float = 2e-3
-    """Adam learning rate on the actor's parameters (cosine decay to 0 over the iterations)."""
+    learning_rate: float = 1e-2
+    """Adam learning rate of the neuralized PID's one linear layer (warm-up, then cosine
+    decay to 0 over the iterations)."""
+    mlp_learning_rate: float = 1e-3
+    """The same for the MLP actor: its many weights on order-1 features take steps ~10x
+    smaller (at 3e-3 it diverged on seed 0, at 1e-3 it passed the PID)."""
     iterations: int = 60
     """Adam steps."""
     spills: int = 32
     """Training spills per step, fresh ones every step (setting ``seed``, training stream)."""
     grad_clip: float = 1.0
     """Largest gradient norm of a step (the closed loop can ring; a clipped step stays sane)."""
+    warmup: int = 5
+    """Steps over which the learning rate rises linearly to ``learning_rate`` before it decays."""
     curve_every: int = 5
     """Steps between learning-curve points (curve spills, ``train.curve_episodes``); the
     best point on the curve spills is the actor kept (never the held-out spills)."""
 
     def __post_init__(self) -> None:
         _require(self.name == "bptt", "algo.name", "bptt for this schema", self.name)
-        _require(
-            self.learning_rate > 0 and math.isfinite(self.learning_rate),
-            "algo.learning_rate",
-            "a finite value > 0",
-            self.learning_rate,
-        )
+        for key in ("learning_rate", "mlp_learning_rate"):
+            value = getattr(self, key)
+            _require(value > 0 and math.isfinite(value), f"algo.{key}", "a finite value > 0", value)
         _require(
             1 <= self.iterations <= 100_000,
             "algo.iterations",
@@ -589,6 +592,7 @@ class BpttConfig:
             self.grad_clip,
         )
         _require(self.curve_every >= 1, "algo.curve_every", "an integer >= 1", self.curve_every)
+        _require(self.warmup >= 0, "algo.warmup", "an integer >= 0 (steps)", self.warmup)
 
 
 AlgoConfig = PpoConfig | SacConfig | BpttConfig

@@ -84,6 +84,7 @@ def ascend_sdf(
     progress: Callable[[int, float], None] | None = None,
     grad_clip: float | None = None,
     lr_decay: bool = False,
+    warmup: int = 0,
 ) -> tuple[list[torch.Tensor], list[float]]:
     """Adam ascent of the mean SDF of ``batches(it)`` under ``make_controller()`` (built
     once per iteration from the current ``params``) with respect to ``params``.
@@ -92,17 +93,24 @@ def ascend_sdf(
         batches: disturbance of iteration ``it`` (a fixed one, or fresh spills each time).
         grad_clip: largest gradient norm of a step (None: no clipping).
         lr_decay: cosine decay of the learning rate to 0 over the iterations.
+        warmup: iterations over which the learning rate first rises linearly to ``lr``
+            (with ``lr_decay``): Adam's first steps are ~lr per parameter whatever the
+            gradient, which at a large lr can throw a PID-started loop into ringing.
 
     Returns:
         (the best iterate's parameter values, objective per iteration); the best is taken
         on the objective of its own batch.
     """
     optimiser = torch.optim.Adam(list(params), lr=lr)
-    schedule = (
-        torch.optim.lr_scheduler.CosineAnnealingLR(optimiser, max(iterations, 1))
-        if lr_decay
-        else None
-    )
+    schedule: torch.optim.lr_scheduler.LRScheduler | None = None
+    if lr_decay and warmup > 0:
+        span = max(iterations, 1)
+        schedule = torch.optim.lr_scheduler.LambdaLR(
+            optimiser,
+            lambda k: min(1.0, (k + 1) / warmup) * 0.5 * (1.0 + math.cos(math.pi * k / span)),
+        )
+    elif lr_decay:
+        schedule = torch.optim.lr_scheduler.CosineAnnealingLR(optimiser, max(iterations, 1))
     history: list[float] = []
     best_sdf, best = -math.inf, [p.detach().clone() for p in params]
     for it in range(iterations + 1):

@@ -120,6 +120,66 @@ def spill_agent(results_dir: Path, record: dict, path: Path) -> list[Path]:
     return plot_spills(traces, sim.step_ms, sim.fill_bins, title, path)
 
 
+STRUCTURES = {
+    "PID actor\n(P, I, D, Act)": {"PPO": "headline", "SAC": "sac", "BPTT": "bptt_headline"},
+    "PID+R actor\n(+ resonators)": {
+        "PPO": "resonator",
+        "SAC": "resonator_sac",
+        "BPTT": "bptt_resonator",
+    },
+}
+"""Rows of the structure x optimiser figure: actor structure -> optimiser -> table row."""
+OPTIMISER_COLOURS = {"fixed": "0.45", "PPO": "tab:blue", "SAC": "tab:orange", "BPTT": "tab:green"}
+
+
+def structure_by_optimiser(records: list[dict], path: Path) -> list[Path] | None:
+    """Held-out SDF per seed (points) and mean (bar) of each actor structure under each
+    optimiser, beside the fixed baselines of that structure (tuned PID, PID+R)."""
+    by_row: dict[str, dict[int, dict]] = {}
+    for record in records:
+        by_row.setdefault(record.get("row", ""), {})[record["seed"]] = record
+    if not any(row in by_row for rows in STRUCTURES.values() for row in rows.values()):
+        return None
+    fig = Figure(figsize=(8.5, 4.4))
+    ax = fig.subplots()
+    ticks, labels, x = [], [], 0.0
+    for s, (structure, rows) in enumerate(STRUCTURES.items()):
+        present = [by_row.get(row, {}) for row in rows.values()]
+        seeds = {seed: rec for recs in present for seed, rec in recs.items()}
+        fixed_key, fixed_name = ("sdf_pid", "tuned PID") if s == 0 else ("sdf_pidr", "PID+R")
+        columns = [(fixed_name, "fixed", [r[fixed_key] for r in seeds.values()])]
+        columns += [
+            (opt, opt, [r["sdf_agent"] for r in by_row.get(row, {}).values()])
+            for opt, row in rows.items()
+        ]
+        for name, kind, values in columns:
+            if values:
+                ax.bar(
+                    x, float(np.mean(values)), width=0.7, color=OPTIMISER_COLOURS[kind], alpha=0.35
+                )
+                jitter = np.linspace(-0.18, 0.18, len(values)) if len(values) > 1 else np.zeros(1)
+                ax.plot(x + jitter, values, "o", ms=3.5, color=OPTIMISER_COLOURS[kind])
+            ticks.append(x)
+            labels.append(name)
+            x += 1.0
+        ax.text(
+            x - 2.5,
+            1.005,
+            structure.replace("\n", " "),
+            ha="center",
+            va="bottom",
+            fontsize=8,
+            transform=ax.get_xaxis_transform(),
+        )
+        x += 0.8
+    ax.set_xticks(ticks, labels, fontsize=8)
+    ax.set_ylabel("held-out SDF (per seed: points; mean: bar)")
+    ax.set_ylim(0.5, 1.0)
+    ax.set_title("Actor structure x optimiser", pad=16)
+    fig.tight_layout()
+    return save_figure(fig, path)
+
+
 def write_figures(results_dir: str | Path) -> list[Path]:
     results_dir = Path(results_dir)
     records = load_records(results_dir)
@@ -132,6 +192,7 @@ def write_figures(results_dir: str | Path) -> list[Path]:
     written += learning_curves(results_dir, recs, out / "learning_curves")
     alpha = sdf_vs_alpha(frame, out / "sdf_vs_alpha")
     written += alpha or []
+    written += structure_by_optimiser(records.done, out / "structure_optimiser") or []
     first = min(recs, key=lambda r: r["seed"])
     written += spill_agent(results_dir, first, out / "spill_agent")
     print(
