@@ -13,10 +13,12 @@ mismatch), with one line ``mu2e-ablate: error: ...`` and nothing changed; 130 in
 
 from __future__ import annotations
 
+import signal
 import sys
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 
 EXIT_OK, EXIT_RUNS_FAILED, EXIT_BAD_INPUT, EXIT_INTERRUPTED = 0, 1, 2, 130
 
@@ -36,8 +38,11 @@ class Command:
 
 def _compose(args: Sequence[str]):
     from mu2e_ablate.config.compose import compose_run
+    from mu2e_ablate.experiment.records import check_results_dir
 
-    return compose_run(list(args))[1]
+    run = compose_run(list(args))[1]
+    check_results_dir(Path(run.results_dir))
+    return run
 
 
 def _run(args: list[str]) -> int:
@@ -203,6 +208,8 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     expected = _expected_errors()
     started = time.perf_counter()
+    # SIGTERM (a scheduler's cancel, kill) stops the work like Ctrl-C does.
+    previous = signal.signal(signal.SIGTERM, _interrupt)
     try:
         return dispatch(args)
     except expected as err:
@@ -211,7 +218,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     except RunFailed as err:
         print(f"mu2e-ablate: error: {err}", file=sys.stderr, flush=True)
         return EXIT_RUNS_FAILED
+    except OSError as err:  # a full disk, a lost mount: say which file and why
+        where = f" {err.filename}" if err.filename else ""
+        print(
+            f"mu2e-ablate: error: cannot write{where}: {err.strerror or err}; free space or fix the "
+            "results_dir, then rerun (done records are kept)",
+            file=sys.stderr,
+            flush=True,
+        )
+        return EXIT_BAD_INPUT
     except KeyboardInterrupt:
+        _stop_workers()
         elapsed = time.perf_counter() - started
         print(
             f"mu2e-ablate: interrupted after {elapsed:.0f} s; done records are kept, rerun to resume",
@@ -219,6 +236,22 @@ def main(argv: Sequence[str] | None = None) -> int:
             flush=True,
         )
         return EXIT_INTERRUPTED
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+def _interrupt(signum: int, frame: object) -> None:
+    raise KeyboardInterrupt
+
+
+def _stop_workers() -> None:
+    """End the joblib launcher's worker processes with the sweep (they would go on with the
+    queue otherwise); their runs hold no done record, so a rerun trains them again."""
+    if "joblib" not in sys.modules:
+        return
+    from joblib.externals.loky import get_reusable_executor
+
+    get_reusable_executor().shutdown(wait=False, kill_workers=True)
 
 
 __all__ = ["COMMANDS", "main", "help_text"]

@@ -19,14 +19,28 @@ BAD = [
     (["policy.init=bar"], "policy.init"),
     (["experiment=foo"], "experiment"),
     (["train.timesteps=0"], "train.timesteps"),
+    (["train.timesteps=1e6"], "train.timesteps"),
+    (["results_dir="], "results_dir"),
+    (["validate", "validate.setting_seed=-1"], "validate.setting_seed"),
+    (["validate", "validate.particles=100000000000000000000"], "validate.particles"),
+    (["-m", "hydra/launcher=nope"], "hydra/launcher"),
+    (["-m", "hydra.launcher.n_jobs=abc"], "hydra.launcher.n_jobs"),
+    (["-m", "hydra.launcher.n_jobs=0"], "hydra.launcher.n_jobs"),
+    (["-m", "reward.alpha=interval(0,1)"], "reward.alpha"),
+    (["-m", "seed=range(0,0)"], "seed"),
+    (["optuna", "tune.storage=postgresql://nobody@127.0.0.1:1/db"], "tune.storage"),
+    (["foo.bar=1"], "foo.bar"),
 ]
 
 
 @pytest.mark.parametrize("args, key", BAD)
 def test_bad_override_is_one_line_exit_2_and_writes_nothing(tmp_path, args, key):
     out = tmp_path / "results"
+    lead = 1 if "=" not in args[0] else 0
     proc = subprocess.run(
-        [sys.executable, "-m", "mu2e_ablate", *args, f"results_dir={out}"],
+        # results_dir before the case's own overrides (after its command or -m), so a bad
+        # results_dir= among them wins
+        [sys.executable, "-m", "mu2e_ablate", *args[:lead], f"results_dir={out}", *args[lead:]],
         capture_output=True,
         text=True,
         cwd=tmp_path,

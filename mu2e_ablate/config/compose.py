@@ -93,6 +93,8 @@ def explain(err: Exception, overrides: Sequence[str]) -> ConfigError:
         parent, _, leaf = key.rpartition(".")
         expected = _field_types(parent, _compose_without(overrides, key)).get(leaf)
         wanted = f"a value of type {expected}" if expected else "a value of the schema's type"
+        if expected == "int":
+            wanted = "an integer (digits: 1000000, not 1e6)"
         return ConfigError(f"{override} is invalid: accepted {wanted}")
     if isinstance(cause, OmegaConfBaseException):
         detail = str(cause).splitlines()[0]

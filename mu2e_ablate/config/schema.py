@@ -622,7 +622,12 @@ class TrainConfig:
     """Show a progress bar while training."""
 
     def __post_init__(self) -> None:
-        _require(self.timesteps >= 1, "train.timesteps", "an integer >= 1", self.timesteps)
+        _require(
+            1 <= self.timesteps <= 10**9,
+            "train.timesteps",
+            "an integer in [1, 1e9] (write 1e6 as 1000000)",
+            self.timesteps,
+        )
         _require(self.spills >= 1, "train.spills", "an integer >= 1 (B)", self.spills)
         _require(
             self.episode_reuse >= 1, "train.episode_reuse", "an integer >= 1", self.episode_reuse
@@ -699,7 +704,15 @@ class ValidateConfig:
     """Spills of that setting compared (open loop), and run in closed loop with the PID."""
 
     def __post_init__(self) -> None:
-        _require(self.particles >= 1000, "validate.particles", "an integer >= 1000", self.particles)
+        _require(
+            1000 <= self.particles <= 10_000_000,
+            "validate.particles",
+            "an integer in [1000, 1e7]",
+            self.particles,
+        )
+        _require(
+            self.setting_seed >= 0, "validate.setting_seed", "an integer >= 0", self.setting_seed
+        )
         _require(self.episodes >= 1, "validate.episodes", "an integer >= 1", self.episodes)
 
 

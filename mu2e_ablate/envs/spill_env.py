@@ -52,6 +52,13 @@ from mu2e_ablate.sim.seeding import Purpose
 from mu2e_ablate.task.spill_task import SpillTask
 
 
+def _count(value: Any, name: str) -> int:
+    """``value`` as an integer >= 0, refusing what int() would silently change (1.7, True, "3")."""
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 0:
+        raise ConfigError(f"{name}={value!r} is invalid: accepted an integer >= 0")
+    return int(value)
+
+
 def reward_config(reward: str, alpha: float) -> RewardConfig:
     """The reward schema of the env's ``reward`` and ``alpha`` arguments."""
     if reward == "ema":
@@ -77,7 +84,11 @@ class Mu2eSpillEnv(gym.Env):
         purpose: Purpose | int = Purpose.TRAIN,
     ) -> None:
         super().__init__()
-        self.setting_seed = int(setting_seed)
+        self.setting_seed = _count(setting_seed, "setting_seed")
+        if int(purpose) not in {p.value for p in Purpose}:
+            raise ConfigError(
+                f"purpose={purpose!r} is invalid: accepted one of {[p.name for p in Purpose]}"
+            )
         self.purpose = Purpose(purpose)
         sim_cfg = load_sim_config(preset, **(sim_overrides or {}))
         state_cfg: StateConfig = resolve_state(state)
@@ -89,7 +100,7 @@ class Mu2eSpillEnv(gym.Env):
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         super().reset(seed=seed)
         if options and "episode" in options:
-            index = int(options["episode"])
+            index = _count(options["episode"], "options['episode']")
         else:
             index = int(self.np_random.integers(0, 2**31 - 1))
         self.episode = Episode(self.setting_seed, self.purpose, index)
@@ -97,7 +108,19 @@ class Mu2eSpillEnv(gym.Env):
         return obs[0].numpy().astype(np.float32), {"episode": index}
 
     def step(self, action):
-        command = torch.as_tensor(np.asarray(action, dtype=np.float64).reshape(1))
+        try:
+            if action is None:
+                raise TypeError
+            values = np.asarray(action, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise ValueError(
+                f"action={action!r} is invalid: accepted a number or an array of shape (1,)"
+            ) from None
+        if values.size != 1:
+            raise ValueError(
+                f"action of shape {values.shape} is invalid: accepted a number or an array of shape (1,)"
+            )
+        command = torch.as_tensor(values.reshape(1))
         result = self.task.step(command)
         info = {
             "spill_rate": float(result.spill_rate[0]),

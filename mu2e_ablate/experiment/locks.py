@@ -1,46 +1,29 @@
 """Per-run lock, so two sweeps never train the same run at once.
 
-The lock is a file created with O_CREAT | O_EXCL (atomic on POSIX file systems, NFS v3+
-included) holding the owner's host, pid and start time. A lock is stale, and is broken,
-when its owner is on this host and no longer alive, or when it is older than
-``STALE_AFTER_S`` (an owner on another host that died without cleaning up).
+The lock is ``flock(LOCK_EX | LOCK_NB)`` on ``<run dir>/.lock``: taking it is one atomic
+step in the kernel, and the kernel drops it when its owner dies (kill -9 included), so
+there is no "is it stale?" guess and no separate "break it" step for two processes to race
+through. The file holds the owner's host, pid and start time, for the message a second
+process gets. The owner deletes the file when it releases the lock; a process that locked
+a file which was deleted meanwhile (it opened the old one) sees that the path now names
+another file and tries again, so two owners can never hold the lock at once.
+
+On a shared file system the lock needs the file system's own locking: Linux maps flock to
+NFS byte-range locks (NFSv4 and v3 with lockd), whose leases a dead client loses.
 """
 
 from __future__ import annotations
 
+import fcntl
 import json
 import os
 import socket
 import time
 from pathlib import Path
 
-STALE_AFTER_S = 6 * 3600.0
-
 
 class RunLocked(RuntimeError):
     """Another live process holds the run's lock."""
-
-
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
-
-
-def _is_stale(path: Path) -> bool:
-    try:
-        owner = json.loads(path.read_text())
-        host, pid, started = owner["host"], int(owner["pid"]), float(owner["started"])
-    except (OSError, ValueError, KeyError, TypeError):
-        # Unreadable: a writer died between create and write, or it is being written now.
-        return time.time() - path.stat().st_mtime > 60.0
-    if host == socket.gethostname() and not _alive(pid):
-        return True
-    return time.time() - started > STALE_AFTER_S
 
 
 class RunLock:
@@ -48,34 +31,57 @@ class RunLock:
 
     def __init__(self, directory: Path) -> None:
         self.path = Path(directory) / ".lock"
+        self._fd: int | None = None
+
+    @property
+    def owner_tag(self) -> str:
+        """``<host>-<pid>``: names this owner's own temporary files (a partial model, say)."""
+        return f"{socket.gethostname()}-{os.getpid()}"
 
     def acquire(self) -> None:
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        for _ in range(2):
+        for _ in range(100):
+            fd = os.open(self.path, os.O_CREAT | os.O_RDWR, 0o644)
             try:
-                fd = os.open(self.path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
-            except FileExistsError:
-                try:
-                    stale = _is_stale(self.path)
-                except FileNotFoundError:
-                    continue  # released meanwhile: try again
-                if not stale:
-                    raise RunLocked(
-                        f"run {self.path.parent.name} is being trained by another process ({self.path}): "
-                        "let it finish, or delete the lock file if that process is gone"
-                    ) from None
-                self.path.unlink(missing_ok=True)
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                os.close(fd)
+                raise RunLocked(
+                    f"run {self.path.parent.name} is being trained by another process "
+                    f"({self._owner()}): let it finish; the lock ({self.path}) goes when that process ends"
+                ) from None
+            try:
+                same_file = os.fstat(fd).st_ino == os.stat(self.path).st_ino
+            except FileNotFoundError:
+                same_file = False
+            if not same_file:  # its owner released and removed it after we opened it
+                os.close(fd)
                 continue
-            with os.fdopen(fd, "w") as handle:
-                json.dump(
-                    {"host": socket.gethostname(), "pid": os.getpid(), "started": time.time()},
-                    handle,
-                )
+            owner = json.dumps(
+                {"host": socket.gethostname(), "pid": os.getpid(), "started": time.time()}
+            )
+            os.ftruncate(fd, 0)
+            os.pwrite(fd, owner.encode(), 0)
+            self._fd = fd
             return
-        raise RunLocked(f"could not take the lock {self.path}")
+        raise RunLocked(
+            f"could not take the lock {self.path}: it was replaced 100 times while trying"
+        )
+
+    def _owner(self) -> str:
+        try:
+            owner = json.loads(self.path.read_text())
+            return f"pid {owner['pid']} on {owner['host']}"
+        except (OSError, ValueError, KeyError, TypeError):
+            return "owner unknown"
 
     def release(self) -> None:
+        if self._fd is None:
+            return
+        # Remove the file while still holding the lock (see the module docstring), then unlock.
         self.path.unlink(missing_ok=True)
+        os.close(self._fd)
+        self._fd = None
 
     def __enter__(self) -> RunLock:
         self.acquire()

@@ -13,11 +13,14 @@ experiment gets the same id wherever its results go.
 from __future__ import annotations
 
 import json
+import os
+import sys
+import tempfile
 from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
-from mu2e_ablate.config.schema import BpttConfig, RunConfig
+from mu2e_ablate.config.schema import BpttConfig, ConfigError, RunConfig
 from mu2e_ablate.util.atomic import write_text_atomic
 from mu2e_ablate.util.provenance import stable_hash
 
@@ -76,6 +79,30 @@ def group_id(run: RunConfig) -> str:
     return stable_hash(payload, 12)
 
 
+def check_results_dir(path: Path) -> None:
+    """``results_dir`` must be a directory this process can write, or creatable as one:
+    checked before any work (by making and removing a probe directory in its nearest
+    existing ancestor), so a bad one costs one line, not a tuned PID and a traceback.
+
+    Raises:
+        ConfigError: naming the path and what is wrong with it.
+    """
+    probe = Path(path)
+    while not probe.exists() and probe != probe.parent:
+        probe = probe.parent
+    if not probe.is_dir():
+        raise ConfigError(
+            f"results_dir={path} is invalid: {probe} is a file; accepted a directory path"
+        )
+    try:
+        os.rmdir(tempfile.mkdtemp(prefix=".mu2e-probe-", dir=probe))
+    except OSError as err:
+        raise ConfigError(
+            f"results_dir={path} is invalid: cannot create directories in {probe} ({err.strerror}); "
+            "accepted a writable directory"
+        ) from None
+
+
 def run_dir(run: RunConfig) -> Path:
     return Path(run.results_dir) / "runs" / run_id(run)
 
@@ -119,7 +146,15 @@ def done_record(run: RunConfig) -> dict[str, Any] | None:
     path = run_dir(run) / RECORD
     if not path.is_file():
         return None
-    record = read_record(path)
+    try:
+        record = read_record(path)
+    except RecordError as err:
+        # Corrupt or from another version: the run is missing, and training it again
+        # replaces the file (atomically); say so once, in one line.
+        print(
+            f"mu2e-ablate: warning: {err}; the run counts as missing", file=sys.stderr, flush=True
+        )
+        return None
     # A done run needs its model too (figures and evaluation load it): without, it is missing.
     if record["status"] != "done" or not (path.parent / "model.zip").is_file():
         return None

@@ -92,11 +92,11 @@ def execute(cfg: RunConfig) -> dict[str, Any]:
     directory = run_dir(cfg)
     gains = tuned_gains(cfg, show_progress=cfg.train.progress_bar)
     pidr = tuned_pidr(cfg, show_progress=cfg.train.progress_bar)
-    with RunLock(directory):
+    with RunLock(directory) as lock:
         existing = done_record(cfg)  # finished by another process while we waited
         if existing is not None:
             return {**existing, "skipped": True}
-        return _train_evaluate_record(cfg, gains, pidr, ceiling, directory)
+        return _train_evaluate_record(cfg, gains, pidr, ceiling, directory, lock.owner_tag)
 
 
 def _train_evaluate_record(
@@ -105,19 +105,21 @@ def _train_evaluate_record(
     pidr: LinearController,
     ceiling: dict[str, Any] | None,
     directory: Path,
+    owner_tag: str,
 ) -> dict[str, Any]:
     started = utc_now()
-    write_text_atomic(directory / "config.yaml", yaml.safe_dump(asdict(cfg), sort_keys=False))
+    # Named per owner: even two processes that both think they own the run never share it.
+    partial_model = directory / f"model.partial.{owner_tag}.zip"
     try:
+        write_text_atomic(directory / "config.yaml", yaml.safe_dump(asdict(cfg), sort_keys=False))
         result = (
             train_bptt(cfg, gains)
             if isinstance(cfg.algo, BpttConfig)
             else train_agent(cfg, gains, directory)
         )
         write_text_atomic(directory / "curve.csv", _curve_csv(result.curve))
-        tmp_model = directory / "model.partial.zip"
-        result.model.save(tmp_model)
-        tmp_model.replace(directory / "model.zip")
+        result.model.save(partial_model)
+        partial_model.replace(directory / "model.zip")
         seeds, n = [cfg.seed], cfg.eval.episodes
         sim = cfg.sim if cfg.eval.backend == "sim" else replace(cfg.sim, backend=cfg.eval.backend)
         agent = PolicyController(
@@ -132,8 +134,38 @@ def _train_evaluate_record(
         scores = {k: float(v.mean()) for k, v in heldout_sdfs(sim, seeds, n, controllers).items()}
         if not all(math.isfinite(v) for v in scores.values()):
             raise FloatingPointError(f"non-finite SDF: {scores}")
-    except Exception as err:
+        sdf_agent, sdf_pid = scores["agent"], scores["pid"]
+        # A BPTT run is its own structure's ceiling.
+        sdf_ceiling = sdf_agent if ceiling is None else float(ceiling["sdf_agent"])
         record = {
+            **_identity(cfg),
+            "status": "done",
+            "sdf_agent": sdf_agent,
+            "sdf_pid": sdf_pid,
+            "sdf_pidr": scores["pidr"],
+            "sdf_noise": scores["noise"],
+            "sdf_ceiling": sdf_ceiling,
+            "ceiling_run_id": run_id(cfg) if ceiling is None else ceiling["run_id"],
+            "vs_pid": vs_pid(sdf_agent, sdf_pid),
+            "vs_noise": vs_noise(sdf_agent, scores["noise"]),
+            "vs_pidr": vs_pid(sdf_agent, scores["pidr"]),
+            "vs_ceiling": vs_pid(sdf_agent, sdf_ceiling),
+            "headroom": sdf_ceiling - sdf_pid,
+            "headroom_captured": headroom_captured(sdf_agent, sdf_pid, sdf_ceiling),
+            "eval_episodes": n,
+            "eval_backend": sim.backend,
+            "pid_gains": asdict(gains),
+            "timesteps": int(result.model.num_timesteps),
+            "train_seconds": result.train_seconds,
+            "curve_final_sdf": result.curve[-1][1] if result.curve else None,
+            "provenance": provenance(started),
+            "versions": versions(),
+            "created": utc_now(),
+        }
+        write_record(directory, record)
+        return record
+    except Exception as err:
+        failed = {
             **_identity(cfg),
             "status": "failed",
             "error": f"{type(err).__name__}: {err}",
@@ -142,38 +174,13 @@ def _train_evaluate_record(
             "versions": versions(),
             "created": utc_now(),
         }
-        write_record(directory, record)
+        try:
+            write_record(directory, failed)
+        except OSError:  # the disk is full, say: no record, so the run counts as missing
+            pass
         raise RunFailed(f"run {run_id(cfg)} failed: {type(err).__name__}: {err}") from err
-    sdf_agent, sdf_pid = scores["agent"], scores["pid"]
-    # A BPTT run is its own structure's ceiling.
-    sdf_ceiling = sdf_agent if ceiling is None else float(ceiling["sdf_agent"])
-    record = {
-        **_identity(cfg),
-        "status": "done",
-        "sdf_agent": sdf_agent,
-        "sdf_pid": sdf_pid,
-        "sdf_pidr": scores["pidr"],
-        "sdf_noise": scores["noise"],
-        "sdf_ceiling": sdf_ceiling,
-        "ceiling_run_id": run_id(cfg) if ceiling is None else ceiling["run_id"],
-        "vs_pid": vs_pid(sdf_agent, sdf_pid),
-        "vs_noise": vs_noise(sdf_agent, scores["noise"]),
-        "vs_pidr": vs_pid(sdf_agent, scores["pidr"]),
-        "vs_ceiling": vs_pid(sdf_agent, sdf_ceiling),
-        "headroom": sdf_ceiling - sdf_pid,
-        "headroom_captured": headroom_captured(sdf_agent, sdf_pid, sdf_ceiling),
-        "eval_episodes": n,
-        "eval_backend": sim.backend,
-        "pid_gains": asdict(gains),
-        "timesteps": int(result.model.num_timesteps),
-        "train_seconds": result.train_seconds,
-        "curve_final_sdf": result.curve[-1][1] if result.curve else None,
-        "provenance": provenance(started),
-        "versions": versions(),
-        "created": utc_now(),
-    }
-    write_record(directory, record)
-    return record
+    finally:
+        partial_model.unlink(missing_ok=True)
 
 
 def summary_line(record: dict[str, Any]) -> str:

@@ -22,7 +22,7 @@ from hydra.core.override_parser.overrides_parser import OverridesParser
 from mu2e_ablate.config.compose import compose_run
 from mu2e_ablate.config.paths import SWEEPS_DIR
 from mu2e_ablate.config.schema import ConfigError, EvalConfig, RunConfig
-from mu2e_ablate.experiment.records import RECORD, read_record, run_dir, run_id
+from mu2e_ablate.experiment.records import RECORD, check_results_dir, read_record, run_dir, run_id
 from mu2e_ablate.util.progress import progress_bar
 
 DEFAULT_SEEDS = EvalConfig().setting_seeds
@@ -59,12 +59,56 @@ def plan_sweep(args: Sequence[str]) -> SweepPlan:
             continue
         key = override.get_key_element()
         if override.is_sweep_override():
-            axes.append([f"{key}={v}" for v in override.sweep_string_iterator()])
+            try:
+                values = list(override.sweep_string_iterator())
+            except Exception:  # interval(a,b): a range only a sweeper like Optuna can sample
+                raise ConfigError(
+                    f"{override.input_line} cannot be swept by the basic sweeper: accepted a comma "
+                    "list (a=1,2,3), range(start,stop[,step]) or choice(...); use `mu2e-ablate optuna` to search a range"
+                ) from None
+            axes.append([f"{key}={v}" for v in values])
         else:
             axes.append([str(override.input_line)])
     overrides = [list(combo) for combo in itertools.product(*axes)]
+    if not overrides or any(not axis for axis in axes):
+        raise ConfigError(
+            f"the sweep {' '.join(args)} has no runs: accepted non-empty value lists (e.g. seed=0,1)"
+        )
+    check_hydra_overrides(
+        [str(o.input_line) for o in parsed if o.is_hydra_override()], overrides[0]
+    )
     runs = [compose_run(o)[1] for o in overrides]
     return SweepPlan(overrides, runs, list(args))
+
+
+def check_hydra_overrides(hydra_args: Sequence[str], overrides: Sequence[str]) -> None:
+    """Compose Hydra's own config with the ``hydra/...`` and ``hydra.*`` overrides before any
+    work starts (an unknown launcher or a malformed launcher setting, one line); the joblib
+    launcher's ``n_jobs`` must be a positive count or -1 (all cores)."""
+    if not hydra_args:
+        return
+    from hydra import compose, initialize_config_dir
+    from hydra.core.global_hydra import GlobalHydra
+
+    from mu2e_ablate.config.paths import CONF_DIR
+
+    GlobalHydra.instance().clear()
+    try:
+        with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
+            cfg = compose("config", overrides=[*overrides, *hydra_args], return_hydra_config=True)
+    except Exception as err:
+        first = str(err).splitlines()[0] if str(err) else type(err).__name__
+        raise ConfigError(
+            f"{' '.join(hydra_args)} is invalid ({first}): accepted hydra/launcher=joblib, submitit_local, "
+            "submitit_slurm (ray with the [ray] extra) and the hydra.launcher.* settings of that launcher"
+        ) from None
+    finally:
+        GlobalHydra.instance().clear()
+    n_jobs = cfg.hydra.launcher.get("n_jobs") if "launcher" in cfg.hydra else None
+    if n_jobs is not None and not (isinstance(n_jobs, int) and (n_jobs >= 1 or n_jobs == -1)):
+        raise ConfigError(
+            f"hydra.launcher.n_jobs={n_jobs!r} is invalid: accepted an integer >= 1, or -1 (all cores)"
+        )
 
 
 def named_sweep(name: str) -> dict:
@@ -189,6 +233,8 @@ def run_sweep(args: Sequence[str]) -> SweepOutcome:
 
     sweep = with_default_seeds(args)
     plan = plan_sweep(sweep)
+    for results_dir in {r.results_dir for r in plan.runs}:
+        check_results_dir(Path(results_dir))
     ensure_pid_gains(plan)
     before = status_of(plan)
     print(f"sweep: {len(plan.runs)} runs, {len(before.done)} already done", flush=True)

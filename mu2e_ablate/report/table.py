@@ -53,19 +53,27 @@ def row_order() -> tuple[list[str], int]:
 class Records:
     done: list[dict[str, Any]]
     failed: list[dict[str, Any]]
+    corrupt: list[str]
+    """One line per unreadable record (corrupt, or of another version): counted as missing."""
 
 
 def load_records(results_dir: str | Path) -> Records:
-    """All run records under ``results_dir/runs``; a corrupt one raises ``RecordError``."""
+    """All run records under ``results_dir/runs``; an unreadable one is named in ``corrupt``
+    and its run counts as missing."""
     runs = Path(results_dir) / "runs"
     if not runs.is_dir():
         raise RecordError(f"no run records under {runs}: run a sweep first (make table)")
     done: list[dict[str, Any]] = []
     failed: list[dict[str, Any]] = []
+    corrupt: list[str] = []
     for path in sorted(runs.glob(f"*/{RECORD}")):
-        record = read_record(path)
+        try:
+            record = read_record(path)
+        except RecordError as err:
+            corrupt.append(str(err))
+            continue
         (done if record["status"] == "done" else failed).append(record)
-    return Records(done, failed)
+    return Records(done, failed, corrupt)
 
 
 def _flatten(node: Any, prefix: str = "") -> dict[str, Any]:
@@ -155,8 +163,10 @@ def aggregate(records: Records) -> pd.DataFrame:
     for record in records.failed:
         failed_by_group[record.get("group_id", "?")].append(int(record.get("seed", -1)))
     if not groups:
+        unreadable = f"; unreadable: {' | '.join(records.corrupt)}" if records.corrupt else ""
         raise RecordError(
-            f"no done run records to aggregate ({len(records.failed)} failed): rerun the sweep to retry them"
+            f"no done run records to aggregate ({len(records.failed)} failed{unreadable}): "
+            "rerun the sweep to retry them"
         )
     # Name each group by its row label (conf/experiment/<row>.yaml); a group without one
     # by its axes plus the config keys in which it differs from the others.
@@ -363,6 +373,8 @@ def write_tables(results_dir: str | Path) -> pd.DataFrame:
     for _, r in frame.iterrows():
         if r["missing_seeds"]:
             print(f"missing: row {r['row']} seeds {r['missing_seeds']}")
+    for line in records.corrupt:
+        print(f"unreadable (counts as missing): {line}")
     for record in records.failed:
         print(
             f"failed: run {record['run_id']} seed {record.get('seed')}: {record.get('error', '?')}"

@@ -41,6 +41,7 @@ from optuna.trial import TrialState
 
 from mu2e_ablate.config.schema import RunConfig
 from mu2e_ablate.experiment.records import identity_payload
+from mu2e_ablate.studies.errors import StudyError
 from mu2e_ablate.util.atomic import write_text_atomic
 from mu2e_ablate.util.provenance import stable_hash, utc_now, versions
 
@@ -63,21 +64,27 @@ def make_storage(run: RunConfig) -> optuna.storages.BaseStorage:
         directory = tune_dir(run)
         directory.mkdir(parents=True, exist_ok=True)
         url = f"sqlite:///{directory / 'study.db'}"
-    # The retry hook was renamed in Optuna 5 (failed_trial_callback is deprecated there).
+    # Optuna renamed the retry hook (failed_trial_callback -> heartbeat_stale_trial_callback)
+    # and its callback class (RetryFailedTrialCallback -> RetryHeartbeatStaleTrialCallback).
     params = inspect.signature(RDBStorage.__init__).parameters
-    hook: str = (
+    hook = (
         "heartbeat_stale_trial_callback"
         if "heartbeat_stale_trial_callback" in params
         else "failed_trial_callback"
     )
-    retry: dict[str, Any] = {hook: RetryFailedTrialCallback(max_retry=3)}
-    return RDBStorage(
-        url,
-        engine_kwargs={"connect_args": {"timeout": 60}} if url.startswith("sqlite") else None,
-        heartbeat_interval=run.tune.heartbeat_s,
-        grace_period=3 * run.tune.heartbeat_s,
-        **retry,
+    retry_class: Any = getattr(
+        optuna.storages, "RetryHeartbeatStaleTrialCallback", RetryFailedTrialCallback
     )
+    with warnings.catch_warnings():  # the heartbeat is marked experimental; it is what we need
+        warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
+        retry: dict[str, Any] = {hook: retry_class(max_retry=3)}
+        return RDBStorage(
+            url,
+            engine_kwargs={"connect_args": {"timeout": 60}} if url.startswith("sqlite") else None,
+            heartbeat_interval=run.tune.heartbeat_s,
+            grace_period=3 * run.tune.heartbeat_s,
+            **retry,
+        )
 
 
 def study_name(run: RunConfig) -> str:
@@ -263,31 +270,44 @@ def write_study_outputs(run: RunConfig, study: optuna.Study) -> None:
         plt.close(fig)
 
 
+def open_study(run: RunConfig, pruner: optuna.pruners.BasePruner) -> optuna.Study:
+    """Create or load the study; an unreachable, unwritable or corrupt storage raises
+    ``StudyError`` with one line naming it."""
+    where = run.tune.storage or f"sqlite:///{tune_dir(run) / 'study.db'}"
+    try:
+        return optuna.create_study(
+            storage=make_storage(run),
+            study_name=study_name(run),
+            direction="maximize",
+            sampler=optuna.samplers.TPESampler(seed=run.tune.sampler_seed),
+            pruner=pruner,
+            load_if_exists=True,
+        )
+    except Exception as err:  # sqlalchemy, a missing DB driver, OSError, a corrupt file, ...
+        first = (str(err).strip().splitlines() or [type(err).__name__])[0][:300]
+        raise StudyError(
+            f"tune.storage={where} cannot be opened ({type(err).__name__}: {first}); accepted a reachable "
+            "RDB URL (dialect://user@host/db, its driver installed), journal:<writable path>, or empty (SQLite)"
+        ) from None
+
+
 def tune(run: RunConfig, base_overrides: Sequence[str] = ()) -> dict[str, Any]:
     """Add ``tune.n_trials`` trials to the study, then write its outputs; returns best.yaml's content."""
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     t = run.tune
+    pruner: optuna.pruners.BasePruner = {
+        "median": optuna.pruners.MedianPruner(n_startup_trials=3, n_warmup_steps=1),
+        "hyperband": optuna.pruners.HyperbandPruner(min_resource=1, max_resource=t.reports),
+        "none": optuna.pruners.NopPruner(),
+    }[t.pruner if t.target == "agent" else "none"]
+    study = open_study(run, pruner)  # first: a bad storage costs one line, not a tuned PID
     if t.target == "pid":
         from mu2e_ablate.controllers.gains import tuned_gains
 
         tuned_gains(run)  # the gradient-tuned reference, before the study
         objective: Any = PidObjective(run)
-        pruner: optuna.pruners.BasePruner = optuna.pruners.NopPruner()
     else:
         objective = AgentObjective(base_overrides, run)
-        pruner = {
-            "median": optuna.pruners.MedianPruner(n_startup_trials=3, n_warmup_steps=1),
-            "hyperband": optuna.pruners.HyperbandPruner(min_resource=1, max_resource=t.reports),
-            "none": optuna.pruners.NopPruner(),
-        }[t.pruner]
-    study = optuna.create_study(
-        storage=make_storage(run),
-        study_name=study_name(run),
-        direction="maximize",
-        sampler=optuna.samplers.TPESampler(seed=t.sampler_seed),
-        pruner=pruner,
-        load_if_exists=True,
-    )
     callbacks = []
     if t.total_trials > 0:
         callbacks.append(MaxTrialsCallback(t.total_trials, states=(TrialState.COMPLETE,)))

@@ -1,0 +1,241 @@
+"""Faults: racing locks, missing models, corrupt records, full disks, interrupts, bad env input."""
+
+from __future__ import annotations
+
+import errno
+import json
+import multiprocessing as mp
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from budgets import TINY
+
+import mu2e_ablate  # noqa: F401  (registers the env)
+from mu2e_ablate.config.compose import compose_run
+from mu2e_ablate.config.schema import ConfigError
+from mu2e_ablate.experiment.locks import RunLock, RunLocked
+from mu2e_ablate.experiment.records import done_record, run_dir
+
+
+def _race(directory: str, owners: str, barrier, results) -> None:
+    """Take the run lock when the barrier falls; while holding it, count the owners."""
+    barrier.wait()
+    try:
+        with RunLock(Path(directory)):
+            mine = Path(owners) / str(os.getpid())
+            mine.touch()
+            time.sleep(0.3)
+            results.put(len(list(Path(owners).iterdir())))
+            mine.unlink()
+    except RunLocked:
+        results.put(0)
+
+
+@pytest.mark.parametrize("trial", range(5))
+def test_six_processes_racing_on_a_dead_owners_lock_make_one_owner(tmp_path, trial):
+    dead = subprocess.run(
+        [sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True
+    )
+    (tmp_path / ".lock").write_text(
+        json.dumps({"host": "here", "pid": int(dead.stdout), "started": 0})
+    )
+    owners = tmp_path / "owners"
+    owners.mkdir()
+    ctx = mp.get_context("spawn")
+    barrier, results = ctx.Barrier(6), ctx.Queue()
+    procs = [
+        ctx.Process(target=_race, args=(str(tmp_path), str(owners), barrier, results))
+        for _ in range(6)
+    ]
+    for p in procs:
+        p.start()
+    counts = [results.get(timeout=300) for _ in procs]
+    for p in procs:
+        p.join(timeout=300)
+    assert max(counts) == 1  # never two owners at once
+    assert sum(1 for c in counts if c) >= 1  # and the dead owner's lock did not block everyone
+
+
+def _tiny(tmp_path: Path, *extra: str):
+    return compose_run(
+        [
+            f"results_dir={tmp_path}",
+            "experiment=bptt_headline",
+            *TINY,
+            "algo.iterations=1",
+            "algo.spills=2",
+            *extra,
+        ]
+    )[1]
+
+
+def test_a_done_run_without_its_model_is_missing_and_trained_again(tmp_path):
+    from mu2e_ablate.experiment.run import execute
+
+    run = _tiny(tmp_path)
+    first = execute(run)
+    (run_dir(run) / "model.zip").unlink()
+    assert done_record(run) is None
+    again = execute(run)
+    assert not again.get("skipped") and (run_dir(run) / "model.zip").is_file()
+    assert again["sdf_agent"] == first["sdf_agent"]
+
+
+def test_a_corrupt_record_counts_as_missing_and_the_run_replaces_it(tmp_path, capsys):
+    from mu2e_ablate.experiment.run import execute
+
+    run = _tiny(tmp_path)
+    path = run_dir(run) / "record.json"
+    path.parent.mkdir(parents=True)
+    path.write_bytes(os.urandom(256))
+    assert done_record(run) is None
+    assert str(path) in capsys.readouterr().err
+    record = execute(run)
+    assert record["status"] == "done" and json.loads(path.read_text())["run_id"] == record["run_id"]
+
+
+def test_a_full_disk_leaves_no_half_record_no_temp_and_no_lock(tmp_path, monkeypatch):
+    import mu2e_ablate.experiment.records as records
+    from mu2e_ablate.experiment.run import RunFailed, execute
+
+    run = _tiny(tmp_path)
+    real = records.write_text_atomic
+
+    def full(path, text):
+        if Path(path).name == "record.json":
+            real(Path(path).with_name(".probe"), "")  # the temp-file path of a real writer
+            raise OSError(errno.ENOSPC, "No space left on device", str(path))
+        real(path, text)
+
+    monkeypatch.setattr(records, "write_text_atomic", full)
+    with pytest.raises(RunFailed):
+        execute(run)
+    left = sorted(p.name for p in run_dir(run).iterdir())
+    assert "record.json" not in left and ".lock" not in left
+    assert not [n for n in left if n.endswith(".tmp") or "partial" in n]
+    monkeypatch.setattr(records, "write_text_atomic", real)
+    assert execute(run)["status"] == "done"  # the rerun finds nothing in its way
+
+
+def test_a_write_error_is_one_line_exit_2(monkeypatch, capsys):
+    import mu2e_ablate.cli as cli
+
+    def boom(args):
+        raise OSError(errno.ENOSPC, "No space left on device", "/full/record.json")
+
+    monkeypatch.setattr(cli, "dispatch", boom)
+    assert cli.main(["table"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "/full/record.json" in err[0] and "No space left" in err[0]
+
+
+def test_a_failed_figure_write_leaves_no_file(tmp_path, monkeypatch):
+    from matplotlib.figure import Figure
+
+    from mu2e_ablate.report.spills import save_figure
+
+    fig = Figure()
+    fig.subplots().plot([0, 1])
+
+    def broken(self, fname, **kwargs):
+        Path(fname).write_bytes(b"half a png")
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(Figure, "savefig", broken)
+    with pytest.raises(OSError):
+        save_figure(fig, tmp_path / "forest")
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_sigterm_stops_the_sweep_in_one_line_and_its_workers_with_it(tmp_path):
+    args = [
+        sys.executable,
+        "-m",
+        "mu2e_ablate",
+        "-m",
+        "experiment=headline",
+        "seed=0,1,2,3",
+        f"results_dir={tmp_path}",
+        "train.timesteps=2000000",
+        "train.progress_bar=false",
+    ]
+    proc = subprocess.Popen(
+        args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True
+    )
+    deadline = time.time() + 600
+    workers: set[int] = set()
+    while time.time() < deadline and proc.poll() is None and len(workers) < 2:
+        workers = _descendants(proc.pid) - {proc.pid}
+        time.sleep(0.5)
+    assert proc.poll() is None and workers, "the sweep never started its workers"
+    time.sleep(2.0)
+    proc.send_signal(signal.SIGTERM)  # the parent only, as a scheduler's cancel would
+    _, err = proc.communicate(timeout=300)
+    assert proc.returncode == 130
+    assert len([line for line in err.splitlines() if line.startswith("mu2e-ablate:")]) == 1
+    assert "Traceback" not in err
+    deadline = time.time() + 120
+    while time.time() < deadline and any(_alive(pid) for pid in workers):
+        time.sleep(0.5)
+    assert not any(_alive(pid) for pid in workers)
+
+
+def _descendants(pid: int) -> set[int]:
+    out, todo = set(), [pid]
+    while todo:
+        p = todo.pop()
+        out.add(p)
+        for task in Path(f"/proc/{p}/task").glob("*/children"):
+            try:
+                todo += [int(c) for c in task.read_text().split()]
+            except OSError:
+                pass
+    return out
+
+
+def _alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().split()[2]
+    except OSError:
+        return False
+    return state != "Z"
+
+
+@pytest.mark.parametrize("kwargs", [{"setting_seed": -1}, {"setting_seed": 1.7}, {"purpose": 9}])
+def test_the_env_refuses_bad_arguments(kwargs):
+    with pytest.raises(ConfigError, match="accepted"):
+        gym.make("Mu2eSpill-v0", **kwargs)
+
+
+@pytest.mark.parametrize("action", [None, np.zeros(3), "x"])
+def test_the_env_refuses_a_bad_action(action):
+    env = gym.make("Mu2eSpill-v0")
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match="accepted a number or an array of shape"):
+        env.step(action)
+
+
+def test_rerun_after_the_lock_owner_was_killed(tmp_path):
+    script = (
+        "import sys, time; from pathlib import Path; from mu2e_ablate.experiment.locks import RunLock\n"
+        "lock = RunLock(Path(sys.argv[1])); lock.acquire(); print('locked', flush=True); time.sleep(600)\n"
+    )
+    owner = subprocess.Popen(
+        [sys.executable, "-c", script, str(tmp_path)], stdout=subprocess.PIPE, text=True
+    )
+    assert owner.stdout.readline().strip() == "locked"
+    with pytest.raises(RunLocked, match="another process"):
+        RunLock(tmp_path).acquire()
+    owner.kill()
+    owner.wait()
+    with RunLock(tmp_path):  # the kernel dropped the dead owner's lock
+        pass
+    shutil.rmtree(tmp_path, ignore_errors=True)
