@@ -115,7 +115,14 @@ def test_tiny_paper_sweep_writes_16_records_a_table_and_figures(paper_sweep):
     assert len(body) == len(ROWS) and r"\textbf" in body[len(PAPER_ROWS) - 1]
     assert r"\textbf" not in "".join(body[: len(PAPER_ROWS) - 1] + body[len(PAPER_ROWS) :])
     assert tex.count(r"\midrule") == 2  # the rows beyond the paper are set apart
-    for name in ("forest", "learning_curves", "sdf_vs_alpha", "spill_agent", "structure_optimiser"):
+    for name in (
+        "forest",
+        "learning_curves",
+        "sdf_vs_alpha",
+        "spill_agent",
+        "structure_optimiser",
+        "curves_by_row",
+    ):
         assert (paper_sweep / "figures" / f"{name}.png").stat().st_size > 10_000
         assert (paper_sweep / "figures" / f"{name}.pdf").is_file()
 

@@ -38,6 +38,12 @@ class TrainingResult:
     train_seconds: float
 
 
+def curve_episodes(run: RunConfig) -> list[Episode]:
+    """The learning curve's spills: ``train.curve_episodes`` of the curve stream of setting
+    ``run.seed`` (never the held-out evaluation spills)."""
+    return [Episode(run.seed, Purpose.CURVE, i) for i in range(run.train.curve_episodes)]
+
+
 class LearningCurve(BaseCallback):
     """Scores the deterministic policy every ``every`` env-steps on fixed curve spills."""
 
@@ -47,8 +53,7 @@ class LearningCurve(BaseCallback):
         self.every = every
         # The run's own backend: a tracking run's curve is scored on tracked spills too.
         self.model_sim = make_model(run.sim)
-        episodes = [Episode(run.seed, Purpose.CURVE, i) for i in range(run.train.curve_episodes)]
-        self.disturbance = draw_disturbance(run.sim, episodes)
+        self.disturbance = draw_disturbance(run.sim, curve_episodes(run))
         self.resonators = resonator_bank(run.state, run.sim)
         self.points: list[tuple[int, float]] = []
         self._next = 0

@@ -19,7 +19,7 @@ import yaml
 
 from mu2e_ablate.agents.bptt import train_bptt
 from mu2e_ablate.agents.controller import PolicyController
-from mu2e_ablate.agents.training import train_agent
+from mu2e_ablate.agents.training import curve_episodes, train_agent
 from mu2e_ablate.config.presets import load_option
 from mu2e_ablate.config.schema import BpttConfig, RunConfig
 from mu2e_ablate.controllers.gains import tuned_gains, tuned_pidr
@@ -36,7 +36,7 @@ from mu2e_ablate.experiment.records import (
     write_record,
 )
 from mu2e_ablate.task.closed_loop import Controller, unregulated
-from mu2e_ablate.task.evaluate import heldout_sdfs
+from mu2e_ablate.task.evaluate import heldout_sdfs, simulate
 from mu2e_ablate.task.features import resonator_bank
 from mu2e_ablate.task.metrics import headroom_captured, vs_noise, vs_pid
 from mu2e_ablate.util.atomic import write_text_atomic
@@ -132,6 +132,12 @@ def _train_evaluate_record(
             "noise": unregulated,
         }
         scores = {k: float(v.mean()) for k, v in heldout_sdfs(sim, seeds, n, controllers).items()}
+        # The PID on the learning curve's own spills: the curve's reference level.
+        curve_pid = float(
+            simulate(cfg.sim, curve_episodes(cfg), PidController(gains))
+            .sdf(cfg.sim.fill_bins)
+            .mean()
+        )
         if not all(math.isfinite(v) for v in scores.values()):
             raise FloatingPointError(f"non-finite SDF: {scores}")
         sdf_agent, sdf_pid = scores["agent"], scores["pid"]
@@ -158,6 +164,7 @@ def _train_evaluate_record(
             "timesteps": int(result.model.num_timesteps),
             "train_seconds": result.train_seconds,
             "curve_final_sdf": result.curve[-1][1] if result.curve else None,
+            "curve_pid_sdf": curve_pid,
             "provenance": provenance(started),
             "versions": versions(),
             "created": utc_now(),

@@ -14,6 +14,7 @@ import matplotlib
 import numpy as np
 import pandas as pd
 from matplotlib.figure import Figure
+from scipy import stats
 
 from mu2e_ablate.report.spills import COLOURS, plot_spills, save_figure
 from mu2e_ablate.report.table import aggregate, load_records
@@ -70,6 +71,62 @@ def learning_curves(results_dir: Path, records: list[dict], path: Path) -> list[
     ax.set_ylabel("eval SDF (curve spills)")
     ax.set_title("Headline agent: learning curves (dashed: tuned PID, held-out spills)")
     ax.legend(fontsize=7, ncol=3, frameon=False)
+    fig.tight_layout()
+    return save_figure(fig, path)
+
+
+def curve_band(values: np.ndarray) -> tuple[float, float, float]:
+    """Mean over seeds and its 95 % bootstrap band (percentile, 999 resamples, fixed rng)."""
+    if values.size < 2 or np.allclose(values, values[0]):
+        return float(values.mean()), float(values.mean()), float(values.mean())
+    res = stats.bootstrap(
+        (values,), np.mean, n_resamples=999, method="percentile", rng=np.random.default_rng(0)
+    )
+    return (
+        float(values.mean()),
+        float(res.confidence_interval.low),
+        float(res.confidence_interval.high),
+    )
+
+
+def curves_by_row(
+    results_dir: Path, frame: pd.DataFrame, records: list[dict], path: Path
+) -> list[Path] | None:
+    """Every row's learning curve relative to its seed's PID on the same curve spills [%]:
+    the mean over seeds with a 95 % bootstrap band, one panel per row."""
+    by_group: dict[str, list[pd.Series]] = {}
+    for record in records:
+        curve_path = results_dir / "runs" / record["run_id"] / "curve.csv"
+        reference = record.get("curve_pid_sdf") or record["sdf_pid"]
+        if curve_path.is_file():
+            curve = pd.read_csv(curve_path).set_index("timesteps")["eval_sdf"]
+            by_group.setdefault(record["group_id"], []).append(
+                100.0 * (curve - reference) / reference
+            )
+    rows = [(r["row"], r["group_id"]) for _, r in frame.iterrows() if r["group_id"] in by_group]
+    if not rows:
+        return None
+    cols = min(4, len(rows))
+    nrows = -(-len(rows) // cols)
+    fig = Figure(figsize=(3.0 * cols, 2.3 * nrows + 0.6))
+    axes = np.atleast_1d(fig.subplots(nrows, cols, squeeze=False, sharey=True)).ravel()
+    for ax, (name, gid) in zip(axes, rows):
+        table = pd.concat(by_group[gid], axis=1).dropna()  # steps every seed has
+        band = np.array([curve_band(table.loc[step].to_numpy()) for step in table.index])
+        steps = table.index.to_numpy() / 1e3
+        ax.fill_between(steps, band[:, 1], band[:, 2], color="tab:blue", alpha=0.25, lw=0)
+        ax.plot(steps, band[:, 0], color="tab:blue", lw=1.2)
+        ax.axhline(0.0, color="k", lw=0.6, ls=":")
+        ax.set_title(f"{name} (n={table.shape[1]})", fontsize=8)
+        ax.tick_params(labelsize=7)
+    for ax in axes[len(rows) :]:
+        ax.set_visible(False)
+    fig.supxlabel("training env-steps [thousands]", fontsize=8)
+    fig.supylabel("curve SDF vs PID [%]", fontsize=8)
+    fig.suptitle(
+        "Learning curves relative to the PID on the same spills: mean over seeds, 95 % bootstrap band",
+        fontsize=9,
+    )
     fig.tight_layout()
     return save_figure(fig, path)
 
@@ -193,6 +250,7 @@ def write_figures(results_dir: str | Path) -> list[Path]:
     alpha = sdf_vs_alpha(frame, out / "sdf_vs_alpha")
     written += alpha or []
     written += structure_by_optimiser(records.done, out / "structure_optimiser") or []
+    written += curves_by_row(results_dir, frame, records.done, out / "curves_by_row") or []
     first = min(recs, key=lambda r: r["seed"])
     written += spill_agent(results_dir, first, out / "spill_agent")
     print(
