@@ -88,14 +88,24 @@ def worker(tmp_path: Path, *extra: str) -> subprocess.Popen:
 
 
 @pytest.mark.slow
-def test_two_workers_on_one_storage_finish_n_trials_without_duplicates(tmp_path):
-    _, run = compose_run([f"results_dir={tmp_path}", *FAST])
+@pytest.mark.parametrize("engine", ["sqlite", "postgresql"])
+def test_two_workers_on_one_storage_finish_n_trials_without_duplicates(tmp_path, engine, request):
+    storage = (
+        [] if engine == "sqlite" else [f"tune.storage={request.getfixturevalue('postgres_url')}"]
+    )
+    _, run = compose_run([f"results_dir={tmp_path}", *FAST, *storage])
     tune(
-        compose_run([f"results_dir={tmp_path}", *FAST, "tune.n_trials=1"])[1]
+        compose_run([f"results_dir={tmp_path}", *FAST, *storage, "tune.n_trials=1"])[1]
     )  # create study, tune gradient PID
     n = 24
     procs = [
-        worker(tmp_path, f"tune.n_trials={n}", f"tune.total_trials={n}", f"tune.sampler_seed={i}")
+        worker(
+            tmp_path,
+            *storage,
+            f"tune.n_trials={n}",
+            f"tune.total_trials={n}",
+            f"tune.sampler_seed={i}",
+        )
         for i in (1, 2)
     ]
     for p in procs:
@@ -109,9 +119,22 @@ def test_two_workers_on_one_storage_finish_n_trials_without_duplicates(tmp_path)
     assert states(study).get(TrialState.RUNNING, 0) == 0
 
 
+@pytest.fixture(scope="module")
+def postgres_url():
+    from engines import postgres_server
+
+    with postgres_server() as url:
+        yield url
+
+
 @pytest.mark.slow
-def test_kill_9_of_a_worker_leaves_a_failed_or_retried_trial_and_the_study_reaches_n(tmp_path):
+@pytest.mark.parametrize("engine", ["sqlite", "postgresql"])
+def test_kill_9_of_a_worker_leaves_a_failed_or_retried_trial_and_the_study_reaches_n(
+    tmp_path, engine, request
+):
     slow = ["tune.pid_episodes=24", "tune.heartbeat_s=1"]
+    if engine == "postgresql":  # a real server, shared by the two workers over loopback
+        slow.append(f"tune.storage={request.getfixturevalue('postgres_url')}")
     _, run = compose_run([f"results_dir={tmp_path}", *FAST, *slow])
     tune(compose_run([f"results_dir={tmp_path}", *FAST, *slow, "tune.n_trials=1"])[1])
     study = load(run)
