@@ -89,6 +89,23 @@ def curve_band(values: np.ndarray) -> tuple[float, float, float]:
     )
 
 
+def _curve_pid_sdf(record: dict) -> float:
+    """The run's PID on its learning-curve spills, for records that predate ``curve_pid_sdf``."""
+    from mu2e_ablate.config.schema import SimConfig
+    from mu2e_ablate.controllers.pid import PidController, PidGains
+    from mu2e_ablate.sim import Episode
+    from mu2e_ablate.sim.seeding import Purpose
+    from mu2e_ablate.task.evaluate import simulate
+
+    sim = SimConfig(**record["config"]["sim"])
+    episodes = [
+        Episode(record["seed"], Purpose.CURVE, i)
+        for i in range(record["config"]["train"]["curve_episodes"])
+    ]
+    trace = simulate(sim, episodes, PidController(PidGains(**record["pid_gains"])))
+    return float(trace.sdf(sim.fill_bins).mean())
+
+
 def curves_by_row(
     results_dir: Path, frame: pd.DataFrame, records: list[dict], path: Path
 ) -> list[Path] | None:
@@ -97,7 +114,7 @@ def curves_by_row(
     by_group: dict[str, list[pd.Series]] = {}
     for record in records:
         curve_path = results_dir / "runs" / record["run_id"] / "curve.csv"
-        reference = record.get("curve_pid_sdf") or record["sdf_pid"]
+        reference = record.get("curve_pid_sdf") or _curve_pid_sdf(record)
         if curve_path.is_file():
             curve = pd.read_csv(curve_path).set_index("timesteps")["eval_sdf"]
             by_group.setdefault(record["group_id"], []).append(
@@ -199,7 +216,7 @@ def structure_by_optimiser(records: list[dict], path: Path) -> list[Path] | None
         return None
     fig = Figure(figsize=(8.5, 4.4))
     ax = fig.subplots()
-    ticks, labels, x = [], [], 0.0
+    ticks, labels, x, lowest = [], [], 0.0, 1.0
     for s, (structure, rows) in enumerate(STRUCTURES.items()):
         present = [by_row.get(row, {}) for row in rows.values()]
         seeds = {seed: rec for recs in present for seed, rec in recs.items()}
@@ -211,6 +228,7 @@ def structure_by_optimiser(records: list[dict], path: Path) -> list[Path] | None
         ]
         for name, kind, values in columns:
             if values:
+                lowest = min(lowest, *values)
                 ax.bar(
                     x, float(np.mean(values)), width=0.7, color=OPTIMISER_COLOURS[kind], alpha=0.35
                 )
@@ -231,7 +249,7 @@ def structure_by_optimiser(records: list[dict], path: Path) -> list[Path] | None
         x += 0.8
     ax.set_xticks(ticks, labels, fontsize=8)
     ax.set_ylabel("held-out SDF (per seed: points; mean: bar)")
-    ax.set_ylim(0.5, 1.0)
+    ax.set_ylim(max(0.0, min(0.5, lowest - 0.03)), 1.0)  # every seed's point in view
     ax.set_title("Actor structure x optimiser", pad=16)
     fig.tight_layout()
     return save_figure(fig, path)
