@@ -1,0 +1,46 @@
+"""Launchers beyond joblib, on this machine: Hydra's Ray launcher on a local Ray cluster."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from budgets import TINY
+from engines import _missing
+
+
+def _records(results: Path) -> dict[str, dict]:
+    out = {}
+    for path in results.glob("runs/*/record.json"):
+        record = json.loads(path.read_text())
+        out[record["run_id"]] = record
+    return out
+
+
+def _sweep(results: Path, *extra: str) -> subprocess.CompletedProcess:
+    args = [sys.executable, "-m", "mu2e_ablate", "-m", "experiment=headline,resonator", "seed=0,1",
+            f"results_dir={results}", *TINY, *extra]
+    return subprocess.run(args, capture_output=True, text=True, timeout=1500,
+                          env={**os.environ, "PYTHONWARNINGS": "ignore"})
+
+
+@pytest.mark.slow
+def test_ray_launcher_gives_the_joblib_launchers_results(tmp_path):
+    if importlib.util.find_spec("hydra_plugins.hydra_ray_launcher") is None:
+        _missing("hydra-ray-launcher (the [ray] extra)")
+    joblib = _sweep(tmp_path / "joblib")
+    assert joblib.returncode == 0, joblib.stderr[-3000:]
+    # A local Ray cluster of 2 CPUs, started by the launcher itself (no dashboard: faster).
+    ray = _sweep(tmp_path / "ray", "hydra/launcher=ray", "+hydra.launcher.ray.init.num_cpus=2",
+                 "+hydra.launcher.ray.init.include_dashboard=false")
+    assert ray.returncode == 0, ray.stderr[-3000:]
+    a, b = _records(tmp_path / "joblib"), _records(tmp_path / "ray")
+    assert set(a) == set(b) and len(a) == 2 * 2 + 2 * 2  # 2 rows x 2 seeds + their 2 x 2 ceilings
+    for run_id, record in a.items():
+        for key in ("sdf_agent", "sdf_pid", "sdf_pidr", "sdf_ceiling"):
+            assert b[run_id][key] == record[key], (run_id, key)
