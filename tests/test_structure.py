@@ -216,3 +216,14 @@ def test_help_lists_commands_and_groups():
         "exit codes",
     ):
         assert word in proc.stdout
+
+
+def test_baseline_band_shares_reproduce_the_calibration():
+    from mu2e_ablate.report.baseline import band_shares
+
+    normal = band_shares(compose_run(["eval.episodes=8"])[1])
+    bad = band_shares(compose_run(["eval.episodes=8", "sim=pathological"])[1])
+    assert abs(normal["variance_share"].sum() - 1.0) < 1e-9
+    # the reference spills: normal 0.66 below 100 Hz, pathological 0.21 (shared/data README)
+    assert abs(normal["variance_share"].iloc[0] - 0.66) < 0.05
+    assert abs(bad["variance_share"].iloc[0] - 0.21) < 0.05

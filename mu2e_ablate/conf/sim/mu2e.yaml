@@ -1,8 +1,9 @@
 # Reduced resonant-extraction model, calibrated so the unregulated spill over setting
-# seeds 0..8 has a median SDF near 0.6 and the spill variance by frequency band matches
-# the "normal" Mu2e reference spill (<100 Hz 0.64 vs 0.66, 100-200 Hz 0.12, 200-500 Hz
-# 0.13, 500-1000 Hz 0.08 vs 0.07, >1 kHz 0.02 vs 0.03).
-# Units and meaning of every key: mu2e_ablate/config.py, class SimConfig.
+# seeds 0..8 has a median SDF near 0.6 and its variance by frequency band matches the
+# "normal" Mu2e reference spill (reference: <100 Hz 0.66, 100-200 Hz 0.12, 200-500 Hz
+# 0.13, 500-1000 Hz 0.07, >1 kHz 0.03). `make baseline` prints this preset's shares and
+# writes them to results/tables/band_shares.csv.
+# Units and meaning of every key: mu2e_ablate/config/schema.py, class SimConfig.
 name: mu2e
 backend: reduced
 n_steps: 430                  # control steps per spill (43 ms)
