@@ -23,10 +23,24 @@ def _records(results: Path) -> dict[str, dict]:
 
 
 def _sweep(results: Path, *extra: str) -> subprocess.CompletedProcess:
-    args = [sys.executable, "-m", "mu2e_ablate", "-m", "experiment=headline,resonator", "seed=0,1",
-            f"results_dir={results}", *TINY, *extra]
-    return subprocess.run(args, capture_output=True, text=True, timeout=1500,
-                          env={**os.environ, "PYTHONWARNINGS": "ignore"})
+    args = [
+        sys.executable,
+        "-m",
+        "mu2e_ablate",
+        "-m",
+        "experiment=headline,resonator",
+        "seed=0,1",
+        f"results_dir={results}",
+        *TINY,
+        *extra,
+    ]
+    return subprocess.run(
+        args,
+        capture_output=True,
+        text=True,
+        timeout=1500,
+        env={**os.environ, "PYTHONWARNINGS": "ignore"},
+    )
 
 
 @pytest.mark.slow
@@ -36,8 +50,12 @@ def test_ray_launcher_gives_the_joblib_launchers_results(tmp_path):
     joblib = _sweep(tmp_path / "joblib")
     assert joblib.returncode == 0, joblib.stderr[-3000:]
     # A local Ray cluster of 2 CPUs, started by the launcher itself (no dashboard: faster).
-    ray = _sweep(tmp_path / "ray", "hydra/launcher=ray", "+hydra.launcher.ray.init.num_cpus=2",
-                 "+hydra.launcher.ray.init.include_dashboard=false")
+    ray = _sweep(
+        tmp_path / "ray",
+        "hydra/launcher=ray",
+        "+hydra.launcher.ray.init.num_cpus=2",
+        "+hydra.launcher.ray.init.include_dashboard=false",
+    )
     assert ray.returncode == 0, ray.stderr[-3000:]
     a, b = _records(tmp_path / "joblib"), _records(tmp_path / "ray")
     assert set(a) == set(b) and len(a) == 2 * 2 + 2 * 2  # 2 rows x 2 seeds + their 2 x 2 ceilings

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import datetime
 import os
 import signal
 import subprocess
@@ -132,7 +133,9 @@ def postgres_url():
 def test_kill_9_of_a_worker_leaves_a_failed_or_retried_trial_and_the_study_reaches_n(
     tmp_path, engine, request
 ):
-    slow = ["tune.pid_episodes=24", "tune.heartbeat_s=1"]
+    # Trials of ~0.6 s: long enough that the killed one has surely recorded a heartbeat
+    # (Optuna never marks stale a trial killed before its first beat: it would stay RUNNING).
+    slow = ["tune.pid_episodes=800", "tune.heartbeat_s=1"]
     if engine == "postgresql":  # a real server, shared by the two workers over loopback
         slow.append(f"tune.storage={request.getfixturevalue('postgres_url')}")
     _, run = compose_run([f"results_dir={tmp_path}", *FAST, *slow])
@@ -140,11 +143,16 @@ def test_kill_9_of_a_worker_leaves_a_failed_or_retried_trial_and_the_study_reach
     study = load(run)
     first = worker(tmp_path, *slow, "tune.n_trials=100")
     deadline = time.time() + 300
-    while time.time() < deadline:
-        if len(study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,))) >= 3:
+    while time.time() < deadline:  # kill mid-trial, once that trial has run for 0.3 s
+        trials = study.get_trials(deepcopy=False)
+        complete = sum(1 for tr in trials if tr.state == TrialState.COMPLETE)
+        running = [
+            tr for tr in trials if tr.state == TrialState.RUNNING and tr.datetime_start is not None
+        ]
+        now = datetime.datetime.now()
+        if complete >= 3 and any((now - tr.datetime_start).total_seconds() > 0.3 for tr in running):
             break
         time.sleep(0.05)
-    time.sleep(0.2)
     os.killpg(first.pid, signal.SIGKILL)
     first.wait()
     # A trial is stale once its heartbeat is older than the grace period (3 heartbeats).
