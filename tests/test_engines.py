@@ -62,3 +62,40 @@ def test_ray_launcher_gives_the_joblib_launchers_results(tmp_path):
     for run_id, record in a.items():
         for key in ("sdf_agent", "sdf_pid", "sdf_pidr", "sdf_ceiling"):
             assert b[run_id][key] == record[key], (run_id, key)
+
+
+@pytest.mark.slow
+def test_submitit_slurm_launcher_on_a_single_node_cluster(tmp_path):
+    from engines import slurm_cluster
+
+    with slurm_cluster() as env:
+        args = [
+            sys.executable,
+            "-m",
+            "mu2e_ablate",
+            "-m",
+            "experiment=headline",
+            "seed=0,1",
+            "hydra/launcher=submitit_slurm",
+            "hydra.launcher.partition=test",
+            "hydra.launcher.cpus_per_task=1",
+            "hydra.launcher.timeout_min=30",
+            f"results_dir={tmp_path}",
+            *TINY,
+        ]
+        proc = subprocess.run(
+            args,
+            capture_output=True,
+            text=True,
+            timeout=1500,
+            env={**os.environ, **env, "PYTHONWARNINGS": "ignore"},
+        )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    records = _records(tmp_path)
+    assert sorted(r["row"] for r in records.values()) == [
+        "ceiling",
+        "ceiling",
+        "headline",
+        "headline",
+    ]
+    assert all(r["status"] == "done" for r in records.values())
