@@ -34,13 +34,10 @@ def _sweep(results: Path, *extra: str) -> subprocess.CompletedProcess:
         *TINY,
         *extra,
     ]
-    return subprocess.run(
-        args,
-        capture_output=True,
-        text=True,
-        timeout=1500,
-        env={**os.environ, "PYTHONWARNINGS": "ignore"},
-    )
+    # Ray runs its workers at niceness 15 by default: on a busy machine they would get a
+    # sliver of the CPU beside other jobs; 0 gives them the share any process gets.
+    env = {**os.environ, "PYTHONWARNINGS": "ignore", "RAY_worker_niceness": "0"}
+    return subprocess.run(args, capture_output=True, text=True, timeout=1500, env=env)
 
 
 @pytest.mark.slow
