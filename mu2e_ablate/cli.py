@@ -199,10 +199,9 @@ def dispatch(args: list[str]) -> int:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of ``mu2e-ablate`` and ``python -m mu2e_ablate``; returns the exit code."""
-    import torch
+    from mu2e_ablate.util.process import configure_process
 
-    # One torch thread per process: parallel jobs share the cores without oversubscription.
-    torch.set_num_threads(1)
+    configure_process()
     args = list(sys.argv[1:] if argv is None else argv)
     from mu2e_ablate.experiment.run import RunFailed
 

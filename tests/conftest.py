@@ -1,13 +1,13 @@
-"""Shared fixtures: one torch thread per test process, small configs."""
+"""Shared fixtures: the process settings of every entry point, small configs."""
 
 from __future__ import annotations
 
 import pytest
-import torch
 
 from mu2e_ablate.config.presets import load_sim_config
+from mu2e_ablate.util.process import configure_process
 
-torch.set_num_threads(1)
+configure_process()  # as every entry point of the project does
 
 
 @pytest.fixture(scope="session")

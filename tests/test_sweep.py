@@ -239,3 +239,36 @@ def test_run_lock_excludes_a_second_owner_and_breaks_a_stale_lock(tmp_path):
     with RunLock(tmp_path):  # the owner is gone: the lock is stale and taken over
         assert json.loads((tmp_path / ".lock").read_text())["pid"] == os.getpid()
     assert not (tmp_path / ".lock").exists()
+
+
+def test_the_paper_tables_ceilings_are_two_launches_whose_product_is_exactly_them(tmp_path):
+    from mu2e_ablate.experiment.records import CEILING_ROW, run_id
+    from mu2e_ablate.experiment.run import ceiling_config
+    from mu2e_ablate.experiment.sweep import (
+        ceiling_launches,
+        merge_experiments,
+        named_sweep,
+        plan_sweep,
+        sweep_args,
+    )
+
+    plan = plan_sweep(
+        sweep_args(named_sweep("paper_table"), ["seed=0,1", f"results_dir={tmp_path}"])
+    )
+    # two launches, not one per actor structure: the bptt rows (labelled as their rows),
+    # then the other structures' ceilings (labelled as ceilings)
+    rows, ceilings = ceiling_launches(plan)
+    assert rows[0] == "experiment=bptt_headline,bptt_resonator" and "seed=0,1" in rows
+    assert ceilings[0] == "experiment=nn,no_act,cd_over1" and f"row={CEILING_ROW}" in ceilings
+    wanted = {run_id(r) for r in plan.runs if r.algo.name == "bptt"} | {
+        run_id(ceiling_config(r)) for r in plan.runs if r.algo.name != "bptt"
+    }
+    launched = [r for launch in (rows, ceilings) for r in plan_sweep(launch).runs]
+    assert sorted(run_id(r) for r in launched) == sorted(wanted)  # each ceiling once
+    assert all(r.algo.name == "bptt" for r in launched)
+    # launches that differ in more than the experiment stay apart
+    apart = [["experiment=a", "sim=mu2e", "seed=0"], ["experiment=b", "sim=pathological", "seed=0"]]
+    assert merge_experiments(apart) == apart
+    assert merge_experiments(
+        [["experiment=a", "x=1", "seed=0"], ["experiment=b", "x=1", "seed=0"]]
+    ) == [["experiment=a,b", "x=1", "seed=0"]]

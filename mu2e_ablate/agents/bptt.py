@@ -21,7 +21,7 @@ from stable_baselines3 import PPO
 from stable_baselines3.common.policies import ActorCriticPolicy
 
 from mu2e_ablate.agents.build import policy_spec
-from mu2e_ablate.agents.controller import PolicyController
+from mu2e_ablate.agents.controller import DifferentiableActor
 from mu2e_ablate.agents.training import LearningCurve, TrainingResult, make_training_env
 from mu2e_ablate.config.schema import BpttConfig, MlpPolicy, RunConfig
 from mu2e_ablate.controllers.pid import PidGains
@@ -30,19 +30,6 @@ from mu2e_ablate.sim import Episode, ReducedSpillModel, draw_disturbance
 from mu2e_ablate.sim.seeding import Purpose
 from mu2e_ablate.task import features as feat
 from mu2e_ablate.util.progress import progress_bar
-
-
-class DifferentiableActor(PolicyController):
-    """The policy's deterministic action with gradients (``PolicyController`` has none)."""
-
-    def __call__(self, state: feat.FeatureState) -> torch.Tensor:
-        obs = feat.feature_vector(state, self.feature_names).to(torch.float32)
-        policy = self.policy
-        assert isinstance(policy, ActorCriticPolicy)
-        # The mean action, as the distribution's mode() gives it, without building the
-        # distribution every step (PPO's features extractor is a flatten of these features).
-        latent = policy.mlp_extractor.forward_actor(obs)
-        return policy.action_net(latent).reshape(-1).to(state.error.dtype)
 
 
 def actor_parameters(policy: ActorCriticPolicy) -> list[torch.nn.Parameter]:

@@ -5,14 +5,30 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import torch
-from stable_baselines3.common.policies import BasePolicy
+from stable_baselines3.common.policies import ActorCriticPolicy, BasePolicy
 
 from mu2e_ablate.task import features as feat
 from mu2e_ablate.task.spill_task import NonFiniteError
 
 
+def deterministic_action(policy: BasePolicy, obs: torch.Tensor) -> torch.Tensor:
+    """The policy's deterministic action on observations ``obs`` (B, n), shape (B, 1).
+
+    For PPO's ``ActorCriticPolicy`` this is the mean action, computed the way
+    ``get_distribution`` does but without building the Gaussian: its mode *is* that mean
+    (with gSDE too), so the values are the same as ``_predict(obs, deterministic=True)``,
+    and a learning curve or an evaluation no longer pays for a distribution (and its
+    argument checks) at every step. Gradients flow (BPTT uses this). Other policies
+    (SAC's squashed actor) go through ``_predict``.
+    """
+    if isinstance(policy, ActorCriticPolicy):
+        features = BasePolicy.extract_features(policy, obs, policy.pi_features_extractor)
+        return policy.action_net(policy.mlp_extractor.forward_actor(features))
+    return policy._predict(obs, deterministic=True)
+
+
 class PolicyController:
-    """Deterministic action of ``policy`` on the scaled features ``feature_names``."""
+    """Deterministic action of ``policy`` on the scaled features ``feature_names`` (no gradients)."""
 
     def __init__(
         self,
@@ -25,12 +41,23 @@ class PolicyController:
         self.resonators = resonators
         """The resonators behind a ``Res`` feature (the closed loop builds the feature state with them)."""
 
+    def observation(self, state: feat.FeatureState) -> torch.Tensor:
+        """The policy's input: the scaled features as float32, shape (B, n)."""
+        return feat.feature_vector(state, self.feature_names).to(torch.float32)
+
     @torch.no_grad()
     def __call__(self, state: feat.FeatureState) -> torch.Tensor:
-        obs = feat.feature_vector(state, self.feature_names).to(torch.float32)
+        obs = self.observation(state)
         if not bool(torch.isfinite(obs).all()):
             raise NonFiniteError(
                 f"non-finite observation at step {state.step}: {obs[~torch.isfinite(obs)][:3].tolist()}"
             )
-        action = self.policy._predict(obs, deterministic=True)
+        return deterministic_action(self.policy, obs).reshape(-1).to(state.error.dtype)
+
+
+class DifferentiableActor(PolicyController):
+    """The policy's deterministic action with gradients, for BPTT (``PolicyController`` has none)."""
+
+    def __call__(self, state: feat.FeatureState) -> torch.Tensor:
+        action = deterministic_action(self.policy, self.observation(state))
         return action.reshape(-1).to(state.error.dtype)

@@ -7,7 +7,6 @@ from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 
 import hydra
-import torch
 from hydra.core.hydra_config import HydraConfig
 from hydra.types import RunMode
 from omegaconf import DictConfig
@@ -16,6 +15,7 @@ from mu2e_ablate.config.paths import CONF_DIR
 from mu2e_ablate.config.schema import register_configs, to_run_config
 from mu2e_ablate.experiment.locks import RunLocked
 from mu2e_ablate.experiment.run import RunFailed, run
+from mu2e_ablate.util.process import configure_process
 
 register_configs()
 
@@ -23,8 +23,8 @@ register_configs()
 @hydra.main(config_path=str(CONF_DIR), config_name="config", version_base="1.3")
 def app(cfg: DictConfig) -> float:
     """Run one configured job; returns the metric a sweeper would optimise."""
-    # A job is an entry point of its own (a joblib or SLURM worker process): one torch thread.
-    torch.set_num_threads(1)
+    # A job is an entry point of its own (a joblib, SLURM or Ray worker process).
+    configure_process()
     try:
         return run(to_run_config(cfg))
     except (RunFailed, RunLocked) as err:

@@ -301,7 +301,38 @@ def ceiling_launches(plan: SweepPlan) -> list[list[str]]:
         groups.setdefault(key, []).extend(
             o.removeprefix("seed=") for o in overrides if o.startswith("seed=")
         )
-    return [[*key, "seed=" + ",".join(seeds)] for key, seeds in groups.items()]
+    return merge_experiments([[*key, "seed=" + ",".join(seeds)] for key, seeds in groups.items()])
+
+
+def merge_experiments(launches: list[list[str]]) -> list[list[str]]:
+    """Join launches that differ only in their ``experiment=`` into one (``experiment=a,b``).
+
+    Each launch ends with a tail where one worker waits for the last job and starts a pool
+    of workers that import torch anew; the ceilings of a table are one launch per actor
+    structure, so joining them keeps every core busy until the last ceiling. The product of
+    the joined launch is exactly the union of the launches it replaces.
+    """
+    merged: dict[tuple[str, ...], list[str]] = {}  # the launch with experiment=* -> experiments
+    out: list[list[str]] = []
+    for launch in launches:
+        names = [o for o in launch if o.startswith("experiment=")]
+        if len(names) != 1 or "," in names[0]:
+            out.append(launch)
+            continue
+        template = tuple("experiment=*" if o == names[0] else o for o in launch)
+        if template not in merged:
+            merged[template] = []
+            out.append(list(template))  # placeholder, filled in below (keeps the order)
+        merged[template].append(names[0].removeprefix("experiment="))
+    return [
+        [
+            f"experiment={','.join(merged[tuple(launch)])}" if o == "experiment=*" else o
+            for o in launch
+        ]
+        if tuple(launch) in merged
+        else launch
+        for launch in out
+    ]
 
 
 def named_sweep_command(name: str, extra: Sequence[str]) -> int:
@@ -334,6 +365,7 @@ def named_sweep_command(name: str, extra: Sequence[str]) -> int:
 
 __all__ = [
     "SweepOutcome",
+    "merge_experiments",
     "named_sweep_command",
     "run_sweep",
     "SweepMonitor",

@@ -59,6 +59,9 @@ class SpillState:
         pending: commands issued but not yet applied, oldest first, shape (B, L).
         arrivals: flux already extracted that will reach the monitor in the current and
             the next K-1 bins, shape (B, K) [fraction of the beam].
+        uncontrolled_tune: the ramp plus the batch's ripple, delta_ramp + delta_ripple at
+            every sub-step sample, shape (B, n_steps * substeps + 1) [tune]: the same for
+            the whole spill, added once at the start instead of at every step.
     """
 
     step: int
@@ -66,6 +69,7 @@ class SpillState:
     screened_command: torch.Tensor
     pending: torch.Tensor
     arrivals: torch.Tensor
+    uncontrolled_tune: torch.Tensor
 
 
 def _transit_weights(cfg: SimConfig) -> torch.Tensor:
@@ -122,11 +126,11 @@ class ReducedSpillModel:
     def initial_state(self, disturbance: Disturbance) -> SpillState:
         """Spill start: the triangle already at its size for the tune at t = 0, nothing in transit."""
         batch = disturbance.batch_size
-        tune0 = self.ramp_tune[0] + disturbance.tune[:, 0].to(self.device, self.dtype)
+        uncontrolled = self.ramp_tune + disturbance.tune.to(self.device, self.dtype)
         zeros = torch.zeros(batch, device=self.device, dtype=self.dtype)
         return SpillState(
             step=0,
-            extracted=self._extracted_in(tune0),
+            extracted=self._extracted_in(uncontrolled[:, 0]),
             screened_command=zeros,
             pending=torch.zeros(
                 batch, self.cfg.latency_steps, device=self.device, dtype=self.dtype
@@ -134,6 +138,7 @@ class ReducedSpillModel:
             arrivals=torch.zeros(
                 batch, self.transit_weights.shape[1], device=self.device, dtype=self.dtype
             ),
+            uncontrolled_tune=uncontrolled,
         )
 
     def step(
@@ -160,12 +165,12 @@ class ReducedSpillModel:
             applied[:, None], state.screened_command[:, None], self.screen_decay
         )
         lo, hi = t * cfg.substeps + 1, (t + 1) * cfg.substeps + 1
-        tune = self.ramp_tune[lo:hi] + disturbance.tune[:, lo:hi] + cfg.actuator_gain * screened
+        tune = state.uncontrolled_tune[:, lo:hi] + cfg.actuator_gain * screened
         extracted_in = self._extracted_in(tune)
         running = torch.cummax(
             torch.cat([state.extracted[:, None], extracted_in], dim=1), dim=1
         ).values
-        flux = running[:, 1:] - running[:, :-1]
+        flux = torch.diff(running, dim=1)
         # Spread this step's flux over the bins it will reach, then deliver the current bin.
         arrivals = state.arrivals + flux @ self.transit_weights
         delivered = arrivals[:, 0] / self.nominal_bin
@@ -177,5 +182,6 @@ class ReducedSpillModel:
             screened_command=screened[:, -1],
             pending=pending,
             arrivals=arrivals,
+            uncontrolled_tune=state.uncontrolled_tune,
         )
         return next_state, delivered, observed

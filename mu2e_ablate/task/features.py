@@ -250,12 +250,18 @@ def resonator_taps(state: FeatureState) -> torch.Tensor:
     return taps.reshape(taps.shape[0], -1)
 
 
+def scaled_feature(state: FeatureState, name: str) -> torch.Tensor:
+    """Feature ``name`` of B spills divided by its scale, shape (B,)."""
+    raw = raw_feature(state, name)
+    scale = FEATURE_SCALES[name]
+    # x / 1.0 is x to the bit: skip the division (and its autograd node) for unit scales.
+    return raw if scale == 1.0 else raw / scale
+
+
 def feature_vector(state: FeatureState, names: Sequence[str]) -> torch.Tensor:
     """Scaled features in the order ``names``, shape (B, len(feature_columns(names)))."""
     parts = [
-        resonator_taps(state)
-        if n == RESONATOR_TOKEN
-        else (raw_feature(state, n) / FEATURE_SCALES[n]).unsqueeze(-1)
+        resonator_taps(state) if n == RESONATOR_TOKEN else scaled_feature(state, n).unsqueeze(-1)
         for n in names
     ]
     return torch.cat(parts, dim=-1)
