@@ -1,7 +1,9 @@
 """Tiny training budgets shared by the tests that train agents (seconds per run).
 
-``TINY`` holds only keys every algorithm reads (a sweep applies it to PPO and SAC rows
-alike, and each option's schema refuses keys it does not read); ``TINY_SAC`` adds SAC's own.
+``TINY`` holds only keys every algorithm reads (a sweep applies it to PPO, SAC and BPTT
+rows alike, and each option's schema refuses keys it does not read); BPTT's budget,
+``train.bptt_*``, is among them, so the bptt rows and every RL run's ceiling are tiny too.
+``TINY_SAC`` adds SAC's own.
 """
 
 TINY = [
@@ -14,6 +16,8 @@ TINY = [
     "pid.tune_iterations=3",
     "pid.tune_episodes=1",
     "pid.pidr_iterations=3",
+    "train.bptt_steps=2",
+    "train.bptt_spills=4",
 ]
 TINY_PPO = [*TINY, "algo.batch_size=430", "algo.n_epochs=2"]
 TINY_SAC = [

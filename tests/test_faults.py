@@ -70,8 +70,8 @@ def _tiny(tmp_path: Path, *extra: str):
             f"results_dir={tmp_path}",
             "experiment=bptt_headline",
             *TINY,
-            "algo.iterations=1",
-            "algo.spills=2",
+            "train.bptt_steps=1",
+            "train.bptt_spills=2",
             *extra,
         ]
     )[1]

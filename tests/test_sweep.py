@@ -15,6 +15,7 @@ import pytest
 from budgets import TINY
 
 from mu2e_ablate.experiment.locks import RunLock, RunLocked
+from mu2e_ablate.experiment.records import SDF_KEYS
 
 CSV_COLUMNS = [
     "row",
@@ -98,6 +99,11 @@ def test_tiny_paper_sweep_writes_16_records_a_table_and_figures(paper_sweep):
     table = pd.read_csv(paper_sweep / "tables" / "ablation.csv")
     assert list(table.columns[: len(CSV_COLUMNS)]) == CSV_COLUMNS
     assert list(table["row"]) == ROWS and (table["n_seeds"] == 2).all()
+    # where the time went: every row and the ceilings, from the records' training times
+    by_row = json.loads((paper_sweep / "bench" / "bench.json").read_text())["sweep_paper_table"][
+        "train_s_by_row"
+    ]
+    assert set(by_row) == {*ROWS, "ceiling"} and all(v > 0 for v in by_row.values())
     assert set(STATS) <= set(table.columns)
     # BPTT rows are their own ceiling: headroom fully captured, 0 % below it
     bptt = table[table["algo"] == "bptt"]
@@ -127,24 +133,24 @@ def test_tiny_paper_sweep_writes_16_records_a_table_and_figures(paper_sweep):
         assert (paper_sweep / "figures" / f"{name}.pdf").is_file()
 
 
+KILL_ROWS = ["headline", "no_act", "resonator"]
+"""Rows of the kill -9 sweep: with their ceilings (one is bptt_resonator's run), 12 runs."""
+
+
 @pytest.mark.slow
 def test_kill_9_then_rerun_trains_only_the_missing_runs(paper_sweep, tmp_path):
+    sweep = tmp_path / "kill.yaml"
+    sweep.write_text(f"experiments: [{', '.join(KILL_ROWS)}]\nseeds: [0, 1]\n")
     results = tmp_path / "results"
-    args = [
-        sys.executable,
-        "-m",
-        "mu2e_ablate",
-        "sweep",
-        "paper_table",
-        "seed=0,1",
-        f"results_dir={results}",
-        *TINY,
-    ]
+    args = ["sweep", str(sweep), f"results_dir={results}", *TINY]
     proc = subprocess.Popen(
-        args, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True
+        [sys.executable, "-m", "mu2e_ablate", *args],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        start_new_session=True,
     )
     deadline = time.time() + 600
-    while len(done_records(results)) < 4 and time.time() < deadline and proc.poll() is None:
+    while len(done_records(results)) < 3 and time.time() < deadline and proc.poll() is None:
         time.sleep(0.2)
     try:
         os.killpg(proc.pid, signal.SIGKILL)  # the sweep and all its workers, as a crash would
@@ -152,23 +158,23 @@ def test_kill_9_then_rerun_trains_only_the_missing_runs(paper_sweep, tmp_path):
         pass
     proc.wait()
     before = {r["run_id"]: r["created"] for r in done_records(results)}
-    assert 4 <= len(before) < TOTAL
-    rerun = cli("sweep", "paper_table", "seed=0,1", f"results_dir={results}", *TINY)
+    total = 4 * len(KILL_ROWS)  # rows x 2 seeds, and a ceiling for each
+    assert 3 <= len(before) < total
+    rerun = cli(*args)
     assert rerun.returncode == 0, rerun.stderr[-3000:]
-    # the summary counts the sweep's own runs (its 12 rows x 2 seeds), not the extra ceilings
-    planned = sum(
-        1 for r in done_records(results) if r["row"] != "ceiling" and r["run_id"] in before
-    )
-    rows = 2 * len(ROWS)
-    assert f"{rows} done ({rows - planned} trained, {planned} skipped)" in rerun.stdout
     after = {r["run_id"]: r for r in done_records(results)}
+    # the summary counts the sweep's own runs (its rows x 2 seeds), not the extra ceilings
+    planned = sum(1 for i in before if after[i]["row"] in KILL_ROWS)
+    rows = 2 * len(KILL_ROWS)
+    assert f"{rows} done ({rows - planned} trained, {planned} skipped)" in rerun.stdout
     # the runs done before the kill were not trained again: their records are untouched
-    assert len(after) == TOTAL and all(
+    assert len(after) == total and all(
         after[i]["created"] == created for i, created in before.items()
     )
-    uninterrupted = pd.read_csv(paper_sweep / "tables" / "ablation.csv")
-    resumed = pd.read_csv(results / "tables" / "ablation.csv")
-    pd.testing.assert_frame_equal(uninterrupted, resumed)
+    # resumed or not, a run is the same run: the uninterrupted paper sweep's records agree
+    uninterrupted = {r["run_id"]: r for r in done_records(paper_sweep)}
+    for rid, record in after.items():
+        assert {k: record[k] for k in SDF_KEYS} == {k: uninterrupted[rid][k] for k in SDF_KEYS}
 
 
 def test_corrupt_record_is_named_in_one_line(tmp_path):

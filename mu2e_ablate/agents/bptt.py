@@ -3,9 +3,9 @@
 The actor is the same SB3 policy a PPO run of that config would have (neuralized PID or
 MLP, any state), inside a PPO model that is never used to learn: it only holds the policy
 so the result saves and loads as ``PPO.load`` like any run, and evaluation and figures
-treat it the same. Each Adam step runs ``algo.spills`` fresh training spills of setting
-``seed`` (``Purpose.TRAIN``) in closed loop under the deterministic actor and ascends their
-mean SDF; every ``algo.curve_every`` steps the actor is scored on the curve spills and the
+treat it the same. Each of the ``train.bptt_steps`` Adam steps runs ``train.bptt_spills``
+fresh training spills of setting ``seed`` (``Purpose.TRAIN``) in closed loop under the
+deterministic actor and ascends their mean SDF; every ``algo.curve_every`` steps the actor is scored on the curve spills and the
 best one there is kept (the held-out spills are never looked at). This is the
 analytic-gradient method of the differentiable-simulator literature and each actor
 structure's ceiling in the table.
@@ -62,23 +62,24 @@ def train_bptt(
     actor = DifferentiableActor(policy, run.state.features, resonators)
     params = actor_parameters(policy)
     curve = LearningCurve(run, every=1)  # its spills and scoring only; not a callback here
-    steps_per_iteration = algo.spills * run.sim.n_steps
+    iterations, spills = run.train.bptt_steps, run.train.bptt_spills
+    steps_per_iteration = spills * run.sim.n_steps
     best_curve, best_state = -float("inf"), None
     points: list[tuple[int, float]] = []
 
     def batch(it: int):
         return draw_disturbance(
             run.sim,
-            [Episode(run.seed, Purpose.TRAIN, it * algo.spills + k) for k in range(algo.spills)],
+            [Episode(run.seed, Purpose.TRAIN, it * spills + k) for k in range(spills)],
         )
 
     start = time.perf_counter()
-    with progress_bar(algo.iterations + 1, f"bptt seed {run.seed}", run.train.progress_bar) as bar:
+    with progress_bar(iterations + 1, f"bptt seed {run.seed}", run.train.progress_bar) as bar:
 
         def after(it: int, value: float) -> None:
             nonlocal best_curve, best_state
             bar.update(1, sdf=f"{value:.4f}")
-            if it % algo.curve_every == 0 or it == algo.iterations:
+            if it % algo.curve_every == 0 or it == iterations:
                 score = curve.score(policy)  # the actor before this iteration's step
                 points.append((it * steps_per_iteration, score))
                 if score > best_curve:
@@ -90,7 +91,7 @@ def train_bptt(
             batch,
             params,
             lambda: actor,
-            algo.iterations,
+            iterations,
             algo.mlp_learning_rate if isinstance(run.policy, MlpPolicy) else algo.learning_rate,
             after,
             grad_clip=algo.grad_clip,
@@ -99,5 +100,5 @@ def train_bptt(
         )
     assert best_state is not None
     policy.load_state_dict(best_state)
-    model.num_timesteps = algo.iterations * steps_per_iteration
+    model.num_timesteps = iterations * steps_per_iteration
     return TrainingResult(model, points, time.perf_counter() - start)

@@ -561,10 +561,6 @@ class BpttConfig:
     mlp_learning_rate: float = 1e-3
     """The same for the MLP actor: its many weights on order-1 features take steps ~10x
     smaller (at 3e-3 it diverged on seed 0, at 1e-3 it passed the PID)."""
-    iterations: int = 60
-    """Adam steps."""
-    spills: int = 32
-    """Training spills per step, fresh ones every step (setting ``seed``, training stream)."""
     grad_clip: float = 1.0
     """Largest gradient norm of a step (the closed loop can ring; a clipped step stays sane)."""
     warmup: int = 5
@@ -578,13 +574,6 @@ class BpttConfig:
         for key in ("learning_rate", "mlp_learning_rate"):
             value = getattr(self, key)
             _require(value > 0 and math.isfinite(value), f"algo.{key}", "a finite value > 0", value)
-        _require(
-            1 <= self.iterations <= 100_000,
-            "algo.iterations",
-            "an integer in [1, 100000]",
-            self.iterations,
-        )
-        _require(1 <= self.spills <= 4096, "algo.spills", "an integer in [1, 4096]", self.spills)
         _require(
             self.grad_clip > 0 and math.isfinite(self.grad_clip),
             "algo.grad_clip",
@@ -618,6 +607,11 @@ class TrainConfig:
     actor_warmup: int = 0
     """Env-steps at the start during which only the critic learns (the actor is frozen), so
     a PID-initialised actor is not pushed around by an untrained critic."""
+    bptt_steps: int = 40
+    """BPTT's budget, of an ``algo=bptt`` run and of every RL run's ceiling: Adam steps
+    (one costs about the same at 32 or 128 spills: per-step overhead dominates)."""
+    bptt_spills: int = 64
+    """BPTT's fresh training spills per Adam step (setting ``seed``, training stream)."""
     progress_bar: bool = True
     """Show a progress bar while training."""
 
@@ -637,6 +631,18 @@ class TrainConfig:
             self.curve_episodes >= 1, "train.curve_episodes", "an integer >= 1", self.curve_episodes
         )
         _require(self.actor_warmup >= 0, "train.actor_warmup", "an integer >= 0", self.actor_warmup)
+        _require(
+            1 <= self.bptt_steps <= 100_000,
+            "train.bptt_steps",
+            "an integer in [1, 100000]",
+            self.bptt_steps,
+        )
+        _require(
+            1 <= self.bptt_spills <= 4096,
+            "train.bptt_spills",
+            "an integer in [1, 4096]",
+            self.bptt_spills,
+        )
 
 
 @dataclass

@@ -55,10 +55,13 @@ def identity_payload(run: RunConfig) -> dict[str, Any]:
     for key in ("results_dir", "logger", "tune", "validate", "row"):
         payload.pop(key)
     payload["train"].pop("progress_bar")
+    # An RL run keeps train.bptt_*: its record's sdf_ceiling is the BPTT run of that budget.
     if isinstance(run.algo, BpttConfig):
         # BPTT reads no reward, no RL training settings and no critic: only the actor.
         payload.pop("reward")
-        payload["train"] = {"curve_episodes": run.train.curve_episodes}
+        payload["train"] = {
+            k: payload["train"][k] for k in ("curve_episodes", "bptt_steps", "bptt_spills")
+        }
         payload["policy"] = {
             k: v for k, v in payload["policy"].items() if k in ("kind", "init", "actor_hidden")
         }

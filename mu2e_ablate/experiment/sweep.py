@@ -335,6 +335,25 @@ def merge_experiments(launches: list[list[str]]) -> list[list[str]]:
     ]
 
 
+def train_seconds_by_row(plan: SweepPlan) -> dict[str, float]:
+    """Training wall time of the plan's done runs and their ceilings, summed per row label
+    (ceilings under ``ceiling``) [s]: where a table's time goes."""
+    from mu2e_ablate.config.schema import BpttConfig
+    from mu2e_ablate.experiment.records import done_record
+    from mu2e_ablate.experiment.run import ceiling_config
+
+    runs = {run_id(r): r for r in plan.runs}
+    for r in plan.runs:
+        if not isinstance(r.algo, BpttConfig):
+            runs.setdefault(run_id(ceiling_config(r)), ceiling_config(r))
+    out: dict[str, float] = {}
+    for run in runs.values():
+        record = done_record(run)
+        if record is not None:
+            out[record["row"]] = out.get(record["row"], 0.0) + float(record["train_seconds"])
+    return out
+
+
 def named_sweep_command(name: str, extra: Sequence[str]) -> int:
     """``sweep NAME [overrides]``: run what is missing of ``sweeps/NAME.yaml``, then table and figures."""
     from mu2e_ablate.report.figures import write_figures
@@ -347,13 +366,21 @@ def named_sweep_command(name: str, extra: Sequence[str]) -> int:
     assert outcome.plan is not None
     plan = outcome.plan
     results_dir = Path(plan.runs[0].results_dir)
+    train_by_row = train_seconds_by_row(plan)
     figures = {
         "wall_s": time.perf_counter() - start,
         "runs": len(plan.runs),
         "done_before": outcome.done_before,
         "done_after": outcome.done_after,
+        "train_s_by_row": train_by_row,
         "args": plan.args,
     }
+    if train_by_row:
+        print(
+            "sweep: training time by row [s, summed over seeds]: "
+            + ", ".join(f"{row} {sec:.0f}" for row, sec in train_by_row.items()),
+            flush=True,
+        )
     section = f"sweep_{Path(name).stem}"
     write_bench(results_dir / "bench" / "bench.json", section, figures)
     if outcome.done_before == 0:

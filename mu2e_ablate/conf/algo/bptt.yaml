@@ -1,13 +1,13 @@
 # Back-propagation through time: Adam on the actor, maximising the mean SDF of training
-# spills through the differentiable simulator (each actor structure's ceiling).
+# spills through the differentiable simulator (each actor structure's ceiling). Its budget
+# is train.bptt_steps x train.bptt_spills (a key of every run, so a sweep sets it for the
+# bptt rows and the RL rows' ceilings alike).
 defaults:
   - bptt_schema   # the typed schema of this option (config/schema.py)
   - _self_
 name: bptt
 learning_rate: 1.0e-2   # Adam on the neuralized PID: linear warm-up, then cosine decay to 0
 mlp_learning_rate: 1.0e-3   # the same for the MLP actor (3e-3 diverged on seed 0)
-iterations: 40          # Adam steps (one costs about the same at B = 32 or 128: per-step overhead dominates)
-spills: 64              # fresh training spills per step
 grad_clip: 1.0          # largest gradient norm of a step
 warmup: 5               # steps of linear warm-up (at lr 1e-2 without it the loop can ring and stay there)
 curve_every: 5          # steps between curve points; the best on the curve spills is kept
