@@ -68,7 +68,8 @@ def _identity(cfg: RunConfig) -> dict[str, Any]:
 
 
 def ceiling_config(cfg: RunConfig) -> RunConfig:
-    """The run's ceiling: BPTT (``conf/algo/bptt.yaml``) on the same actor, state, sim and seed."""
+    """The run's ceiling: BPTT (``conf/algo/bptt.yaml``, the run's own ``train.bptt_*``
+    budget) on the same actor, state, sim and seed."""
     return replace(cfg, algo=load_option("algo", "bptt"), row=CEILING_ROW)
 
 
