@@ -164,8 +164,9 @@ def test_sigterm_stops_the_sweep_in_one_line_and_its_workers_with_it(tmp_path):
         "experiment=headline",
         "seed=0,1,2,3",
         f"results_dir={tmp_path}",
+        # long runs to interrupt, after a tiny PID tuning and tiny ceilings
+        *[a for a in TINY if not a.startswith("train.timesteps")],
         "train.timesteps=2000000",
-        "train.progress_bar=false",
     ]
     proc = subprocess.Popen(
         args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True

@@ -196,8 +196,10 @@ def test_a_failing_job_is_recorded_the_sweep_goes_on_and_exits_nonzero(tmp_path)
         "train.spills=1,8",
         "algo.n_steps=1",
         "algo.batch_size=2",
+        "algo.n_epochs=2",
+        "train.timesteps=80",  # 10 rollouts of 8 one-step spills: 80 minibatches, not 17,200
         f"results_dir={tmp_path}",
-        *[a for a in TINY if not a.startswith(("train.spills", "algo.n_steps", "algo.batch_size"))],
+        *[a for a in TINY if not a.startswith(("train.spills", "train.timesteps"))],
     ]
     proc = cli(*args)
     assert proc.returncode == 1
