@@ -6,7 +6,7 @@ STAMP := $(VENV)/.installed-stamp
 OVERRIDES ?=
 
 .DEFAULT_GOAL := help
-.PHONY: help install test bench lint table tune validate tune-pid figures baseline clean
+.PHONY: help install test bench lint fingerprint table tune validate tune-pid figures baseline clean
 
 help: ## list the targets
 	@grep -E '^[a-zA-Z_-]+:.*?## ' $(MAKEFILE_LIST) | awk 'BEGIN {FS = ":.*?## "}; {printf "  make %-10s %s\n", $$1, $$2}'
@@ -26,9 +26,12 @@ bench: $(STAMP) ## performance benchmark -> results/bench/bench.json
 	$(PY) -m mu2e_ablate bench $(OVERRIDES)
 
 lint: $(STAMP) ## ruff (lint + format check) and mypy on the package
-	$(PY) -m ruff check mu2e_ablate tests
-	$(PY) -m ruff format --check mu2e_ablate tests
+	$(PY) -m ruff check mu2e_ablate tests tools
+	$(PY) -m ruff format --check mu2e_ablate tests tools
 	$(PY) -m mypy mu2e_ablate
+
+fingerprint: $(STAMP) ## hashes of the numerics: diff its output before and after a change that must not move a number
+	@$(PY) -W ignore tools/fingerprint.py
 
 SEEDS ?=
 SEED_ARG := $(if $(SEEDS),seed=$(SEEDS),)
