@@ -308,9 +308,9 @@ def merge_experiments(launches: list[list[str]]) -> list[list[str]]:
     """Join launches that differ only in their ``experiment=`` into one (``experiment=a,b``).
 
     Each launch ends with a tail where one worker waits for the last job and starts a pool
-    of workers that import torch anew; the ceilings of a table are one launch per actor
-    structure, so joining them keeps every core busy until the last ceiling. The product of
-    the joined launch is exactly the union of the launches it replaces.
+    of workers that import torch anew. A table's ceilings would be one launch per actor
+    structure; joined, every core stays busy until the last ceiling. The product of the
+    joined launch is exactly the union of the launches it replaces.
     """
     merged: dict[tuple[str, ...], list[str]] = {}  # the launch with experiment=* -> experiments
     out: list[list[str]] = []
