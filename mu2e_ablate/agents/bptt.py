@@ -5,10 +5,10 @@ MLP, any state), inside a PPO model that is never used to learn: it only holds t
 so the result saves and loads as ``PPO.load`` like any run, and evaluation and figures
 treat it the same. Each of the ``train.bptt_steps`` Adam steps runs ``train.bptt_spills``
 fresh training spills of setting ``seed`` (``Purpose.TRAIN``) in closed loop under the
-deterministic actor and ascends their mean SDF; every ``algo.curve_every`` steps the actor is scored on the curve spills and the
-best one there is kept (the held-out spills are never looked at). This is the
-analytic-gradient method of the differentiable-simulator literature and each actor
-structure's ceiling in the table.
+deterministic actor and ascends their mean SDF; every ``algo.curve_every`` steps the actor
+is scored on the curve spills and the best one there is kept (the held-out spills are
+never looked at). This is the analytic-gradient method of the differentiable-simulator
+literature and each actor structure's ceiling in the table.
 """
 
 from __future__ import annotations

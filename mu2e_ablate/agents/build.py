@@ -65,9 +65,9 @@ def build_model(
 ) -> BaseAlgorithm:
     """The SB3 model of the run, seeded with ``run.seed``."""
     policy, policy_kwargs = policy_spec(run, gains)
-    # Adam's multi-tensor step: on the CPU it runs the same per-tensor kernels, in one call
-    # instead of a dozen per parameter (the same values in less time per minibatch).
-    # SB3's ActorCriticPolicy uses eps 1e-5 when given no optimizer_kwargs: keep it.
+    # Adam's multi-tensor step: on the CPU it runs the same per-tensor kernels from one call
+    # instead of a dozen Python-level ops per parameter (the same values, bit for bit).
+    # SB3's ActorCriticPolicy uses eps 1e-5 only when given no optimizer_kwargs: keep it.
     optimizer_kwargs: dict[str, Any] = {"foreach": True}
     if isinstance(run.algo, PpoConfig):
         optimizer_kwargs["eps"] = 1e-5

@@ -609,7 +609,8 @@ class TrainConfig:
     a PID-initialised actor is not pushed around by an untrained critic."""
     bptt_steps: int = 40
     """BPTT's budget, of an ``algo=bptt`` run and of every RL run's ceiling: Adam steps
-    (one costs about the same at 32 or 128 spills: per-step overhead dominates)."""
+    (one costs about the same at any batch, 1.16 s at 64 spills and 1.41 s at 256 on the
+    2-core machine: per-op overhead dominates; the ceiling grows with the steps)."""
     bptt_spills: int = 64
     """BPTT's fresh training spills per Adam step (setting ``seed``, training stream)."""
     progress_bar: bool = True

@@ -55,7 +55,6 @@ def identity_payload(run: RunConfig) -> dict[str, Any]:
     for key in ("results_dir", "logger", "tune", "validate", "row"):
         payload.pop(key)
     payload["train"].pop("progress_bar")
-    # An RL run keeps train.bptt_*: its record's sdf_ceiling is the BPTT run of that budget.
     if isinstance(run.algo, BpttConfig):
         # BPTT reads no reward, no RL training settings and no critic: only the actor.
         payload.pop("reward")
@@ -65,6 +64,8 @@ def identity_payload(run: RunConfig) -> dict[str, Any]:
         payload["policy"] = {
             k: v for k, v in payload["policy"].items() if k in ("kind", "init", "actor_hidden")
         }
+    # An RL run keeps all of train, train.bptt_* included: its record's sdf_ceiling is the
+    # BPTT run of that budget.
     if run.pid.gains_file != "auto":
         payload["pid"]["gains"] = asdict(read_gains(gains_path(run), run.sim)[0])
     return payload

@@ -312,26 +312,19 @@ def merge_experiments(launches: list[list[str]]) -> list[list[str]]:
     structure; joined, every core stays busy until the last ceiling. The product of the
     joined launch is exactly the union of the launches it replaces.
     """
-    merged: dict[tuple[str, ...], list[str]] = {}  # the launch with experiment=* -> experiments
-    out: list[list[str]] = []
+    # launch with its experiment= as a placeholder -> the experiments (first-seen order);
+    # a launch without exactly one experiment= is its own key and is kept as it is
+    groups: dict[tuple[str, ...], list[str]] = {}
     for launch in launches:
         names = [o for o in launch if o.startswith("experiment=")]
-        if len(names) != 1 or "," in names[0]:
-            out.append(launch)
+        if len(names) != 1:
+            groups.setdefault(tuple(launch), [])
             continue
         template = tuple("experiment=*" if o == names[0] else o for o in launch)
-        if template not in merged:
-            merged[template] = []
-            out.append(list(template))  # placeholder, filled in below (keeps the order)
-        merged[template].append(names[0].removeprefix("experiment="))
+        groups.setdefault(template, []).append(names[0].removeprefix("experiment="))
     return [
-        [
-            f"experiment={','.join(merged[tuple(launch)])}" if o == "experiment=*" else o
-            for o in launch
-        ]
-        if tuple(launch) in merged
-        else launch
-        for launch in out
+        [f"experiment={','.join(names)}" if o == "experiment=*" else o for o in template]
+        for template, names in groups.items()
     ]
 
 
@@ -345,7 +338,8 @@ def train_seconds_by_row(plan: SweepPlan) -> dict[str, float]:
     runs = {run_id(r): r for r in plan.runs}
     for r in plan.runs:
         if not isinstance(r.algo, BpttConfig):
-            runs.setdefault(run_id(ceiling_config(r)), ceiling_config(r))
+            ceiling = ceiling_config(r)
+            runs.setdefault(run_id(ceiling), ceiling)
     out: dict[str, float] = {}
     for run in runs.values():
         record = done_record(run)

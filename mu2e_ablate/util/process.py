@@ -15,7 +15,7 @@ def configure_process() -> None:
     - One thread per process: parallel jobs (joblib, SLURM, Ray, Optuna workers) share the
       cores without oversubscription.
     - SB3 builds a Gaussian for every rollout step and minibatch; checking its arguments
-      costs ~5 % of a PPO run and changes no value. A non-finite action is still caught
+      costs time at each of them and changes no value. A non-finite action is still caught
       where it matters: the env refuses a non-finite command (``NonFiniteError``).
     """
     torch.set_num_threads(1)
