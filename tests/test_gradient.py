@@ -1,13 +1,19 @@
-"""Autograd through the closed loop agrees with finite differences."""
+"""Autograd through the closed loop agrees with finite differences, and the compiled
+linear loop agrees with autograd."""
 
 from __future__ import annotations
 
+import pytest
 import torch
 
-from mu2e_ablate.config.presets import load_sim_config
+from mu2e_ablate.config.presets import load_sim_config, resolve_state
+from mu2e_ablate.controllers.linear import LinearController
 from mu2e_ablate.controllers.tuning import mean_sdf_of_gains
 from mu2e_ablate.sim import Episode, ReducedSpillModel, draw_disturbance
 from mu2e_ablate.sim.seeding import Purpose
+from mu2e_ablate.task.closed_loop import run_closed_loop
+from mu2e_ablate.task.features import feature_columns, resonator_bank
+from mu2e_ablate.task.linear_loop import LinearLoop
 
 
 def test_autograd_gradient_of_sdf_wrt_kp_matches_central_difference():
@@ -36,3 +42,50 @@ def test_autograd_gradient_of_sdf_wrt_kp_matches_central_difference():
     central = (plus - minus) / (2 * step)
     assert abs(autograd) > 1e-3  # the test means something only if the gradient is not ~0
     assert abs(autograd - central) / abs(central) < 1e-2, (autograd, central)
+
+
+@pytest.mark.parametrize(
+    ("features", "latency"),
+    [
+        (["P", "I", "D", "Act", "Res"], 1),
+        (["P", "CD", "Over1"], 1),
+        (["P", "I", "D"], 0),
+        (["P", "I"], 3),
+    ],
+)
+def test_compiled_linear_loop_matches_autograd_through_the_torch_loop(features, latency):
+    """Value and d SDF / d(w, b) of the compiled loop equal autograd's through
+    ``run_closed_loop`` in float64, over every feature kind and latency 0, 1 and 3."""
+    cfg = load_sim_config("mu2e", dtype="float64", latency_steps=latency)
+    model = ReducedSpillModel(cfg)
+    dist = draw_disturbance(cfg, [Episode(s, Purpose.TRAIN, 0) for s in (0, 3, 8)])
+    bank = resonator_bank(resolve_state("pid_act_res"), cfg) if "Res" in features else None
+    # A PID-like start (SDF ~0.73) plus small weights on every other column.
+    pid_like = {"P": 0.01, "I": 0.05, "D": 0.01, "CD": 0.01}
+    columns = feature_columns(features, bank)
+    start = [pid_like.get(c, 0.002 * (-1) ** k) for k, c in enumerate(columns)]
+    grads = []
+    values = []
+    for engine in ("autograd", "compiled"):
+        w = torch.tensor(start, dtype=torch.float64, requires_grad=True)
+        b = torch.tensor(0.003, dtype=torch.float64, requires_grad=True)
+        if engine == "autograd":
+            trace = run_closed_loop(model, dist, LinearController(w, b, features, bank))
+            value = trace.sdf(cfg.fill_bins).mean()
+        else:
+            value = LinearLoop(model, features, bank).mean_sdf(dist, w, b)
+        value.backward()
+        values.append(float(value.detach()))
+        grads.append(torch.cat([w.grad, b.grad.reshape(1)]))
+    assert 0.5 < values[0] < 1.0
+    assert values[1] == pytest.approx(values[0], rel=1e-12)
+    assert float(grads[0].norm()) > 1e-3  # a gradient that could disagree
+    assert torch.allclose(grads[1], grads[0], rtol=1e-8, atol=1e-12), (grads[0], grads[1])
+
+
+def test_compiled_linear_loop_refuses_weights_of_the_wrong_size():
+    cfg = load_sim_config("mu2e")
+    loop = LinearLoop(ReducedSpillModel(cfg), ["P", "I", "D"])
+    dist = draw_disturbance(cfg, [Episode(0, Purpose.TRAIN, 0)])
+    with pytest.raises(ValueError, match=r"expected \(3,\)"):
+        loop.sdf_and_gradient(dist, torch.zeros(4).numpy(), 0.0)

@@ -9,6 +9,9 @@ deterministic actor and ascends their mean SDF; every ``algo.curve_every`` steps
 is scored on the curve spills and the best one there is kept (the held-out spills are
 never looked at). This is the analytic-gradient method of the differentiable-simulator
 literature and each actor structure's ceiling in the table.
+
+The neuralized PID's actor is one linear layer, so its gradient comes from the compiled
+loop of ``task.linear_loop``; an MLP actor goes through autograd of ``run_closed_loop``.
 """
 
 from __future__ import annotations
@@ -22,19 +25,37 @@ from stable_baselines3.common.policies import ActorCriticPolicy
 
 from mu2e_ablate.agents.build import policy_spec
 from mu2e_ablate.agents.controller import DifferentiableActor
+from mu2e_ablate.agents.policies import NeuralizedPidPolicy, mean_layer
 from mu2e_ablate.agents.training import LearningCurve, TrainingResult, make_training_env
 from mu2e_ablate.config.schema import BpttConfig, MlpPolicy, RunConfig
 from mu2e_ablate.controllers.pid import PidGains
-from mu2e_ablate.controllers.tuning import ascend_sdf
+from mu2e_ablate.controllers.tuning import MeanSdf, ascend_sdf, closed_loop_mean_sdf
 from mu2e_ablate.sim import Episode, ReducedSpillModel, draw_disturbance
 from mu2e_ablate.sim.seeding import Purpose
 from mu2e_ablate.task import features as feat
+from mu2e_ablate.task.linear_loop import LinearLoop
 from mu2e_ablate.util.progress import progress_bar
 
 
 def actor_parameters(policy: ActorCriticPolicy) -> list[torch.nn.Parameter]:
     """The parameters of the actor's mean: ``action_net`` and the actor's hidden layers."""
     return list(policy.action_net.parameters()) + list(policy.mlp_extractor.policy_net.parameters())
+
+
+def actor_objective(
+    policy: ActorCriticPolicy,
+    sim: ReducedSpillModel,
+    feature_names: list[str],
+    resonators: feat.ResonatorBank | None,
+) -> MeanSdf:
+    """Mean SDF of a batch under the policy's deterministic actor, differentiable w.r.t. its
+    parameters: the compiled linear loop for the neuralized PID, autograd otherwise."""
+    if isinstance(policy, NeuralizedPidPolicy):
+        layer = mean_layer(policy)
+        loop = LinearLoop(sim, feature_names, resonators)
+        return lambda batch: loop.mean_sdf(batch, layer.weight.reshape(-1), layer.bias.reshape(()))
+    actor = DifferentiableActor(policy, feature_names, resonators)
+    return closed_loop_mean_sdf(sim, lambda: actor)
 
 
 def train_bptt(
@@ -59,7 +80,7 @@ def train_bptt(
     assert isinstance(policy, ActorCriticPolicy)
     sim = ReducedSpillModel(run.sim)
     resonators = feat.resonator_bank(run.state, run.sim)
-    actor = DifferentiableActor(policy, run.state.features, resonators)
+    objective = actor_objective(policy, sim, list(run.state.features), resonators)
     params = actor_parameters(policy)
     curve = LearningCurve(run, every=1)  # its spills and scoring only; not a callback here
     iterations, spills = run.train.bptt_steps, run.train.bptt_spills
@@ -87,10 +108,9 @@ def train_bptt(
                     best_state = {k: v.detach().clone() for k, v in policy.state_dict().items()}
 
         ascend_sdf(
-            sim,
             batch,
             params,
-            lambda: actor,
+            objective,
             iterations,
             algo.mlp_learning_rate if isinstance(run.policy, MlpPolicy) else algo.learning_rate,
             after,

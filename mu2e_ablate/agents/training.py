@@ -20,13 +20,15 @@ from stable_baselines3.common.policies import BasePolicy
 
 from mu2e_ablate.agents.build import build_model
 from mu2e_ablate.agents.controller import PolicyController
+from mu2e_ablate.agents.policies import NeuralizedPidPolicy, mean_layer
 from mu2e_ablate.config.schema import RunConfig
 from mu2e_ablate.controllers.pid import PidGains
 from mu2e_ablate.envs import Mu2eSpillVecEnv
-from mu2e_ablate.sim import Episode, draw_disturbance, make_model
+from mu2e_ablate.sim import Episode, ReducedSpillModel, draw_disturbance, make_model
 from mu2e_ablate.sim.seeding import Purpose
 from mu2e_ablate.task.closed_loop import run_closed_loop
 from mu2e_ablate.task.features import resonator_bank
+from mu2e_ablate.task.linear_loop import LinearLoop
 from mu2e_ablate.util.progress import Progress
 
 
@@ -55,16 +57,33 @@ class LearningCurve(BaseCallback):
         self.model_sim = make_model(run.sim)
         self.disturbance = draw_disturbance(run.sim, curve_episodes(run))
         self.resonators = resonator_bank(run.state, run.sim)
+        # The neuralized PID's curve runs in the compiled linear loop (float64; equal to
+        # the torch loop to ~1e-7 in SDF at float32): a curve point costs ~20 ms, not ~0.5 s.
+        self.linear_loop = (
+            LinearLoop(self.model_sim, run.state.features, self.resonators)
+            if isinstance(self.model_sim, ReducedSpillModel)
+            else None
+        )
         self.points: list[tuple[int, float]] = []
         self._next = 0
 
     def score(self, policy: BasePolicy | None = None) -> float:
         """Mean SDF of the curve spills under ``policy`` (default: the model's) [1]."""
         policy = self.model.policy if policy is None else policy
-        controller = PolicyController(policy, self.run.state.features, self.resonators)
-        with torch.no_grad():
-            trace = run_closed_loop(self.model_sim, self.disturbance, controller)
-        value = float(trace.sdf(self.run.sim.fill_bins).mean())
+        if self.linear_loop is not None and isinstance(policy, NeuralizedPidPolicy):
+            layer = mean_layer(policy)
+            sdf, _ = self.linear_loop.sdf_and_gradient(
+                self.disturbance,
+                layer.weight.detach().double().numpy().reshape(-1),
+                float(layer.bias.detach().reshape(())),
+                with_gradient=False,
+            )
+            value = float(sdf.mean())
+        else:
+            controller = PolicyController(policy, self.run.state.features, self.resonators)
+            with torch.no_grad():
+                trace = run_closed_loop(self.model_sim, self.disturbance, controller)
+            value = float(trace.sdf(self.run.sim.fill_bins).mean())
         if not np.isfinite(value):
             raise FloatingPointError(
                 f"learning-curve SDF is {value} at {self.num_timesteps} timesteps"

@@ -5,6 +5,10 @@ SDF of closed-loop spills, keeping the best iterate. It tunes the PID gains (on 
 gains ``gain / GAIN_SCALES``) and the PID+R baseline on a fixed set of tuning spills
 (``Purpose.TUNE``, never the held-out evaluation spills) over every setting seed, one gain
 set for all settings as one SRS regulator must; ``agents.bptt`` uses it to train an actor.
+
+Every controller here is linear in its features, so the objective and its gradient come
+from the compiled loop of ``task.linear_loop`` (milliseconds per batch, against ~1 s for
+autograd through ``run_closed_loop``); ``mean_sdf_of_gains`` keeps the autograd path.
 """
 
 from __future__ import annotations
@@ -16,12 +20,18 @@ from dataclasses import dataclass
 import torch
 
 from mu2e_ablate.config.schema import SimConfig
-from mu2e_ablate.controllers.linear import LinearController
 from mu2e_ablate.controllers.pid import GAIN_SCALES, PidController, PidGains
 from mu2e_ablate.sim import Disturbance, Episode, ReducedSpillModel, draw_disturbance
 from mu2e_ablate.sim.seeding import Purpose
 from mu2e_ablate.task.closed_loop import Controller, run_closed_loop
-from mu2e_ablate.task.features import ResonatorBank
+from mu2e_ablate.task.features import FEATURE_SCALES, ResonatorBank
+from mu2e_ablate.task.linear_loop import LinearLoop
+
+MeanSdf = Callable[[Disturbance], torch.Tensor]
+"""Mean SDF of a batch of spills as a scalar tensor, differentiable w.r.t. the parameters."""
+
+PID_FEATURES = ("P", "I", "D")
+"""The PID as a linear controller: a = K_P P + K_I INTEGRAL_SCALE (I / INTEGRAL_SCALE) + K_D D."""
 
 
 @dataclass
@@ -36,8 +46,20 @@ def mean_sdf_of_gains(
     model: ReducedSpillModel, disturbance: Disturbance, gains: torch.Tensor
 ) -> torch.Tensor:
     """Mean SDF of the batch under a PID with ``gains`` (K_P, K_I, K_D), differentiable."""
-    trace = run_closed_loop(model, disturbance, PidController(gains))
-    return trace.sdf(model.cfg.fill_bins).mean()
+    return closed_loop_mean_sdf(model, lambda: PidController(gains))(disturbance)
+
+
+def closed_loop_mean_sdf(
+    model: ReducedSpillModel, make_controller: Callable[[], Controller]
+) -> MeanSdf:
+    """The objective by autograd through ``run_closed_loop`` under ``make_controller()``
+    (built per batch from the current parameters): for actors that are not linear."""
+
+    def mean_sdf(disturbance: Disturbance) -> torch.Tensor:
+        trace = run_closed_loop(model, disturbance, make_controller())
+        return trace.sdf(model.cfg.fill_bins).mean()
+
+    return mean_sdf
 
 
 def tune_linear_gradient(
@@ -60,12 +82,11 @@ def tune_linear_gradient(
     disturbance = draw_disturbance(sim_cfg, episodes)
     weights = torch.tensor(list(start_weights), dtype=model.dtype, requires_grad=True)
     bias = torch.zeros((), dtype=model.dtype, requires_grad=True)
-    controller = LinearController(weights, bias, feature_names, resonators)
+    loop = LinearLoop(model, feature_names, resonators)
     best, history = ascend_sdf(
-        model,
         lambda it: disturbance,
         [weights, bias],
-        lambda: controller,
+        lambda batch: loop.mean_sdf(batch, weights, bias),
         iterations,
         lr,
         progress,
@@ -75,10 +96,9 @@ def tune_linear_gradient(
 
 
 def ascend_sdf(
-    model: ReducedSpillModel,
     batches: Callable[[int], Disturbance],
     params: Sequence[torch.Tensor],
-    make_controller: Callable[[], Controller],
+    mean_sdf: MeanSdf,
     iterations: int,
     lr: float,
     progress: Callable[[int, float], None] | None = None,
@@ -86,11 +106,12 @@ def ascend_sdf(
     lr_decay: bool = False,
     warmup: int = 0,
 ) -> tuple[list[torch.Tensor], list[float]]:
-    """Adam ascent of the mean SDF of ``batches(it)`` under ``make_controller()`` (built
-    once per iteration from the current ``params``) with respect to ``params``.
+    """Adam ascent of ``mean_sdf(batches(it))`` with respect to ``params``.
 
     Args:
         batches: disturbance of iteration ``it`` (a fixed one, or fresh spills each time).
+        mean_sdf: the objective of a batch under the current ``params`` (``LinearLoop.mean_sdf``
+            for a linear actor, ``closed_loop_mean_sdf`` for any other).
         grad_clip: largest gradient norm of a step (None: no clipping).
         lr_decay: cosine decay of the learning rate to 0 over the iterations.
         warmup: iterations over which the learning rate first rises linearly to ``lr``
@@ -115,8 +136,7 @@ def ascend_sdf(
     best_sdf, best = -math.inf, [p.detach().clone() for p in params]
     for it in range(iterations + 1):
         optimiser.zero_grad()
-        trace = run_closed_loop(model, batches(it), make_controller())
-        objective = trace.sdf(model.cfg.fill_bins).mean()
+        objective = mean_sdf(batches(it))
         value = float(objective.detach())
         history.append(value)
         if value > best_sdf:
@@ -152,11 +172,13 @@ def tune_pid_gradient(
     scales = torch.tensor([GAIN_SCALES[k] for k in ("kp", "ki", "kd")], dtype=model.dtype)
     theta = (start.as_tensor(model.dtype) / scales).clone().requires_grad_(True)
     # Adam works on theta = gain / scale, so it sees order-1 numbers.
+    loop = LinearLoop(model, PID_FEATURES)
+    feature_scales = torch.tensor([FEATURE_SCALES[f] for f in PID_FEATURES], dtype=model.dtype)
+    no_bias = torch.zeros((), dtype=model.dtype)
     best, history = ascend_sdf(
-        model,
         lambda it: disturbance,
         [theta],
-        lambda: PidController(theta * scales),
+        lambda batch: loop.mean_sdf(batch, theta * scales * feature_scales, no_bias),
         iterations,
         lr,
         progress,
