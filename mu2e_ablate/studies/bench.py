@@ -25,6 +25,8 @@ from mu2e_ablate.envs import Mu2eSpillEnv, SpillTask
 from mu2e_ablate.sim import Episode, ReducedSpillModel, draw_disturbance
 from mu2e_ablate.sim.seeding import Purpose
 from mu2e_ablate.task.closed_loop import run_closed_loop
+from mu2e_ablate.task.features import FEATURE_SCALES
+from mu2e_ablate.task.linear_loop import LinearLoop
 from mu2e_ablate.util.atomic import write_text_atomic
 from mu2e_ablate.util.provenance import utc_now, versions
 
@@ -65,6 +67,18 @@ def bench_simulator(run: RunConfig, batch: int, repeats: int) -> dict[str, float
             ).mean().backward()
 
         out["forward_backward_steps_per_s"] = steps / best_of(repeats, forward_backward)
+        # The same PID as a linear actor in the compiled loop: value and exact gradient.
+        loop = LinearLoop(model, ("P", "I", "D"))
+        weights = np.array(
+            [BENCH_GAINS.kp, BENCH_GAINS.ki * FEATURE_SCALES["I"], BENCH_GAINS.kd]
+        )
+        loop.sdf_and_gradient(dist, weights, 0.0)  # compile (or load the cached kernel) first
+        out["linear_loop_value_and_gradient_steps_per_s"] = steps / best_of(
+            repeats, lambda: loop.sdf_and_gradient(dist, weights, 0.0)
+        )
+        out["speedup_linear_loop_vs_autograd"] = (
+            out["linear_loop_value_and_gradient_steps_per_s"] / out["forward_backward_steps_per_s"]
+        )
     out["disturbance_draw_s"] = best_of(repeats, lambda: draw_disturbance(run.sim, episodes(batch)))
     return out
 
@@ -263,7 +277,9 @@ def run_bench(run: RunConfig) -> dict[str, Any]:
     for batch in (1, 64, 1024):
         sim = figures["simulator"][f"B={batch}"]
         extra = (
-            f", fwd+bwd {sim['forward_backward_steps_per_s']:,.0f}"
+            f", fwd+bwd {sim['forward_backward_steps_per_s']:,.0f}, compiled linear loop with "
+            f"gradient {sim['linear_loop_value_and_gradient_steps_per_s']:,.0f} "
+            f"({sim['speedup_linear_loop_vs_autograd']:.0f}x)"
             if "forward_backward_steps_per_s" in sim
             else ""
         )
