@@ -25,7 +25,7 @@ from stable_baselines3.common.policies import ActorCriticPolicy
 
 from mu2e_ablate.agents.build import policy_spec
 from mu2e_ablate.agents.controller import DifferentiableActor
-from mu2e_ablate.agents.policies import NeuralizedPidPolicy, mean_layer
+from mu2e_ablate.agents.policies import linear_actor
 from mu2e_ablate.agents.training import LearningCurve, TrainingResult, make_training_env
 from mu2e_ablate.config.schema import BpttConfig, MlpPolicy, RunConfig
 from mu2e_ablate.controllers.pid import PidGains
@@ -50,8 +50,8 @@ def actor_objective(
 ) -> MeanSdf:
     """Mean SDF of a batch under the policy's deterministic actor, differentiable w.r.t. its
     parameters: the compiled linear loop for the neuralized PID, autograd otherwise."""
-    if isinstance(policy, NeuralizedPidPolicy):
-        layer = mean_layer(policy)
+    layer = linear_actor(policy)
+    if layer is not None:
         loop = LinearLoop(sim, feature_names, resonators)
         return lambda batch: loop.mean_sdf(batch, layer.weight.reshape(-1), layer.bias.reshape(()))
     actor = DifferentiableActor(policy, feature_names, resonators)

@@ -22,7 +22,8 @@ from collections.abc import Sequence
 from typing import Any
 
 import torch
-from stable_baselines3.common.policies import ActorCriticPolicy
+from stable_baselines3.common.policies import ActorCriticPolicy, BasePolicy
+from stable_baselines3.common.torch_layers import FlattenExtractor
 from stable_baselines3.sac.policies import SACPolicy
 
 from mu2e_ablate.controllers.pid import PidGains
@@ -55,6 +56,23 @@ def mean_layer(policy: ActorCriticPolicy | SACPolicy) -> torch.nn.Linear:
         head = head[0]
     assert isinstance(head, torch.nn.Linear)
     return head
+
+
+def linear_actor(policy: BasePolicy) -> torch.nn.Linear | None:
+    """The layer ``L`` when the policy's deterministic action is exactly ``L(features)``
+    on the flat features (a PPO neuralized PID: no hidden layer, no squashing), else None.
+
+    The compiled linear loop (``task.linear_loop``) runs such an actor; anything else (an
+    MLP, SAC's tanh-squashed mean) goes through the torch closed loop.
+    """
+    if not isinstance(policy, NeuralizedPidPolicy) or policy.squash_output:
+        return None
+    if len(policy.mlp_extractor.policy_net) or not isinstance(
+        policy.pi_features_extractor, FlattenExtractor
+    ):
+        return None
+    head = policy.action_net
+    return head if isinstance(head, torch.nn.Linear) and head.out_features == 1 else None
 
 
 class NeuralizedPidPolicy(ActorCriticPolicy):

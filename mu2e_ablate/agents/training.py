@@ -20,7 +20,7 @@ from stable_baselines3.common.policies import BasePolicy
 
 from mu2e_ablate.agents.build import build_model
 from mu2e_ablate.agents.controller import PolicyController
-from mu2e_ablate.agents.policies import NeuralizedPidPolicy, mean_layer
+from mu2e_ablate.agents.policies import linear_actor
 from mu2e_ablate.config.schema import RunConfig
 from mu2e_ablate.controllers.pid import PidGains
 from mu2e_ablate.envs import Mu2eSpillVecEnv
@@ -61,7 +61,7 @@ class LearningCurve(BaseCallback):
         # the torch loop to ~1e-7 in SDF at float32): a curve point costs ~20 ms, not ~0.5 s.
         self.linear_loop = (
             LinearLoop(self.model_sim, run.state.features, self.resonators)
-            if isinstance(self.model_sim, ReducedSpillModel)
+            if type(self.model_sim) is ReducedSpillModel
             else None
         )
         self.points: list[tuple[int, float]] = []
@@ -70,8 +70,8 @@ class LearningCurve(BaseCallback):
     def score(self, policy: BasePolicy | None = None) -> float:
         """Mean SDF of the curve spills under ``policy`` (default: the model's) [1]."""
         policy = self.model.policy if policy is None else policy
-        if self.linear_loop is not None and isinstance(policy, NeuralizedPidPolicy):
-            layer = mean_layer(policy)
+        layer = linear_actor(policy)
+        if self.linear_loop is not None and layer is not None:
             sdf, _ = self.linear_loop.sdf_and_gradient(
                 self.disturbance,
                 layer.weight.detach().double().numpy().reshape(-1),

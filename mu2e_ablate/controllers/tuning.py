@@ -49,6 +49,14 @@ def mean_sdf_of_gains(
     return closed_loop_mean_sdf(model, lambda: PidController(gains))(disturbance)
 
 
+def pid_mean_sdf(loop: LinearLoop, disturbance: Disturbance, gains: torch.Tensor) -> torch.Tensor:
+    """Mean SDF of the batch under a PID with ``gains`` (K_P, K_I, K_D), differentiable, by
+    the compiled ``loop`` over ``PID_FEATURES``: the PID's weights on the scaled features are
+    (K_P, K_I INTEGRAL_SCALE, K_D), with no bias."""
+    scales = torch.tensor([FEATURE_SCALES[f] for f in PID_FEATURES], dtype=gains.dtype)
+    return loop.mean_sdf(disturbance, gains * scales, torch.zeros((), dtype=gains.dtype))
+
+
 def closed_loop_mean_sdf(
     model: ReducedSpillModel, make_controller: Callable[[], Controller]
 ) -> MeanSdf:
@@ -173,12 +181,10 @@ def tune_pid_gradient(
     theta = (start.as_tensor(model.dtype) / scales).clone().requires_grad_(True)
     # Adam works on theta = gain / scale, so it sees order-1 numbers.
     loop = LinearLoop(model, PID_FEATURES)
-    feature_scales = torch.tensor([FEATURE_SCALES[f] for f in PID_FEATURES], dtype=model.dtype)
-    no_bias = torch.zeros((), dtype=model.dtype)
     best, history = ascend_sdf(
         lambda it: disturbance,
         [theta],
-        lambda batch: loop.mean_sdf(batch, theta * scales * feature_scales, no_bias),
+        lambda batch: pid_mean_sdf(loop, batch, theta * scales),
         iterations,
         lr,
         progress,

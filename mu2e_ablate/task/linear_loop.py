@@ -299,6 +299,9 @@ class LinearLoop:
         feature_names: Sequence[str],
         resonators: feat.ResonatorBank | None = None,
     ) -> None:
+        if type(model) is not ReducedSpillModel:
+            # A subclass may change ``step``; the kernel knows only this one model.
+            raise TypeError(f"the compiled linear loop runs the reduced model only, not {type(model).__name__}")
         self.model = model
         self.codes, self.index, self.divisor = feature_layout(feature_names, resonators)
         filters = (
@@ -329,7 +332,14 @@ class LinearLoop:
         state = model.initial_state(disturbance)
         uncontrolled = state.uncontrolled_tune.double().cpu().numpy()
         noise = disturbance.monitor_noise.to(model.dtype).double().cpu().numpy()
-        return _closed_loop(
+        # The kernel does not check bounds: a batch drawn for another spill length must not reach it.
+        expected = (cfg.n_steps, cfg.n_steps * cfg.substeps + 1)
+        if (noise.shape[1], uncontrolled.shape[1]) != expected:
+            raise ValueError(
+                f"disturbance of {noise.shape[1]} steps and {uncontrolled.shape[1]} tune samples: "
+                f"the model expects {expected[0]} and {expected[1]}"
+            )
+        sdf, gradient = _closed_loop(
             np.ascontiguousarray(uncontrolled),
             np.ascontiguousarray(noise),
             self.screen_decay,
@@ -348,6 +358,11 @@ class LinearLoop:
             float(bias),
             with_gradient,
         )
+        if not (np.isfinite(sdf).all() and np.isfinite(gradient).all()):
+            # The torch loop raises on a non-finite observation or command; so does this one.
+            spill = int(np.nonzero(~np.isfinite(sdf) | ~np.isfinite(gradient).all(axis=1))[0][0])
+            raise FloatingPointError(f"non-finite SDF or gradient of spill {spill} of the compiled loop")
+        return sdf, gradient
 
     def mean_sdf(
         self, disturbance: Disturbance, weights: torch.Tensor, bias: torch.Tensor
