@@ -48,7 +48,7 @@ def test_pid_study_improves_on_the_starting_gains_and_reruns_add_trials(tmp_path
 
     with torch.no_grad():
         start = run_closed_loop(
-            objective.model,
+            objective.loop.model,
             objective.disturbance,
             PidController(PidGains(run.pid.kp, run.pid.ki, run.pid.kd)),
         )
@@ -133,7 +133,7 @@ def postgres_url():
 def test_kill_9_of_a_worker_leaves_a_failed_or_retried_trial_and_the_study_reaches_n(
     tmp_path, engine, request
 ):
-    # Trials of ~0.6 s: long enough that the killed one has surely recorded a heartbeat
+    # Trials of ~1 s (7,200 spills): long enough that the killed one has surely recorded a heartbeat
     # (Optuna never marks stale a trial killed before its first beat: it would stay RUNNING).
     slow = ["tune.pid_episodes=800", "tune.heartbeat_s=1"]
     if engine == "postgresql":  # a real server, shared by the two workers over loopback

@@ -609,8 +609,9 @@ class TrainConfig:
     a PID-initialised actor is not pushed around by an untrained critic."""
     bptt_steps: int = 40
     """BPTT's budget, of an ``algo=bptt`` run and of every RL run's ceiling: Adam steps
-    (one costs about the same at any batch, 1.16 s at 64 spills and 1.41 s at 256 on the
-    2-core machine: per-op overhead dominates; the ceiling grows with the steps)."""
+    (the ceiling grows with the steps). A step of the neuralized PID runs the compiled
+    linear loop, ~0.1 s at 64 spills on the 2-core machine; one of the MLP goes through
+    autograd, ~1.2 s at 64 spills and about the same at 256 (per-op overhead dominates)."""
     bptt_spills: int = 64
     """BPTT's fresh training spills per Adam step (setting ``seed``, training stream)."""
     progress_bar: bool = True

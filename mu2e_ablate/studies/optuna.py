@@ -108,14 +108,17 @@ def study_name(run: RunConfig) -> str:
 
 
 class PidObjective:
-    """Mean tuning-spill SDF of a PID with the trial's gains (closed loop, no gradients)."""
+    """Mean tuning-spill SDF of a PID with the trial's gains (the compiled closed loop of
+    ``task.linear_loop``, no gradients: ~10 ms a trial instead of ~0.5 s)."""
 
     def __init__(self, run: RunConfig) -> None:
+        from mu2e_ablate.controllers.tuning import PID_FEATURES
         from mu2e_ablate.sim import Episode, ReducedSpillModel, draw_disturbance
         from mu2e_ablate.sim.seeding import Purpose
+        from mu2e_ablate.task.linear_loop import LinearLoop
 
         self.run = run
-        self.model = ReducedSpillModel(run.sim)
+        self.loop = LinearLoop(ReducedSpillModel(run.sim), PID_FEATURES)
         episodes = [
             Episode(s, Purpose.TUNE, i)
             for s in run.eval.setting_seeds
@@ -124,16 +127,16 @@ class PidObjective:
         self.disturbance = draw_disturbance(run.sim, episodes)
 
     def __call__(self, trial: optuna.Trial) -> float:
-        from mu2e_ablate.controllers.pid import PidController, PidGains
-        from mu2e_ablate.task.closed_loop import run_closed_loop
+        from mu2e_ablate.controllers.pid import PidGains
+        from mu2e_ablate.controllers.tuning import pid_mean_sdf
 
         gains = PidGains(*(trial.suggest_float(k, lo, hi) for k, (lo, hi) in PID_SPACE.items()))
         with torch.no_grad():
             try:
-                trace = run_closed_loop(self.model, self.disturbance, PidController(gains))
+                value = pid_mean_sdf(self.loop, self.disturbance, gains.as_tensor())
             except FloatingPointError:
                 return math.nan  # Optuna fails the trial and goes on
-        return float(trace.sdf(self.run.sim.fill_bins).mean())
+        return float(value)
 
 
 def finish_pid(run: RunConfig, study: optuna.Study) -> dict[str, Any]:

@@ -65,7 +65,7 @@ def feature_layout(
     return np.array(codes, np.int64), np.array(index, np.int64), np.array(divisor, np.float64)
 
 
-@numba.njit(cache=True)
+@numba.njit(cache=True, nogil=True)  # nogil: threads of the caller (a heartbeat) run meanwhile
 def _closed_loop(
     uncontrolled: np.ndarray,
     monitor_noise: np.ndarray,
