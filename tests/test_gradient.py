@@ -4,6 +4,7 @@ linear loop agrees with autograd."""
 from __future__ import annotations
 
 import dataclasses
+
 import numpy as np
 import pytest
 import torch

@@ -69,9 +69,7 @@ def bench_simulator(run: RunConfig, batch: int, repeats: int) -> dict[str, float
         out["forward_backward_steps_per_s"] = steps / best_of(repeats, forward_backward)
         # The same PID as a linear actor in the compiled loop: value and exact gradient.
         loop = LinearLoop(model, ("P", "I", "D"))
-        weights = np.array(
-            [BENCH_GAINS.kp, BENCH_GAINS.ki * FEATURE_SCALES["I"], BENCH_GAINS.kd]
-        )
+        weights = np.array([BENCH_GAINS.kp, BENCH_GAINS.ki * FEATURE_SCALES["I"], BENCH_GAINS.kd])
         loop.sdf_and_gradient(dist, weights, 0.0)  # compile (or load the cached kernel) first
         out["linear_loop_value_and_gradient_steps_per_s"] = steps / best_of(
             repeats, lambda: loop.sdf_and_gradient(dist, weights, 0.0)

@@ -301,7 +301,9 @@ class LinearLoop:
     ) -> None:
         if type(model) is not ReducedSpillModel:
             # A subclass may change ``step``; the kernel knows only this one model.
-            raise TypeError(f"the compiled linear loop runs the reduced model only, not {type(model).__name__}")
+            raise TypeError(
+                f"the compiled linear loop runs the reduced model only, not {type(model).__name__}"
+            )
         self.model = model
         self.codes, self.index, self.divisor = feature_layout(feature_names, resonators)
         filters = (
@@ -361,7 +363,9 @@ class LinearLoop:
         if not (np.isfinite(sdf).all() and np.isfinite(gradient).all()):
             # The torch loop raises on a non-finite observation or command; so does this one.
             spill = int(np.nonzero(~np.isfinite(sdf) | ~np.isfinite(gradient).all(axis=1))[0][0])
-            raise FloatingPointError(f"non-finite SDF or gradient of spill {spill} of the compiled loop")
+            raise FloatingPointError(
+                f"non-finite SDF or gradient of spill {spill} of the compiled loop"
+            )
         return sdf, gradient
 
     def mean_sdf(
