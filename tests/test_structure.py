@@ -120,6 +120,9 @@ BAD = [
     (["algo=bptt", "algo.mlp_learning_rate=0"], "algo.mlp_learning_rate"),
     (["reward=sum", "reward.alpha=0.3"], "reward.alpha"),
     (["algo.tau=0.1"], "algo.tau"),
+    # A renamed key names its new name: BPTT's budget moved to train.bptt_*.
+    (["algo=bptt", "algo.iterations=10"], "it is now train.bptt_steps"),
+    (["algo=bptt", "algo.spills=10"], "it is now train.bptt_spills"),
 ]
 
 

@@ -65,6 +65,10 @@ def _compose_without(overrides: Sequence[str], key: str) -> DictConfig | None:
         return None
 
 
+MOVED_KEYS = {"algo.iterations": "train.bptt_steps", "algo.spills": "train.bptt_spills"}
+"""Keys that were renamed: an override of the old name is refused with the new one named."""
+
+
 def explain(err: Exception, overrides: Sequence[str]) -> ConfigError:
     """A one-line ``ConfigError`` for a Hydra/OmegaConf composition failure."""
     if isinstance(err, ConfigError):
@@ -83,8 +87,9 @@ def explain(err: Exception, overrides: Sequence[str]) -> ConfigError:
             parent = parent.rpartition(".")[0]
             accepted = sorted(_field_types(parent))
         where = f"under '{parent}'" if parent else "at the top level"
+        moved = f" (it is now {MOVED_KEYS[key]})" if key in MOVED_KEYS else ""
         return ConfigError(
-            f"unknown config key '{key}': accepted keys {where}: {', '.join(accepted)}"
+            f"unknown config key '{key}'{moved}: accepted keys {where}: {', '.join(accepted)}"
         )
     cause = err.__cause__
     if message.startswith("Error merging override "):
