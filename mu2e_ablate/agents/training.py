@@ -57,8 +57,9 @@ class LearningCurve(BaseCallback):
         self.model_sim = make_model(run.sim)
         self.disturbance = draw_disturbance(run.sim, curve_episodes(run))
         self.resonators = resonator_bank(run.state, run.sim)
-        # The neuralized PID's curve runs in the compiled linear loop (float64; equal to
-        # the torch loop to ~1e-7 in SDF at float32): a curve point costs ~20 ms, not ~0.5 s.
+        # The neuralized PID's curve runs in the compiled linear loop (float64; it differed
+        # from the torch loop by ~2e-7 in SDF at float32 where measured), without the torch
+        # loop's per-op overhead at every step.
         self.linear_loop = (
             LinearLoop(self.model_sim, run.state.features, self.resonators)
             if type(self.model_sim) is ReducedSpillModel

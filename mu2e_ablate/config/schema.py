@@ -610,7 +610,7 @@ class TrainConfig:
     bptt_steps: int = 40
     """BPTT's budget, of an ``algo=bptt`` run and of every RL run's ceiling: Adam steps
     (the ceiling grows with the steps). A step of the neuralized PID runs the compiled
-    linear loop, ~0.1 s at 64 spills on the 2-core machine; one of the MLP goes through
+    linear loop, 0.03-0.25 s at 64 spills (4 to 15 weights) on the 2-core machine; one of the MLP goes through
     autograd, ~1.2 s at 64 spills and about the same at 256 (per-op overhead dominates)."""
     bptt_spills: int = 64
     """BPTT's fresh training spills per Adam step (setting ``seed``, training stream)."""

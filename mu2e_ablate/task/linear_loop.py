@@ -61,7 +61,10 @@ def feature_layout(
             index.append(0)
             divisor.append(feat.FEATURE_SCALES[name])
         else:
-            feat.raw_feature(feat.initial_features(1), name)  # raises the one-line KeyError
+            # Also a feature the torch loop knows but the kernel does not: never skip a column.
+            raise KeyError(
+                f"unknown state feature {name!r}: accepted {list(_CODES) + [feat.RESONATOR_TOKEN]}"
+            )
     return np.array(codes, np.int64), np.array(index, np.int64), np.array(divisor, np.float64)
 
 
@@ -232,10 +235,11 @@ def _closed_loop(
                     d_flux = d_running[p] - d_before[p]
                     for k in range(n_lags):
                         d_arrivals[k, p] += d_flux * transit[j, k]
-                    if j == substeps - 1:
-                        d_screened[p] = d_now
-                if j == substeps - 1:
-                    screened = now
+            # The screened command at the step's end: the last sub-step's value, recomputed.
+            last = screen_decay[substeps - 1]
+            screened = applied + (screened - applied) * last
+            for p in range(n_par):
+                d_screened[p] = d_applied[p] + (d_screened[p] - d_applied[p]) * last
             extracted = running
             d_extracted[:] = d_running
             # 4. The monitor: deliver the current bin, shift the transit queue.
@@ -255,7 +259,10 @@ def _closed_loop(
                 for p in range(n_par):
                     d_sum1[p] += d_new[p]
                     d_sum2[p] += 2.0 * delivered * d_new[p]
-            # 5. The features observe x_t (d_new is d delivered = d observed).
+            # 5. The features observe x_t (d_new is d delivered = d observed; the error and
+            # rate are 0 during fill-up, so are their tangents).
+            if not live:
+                d_new[:] = 0.0
             new_error = observed - 1.0 if live else 0.0
             new_rate = observed if live else 0.0
             if live:
@@ -265,8 +272,7 @@ def _closed_loop(
             for r in range(n_res):
                 new_res[r] = feedback[r] * res[r] - pole_squared * prev_res[r] + new_error
                 for p in range(n_par):
-                    dn = d_new[p] if live else 0.0
-                    d_next = feedback[r] * d_res[r, p] - pole_squared * d_prev_res[r, p] + dn
+                    d_next = feedback[r] * d_res[r, p] - pole_squared * d_prev_res[r, p] + d_new[p]
                     d_prev_res[r, p] = d_res[r, p]
                     d_res[r, p] = d_next
                 prev_res[r] = res[r]
@@ -275,12 +281,11 @@ def _closed_loop(
             error, rate = new_error, new_rate
             error_sum += new_error
             for p in range(n_par):
-                dn = d_new[p] if live else 0.0
                 d_prev_error[p] = d_error[p]
                 d_prev_rate[p] = d_rate[p]
-                d_error[p] = dn
-                d_rate[p] = dn
-                d_error_sum[p] += dn
+                d_error[p] = d_new[p]
+                d_rate[p] = d_new[p]
+                d_error_sum[p] += d_new[p]
         # SDF = <x>^2 / <x^2> = sum1^2 / (n sum2); d log SDF = 2 d sum1 / sum1 - d sum2 / sum2.
         n_live = n_steps - fill_bins
         sdf[b] = sum1 * sum1 / (n_live * sum2)
