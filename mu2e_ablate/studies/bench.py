@@ -81,9 +81,10 @@ def bench_simulator(run: RunConfig, batch: int, repeats: int) -> dict[str, float
     return out
 
 
-def bench_task(run: RunConfig, batch: int, repeats: int) -> float:
-    """Env-steps/s of the batched task (reset with disturbance draw, features, rewards)."""
-    task = SpillTask(run.sim, run.state, run.reward)
+def bench_task(run: RunConfig, batch: int, repeats: int, *, compiled: bool = True) -> float:
+    """Env-steps/s of the batched task (reset with disturbance draw, features, rewards),
+    compiled (the env's path on the reduced model) or through the torch model."""
+    task = SpillTask(run.sim, run.state, run.reward, compiled=compiled)
     command = torch.zeros(batch, dtype=task.model.dtype)
 
     def spill() -> None:
@@ -261,11 +262,21 @@ def bench_tracking(run: RunConfig, particles: int = 20000) -> dict[str, Any]:
 
 
 def run_bench(run: RunConfig) -> dict[str, Any]:
-    figures: dict[str, Any] = {"simulator": {}, "task_env_steps_per_s": {}}
+    figures: dict[str, Any] = {
+        "simulator": {},
+        "task_env_steps_per_s": {},
+        "torch_task_env_steps_per_s": {},
+        "speedup_compiled_task_vs_torch": {},
+    }
     for batch in (1, 64, 1024):
         repeats = 3 if batch < 1024 else 2
-        figures["simulator"][f"B={batch}"] = bench_simulator(run, batch, repeats)
-        figures["task_env_steps_per_s"][f"B={batch}"] = bench_task(run, batch, repeats)
+        key = f"B={batch}"
+        figures["simulator"][key] = bench_simulator(run, batch, repeats)
+        figures["task_env_steps_per_s"][key] = bench_task(run, batch, repeats)
+        figures["torch_task_env_steps_per_s"][key] = bench_task(run, batch, repeats, compiled=False)
+        figures["speedup_compiled_task_vs_torch"][key] = (
+            figures["task_env_steps_per_s"][key] / figures["torch_task_env_steps_per_s"][key]
+        )
     figures["gym_env_steps_per_s"] = bench_gym_env(run, 3)
     figures["speedup_batched_B1024_vs_gym_env"] = (
         figures["task_env_steps_per_s"]["B=1024"] / figures["gym_env_steps_per_s"]
@@ -283,7 +294,8 @@ def run_bench(run: RunConfig) -> dict[str, Any]:
         )
         print(
             f"B={batch:5d}: simulator fwd {sim['forward_steps_per_s']:,.0f} steps/s{extra}; "
-            f"task (with resets) {figures['task_env_steps_per_s'][f'B={batch}']:,.0f} env-steps/s"
+            f"task (with resets) {figures['task_env_steps_per_s'][f'B={batch}']:,.0f} env-steps/s, "
+            f"{figures['speedup_compiled_task_vs_torch'][f'B={batch}']:.1f}x the torch task"
         )
     print(
         f"gymnasium env (B=1): {figures['gym_env_steps_per_s']:,.0f} env-steps/s; "

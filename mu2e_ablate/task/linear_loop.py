@@ -15,8 +15,9 @@ The physics and the timing are those of ``ReducedSpillModel.step``, ``features.o
 and ``closed_loop.run_closed_loop`` line by line (see their docstrings); the test suite
 checks value and gradient against autograd through those modules in float64. The kernel
 always computes in float64: with ``sim.dtype=float32`` its value differs from the torch
-loop's in the 6th-7th digit. Held-out evaluation, learning curves and the env keep to
-the torch model; this is an accelerated gradient oracle, not a second simulator users see.
+loop's in the 6th-7th digit. Held-out evaluation and the MLP's and SAC's learning curves
+keep to the torch model; the env steps the same physics compiled (``task.compiled_spills``,
+whose model constants, feature layout and feature values this kernel shares).
 
 Derivatives follow autograd's conventions where a function has a kink: the clip passes
 the gradient on [-1, 1] inclusive, the running maximum passes it to the latest maximiser
@@ -34,38 +35,13 @@ import torch
 
 from mu2e_ablate.sim import Disturbance, ReducedSpillModel
 from mu2e_ablate.task import features as feat
-
-# Column codes of the kernel: the features of ``features.raw_feature`` and the two taps.
-_CODES = {"P": 0, "I": 1, "D": 2, "Act": 3, "CD": 4, "Over1": 5}
-_TAP_NOW, _TAP_PREV = 6, 7
-
-
-def feature_layout(
-    feature_names: Sequence[str], resonators: feat.ResonatorBank | None
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The kernel's description of ``feature_vector(state, feature_names)``, column by column:
-    (code, resonator index, divisor), each of shape (n_columns,)."""
-    codes: list[int] = []
-    index: list[int] = []
-    divisor: list[float] = []
-    for name in feature_names:
-        if name == feat.RESONATOR_TOKEN:
-            if resonators is None:
-                raise ValueError("feature 'Res' needs a ResonatorBank")
-            for k, div in enumerate(resonators.divisors()):
-                codes += [_TAP_NOW, _TAP_PREV]
-                index += [k, k]
-                divisor += [div, div]
-        elif name in _CODES:
-            codes.append(_CODES[name])
-            index.append(0)
-            divisor.append(feat.FEATURE_SCALES[name])
-        else:
-            # Also a feature the torch loop knows but the kernel does not: never skip a column.
-            raise KeyError(
-                f"unknown state feature {name!r}: accepted {list(_CODES) + [feat.RESONATOR_TOKEN]}"
-            )
-    return np.array(codes, np.int64), np.array(index, np.int64), np.array(divisor, np.float64)
+from mu2e_ablate.task.compiled_spills import (
+    TAP_NOW,
+    ModelConstants,
+    SpillInputs,
+    column_value,
+    feature_layout,
+)
 
 
 @numba.njit(cache=True, nogil=True)  # nogil: threads of the caller (a heartbeat) run meanwhile
@@ -151,22 +127,20 @@ def _closed_loop(
             action = bias
             for i in range(n_cols):
                 code = codes[i]
-                if code == 0:
-                    value = error
-                elif code == 1:
-                    value = error_sum
-                elif code == 2:
-                    value = error - prev_error
-                elif code == 3:
-                    value = prev_action
-                elif code == 4:
-                    value = rate - prev_rate
-                elif code == 5:
-                    value = over_one / max(counted, 1)
-                elif code == _TAP_NOW:
-                    value = res[index[i]]
-                else:
-                    value = prev_res[index[i]]
+                value = column_value(
+                    code,
+                    index[i],
+                    error,
+                    error_sum,
+                    prev_error,
+                    prev_action,
+                    rate,
+                    prev_rate,
+                    over_one,
+                    counted,
+                    res,
+                    prev_res,
+                )
                 column[i] = value / divisor[i]
                 action += weights[i] * column[i]
                 for p in range(n_par):
@@ -182,7 +156,7 @@ def _closed_loop(
                         dv = d_rate[p] - d_prev_rate[p]
                     elif code == 5:
                         dv = 0.0
-                    elif code == _TAP_NOW:
+                    elif code == TAP_NOW:
                         dv = d_res[index[i], p]
                     else:
                         dv = d_prev_res[index[i], p]
@@ -304,22 +278,11 @@ class LinearLoop:
         feature_names: Sequence[str],
         resonators: feat.ResonatorBank | None = None,
     ) -> None:
-        if type(model) is not ReducedSpillModel:
-            # A subclass may change ``step``; the kernel knows only this one model.
-            raise TypeError(
-                f"the compiled linear loop runs the reduced model only, not {type(model).__name__}"
-            )
         self.model = model
+        self.constants = ModelConstants.of(model)
         self.codes, self.index, self.divisor = feature_layout(feature_names, resonators)
-        filters = (
-            None
-            if resonators is None
-            else feat.ResonatorFilters.of(resonators, torch.float64, "cpu")
-        )
-        self.feedback = np.zeros(0) if filters is None else filters.feedback.numpy()
-        self.pole_squared = 0.0 if filters is None else float(filters.pole_squared)
-        self.screen_decay = model.screen_decay.double().cpu().numpy()
-        self.transit = model.transit_weights.double().cpu().numpy()
+        self.feedback = np.array(resonators.feedback() if resonators else [], np.float64)
+        self.pole_squared = resonators.pole * resonators.pole if resonators else 0.0
 
     @property
     def n_columns(self) -> int:
@@ -335,27 +298,17 @@ class LinearLoop:
             raise FloatingPointError(
                 f"non-finite linear actor: weights {weights.tolist()}, bias {bias}"
             )
-        model, cfg = self.model, self.model.cfg
-        state = model.initial_state(disturbance)
-        uncontrolled = state.uncontrolled_tune.double().cpu().numpy()
-        noise = disturbance.monitor_noise.to(model.dtype).double().cpu().numpy()
-        # The kernel does not check bounds: a batch drawn for another spill length must not reach it.
-        expected = (cfg.n_steps, cfg.n_steps * cfg.substeps + 1)
-        if (noise.shape[1], uncontrolled.shape[1]) != expected:
-            raise ValueError(
-                f"disturbance of {noise.shape[1]} steps and {uncontrolled.shape[1]} tune samples: "
-                f"the model expects {expected[0]} and {expected[1]}"
-            )
+        inputs, c = SpillInputs.of(self.model, disturbance), self.constants
         sdf, gradient = _closed_loop(
-            np.ascontiguousarray(uncontrolled),
-            np.ascontiguousarray(noise),
-            self.screen_decay,
-            self.transit,
-            float(model.nominal_bin),
-            float(model.half_c2),
-            float(cfg.actuator_gain),
-            int(cfg.latency_steps),
-            int(cfg.fill_bins),
+            inputs.uncontrolled,
+            inputs.monitor_noise,
+            c.screen_decay,
+            c.transit,
+            c.nominal_bin,
+            c.half_c2,
+            c.actuator_gain,
+            c.latency,
+            c.fill_bins,
             self.codes,
             self.index,
             self.divisor,

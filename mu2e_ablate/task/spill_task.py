@@ -3,6 +3,10 @@
 One object steps B spills of the simulator (``sim.backend``) together: it turns commands into
 observations (the chosen state features), rewards and spill rates, using the one
 definition of features (``mu2e_ablate.task.features``) and rewards (``mu2e_ablate.task.rewards``).
+
+On the reduced model it steps them in compiled float64 code (``task.compiled_spills``, the
+same physics, features and rewards, ~30x less time per step); any other backend (tracking)
+goes through the torch model. The results are then float64 tensors.
 """
 
 from __future__ import annotations
@@ -11,13 +15,15 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
+import numpy as np
 import torch
 
 from mu2e_ablate.config.schema import RewardConfig, SimConfig, StateConfig
-from mu2e_ablate.sim import Disturbance, Episode, draw_disturbance, make_model
+from mu2e_ablate.sim import Disturbance, Episode, ReducedSpillModel, draw_disturbance, make_model
 from mu2e_ablate.task import features as feat
 from mu2e_ablate.task import rewards
 from mu2e_ablate.task.closed_loop import advance
+from mu2e_ablate.task.compiled_spills import CompiledSpills
 
 
 class NonFiniteError(FloatingPointError):
@@ -40,13 +46,31 @@ class StepResult:
 
 
 class SpillTask:
-    """B synchronised spills under regulation."""
+    """B synchronised spills under regulation.
 
-    def __init__(self, sim: SimConfig, state: StateConfig, reward: RewardConfig) -> None:
+    ``compiled``: step with ``CompiledSpills`` (None: whenever the model is the reduced one;
+    False forces the torch model, the reference the tests compare with).
+    """
+
+    def __init__(
+        self,
+        sim: SimConfig,
+        state: StateConfig,
+        reward: RewardConfig,
+        *,
+        compiled: bool | None = None,
+    ) -> None:
         self.sim_cfg, self.state_cfg, self.reward_cfg = sim, state, reward
         self.model = make_model(sim)
         self.feature_names: list[str] = list(state.features)
         self.resonators = feat.resonator_bank(state, sim)
+        if compiled is None:
+            compiled = type(self.model) is ReducedSpillModel
+        self._compiled = (
+            CompiledSpills(self.model, self.feature_names, self.resonators, reward)  # type: ignore[arg-type]
+            if compiled
+            else None
+        )
         self._disturbance: Disturbance | None = None
         self._state: Any = None
         self._features: feat.FeatureState | None = None
@@ -63,6 +87,8 @@ class SpillTask:
     def reset(self, episodes: Sequence[Episode]) -> torch.Tensor:
         """Start the spills ``episodes``; returns the first observation, shape (B, n_features)."""
         self._disturbance = draw_disturbance(self.sim_cfg, episodes)
+        if self._compiled is not None:
+            return torch.from_numpy(self._compiled.reset(self._disturbance))
         self._state = self.model.initial_state(self._disturbance)
         batch = len(episodes)
         self._features = feat.initial_features(
@@ -73,10 +99,14 @@ class SpillTask:
 
     @property
     def step_index(self) -> int:
+        if self._compiled is not None:
+            return self._compiled.step_index
         return 0 if self._state is None else self._state.step
 
     def step(self, command: torch.Tensor) -> StepResult:
         """Apply commands a_t (shape (B,), clipped to [-1, 1]) and advance one step."""
+        if self._compiled is not None:
+            return self._compiled_step(command)
         if (
             self._state is None
             or self._features is None
@@ -104,4 +134,23 @@ class SpillTask:
             spill_rate=observed,
             delivered_rate=delivered,
             truncated=self._state.step >= self.sim_cfg.n_steps,
+        )
+
+    def _compiled_step(self, command: torch.Tensor) -> StepResult:
+        if self._disturbance is None:
+            raise RuntimeError("call reset() before step()")
+        values = command.detach().double().cpu().numpy().reshape(-1)
+        if not np.isfinite(values).all():
+            raise NonFiniteError(
+                f"non-finite command at step {self.step_index}: {values[~np.isfinite(values)][:3].tolist()}"
+            )
+        out = self._compiled.step(np.clip(values, -1.0, 1.0))  # type: ignore[union-attr]
+        if not np.isfinite(out.observation).all():
+            raise NonFiniteError(f"non-finite observation at step {self.step_index - 1}")
+        return StepResult(
+            observation=torch.from_numpy(out.observation),
+            reward=torch.from_numpy(out.reward),
+            spill_rate=torch.from_numpy(out.observed),
+            delivered_rate=torch.from_numpy(out.delivered),
+            truncated=self.step_index >= self.sim_cfg.n_steps,
         )

@@ -1,0 +1,400 @@
+"""B spills of the reduced model stepped by compiled code: the env's fast path.
+
+PPO and SAC step the VecEnv 8,600 times per run (550,400 env-steps over 64 spills).
+Through the torch model each step is ~60 small tensor ops for the physics, the features
+and the reward, ~1-2 ms of interpreter overhead on the 2-core machine (17 s of a ~55 s PPO
+run). ``CompiledSpills`` does the same step for all B spills in one numba call, in
+float64: the physics of ``ReducedSpillModel.step``, the timing of ``closed_loop.advance``,
+the features of ``features.observe``/``feature_vector`` and the rewards of
+``rewards.reward_step``, line by line. The test suite checks observations, rewards and
+rates against the torch task in float64 (to 1e-12); with ``sim.dtype=float32`` the two
+differ in the 6th-7th digit, the torch side's rounding (as for ``task.linear_loop``).
+
+The model's constants and the feature layout are shared with the compiled linear loop.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numba
+import numpy as np
+
+from mu2e_ablate.config.schema import EmaReward, RewardConfig, SumReward
+from mu2e_ablate.sim import Disturbance, ReducedSpillModel
+from mu2e_ablate.task import features as feat
+
+# Column codes of the kernels: the features of ``features.raw_feature`` and the two taps.
+CODES = {"P": 0, "I": 1, "D": 2, "Act": 3, "CD": 4, "Over1": 5}
+TAP_NOW, TAP_PREV = 6, 7
+
+# Columns of ``CompiledSpills.memory``: the running quantities behind the features.
+_ERROR, _ERROR_SUM, _PREV_ERROR, _RATE, _PREV_RATE, _PREV_ACTION, _OVER_ONE = range(7)
+
+
+def feature_layout(
+    feature_names: Sequence[str], resonators: feat.ResonatorBank | None
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The kernels' description of ``feature_vector(state, feature_names)``, column by
+    column: (code, resonator index, divisor), each of shape (n_columns,)."""
+    codes: list[int] = []
+    index: list[int] = []
+    divisor: list[float] = []
+    for name in feature_names:
+        if name == feat.RESONATOR_TOKEN:
+            if resonators is None:
+                raise ValueError("feature 'Res' needs a ResonatorBank")
+            for k, div in enumerate(resonators.divisors()):
+                codes += [TAP_NOW, TAP_PREV]
+                index += [k, k]
+                divisor += [div, div]
+        elif name in CODES:
+            codes.append(CODES[name])
+            index.append(0)
+            divisor.append(feat.FEATURE_SCALES[name])
+        else:
+            # Also a feature the torch loop knows but the kernels do not: never skip a column.
+            raise KeyError(
+                f"unknown state feature {name!r}: accepted {list(CODES) + [feat.RESONATOR_TOKEN]}"
+            )
+    return np.array(codes, np.int64), np.array(index, np.int64), np.array(divisor, np.float64)
+
+
+@dataclass(frozen=True)
+class ModelConstants:
+    """What the kernels need of a ``ReducedSpillModel``, as float64 numpy arrays and floats."""
+
+    screen_decay: np.ndarray
+    """exp(-t_j / tau) at the end of each sub-step j, shape (substeps,)."""
+    transit: np.ndarray
+    """Transit weights, shape (substeps, K lags)."""
+    nominal_bin: float
+    """Extracted fraction per bin of the nominal spill."""
+    half_c2: float
+    """c^2 / 2 of the triangle, E_in = exp(-c^2 delta^2 / 2)."""
+    actuator_gain: float
+    """Tune per unit screened command [unit tune]."""
+    latency: int
+    """Control steps between a command and its application."""
+    fill_bins: int
+    """Bins of transit fill-up (error 0, not scored)."""
+
+    @classmethod
+    def of(cls, model: ReducedSpillModel) -> ModelConstants:
+        if type(model) is not ReducedSpillModel:
+            # A subclass may change ``step``; the kernels know only this one model.
+            raise TypeError(
+                f"the compiled kernels run the reduced model only, not {type(model).__name__}"
+            )
+        cfg = model.cfg
+        return cls(
+            model.screen_decay.double().cpu().numpy(),
+            model.transit_weights.double().cpu().numpy(),
+            float(model.nominal_bin),
+            float(model.half_c2),
+            float(cfg.actuator_gain),
+            int(cfg.latency_steps),
+            int(cfg.fill_bins),
+        )
+
+
+@dataclass(frozen=True)
+class SpillInputs:
+    """One batch's disturbance as the kernels read it (float64, C-contiguous)."""
+
+    uncontrolled: np.ndarray
+    """Ramp plus ripple tune at every sub-step sample, shape (B, n_steps * substeps + 1)."""
+    monitor_noise: np.ndarray
+    """Monitor noise per step, shape (B, n_steps) [nominal rate]."""
+
+    @classmethod
+    def of(cls, model: ReducedSpillModel, disturbance: Disturbance) -> SpillInputs:
+        cfg = model.cfg
+        # The torch model's own sum, in its dtype, so both start from the same numbers.
+        uncontrolled = model.initial_state(disturbance).uncontrolled_tune.double().cpu().numpy()
+        noise = disturbance.monitor_noise.to(model.dtype).double().cpu().numpy()
+        # The kernels do not check bounds: a batch drawn for another spill length must not reach them.
+        expected = (cfg.n_steps, cfg.n_steps * cfg.substeps + 1)
+        if (noise.shape[1], uncontrolled.shape[1]) != expected:
+            raise ValueError(
+                f"disturbance of {noise.shape[1]} steps and {uncontrolled.shape[1]} tune samples: "
+                f"the model expects {expected[0]} and {expected[1]}"
+            )
+        return cls(np.ascontiguousarray(uncontrolled), np.ascontiguousarray(noise))
+
+
+@numba.njit(cache=True, nogil=True)
+def column_value(
+    code: int,
+    k: int,
+    error: float,
+    error_sum: float,
+    prev_error: float,
+    prev_action: float,
+    rate: float,
+    prev_rate: float,
+    over_one: float,
+    counted: int,
+    res: np.ndarray,
+    prev_res: np.ndarray,
+) -> float:
+    """Unscaled feature of column code ``code`` (resonator ``k`` for a tap), as
+    ``features.raw_feature`` / ``resonator_taps``."""
+    if code == 0:
+        return error
+    if code == 1:
+        return error_sum
+    if code == 2:
+        return error - prev_error
+    if code == 3:
+        return prev_action
+    if code == 4:
+        return rate - prev_rate
+    if code == 5:
+        return over_one / max(counted, 1)
+    if code == TAP_NOW:
+        return res[k]
+    return prev_res[k]
+
+
+@numba.njit(cache=True, nogil=True)
+def _fill_observation(
+    memory: np.ndarray,
+    res: np.ndarray,
+    prev_res: np.ndarray,
+    counted: int,
+    codes: np.ndarray,
+    index: np.ndarray,
+    divisor: np.ndarray,
+    observation: np.ndarray,
+) -> None:
+    """The scaled features of every spill into ``observation`` (B, n_columns)."""
+    for b in range(memory.shape[0]):
+        m = memory[b]
+        for i in range(codes.shape[0]):
+            value = column_value(
+                codes[i],
+                index[i],
+                m[_ERROR],
+                m[_ERROR_SUM],
+                m[_PREV_ERROR],
+                m[_PREV_ACTION],
+                m[_RATE],
+                m[_PREV_RATE],
+                m[_OVER_ONE],
+                counted,
+                res[b],
+                prev_res[b],
+            )
+            observation[b, i] = value / divisor[i]
+
+
+@numba.njit(cache=True, nogil=True)
+def _advance(
+    t: int,
+    command: np.ndarray,
+    uncontrolled: np.ndarray,
+    monitor_noise: np.ndarray,
+    screen_decay: np.ndarray,
+    transit: np.ndarray,
+    nominal_bin: float,
+    half_c2: float,
+    actuator_gain: float,
+    fill_bins: int,
+    extracted: np.ndarray,
+    screened: np.ndarray,
+    pending: np.ndarray,
+    arrivals: np.ndarray,
+    memory: np.ndarray,
+    res: np.ndarray,
+    prev_res: np.ndarray,
+    feedback: np.ndarray,
+    pole_squared: float,
+    accumulator: np.ndarray,
+    ema_alpha: float,
+    delivered: np.ndarray,
+    observed: np.ndarray,
+    reward: np.ndarray,
+) -> None:
+    """Control step ``t`` of B spills under the clipped commands ``command`` (B,): updates
+    the state arrays in place and writes x_t (delivered, observed) and the reward.
+    ``ema_alpha < 0`` selects the running-sum reward."""
+    substeps = screen_decay.shape[0]
+    n_lags = transit.shape[1]
+    latency = pending.shape[1]
+    live = t >= fill_bins
+    base = t * substeps + 1
+    for b in range(command.shape[0]):
+        # 2. The actuator: latency queue, then the screening low-pass within the step.
+        action = command[b]
+        memory[b, _PREV_ACTION] = action
+        if latency == 0:
+            applied = action
+        else:
+            applied = pending[b, 0]
+            for q in range(latency - 1):
+                pending[b, q] = pending[b, q + 1]
+            pending[b, latency - 1] = action
+        # 3. The sub-steps: tune, triangle, running maximum, flux into transit.
+        start = screened[b]
+        running = extracted[b]
+        for j in range(substeps):
+            now = applied + (start - applied) * screen_decay[j]
+            tune = uncontrolled[b, base + j] + actuator_gain * now
+            extracted_in = np.exp(-half_c2 * tune * tune)
+            before = running
+            if extracted_in >= running:
+                running = extracted_in
+            flux = running - before
+            for k in range(n_lags):
+                arrivals[b, k] += flux * transit[j, k]
+        screened[b] = applied + (start - applied) * screen_decay[substeps - 1]
+        extracted[b] = running
+        # 4. The monitor: deliver the current bin, shift the transit queue.
+        rate = arrivals[b, 0] / nominal_bin
+        for k in range(n_lags - 1):
+            arrivals[b, k] = arrivals[b, k + 1]
+        arrivals[b, n_lags - 1] = 0.0
+        seen = rate + monitor_noise[b, t]
+        delivered[b] = rate
+        observed[b] = seen
+        # 5. The features observe x_t (error and rate are 0 during fill-up).
+        error = seen - 1.0 if live else 0.0
+        if live and seen >= 1.0:
+            memory[b, _OVER_ONE] += 1.0
+        for r in range(res.shape[1]):
+            following = feedback[r] * res[b, r] - pole_squared * prev_res[b, r] + error
+            prev_res[b, r] = res[b, r]
+            res[b, r] = following
+        memory[b, _PREV_ERROR] = memory[b, _ERROR]
+        memory[b, _PREV_RATE] = memory[b, _RATE]
+        memory[b, _ERROR] = error
+        memory[b, _RATE] = seen if live else 0.0
+        memory[b, _ERROR_SUM] += error
+        # 6. The reward: -EMA of |e| or minus the running sum of |e|.
+        magnitude = abs(error)
+        if ema_alpha >= 0.0:
+            accumulator[b] = ema_alpha * magnitude + (1.0 - ema_alpha) * accumulator[b]
+        else:
+            accumulator[b] += magnitude
+        reward[b] = -accumulator[b]
+
+
+@dataclass
+class CompiledStep:
+    """Outcome of one compiled step of B spills (float64 arrays, fresh each step)."""
+
+    observation: np.ndarray
+    """Scaled state features, shape (B, n_columns)."""
+    reward: np.ndarray
+    delivered: np.ndarray
+    observed: np.ndarray
+
+
+class CompiledSpills:
+    """B synchronised spills of ``model`` with the features ``feature_names`` and the
+    reward ``reward``, stepped in compiled float64 code (see module docstring)."""
+
+    def __init__(
+        self,
+        model: ReducedSpillModel,
+        feature_names: Sequence[str],
+        resonators: feat.ResonatorBank | None,
+        reward: RewardConfig,
+    ) -> None:
+        self.model = model
+        self.constants = ModelConstants.of(model)
+        self.codes, self.index, self.divisor = feature_layout(feature_names, resonators)
+        self.feedback = np.array(resonators.feedback() if resonators else [], np.float64)
+        self.pole_squared = resonators.pole * resonators.pole if resonators else 0.0
+        if isinstance(reward, EmaReward):
+            self.ema_alpha = float(reward.alpha)
+        elif isinstance(reward, SumReward):
+            self.ema_alpha = -1.0
+        else:
+            raise TypeError(
+                f"unknown reward schema {type(reward).__name__}: accepted EmaReward, SumReward"
+            )
+        self.step_index = 0
+        self._inputs: SpillInputs | None = None
+
+    @property
+    def n_columns(self) -> int:
+        return int(self.codes.shape[0])
+
+    def reset(self, disturbance: Disturbance) -> np.ndarray:
+        """Start the batch's spills; returns the first observation (B, n_columns)."""
+        self._inputs = inputs = SpillInputs.of(self.model, disturbance)
+        batch = inputs.uncontrolled.shape[0]
+        c = self.constants
+        u0 = inputs.uncontrolled[:, 0]
+        # The triangle at its size for the tune at t = 0, nothing in transit.
+        self.extracted = np.exp(-c.half_c2 * u0 * u0)
+        self.screened = np.zeros(batch)
+        self.pending = np.zeros((batch, c.latency))
+        self.arrivals = np.zeros((batch, c.transit.shape[1]))
+        self.memory = np.zeros((batch, 7))
+        self.res = np.zeros((batch, self.feedback.shape[0]))
+        self.prev_res = np.zeros_like(self.res)
+        self.accumulator = np.zeros(batch)
+        self.step_index = 0
+        return self._observation()
+
+    def _observation(self) -> np.ndarray:
+        batch = self.memory.shape[0]
+        observation = np.empty((batch, self.n_columns))
+        counted = max(self.step_index - self.constants.fill_bins, 0)
+        _fill_observation(
+            self.memory,
+            self.res,
+            self.prev_res,
+            counted,
+            self.codes,
+            self.index,
+            self.divisor,
+            observation,
+        )
+        return observation
+
+    def step(self, command: np.ndarray) -> CompiledStep:
+        """Apply the commands a_t (B,), already clipped to [-1, 1], for one control step."""
+        if self._inputs is None:
+            raise RuntimeError("call reset() before step()")
+        n_steps = self._inputs.monitor_noise.shape[1]
+        if self.step_index >= n_steps:
+            raise IndexError(f"spill is over: step {self.step_index} of {n_steps}")
+        batch = self.memory.shape[0]
+        command = np.ascontiguousarray(command, dtype=np.float64)
+        if command.shape != (batch,):
+            raise ValueError(f"command of shape {command.shape}: expected ({batch},)")
+        c = self.constants
+        delivered, observed, reward = np.empty(batch), np.empty(batch), np.empty(batch)
+        _advance(
+            self.step_index,
+            command,
+            self._inputs.uncontrolled,
+            self._inputs.monitor_noise,
+            c.screen_decay,
+            c.transit,
+            c.nominal_bin,
+            c.half_c2,
+            c.actuator_gain,
+            c.fill_bins,
+            self.extracted,
+            self.screened,
+            self.pending,
+            self.arrivals,
+            self.memory,
+            self.res,
+            self.prev_res,
+            self.feedback,
+            self.pole_squared,
+            self.accumulator,
+            self.ema_alpha,
+            delivered,
+            observed,
+            reward,
+        )
+        self.step_index += 1
+        return CompiledStep(self._observation(), reward, delivered, observed)

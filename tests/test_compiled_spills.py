@@ -1,0 +1,108 @@
+"""The compiled env step (``task.compiled_spills``) against the torch task it replaces."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from mu2e_ablate.config.presets import load_sim_config, resolve_state
+from mu2e_ablate.config.schema import EmaReward, SumReward
+from mu2e_ablate.sim import Episode
+from mu2e_ablate.sim.seeding import Purpose
+from mu2e_ablate.task.spill_task import NonFiniteError, SpillTask
+
+BATCH = 6
+
+
+def batch_episodes(n: int = BATCH) -> list[Episode]:
+    return [Episode(i % 9, Purpose.BENCH, i) for i in range(n)]
+
+
+def commands(n_steps: int, seed: int) -> np.ndarray:
+    """Random commands (B, n_steps) of which a quarter lie beyond [-1, 1] (the clip)."""
+    return np.random.default_rng(seed).uniform(-1.4, 1.4, (n_steps, BATCH))
+
+
+def roll(task: SpillTask, actions: np.ndarray) -> dict[str, np.ndarray]:
+    """One whole spill: observations (incl. the first), rewards, rates, truncation flags."""
+    out: dict[str, list] = {"obs": [task.reset(batch_episodes()).double().numpy()]}
+    for key in ("reward", "observed", "delivered", "truncated"):
+        out[key] = []
+    for a in actions:
+        r = task.step(torch.from_numpy(a))
+        out["obs"].append(r.observation.double().numpy())
+        out["reward"].append(r.reward.double().numpy())
+        out["observed"].append(r.spill_rate.double().numpy())
+        out["delivered"].append(r.delivered_rate.double().numpy())
+        out["truncated"].append(r.truncated)
+    return {k: np.array(v) for k, v in out.items()}
+
+
+CASES = [
+    # (state, latency_steps, fill_bins, reward)
+    ("pid_act", 3, 6, EmaReward(alpha=0.1)),
+    ("pid_act", 0, 0, SumReward()),
+    ("cd_over1", 3, 6, EmaReward(alpha=0.9)),
+    ("pid_act_res", 2, 6, EmaReward(alpha=0.1)),
+    ("pid", 1, 0, SumReward()),
+]
+
+
+@pytest.mark.parametrize("state, latency, fill, reward", CASES)
+def test_compiled_task_matches_torch_task_in_float64(state, latency, fill, reward):
+    sim = load_sim_config("mu2e", dtype="float64", latency_steps=latency, fill_bins=fill)
+    state_cfg = resolve_state(state)
+    compiled = SpillTask(sim, state_cfg, reward)
+    reference = SpillTask(sim, state_cfg, reward, compiled=False)
+    assert compiled._compiled is not None and reference._compiled is None
+    actions = commands(sim.n_steps, seed=latency + fill)
+    got, want = roll(compiled, actions), roll(reference, actions)
+    assert got["obs"].shape == want["obs"].shape == (sim.n_steps + 1, BATCH, compiled.n_features)
+    for key in ("obs", "reward", "observed", "delivered"):
+        # 1e-10: rounding only; the resonators (gain ~1/(1 - pole) = 200) amplify it to ~5e-11.
+        np.testing.assert_allclose(got[key], want[key], rtol=1e-10, atol=1e-12, err_msg=key)
+    assert list(got["truncated"]) == list(want["truncated"]) == [False] * (sim.n_steps - 1) + [True]
+    # The clip and the control act: the commands move the spill away from the fixed-command one.
+    assert (
+        np.abs(got["delivered"][-100:] - roll(compiled, 0 * actions)["delivered"][-100:]).max()
+        > 1e-3
+    )
+
+
+def test_compiled_float32_config_agrees_with_torch_float32_to_its_rounding():
+    sim = load_sim_config("mu2e")
+    assert sim.dtype == "float32"
+    state_cfg = resolve_state("pid_act_res")
+    reward = EmaReward(alpha=0.1)
+    actions = commands(sim.n_steps, seed=5)
+    got = roll(SpillTask(sim, state_cfg, reward), actions)
+    want = roll(SpillTask(sim, state_cfg, reward, compiled=False), actions)
+    assert got["obs"].dtype == np.float64
+    np.testing.assert_allclose(got["delivered"], want["delivered"], rtol=2e-4, atol=2e-5)
+    np.testing.assert_allclose(got["reward"], want["reward"], rtol=2e-4, atol=2e-5)
+
+
+def test_tracking_backend_keeps_the_torch_task():
+    sim = load_sim_config("mu2e", backend="tracking")
+    task = SpillTask(sim, resolve_state("pid_act"), EmaReward(alpha=0.1))
+    assert task._compiled is None
+
+
+def test_compiled_task_refuses_misuse_with_clear_errors():
+    sim = load_sim_config("mu2e")
+    task = SpillTask(sim, resolve_state("pid_act"), EmaReward(alpha=0.1))
+    with pytest.raises(RuntimeError, match="reset"):
+        task.step(torch.zeros(BATCH))
+    task.reset(batch_episodes())
+    bad = torch.zeros(BATCH)
+    bad[2] = float("nan")
+    with pytest.raises(NonFiniteError, match="non-finite command at step 0"):
+        task.step(bad)
+    assert task.step_index == 0  # the refused command changed nothing
+    with pytest.raises(ValueError, match=r"expected \(6,\)"):
+        task.step(torch.zeros(BATCH + 1))
+    for _ in range(sim.n_steps):
+        task.step(torch.zeros(BATCH))
+    with pytest.raises(IndexError, match="spill is over"):
+        task.step(torch.zeros(BATCH))
