@@ -563,8 +563,10 @@ class BpttConfig:
     smaller (at 3e-3 it diverged on seed 0, at 1e-3 it passed the PID)."""
     grad_clip: float = 1.0
     """Largest gradient norm of a step (the closed loop can ring; a clipped step stays sane)."""
-    warmup: int = 5
-    """Steps over which the learning rate rises linearly to ``learning_rate`` before it decays."""
+    warmup: int = 15
+    """Steps over which the learning rate rises linearly to ``learning_rate`` before it decays.
+    At 5, seed 4's resonator actor rang in its first steps and never recovered; at 15 every
+    resonator seed improved on its start (curve spills: mean best 0.9048 vs 0.9022)."""
     curve_every: int = 5
     """Steps between learning-curve points (curve spills, ``train.curve_episodes``); the
     best point on the curve spills is the actor kept (never the held-out spills)."""

@@ -9,5 +9,5 @@ name: bptt
 learning_rate: 1.0e-2   # Adam on the neuralized PID: linear warm-up, then cosine decay to 0
 mlp_learning_rate: 1.0e-3   # the same for the MLP actor (3e-3 diverged on seed 0)
 grad_clip: 1.0          # largest gradient norm of a step
-warmup: 5               # steps of linear warm-up (at lr 1e-2 without it the loop can ring and stay there)
+warmup: 15              # steps of linear warm-up (at 1e-2 with 5 of them seed 4's loop rang and stayed there)
 curve_every: 5          # steps between curve points; the best on the curve spills is kept
