@@ -1,7 +1,8 @@
 """Batched stable-baselines3 ``VecEnv`` over the spill simulator (``sim.backend``).
 
-All B spills advance in one tensor operation per step: training never loops over
-environments in Python. The spills are synchronised (they start and end together), so
+All B spills advance in one call per step (on the reduced model one compiled kernel,
+``task.compiled_spills``; on the tracking backend one batch of tensor ops): training never
+loops over environments in Python. The spills are synchronised (they start and end together), so
 on the last step every env reports ``done`` with ``TimeLimit.truncated`` and its
 ``terminal_observation``, and the batch restarts on fresh episodes.
 
