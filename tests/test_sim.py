@@ -51,9 +51,20 @@ def test_calibration_pathological_preset():
 
 def test_each_spill_depends_only_on_its_episode(sim_cfg):
     episodes = [Episode(s, Purpose.TRAIN, i) for s, i in [(0, 0), (3, 7), (8, 2)]]
+    # The draw is bitwise a function of the episode alone, whatever the batch around it.
+    drawn, drawn_alone = (
+        draw_disturbance(sim_cfg, episodes),
+        draw_disturbance(sim_cfg, episodes[1:2]),
+    )
+    assert torch.equal(drawn.tune[1], drawn_alone.tune[0])
+    assert torch.equal(drawn.monitor_noise[1], drawn_alone.monitor_noise[0])
+    # The spill equals it to float32 rounding: torch's vectorised kernels may round a batch of
+    # 3 and one of 1 differently (2.4e-7 measured on one CPU, 0 on another); another spill
+    # differs by O(1).
     batch = simulate(sim_cfg, episodes, unregulated).delivered
     alone = simulate(sim_cfg, [episodes[1]], unregulated).delivered
-    assert torch.equal(batch[1], alone[0])
+    assert torch.allclose(batch[1], alone[0], rtol=0, atol=1e-5)
+    assert (batch[0] - alone[0]).abs().max() > 0.1
 
 
 def test_same_episode_same_spill_and_streams_differ(sim_cfg):
