@@ -2,8 +2,8 @@
 
 PPO and SAC step the VecEnv 8,600 times per run (550,400 env-steps over 64 spills).
 Through the torch model each step is ~60 small tensor ops for the physics, the features
-and the reward, ~1-2 ms of interpreter overhead on the 2-core machine (17 s of a ~55 s PPO
-run). ``CompiledSpills`` does the same step for all B spills in one numba call, in
+and the reward: interpreter overhead, 0.35 ms at B = 64 on an idle 2-core machine and ~2 ms
+on a loaded, slower one (17 s of a ~55 s PPO run there). ``CompiledSpills`` does the same step for all B spills in one numba call, in
 float64: the physics of ``ReducedSpillModel.step``, the timing of ``closed_loop.advance``,
 the features of ``features.observe``/``feature_vector`` and the rewards of
 ``rewards.reward_step``, line by line. The test suite checks observations, rewards and

@@ -5,7 +5,8 @@ observations (the chosen state features), rewards and spill rates, using the one
 definition of features (``mu2e_ablate.task.features``) and rewards (``mu2e_ablate.task.rewards``).
 
 On the reduced model it steps them in compiled float64 code (``task.compiled_spills``, the
-same physics, features and rewards, ~30x less time per step); any other backend (tracking)
+same physics, features and rewards; 4-7x the torch task's steps/s at B = 1-64 in
+``make bench``); any other backend (tracking)
 goes through the torch model. The results are then float64 tensors.
 """
 
