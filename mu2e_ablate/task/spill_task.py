@@ -6,8 +6,8 @@ definition of features (``mu2e_ablate.task.features``) and rewards (``mu2e_ablat
 
 On the reduced model it steps them in compiled float64 code (``task.compiled_spills``, the
 same physics, features and rewards; 4-7x the torch task's steps/s at B = 1-64 in
-``make bench``); any other backend (tracking)
-goes through the torch model. The results are then float64 tensors.
+``make bench``); any other backend (tracking) goes through the torch model. The results are
+then float64 tensors.
 """
 
 from __future__ import annotations
