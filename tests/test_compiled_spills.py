@@ -87,6 +87,8 @@ def test_tracking_backend_keeps_the_torch_task():
     sim = load_sim_config("mu2e", backend="tracking")
     task = SpillTask(sim, resolve_state("pid_act"), EmaReward(alpha=0.1))
     assert task._compiled is None
+    with pytest.raises(TypeError, match="compiled=True needs sim.backend=reduced"):
+        SpillTask(sim, resolve_state("pid_act"), EmaReward(alpha=0.1), compiled=True)
 
 
 def test_compiled_task_refuses_misuse_with_clear_errors():

@@ -67,11 +67,14 @@ class SpillTask:
         self.resonators = feat.resonator_bank(state, sim)
         if compiled is None:
             compiled = type(self.model) is ReducedSpillModel
-        self._compiled = (
-            CompiledSpills(self.model, self.feature_names, self.resonators, reward)  # type: ignore[arg-type]
-            if compiled
-            else None
-        )
+        self._compiled: CompiledSpills | None = None
+        if compiled:
+            if not isinstance(self.model, ReducedSpillModel):
+                raise TypeError(
+                    f"compiled=True needs sim.backend=reduced, not {sim.backend!r} "
+                    "(compiled=None picks the torch path for it)"
+                )
+            self._compiled = CompiledSpills(self.model, self.feature_names, self.resonators, reward)
         self._disturbance: Disturbance | None = None
         self._state: Any = None
         self._features: feat.FeatureState | None = None
@@ -138,14 +141,15 @@ class SpillTask:
         )
 
     def _compiled_step(self, command: torch.Tensor) -> StepResult:
-        if self._disturbance is None:
+        compiled = self._compiled
+        if compiled is None or self._disturbance is None:
             raise RuntimeError("call reset() before step()")
         values = command.detach().double().cpu().numpy().reshape(-1)
         if not np.isfinite(values).all():
             raise NonFiniteError(
                 f"non-finite command at step {self.step_index}: {values[~np.isfinite(values)][:3].tolist()}"
             )
-        out = self._compiled.step(np.clip(values, -1.0, 1.0))  # type: ignore[union-attr]
+        out = compiled.step(np.clip(values, -1.0, 1.0))
         if not np.isfinite(out.observation).all():
             raise NonFiniteError(f"non-finite observation at step {self.step_index - 1}")
         return StepResult(
