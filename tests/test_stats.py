@@ -7,7 +7,7 @@ import math
 import numpy as np
 from scipy import stats
 
-from mu2e_ablate.report.table import holm, iqm, mean_ci, paired_p, sign_flip_p
+from mu2e_ablate.report.table import _captured, holm, iqm, mean_ci, paired_p, sign_flip_p
 
 
 def test_holm_adjusts_in_order_and_keeps_nan_out():
@@ -33,3 +33,11 @@ def test_iqm_mean_ci_and_paired_p():
     assert low < mean == 4.0 < high
     a, b = {s: float(s) for s in range(6)}, {s: float(s) + 0.5 + 0.1 * (s % 2) for s in range(6)}
     assert math.isclose(paired_p(a, b), stats.ttest_rel(list(a.values()), list(b.values())).pvalue)
+
+
+def test_headroom_captured_is_shown_only_over_a_headroom_clear_of_zero():
+    assert _captured(0.19, 0.074) == r"$19\%$"
+    assert _captured(-0.93, 0.005) == r"$-93\%$"  # a real headroom, lost: shown
+    assert _captured(-177.9, -0.012) == "--"  # negative headroom (the MLP's ceiling below the PID)
+    assert _captured(0.5, 0.0) == "--"
+    assert _captured(math.nan, 0.1) == "--"  # no ceiling

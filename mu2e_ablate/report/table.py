@@ -288,6 +288,14 @@ def _fmt(mean: float, low: float, high: float, bold: bool) -> str:
     return f"${body}$" + (rf" {{\scriptsize ${ci}$}}" if ci else "")
 
 
+def _captured(captured: float, headroom_ci_low: float) -> str:
+    """Headroom captured in %, or ``--`` where it means nothing: no ceiling, or a headroom
+    whose CI reaches 0 or below (a ratio over ~0 or a negative headroom)."""
+    if not (math.isfinite(captured) and math.isfinite(headroom_ci_low)) or headroom_ci_low <= 0:
+        return "--"
+    return f"${100 * captured:.0f}\\%$"
+
+
 def _state_name(features: str | list[str]) -> str:
     """Display name of a state: its features, ``Over1`` as the paper's Over-1, ``Res`` as R."""
     names = json.loads(features) if isinstance(features, str) else features
@@ -322,7 +330,7 @@ def to_latex(frame: pd.DataFrame, features: dict[str, list[str]] | None = None) 
             _fmt(r["vs_pid_mean"], r["vs_pid_ci_low"], r["vs_pid_ci_high"], bold) + dagger,
             _fmt(r["vs_pidr_mean"], r["vs_pidr_ci_low"], r["vs_pidr_ci_high"], bold),
             _fmt(r["vs_ceiling_mean"], r["vs_ceiling_ci_low"], r["vs_ceiling_ci_high"], bold),
-            f"${100 * captured:.0f}\\%$" if math.isfinite(captured) else "--",
+            _captured(captured, r["headroom_ci_low"]),
             _fmt(r["vs_noise_mean"], r["vs_noise_ci_low"], r["vs_noise_ci_high"], bold),
             str(r["policy"]).upper(),
             reward,
@@ -337,7 +345,8 @@ def to_latex(frame: pd.DataFrame, features: dict[str, list[str]] | None = None) 
         r"\bottomrule",
         r"\end{tabular}",
         rf"% mean over up to {n} setting seeds, 95\% bootstrap CI in brackets; ceiling = BPTT on the",
-        r"% row's own actor and seed; headroom captured = (SDF_agent - SDF_PID) / (SDF_ceiling - SDF_PID).",
+        r"% row's own actor and seed; headroom captured = (SDF_agent - SDF_PID) / (SDF_ceiling - SDF_PID),",
+        r"% -- where the headroom's CI reaches 0 or below.",
         r"% $^\dagger$: paired t-test against the headline row, Holm-adjusted p < 0.05.",
         r"% Rows below the second midrule go beyond the paper (resonator actor, BPTT ceilings).",
     ]
