@@ -76,11 +76,14 @@ def test_compiled_float32_config_agrees_with_torch_float32_to_its_rounding():
     state_cfg = resolve_state("pid_act_res")
     reward = EmaReward(alpha=0.1)
     actions = commands(sim.n_steps, seed=5)
-    got = roll(SpillTask(sim, state_cfg, reward), actions)
+    compiled = SpillTask(sim, state_cfg, reward)
+    assert compiled.reset(batch_episodes()).dtype == torch.float64  # the kernel's own precision
+    got = roll(compiled, actions)
     want = roll(SpillTask(sim, state_cfg, reward, compiled=False), actions)
-    assert got["obs"].dtype == np.float64
     np.testing.assert_allclose(got["delivered"], want["delivered"], rtol=2e-4, atol=2e-5)
     np.testing.assert_allclose(got["reward"], want["reward"], rtol=2e-4, atol=2e-5)
+    # Features are of order 1; float32 rounding in the torch resonators (gain ~200) reaches 8e-4.
+    np.testing.assert_allclose(got["obs"], want["obs"], rtol=0, atol=3e-3)
 
 
 def test_tracking_backend_keeps_the_torch_task():

@@ -3,11 +3,12 @@
 PPO and SAC step the VecEnv 8,600 times per run (550,400 env-steps over 64 spills).
 Through the torch model each step is ~60 small tensor ops for the physics, the features
 and the reward: interpreter overhead, 0.35 ms at B = 64 on an idle 2-core machine and ~2 ms
-on a loaded, slower one (17 s of a ~55 s PPO run there). ``CompiledSpills`` does the same step for all B spills in one numba call, in
-float64: the physics of ``ReducedSpillModel.step``, the timing of ``closed_loop.advance``,
+on a loaded, slower one (17 s of a ~55 s PPO run there). ``CompiledSpills`` does the same
+step for all B spills in one numba call, in float64: the physics of ``ReducedSpillModel.step``, the timing of ``closed_loop.advance``,
 the features of ``features.observe``/``feature_vector`` and the rewards of
-``rewards.reward_step``, line by line. The test suite checks observations, rewards and
-rates against the torch task in float64 (to 1e-12); with ``sim.dtype=float32`` the two
+``rewards.reward_step``, line by line (the kernel: ``task.kernels.advance_spills``). The
+test suite checks observations, rewards and rates against the torch task in float64 (to
+1e-10, the resonators' gain of ~200 on rounding); with ``sim.dtype=float32`` the two
 differ in the 6th-7th digit, the torch side's rounding (as for ``task.linear_loop``).
 
 The model's constants and the feature layout are shared with the compiled linear loop.
@@ -18,19 +19,19 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass
 
-import numba
 import numpy as np
 
 from mu2e_ablate.config.schema import EmaReward, RewardConfig, SumReward
 from mu2e_ablate.sim import Disturbance, ReducedSpillModel
 from mu2e_ablate.task import features as feat
-
-# Column codes of the kernels: the features of ``features.raw_feature`` and the two taps.
-CODES = {"P": 0, "I": 1, "D": 2, "Act": 3, "CD": 4, "Over1": 5}
-TAP_NOW, TAP_PREV = 6, 7
-
-# Columns of ``CompiledSpills.memory``: the running quantities behind the features.
-_ERROR, _ERROR_SUM, _PREV_ERROR, _RATE, _PREV_RATE, _PREV_ACTION, _OVER_ONE = range(7)
+from mu2e_ablate.task.kernels import (
+    CODES,
+    MEMORY_COLUMNS,
+    TAP_NOW,
+    TAP_PREV,
+    advance_spills,
+    fill_observation,
+)
 
 
 def feature_layout(
@@ -124,163 +125,6 @@ class SpillInputs:
         return cls(np.ascontiguousarray(uncontrolled), np.ascontiguousarray(noise))
 
 
-@numba.njit(cache=True, nogil=True)
-def column_value(
-    code: int,
-    k: int,
-    error: float,
-    error_sum: float,
-    prev_error: float,
-    prev_action: float,
-    rate: float,
-    prev_rate: float,
-    over_one: float,
-    counted: int,
-    res: np.ndarray,
-    prev_res: np.ndarray,
-) -> float:
-    """Unscaled feature of column code ``code`` (resonator ``k`` for a tap), as
-    ``features.raw_feature`` / ``resonator_taps``."""
-    if code == 0:
-        return error
-    if code == 1:
-        return error_sum
-    if code == 2:
-        return error - prev_error
-    if code == 3:
-        return prev_action
-    if code == 4:
-        return rate - prev_rate
-    if code == 5:
-        return over_one / max(counted, 1)
-    if code == TAP_NOW:
-        return res[k]
-    return prev_res[k]
-
-
-@numba.njit(cache=True, nogil=True)
-def _fill_observation(
-    memory: np.ndarray,
-    res: np.ndarray,
-    prev_res: np.ndarray,
-    counted: int,
-    codes: np.ndarray,
-    index: np.ndarray,
-    divisor: np.ndarray,
-    observation: np.ndarray,
-) -> None:
-    """The scaled features of every spill into ``observation`` (B, n_columns)."""
-    for b in range(memory.shape[0]):
-        m = memory[b]
-        for i in range(codes.shape[0]):
-            value = column_value(
-                codes[i],
-                index[i],
-                m[_ERROR],
-                m[_ERROR_SUM],
-                m[_PREV_ERROR],
-                m[_PREV_ACTION],
-                m[_RATE],
-                m[_PREV_RATE],
-                m[_OVER_ONE],
-                counted,
-                res[b],
-                prev_res[b],
-            )
-            observation[b, i] = value / divisor[i]
-
-
-@numba.njit(cache=True, nogil=True)
-def _advance(
-    t: int,
-    command: np.ndarray,
-    uncontrolled: np.ndarray,
-    monitor_noise: np.ndarray,
-    screen_decay: np.ndarray,
-    transit: np.ndarray,
-    nominal_bin: float,
-    half_c2: float,
-    actuator_gain: float,
-    fill_bins: int,
-    extracted: np.ndarray,
-    screened: np.ndarray,
-    pending: np.ndarray,
-    arrivals: np.ndarray,
-    memory: np.ndarray,
-    res: np.ndarray,
-    prev_res: np.ndarray,
-    feedback: np.ndarray,
-    pole_squared: float,
-    accumulator: np.ndarray,
-    ema_alpha: float,
-    delivered: np.ndarray,
-    observed: np.ndarray,
-    reward: np.ndarray,
-) -> None:
-    """Control step ``t`` of B spills under the clipped commands ``command`` (B,): updates
-    the state arrays in place and writes x_t (delivered, observed) and the reward.
-    ``ema_alpha < 0`` selects the running-sum reward."""
-    substeps = screen_decay.shape[0]
-    n_lags = transit.shape[1]
-    latency = pending.shape[1]
-    live = t >= fill_bins
-    base = t * substeps + 1
-    for b in range(command.shape[0]):
-        # 2. The actuator: latency queue, then the screening low-pass within the step.
-        action = command[b]
-        memory[b, _PREV_ACTION] = action
-        if latency == 0:
-            applied = action
-        else:
-            applied = pending[b, 0]
-            for q in range(latency - 1):
-                pending[b, q] = pending[b, q + 1]
-            pending[b, latency - 1] = action
-        # 3. The sub-steps: tune, triangle, running maximum, flux into transit.
-        start = screened[b]
-        running = extracted[b]
-        for j in range(substeps):
-            now = applied + (start - applied) * screen_decay[j]
-            tune = uncontrolled[b, base + j] + actuator_gain * now
-            extracted_in = np.exp(-half_c2 * tune * tune)
-            before = running
-            if extracted_in >= running:
-                running = extracted_in
-            flux = running - before
-            for k in range(n_lags):
-                arrivals[b, k] += flux * transit[j, k]
-        screened[b] = applied + (start - applied) * screen_decay[substeps - 1]
-        extracted[b] = running
-        # 4. The monitor: deliver the current bin, shift the transit queue.
-        rate = arrivals[b, 0] / nominal_bin
-        for k in range(n_lags - 1):
-            arrivals[b, k] = arrivals[b, k + 1]
-        arrivals[b, n_lags - 1] = 0.0
-        seen = rate + monitor_noise[b, t]
-        delivered[b] = rate
-        observed[b] = seen
-        # 5. The features observe x_t (error and rate are 0 during fill-up).
-        error = seen - 1.0 if live else 0.0
-        if live and seen >= 1.0:
-            memory[b, _OVER_ONE] += 1.0
-        for r in range(res.shape[1]):
-            following = feedback[r] * res[b, r] - pole_squared * prev_res[b, r] + error
-            prev_res[b, r] = res[b, r]
-            res[b, r] = following
-        memory[b, _PREV_ERROR] = memory[b, _ERROR]
-        memory[b, _PREV_RATE] = memory[b, _RATE]
-        memory[b, _ERROR] = error
-        memory[b, _RATE] = seen if live else 0.0
-        memory[b, _ERROR_SUM] += error
-        # 6. The reward: -EMA of |e| or minus the running sum of |e|.
-        magnitude = abs(error)
-        if ema_alpha >= 0.0:
-            accumulator[b] = ema_alpha * magnitude + (1.0 - ema_alpha) * accumulator[b]
-        else:
-            accumulator[b] += magnitude
-        reward[b] = -accumulator[b]
-
-
 @dataclass
 class CompiledStep:
     """Outcome of one compiled step of B spills (float64 arrays, fresh each step)."""
@@ -334,7 +178,7 @@ class CompiledSpills:
         self.screened = np.zeros(batch)
         self.pending = np.zeros((batch, c.latency))
         self.arrivals = np.zeros((batch, c.transit.shape[1]))
-        self.memory = np.zeros((batch, 7))
+        self.memory = np.zeros((batch, MEMORY_COLUMNS))
         self.res = np.zeros((batch, self.feedback.shape[0]))
         self.prev_res = np.zeros_like(self.res)
         self.accumulator = np.zeros(batch)
@@ -345,7 +189,7 @@ class CompiledSpills:
         batch = self.memory.shape[0]
         observation = np.empty((batch, self.n_columns))
         counted = max(self.step_index - self.constants.fill_bins, 0)
-        _fill_observation(
+        fill_observation(
             self.memory,
             self.res,
             self.prev_res,
@@ -370,7 +214,7 @@ class CompiledSpills:
             raise ValueError(f"command of shape {command.shape}: expected ({batch},)")
         c = self.constants
         delivered, observed, reward = np.empty(batch), np.empty(batch), np.empty(batch)
-        _advance(
+        advance_spills(
             self.step_index,
             command,
             self._inputs.uncontrolled,
