@@ -34,32 +34,57 @@ from mu2e_ablate.task.kernels import (
 )
 
 
-def feature_layout(
-    feature_names: Sequence[str], resonators: feat.ResonatorBank | None
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+@dataclass(frozen=True)
+class FeatureColumns:
     """The kernels' description of ``feature_vector(state, feature_names)``, column by
-    column: (code, resonator index, divisor), each of shape (n_columns,)."""
-    codes: list[int] = []
-    index: list[int] = []
-    divisor: list[float] = []
-    for name in feature_names:
-        if name == feat.RESONATOR_TOKEN:
-            if resonators is None:
-                raise ValueError("feature 'Res' needs a ResonatorBank")
-            for k, div in enumerate(resonators.divisors()):
-                codes += [TAP_NOW, TAP_PREV]
-                index += [k, k]
-                divisor += [div, div]
-        elif name in CODES:
-            codes.append(CODES[name])
-            index.append(0)
-            divisor.append(feat.FEATURE_SCALES[name])
-        else:
-            # Also a feature the torch loop knows but the kernels do not: never skip a column.
-            raise KeyError(
-                f"unknown state feature {name!r}: accepted {list(CODES) + [feat.RESONATOR_TOKEN]}"
-            )
-    return np.array(codes, np.int64), np.array(index, np.int64), np.array(divisor, np.float64)
+    column, and the resonators behind its taps (float64 numpy arrays and floats)."""
+
+    codes: np.ndarray
+    """Column code (``kernels.CODES``, ``TAP_NOW``, ``TAP_PREV``), shape (n_columns,)."""
+    index: np.ndarray
+    """Resonator of a tap column (0 elsewhere), shape (n_columns,)."""
+    divisor: np.ndarray
+    """Scale each raw value is divided by, shape (n_columns,)."""
+    feedback: np.ndarray
+    """2 rho cos(2 pi f dt) per resonator, shape (K,) (K = 0 without resonators)."""
+    pole_squared: float
+    """rho^2 of the resonators (0 without them)."""
+
+    @property
+    def n_columns(self) -> int:
+        return int(self.codes.shape[0])
+
+    @classmethod
+    def of(
+        cls, feature_names: Sequence[str], resonators: feat.ResonatorBank | None
+    ) -> FeatureColumns:
+        codes: list[int] = []
+        index: list[int] = []
+        divisor: list[float] = []
+        for name in feature_names:
+            if name == feat.RESONATOR_TOKEN:
+                if resonators is None:
+                    raise ValueError("feature 'Res' needs a ResonatorBank")
+                for k, div in enumerate(resonators.divisors()):
+                    codes += [TAP_NOW, TAP_PREV]
+                    index += [k, k]
+                    divisor += [div, div]
+            elif name in CODES:
+                codes.append(CODES[name])
+                index.append(0)
+                divisor.append(feat.FEATURE_SCALES[name])
+            else:
+                # Also a feature the torch loop knows but the kernels do not: never skip a column.
+                raise KeyError(
+                    f"unknown state feature {name!r}: accepted {list(CODES) + [feat.RESONATOR_TOKEN]}"
+                )
+        return cls(
+            np.array(codes, np.int64),
+            np.array(index, np.int64),
+            np.array(divisor, np.float64),
+            np.array(resonators.feedback() if resonators else [], np.float64),
+            resonators.pole * resonators.pole if resonators else 0.0,
+        )
 
 
 @dataclass(frozen=True)
@@ -149,9 +174,7 @@ class CompiledSpills:
     ) -> None:
         self.model = model
         self.constants = ModelConstants.of(model)
-        self.codes, self.index, self.divisor = feature_layout(feature_names, resonators)
-        self.feedback = np.array(resonators.feedback() if resonators else [], np.float64)
-        self.pole_squared = resonators.pole * resonators.pole if resonators else 0.0
+        self.columns = FeatureColumns.of(feature_names, resonators)
         if isinstance(reward, EmaReward):
             self.ema_alpha = float(reward.alpha)
         elif isinstance(reward, SumReward):
@@ -162,10 +185,6 @@ class CompiledSpills:
             )
         self.step_index = 0
         self._inputs: SpillInputs | None = None
-
-    @property
-    def n_columns(self) -> int:
-        return int(self.codes.shape[0])
 
     def reset(self, disturbance: Disturbance) -> np.ndarray:
         """Start the batch's spills; returns the first observation (B, n_columns)."""
@@ -179,7 +198,7 @@ class CompiledSpills:
         self.pending = np.zeros((batch, c.latency))
         self.arrivals = np.zeros((batch, c.transit.shape[1]))
         self.memory = np.zeros((batch, MEMORY_COLUMNS))
-        self.res = np.zeros((batch, self.feedback.shape[0]))
+        self.res = np.zeros((batch, self.columns.feedback.shape[0]))
         self.prev_res = np.zeros_like(self.res)
         self.accumulator = np.zeros(batch)
         self.step_index = 0
@@ -187,16 +206,16 @@ class CompiledSpills:
 
     def _observation(self) -> np.ndarray:
         batch = self.memory.shape[0]
-        observation = np.empty((batch, self.n_columns))
+        observation = np.empty((batch, self.columns.n_columns))
         counted = max(self.step_index - self.constants.fill_bins, 0)
         fill_observation(
             self.memory,
             self.res,
             self.prev_res,
             counted,
-            self.codes,
-            self.index,
-            self.divisor,
+            self.columns.codes,
+            self.columns.index,
+            self.columns.divisor,
             observation,
         )
         return observation
@@ -232,8 +251,8 @@ class CompiledSpills:
             self.memory,
             self.res,
             self.prev_res,
-            self.feedback,
-            self.pole_squared,
+            self.columns.feedback,
+            self.columns.pole_squared,
             self.accumulator,
             self.ema_alpha,
             delivered,

@@ -35,7 +35,7 @@ import torch
 
 from mu2e_ablate.sim import Disturbance, ReducedSpillModel
 from mu2e_ablate.task import features as feat
-from mu2e_ablate.task.compiled_spills import ModelConstants, SpillInputs, feature_layout
+from mu2e_ablate.task.compiled_spills import FeatureColumns, ModelConstants, SpillInputs
 from mu2e_ablate.task.kernels import linear_closed_loop
 
 
@@ -51,13 +51,11 @@ class LinearLoop:
     ) -> None:
         self.model = model
         self.constants = ModelConstants.of(model)
-        self.codes, self.index, self.divisor = feature_layout(feature_names, resonators)
-        self.feedback = np.array(resonators.feedback() if resonators else [], np.float64)
-        self.pole_squared = resonators.pole * resonators.pole if resonators else 0.0
+        self.columns = FeatureColumns.of(feature_names, resonators)
 
     @property
     def n_columns(self) -> int:
-        return int(self.codes.shape[0])
+        return self.columns.n_columns
 
     def sdf_and_gradient(
         self, disturbance: Disturbance, weights: np.ndarray, bias: float, with_gradient: bool = True
@@ -80,11 +78,11 @@ class LinearLoop:
             c.actuator_gain,
             c.latency,
             c.fill_bins,
-            self.codes,
-            self.index,
-            self.divisor,
-            self.feedback,
-            self.pole_squared,
+            self.columns.codes,
+            self.columns.index,
+            self.columns.divisor,
+            self.columns.feedback,
+            self.columns.pole_squared,
             np.ascontiguousarray(weights, dtype=np.float64),
             float(bias),
             with_gradient,
