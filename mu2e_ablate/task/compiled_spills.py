@@ -226,7 +226,9 @@ class CompiledSpills:
             raise RuntimeError("call reset() before step()")
         n_steps = self._inputs.monitor_noise.shape[1]
         if self.step_index >= n_steps:
-            raise IndexError(f"spill is over: step {self.step_index} of {n_steps}")
+            raise IndexError(
+                f"spill is over: step {self.step_index} of {n_steps}; reset() starts the next spills"
+            )
         batch = self.memory.shape[0]
         command = np.ascontiguousarray(command, dtype=np.float64)
         if command.shape != (batch,):
