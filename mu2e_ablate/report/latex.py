@@ -1,0 +1,83 @@
+"""The ablation table as LaTeX (booktabs), in the paper's layout plus the PID+R, ceiling and
+headroom columns."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import pandas as pd
+
+
+def _fmt(mean: float, low: float, high: float, bold: bool) -> str:
+    if not math.isfinite(mean):
+        return "--"
+    value = f"{mean:+.2f}"
+    ci = f"[{low:+.2f}, {high:+.2f}]" if math.isfinite(low) and math.isfinite(high) else ""
+    body = rf"\textbf{{{value}}}" if bold else value
+    return f"${body}$" + (rf" {{\scriptsize ${ci}$}}" if ci else "")
+
+
+def _captured(captured: float, headroom_ci_low: float) -> str:
+    """Headroom captured in %, or ``--`` where it means nothing: no ceiling, or a headroom
+    whose CI reaches 0 or below (a ratio over ~0 or a negative headroom)."""
+    if not (math.isfinite(captured) and math.isfinite(headroom_ci_low)) or headroom_ci_low <= 0:
+        return "--"
+    return f"${100 * captured:.0f}\\%$"
+
+
+def _state_name(features: str | list[str]) -> str:
+    """Display name of a state: its features, ``Over1`` as the paper's Over-1, ``Res`` as R."""
+    names = json.loads(features) if isinstance(features, str) else features
+    return ", ".join({"Over1": "Over-1", "Res": "R"}.get(n, n) for n in names)
+
+
+def to_latex(frame: pd.DataFrame, features: dict[str, list[str]] | None = None) -> str:
+    """Booktabs table in the paper's layout plus the PID+R, ceiling and headroom columns;
+    the headline (last of the paper's rows) in bold; rows beyond the paper after a midrule;
+    dagger = Holm-adjusted paired t-test against the headline, p < 0.05."""
+    features = features or {}
+    lines = [
+        r"\begin{tabular}{lllllllll}",
+        r"\toprule",
+        r"v.s. PID (\%) & v.s. PID+R (\%) & v.s. ceiling (\%) & headroom captured & v.s. Noise (\%) & "
+        r"Policy Network & Reward Func. & Algorithm & State \\",
+        r"\midrule",
+    ]
+    beyond_started = False
+    for _, r in frame.iterrows():
+        if bool(r.get("beyond_paper", False)) and not beyond_started:
+            lines.append(r"\midrule")
+            beyond_started = True
+        bold = r["row"] == "headline"
+        if r["reward"] is None or (isinstance(r["reward"], float) and math.isnan(r["reward"])):
+            reward = "--"
+        else:
+            reward = r"$-$SUM" if r["reward"] == "sum" else rf"$-$EMA($\alpha={r['alpha']:g}$)"
+        dagger = r"$^\dagger$" if r["significant_vs_headline"] else ""
+        captured = r["headroom_captured_mean"]
+        cells = [
+            _fmt(r["vs_pid_mean"], r["vs_pid_ci_low"], r["vs_pid_ci_high"], bold) + dagger,
+            _fmt(r["vs_pidr_mean"], r["vs_pidr_ci_low"], r["vs_pidr_ci_high"], bold),
+            _fmt(r["vs_ceiling_mean"], r["vs_ceiling_ci_low"], r["vs_ceiling_ci_high"], bold),
+            _captured(captured, r["headroom_ci_low"]),
+            _fmt(r["vs_noise_mean"], r["vs_noise_ci_low"], r["vs_noise_ci_high"], bold),
+            str(r["policy"]).upper(),
+            reward,
+            str(r["algo"]).upper(),
+            _state_name(features.get(r["group_id"], [str(r["state"])])),
+        ]
+        if bold:
+            cells[5:] = [rf"\textbf{{{c}}}" for c in cells[5:]]
+        lines.append(" & ".join(cells) + r" \\")
+    n = int(frame["n_seeds"].max()) if len(frame) else 0
+    lines += [
+        r"\bottomrule",
+        r"\end{tabular}",
+        rf"% mean over up to {n} setting seeds, 95\% bootstrap CI in brackets; ceiling = BPTT on the",
+        r"% row's own actor and seed; headroom captured = (SDF_agent - SDF_PID) / (SDF_ceiling - SDF_PID),",
+        r"% -- where the headroom's CI reaches 0 or below.",
+        r"% $^\dagger$: paired t-test against the headline row, Holm-adjusted p < 0.05.",
+        r"% Rows below the second midrule go beyond the paper (resonator actor, BPTT ceilings).",
+    ]
+    return "\n".join(lines) + "\n"
