@@ -8,6 +8,23 @@ import math
 
 import pandas as pd
 
+# LaTeX's special characters in text mode and what prints each one literally. Applied in one
+# pass (str.translate), so the backslashes and braces of a replacement are not escaped again.
+_LATEX_SPECIALS = str.maketrans(
+    {
+        "\\": r"\textbackslash{}",
+        "~": r"\textasciitilde{}",
+        "^": r"\textasciicircum{}",
+        **{c: "\\" + c for c in "&%$#_{}"},
+    }
+)
+
+
+def latex_escape(text: str) -> str:
+    """``text`` as LaTeX that prints it literally: a policy, algorithm or feature name from the
+    records can hold any character, and one ``_`` or ``&`` would break the whole table."""
+    return str(text).translate(_LATEX_SPECIALS)
+
 
 def _fmt(mean: float, low: float, high: float, bold: bool) -> str:
     if not math.isfinite(mean):
@@ -29,7 +46,14 @@ def _captured(captured: float, headroom_ci_low: float) -> str:
 def _state_name(features: str | list[str]) -> str:
     """Display name of a state: its features, ``Over1`` as the paper's Over-1, ``Res`` as R."""
     names = json.loads(features) if isinstance(features, str) else features
-    return ", ".join({"Over1": "Over-1", "Res": "R"}.get(n, n) for n in names)
+    return ", ".join(latex_escape({"Over1": "Over-1", "Res": "R"}.get(n, n)) for n in names)
+
+
+def _significant(r: pd.Series) -> bool:
+    """The row's dagger flag under either column name (``significant_vs_reference`` is the
+    newer one); a missing or NaN flag is no dagger."""
+    flag = r.get("significant_vs_reference", r.get("significant_vs_headline", False))
+    return False if pd.isna(flag) else bool(flag)
 
 
 def to_latex(frame: pd.DataFrame, features: dict[str, list[str]] | None = None) -> str:
@@ -54,7 +78,7 @@ def to_latex(frame: pd.DataFrame, features: dict[str, list[str]] | None = None) 
             reward = "--"
         else:
             reward = r"$-$SUM" if r["reward"] == "sum" else rf"$-$EMA($\alpha={r['alpha']:g}$)"
-        dagger = r"$^\dagger$" if r["significant_vs_headline"] else ""
+        dagger = r"$^\dagger$" if _significant(r) else ""
         captured = r["headroom_captured_mean"]
         cells = [
             _fmt(r["vs_pid_mean"], r["vs_pid_ci_low"], r["vs_pid_ci_high"], bold) + dagger,
@@ -62,9 +86,9 @@ def to_latex(frame: pd.DataFrame, features: dict[str, list[str]] | None = None) 
             _fmt(r["vs_ceiling_mean"], r["vs_ceiling_ci_low"], r["vs_ceiling_ci_high"], bold),
             _captured(captured, r["headroom_ci_low"]),
             _fmt(r["vs_noise_mean"], r["vs_noise_ci_low"], r["vs_noise_ci_high"], bold),
-            str(r["policy"]).upper(),
+            latex_escape(str(r["policy"]).upper()),
             reward,
-            str(r["algo"]).upper(),
+            latex_escape(str(r["algo"]).upper()),
             _state_name(features.get(r["group_id"], [str(r["state"])])),
         ]
         if bold:

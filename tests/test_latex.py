@@ -1,0 +1,125 @@
+"""The ablation table's LaTeX compiles with pdflatex, whatever strings the records hold."""
+
+from __future__ import annotations
+
+import math
+import os
+import shutil
+import subprocess
+from pathlib import Path
+
+import pandas as pd
+import pytest
+
+from mu2e_ablate.report.latex import latex_escape, to_latex
+
+HOSTILE = r"a_b & c% $d \e #f {g} ~h ^i"
+NAN = math.nan
+
+
+def _row(row: str, group_id: str, **overrides: object) -> dict[str, object]:
+    base: dict[str, object] = {
+        "row": row,
+        "group_id": group_id,
+        "policy": "mlp",
+        "reward": "sum",
+        "alpha": NAN,
+        "algo": "ppo",
+        "state": "Over1",
+        "n_seeds": 3,
+        "vs_pid_mean": 1.5,
+        "vs_pid_ci_low": 0.5,
+        "vs_pid_ci_high": 2.5,
+        "vs_pidr_mean": -0.25,
+        "vs_pidr_ci_low": NAN,
+        "vs_pidr_ci_high": NAN,
+        "vs_ceiling_mean": NAN,
+        "vs_ceiling_ci_low": NAN,
+        "vs_ceiling_ci_high": NAN,
+        "headroom_ci_low": NAN,
+        "headroom_captured_mean": NAN,
+        "vs_noise_mean": 3.0,
+        "vs_noise_ci_low": 2.0,
+        "vs_noise_ci_high": 4.0,
+        "significant_vs_headline": False,
+        "beyond_paper": False,
+    }
+    return {**base, **overrides}
+
+
+def _frame() -> pd.DataFrame:
+    """A paper row, the bold headline and a row beyond the paper, hostile strings throughout."""
+    return pd.DataFrame(
+        [
+            _row("a_row & %1", "g1", policy=HOSTILE, significant_vs_headline=True),
+            _row("headline", "g2", algo=HOSTILE, reward="ema", alpha=0.5),
+            _row(
+                "beyond_#",
+                "g3",
+                policy="res_net",
+                algo="bptt",
+                state=HOSTILE,
+                reward=None,
+                vs_ceiling_mean=-2.0,
+                vs_ceiling_ci_low=-3.0,
+                vs_ceiling_ci_high=-1.0,
+                headroom_ci_low=0.1,
+                headroom_captured_mean=0.4,
+                beyond_paper=True,
+            ),
+        ]
+    )
+
+
+FEATURES = {"g1": ["Over1", "Res", "x_y"], "g2": [HOSTILE, "Over1"]}
+
+
+def _pdflatex() -> str:
+    """The pdflatex binary; CI (``MU2E_REQUIRE_ENGINES=1``) fails without it, elsewhere skips."""
+    found = shutil.which("pdflatex")
+    if found is None:
+        if os.environ.get("MU2E_REQUIRE_ENGINES") == "1":
+            pytest.fail("pdflatex is required in CI (.ci/run installs texlive-latex-base)")
+        pytest.skip("pdflatex is not installed (.ci/run installs texlive-latex-base)")
+    return found
+
+
+def test_latex_escape_each_special() -> None:
+    assert latex_escape("\\") == r"\textbackslash{}"
+    assert latex_escape("~^") == r"\textasciitilde{}\textasciicircum{}"
+    assert latex_escape("&%$#_{}") == r"\&\%\$\#\_\{\}"
+    assert latex_escape("plain Over-1") == "plain Over-1"
+
+
+def test_table_escapes_record_strings() -> None:
+    tex = to_latex(_frame(), FEATURES)
+    escaped_upper = latex_escape(HOSTILE.upper())
+    assert escaped_upper in tex  # policy of row 1 and algo of the headline
+    assert latex_escape(HOSTILE) in tex  # feature name of g2 and the state of g3
+    assert r"Over-1, R, x\_y" in tex
+    assert r"\textbf{" + escaped_upper + "}" in tex  # the headline's algo, in bold
+    assert "a_b" not in tex and "A_B" not in tex
+
+
+def test_table_tolerates_renamed_significance_column() -> None:
+    frame = _frame().rename(columns={"significant_vs_headline": "significant_vs_reference"})
+    assert to_latex(frame, FEATURES).count(r"$^\dagger$") == 1 + 1  # one row + the footnote
+
+
+def test_table_compiles_with_pdflatex(tmp_path: Path) -> None:
+    pdflatex = _pdflatex()
+    body = to_latex(_frame(), FEATURES)
+    document = (
+        "\\documentclass{article}\n\\usepackage{booktabs}\n\\usepackage{amsmath}\n"
+        "\\begin{document}\n" + body + "\\end{document}\n"
+    )
+    (tmp_path / "table.tex").write_text(document)
+    done = subprocess.run(
+        [pdflatex, "-interaction=nonstopmode", "-halt-on-error", "table.tex"],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert done.returncode == 0, done.stdout[-3000:]
+    assert (tmp_path / "table.pdf").stat().st_size > 0
