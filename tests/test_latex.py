@@ -41,7 +41,8 @@ def _row(row: str, group_id: str, **overrides: object) -> dict[str, object]:
         "vs_noise_mean": 3.0,
         "vs_noise_ci_low": 2.0,
         "vs_noise_ci_high": 4.0,
-        "significant_vs_headline": False,
+        "significant_vs_reference": False,
+        "reference": False,
         "beyond_paper": False,
     }
     return {**base, **overrides}
@@ -51,8 +52,8 @@ def _frame() -> pd.DataFrame:
     """A paper row, the bold headline and a row beyond the paper, hostile strings throughout."""
     return pd.DataFrame(
         [
-            _row("a_row & %1", "g1", policy=HOSTILE, significant_vs_headline=True),
-            _row("headline", "g2", algo=HOSTILE, reward="ema", alpha=0.5),
+            _row("a_row & %1", "g1", policy=HOSTILE, significant_vs_reference=True),
+            _row("headline", "g2", algo=HOSTILE, reward="ema", alpha=0.5, reference=True),
             _row(
                 "beyond_#",
                 "g3",
@@ -101,9 +102,11 @@ def test_table_escapes_record_strings() -> None:
     assert "a_b" not in tex and "A_B" not in tex
 
 
-def test_table_tolerates_renamed_significance_column() -> None:
-    frame = _frame().rename(columns={"significant_vs_headline": "significant_vs_reference"})
-    assert to_latex(frame, FEATURES).count(r"$^\dagger$") == 1 + 1  # one row + the footnote
+def test_only_the_reference_row_is_bold_and_the_dagger_marks_significant_rows() -> None:
+    tex = to_latex(_frame(), FEATURES)
+    body = [line for line in tex.splitlines() if line.endswith(r"\\") and "&" in line][1:]
+    assert [r"\textbf" in line for line in body] == [False, True, False]
+    assert tex.count(r"$^\dagger$") == 1 + 1  # one row + the footnote
 
 
 def test_table_compiles_with_pdflatex(tmp_path: Path) -> None:

@@ -66,15 +66,19 @@ def train_bptt(
     assert isinstance(algo, BpttConfig)
     policy_class, policy_kwargs = policy_spec(run, gains)
     # A PPO model only as the actor's container (never learns): same policy class as a PPO run.
+    env = make_training_env(run)
     model = PPO(
         policy_class,
-        make_training_env(run),
+        env,
         policy_kwargs=policy_kwargs,
         seed=run.seed,
         device="cpu",
         verbose=0,
         use_sde=run.policy.sde,
         n_steps=run.sim.n_steps,
+        # One minibatch of the whole (never filled) buffer: SB3 warns of a truncated last
+        # minibatch otherwise, about settings the user never chose.
+        batch_size=run.sim.n_steps * env.num_envs,
     )
     policy = model.policy
     assert isinstance(policy, ActorCriticPolicy)

@@ -1,11 +1,13 @@
-"""Gains files of the tuned PID baseline, keyed by the simulator they were tuned on.
+"""Gains files of the tuned PID and PID+R baselines, keyed by everything their tuning reads.
 
 A gains file holds the gains and how they were found, with the hash of the simulator
 config (``sim_hash``). Every read checks that hash against the run's simulator, so gains
-tuned on one preset are never used on another: ``pid=gradient`` files are named by the hash
-(``<results_dir>/pid/<sim.name>-<sim_hash>.yaml``, tuned on first use), and a named file
-(``pid=optuna``'s study result, or ``pid.gains_file=PATH``) is refused with one line when
-its hash differs.
+tuned on one preset are never used on another. ``pid=gradient`` files are tuned on first
+use and named by the hash of what the tuning reads (``tuning_key``): the simulator, the
+start gains and tuning settings of ``pid``, the setting seeds and the code fingerprint; so
+a run with ``pid.tune_iterations=4`` never uses gains tuned with 3, and a code change tunes
+anew. A named file (``pid=optuna``'s study result, or ``pid.gains_file=PATH``) is refused
+with one line when its simulator hash differs.
 """
 
 from __future__ import annotations
@@ -24,7 +26,7 @@ from mu2e_ablate.controllers.pid import PidGains
 from mu2e_ablate.controllers.tuning import tune_pid_gradient
 from mu2e_ablate.util.atomic import write_text_atomic
 from mu2e_ablate.util.progress import Progress, progress_bar
-from mu2e_ablate.util.provenance import stable_hash, utc_now, versions
+from mu2e_ablate.util.provenance import code_fingerprint, stable_hash, utc_now, versions
 
 
 class GainsError(ValueError):
@@ -36,11 +38,28 @@ def sim_hash(sim: SimConfig) -> str:
     return stable_hash(asdict(sim), 10)
 
 
+def tuning_key(run: RunConfig) -> str:
+    """10-hex-digit hash of what the PID's gradient tuning reads: the simulator, the start
+    gains and tuning settings (``pid.kp`` ... ``pid.tune_lr``), the setting seeds it tunes
+    over, and the code fingerprint."""
+    pid = {k: v for k, v in asdict(run.pid).items() if not k.startswith("pidr_")}
+    return stable_hash(
+        {
+            "sim": asdict(run.sim),
+            "pid": pid,
+            "seeds": list(run.eval.setting_seeds),
+            "code": code_fingerprint(),
+        },
+        10,
+    )
+
+
 def gains_path(run: RunConfig) -> Path:
-    """Gains file of the run's simulator (see ``PidConfig.gains_file``)."""
+    """Gains file of the run (see ``PidConfig.gains_file``): a named file, or the one of its
+    ``tuning_key``."""
     if run.pid.gains_file != "auto":
         return Path(run.pid.gains_file)
-    return Path(run.results_dir) / "pid" / f"{run.sim.name}-{sim_hash(run.sim)}.yaml"
+    return Path(run.results_dir) / "pid" / f"{run.sim.name}-{tuning_key(run)}.yaml"
 
 
 def write_gains(path: Path, gains: PidGains, meta: dict[str, Any]) -> None:
@@ -82,7 +101,12 @@ def _show_sdf(bar: Progress) -> Callable[[int, float], None]:
 
 def _stamp(run: RunConfig) -> dict[str, Any]:
     """What every tuned-gains file records of its making: simulator hash, versions, time."""
-    return {"sim_hash": sim_hash(run.sim), "versions": versions(), "created": utc_now()}
+    return {
+        "sim_hash": sim_hash(run.sim),
+        "tuning_key": tuning_key(run),
+        "versions": versions(),
+        "created": utc_now(),
+    }
 
 
 def tune_and_write(run: RunConfig, show_progress: bool = True) -> tuple[PidGains, dict[str, Any]]:
@@ -128,15 +152,24 @@ PIDR_STATE = "pid_act_res"
 
 
 def pidr_path(run: RunConfig) -> Path:
-    """PID+R weights file of the run's simulator, PID gains and tuning settings."""
+    """PID+R weights file of everything its tuning reads: the simulator, the PID it starts
+    from, the ``pid.pidr_*`` settings, the resonator state, the setting seeds and the code."""
     from mu2e_ablate.config.presets import resolve_state
 
+    # The PID it starts from: a tuned file by its key, a named file by the gains in it.
+    start = (
+        tuning_key(run)
+        if run.pid.gains_file == "auto"
+        else asdict(read_gains(gains_path(run), run.sim)[0])
+    )
     key = stable_hash(
         {
             "sim": asdict(run.sim),
             "pid": asdict(run.pid),
+            "start": start,
             "state": asdict(resolve_state(PIDR_STATE)),
             "seeds": list(run.eval.setting_seeds),
+            "code": code_fingerprint(),
         },
         10,
     )

@@ -28,7 +28,8 @@ Truncated after ``sim.n_steps`` = 430 steps (the spill is over); never terminate
 
 ## Arguments
 ``setting_seed`` (ripple spectrum), ``preset`` (``conf/sim/<preset>.yaml``), ``state``
-(a ``conf/state`` name or a list of features), ``reward`` (``ema`` or ``sum``), ``alpha``,
+(a ``conf/state`` name or a list of features), ``reward`` (``ema`` or ``sum``), ``alpha``
+(``ema`` only; default 0.5),
 ``sim_overrides`` (dict of ``SimConfig`` fields), ``purpose`` (episode stream).
 
 ## Seeding
@@ -59,11 +60,17 @@ def _count(value: Any, name: str) -> int:
     return int(value)
 
 
-def reward_config(reward: str, alpha: float) -> RewardConfig:
-    """The reward schema of the env's ``reward`` and ``alpha`` arguments."""
+def reward_config(reward: str, alpha: float | None) -> RewardConfig:
+    """The reward schema of the env's ``reward`` and ``alpha`` arguments: ``alpha`` belongs
+    to ``ema`` only (None there means its default, 0.5), as on the command line."""
     if reward == "ema":
-        return EmaReward(alpha=float(alpha))
+        return EmaReward() if alpha is None else EmaReward(alpha=float(alpha))
     if reward == "sum":
+        if alpha is not None:
+            raise ConfigError(
+                f"alpha={alpha!r} is invalid with reward='sum': the -SUM reward has no alpha; "
+                "accepted alpha=None (or reward='ema')"
+            )
         return SumReward()
     raise ConfigError(f"reward={reward!r} is invalid: accepted one of: ema, sum")
 
@@ -79,7 +86,7 @@ class Mu2eSpillEnv(gym.Env):
         preset: str = "mu2e",
         state: str | list[str] = "pid_act",
         reward: str = "ema",
-        alpha: float = 0.5,
+        alpha: float | None = None,
         sim_overrides: dict[str, Any] | None = None,
         purpose: Purpose | int = Purpose.TRAIN,
     ) -> None:

@@ -27,7 +27,15 @@ def app(cfg: DictConfig) -> float:
     configure_process()
     try:
         return run(to_run_config(cfg))
-    except (RunFailed, RunLocked) as err:
+    except RunLocked as err:
+        if HydraConfig.get().mode == RunMode.MULTIRUN:
+            # Not this sweep's failure: the sweep's report says at its end whether the
+            # other process finished the run (done) or not (missing, exit code 1).
+            print(f"mu2e-ablate: warning: {err}", file=sys.stderr, flush=True)
+            return float("nan")
+        print(f"mu2e-ablate: error: {err}", file=sys.stderr, flush=True)
+        raise SystemExit(2) from None
+    except RunFailed as err:
         # The record says "failed" with the traceback; the user gets one line. In a sweep
         # the other jobs go on and the sweep reports the failures at its end.
         print(f"mu2e-ablate: error: {err}", file=sys.stderr, flush=True)

@@ -5,8 +5,19 @@
 file + rename), so a record that exists is complete; a killed run leaves none, or a
 ``failed`` one, and never a ``done`` one.
 
+A record is what it claims to be:
+- it names the code that made it (``code_fingerprint``: the package's source and the
+  numeric libraries' versions). A done record of other code is *stale*: the run trains
+  again, unless ``reuse_records=true`` says to keep it (see ``record_state``);
+- its ``run_id`` has the fixed form and is its directory's name, so no path built from a
+  record leaves ``<results_dir>/runs`` (``record_file``);
+- it holds no secret: storage URLs are written with ``***`` for the password.
+
+``model.zip`` holds pickles (SB3's format): load results only from a results dir you trust.
+
 ``run_id`` is a hash of the resolved config without what only moves output or changes
-how a run is watched (``results_dir``, ``logger``, ``train.progress_bar``, ``tune``, ``validate``): the same
+how a run is watched or which records it accepts (``results_dir``, ``logger``,
+``train.progress_bar``, ``tune``, ``validate``, ``row``, ``reuse_records``): the same
 experiment gets the same id wherever its results go.
 """
 
@@ -14,20 +25,23 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import sys
 import tempfile
 from dataclasses import asdict
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 from mu2e_ablate.config.schema import BpttConfig, ConfigError, RunConfig
 from mu2e_ablate.util.atomic import write_text_atomic
-from mu2e_ablate.util.provenance import stable_hash
+from mu2e_ablate.util.provenance import code_fingerprint, stable_hash
 
 RECORD = "record.json"
-RECORD_SCHEMA_VERSION = 2
-"""Version of the record layout; records without it (written before the per-option
-schemas) are refused with one line saying to rerun."""
+RECORD_SCHEMA_VERSION = 3
+"""Version of the record layout (3: ``code_fingerprint``); a record of another version
+counts as missing, with one line saying so, and its run trains again."""
+RUN_ID = re.compile(r"[0-9a-f]{12}")
+"""The fixed form of a run id (``run_id``): 12 lowercase hex digits, nothing else."""
 CEILING_ROW = "ceiling"
 """Row label of a BPTT run planned as another row's ceiling (not a table row of its own)."""
 SDF_KEYS = ("sdf_agent", "sdf_pid", "sdf_pidr", "sdf_noise", "sdf_ceiling")
@@ -37,7 +51,7 @@ COMPARISON_KEYS = ("vs_pid", "vs_noise", "vs_pidr", "vs_ceiling", "headroom", "h
 REQUIRED_KEYS = (
     "run_id", "status", "seed", "policy", "reward", "alpha", "algo", "state",
     *SDF_KEYS, *COMPARISON_KEYS,
-    "timesteps", "train_seconds", "versions", "created",
+    "timesteps", "train_seconds", "versions", "created", "code_fingerprint",
 )  # fmt: skip
 
 
@@ -52,7 +66,7 @@ def identity_payload(run: RunConfig) -> dict[str, Any]:
     from mu2e_ablate.controllers.gains import gains_path, read_gains
 
     payload = asdict(run)
-    for key in ("results_dir", "logger", "tune", "validate", "row"):
+    for key in ("results_dir", "logger", "tune", "validate", "row", "reuse_records"):
         payload.pop(key)
     payload["train"].pop("progress_bar")
     if isinstance(run.algo, BpttConfig):
@@ -142,14 +156,62 @@ def read_record(path: Path) -> dict[str, Any]:
             raise RecordError(
                 f"run record {path} is incomplete (missing {missing}); delete it to rerun the run"
             )
+    check_run_id(record.get("run_id"), path)
+    if record.get("ceiling_run_id") is not None:
+        check_run_id(record["ceiling_run_id"], path, key="ceiling_run_id")
+    if Path(path).parent.name != record["run_id"]:
+        raise RecordError(
+            f"run record {path} claims run_id {record['run_id']}, not its directory's "
+            f"{Path(path).parent.name}: a record moved or edited by hand; delete it to rerun the run"
+        )
     return record
 
 
-def done_record(run: RunConfig) -> dict[str, Any] | None:
-    """The run's record if it is done, else None."""
+def check_run_id(value: object, path: Path | str, key: str = "run_id") -> str:
+    """``value`` if it has the fixed form of a run id, else ``RecordError`` naming the file:
+    a record whose id is a path (``../../x``) must never steer a read or a load."""
+    if not (isinstance(value, str) and RUN_ID.fullmatch(value)):
+        shown = repr(value)[:40]
+        raise RecordError(
+            f"run record {path} has {key}={shown}: accepted 12 hex digits (0-9a-f); "
+            "the record is corrupt or crafted, delete it"
+        )
+    return value
+
+
+def record_file(results_dir: Path | str, record: dict[str, Any], name: str) -> Path:
+    """The file ``name`` (``curve.csv``, ``model.zip``) of a record's run directory, checked
+    to lie inside ``<results_dir>/runs`` once every symbolic link is resolved.
+
+    Raises:
+        RecordError: the record's id is not a run id, or the path leads elsewhere.
+    """
+    runs = Path(results_dir) / "runs"
+    rid = check_run_id(record.get("run_id"), runs / "?" / RECORD)
+    path = runs / rid / name
+    if not path.resolve().is_relative_to(runs.resolve()):
+        raise RecordError(
+            f"{path} leads outside {runs} (to {path.resolve()}): accepted files inside the "
+            "results dir only; remove the link"
+        )
+    return path
+
+
+RecordState = Literal["missing", "failed", "stale", "done"]
+"""Where a run stands: no readable record; a failed one; done by other code; done."""
+
+
+def record_state(run: RunConfig) -> tuple[RecordState, dict[str, Any] | None]:
+    """The run's state and its record (None when missing).
+
+    ``stale``: a done record whose ``code_fingerprint`` is not the current code's. It counts
+    as missing (the run trains again and replaces it) unless ``run.reuse_records``, which
+    makes it ``done``. A done record without its model counts as missing too: figures and
+    evaluation load it.
+    """
     path = run_dir(run) / RECORD
     if not path.is_file():
-        return None
+        return "missing", None
     try:
         record = read_record(path)
     except RecordError as err:
@@ -158,8 +220,26 @@ def done_record(run: RunConfig) -> dict[str, Any] | None:
         print(
             f"mu2e-ablate: warning: {err}; the run counts as missing", file=sys.stderr, flush=True
         )
-        return None
-    # A done run needs its model too (figures and evaluation load it): without, it is missing.
-    if record["status"] != "done" or not (path.parent / "model.zip").is_file():
-        return None
-    return record
+        return "missing", None
+    if record["status"] != "done":
+        return "failed", record
+    if not (path.parent / "model.zip").is_file():
+        return "missing", None
+    if record["code_fingerprint"] != code_fingerprint() and not run.reuse_records:
+        return "stale", record
+    return "done", record
+
+
+def done_record(run: RunConfig) -> dict[str, Any] | None:
+    """The run's record if it is done by the current code (or ``reuse_records``), else None."""
+    state, record = record_state(run)
+    return record if state == "done" else None
+
+
+def stale_note(record: dict[str, Any]) -> str:
+    """Which code made a stale record: its fingerprint and commit against the current ones."""
+    commit = record.get("versions", {}).get("git_commit", "unknown")
+    return (
+        f"made by other code (fingerprint {record['code_fingerprint']}, commit {commit[:12]}; "
+        f"now {code_fingerprint()})"
+    )

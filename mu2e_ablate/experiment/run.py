@@ -1,8 +1,9 @@
 """One run: train the agent of a config on setting ``seed``, evaluate it against the tuned
 PID and the unregulated spill on the same held-out spills, write the record.
 
-A run whose ``run_id`` already has a ``done`` record is not repeated: its record is
-returned as it is.
+A run whose ``run_id`` already has a ``done`` record of the current code is not repeated:
+its record is returned as it is. A stale one (made by other code) is trained again, with
+one line saying so, unless ``reuse_records=true``.
 """
 
 from __future__ import annotations
@@ -10,6 +11,7 @@ from __future__ import annotations
 import csv
 import io
 import math
+import os
 import traceback
 from dataclasses import asdict, replace
 from pathlib import Path
@@ -31,8 +33,10 @@ from mu2e_ablate.experiment.records import (
     RECORD_SCHEMA_VERSION,
     done_record,
     group_id,
+    record_state,
     run_dir,
     run_id,
+    stale_note,
     write_record,
 )
 from mu2e_ablate.task.closed_loop import Controller, unregulated
@@ -40,7 +44,12 @@ from mu2e_ablate.task.evaluate import heldout_sdfs, simulate
 from mu2e_ablate.task.features import resonator_bank
 from mu2e_ablate.task.metrics import headroom_captured, vs_noise, vs_pid
 from mu2e_ablate.util.atomic import write_text_atomic
-from mu2e_ablate.util.provenance import provenance, utc_now, versions
+from mu2e_ablate.util.provenance import code_fingerprint, provenance, utc_now, versions
+from mu2e_ablate.util.redact import redact, redact_tree
+
+SWEEP_ENV = "MU2E_SWEEP_ID"
+"""Environment variable by which a sweep tells its jobs its id; a record names the sweep
+that trained it (``provenance.sweep``), so the sweep's report counts what it trained."""
 
 
 class RunFailed(RuntimeError):
@@ -52,7 +61,7 @@ def _identity(cfg: RunConfig) -> dict[str, Any]:
     return {
         "run_id": run_id(cfg),
         "schema_version": RECORD_SCHEMA_VERSION,
-        "row": cfg.row,
+        "code_fingerprint": code_fingerprint(),
         "seed": cfg.seed,
         "policy": cfg.policy.kind,
         "policy_init": getattr(cfg.policy, "init", None),
@@ -63,8 +72,13 @@ def _identity(cfg: RunConfig) -> dict[str, Any]:
         "features": list(cfg.state.features),
         "sim": cfg.sim.name,
         "group_id": group_id(cfg),
-        "config": asdict(cfg),
+        "config": saved_config(cfg),
     }
+
+
+def saved_config(cfg: RunConfig) -> dict[str, Any]:
+    """The resolved config as a record and ``config.yaml`` keep it: storage passwords as ``***``."""
+    return redact_tree(asdict(cfg))
 
 
 def ceiling_config(cfg: RunConfig) -> RunConfig:
@@ -86,9 +100,11 @@ def execute(cfg: RunConfig) -> dict[str, Any]:
 
     An RL run needs its ceiling (the BPTT run of its actor): it is trained first when no
     done record of it exists (a sweep plans ceilings before the RL runs)."""
-    existing = done_record(cfg)
-    if existing is not None:
+    state, existing = record_state(cfg)
+    if state == "done" and existing is not None:
         return {**existing, "skipped": True}
+    if state == "stale" and existing is not None:
+        print(f"run {existing['run_id']}: trains again: its record was {stale_note(existing)}")
     ceiling = None if isinstance(cfg.algo, BpttConfig) else execute(ceiling_config(cfg))
     directory = run_dir(cfg)
     gains = tuned_gains(cfg, show_progress=cfg.train.progress_bar)
@@ -112,7 +128,9 @@ def _train_evaluate_record(
     # Named per owner: even two processes that both think they own the run never share it.
     partial_model = directory / f"model.partial.{owner_tag}.zip"
     try:
-        write_text_atomic(directory / "config.yaml", yaml.safe_dump(asdict(cfg), sort_keys=False))
+        write_text_atomic(
+            directory / "config.yaml", yaml.safe_dump(saved_config(cfg), sort_keys=False)
+        )
         result = (
             train_bptt(cfg, gains)
             if isinstance(cfg.algo, BpttConfig)
@@ -166,7 +184,7 @@ def _train_evaluate_record(
             "train_seconds": result.train_seconds,
             "curve_final_sdf": result.curve[-1][1] if result.curve else None,
             "curve_pid_sdf": curve_pid,
-            "provenance": provenance(started),
+            "provenance": {**provenance(started), "sweep": os.environ.get(SWEEP_ENV)},
             "versions": versions(),
             "created": utc_now(),
         }
@@ -176,8 +194,8 @@ def _train_evaluate_record(
         failed = {
             **_identity(cfg),
             "status": "failed",
-            "error": f"{type(err).__name__}: {err}",
-            "traceback": traceback.format_exc(limit=8),
+            "error": redact(f"{type(err).__name__}: {err}"),
+            "traceback": redact(traceback.format_exc(limit=8)),
             "provenance": provenance(started),
             "versions": versions(),
             "created": utc_now(),
@@ -186,7 +204,7 @@ def _train_evaluate_record(
             write_record(directory, failed)
         except OSError:  # the disk is full, say: no record, so the run counts as missing
             pass
-        raise RunFailed(f"run {run_id(cfg)} failed: {type(err).__name__}: {err}") from err
+        raise RunFailed(redact(f"run {run_id(cfg)} failed: {type(err).__name__}: {err}")) from err
     finally:
         partial_model.unlink(missing_ok=True)
 

@@ -9,11 +9,15 @@ whichever launcher ran them, and a rerun trains only what has no ``done`` record
 from __future__ import annotations
 
 import itertools
+import os
+import shutil
 import sys
+import tempfile
 import threading
 import time
+import uuid
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import yaml
@@ -22,8 +26,17 @@ from hydra.core.override_parser.overrides_parser import OverridesParser
 from mu2e_ablate.config.compose import compose_run
 from mu2e_ablate.config.paths import SWEEPS_DIR
 from mu2e_ablate.config.schema import ConfigError, EvalConfig, RunConfig
-from mu2e_ablate.experiment.records import RECORD, check_results_dir, read_record, run_dir, run_id
+from mu2e_ablate.experiment.records import (
+    CEILING_ROW,
+    check_results_dir,
+    record_state,
+    run_id,
+    stale_note,
+)
+from mu2e_ablate.experiment.requests import PAPER_TABLE, TableRequest, table_request
+from mu2e_ablate.util.atomic import clean_stale_temps
 from mu2e_ablate.util.progress import progress_bar
+from mu2e_ablate.util.redact import redact
 
 DEFAULT_SEEDS = EvalConfig().setting_seeds
 
@@ -66,6 +79,12 @@ def plan_sweep(args: Sequence[str]) -> SweepPlan:
                     f"{override.input_line} cannot be swept by the basic sweeper: accepted a comma "
                     "list (a=1,2,3), range(start,stop[,step]) or choice(...); use `mu2e-ablate optuna` to search a range"
                 ) from None
+            repeated = sorted({v for v in values if values.count(v) > 1})
+            if repeated:
+                raise ConfigError(
+                    f"{override.input_line} lists {', '.join(repeated)} more than once: "
+                    "accepted distinct values (each run once)"
+                )
             axes.append([f"{key}={v}" for v in values])
         else:
             axes.append([str(override.input_line)])
@@ -77,8 +96,26 @@ def plan_sweep(args: Sequence[str]) -> SweepPlan:
     check_hydra_overrides(
         [str(o.input_line) for o in parsed if o.is_hydra_override()], overrides[0]
     )
-    runs = [compose_run(o)[1] for o in overrides]
-    return SweepPlan(overrides, runs, list(args))
+    return SweepPlan(overrides, compose_runs(overrides), list(args))
+
+
+def compose_runs(overrides: Sequence[Sequence[str]]) -> list[RunConfig]:
+    """Compose each run's overrides; runs that differ only in ``seed=`` are composed once
+    and take their seed by ``replace`` (which runs the schema's checks again): a Hydra
+    compose costs a good part of a second, and a table has 9 seeds per row."""
+    composed: dict[tuple[str, ...], RunConfig] = {}
+    runs = []
+    for over in overrides:
+        seeds = [o for o in over if o.split("=", 1)[0] == "seed"]
+        rest = tuple(o for o in over if o not in seeds)
+        value = seeds[0].split("=", 1)[1] if len(seeds) == 1 else ""
+        if not value.isdigit():  # no seed, or one to be refused: Hydra's own message
+            runs.append(compose_run(list(over))[1])
+            continue
+        if rest not in composed:
+            composed[rest] = compose_run([*rest, seeds[0]])[1]
+        runs.append(replace(composed[rest], seed=int(value)))
+    return runs
 
 
 def check_hydra_overrides(hydra_args: Sequence[str], overrides: Sequence[str]) -> None:
@@ -111,17 +148,23 @@ def check_hydra_overrides(hydra_args: Sequence[str], overrides: Sequence[str]) -
         )
 
 
+SWEEP_KEYS = ("description", "experiments", "overrides", "seeds", "reference", "paper_rows")
+"""Keys of a sweep file: ``experiments`` (list), ``overrides`` (list of sweep overrides),
+``seeds`` (list), ``reference`` (the label of the row the others are tested against),
+``paper_rows`` (how many of the first rows are the paper's table)."""
+
+
 def named_sweep(name: str) -> dict:
-    """Read ``sweeps/<name>.yaml``: ``experiments`` (list), ``seeds`` (list), ``overrides`` (list)."""
+    """Read and check ``sweeps/<name>.yaml`` (or a path to a .yaml file); see ``SWEEP_KEYS``."""
     path = Path(name) if name.endswith(".yaml") else SWEEPS_DIR / f"{name}.yaml"
     if not path.is_file():
         known = sorted(p.stem for p in SWEEPS_DIR.glob("*.yaml"))
         raise ConfigError(f"sweep {name!r} is unknown: accepted {known} or a path to a .yaml file")
     spec = yaml.safe_load(path.read_text()) or {}
-    unknown = set(spec) - {"experiments", "seeds", "overrides", "description", "paper_rows"}
+    unknown = set(spec) - set(SWEEP_KEYS)
     if unknown:
         raise ConfigError(
-            f"sweep file {path} has unknown keys {sorted(unknown)}: accepted experiments, seeds, overrides, description, paper_rows"
+            f"sweep file {path} has unknown keys {sorted(unknown)}: accepted {', '.join(SWEEP_KEYS)}"
         )
     return spec
 
@@ -144,22 +187,45 @@ class SweepStatus:
 
 
 def status_of(plan: SweepPlan) -> SweepStatus:
-    """Where each run of the plan stands, from its record (a corrupt record counts as missing)."""
+    """Where each distinct run of the plan stands, from its record: a corrupt record, or a
+    stale one (made by other code, see ``record_state``), counts as missing."""
     status = SweepStatus()
-    for run in plan.runs:
-        path = run_dir(run) / RECORD
-        try:
-            record = read_record(path) if path.is_file() else None
-        except ValueError:
-            record = None
-        rid = run_id(run)
-        if record is None:
-            status.missing.append(rid)
-        elif record["status"] == "done":
+    for rid, run in distinct_runs(plan).items():
+        state, _ = record_state(run)
+        if state == "done":
             status.done.append(rid)
-        else:
+        elif state == "failed":
             status.failed.append(rid)
+        else:
+            status.missing.append(rid)
     return status
+
+
+def distinct_runs(plan: SweepPlan) -> dict[str, RunConfig]:
+    """The plan's runs by run id, in plan order: two overrides can name one run."""
+    out: dict[str, RunConfig] = {}
+    for run in plan.runs:
+        out.setdefault(run_id(run), run)
+    return out
+
+
+def stale_lines(request: TableRequest, plan: SweepPlan) -> list[str]:
+    """One line per row whose done records were made by other code: they train again."""
+    runs = distinct_runs(plan)
+    lines = []
+    for row in request.rows:
+        stale = [rec for rid in row.run_ids if (rec := _stale(runs[rid])) is not None]
+        if stale:
+            lines.append(
+                f"sweep: row {row.label}: {len(stale)} of {len(row.run_ids)} runs train again, "
+                f"their records were {stale_note(stale[0])}"
+            )
+    return lines
+
+
+def _stale(run: RunConfig) -> dict | None:
+    state, record = record_state(run)
+    return record if state == "stale" else None
 
 
 class SweepMonitor:
@@ -201,12 +267,14 @@ class SweepMonitor:
 
 
 def ensure_pid_gains(plan: SweepPlan) -> None:
-    """Tune the PID and the PID+R once per simulator before the jobs start, not once per
-    parallel job."""
+    """Tune the PID and the PID+R once per tuning key before the jobs start, not once per
+    parallel job; runs that are done need neither."""
     from mu2e_ablate.controllers.gains import gains_path, pidr_path, tuned_gains, tuned_pidr
 
     seen: set[Path] = set()
-    for run in plan.runs:
+    for run in distinct_runs(plan).values():
+        if record_state(run)[0] == "done":
+            continue
         path = gains_path(run)
         if path not in seen:
             seen.add(path)
@@ -223,33 +291,66 @@ class SweepOutcome:
 
     code: int
     plan: SweepPlan | None = None
+    request: TableRequest | None = None
     done_before: int = 0
     done_after: int = 0
 
 
-def run_sweep(args: Sequence[str]) -> SweepOutcome:
-    """Validate every run of the sweep, launch it through Hydra, report; code 1 if any run failed."""
+def trained_by(plan: SweepPlan, sweep_id: str) -> set[str]:
+    """Run ids of the plan whose done record this sweep's jobs wrote (``provenance.sweep``)."""
+    out = set()
+    for rid, run in distinct_runs(plan).items():
+        state, record = record_state(run)
+        if state == "done" and record and record.get("provenance", {}).get("sweep") == sweep_id:
+            out.add(rid)
+    return out
+
+
+def run_sweep(
+    args: Sequence[str], name: str = "multirun", reference: str | None = None, paper_rows: int = 0
+) -> SweepOutcome:
+    """Validate every run of the sweep, launch it through Hydra, report; code 1 if any run
+    failed or is missing at the end."""
     from mu2e_ablate.experiment.app import launch
+    from mu2e_ablate.experiment.run import SWEEP_ENV
 
     sweep = with_default_seeds(args)
     plan = plan_sweep(sweep)
+    request = table_request(plan.overrides, plan.runs, name, reference, paper_rows)
     for results_dir in {r.results_dir for r in plan.runs}:
         check_results_dir(Path(results_dir))
+        if Path(results_dir).is_dir():  # what killed writers left: temp files, pending tables
+            clean_stale_temps(Path(results_dir))
     ensure_pid_gains(plan)
     before = status_of(plan)
-    print(f"sweep: {len(plan.runs)} runs, {len(before.done)} already done", flush=True)
+    total = len(distinct_runs(plan))
+    print(f"sweep: {total} runs, {len(before.done)} already done", flush=True)
+    for line in stale_lines(request, plan):
+        print(line, flush=True)
     # BPTT runs first (the sweep's own and the RL runs' ceilings), so every RL job finds its
     # ceiling done and no two jobs train one ceiling. Hydra's multirun bookkeeping goes to
-    # hydra.sweep.dir = <results_dir>/multirun (config.yaml).
+    # hydra.sweep.dir = <results_dir>/multirun (config.yaml), unless the arguments hold a
+    # secret (a storage URL's password): then to a private temporary folder, removed after.
     hydra_args = [a for a in sweep if a.startswith("hydra")]
-    with SweepMonitor(plan):
-        for group in ceiling_launches(plan):
-            launch([*group, *hydra_args], multirun=True)
-        launch(sweep, multirun=True)
+    private = tempfile.mkdtemp(prefix="mu2e-sweep-") if any(redact(a) != a for a in sweep) else None
+    private_args = [f"hydra.sweep.dir={private}"] if private else []
+    sweep_id = uuid.uuid4().hex
+    os.environ[SWEEP_ENV] = sweep_id  # the jobs inherit it, whichever launcher starts them
+    try:
+        with SweepMonitor(plan):
+            for group in ceiling_launches(plan):
+                launch([*group, *hydra_args, *private_args], multirun=True)
+            launch([*sweep, *private_args], multirun=True)
+    finally:
+        os.environ.pop(SWEEP_ENV, None)
+        if private is not None:
+            shutil.rmtree(private, ignore_errors=True)
     after = status_of(plan)
-    trained = len(set(after.done) - set(before.done))
+    trained = len(trained_by(plan, sweep_id))
+    elsewhere = len(after.done) - trained - len(before.done)
+    by_others = f", {elsewhere} by another process" if elsewhere > 0 else ""
     print(
-        f"sweep: {len(after.done)} done ({trained} trained, {len(before.done)} skipped), "
+        f"sweep: {len(after.done)} done ({trained} trained, {len(before.done)} skipped{by_others}), "
         f"{len(after.failed)} failed, {len(after.missing)} missing",
         flush=True,
     )
@@ -261,7 +362,7 @@ def run_sweep(args: Sequence[str]) -> SweepOutcome:
             file=sys.stderr,
         )
         code = 1
-    return SweepOutcome(code, plan, len(before.done), len(after.done))
+    return SweepOutcome(code, plan, request, len(before.done), len(after.done))
 
 
 def ceiling_launches(plan: SweepPlan) -> list[list[str]]:
@@ -328,24 +429,54 @@ def merge_experiments(launches: list[list[str]]) -> list[list[str]]:
     ]
 
 
-def train_seconds_by_row(plan: SweepPlan) -> dict[str, float]:
-    """Training wall time of the plan's done runs and their ceilings, summed per row label
-    (ceilings under ``ceiling``) [s]: where a table's time goes."""
+def train_seconds_by_row(plan: SweepPlan, request: TableRequest) -> dict[str, float]:
+    """Training wall time of the request's done runs, summed per row label, and of the
+    ceilings that are no row of it, under ``ceiling`` [s]: where a table's time goes."""
     from mu2e_ablate.config.schema import BpttConfig
     from mu2e_ablate.experiment.records import done_record
     from mu2e_ablate.experiment.run import ceiling_config
 
-    runs = {run_id(r): r for r in plan.runs}
-    for r in plan.runs:
-        if not isinstance(r.algo, BpttConfig):
-            ceiling = ceiling_config(r)
-            runs.setdefault(run_id(ceiling), ceiling)
+    runs = distinct_runs(plan)
     out: dict[str, float] = {}
+    for row in request.rows:
+        records = [done_record(runs[rid]) for rid in row.run_ids]
+        out[row.label] = sum(float(r["train_seconds"]) for r in records if r is not None)
+    ceilings: dict[str, RunConfig] = {}
     for run in runs.values():
-        record = done_record(run)
-        if record is not None:
-            out[record["row"]] = out.get(record["row"], 0.0) + float(record["train_seconds"])
+        if not isinstance(run.algo, BpttConfig):
+            ceiling = ceiling_config(run)
+            ceilings.setdefault(run_id(ceiling), ceiling)
+    extra = [done_record(c) for rid, c in ceilings.items() if rid not in runs]
+    if any(r is not None for r in extra):
+        out[CEILING_ROW] = sum(float(r["train_seconds"]) for r in extra if r is not None)
     return out
+
+
+def sweep_request_args(name: str, extra: Sequence[str]) -> tuple[list[str], str | None, int]:
+    """A named sweep's multirun arguments, reference row and paper-row count."""
+    spec = named_sweep(name)
+    return sweep_args(spec, extra), spec.get("reference"), int(spec.get("paper_rows", 0))
+
+
+def requested_table(args: Sequence[str]) -> tuple[TableRequest, str]:
+    """The table that ``table``/``figures`` arguments ask for, and its results dir:
+    ``[NAME] [overrides]`` (a named sweep, ``paper_table`` when no name is given) or
+    ``-m overrides`` (the rows of that multirun)."""
+    args = list(args)
+    if any(a in ("-m", "--multirun") for a in args):
+        sweep = with_default_seeds([a for a in args if a not in ("-m", "--multirun")])
+        name, reference, paper_rows = "multirun", None, 0
+    else:
+        name = (
+            args.pop(0)
+            if args and "=" not in args[0] and not args[0].startswith("-")
+            else PAPER_TABLE
+        )
+        sweep, reference, paper_rows = sweep_request_args(name, args)
+        name = Path(name).stem
+    plan = plan_sweep(with_default_seeds(sweep))
+    request = table_request(plan.overrides, plan.runs, name, reference, paper_rows)
+    return request, plan.runs[0].results_dir
 
 
 def named_sweep_command(name: str, extra: Sequence[str]) -> int:
@@ -354,16 +485,16 @@ def named_sweep_command(name: str, extra: Sequence[str]) -> int:
     from mu2e_ablate.report.table import write_tables
     from mu2e_ablate.studies.bench import write_bench
 
-    spec = named_sweep(name)
+    args, reference, paper_rows = sweep_request_args(name, extra)
     start = time.perf_counter()
-    outcome = run_sweep(sweep_args(spec, extra))
-    assert outcome.plan is not None
-    plan = outcome.plan
+    outcome = run_sweep(args, Path(name).stem, reference, paper_rows)
+    assert outcome.plan is not None and outcome.request is not None
+    plan, request = outcome.plan, outcome.request
     results_dir = Path(plan.runs[0].results_dir)
-    train_by_row = train_seconds_by_row(plan)
+    train_by_row = train_seconds_by_row(plan, request)
     figures = {
         "wall_s": time.perf_counter() - start,
-        "runs": len(plan.runs),
+        "runs": len(distinct_runs(plan)),
         "done_before": outcome.done_before,
         "done_after": outcome.done_after,
         "train_s_by_row": train_by_row,
@@ -379,8 +510,8 @@ def named_sweep_command(name: str, extra: Sequence[str]) -> int:
     write_bench(results_dir / "bench" / "bench.json", section, figures)
     if outcome.done_before == 0:
         write_bench(results_dir / "bench" / "bench.json", f"{section}_from_empty", figures)
-    write_tables(results_dir)
-    write_figures(results_dir)
+    write_tables(results_dir, request)
+    write_figures(results_dir, request)
     return outcome.code
 
 
@@ -388,6 +519,7 @@ __all__ = [
     "SweepOutcome",
     "merge_experiments",
     "named_sweep_command",
+    "requested_table",
     "run_sweep",
     "SweepMonitor",
     "SweepPlan",

@@ -1,9 +1,14 @@
-"""Figures of a results directory, drawn from its run records (and the headline models).
+"""Figures of a table request, drawn from its run records (and the reference row's models).
 
-- ``spill_agent``: one held-out spill of the headline's first seed, noise vs PID vs agent;
-- ``learning_curves``: eval SDF against training steps per seed, with each seed's PID level;
+- ``spill_agent``: one held-out spill of the reference row's first seed, noise vs PID vs agent;
+- ``learning_curves``: the reference row's eval SDF against training steps per seed, with
+  each seed's PID level;
 - ``forest``: vs_pid and vs_noise with 95 % CIs per table row;
-- ``sdf_vs_alpha``: agent, PID and noise SDF against the EMA weight alpha.
+- ``sdf_vs_alpha``: agent, PID and noise SDF against the EMA weight alpha;
+- ``structure_optimiser`` and ``curves_by_row``: see their functions.
+
+Every file is read through ``record_file``, which keeps it inside the results dir. Row
+labels are user text: they are drawn as plain text (``$`` is no mathtext here).
 """
 
 from __future__ import annotations
@@ -16,8 +21,20 @@ import pandas as pd
 from matplotlib.figure import Figure
 from scipy import stats
 
+from mu2e_ablate.experiment.records import record_file
+from mu2e_ablate.experiment.requests import TableRequest
 from mu2e_ablate.report.spills import COLOURS, plot_spills, save_figure
-from mu2e_ablate.report.table import aggregate, load_records
+from mu2e_ablate.report.table import Records, aggregate, load_records
+
+
+def plain(text: str) -> str:
+    """``text`` for a matplotlib label, shown as typed: a ``$`` would start mathtext."""
+    return str(text).replace("$", r"\$")
+
+
+def _row_records(frame_row: pd.Series, records: Records) -> list[dict]:
+    """The done records of one line of the aggregated table, by its run ids."""
+    return [records.done[rid] for rid in str(frame_row["run_ids"]).split() if rid in records.done]
 
 
 def forest(frame: pd.DataFrame, path: Path) -> list[Path]:
@@ -37,24 +54,24 @@ def forest(frame: pd.DataFrame, path: Path) -> list[Path]:
                 np.where(np.isfinite(high), high, mean) - mean,
             ]
         )
-        for i, row in enumerate(frame["row"]):
-            colour = "tab:red" if row == "headline" else "tab:blue"
+        for i, reference in enumerate(frame["reference"]):
+            colour = "tab:red" if reference else "tab:blue"
             ax.errorbar(mean[i], y[i], xerr=err[:, i : i + 1], fmt="o", color=colour, capsize=3)
         ax.axvline(0.0, color="k", lw=0.7, ls=":")
         ax.set_xlabel(label)
-    axes[0].set_yticks(y, [f"{r} (n={n})" for r, n in zip(frame["row"], frame["n_seeds"])])
+    axes[0].set_yticks(y, [plain(f"{r} (n={n})") for r, n in zip(frame["row"], frame["n_seeds"])])
     fig.suptitle("Ablation: mean over seeds with 95 % bootstrap CI")
     fig.tight_layout()
     return save_figure(fig, path)
 
 
-def learning_curves(results_dir: Path, records: list[dict], path: Path) -> list[Path]:
+def learning_curves(results_dir: Path, records: list[dict], label: str, path: Path) -> list[Path]:
     fig = Figure(figsize=(8, 4.2))
     ax = fig.subplots()
     cmap = matplotlib.colormaps.get_cmap("viridis")
     seeds = sorted({r["seed"] for r in records})
     for record in sorted(records, key=lambda r: r["seed"]):
-        curve_path = results_dir / "runs" / record["run_id"] / "curve.csv"
+        curve_path = record_file(results_dir, record, "curve.csv")
         if not curve_path.is_file():
             continue
         curve = pd.read_csv(curve_path)
@@ -69,7 +86,7 @@ def learning_curves(results_dir: Path, records: list[dict], path: Path) -> list[
         ax.axhline(record["sdf_pid"], color=colour, lw=0.8, ls="--")
     ax.set_xlabel("training env-steps")
     ax.set_ylabel("eval SDF (curve spills)")
-    ax.set_title("Headline agent: learning curves (dashed: tuned PID, held-out spills)")
+    ax.set_title(plain(f"{label}: learning curves (dashed: tuned PID, held-out spills)"))
     ax.legend(fontsize=7, ncol=3, frameon=False)
     fig.tight_layout()
     return save_figure(fig, path)
@@ -107,34 +124,33 @@ def _curve_pid_sdf(record: dict) -> float:
 
 
 def curves_by_row(
-    results_dir: Path, frame: pd.DataFrame, records: list[dict], path: Path
+    results_dir: Path, frame: pd.DataFrame, records: Records, path: Path
 ) -> list[Path] | None:
     """Every row's learning curve relative to its seed's PID on the same curve spills [%]:
     the mean over seeds with a 95 % bootstrap band, one panel per row."""
-    by_group: dict[str, list[pd.Series]] = {}
-    for record in records:
-        curve_path = results_dir / "runs" / record["run_id"] / "curve.csv"
-        reference = record.get("curve_pid_sdf") or _curve_pid_sdf(record)
-        if curve_path.is_file():
-            curve = pd.read_csv(curve_path).set_index("timesteps")["eval_sdf"]
-            by_group.setdefault(record["group_id"], []).append(
-                100.0 * (curve - reference) / reference
-            )
-    rows = [(r["row"], r["group_id"]) for _, r in frame.iterrows() if r["group_id"] in by_group]
+    by_row: dict[str, list[pd.Series]] = {}
+    for _, line in frame.iterrows():
+        for record in _row_records(line, records):
+            curve_path = record_file(results_dir, record, "curve.csv")
+            reference = record.get("curve_pid_sdf") or _curve_pid_sdf(record)
+            if curve_path.is_file():
+                curve = pd.read_csv(curve_path).set_index("timesteps")["eval_sdf"]
+                by_row.setdefault(line["row"], []).append(100.0 * (curve - reference) / reference)
+    rows = [(r, r) for r in frame["row"] if r in by_row]
     if not rows:
         return None
     cols = min(4, len(rows))
     nrows = -(-len(rows) // cols)
     fig = Figure(figsize=(3.0 * cols, 2.3 * nrows + 0.6))
     axes = np.atleast_1d(fig.subplots(nrows, cols, squeeze=False, sharey=True)).ravel()
-    for ax, (name, gid) in zip(axes, rows):
-        table = pd.concat(by_group[gid], axis=1).dropna()  # steps every seed has
+    for ax, (name, key) in zip(axes, rows):
+        table = pd.concat(by_row[key], axis=1).dropna()  # steps every seed has
         band = np.array([curve_band(table.loc[step].to_numpy()) for step in table.index])
         steps = table.index.to_numpy() / 1e3
         ax.fill_between(steps, band[:, 1], band[:, 2], color="tab:blue", alpha=0.25, lw=0)
         ax.plot(steps, band[:, 0], color="tab:blue", lw=1.2)
         ax.axhline(0.0, color="k", lw=0.6, ls=":")
-        ax.set_title(f"{name} (n={table.shape[1]})", fontsize=8)
+        ax.set_title(plain(f"{name} (n={table.shape[1]})"), fontsize=8)
         ax.tick_params(labelsize=7)
     for ax in axes[len(rows) :]:
         ax.set_visible(False)
@@ -174,21 +190,23 @@ def spill_agent(results_dir: Path, record: dict, path: Path) -> list[Path]:
     from stable_baselines3 import PPO, SAC
 
     from mu2e_ablate.agents.controller import PolicyController
-    from mu2e_ablate.config.schema import SimConfig
+    from mu2e_ablate.config.schema import SimConfig, StateConfig
     from mu2e_ablate.controllers.pid import PidController, PidGains
     from mu2e_ablate.sim import Episode
     from mu2e_ablate.sim.seeding import Purpose
     from mu2e_ablate.task.closed_loop import unregulated
     from mu2e_ablate.task.evaluate import simulate
+    from mu2e_ablate.task.features import resonator_bank
 
     sim = SimConfig(**record["config"]["sim"])
+    bank = resonator_bank(StateConfig(**record["config"]["state"]), sim)  # the run's resonators
     algo = PPO if record["algo"] == "ppo" else SAC
-    model = algo.load(results_dir / "runs" / record["run_id"] / "model.zip", device="cpu")
+    model = algo.load(record_file(results_dir, record, "model.zip"), device="cpu")
     episode = [Episode(record["seed"], Purpose.FIGURE, 0)]
     traces = {
         "Noise": simulate(sim, episode, unregulated),
         "PID": simulate(sim, episode, PidController(PidGains(**record["pid_gains"]))),
-        "Agent": simulate(sim, episode, PolicyController(model.policy, record["features"])),
+        "Agent": simulate(sim, episode, PolicyController(model.policy, record["features"], bank)),
     }
     title = f"Held-out spill, setting seed {record['seed']}: {record['algo'].upper()} agent"
     return plot_spills(traces, sim.step_ms, sim.fill_bins, title, path)
@@ -206,12 +224,13 @@ STRUCTURES = {
 OPTIMISER_COLOURS = {"fixed": "0.45", "PPO": "tab:blue", "SAC": "tab:orange", "BPTT": "tab:green"}
 
 
-def structure_by_optimiser(records: list[dict], path: Path) -> list[Path] | None:
+def structure_by_optimiser(frame: pd.DataFrame, records: Records, path: Path) -> list[Path] | None:
     """Held-out SDF per seed (points) and mean (bar) of each actor structure under each
     optimiser, beside the fixed baselines of that structure (tuned PID, PID+R)."""
-    by_row: dict[str, dict[int, dict]] = {}
-    for record in records:
-        by_row.setdefault(record.get("row", ""), {})[record["seed"]] = record
+    by_row: dict[str, dict[int, dict]] = {
+        line["row"]: {r["seed"]: r for r in _row_records(line, records)}
+        for _, line in frame.iterrows()
+    }
     if not any(row in by_row for rows in STRUCTURES.values() for row in rows.values()):
         return None
     fig = Figure(figsize=(8.5, 4.4))
@@ -255,22 +274,28 @@ def structure_by_optimiser(records: list[dict], path: Path) -> list[Path] | None
     return save_figure(fig, path)
 
 
-def write_figures(results_dir: str | Path) -> list[Path]:
+def write_figures(results_dir: str | Path, request: TableRequest) -> list[Path]:
+    """Draw the request's figures under ``figures/`` (``figures/<sweep>/`` for a named sweep
+    other than the paper's table); returns the files written."""
     results_dir = Path(results_dir)
-    records = load_records(results_dir)
-    frame = aggregate(records)
+    records = load_records(results_dir, request)
+    frame = aggregate(records, request)
     out = results_dir / "figures"
+    if request.stem != "ablation":
+        out = out / request.stem
     written = forest(frame, out / "forest")
-    headline_id = frame.loc[frame["row"] == "headline", "group_id"]
-    group = headline_id.iloc[0] if len(headline_id) else frame["group_id"].iloc[-1]
-    recs = [r for r in records.done if r["group_id"] == group]
-    written += learning_curves(results_dir, recs, out / "learning_curves")
-    alpha = sdf_vs_alpha(frame, out / "sdf_vs_alpha")
-    written += alpha or []
-    written += structure_by_optimiser(records.done, out / "structure_optimiser") or []
-    written += curves_by_row(results_dir, frame, records.done, out / "curves_by_row") or []
-    first = min(recs, key=lambda r: r["seed"])
-    written += spill_agent(results_dir, first, out / "spill_agent")
+    # The reference row's runs (the last row's without one): its curves and one spill.
+    chosen = frame[frame["reference"]] if frame["reference"].any() else frame.iloc[[-1]]
+    line = chosen.iloc[0]
+    recs = _row_records(line, records)
+    if recs:
+        written += learning_curves(results_dir, recs, str(line["row"]), out / "learning_curves")
+    written += sdf_vs_alpha(frame, out / "sdf_vs_alpha") or []
+    written += structure_by_optimiser(frame, records, out / "structure_optimiser") or []
+    written += curves_by_row(results_dir, frame, records, out / "curves_by_row") or []
+    if recs:
+        first = min(recs, key=lambda r: r["seed"])
+        written += spill_agent(results_dir, first, out / "spill_agent")
     print(
         f"wrote {len([w for w in written if w.suffix == '.png'])} figures (PNG + PDF) under {out}"
     )

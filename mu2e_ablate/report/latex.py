@@ -49,17 +49,28 @@ def _state_name(features: str | list[str]) -> str:
     return ", ".join(latex_escape({"Over1": "Over-1", "Res": "R"}.get(n, n)) for n in names)
 
 
+def _reward_name(reward: object, alpha: object) -> str:
+    """The paper's name of a reward: -EMA(alpha), -SUM; ``--`` for none (BPTT rows)."""
+    if reward is None or (isinstance(reward, float) and math.isnan(reward)):
+        return "--"
+    if reward == "sum":
+        return r"$-$SUM"
+    if reward == "ema" and isinstance(alpha, int | float) and math.isfinite(alpha):
+        return rf"$-$EMA($\alpha={alpha:g}$)"
+    return latex_escape(str(reward))
+
+
 def _significant(r: pd.Series) -> bool:
-    """The row's dagger flag under either column name (``significant_vs_reference`` is the
-    newer one); a missing or NaN flag is no dagger."""
-    flag = r.get("significant_vs_reference", r.get("significant_vs_headline", False))
+    """The row's dagger flag (Holm-adjusted test against the reference row); a missing or
+    NaN flag is no dagger."""
+    flag = r.get("significant_vs_reference", False)
     return False if pd.isna(flag) else bool(flag)
 
 
 def to_latex(frame: pd.DataFrame, features: dict[str, list[str]] | None = None) -> str:
     """Booktabs table in the paper's layout plus the PID+R, ceiling and headroom columns;
-    the headline (last of the paper's rows) in bold; rows beyond the paper after a midrule;
-    dagger = Holm-adjusted paired t-test against the headline, p < 0.05."""
+    the reference row (the paper's headline) in bold; rows beyond the paper after a midrule;
+    dagger = Holm-adjusted paired t-test against the reference row, p < 0.05."""
     features = features or {}
     lines = [
         r"\begin{tabular}{lllllllll}",
@@ -73,11 +84,8 @@ def to_latex(frame: pd.DataFrame, features: dict[str, list[str]] | None = None) 
         if bool(r.get("beyond_paper", False)) and not beyond_started:
             lines.append(r"\midrule")
             beyond_started = True
-        bold = r["row"] == "headline"
-        if r["reward"] is None or (isinstance(r["reward"], float) and math.isnan(r["reward"])):
-            reward = "--"
-        else:
-            reward = r"$-$SUM" if r["reward"] == "sum" else rf"$-$EMA($\alpha={r['alpha']:g}$)"
+        bold = bool(r.get("reference", False))
+        reward = _reward_name(r["reward"], r["alpha"])
         dagger = r"$^\dagger$" if _significant(r) else ""
         captured = r["headroom_captured_mean"]
         cells = [
@@ -101,7 +109,7 @@ def to_latex(frame: pd.DataFrame, features: dict[str, list[str]] | None = None) 
         rf"% mean over up to {n} setting seeds, 95\% bootstrap CI in brackets; ceiling = BPTT on the",
         r"% row's own actor and seed; headroom captured = (SDF_agent - SDF_PID) / (SDF_ceiling - SDF_PID),",
         r"% -- where the headroom's CI reaches 0 or below.",
-        r"% $^\dagger$: paired t-test against the headline row, Holm-adjusted p < 0.05.",
+        r"% $^\dagger$: paired t-test against the reference row (bold), Holm-adjusted p < 0.05.",
         r"% Rows below the second midrule go beyond the paper (resonator actor, BPTT ceilings).",
     ]
     return "\n".join(lines) + "\n"

@@ -1,15 +1,19 @@
-"""The ablation table, from run records alone.
+"""The ablation table of a request (``experiment.requests``), from run records alone.
 
-Runs are grouped by ``group_id`` (their config without the seed). A group whose policy,
-reward, alpha, algorithm and state match a row of the paper's table takes that row's
-name; other groups are named by the config keys in which they differ from the others.
+Each row of the request is its planned runs' done records, found by ``run_id``; a
+planned seed without one is ``missing`` (or ``failed``), and nothing else of the results
+dir enters the table. Rows come in the request's order, with its labels.
 
-Per group and metric (``vs_pid``, ``vs_noise`` in %): the mean over seeds and a 95 %
+Per row and metric (``vs_pid``, ``vs_noise`` ... in %): the mean over seeds and a 95 %
 bootstrap confidence interval over seeds (``scipy.stats.bootstrap``, BCa, 9,999
 resamples, fixed generator; percentile method where BCa is undefined, none with one
-seed). ``p_vs_headline``: two-sided paired t-test (``scipy.stats.ttest_rel``) of the
-row's ``vs_pid`` against the headline row's on the seeds both have; pairing by seed
-removes the seed-to-seed spread that both rows share (same spills, same PID).
+seed). ``p_vs_reference``: two-sided paired t-test (``scipy.stats.ttest_rel``) of the
+row's ``vs_pid`` against the reference row's on the seeds both have; pairing by seed
+removes the seed-to-seed spread that both rows share (same spills, same PID); Holm-adjusted
+over the rows, with an exact sign-flip test and P(improve) beside it.
+
+The table names the code it aggregates (``code_fingerprint`` and commit of its records)
+and refuses records of several code versions unless ``reuse_records=true``.
 """
 
 from __future__ import annotations
@@ -17,7 +21,6 @@ from __future__ import annotations
 import json
 import math
 import warnings
-from collections import defaultdict
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -26,64 +29,49 @@ import numpy as np
 import pandas as pd
 from scipy import stats
 
-from mu2e_ablate.config.paths import SWEEPS_DIR
 from mu2e_ablate.experiment.records import (
-    CEILING_ROW,
     COMPARISON_KEYS,
     RECORD,
     SDF_KEYS,
     RecordError,
     read_record,
 )
+from mu2e_ablate.experiment.requests import RowRequest, TableRequest
 from mu2e_ablate.report.latex import to_latex
-from mu2e_ablate.util.atomic import write_text_atomic
-
-AXES = ("policy", "reward", "alpha", "algo", "state")
-
-
-def row_order() -> tuple[list[str], int]:
-    """Row names in the order of ``sweeps/paper_table.yaml`` and how many are the paper's."""
-    import yaml
-
-    spec = yaml.safe_load((SWEEPS_DIR / "paper_table.yaml").read_text())
-    rows = list(spec["experiments"])
-    return rows, int(spec.get("paper_rows", len(rows)))
+from mu2e_ablate.util.atomic import write_files_atomic
+from mu2e_ablate.util.provenance import code_fingerprint, utc_now
 
 
 @dataclass
 class Records:
-    done: list[dict[str, Any]]
-    failed: list[dict[str, Any]]
+    """The records of a request's runs, by run id."""
+
+    done: dict[str, dict[str, Any]]
+    failed: dict[str, dict[str, Any]]
     corrupt: list[str]
     """One line per unreadable record (corrupt, or of another version): counted as missing."""
 
 
-def load_records(results_dir: str | Path) -> Records:
-    """All run records under ``results_dir/runs``; an unreadable one is named in ``corrupt``
-    and its run counts as missing."""
+def load_records(results_dir: str | Path, request: TableRequest) -> Records:
+    """The records of every run the request names; an unreadable one is named in
+    ``corrupt`` and its run counts as missing."""
     runs = Path(results_dir) / "runs"
     if not runs.is_dir():
         raise RecordError(f"no run records under {runs}: run a sweep first (make table)")
-    done: list[dict[str, Any]] = []
-    failed: list[dict[str, Any]] = []
+    done: dict[str, dict[str, Any]] = {}
+    failed: dict[str, dict[str, Any]] = {}
     corrupt: list[str] = []
-    for path in sorted(runs.glob(f"*/{RECORD}")):
+    for rid in dict.fromkeys(rid for row in request.rows for rid in row.run_ids):
+        path = runs / rid / RECORD
+        if not path.is_file():
+            continue
         try:
             record = read_record(path)
         except RecordError as err:
             corrupt.append(str(err))
             continue
-        (done if record["status"] == "done" else failed).append(record)
+        (done if record["status"] == "done" else failed)[rid] = record
     return Records(done, failed, corrupt)
-
-
-def _flatten(node: Any, prefix: str = "") -> dict[str, Any]:
-    if isinstance(node, dict):
-        out: dict[str, Any] = {}
-        for key, value in node.items():
-            out.update(_flatten(value, f"{prefix}{key}."))
-        return out
-    return {prefix[:-1]: json.dumps(node) if isinstance(node, list) else node}
 
 
 def mean_ci(values: np.ndarray) -> tuple[float, float, float]:
@@ -112,6 +100,7 @@ def mean_ci(values: np.ndarray) -> tuple[float, float, float]:
 
 
 def paired_p(row: dict[int, float], headline: dict[int, float]) -> float:
+    """Two-sided paired t-test of two rows' values on the seeds both have (NaN below 2)."""
     seeds = sorted(set(row) & set(headline))
     if len(seeds) < 2:
         return math.nan
@@ -154,166 +143,213 @@ def _metric(recs: list[dict[str, Any]], key: str) -> np.ndarray:
     return np.array([r[key] if r.get(key) is not None else math.nan for r in recs], dtype=float)
 
 
-def aggregate(records: Records) -> pd.DataFrame:
-    """One row per group of runs: paper rows in the paper's order (headline last of them),
-    then the rows beyond the paper; BPTT runs planned only as ceilings are not rows."""
-    groups: dict[str, list[dict[str, Any]]] = defaultdict(list)
-    for record in records.done:
-        groups[record["group_id"]].append(record)
-    failed_by_group: dict[str, list[int]] = defaultdict(list)
-    for record in records.failed:
-        failed_by_group[record.get("group_id", "?")].append(int(record.get("seed", -1)))
-    if not groups:
+def code_versions(records: list[dict[str, Any]]) -> dict[str, dict[str, Any]]:
+    """The code fingerprints of ``records``: per fingerprint, its commits and run count."""
+    out: dict[str, dict[str, Any]] = {}
+    for record in records:
+        entry = out.setdefault(record["code_fingerprint"], {"commits": [], "runs": 0})
+        commit = record.get("versions", {}).get("git_commit", "unknown")
+        if commit not in entry["commits"]:
+            entry["commits"].append(commit)
+        entry["runs"] += 1
+    return out
+
+
+def check_one_code(request: TableRequest, records: list[dict[str, Any]]) -> None:
+    """Refuse to aggregate records of several code versions unless ``reuse_records``.
+
+    Raises:
+        RecordError: naming each fingerprint with its commits and run count.
+    """
+    versions = code_versions(records)
+    if len(versions) > 1 and not request.reuse_records:
+        listed = "; ".join(
+            f"{fp} ({v['runs']} runs, commit {', '.join(c[:12] for c in v['commits'])})"
+            for fp, v in versions.items()
+        )
+        raise RecordError(
+            f"the records of {request.name} were made by {len(versions)} versions of the code: "
+            f"{listed}; rerun the sweep to retrain the stale ones (the current code is "
+            f"{code_fingerprint()}), or accept the mix with reuse_records=true"
+        )
+
+
+def _row_records(row: RowRequest, records: Records) -> list[dict[str, Any]]:
+    return [records.done[rid] for rid in row.run_ids if rid in records.done]
+
+
+def _metrics(recs: list[dict[str, Any]]) -> dict[str, Any]:
+    """Mean and CI of every comparison, the IQM of vs_pid, and the mean SDFs of a row."""
+    out: dict[str, Any] = {}
+    for metric in COMPARISON_KEYS:
+        values = _metric(recs, metric)
+        mean, low, high = mean_ci(values[np.isfinite(values)])  # headroom_captured may be None
+        out.update({f"{metric}_mean": mean, f"{metric}_ci_low": low, f"{metric}_ci_high": high})
+    out["vs_pid_iqm"] = iqm(_metric(recs, "vs_pid"))
+    for key in SDF_KEYS:
+        out[f"{key}_mean"] = float(np.nanmean(_metric(recs, key))) if recs else math.nan
+    return out
+
+
+def _versus_reference(
+    mine: dict[int, float], reference: dict[int, float], own: bool
+) -> dict[str, float]:
+    """The row's vs_pid against the reference row's, paired by seed."""
+    shared = sorted(set(mine) & set(reference))
+    diff = np.array([mine[s] - reference[s] for s in shared])
+    if own or not diff.size:
+        return {
+            "p_vs_reference": math.nan,
+            "diff_vs_reference_mean": math.nan,
+            "diff_vs_reference_ci_low": math.nan,
+            "diff_vs_reference_ci_high": math.nan,
+            "p_signflip_vs_reference": math.nan,
+            "p_improve_vs_reference": math.nan,
+        }
+    d_mean, d_low, d_high = mean_ci(diff)
+    return {
+        "p_vs_reference": paired_p(mine, reference),
+        "diff_vs_reference_mean": d_mean,
+        "diff_vs_reference_ci_low": d_low,
+        "diff_vs_reference_ci_high": d_high,
+        "p_signflip_vs_reference": sign_flip_p(diff),
+        "p_improve_vs_reference": float(np.mean(diff > 0)),
+    }
+
+
+def _describe(row: RowRequest, recs: list[dict[str, Any]], records: Records) -> dict[str, Any]:
+    """What a row is (its axes, from its first record) and which of its seeds are there."""
+    first = recs[0] if recs else {}
+    failed = [s for s, rid in zip(row.seeds, row.run_ids) if rid in records.failed]
+    return {
+        "row": row.label,
+        "policy": first.get("policy"),
+        "reward": first.get("reward"),
+        "alpha": first.get("alpha"),
+        "algo": first.get("algo"),
+        "state": first.get("state"),
+        "n_seeds": len(recs),
+        "seeds": " ".join(str(r["seed"]) for r in recs),
+        "missing_seeds": " ".join(
+            str(s)
+            for s, rid in zip(row.seeds, row.run_ids)
+            if rid not in records.done and rid not in records.failed
+        ),
+        "failed_seeds": " ".join(str(s) for s in failed),
+    }
+
+
+def aggregate(records: Records, request: TableRequest) -> pd.DataFrame:
+    """One line per row of the request, in its order: what the row is, its metrics with
+    CIs, its test against the reference row, and the run ids it aggregates.
+
+    Raises:
+        RecordError: no row has a done record, or the records mix code versions.
+    """
+    by_row = [(row, _row_records(row, records)) for row in request.rows]
+    present = [r for _, recs in by_row for r in recs]
+    if not present:
         unreadable = f"; unreadable: {' | '.join(records.corrupt)}" if records.corrupt else ""
         raise RecordError(
-            f"no done run records to aggregate ({len(records.failed)} failed{unreadable}): "
-            "rerun the sweep to retry them"
+            f"no done run records of {request.name} to aggregate ({len(records.failed)} failed"
+            f"{unreadable}): run the sweep first (mu2e-ablate sweep {request.name})"
         )
-    # Name each group by its row label (conf/experiment/<row>.yaml); a group without one
-    # by its axes plus the config keys in which it differs from the others.
-    flat = {
-        gid: _flatten(
-            {k: v for k, v in recs[0]["config"].items() if k not in ("seed", "results_dir", "row")}
-        )
-        for gid, recs in groups.items()
-    }
-    keys = sorted({k for f in flat.values() for k in f})
-    varied = [
-        k for k in keys if len({json.dumps(f.get(k), default=str) for f in flat.values()}) > 1
-    ]
-    labels = {
-        gid: next((r["row"] for r in recs if r.get("row") and r["row"] != CEILING_ROW), "")
-        for gid, recs in groups.items()
-    }
-    ceiling_only = {
-        gid for gid, recs in groups.items() if all(r.get("row") == CEILING_ROW for r in recs)
-    }
-    counts: dict[str, int] = defaultdict(int)
-    for label in labels.values():
-        counts[label] += 1
-    names = {}
-    for gid, recs in groups.items():
-        first = recs[0]
-        diff = ", ".join(
-            f"{k}={flat[gid].get(k)}"
-            for k in varied
-            if not k.startswith(
-                ("policy.", "reward.", "algo.", "state.", "experiment", "train.", "row")
-            )
-        )
-        base = labels[gid] or "/".join(str(first[a]) for a in AXES if first[a] is not None)
-        names[gid] = (
-            base if (labels[gid] and counts[labels[gid]] == 1) or not diff else f"{base} [{diff}]"
-        )
-    headline = next((gid for gid, name in names.items() if name == "headline"), None)
-    headline_vs_pid = {r["seed"]: r["vs_pid"] for r in groups[headline]} if headline else {}
-    all_seeds = sorted({r["seed"] for recs in groups.values() for r in recs})
+    check_one_code(request, present)
+    reference = (
+        {r["seed"]: r["vs_pid"] for r in dict(by_row)[request.row(request.reference)]}
+        if request.reference
+        else {}
+    )
     table = []
-    for gid, recs in groups.items():
-        if gid in ceiling_only:
-            continue
-        recs = sorted(recs, key=lambda r: r["seed"])
-        first = recs[0]
-        row: dict[str, Any] = {
-            "row": names[gid],
-            "policy": first["policy"],
-            "reward": first["reward"],
-            "alpha": first["alpha"],
-            "algo": first["algo"],
-            "state": first["state"],
-            "n_seeds": len(recs),
-        }
-        for metric in COMPARISON_KEYS:
-            values = _metric(recs, metric)
-            mean, low, high = mean_ci(values[np.isfinite(values)])  # headroom_captured may be None
-            row.update({f"{metric}_mean": mean, f"{metric}_ci_low": low, f"{metric}_ci_high": high})
-        row["vs_pid_iqm"] = iqm(_metric(recs, "vs_pid"))
-        for key in SDF_KEYS:
-            row[f"{key}_mean"] = float(np.nanmean(_metric(recs, key)))
-        mine = {r["seed"]: r["vs_pid"] for r in recs}
-        shared = sorted(set(mine) & set(headline_vs_pid))
-        diff_seeds = np.array([mine[s] - headline_vs_pid[s] for s in shared])
-        own = gid == headline
-        d_mean, d_low, d_high = (
-            mean_ci(diff_seeds) if not own and diff_seeds.size else (math.nan,) * 3
-        )
-        row.update(
+    for i, (row, recs) in enumerate(by_row):
+        own = row.label == request.reference
+        line = _describe(row, recs, records)
+        line.update(_metrics(recs))
+        line.update(_versus_reference({r["seed"]: r["vs_pid"] for r in recs}, reference, own))
+        line.update(
             {
-                "p_vs_headline": paired_p(mine, headline_vs_pid) if not own else math.nan,
-                "diff_vs_headline_mean": d_mean,
-                "diff_vs_headline_ci_low": d_low,
-                "diff_vs_headline_ci_high": d_high,
-                "p_signflip_vs_headline": sign_flip_p(diff_seeds) if not own else math.nan,
-                "p_improve_vs_headline": float(np.mean(diff_seeds > 0))
-                if not own and diff_seeds.size
-                else math.nan,
-                "seeds": " ".join(str(r["seed"]) for r in recs),
-                "missing_seeds": " ".join(
-                    str(s)
-                    for s in all_seeds
-                    if s not in mine and s not in failed_by_group.get(gid, [])
-                ),
-                "failed_seeds": " ".join(str(s) for s in sorted(failed_by_group.get(gid, []))),
-                "timesteps": int(np.mean([r["timesteps"] for r in recs])),
-                "group_id": gid,
+                "timesteps": int(np.mean([r["timesteps"] for r in recs])) if recs else 0,
+                "group_id": row.group_id,
+                "reference": own,
+                "beyond_paper": i >= request.paper_rows,
+                "run_ids": " ".join(r["run_id"] for r in recs),
             }
         )
-        table.append(row)
+        table.append(line)
     frame = pd.DataFrame(table)
+    adjusted = holm(list(frame["p_vs_reference"]))
+    frame.insert(frame.columns.get_loc("p_vs_reference") + 1, "p_vs_reference_holm", adjusted)
     frame.insert(
-        frame.columns.get_loc("p_vs_headline") + 1,
-        "p_vs_headline_holm",
-        holm(list(frame["p_vs_headline"])),
+        frame.columns.get_loc("p_vs_reference_holm") + 1,
+        "significant_vs_reference",
+        [bool(p < 0.05) if math.isfinite(p) else False for p in adjusted],
     )
-    frame.insert(
-        frame.columns.get_loc("p_vs_headline_holm") + 1,
-        "significant_vs_headline",
-        [bool(p < 0.05) if math.isfinite(p) else False for p in frame["p_vs_headline_holm"]],
-    )
-    order, n_paper = row_order()
-    position = {name: i for i, name in enumerate(order)}
-    # Paper rows in the paper's order with the headline last of them, then the rest.
-    frame["beyond_paper"] = [position.get(r, len(order)) >= n_paper for r in frame["row"]]
-    frame["_order"] = [
-        n_paper - 0.5 if r == "headline" else position.get(r, len(order)) for r in frame["row"]
-    ]
-    return frame.sort_values(["_order", "row"]).drop(columns="_order").reset_index(drop=True)
+    return frame
 
 
-def write_tables(results_dir: str | Path) -> pd.DataFrame:
-    """Write ``tables/ablation.csv`` and ``tables/ablation.tex``; print the table and gaps."""
-    records = load_records(results_dir)
-    frame = aggregate(records)
+def table_provenance(request: TableRequest, records: Records) -> dict[str, Any]:
+    """What a table was made of: the request, its reference row, the code versions of its
+    records, whether a mix was accepted, and when."""
+    present = list(records.done.values())
+    return {
+        "request": request.name,
+        "reference": request.reference,
+        "rows": [r.label for r in request.rows],
+        "code": code_versions(present),
+        "current_code": code_fingerprint(),
+        "reuse_records": request.reuse_records,
+        "created": utc_now(),
+    }
+
+
+SHOWN = (
+    "row",
+    "n_seeds",
+    "vs_pid_mean",
+    "vs_pid_ci_low",
+    "vs_pid_ci_high",
+    "vs_pidr_mean",
+    "vs_ceiling_mean",
+    "headroom_mean",
+    "headroom_captured_mean",
+    "vs_noise_mean",
+    "sdf_agent_mean",
+    "sdf_pid_mean",
+    "p_vs_reference_holm",
+)
+"""The columns the table command prints (the CSV has them all)."""
+
+
+def write_tables(results_dir: str | Path, request: TableRequest) -> pd.DataFrame:
+    """Write ``tables/<stem>.csv``, ``.tex`` and ``.json`` (provenance) of the request;
+    print the table, its code versions and its gaps."""
+    records = load_records(results_dir, request)
+    frame = aggregate(records, request)
+    provenance = table_provenance(request, records)
     out = Path(results_dir) / "tables"
-    write_text_atomic(out / "ablation.csv", frame.to_csv(index=False))
-    features = {r["group_id"]: list(r["features"]) for r in records.done}
-    write_text_atomic(out / "ablation.tex", to_latex(frame, features))
-    shown = frame[
-        [
-            "row",
-            "n_seeds",
-            "vs_pid_mean",
-            "vs_pid_ci_low",
-            "vs_pid_ci_high",
-            "vs_pidr_mean",
-            "vs_ceiling_mean",
-            "headroom_mean",
-            "headroom_captured_mean",
-            "vs_noise_mean",
-            "sdf_agent_mean",
-            "sdf_pid_mean",
-            "p_vs_headline_holm",
-        ]
-    ]
-    print(shown.to_string(index=False, float_format=lambda v: f"{v:.3f}"))
+    features = {r["group_id"]: list(r["features"]) for r in records.done.values()}
+    # One unit: a kill never leaves a new CSV beside an old LaTeX table or provenance.
+    write_files_atomic(
+        {
+            out / f"{request.stem}.csv": frame.to_csv(index=False),
+            out / f"{request.stem}.tex": to_latex(frame, features),
+            out / f"{request.stem}.json": json.dumps(provenance, indent=2) + "\n",
+        }
+    )
+    print(frame[list(SHOWN)].to_string(index=False, float_format=lambda v: f"{v:.3f}"))
+    for fp, entry in provenance["code"].items():
+        current = " (the current code)" if fp == provenance["current_code"] else ""
+        print(f"code {fp}{current}: {entry['runs']} runs, commit {', '.join(entry['commits'])}")
+    if request.reuse_records and len(provenance["code"]) > 1:
+        print("reuse_records=true: this table mixes records of several code versions")
     for _, r in frame.iterrows():
         if r["missing_seeds"]:
             print(f"missing: row {r['row']} seeds {r['missing_seeds']}")
     for line in records.corrupt:
         print(f"unreadable (counts as missing): {line}")
-    for record in records.failed:
+    for record in records.failed.values():
         print(
             f"failed: run {record['run_id']} seed {record.get('seed')}: {record.get('error', '?')}"
         )
-    print(f"wrote {out / 'ablation.csv'} and {out / 'ablation.tex'}")
+    print(f"wrote {out / request.stem}.{{csv,tex,json}}")
     return frame

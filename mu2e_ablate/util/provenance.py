@@ -56,7 +56,47 @@ def versions() -> dict[str, str]:
         "stable_baselines3": stable_baselines3.__version__,
         "mu2e_ablate": mu2e_ablate.__version__,
         "git_commit": git_commit(),
+        "code_fingerprint": code_fingerprint(),
     }
+
+
+FINGERPRINT_LIBRARIES = ("torch", "numpy", "scipy", "numba", "stable_baselines3", "gymnasium")
+"""The libraries whose version is part of the code fingerprint: the ones whose numerics a
+run's numbers go through."""
+OUTSIDE_FINGERPRINT = ("report",)
+"""Package folders left out of the source hash: ``report`` only reads finished records (a
+new figure must not retrain a table)."""
+
+
+@lru_cache(maxsize=1)
+def source_files() -> tuple[Path, ...]:
+    """The package's Python sources that a run's numbers can depend on, in a fixed order."""
+    files = []
+    for path in sorted(PACKAGE_DIR.rglob("*.py")):
+        parts = path.relative_to(PACKAGE_DIR).parts
+        if "__pycache__" in parts or parts[0] in OUTSIDE_FINGERPRINT:
+            continue
+        files.append(path)
+    return tuple(files)
+
+
+@lru_cache(maxsize=1)
+def code_fingerprint() -> str:
+    """12-hex-digit fingerprint of the code behind a run's numbers: the bytes of every file
+    of ``source_files()`` (by path inside the package) and the versions of
+    ``FINGERPRINT_LIBRARIES``. Unlike the git commit it sees uncommitted edits and an
+    installed copy without a checkout, and it ignores commits that touch nothing here.
+
+    The config is not part of it: the run's id already covers the config.
+    """
+    import importlib
+
+    digest = hashlib.sha256()
+    for path in source_files():
+        digest.update(path.relative_to(PACKAGE_DIR).as_posix().encode() + b"\0")
+        digest.update(hashlib.sha256(path.read_bytes()).digest())
+    libraries = {name: str(importlib.import_module(name).__version__) for name in FINGERPRINT_LIBRARIES}
+    return stable_hash({"source": digest.hexdigest(), "libraries": libraries}, 12)
 
 
 def stable_hash(payload: Any, length: int = 12) -> str:

@@ -1,0 +1,151 @@
+"""The table from made-up records whose answers are worked out by hand: means, pairing by
+seed, the tests against the reference row, Holm, missing and failed seeds, rows of the
+request (a record serving two rows), and the code versions a table may mix."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy import stats
+
+from mu2e_ablate.experiment.records import RECORD_SCHEMA_VERSION, RecordError
+from mu2e_ablate.experiment.requests import RowRequest, TableRequest
+from mu2e_ablate.report.table import aggregate, load_records, write_tables
+from mu2e_ablate.util.provenance import code_fingerprint
+
+
+def rid(label: str, seed: int) -> str:
+    return hashlib.sha256(f"{label}/{seed}".encode()).hexdigest()[:12]
+
+
+def write_record(results: Path, run_id: str, seed: int, vs_pid: float, **extra) -> None:
+    """A done record with ``vs_pid`` given; every other figure derived from it."""
+    sdf_pid = 0.8
+    sdf_agent = sdf_pid * (1 + vs_pid / 100)
+    record = {
+        "run_id": run_id,
+        "schema_version": RECORD_SCHEMA_VERSION,
+        "code_fingerprint": code_fingerprint(),
+        "status": "done",
+        "seed": seed,
+        "policy": "pid",
+        "reward": "ema",
+        "alpha": 0.5,
+        "algo": "ppo",
+        "state": "pid_act",
+        "features": ["P", "I", "D", "Act"],
+        "group_id": "g",
+        "sdf_agent": sdf_agent,
+        "sdf_pid": sdf_pid,
+        "sdf_pidr": 0.85,
+        "sdf_noise": 0.6,
+        "sdf_ceiling": 0.9,
+        "vs_pid": vs_pid,
+        "vs_noise": 100 * (sdf_agent - 0.6) / 0.6,
+        "vs_pidr": 100 * (sdf_agent - 0.85) / 0.85,
+        "vs_ceiling": 100 * (sdf_agent - 0.9) / 0.9,
+        "headroom": 0.1,
+        "headroom_captured": (sdf_agent - sdf_pid) / 0.1,
+        "timesteps": 1000,
+        "train_seconds": 1.0,
+        "versions": {"git_commit": "c0ffee"},
+        "created": "2026-12-17T00:00:00+00:00",
+        **extra,
+    }
+    path = results / "runs" / run_id / "record.json"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(record))
+
+
+def row(label: str, seeds) -> RowRequest:
+    return RowRequest(label, tuple(seeds), tuple(rid(label, s) for s in seeds), label)
+
+
+REF = [1.0, 2.0, 4.0, 3.0]
+"""The reference row's vs_pid on seeds 0..3 [%]."""
+SHIFT = [0.5, 0.5, 0.9, 0.3]
+"""Row ``b`` minus the reference, per seed [%]."""
+
+
+@pytest.fixture
+def results(tmp_path) -> Path:
+    # Written in a scrambled seed order: pairing must go by seed, not by file order.
+    for seed in (2, 0, 3, 1):
+        write_record(tmp_path, rid("ref", seed), seed, REF[seed])
+        write_record(tmp_path, rid("b", seed), seed, REF[seed] + SHIFT[seed])
+    for seed in (0, 1, 2):  # seed 3 of row c is missing
+        write_record(tmp_path, rid("c", seed), seed, REF[seed] - 1.0)
+    return tmp_path
+
+
+def request(**kwargs) -> TableRequest:
+    rows = (row("b", range(4)), row("ref", range(4)), row("c", range(4)))
+    return TableRequest("made_up", rows, reference="ref", paper_rows=1, **kwargs)
+
+
+def test_means_pairing_by_seed_and_the_tests_against_the_reference(results):
+    frame = aggregate(load_records(results, request()), request()).set_index("row")
+    assert list(frame.index) == ["b", "ref", "c"]  # the request's order
+    assert frame.loc["ref", "vs_pid_mean"] == pytest.approx(2.5)
+    assert frame.loc["b", "vs_pid_mean"] == pytest.approx(2.5 + 0.55)
+    assert frame.loc["b", "diff_vs_reference_mean"] == pytest.approx(0.55)
+    assert frame.loc["b", "p_improve_vs_reference"] == 1.0
+    # exact sign flip, n = 4, all differences positive: 2 of the 16 patterns reach |mean|
+    assert frame.loc["b", "p_signflip_vs_reference"] == pytest.approx(2 / 16)
+    # the textbook paired t: t = mean(d) / (sd(d) / sqrt(n)), n - 1 degrees of freedom
+    d = np.array(SHIFT)
+    t = d.mean() / (d.std(ddof=1) / math.sqrt(d.size))
+    assert frame.loc["b", "p_vs_reference"] == pytest.approx(2 * stats.t.sf(t, d.size - 1))
+    # row c: 1 % below the reference on each of the 3 seeds it has
+    assert frame.loc["c", "diff_vs_reference_mean"] == pytest.approx(-1.0)
+    assert frame.loc["c", "p_improve_vs_reference"] == 0.0
+    assert frame.loc["c", "missing_seeds"] == "3" and frame.loc["c", "n_seeds"] == 3
+    assert math.isnan(frame.loc["ref", "p_vs_reference"]) and bool(frame.loc["ref", "reference"])
+    assert list(frame["beyond_paper"]) == [False, True, True]
+
+
+def test_holm_over_the_rows_and_the_ci_of_a_row(results):
+    frame = aggregate(load_records(results, request()), request()).set_index("row")
+    p_b, p_c = frame.loc["b", "p_vs_reference"], frame.loc["c", "p_vs_reference"]
+    low, high = sorted([p_b, p_c])
+    # Holm with 2 tests: the smaller p times 2, the larger times 1 (but never below the first)
+    adjusted = {low: min(1.0, 2 * low), high: min(1.0, max(2 * low, high))}
+    assert frame.loc["b", "p_vs_reference_holm"] == pytest.approx(adjusted[p_b])
+    assert frame.loc["c", "p_vs_reference_holm"] == pytest.approx(adjusted[p_c])
+    # A 95 % CI of a mean of 4 seeds: around the mean, about +-1.96 sd / sqrt(n) wide
+    values = np.array(REF) + np.array(SHIFT)
+    half = 1.96 * values.std(ddof=1) / math.sqrt(values.size)
+    lo, hi = frame.loc["b", "vs_pid_ci_low"], frame.loc["b", "vs_pid_ci_high"]
+    assert lo < values.mean() < hi
+    assert 0.5 * half < (hi - lo) / 2 < 2.0 * half
+
+
+def test_a_failed_seed_is_named_and_a_record_may_serve_two_rows(results):
+    failed = {"run_id": rid("c", 3), "schema_version": RECORD_SCHEMA_VERSION, "status": "failed"}
+    path = results / "runs" / rid("c", 3) / "record.json"
+    path.parent.mkdir(parents=True)
+    path.write_text(json.dumps({**failed, "seed": 3, "error": "boom"}))
+    twice = TableRequest(
+        "made_up", (row("ref", range(4)), row("c", range(4)), row("ref", range(4))), "ref", 0
+    )
+    frame = aggregate(load_records(results, twice), twice)
+    assert frame.loc[1, "failed_seeds"] == "3" and frame.loc[1, "missing_seeds"] == ""
+    assert list(frame["n_seeds"]) == [4, 3, 4]
+
+
+def test_records_of_two_code_versions_are_refused_unless_reuse_records(results, capsys):
+    write_record(results, rid("c", 3), 3, 0.0, code_fingerprint="0123456789ab")
+    with pytest.raises(RecordError, match="2 versions of the code.*reuse_records=true"):
+        write_tables(results, request())
+    assert not (results / "tables").exists()  # nothing written
+    frame = write_tables(results, request(reuse_records=True))
+    assert len(frame) == 3
+    provenance = json.loads((results / "tables" / "made_up.json").read_text())
+    assert set(provenance["code"]) == {code_fingerprint(), "0123456789ab"}
+    assert provenance["reuse_records"] is True
+    assert "mixes records of several code versions" in capsys.readouterr().out
