@@ -45,12 +45,12 @@ CSV_COLUMNS = [
 PAPER_ROWS = ["ema01", "nn", "ema09", "sum", "no_act", "cd_over1", "sac", "headline"]
 ROWS = [*PAPER_ROWS, "resonator", "resonator_sac", "bptt_headline", "bptt_resonator"]
 STATS = [
-    "p_vs_headline",
-    "p_vs_headline_holm",
-    "diff_vs_headline_mean",
-    "p_signflip_vs_headline",
+    "p_vs_reference",
+    "p_vs_reference_holm",
+    "diff_vs_reference_mean",
+    "p_signflip_vs_reference",
     "vs_pid_iqm",
-    "p_improve_vs_headline",
+    "p_improve_vs_reference",
     "sdf_pidr_mean",
     "sdf_ceiling_mean",
 ]
@@ -105,16 +105,19 @@ def test_tiny_paper_sweep_writes_16_records_a_table_and_figures(paper_sweep):
     ]
     assert set(by_row) == {*ROWS, "ceiling"} and all(v > 0 for v in by_row.values())
     assert set(STATS) <= set(table.columns)
-    # BPTT rows are their own ceiling: headroom fully captured, 0 % below it
-    bptt = table[table["algo"] == "bptt"]
-    assert (bptt["headroom_captured_mean"] == 1.0).all() and (
-        bptt["vs_ceiling_mean"].abs() < 1e-9
-    ).all()
+    # An RL row's ceiling is the BPTT row of its actor: another run, trained before it
+    rows = table.set_index("row")
+    for rl, bptt in (("headline", "bptt_headline"), ("resonator", "bptt_resonator")):
+        assert rows.loc[rl, "sdf_ceiling_mean"] == rows.loc[bptt, "sdf_agent_mean"]
+        assert rows.loc[rl, "headroom_mean"] == pytest.approx(
+            rows.loc[bptt, "sdf_agent_mean"] - rows.loc[rl, "sdf_pid_mean"]
+        )
     # rows that share an actor structure share one ceiling
-    shared = table.set_index("row").loc[
-        ["headline", "ema01", "sum", "sac", "bptt_headline"], "sdf_ceiling_mean"
-    ]
+    shared = rows.loc[["headline", "ema01", "sum", "sac", "bptt_headline"], "sdf_ceiling_mean"]
     assert shared.nunique() == 1
+    provenance = json.loads((paper_sweep / "tables" / "ablation.json").read_text())
+    assert provenance["reference"] == "headline" and provenance["rows"] == ROWS
+    assert len(provenance["code"]) == 1
     tex = (paper_sweep / "tables" / "ablation.tex").read_text()
     assert r"\toprule" in tex and r"\bottomrule" in tex
     body = [line for line in tex.splitlines() if line.endswith(r"\\") and "&" in line][1:]
@@ -164,7 +167,7 @@ def test_kill_9_then_rerun_trains_only_the_missing_runs(paper_sweep, tmp_path):
     assert rerun.returncode == 0, rerun.stderr[-3000:]
     after = {r["run_id"]: r for r in done_records(results)}
     # the summary counts the sweep's own runs (its rows x 2 seeds), not the extra ceilings
-    planned = sum(1 for i in before if after[i]["row"] in KILL_ROWS)
+    planned = sum(1 for i in before if after[i]["config"]["row"] in KILL_ROWS)
     rows = 2 * len(KILL_ROWS)
     assert f"{rows} done ({rows - planned} trained, {planned} skipped)" in rerun.stdout
     # the runs done before the kill were not trained again: their records are untouched
@@ -178,9 +181,13 @@ def test_kill_9_then_rerun_trains_only_the_missing_runs(paper_sweep, tmp_path):
 
 
 def test_corrupt_record_is_named_in_one_line(tmp_path):
-    path = tmp_path / "runs" / "abc123" / "record.json"
+    from mu2e_ablate.experiment.sweep import requested_table
+
+    request, _ = requested_table(["paper_table", "seed=0", f"results_dir={tmp_path}"])
+    rid = request.row("headline").run_ids[0]
+    path = tmp_path / "runs" / rid / "record.json"
     path.parent.mkdir(parents=True)
-    path.write_text('{"run_id": "abc123", "status": "do')
+    path.write_text(f'{{"run_id": "{rid}", "status": "do')
     proc = cli("table", f"results_dir={tmp_path}")
     assert proc.returncode == 2
     assert str(path) in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
@@ -223,7 +230,7 @@ def test_submitit_local_launcher_runs_a_small_sweep(tmp_path):
         *TINY,
     )
     assert proc.returncode == 0, proc.stderr[-3000:]
-    rows = sorted(r["row"] for r in done_records(tmp_path))
+    rows = sorted(r["config"]["row"] for r in done_records(tmp_path))
     assert rows == [
         "ceiling",
         "ceiling",

@@ -149,3 +149,21 @@ def test_records_of_two_code_versions_are_refused_unless_reuse_records(results, 
     assert set(provenance["code"]) == {code_fingerprint(), "0123456789ab"}
     assert provenance["reuse_records"] is True
     assert "mixes records of several code versions" in capsys.readouterr().out
+
+
+def test_figures_draw_row_labels_as_typed(results, tmp_path):
+    """A ``$`` in a row label would start matplotlib's mathtext (and crash on a lone one)."""
+    from mu2e_ablate.report.figures import forest
+
+    hostile = TableRequest(
+        "made_up",
+        (
+            RowRequest("a$b_{c}", tuple(range(4)), tuple(rid("ref", s) for s in range(4)), "g"),
+            RowRequest(r"$\nope{x}$", tuple(range(4)), tuple(rid("b", s) for s in range(4)), "g"),
+        ),
+        reference="a$b_{c}",
+        paper_rows=0,
+    )
+    frame = aggregate(load_records(results, hostile), hostile)
+    written = forest(frame, tmp_path / "figures" / "forest")
+    assert any(p.suffix == ".png" and p.stat().st_size > 1000 for p in written)

@@ -217,10 +217,9 @@ def _versus_reference(
     }
 
 
-def _describe(row: RowRequest, recs: list[dict[str, Any]], records: Records) -> dict[str, Any]:
-    """What a row is (its axes, from its first record) and which of its seeds are there."""
+def _describe(row: RowRequest, recs: list[dict[str, Any]]) -> dict[str, Any]:
+    """What a row is: its label, its axes (from its first record), its seed count."""
     first = recs[0] if recs else {}
-    failed = [s for s, rid in zip(row.seeds, row.run_ids) if rid in records.failed]
     return {
         "row": row.label,
         "policy": first.get("policy"),
@@ -229,6 +228,13 @@ def _describe(row: RowRequest, recs: list[dict[str, Any]], records: Records) -> 
         "algo": first.get("algo"),
         "state": first.get("state"),
         "n_seeds": len(recs),
+    }
+
+
+def _seeds(row: RowRequest, recs: list[dict[str, Any]], records: Records) -> dict[str, str]:
+    """Which of the row's planned seeds are done, missing (no record) or failed."""
+    failed = [s for s, rid in zip(row.seeds, row.run_ids) if rid in records.failed]
+    return {
         "seeds": " ".join(str(r["seed"]) for r in recs),
         "missing_seeds": " ".join(
             str(s)
@@ -263,9 +269,10 @@ def aggregate(records: Records, request: TableRequest) -> pd.DataFrame:
     table = []
     for i, (row, recs) in enumerate(by_row):
         own = row.label == request.reference
-        line = _describe(row, recs, records)
+        line = _describe(row, recs)
         line.update(_metrics(recs))
         line.update(_versus_reference({r["seed"]: r["vs_pid"] for r in recs}, reference, own))
+        line.update(_seeds(row, recs, records))
         line.update(
             {
                 "timesteps": int(np.mean([r["timesteps"] for r in recs])) if recs else 0,
