@@ -47,13 +47,18 @@ def _compose(args: Sequence[str]):
 
 def _run(args: list[str]) -> int:
     """One run (or ``-m``: a multirun over seeds)."""
+    from mu2e_ablate.config.compose import check_hydra_dirs
+
     if any(a in ("-m", "--multirun") for a in args):
         from mu2e_ablate.experiment.sweep import run_sweep
 
-        return run_sweep([a for a in args if a not in ("-m", "--multirun")]).code
+        overrides = [a for a in args if a not in ("-m", "--multirun")]
+        check_hydra_dirs(overrides, multirun=True)
+        return run_sweep(overrides).code
     from mu2e_ablate.experiment.app import launch
 
     _compose(args)  # validate first: one line and exit 2 on a bad override
+    check_hydra_dirs(args, multirun=False)
     return launch(args, multirun=False)
 
 
@@ -67,17 +72,29 @@ def _sweep(args: list[str]) -> int:
     return named_sweep_command(args[0], args[1:])
 
 
+def _requested_table(args: list[str]):
+    """The table ``[SWEEP] [overrides]`` or ``-m overrides`` asks for, and its results dir."""
+    from mu2e_ablate.experiment.records import check_results_dir
+    from mu2e_ablate.experiment.sweep import requested_table
+
+    request, results_dir = requested_table(args)
+    check_results_dir(Path(results_dir))
+    return request, results_dir
+
+
 def _table(args: list[str]) -> int:
     from mu2e_ablate.report.table import write_tables
 
-    write_tables(_compose(args).results_dir)
+    request, results_dir = _requested_table(args)
+    write_tables(results_dir, request)
     return EXIT_OK
 
 
 def _figures(args: list[str]) -> int:
     from mu2e_ablate.report.figures import write_figures
 
-    write_figures(_compose(args).results_dir)
+    request, results_dir = _requested_table(args)
+    write_figures(results_dir, request)
     return EXIT_OK
 
 
@@ -134,8 +151,17 @@ COMMANDS: dict[str, Command] = {
             "sweep NAME: run what is missing of sweeps/NAME.yaml, then table and figures",
             _sweep,
         ),
-        Command("table", "aggregate the run records -> tables/ablation.{csv,tex}", _table),
-        Command("figures", "draw the figures of the run records -> figures/", _figures),
+        Command(
+            "table",
+            "table [SWEEP] [overrides] | table -m overrides: that sweep's rows (default paper_table) "
+            "-> tables/ablation.{csv,tex,json} (tables/SWEEP.* for other sweeps)",
+            _table,
+        ),
+        Command(
+            "figures",
+            "figures [SWEEP] [overrides]: the figures of that sweep's rows -> figures/ (figures/SWEEP/)",
+            _figures,
+        ),
         Command(
             "baseline", "noise vs tuned PID (and PID+R) on the setting seeds, no RL", _baseline
         ),
@@ -166,10 +192,25 @@ def help_text() -> str:
         lines.append(f"  {group.name:<10} {', '.join(options)}")
     lines += [
         "",
+        "examples:",
+        *(f"  mu2e-ablate {example:<40} # {what}" for example, what in HELP_EXAMPLES),
+        "  (a value holding , [ ] { } ( ) ' \" \\ = is quoted for Hydra: 'results_dir=\"/tmp/a,b\"')",
+        "",
         "exit codes: 0 done; 1 runs failed or missing (rerun to retry); 2 bad input or an",
         "expected failure (one line, nothing changed); 130 interrupted.",
     ]
     return "\n".join(lines)
+
+
+HELP_EXAMPLES = (
+    ("experiment=headline seed=3", "one run: train, evaluate, write its record"),
+    ("experiment=headline train.timesteps=1e6", "the same with a budget of 1,000,000 env-steps"),
+    ("-m experiment=headline,sum seed=0,1", "a multirun: 2 rows x 2 seeds (seeds 0..8 by default)"),
+    ("sweep alpha", "the named sweep sweeps/alpha.yaml, then its table and figures"),
+    ("table", "the paper's table from the records (tables/ablation.*)"),
+    ("tune-pid", "the tuned PID gains alone (results/pid/)"),
+)
+"""``--help``'s examples, each a whole command line (tests/test_examples.py runs them)."""
 
 
 def _expected_errors() -> tuple[type[BaseException], ...]:
@@ -184,10 +225,15 @@ def _expected_errors() -> tuple[type[BaseException], ...]:
 
 
 def dispatch(args: list[str]) -> int:
-    """Run the command named by ``args[0]`` (``run`` when it is an override or a flag)."""
+    """Run the command named by ``args[0]`` (``run`` when it is an override or a flag),
+    on the overrides as ``normalize_overrides`` gives them (``1e6`` for an integer key,
+    a non-ASCII path quoted for Hydra)."""
     if args and args[0] in ("-h", "--help", "help"):
         print(help_text())
         return EXIT_OK
+    from mu2e_ablate.config.compose import normalize_overrides
+
+    args = normalize_overrides(args)
     if args and args[0] in COMMANDS:
         return COMMANDS[args[0]].handler(args[1:])
     if args and not args[0].startswith("-") and "=" not in args[0]:
@@ -203,6 +249,10 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     configure_process()
     args = list(sys.argv[1:] if argv is None else argv)
+    from hydra.errors import HydraException
+    from omegaconf.errors import OmegaConfBaseException
+
+    from mu2e_ablate.config.schema import shown
     from mu2e_ablate.experiment.run import RunFailed
 
     expected = _expected_errors()
@@ -214,11 +264,22 @@ def main(argv: Sequence[str] | None = None) -> int:
     except expected as err:
         print(f"mu2e-ablate: error: {err}", file=sys.stderr, flush=True)
         return EXIT_BAD_INPUT
+    except (HydraException, OmegaConfBaseException) as err:
+        # Hydra's grammar or composition refusing the command line, wherever it is read:
+        # bad input, in one line (their own messages span several).
+        first = str(err).splitlines()[0] if str(err) else type(err).__name__
+        print(
+            f"mu2e-ablate: error: {shown(first, 300)}: accepted key=value overrides as "
+            "mu2e-ablate --help lists them",
+            file=sys.stderr,
+            flush=True,
+        )
+        return EXIT_BAD_INPUT
     except RunFailed as err:
         print(f"mu2e-ablate: error: {err}", file=sys.stderr, flush=True)
         return EXIT_RUNS_FAILED
     except OSError as err:  # a full disk, a lost mount: say which file and why
-        where = f" {err.filename}" if err.filename else ""
+        where = f" {shown(str(err.filename), 200)}" if err.filename else ""
         print(
             f"mu2e-ablate: error: cannot write{where}: {err.strerror or err}; free space or fix the "
             "results_dir, then rerun (done records are kept)",

@@ -1,6 +1,10 @@
-"""Shared fixtures: the process settings of every entry point, small configs."""
+"""Shared fixtures: the process settings of every entry point, small configs; in CI
+(``MU2E_REQUIRE_ENGINES=1``) a skipped test fails the run."""
 
 from __future__ import annotations
+
+import os
+from typing import Any
 
 import pytest
 
@@ -13,3 +17,47 @@ configure_process()  # as every entry point of the project does
 @pytest.fixture(scope="session")
 def sim_cfg():
     return load_sim_config("mu2e")
+
+
+# ---------------------------------------------------------------- CI: no skipped test
+
+REQUIRE_ENGINES = "MU2E_REQUIRE_ENGINES"
+"""Set to 1 in CI (``.ci/run``): every engine is installed there, so a skipped test is a
+test that did not run, and the run fails, naming each skipped test and why."""
+
+_skipped: list[tuple[str, str]] = []
+
+
+def _required() -> bool:
+    return os.environ.get(REQUIRE_ENGINES) == "1"
+
+
+def _skip_reason(report: pytest.CollectReport | pytest.TestReport) -> str:
+    longrepr = report.longrepr
+    if isinstance(longrepr, tuple) and len(longrepr) == 3:  # (path, line, "Skipped: why")
+        return str(longrepr[2]).removeprefix("Skipped: ")
+    return str(longrepr)
+
+
+def pytest_runtest_logreport(report: pytest.TestReport) -> None:
+    if report.skipped and not hasattr(report, "wasxfail"):  # an xfail is not a skip
+        _skipped.append((report.nodeid, _skip_reason(report)))
+
+
+def pytest_collectreport(report: pytest.CollectReport) -> None:
+    if report.skipped:  # a module skipped as a whole (pytest.skip(allow_module_level=True))
+        _skipped.append((report.nodeid, _skip_reason(report)))
+
+
+def pytest_sessionfinish(session: pytest.Session, exitstatus: int) -> None:
+    if _required() and _skipped and exitstatus == pytest.ExitCode.OK:
+        session.exitstatus = pytest.ExitCode.TESTS_FAILED
+
+
+@pytest.hookimpl(trylast=True)  # after the durations, beside the short summary
+def pytest_terminal_summary(terminalreporter: Any, exitstatus: int, config: pytest.Config) -> None:
+    if not (_required() and _skipped):
+        return
+    terminalreporter.section(f"{REQUIRE_ENGINES}=1: skipped tests fail the run", sep="=", red=True)
+    for nodeid, reason in _skipped:
+        terminalreporter.line(f"SKIPPED {nodeid}: {reason}", red=True)

@@ -58,7 +58,11 @@ def test_neuralized_pid_actor_is_one_linear_layer(tmp_path, pid_results, algo):
     assert mean_layer(policy).in_features == 4 and mean_layer(policy).out_features == 1
 
 
-@pytest.mark.parametrize("algo, atol", [("ppo", 1e-6), ("sac", 2e-3)])
+# PPO's actor is the PID's linear layer (float32 rounding: 4e-9 measured). SAC squashes it:
+# a = tanh(K . f + b), off the PID by ~|a|^3 / 3, measured at most 7.5e-5 on these spills
+# (|a| <= 0.055); the tolerance is ~2.7x that, and the tanh of the PID's command is checked
+# to float32 precision besides.
+@pytest.mark.parametrize("algo, atol", [("ppo", 1e-6), ("sac", 2e-4)])
 def test_pid_initialised_actor_acts_like_the_pid(tmp_path, pid_results, algo, atol):
     run = tiny_run(tmp_path, pid_results, f"algo={algo}", "policy=pid", "policy.init=pid")
     gains = tuned_gains(run, show_progress=False)
@@ -76,6 +80,9 @@ def test_pid_initialised_actor_acts_like_the_pid(tmp_path, pid_results, algo, at
         a_pid = torch.clamp(pid(fs), -1, 1)
         a_agent = agent(fs)
         assert torch.allclose(a_agent.float(), a_pid.float(), atol=atol), (a_agent, a_pid)
+        if algo == "sac":
+            squashed = torch.tanh(pid(fs).double())
+            assert torch.allclose(a_agent.double(), squashed, atol=1e-7), (a_agent, squashed)
         compared += int((a_pid.abs() > 1e-4).sum())
         fs = feat.act(fs, a_pid)
         state, _, obs = sim.step(state, a_pid, dist)
@@ -139,19 +146,24 @@ def test_nan_in_observations_stops_the_run_and_leaves_no_done_record(
 ):
     run = tiny_run(tmp_path, pid_results, "experiment=headline")
     from mu2e_ablate.experiment.run import ceiling_config
+    from mu2e_ablate.task.compiled_spills import CompiledSpills
 
     execute(ceiling_config(run))  # the run's ceiling first, unpoisoned: the RL run is under test
-    original = ReducedSpillModel.step
+    original = CompiledSpills.step  # what the training env steps (the compiled kernel)
+    poisoned_steps = []
 
-    def poisoned(self, state, command, disturbance):
-        nxt, delivered, observed = original(self, state, command, disturbance)
-        if state.step == 100:
-            observed = observed.clone()
-            observed[0] = float("nan")
-        return nxt, delivered, observed
+    def poisoned(self, command):
+        out = original(self, command)
+        if self.step_index == 101:  # the observation after step 100
+            out.observation[0, 0] = float("nan")
+            poisoned_steps.append(self.step_index)
+        return out
 
-    monkeypatch.setattr(ReducedSpillModel, "step", poisoned)
-    with pytest.raises(RunFailed, match="non-finite observation"):
+    monkeypatch.setattr(CompiledSpills, "step", poisoned)
+    # The training task's message (an evaluating controller's names the values after a colon)
+    with pytest.raises(RunFailed, match="NonFiniteError: non-finite observation at step 100$"):
         execute(run)
+    assert poisoned_steps  # the poison was reached, in training: the model was never saved
+    assert not (run_dir(run) / "model.zip").exists()
     record = json.loads((run_dir(run) / "record.json").read_text())
-    assert record["status"] == "failed" and "non-finite" in record["error"]
+    assert record["status"] == "failed" and "non-finite observation" in record["error"]

@@ -19,7 +19,10 @@ BAD = [
     (["policy.init=bar"], "policy.init"),
     (["experiment=foo"], "experiment"),
     (["train.timesteps=0"], "train.timesteps"),
-    (["train.timesteps=1e6"], "train.timesteps"),
+    (["train.timesteps=1.5"], "train.timesteps"),
+    (["train.timesteps=1e-3"], "train.timesteps"),
+    (["seed=4294967296"], "seed"),
+    (["hydra.run.dir=/proc/x"], "hydra.run.dir"),
     (["results_dir="], "results_dir"),
     (["validate", "validate.setting_seed=-1"], "validate.setting_seed"),
     (["validate", "validate.particles=100000000000000000000"], "validate.particles"),
@@ -75,3 +78,113 @@ def test_unknown_subcommand(tmp_path):
         [sys.executable, "-m", "mu2e_ablate", "tabel"], capture_output=True, text=True, timeout=120
     )
     assert proc.returncode == 2 and "tabel" in proc.stderr and "accepted" in proc.stderr
+
+
+LONG = "a" * 10_000
+
+BAD_IN_PROCESS = [
+    # a value Hydra's grammar refuses even quoted by us (it holds a comma): the quoting shown
+    (["results_dir=é,b"], "results_dir", "'results_dir=\"é,b\"'"),
+    (["results_dir=[é"], "results_dir", "'results_dir=\"[é\"'"),
+    # 10,000 characters, of several keys and of a key
+    ([f"results_dir={LONG}"], "results_dir", "at most 4096"),
+    ([f"row={LONG}"], "row", "at most 4096"),
+    ([f"seed={LONG}"], "seed", "at most 4096"),
+    ([f"experiment={LONG}"], "experiment", "at most 4096"),
+    (["table", f"results_dir={LONG}"], "results_dir", "at most 4096"),
+    ([f"{LONG}=1"], "aaaa", "at most 4096"),
+    # names no file can have, though shorter than the cap
+    ([f"results_dir={'a' * 300}"], "results_dir", "255 bytes"),
+    ([f"results_dir=x/{'é' * 200}"], "results_dir", "255 bytes"),
+    ([f"pid.gains_file={'a' * 300}.yaml"], "pid.gains_file", "255 bytes"),
+    ([f"hydra.run.dir={'a' * 300}"], "hydra.run.dir", "255 bytes"),
+    ([f"experiment={'a' * 300}"], "experiment", "accepted experiment={"),
+    ([f"{'a' * 300}=1"], "unknown config key", "accepted keys at the top level"),
+    ([f"sim.{'a' * 300}=1"], "unknown config key", "accepted keys under 'sim'"),
+    (["optuna", f"tune.study_name={'a' * 600}"], "tune.study_name", "512"),
+    # output dirs Hydra would fail to create after the checks
+    (["hydra.run.dir=/proc/x"], "hydra.run.dir", "writable directory"),
+    (["-m", "seed=0", "hydra.sweep.dir=/proc/x"], "hydra.sweep.dir", "writable directory"),
+    # seeds beyond numpy's range, in every key that holds seeds
+    (["seed=4294967296"], "seed", "[0, 4294967295]"),
+    (["seed=4.294967296e9"], "seed", "[0, 4294967295]"),
+    (["-m", "seed=0,4294967296"], "seed", "[0, 4294967295]"),
+    (["eval.setting_seeds=[0,4294967296]"], "eval.setting_seeds", "[0, 4294967295]"),
+    (["optuna", "tune.seeds=[4294967296]"], "tune.seeds", "[0, 4294967295]"),
+    (["optuna", "tune.sampler_seed=-1"], "tune.sampler_seed", "[0, 4294967295]"),
+    (["validate", "validate.setting_seed=4294967296"], "validate.setting_seed", "4294967295"),
+    # a non-integer for an integer key, plain and in a sweep
+    (["train.timesteps=1.5"], "train.timesteps", "not 1.5"),
+    (["-m", "seed=0", "train.timesteps=1e5,2.5"], "train.timesteps=2.5", "an integer"),
+    # a typo'd key, an out-of-range value
+    (["train.timestep=100"], "train.timestep", "accepted keys under 'train'"),
+    (["reward.alpha=2"], "reward.alpha", "[0, 1]"),
+]
+
+
+@pytest.mark.parametrize("args, key, accepted", BAD_IN_PROCESS, ids=lambda a: str(a)[:40])
+def test_bad_input_in_process_is_one_line_exit_2_and_writes_nothing(
+    tmp_path, monkeypatch, capsys, args, key, accepted
+):
+    """``main`` as the console script calls it: one line naming the key and what is
+    accepted, exit 2, and nothing written (neither the results dir nor the working dir)."""
+    from mu2e_ablate.cli import main
+
+    monkeypatch.chdir(tmp_path)
+    out = tmp_path / "results"
+    lead = 1 if "=" not in args[0] else 0
+    code = main([*args[:lead], f"results_dir={out}", *args[lead:]])
+    err = capsys.readouterr().err
+    lines = err.strip().splitlines()
+    assert code == 2, err
+    assert len(lines) == 1 and lines[0].startswith("mu2e-ablate: error: "), err
+    assert key in lines[0] and "accepted" in lines[0] and accepted in lines[0], err
+    assert len(lines[0]) < 1000, "a long value is shown shortened"
+    assert not out.exists() and list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize("value", ["/tmp/a b", "/tmp/é", "/tmp/a é~#;&", "/tmp/a%b@c:d"], ids=repr)
+def test_a_path_with_spaces_or_non_ascii_works_as_typed(value):
+    """Quoting is not needed for a value without Hydra's own characters: it arrives whole."""
+    from mu2e_ablate.config.compose import compose_run, normalize_overrides
+
+    assert compose_run([f"results_dir={value}"])[1].results_dir == value
+    once = normalize_overrides(["-m", f"results_dir={value}"])
+    assert normalize_overrides(once) == once  # idempotent: every command may normalize
+
+
+@pytest.mark.parametrize("value", ["/tmp/é,b", "[é", "a'b é"], ids=repr)
+def test_the_quoting_an_unparsable_value_is_shown_works(value):
+    """The error names the quoting; typed as shown (the shell's outer quotes removed),
+    the value arrives whole."""
+    from mu2e_ablate.config.compose import compose_run
+    from mu2e_ablate.config.schema import ConfigError
+
+    with pytest.raises(ConfigError) as refused:
+        compose_run([f"results_dir={value}"])
+    message = str(refused.value)
+    assert "\n" not in message and "in the shell: '" in message
+    shown = message.rsplit("in the shell: '", 1)[1].removesuffix("')")
+    assert compose_run([shown])[1].results_dir == value
+
+
+def test_an_exact_integer_in_scientific_notation_is_an_integer():
+    from mu2e_ablate.config.compose import compose_run, normalize_overrides
+
+    run = compose_run(["train.timesteps=1e6", "train.spills=2.5e1", "algo.batch_size=1.72e3"])[1]
+    assert (run.train.timesteps, run.train.spills, run.algo.batch_size) == (1_000_000, 25, 1720)
+    assert isinstance(run.train.timesteps, int)
+    assert normalize_overrides(["train.timesteps=1e5,2.5e3", "seed=1e0"]) == [
+        "train.timesteps=100000,2500",
+        "seed=1",
+    ]
+    # float keys, non-integers and non-literals are left to Hydra and the schema
+    kept = ["reward.alpha=1e-1", "train.timesteps=1.5", "seed=range(0,3)", "train.timesteps=abc"]
+    assert normalize_overrides(kept) == kept
+
+
+def test_help_shows_examples_that_parse():
+    from mu2e_ablate.cli import help_text
+
+    text = help_text()
+    assert "examples:" in text and "train.timesteps=1e6" in text

@@ -1,4 +1,5 @@
-"""Launchers beyond joblib, on this machine: Hydra's Ray launcher on a local Ray cluster."""
+"""Engines beyond the defaults, on this machine: Hydra's Ray launcher on a local Ray
+cluster, the submitit launcher on a single-node SLURM cluster, Optuna on a PostgreSQL server."""
 
 from __future__ import annotations
 
@@ -89,10 +90,51 @@ def test_submitit_slurm_launcher_on_a_single_node_cluster(tmp_path):
         )
     assert proc.returncode == 0, proc.stderr[-3000:]
     records = _records(tmp_path)
-    assert sorted(r["row"] for r in records.values()) == [
+    assert sorted(r["config"]["row"] for r in records.values()) == [
         "ceiling",
         "ceiling",
         "headline",
         "headline",
     ]
     assert all(r["status"] == "done" for r in records.values())
+
+
+@pytest.mark.slow
+def test_a_plain_postgresql_url_opens_a_study_on_a_real_server(tmp_path):
+    """README's ``tune.storage=postgresql://user@host/db`` (no ``+driver``): SQLAlchemy then
+    picks its default driver, psycopg 3, which the package depends on; the study opens and
+    ``mu2e-ablate optuna`` adds a trial to it."""
+    import optuna
+    import sqlalchemy
+    from budgets import TINY
+    from engines import postgres_server
+
+    with postgres_server() as url:
+        plain = url.replace("+psycopg2", "")
+        assert plain.startswith("postgresql://")
+        assert sqlalchemy.make_url(plain).get_dialect().driver == "psycopg"
+        optuna.create_study(study_name="plain-url", storage=plain).optimize(
+            lambda trial: trial.suggest_float("x", 0, 1), n_trials=1
+        )
+        assert len(optuna.load_study(study_name="plain-url", storage=plain).trials) == 1
+        proc = subprocess.run(
+            [
+                sys.executable,
+                "-m",
+                "mu2e_ablate",
+                "optuna",
+                f"tune.storage={plain}",
+                "tune.study_name=cli",
+                "tune.n_trials=1",
+                "tune.pid_episodes=1",
+                f"results_dir={tmp_path}",
+                *TINY,
+            ],
+            capture_output=True,
+            text=True,
+            timeout=600,
+            env={**os.environ, "PYTHONWARNINGS": "ignore"},
+        )
+        assert proc.returncode == 0, proc.stderr[-3000:]
+        trials = optuna.load_study(study_name="cli", storage=plain).trials
+        assert [t.state for t in trials] == [optuna.trial.TrialState.COMPLETE]

@@ -1,12 +1,11 @@
-"""Faults: racing locks, missing models, corrupt records, full disks, interrupts, bad env input."""
+"""Faults: missing models, corrupt records, full disks, interrupts, bad env input (the run
+lock's own faults: tests/test_locks.py)."""
 
 from __future__ import annotations
 
 import errno
 import json
-import multiprocessing as mp
 import os
-import shutil
 import signal
 import subprocess
 import sys
@@ -21,47 +20,7 @@ from budgets import TINY
 import mu2e_ablate  # noqa: F401  (registers the env)
 from mu2e_ablate.config.compose import compose_run
 from mu2e_ablate.config.schema import ConfigError
-from mu2e_ablate.experiment.locks import RunLock, RunLocked
 from mu2e_ablate.experiment.records import done_record, run_dir
-
-
-def _race(directory: str, owners: str, barrier, results) -> None:
-    """Take the run lock when the barrier falls; while holding it, count the owners."""
-    barrier.wait()
-    try:
-        with RunLock(Path(directory)):
-            mine = Path(owners) / str(os.getpid())
-            mine.touch()
-            time.sleep(0.3)
-            results.put(len(list(Path(owners).iterdir())))
-            mine.unlink()
-    except RunLocked:
-        results.put(0)
-
-
-@pytest.mark.parametrize("trial", range(5))
-def test_six_processes_racing_on_a_dead_owners_lock_make_one_owner(tmp_path, trial):
-    dead = subprocess.run(
-        [sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True
-    )
-    (tmp_path / ".lock").write_text(
-        json.dumps({"host": "here", "pid": int(dead.stdout), "started": 0})
-    )
-    owners = tmp_path / "owners"
-    owners.mkdir()
-    ctx = mp.get_context("spawn")
-    barrier, results = ctx.Barrier(6), ctx.Queue()
-    procs = [
-        ctx.Process(target=_race, args=(str(tmp_path), str(owners), barrier, results))
-        for _ in range(6)
-    ]
-    for p in procs:
-        p.start()
-    counts = [results.get(timeout=300) for _ in procs]
-    for p in procs:
-        p.join(timeout=300)
-    assert max(counts) == 1  # never two owners at once
-    assert sum(1 for c in counts if c) >= 1  # and the dead owner's lock did not block everyone
 
 
 def _tiny(tmp_path: Path, *extra: str):
@@ -103,25 +62,31 @@ def test_a_corrupt_record_counts_as_missing_and_the_run_replaces_it(tmp_path, ca
 
 
 def test_a_full_disk_leaves_no_half_record_no_temp_and_no_lock(tmp_path, monkeypatch):
-    import mu2e_ablate.experiment.records as records
     from mu2e_ablate.experiment.run import RunFailed, execute
 
     run = _tiny(tmp_path)
-    real = records.write_text_atomic
+    real_fsync = os.fsync
+    hits = []
 
-    def full(path, text):
-        if Path(path).name == "record.json":
-            real(Path(path).with_name(".probe"), "")  # the temp-file path of a real writer
-            raise OSError(errno.ENOSPC, "No space left on device", str(path))
-        real(path, text)
+    def full(fd):
+        """The disk fills up under the record's temp file: half of it reached the disk."""
+        name = os.readlink(f"/proc/self/fd/{fd}")
+        if Path(name).name.startswith(".record.json."):
+            os.ftruncate(fd, os.fstat(fd).st_size // 2)
+            hits.append(name)
+            raise OSError(errno.ENOSPC, "No space left on device")
+        real_fsync(fd)
 
-    monkeypatch.setattr(records, "write_text_atomic", full)
-    with pytest.raises(RunFailed):
+    # Below the real write_text_atomic: its own cleanup is what is under test.
+    monkeypatch.setattr(os, "fsync", full)
+    with pytest.raises(RunFailed, match="No space left"):
         execute(run)
+    assert len(hits) == 2  # the done record, then the failed one
     left = sorted(p.name for p in run_dir(run).iterdir())
     assert "record.json" not in left and ".lock" not in left
-    assert not [n for n in left if n.endswith(".tmp") or "partial" in n]
-    monkeypatch.setattr(records, "write_text_atomic", real)
+    assert not [n for n in left if n.endswith(".tmp") or "partial" in n or "record" in n], left
+    assert "model.zip" in left  # the run got as far as its record
+    monkeypatch.setattr(os, "fsync", real_fsync)
     assert execute(run)["status"] == "done"  # the rerun finds nothing in its way
 
 
@@ -222,21 +187,3 @@ def test_the_env_refuses_a_bad_action(action):
     env.reset(seed=0)
     with pytest.raises(ValueError, match="accepted a number or an array of shape"):
         env.step(action)
-
-
-def test_rerun_after_the_lock_owner_was_killed(tmp_path):
-    script = (
-        "import sys, time; from pathlib import Path; from mu2e_ablate.experiment.locks import RunLock\n"
-        "lock = RunLock(Path(sys.argv[1])); lock.acquire(); print('locked', flush=True); time.sleep(600)\n"
-    )
-    owner = subprocess.Popen(
-        [sys.executable, "-c", script, str(tmp_path)], stdout=subprocess.PIPE, text=True
-    )
-    assert owner.stdout.readline().strip() == "locked"
-    with pytest.raises(RunLocked, match="another process"):
-        RunLock(tmp_path).acquire()
-    owner.kill()
-    owner.wait()
-    with RunLock(tmp_path):  # the kernel dropped the dead owner's lock
-        pass
-    shutil.rmtree(tmp_path, ignore_errors=True)

@@ -1,4 +1,5 @@
-"""The table's statistics against their definitions and scipy's own implementations."""
+"""The table's statistics against values worked out independently: by hand, by the
+textbook formula in numpy, by a bootstrap done by hand (scipy only for the sign-flip test)."""
 
 from __future__ import annotations
 
@@ -7,7 +8,8 @@ import math
 import numpy as np
 from scipy import stats
 
-from mu2e_ablate.report.table import _captured, holm, iqm, mean_ci, paired_p, sign_flip_p
+from mu2e_ablate.report.latex import _captured
+from mu2e_ablate.report.table import holm, iqm, mean_ci, paired_p, sign_flip_p
 
 
 def test_holm_adjusts_in_order_and_keeps_nan_out():
@@ -26,13 +28,78 @@ def test_sign_flip_is_the_exact_paired_permutation_test():
     assert math.isclose(sign_flip_p(np.ones(5)), 2 / 32)
 
 
-def test_iqm_mean_ci_and_paired_p():
-    values = np.array([1.0, 2.0, 3.0, 4.0, 100.0, -50.0, 5.0, 6.0])
-    assert math.isclose(iqm(values), stats.trim_mean(values, 0.25))
-    mean, low, high = mean_ci(np.arange(9.0))
-    assert low < mean == 4.0 < high
-    a, b = {s: float(s) for s in range(6)}, {s: float(s) + 0.5 + 0.1 * (s % 2) for s in range(6)}
-    assert math.isclose(paired_p(a, b), stats.ttest_rel(list(a.values()), list(b.values())).pvalue)
+def test_sign_flip_of_a_hand_counted_case():
+    # (+-1 +-2 +-3) / 3: of the 8 sign patterns only +1+2+3 and -1-2-3 reach |mean| = 2
+    assert math.isclose(sign_flip_p(np.array([1.0, 2.0, 3.0])), 2 / 8)
+    # +-1 +-1 +-2: |sum| = 4 (2 patterns), 2 (4 patterns), 0 (2 patterns); observed 2
+    assert math.isclose(sign_flip_p(np.array([1.0, -1.0, 2.0])), 6 / 8)
+
+
+def test_iqm_is_the_mean_of_the_middle_half_worked_by_hand():
+    assert iqm(np.arange(1.0, 9.0)) == 4.5  # 1..8: drop 1, 2 and 7, 8; (3+4+5+6)/4
+    # sorted -50, 1, 2, 3, 4, 5, 6, 100: the outliers go, (2+3+4+5)/4 stays
+    assert iqm(np.array([1.0, 2.0, 3.0, 4.0, 100.0, -50.0, 5.0, 6.0])) == 3.5
+    assert iqm(np.array([10.0, 1.0, 3.0, 2.0])) == 2.5  # (2+3)/2
+    assert math.isnan(iqm(np.array([])))
+
+
+def _t_two_sided(t: float, dof: int) -> float:
+    """Two-sided p of Student's t by the density's integral (Simpson, 20,001 points)."""
+    c = math.gamma((dof + 1) / 2) / (math.sqrt(dof * math.pi) * math.gamma(dof / 2))
+    x = np.linspace(0.0, abs(t), 20001)
+    f = c * (1 + x * x / dof) ** (-(dof + 1) / 2)
+    h = x[1] - x[0]
+    inner = h / 3 * (f[0] + f[-1] + 4 * f[1:-1:2].sum() + 2 * f[2:-1:2].sum())
+    return 1.0 - 2.0 * inner
+
+
+def test_paired_p_is_the_textbook_paired_t_test_and_pairs_by_seed():
+    rng = np.random.default_rng(7)
+    shared = rng.normal(0.0, 5.0, 6)  # a seed-to-seed spread both rows share
+    seeds = [3, 8, 1, 0, 5, 2]
+    a = {s: float(shared[i] + 0.3 + rng.normal(0, 0.2)) for i, s in enumerate(seeds)}
+    b = {s: float(shared[i]) for i, s in enumerate(seeds)}
+    d = np.array([a[s] - b[s] for s in seeds])
+    t = d.mean() / (d.std(ddof=1) / math.sqrt(d.size))
+    want = _t_two_sided(t, d.size - 1)
+    assert 0 < want < 0.05  # the shared spread is paired away
+    assert math.isclose(paired_p(a, b), want, rel_tol=1e-6)
+    # pairing is by seed, not by position: another insertion order, and a seed only one
+    # row has, change nothing
+    b_reordered = {s: b[s] for s in reversed(seeds)}
+    assert math.isclose(paired_p(a, b_reordered), want, rel_tol=1e-6)
+    assert math.isclose(paired_p({**a, 99: 1e6}, b_reordered), want, rel_tol=1e-6)
+    assert paired_p(a, a) == 1.0
+    assert math.isnan(paired_p({0: 1.0}, {0: 2.0, 1: 3.0}))  # one common seed: no test
+
+
+def _percentile_bootstrap(values: np.ndarray, resamples: int = 200_000) -> tuple[float, float]:
+    rng = np.random.default_rng(12345)
+    idx = rng.integers(0, values.size, (resamples, values.size))
+    means = values[idx].mean(axis=1)
+    return float(np.percentile(means, 2.5)), float(np.percentile(means, 97.5))
+
+
+def test_mean_ci_matches_a_bootstrap_done_by_hand_and_shrinks_with_n():
+    # A symmetric sample: BCa's bias and acceleration corrections vanish, so its interval
+    # is the plain percentile bootstrap's.
+    values = np.array([-3.0, -2.0, -1.5, -0.5, 0.5, 1.5, 2.0, 3.0]) + 10.0
+    mean, low, high = mean_ci(values)
+    assert mean == 10.0
+    want_low, want_high = _percentile_bootstrap(values)
+    spread = values.std()
+    assert abs(low - want_low) < 0.05 * spread and abs(high - want_high) < 0.05 * spread
+    assert math.isclose(high - mean, mean - low, rel_tol=0.05)  # symmetric about the mean
+    # The same values, each 4 times: same spread, 4x the seeds, half the width
+    # (the bootstrap standard error goes as 1 / sqrt(n)).
+    _, low4, high4 = mean_ci(np.repeat(values, 4))
+    assert math.isclose((high4 - low4) / (high - low), 0.5, rel_tol=0.1)
+    # ... and then close to the normal interval mean +- 1.96 sd / sqrt(n)
+    half = 1.96 * spread / math.sqrt(32)
+    assert math.isclose(high4 - 10.0, half, rel_tol=0.1)
+    assert mean_ci(np.full(4, 0.7)) == (0.7, 0.7, 0.7)  # no spread
+    one = mean_ci(np.array([0.7]))
+    assert one[0] == 0.7 and math.isnan(one[1]) and math.isnan(one[2])
 
 
 def test_headroom_captured_is_shown_only_over_a_headroom_clear_of_zero():

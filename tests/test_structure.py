@@ -76,7 +76,9 @@ def test_bptt_improves_on_its_start_and_loads_with_ppo_load(tmp_path):
     ]
     record = execute(compose_run(overrides)[1])
     assert record["sdf_agent"] > record["sdf_pid"]  # it starts at the PID
-    assert record["sdf_ceiling"] == record["sdf_agent"] and record["headroom_captured"] == 1.0
+    # A BPTT run is its own ceiling: it names itself, and its headroom is what it gained.
+    assert record["ceiling_run_id"] == record["run_id"] and record["algo"] == "bptt"
+    assert record["headroom"] == pytest.approx(record["sdf_agent"] - record["sdf_pid"], abs=1e-12)
     directory = tmp_path / "runs" / record["run_id"]
     curve = np.loadtxt(directory / "curve.csv", delimiter=",", skiprows=1)
     assert curve.shape[0] >= 3 and curve[:, 1].max() > curve[0, 1]
@@ -85,26 +87,35 @@ def test_bptt_improves_on_its_start_and_loads_with_ppo_load(tmp_path):
 
 
 def test_rl_record_carries_pidr_and_its_ceiling(tmp_path):
+    from mu2e_ablate.experiment.records import read_record
     from mu2e_ablate.experiment.run import execute
 
     record = execute(
         compose_run([f"results_dir={tmp_path}", "experiment=headline", "seed=1", *TINY])[1]
     )
-    for key in (
-        "sdf_pidr",
-        "vs_pidr",
-        "sdf_ceiling",
-        "vs_ceiling",
-        "headroom",
-        "headroom_captured",
-        "provenance",
-    ):
+    for key in ("sdf_pidr", "vs_pidr", "vs_ceiling", "provenance"):
         assert key in record
-    ceiling = execute(
+    assert {"host", "started", "finished", "cpu", "environment"} <= set(record["provenance"])
+    # The ceiling is another run's record: the BPTT run of the same actor, state, sim and seed.
+    assert record["ceiling_run_id"] != record["run_id"]
+    ceiling = read_record(tmp_path / "runs" / record["ceiling_run_id"] / "record.json")
+    assert ceiling["status"] == "done" and ceiling["algo"] == "bptt"
+    for key in ("policy", "state", "features", "sim", "seed"):
+        assert ceiling[key] == record[key], key
+    assert ceiling["sdf_pid"] == record["sdf_pid"]  # scored on the same spills, same PID
+    # ... and the one a BPTT run of that config composed afresh trains (it is skipped: done).
+    again = execute(
         compose_run([f"results_dir={tmp_path}", "experiment=bptt_headline", "seed=1", *TINY])[1]
     )
-    assert ceiling.get("skipped") and record["sdf_ceiling"] == ceiling["sdf_agent"]
-    assert {"host", "started", "finished", "cpu", "environment"} <= set(record["provenance"])
+    assert again.get("skipped") and again["run_id"] == ceiling["run_id"]
+    agent, pid, top = record["sdf_agent"], record["sdf_pid"], ceiling["sdf_agent"]
+    assert record["sdf_ceiling"] == top
+    assert record["headroom"] == pytest.approx(top - pid, abs=1e-12)
+    assert record["vs_ceiling"] == pytest.approx(100 * (agent - top) / top)
+    if top > pid:
+        assert record["headroom_captured"] == pytest.approx((agent - pid) / (top - pid))
+    else:  # no headroom: no share of it
+        assert record["headroom_captured"] is None
 
 
 BAD = [

@@ -63,6 +63,53 @@ def test_pid_study_improves_on_the_starting_gains_and_reruns_add_trials(tmp_path
     assert len(load(again).trials) == 30
 
 
+def params_of(trials) -> list[tuple[tuple[str, float], ...]]:
+    return [tuple(sorted(t.params.items())) for t in trials]
+
+
+def test_a_resumed_study_adds_new_trials_and_stays_reproducible(tmp_path):
+    # 3 + 3 trials: all within TPE's 10 random start-up trials, which a sampler seeded the
+    # same on every invocation would replay.
+    studies = []
+    for name in ("a", "b"):
+        _, run = compose_run([f"results_dir={tmp_path / name}", *FAST, "tune.n_trials=3"])
+        tune(run)
+        tune(run)
+        studies.append(params_of(load(run).trials))
+    first, again = studies[0][:3], studies[0][3:]
+    assert len(studies[0]) == 6 and len(set(first)) == 3
+    assert not set(first) & set(again), "the resumed study replayed its first trials"
+    assert studies[1] == studies[0]  # the same study state draws the same new trials
+
+
+def test_a_storage_password_never_reaches_the_error(tmp_path, capsys):
+    from mu2e_ablate.cli import main
+
+    url = "postgresql+psycopg2://alice:SECRETPW@127.0.0.1:1/db"  # nothing listens on port 1
+    assert main(["optuna", f"results_dir={tmp_path}", *FAST, f"tune.storage={url}"]) == 2
+    captured = capsys.readouterr()
+    lines = captured.err.strip().splitlines()
+    assert len(lines) == 1 and "alice:***@127.0.0.1:1/db" in lines[0], captured.err
+    assert "SECRETPW" not in captured.err + captured.out
+
+
+def test_a_password_quoted_by_the_storage_error_is_redacted_too(tmp_path, monkeypatch):
+    import mu2e_ablate.studies.optuna as studies
+    from mu2e_ablate.studies.errors import StudyError
+
+    url = "postgresql+psycopg2://alice:SECRETPW@127.0.0.1:1/db"
+    _, run = compose_run([f"results_dir={tmp_path}", *FAST, f"tune.storage={url}"])
+
+    def quoting(run):  # as a driver whose message names the URL it could not reach
+        raise RuntimeError(f"could not connect to {run.tune.storage}")
+
+    monkeypatch.setattr(studies, "make_storage", quoting)
+    with pytest.raises(StudyError) as err:
+        studies.open_study(run, optuna.pruners.NopPruner())
+    assert "SECRETPW" not in str(err.value)
+    assert "could not connect to postgresql+psycopg2://alice:***@127.0.0.1:1/db" in str(err.value)
+
+
 def test_best_pid_file_is_usable_by_runs(tmp_path):
     _, run = compose_run([f"results_dir={tmp_path}", *FAST, "tune.n_trials=3"])
     tune(run)
@@ -142,20 +189,29 @@ def test_kill_9_of_a_worker_leaves_a_failed_or_retried_trial_and_the_study_reach
     tune(compose_run([f"results_dir={tmp_path}", *FAST, *slow, "tune.n_trials=1"])[1])
     study = load(run)
     first = worker(tmp_path, *slow, "tune.n_trials=100")
-    deadline = time.time() + 300
-    while time.time() < deadline:  # kill mid-trial, once that trial has run for 0.3 s
+
+    def mid_trial() -> bool:  # 3 trials complete and the 4th (or later) running for 0.3 s
+        if first.poll() is not None:
+            pytest.fail(
+                f"the first worker ended before it was killed: {first.stderr.read()[-2000:]}"
+            )
         trials = study.get_trials(deepcopy=False)
         complete = sum(1 for tr in trials if tr.state == TrialState.COMPLETE)
-        running = [
-            tr for tr in trials if tr.state == TrialState.RUNNING and tr.datetime_start is not None
-        ]
         now = datetime.datetime.now()
-        if complete >= 3 and any((now - tr.datetime_start).total_seconds() > 0.3 for tr in running):
-            break
-        time.sleep(0.05)
+        return complete >= 3 and any(
+            tr.state == TrialState.RUNNING
+            and tr.datetime_start is not None
+            and (now - tr.datetime_start).total_seconds() > 0.3
+            for tr in trials
+        )
+
+    wait_until(mid_trial, "the first worker to be 0.3 s into a trial after 3 complete ones")
     os.killpg(first.pid, signal.SIGKILL)
     first.wait()
-    # A trial is stale once its heartbeat is older than the grace period (3 heartbeats).
+    killed = [t.number for t in study.get_trials(deepcopy=False, states=(TrialState.RUNNING,))]
+    assert len(killed) == 1, killed  # the one worker's trial, left RUNNING by the kill
+    # A trial is stale once its heartbeat is older than the grace period (3 heartbeats):
+    # a lower bound, so a loaded machine only makes it staler.
     time.sleep(4.0)
     n = len(study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,))) + 6
     second = worker(tmp_path, *slow, f"tune.n_trials={n + 5}", f"tune.total_trials={n}")
@@ -165,9 +221,21 @@ def test_kill_9_of_a_worker_leaves_a_failed_or_retried_trial_and_the_study_reach
     counts = states(study)
     assert counts.get(TrialState.COMPLETE, 0) >= n
     assert counts.get(TrialState.RUNNING, 0) == 0  # the killed worker's trial did not stay running
-    failed = [t for t in study.trials if t.state == TrialState.FAIL]
-    retried = {t.system_attrs.get("failed_trial") for t in study.trials}
-    assert all(t.number in retried for t in failed)
+    by_number = {t.number: t for t in study.trials}
+    assert by_number[killed[0]].state == TrialState.FAIL  # marked failed by the heartbeat
+    retries = [t for t in study.trials if t.system_attrs.get("failed_trial") == killed[0]]
+    assert retries, "the killed trial was not queued again"
+    assert retries[0].params == by_number[killed[0]].params
+    assert retries[0].state == TrialState.COMPLETE  # and the second worker ran the retry
+
+
+def wait_until(condition, what: str, ceiling_s: float = 600.0) -> None:
+    """Poll ``condition`` until it holds; fail the test (not go on) if it never does."""
+    deadline = time.monotonic() + ceiling_s
+    while not condition():
+        if time.monotonic() > deadline:
+            pytest.fail(f"gave up after {ceiling_s:.0f} s waiting for {what}")
+        time.sleep(0.05)
 
 
 def test_bad_tune_input_is_one_line(tmp_path):
@@ -197,14 +265,32 @@ def test_agent_study_trains_over_two_seeds_with_pruning_and_writes_usable_overri
     from budgets import TINY
 
     base = ["experiment=headline", f"results_dir={tmp_path}", *TINY]
+    # Hyperband with max_resource = reports = 2 (below its reduction factor 3) is one
+    # successive-halving bracket whose rung at step 1 passes a trial only if it is at least
+    # as good there as every earlier trial: of 4 trials, only a strictly rising sequence
+    # escapes pruning. With these seeds (TPE and training are seeded), trials 1-3 are pruned.
     _, run = compose_run(
-        [*base, "tune.target=agent", "tune.n_trials=4", "tune.reports=2", "tune.seeds=[0,1]"]
+        [
+            *base,
+            "tune.target=agent",
+            "tune.n_trials=4",
+            "tune.reports=2",
+            "tune.seeds=[0,1]",
+            "tune.pruner=hyperband",
+        ]
     )
     result = tune(run, base)
     study = optuna.load_study(study_name=study_name(run), storage=make_storage(run))
     assert len(study.trials) == 4
     assert {t.state for t in study.trials} <= {TrialState.COMPLETE, TrialState.PRUNED}
     assert all(len(t.intermediate_values) >= 1 for t in study.trials)
+    pruned = [t for t in study.trials if t.state == TrialState.PRUNED]
+    assert pruned, "no trial was pruned"
+    for trial in pruned:  # each was pruned by the rule above, at the step it last reported
+        step = max(trial.intermediate_values)
+        earlier = [t.intermediate_values[step] for t in study.trials[: trial.number]]
+        assert step == 1 and trial.intermediate_values[step] < max(earlier)
+    assert result["value"] == study.best_value  # the best complete trial, not a pruned one
     assert 0 < result["value"] <= 1
     _, tuned = compose_run([*base, *result["overrides"]])  # the overrides compose into a valid run
     assert tuned.algo.learning_rate == pytest.approx(result["params"]["learning_rate"])

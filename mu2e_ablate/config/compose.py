@@ -4,22 +4,40 @@ Hydra's own messages for a bad override span several lines and mention its searc
 users need the key and what would be accepted. ``compose_run`` composes with Hydra's
 compose API (the same config tree as ``python -m mu2e_ablate``), then checks types and
 ranges, and turns every failure into a ``ConfigError`` with one line.
+``normalize_overrides`` runs first, on the raw command line: it refuses an overlong value,
+quotes a value Hydra's grammar cannot read unquoted (a non-ASCII path) and writes an
+integer key's ``1e6`` as ``1000000``, so every command sees overrides Hydra accepts.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import errno
+import functools
+import os
+import re
+import tempfile
 import typing
 from collections.abc import Sequence
+from decimal import Decimal, InvalidOperation
+from pathlib import Path
 
 from hydra import compose, initialize_config_dir
 from hydra.core.global_hydra import GlobalHydra
-from hydra.errors import ConfigCompositionException, MissingConfigException
+from hydra.core.override_parser.overrides_parser import OverridesParser
+from hydra.errors import MissingConfigException, OverrideParseException
 from omegaconf import DictConfig, OmegaConf
-from omegaconf.errors import OmegaConfBaseException
 
 from mu2e_ablate.config.paths import CONF_DIR
-from mu2e_ablate.config.schema import ConfigError, RunConfig, register_configs, to_run_config
+from mu2e_ablate.config.schema import (
+    GROUP_OPTIONS,
+    ConfigError,
+    RunConfig,
+    check_path,
+    register_configs,
+    shown,
+    to_run_config,
+)
 
 
 def _schema_at(path: str, cfg: DictConfig | None) -> type | None:
@@ -69,15 +87,57 @@ MOVED_KEYS = {"algo.iterations": "train.bptt_steps", "algo.spills": "train.bptt_
 """Keys that were renamed: an override of the old name is refused with the new one named."""
 
 
+def _is_dir(path: Path) -> bool:
+    """``path.is_dir()``, False for a name the OS refuses (too long)."""
+    try:
+        return path.is_dir()
+    except OSError:
+        return False
+
+
+def _group_options(group: str) -> list[str]:
+    """The options of config group ``group`` (its YAML files), sorted; none when it is not one."""
+    path = CONF_DIR / group
+    return sorted(f.stem for f in path.glob("*.yaml")) if _is_dir(path) else []
+
+
 def explain(err: Exception, overrides: Sequence[str]) -> ConfigError:
-    """A one-line ``ConfigError`` for a Hydra/OmegaConf composition failure."""
+    """A one-line ``ConfigError`` for any failure to compose ``overrides`` (Hydra's grammar,
+    an unknown key or option, a wrong type, a range check)."""
     if isinstance(err, ConfigError):
         return err
+    if isinstance(err, OverrideParseException):
+        return unparsable(err.override, err)
+    if isinstance(err, OSError) and not isinstance(err, MissingConfigException):
+        # Hydra looks a group and its option up as files: a name no file can have (too
+        # long) fails in the OS, not as a missing group or option.
+        filename = str(err.filename or "")
+        for override in overrides:
+            key, _, value = override.partition("=")
+            group = key.lstrip("+~")
+            if group and group in filename and not _is_dir(CONF_DIR / group):
+                parent = group.rpartition(".")[0]
+                keys = ", ".join(sorted(_field_types(parent) or _field_types("")))
+                where = (
+                    f"under '{parent}'" if parent and _field_types(parent) else "at the top level"
+                )
+                return ConfigError(
+                    f"unknown config key '{shown(group)}': accepted keys {where}: {keys}"
+                )
+            if value and value in filename:
+                listed = ",".join(_group_options(group))
+                return ConfigError(
+                    f"{group}={shown(value)} is unknown: accepted {group}={{{listed}}}"
+                )
+        reason = err.strerror or type(err).__name__
+        return ConfigError(
+            f"cannot compose the config ({reason}): accepted key=value overrides (mu2e-ablate --help)"
+        )
     if isinstance(err, MissingConfigException):
         options = sorted(o for o in (err.options or []) if not o.endswith("_schema"))
-        group = (err.missing_cfg_file or "").split("/")[0]
+        group = (err.missing_cfg_file or "").rpartition("/")[0] or (err.missing_cfg_file or "")
         given = next((o for o in overrides if o.split("=")[0].lstrip("+~") == group), group)
-        return ConfigError(f"{given} is unknown: accepted {group}={{{','.join(options)}}}")
+        return ConfigError(f"{shown(given)} is unknown: accepted {group}={{{','.join(options)}}}")
     message = str(err).splitlines()[0] if str(err) else type(err).__name__
     if message.startswith("Could not override '"):
         key = message.split("'")[1]
@@ -99,16 +159,187 @@ def explain(err: Exception, overrides: Sequence[str]) -> ConfigError:
         expected = _field_types(parent, _compose_without(overrides, key)).get(leaf)
         wanted = f"a value of type {expected}" if expected else "a value of the schema's type"
         if expected == "int":
-            wanted = "an integer (digits: 1000000, not 1e6)"
-        return ConfigError(f"{override} is invalid: accepted {wanted}")
-    if isinstance(cause, OmegaConfBaseException):
-        detail = str(cause).splitlines()[0]
-        return ConfigError(f"{message}: {detail}")
-    return ConfigError(message)
+            wanted = "an integer (1000000, 1e6 or 2.5e3; not 1.5 or 1e-3)"
+        return ConfigError(f"{shown(override)} is invalid: accepted {wanted}")
+    detail = f": {str(cause).splitlines()[0]}" if cause is not None and str(cause) else ""
+    return ConfigError(
+        f"cannot compose the config ({shown(message, 200)}{shown(detail, 200)}): accepted "
+        "key=value overrides of the keys and options that mu2e-ablate --help lists"
+    )
+
+
+MAX_OVERRIDE_CHARS = 4096
+"""Longest ``key=value`` accepted: PATH_MAX, the longest path Linux takes, is longer than
+any value of this config needs (a path, a list of frequencies); a longer one is a mistake."""
+
+_SPECIAL = frozenset(",[]{}()'\"\\=")
+"""Characters of Hydra's override grammar (sweeps, lists, dicts, quotes, escapes): a value
+holding one is never quoted behind the user's back."""
+
+_NUMBER = r"[+-]?(?:\d+(?:\.\d*)?|\.\d+)(?:[eE][+-]?\d+)?"
+_NUMBERS = re.compile(rf"\s*{_NUMBER}(?:\s*,\s*{_NUMBER})*\s*")
+
+
+@functools.cache
+def _parser() -> OverridesParser:
+    return OverridesParser.create()
+
+
+def _parse_error(override: str) -> Exception | None:
+    """Why Hydra's grammar refuses ``override``, or None when it parses."""
+    try:
+        _parser().parse_override(override)
+    except Exception as err:
+        return err
+    return None
+
+
+def unparsable(override: str, err: Exception) -> ConfigError:
+    """The one line for an override Hydra's grammar refuses, showing the quoting that works."""
+    key, _, value = override.partition("=")
+    why = str(err).splitlines()[0] if str(err) else type(err).__name__
+    quote = "'" if '"' in value else '"'
+    example = f"{key}={quote}{value}{quote}"
+    return ConfigError(
+        f"{shown(override)} cannot be parsed ({shown(why, 120)}): accepted Hydra's override "
+        f"grammar: a key of letters, digits and _ . / + ~ and a value quoted when it holds "
+        f"characters such as , [ ] {{ }} ( ) ' \" \\ = (in the shell: '{shown(example)}')"
+    )
+
+
+def _is_int_key(key: str) -> bool:
+    """Whether some schema types the config key at dotted ``key`` as ``int`` (for a group
+    with one schema per option, any option's: ``1e3`` -> ``1000`` is harmless for a float)."""
+    head, _, rest = key.partition(".")
+    roots: list[type] = list(GROUP_OPTIONS[head][1].values()) if head in GROUP_OPTIONS else []
+    path = rest if roots else key
+    if not roots:
+        roots = [RunConfig]
+    for node_type in roots:
+        parts = path.split(".")
+        for part in parts[:-1]:
+            hint = typing.get_type_hints(node_type).get(part)
+            if not (isinstance(hint, type) and dataclasses.is_dataclass(hint)):
+                break
+            node_type = hint
+        else:
+            if dataclasses.is_dataclass(node_type) and (
+                typing.get_type_hints(node_type).get(parts[-1]) is int
+            ):
+                return True
+    return False
+
+
+def _as_integer(literal: str) -> str:
+    """A number literal of an exact integer (``1e6``, ``2.5e3``, ``3.0``) as its digits;
+    any other literal (``1.5``, ``1e-3``, digits already) unchanged, for the schema to judge."""
+    text = literal.strip()
+    if not any(c in text for c in ".eE"):
+        return literal
+    try:
+        value = Decimal(text)
+    except InvalidOperation:
+        return literal
+    # An exponent beyond 100 digits is out of every range; leave it to the type check.
+    if not value.is_finite() or value != value.to_integral_value() or value.adjusted() > 100:
+        return literal
+    return str(int(value))
+
+
+def normalize_overrides(args: Sequence[str]) -> list[str]:
+    """The command line's ``key=value`` items as Hydra should get them; other items (the
+    command, flags, a sweep name) unchanged. Idempotent.
+
+    - A value longer than ``MAX_OVERRIDE_CHARS`` is refused.
+    - A value Hydra's grammar refuses unquoted only for its characters (non-ASCII, ``~``,
+      ``#``, ``;``, ``&``) and holding none of the grammar's own (``_SPECIAL``, ``${``) is
+      single-quoted: ``results_dir=/tmp/é`` works as typed. Quoting such a value changes
+      nothing else: unquoted it could only have been a string.
+    - An integer key's exact integers in scientific or decimal notation become digits, in a
+      plain value or a comma list (``train.timesteps=1e6`` -> ``1000000``, ``=1e5,2e5``).
+
+    Raises:
+        ConfigError: an overlong override, or one the grammar refuses even quoted (one line
+            showing the quoting that works).
+    """
+    out: list[str] = []
+    for arg in args:
+        key, sep, value = arg.partition("=")
+        if not sep or arg.startswith("-"):
+            out.append(arg)
+            continue
+        if len(arg) > MAX_OVERRIDE_CHARS:
+            raise ConfigError(
+                f"{shown(key)}={shown(value)} is too long: accepted an override of at most "
+                f"{MAX_OVERRIDE_CHARS} characters"
+            )
+        err = _parse_error(arg)
+        if err is not None:
+            quoted = f"{key}='{value}'"
+            if any(c in _SPECIAL for c in value) or "${" in value or _parse_error(quoted):
+                raise unparsable(arg, err)
+            arg = quoted
+        elif _NUMBERS.fullmatch(value) and _is_int_key(key.lstrip("+~")):
+            arg = f"{key}=" + ",".join(_as_integer(v) for v in value.split(","))
+        out.append(arg)
+    return out
+
+
+def check_output_dir(key: str, path: str) -> None:
+    """``path`` (the value of ``key``) must be a directory this process can write, or
+    creatable as one: probed by making and removing a directory in its nearest existing
+    ancestor, so a bad one costs one line before any work, not a traceback after it.
+
+    Raises:
+        ConfigError: naming ``key``, the path and what is wrong with it.
+    """
+    check_path(key, path)
+    probe = Path(path)
+    try:
+        while not probe.exists() and probe != probe.parent:
+            probe = probe.parent
+        if not probe.is_dir():
+            raise ConfigError(
+                f"{key}={shown(path)} is invalid: {shown(str(probe))} is a file; accepted a directory path"
+            )
+        os.rmdir(tempfile.mkdtemp(prefix=".mu2e-probe-", dir=probe))
+    except OSError as err:
+        reason = err.strerror or os.strerror(err.errno or errno.EIO)
+        raise ConfigError(
+            f"{key}={shown(path)} is invalid: cannot create directories in {shown(str(probe))} "
+            f"({reason}); accepted a writable directory"
+        ) from None
+
+
+def check_hydra_dirs(overrides: Sequence[str], multirun: bool) -> None:
+    """Hydra creates ``hydra.run.dir`` (one run) or ``hydra.sweep.dir`` (a multirun) when it
+    starts the job, after the checks; an override of either is probed here, beforehand
+    (``check_output_dir``). An interpolation is resolved against the run's overrides; one
+    that cannot be resolved yet (``${hydra.job.num}``) is probed up to its first ``${``."""
+    key = "hydra.sweep.dir" if multirun else "hydra.run.dir"
+    given = [o for o in overrides if o.split("=")[0].lstrip("+~") == key]
+    if not given:
+        return
+    value = given[-1].partition("=")[2]
+    path = value
+    if "${" in value:
+        plain = [o for o in overrides if "=" in o and not o.startswith("-") and "," not in o]
+        try:
+            register_configs()
+            GlobalHydra.instance().clear()
+            with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
+                cfg = compose("config", overrides=plain, return_hydra_config=True)
+            path = str(OmegaConf.select(cfg, key))
+        except Exception:
+            path = value.split("${")[0] or "."
+        finally:
+            GlobalHydra.instance().clear()
+    check_output_dir(key, path.strip().strip("'\""))
 
 
 def compose_run(overrides: Sequence[str] = ()) -> tuple[DictConfig, RunConfig]:
     """Compose ``conf/config.yaml`` with ``overrides``; returns (DictConfig, typed RunConfig)."""
+    overrides = normalize_overrides(overrides)
     register_configs()
     if GlobalHydra.instance().is_initialized():
         GlobalHydra.instance().clear()
@@ -116,10 +347,5 @@ def compose_run(overrides: Sequence[str] = ()) -> tuple[DictConfig, RunConfig]:
         with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
             cfg = compose("config", overrides=list(overrides))
         return cfg, to_run_config(cfg)
-    except (
-        ConfigCompositionException,
-        MissingConfigException,
-        OmegaConfBaseException,
-        ConfigError,
-    ) as err:
+    except Exception as err:  # whatever composing the command line raises: one line
         raise explain(err, overrides) from None

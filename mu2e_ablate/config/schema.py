@@ -22,9 +22,56 @@ class ConfigError(ValueError):
     """A configuration value is invalid; the message is one line naming key and accepted values."""
 
 
+def shown(value: object, limit: int = 60) -> str:
+    """``value`` as text for a one-line message: whole when short, else its start and its
+    length, so a 10,000-character mistake does not become a 10,000-character line."""
+    text = value if isinstance(value, str) else repr(value)
+    return text if len(text) <= limit else f"{text[:limit]}... ({len(text)} characters)"
+
+
 def _require(ok: bool, key: str, accepted: str, value: Any) -> None:
     if not ok:
-        raise ConfigError(f"{key}={value!r} is invalid: accepted {accepted}")
+        raise ConfigError(f"{key}={shown(repr(value))} is invalid: accepted {accepted}")
+
+
+MAX_SEED = 2**32 - 1
+"""Largest seed: a run's ``seed`` reaches ``np.random.seed`` (through SB3's
+``set_random_seed``), which takes [0, 2**32 - 1]; the setting streams
+(``mu2e_ablate.sim.seeding``) and torch take more, so this is the binding limit. Every
+key holding seeds is checked against it, since any of them can become a run's ``seed``."""
+
+SEEDS = f"[0, {MAX_SEED}] (2**32 - 1, numpy's seed range)"
+
+
+def _require_seeds(key: str, seeds: list[int], non_empty: bool = True) -> None:
+    """``seeds`` (the value of ``key``) are seeds: integers in [0, MAX_SEED]."""
+    _require(
+        (len(seeds) >= 1 or not non_empty) and all(0 <= s <= MAX_SEED for s in seeds),
+        key,
+        f"a non-empty list of integers in {SEEDS}",
+        list(seeds),
+    )
+
+
+NAME_MAX, PATH_MAX = 255, 4096
+"""Linux's limits: bytes of one path component, and of a whole path with its NUL."""
+
+
+def check_path(key: str, path: str) -> None:
+    """``path`` (the value of ``key``) can name a file on Linux: no NUL, every component at
+    most ``NAME_MAX`` bytes and the whole less than ``PATH_MAX`` (UTF-8); else the OS would
+    refuse it only when the first file is written, after the work.
+
+    Raises:
+        ConfigError: naming ``key`` and the limits.
+    """
+    encoded = path.encode("utf-8", "surrogateescape")
+    longest = max((len(part) for part in encoded.split(b"/")), default=0)
+    if b"\0" in encoded or longest > NAME_MAX or len(encoded) >= PATH_MAX:
+        raise ConfigError(
+            f"{key}={shown(path)} is invalid: accepted a path without NUL whose every component "
+            f"is at most {NAME_MAX} bytes and whole at most {PATH_MAX - 1} bytes (UTF-8)"
+        )
 
 
 @dataclass
@@ -290,12 +337,7 @@ class EvalConfig:
             "one of: sim, reduced, tracking",
             self.backend,
         )
-        _require(
-            len(self.setting_seeds) >= 1 and all(s >= 0 for s in self.setting_seeds),
-            "eval.setting_seeds",
-            "a non-empty list of integers >= 0",
-            list(self.setting_seeds),
-        )
+        _require_seeds("eval.setting_seeds", list(self.setting_seeds))
 
 
 @dataclass
@@ -345,6 +387,8 @@ class PidConfig:
             self.pidr_iterations,
         )
         _require(self.pidr_lr > 0, "pid.pidr_lr", "a value > 0", self.pidr_lr)
+        if self.gains_file != "auto":
+            check_path("pid.gains_file", self.gains_file)
 
 
 @dataclass
@@ -623,7 +667,7 @@ class TrainConfig:
         _require(
             1 <= self.timesteps <= 10**9,
             "train.timesteps",
-            "an integer in [1, 1e9] (write 1e6 as 1000000)",
+            "an integer in [1, 1e9]",
             self.timesteps,
         )
         _require(self.spills >= 1, "train.spills", "an integer >= 1 (B)", self.spills)
@@ -647,6 +691,10 @@ class TrainConfig:
             "an integer in [1, 4096]",
             self.bptt_spills,
         )
+
+
+MAX_STUDY_NAME = 512
+"""Longest Optuna study name: its RDB storage keeps names in a VARCHAR(512) column."""
 
 
 @dataclass
@@ -687,11 +735,18 @@ class TuneConfig:
             "one of: median, hyperband, none",
             self.pruner,
         )
+        _require_seeds("tune.seeds", list(self.seeds))
         _require(
-            len(self.seeds) >= 1,
-            "tune.seeds",
-            "a non-empty list of setting seeds",
-            list(self.seeds),
+            0 <= self.sampler_seed <= MAX_SEED,
+            "tune.sampler_seed",
+            f"an integer in {SEEDS}",
+            self.sampler_seed,
+        )
+        _require(
+            len(self.study_name) <= MAX_STUDY_NAME,
+            "tune.study_name",
+            f"a name of at most {MAX_STUDY_NAME} characters (Optuna's RDB column)",
+            self.study_name,
         )
         _require(self.reports >= 1, "tune.reports", "an integer >= 1", self.reports)
         _require(self.pid_episodes >= 1, "tune.pid_episodes", "an integer >= 1", self.pid_episodes)
@@ -721,7 +776,10 @@ class ValidateConfig:
             self.particles,
         )
         _require(
-            self.setting_seed >= 0, "validate.setting_seed", "an integer >= 0", self.setting_seed
+            0 <= self.setting_seed <= MAX_SEED,
+            "validate.setting_seed",
+            f"an integer in {SEEDS}",
+            self.setting_seed,
         )
         _require(self.episodes >= 1, "validate.episodes", "an integer >= 1", self.episodes)
 
@@ -748,17 +806,22 @@ class RunConfig:
     tune: TuneConfig = field(default_factory=TuneConfig)
     validate: ValidateConfig = field(default_factory=ValidateConfig)
     seed: int = 0
-    """Setting seed of the run (fixes the ripple spectrum) and the training seed."""
+    """Setting seed of the run (fixes the ripple spectrum) and the training seed, in
+    [0, ``MAX_SEED``]."""
     results_dir: str = "results"
     """Root of everything a run writes."""
     logger: str = "none"
     """Training logger: ``none`` or ``tensorboard`` (event files under the run directory)."""
     row: str = ""
-    """Table row the run belongs to, set by ``conf/experiment/<row>.yaml``; a label for the
-    table, not part of the run's identity."""
+    """Label of ``conf/experiment/<row>.yaml``, kept in the saved config only: a table names
+    its rows from the sweep it was asked for, never from who trained a record first."""
+    reuse_records: bool = False
+    """Accept done records made by other code (another ``code_fingerprint``: the package's
+    source or the numeric libraries changed) instead of retraining them, and let ``table``
+    aggregate such a mix. Off by default; the table's provenance says when it was on."""
 
     def __post_init__(self) -> None:
-        _require(self.seed >= 0, "seed", "an integer >= 0", self.seed)
+        _require(0 <= self.seed <= MAX_SEED, "seed", f"an integer in {SEEDS}", self.seed)
         if isinstance(self.sim, SimConfig) and isinstance(self.state, StateConfig):
             nyquist = 0.5e3 / self.sim.step_ms
             _require(
@@ -786,6 +849,7 @@ class RunConfig:
             "a non-empty directory path",
             self.results_dir,
         )
+        check_path("results_dir", self.results_dir)
 
 
 GROUP_OPTIONS: dict[str, tuple[str, dict[str, type]]] = {

@@ -11,9 +11,11 @@ every seed of ``tune.seeds``; its value is their mean curve SDF, reported
 
 Each trial's config is composed from the same Hydra groups as a run. The study lives in
 ``tune.storage`` (default: SQLite under ``<results_dir>/tune/<target>/``); rerunning the
-same command adds ``tune.n_trials`` trials to it. On RDB storages a heartbeat marks a
-trial whose worker died as failed and the retry callback queues it again, so several
-workers (``tune.total_trials=N`` on each) finish N trials between them.
+same command adds ``tune.n_trials`` new trials to it (the sampler's seed is drawn from
+``tune.sampler_seed`` and the study's trial count, so a rerun does not replay the first
+run's parameters). On RDB storages a heartbeat marks a trial whose worker died as failed
+and the retry callback queues it again, so several workers (``tune.total_trials=N`` on
+each) finish N trials between them. A password in ``tune.storage`` is shown as ``***``.
 
 Outputs under ``<results_dir>/tune/<target>/``: ``best.yaml`` (for runs: ``pid=optuna``
 reads the PID one; the agent one lists the overrides to add), ``trials.csv``,
@@ -31,6 +33,7 @@ from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import optuna
 import torch
 import yaml
@@ -44,6 +47,7 @@ from mu2e_ablate.experiment.records import identity_payload
 from mu2e_ablate.studies.errors import StudyError
 from mu2e_ablate.util.atomic import write_text_atomic
 from mu2e_ablate.util.provenance import stable_hash, utc_now, versions
+from mu2e_ablate.util.redact import redact
 
 PID_SPACE = {"kp": (-0.02, 0.02), "ki": (0.0, 0.04), "kd": (-0.01, 0.05)}
 """Search box of the PID gains (units of ``PidGains``); the gradient optimum lies inside."""
@@ -273,25 +277,41 @@ def write_study_outputs(run: RunConfig, study: optuna.Study) -> None:
         plt.close(fig)
 
 
+def sampler_seed(base: int, trials_so_far: int) -> int:
+    """Seed of the TPE sampler of an invocation that finds ``trials_so_far`` trials in the
+    study: ``base`` for a new study, else one drawn from (base, trials_so_far). A rerun thus
+    samples new parameters (with the base seed again it would replay the first run's
+    random start-up trials), and stays reproducible for a given study state."""
+    if trials_so_far == 0:
+        return base
+    return int(np.random.SeedSequence([base, trials_so_far]).generate_state(1)[0])
+
+
 def open_study(run: RunConfig, pruner: optuna.pruners.BasePruner) -> optuna.Study:
-    """Create or load the study; an unreachable, unwritable or corrupt storage raises
-    ``StudyError`` with one line naming it."""
-    where = run.tune.storage or f"sqlite:///{tune_dir(run) / 'study.db'}"
+    """Create or load the study, its sampler seeded by ``sampler_seed``; an unreachable,
+    unwritable or corrupt storage raises ``StudyError`` with one line naming it (a
+    password in the storage URL or the error shown as ``***``)."""
+    where = redact(run.tune.storage or f"sqlite:///{tune_dir(run) / 'study.db'}")
     try:
-        return optuna.create_study(
+        study = optuna.create_study(
             storage=make_storage(run),
             study_name=study_name(run),
             direction="maximize",
-            sampler=optuna.samplers.TPESampler(seed=run.tune.sampler_seed),
             pruner=pruner,
             load_if_exists=True,
         )
+        trials_so_far = len(study.get_trials(deepcopy=False))
     except Exception as err:  # sqlalchemy, a missing DB driver, OSError, a corrupt file, ...
-        first = (str(err).strip().splitlines() or [type(err).__name__])[0][:300]
+        # Redacted before it is cut short: a cut could drop the '@' that ends a password.
+        first = redact((str(err).strip().splitlines() or [type(err).__name__])[0])[:300]
         raise StudyError(
             f"tune.storage={where} cannot be opened ({type(err).__name__}: {first}); accepted a reachable "
             "RDB URL (dialect://user@host/db, its driver installed), journal:<writable path>, or empty (SQLite)"
         ) from None
+    study.sampler = optuna.samplers.TPESampler(
+        seed=sampler_seed(run.tune.sampler_seed, trials_so_far)
+    )
+    return study
 
 
 def tune(run: RunConfig, base_overrides: Sequence[str] = ()) -> dict[str, Any]:

@@ -1,0 +1,140 @@
+"""Every example command line of README.md's code blocks and of ``--help`` runs and exits 0.
+
+The examples are read from the documents themselves, so a documented command that stops
+working fails here. Each runs in this process (``mu2e_ablate.cli.main``, as the console
+script does) with tiny budgets appended (``BUDGET``: a few seconds per run), in document
+order and on one results dir for the module: the tuned PID gains are cached in
+``<results_dir>/pid/`` and shared, and ``table``, ``figures`` and ``pid=optuna`` come after
+the runs and the study they read. A fan-out (``-m``, a named sweep, a table) gets
+``seed=0`` instead of its 9 seeds. Only the long jobs of ``SKIPPED`` are not run.
+"""
+
+from __future__ import annotations
+
+import re
+import shlex
+from pathlib import Path
+
+import pytest
+from budgets import TINY
+
+from mu2e_ablate.cli import EXIT_OK, help_text, main
+
+README = Path(__file__).resolve().parents[1] / "README.md"
+PROGRAMS = (("mu2e-ablate",), ("python", "-m", "mu2e_ablate"))
+
+BUDGET = [
+    *TINY,
+    "tune.n_trials=1",  # optuna: one trial per invocation
+    "tune.seeds=[0]",  # optuna target=agent: a trial trains on one seed
+    "tune.reports=2",
+    "tune.pid_episodes=1",
+    "validate.particles=1000",  # validate: the fewest macro-particles it accepts
+    "validate.episodes=1",
+]
+"""Tiny budgets of every command: keys every algorithm and command reads (``TINY``), the
+Optuna study's and the tracking validation's (outside a run's identity)."""
+
+SKIPPED = {
+    "bench": "the benchmark times fixed workloads that no override shrinks (a default-budget "
+    "headline run, B=1024 spills, Optuna workers, a tracked spill): minutes, `make bench`",
+}
+"""Examples not run, by command, each with the reason: explicitly long jobs only. (``make
+table`` and the SLURM and Ray launchers are documented outside code blocks or as make
+targets, and are not extracted; tests/test_engines.py runs the launchers.)"""
+
+FAN_OUT = ("-m", "--multirun", "sweep", "table", "figures")
+
+
+def _command_lines(text: str) -> list[str]:
+    """The ``mu2e-ablate ...`` / ``python -m mu2e_ablate ...`` lines of ``text``, comments
+    cut; ``mu2e-ablate a | b | c`` (commands listed on one line) gives one line each."""
+    lines: list[str] = []
+    for raw in text.splitlines():
+        if not raw.strip().startswith(tuple(" ".join(p) + " " for p in PROGRAMS)):
+            continue
+        words = shlex.split(raw.strip(), comments=True)
+        for program in PROGRAMS:
+            if tuple(words[: len(program)]) == program:
+                rest = words[len(program) :]
+                if "|" in rest:  # "mu2e-ablate tune-pid | baseline | optuna"
+                    lines += ["mu2e-ablate " + w for w in rest if w != "|"]
+                else:
+                    lines.append(shlex.join(["mu2e-ablate", *rest]))
+    return lines
+
+
+def readme_examples() -> list[str]:
+    """Command lines of README.md's fenced code blocks, in order."""
+    blocks = re.findall(r"^```[a-z]*\n(.*?)^```", README.read_text(), flags=re.S | re.M)
+    return [line for block in blocks for line in _command_lines(block)]
+
+
+def help_examples() -> list[str]:
+    """Command lines of ``--help``: its examples section, and the ``e.g.`` override."""
+    text = help_text()
+    section = text.split("examples:", 1)[1].split("\n\n", 1)[0] if "examples:" in text else ""
+    lines = _command_lines(section)
+    lines += ["mu2e-ablate " + e for e in re.findall(r"e\.g\. ([\w./]+=\S+?)\)?:?$", text, re.M)]
+    return lines
+
+
+def examples() -> list[str]:
+    """README's then ``--help``'s command lines, each once."""
+    return list(dict.fromkeys([*readme_examples(), *help_examples()]))
+
+
+def _scientific(value: int) -> str:
+    """``value`` in scientific notation: 3440 -> 3.44e3."""
+    mantissa, exponent = f"{value:e}".split("e")
+    return f"{mantissa.rstrip('0').rstrip('.')}e{int(exponent)}"
+
+
+def with_budget(args: list[str], results_dir: Path) -> list[str]:
+    """``args`` with ``BUDGET`` and ``results_dir``: a key the example sets gets the tiny
+    value, written as the example wrote it (``train.timesteps=1e6`` -> ``=3.44e3``, so the
+    notation is still exercised); a fan-out runs seed 0 only."""
+    budget = dict(o.split("=", 1) for o in [*BUDGET, f"results_dir={results_dir}"])
+    if any(a in FAN_OUT for a in args[:2]):
+        budget["seed"] = "0"
+    out = []
+    for arg in args:
+        key, sep, value = arg.partition("=")
+        if sep and key in budget:
+            tiny = budget.pop(key)
+            if "e" in value.lower() and tiny.isdigit():
+                tiny = _scientific(int(tiny))
+            arg = f"{key}={tiny}"
+        out.append(arg)
+    return out + [f"{k}={v}" for k, v in budget.items()]
+
+
+def test_the_documents_hold_examples_of_every_kind():
+    """The extraction finds what the documents show (else the test below tests nothing)."""
+    found = examples()
+    commands = {shlex.split(line)[1] if len(shlex.split(line)) > 1 else "" for line in found}
+    assert {"--help", "-m", "sweep", "table", "tune-pid", "optuna"} <= commands, found
+    assert any("train.timesteps=1e6" in line for line in help_examples()), help_examples()
+    assert set(SKIPPED) <= commands, "an allow-listed example is no longer documented"
+
+
+@pytest.fixture(scope="module")
+def shared_results(tmp_path_factory) -> Path:
+    """One results dir for all examples: the tuned PID gains and the records are shared."""
+    return tmp_path_factory.mktemp("examples") / "results"
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("line", examples())
+def test_documented_example_exits_0(line, shared_results, tmp_path, monkeypatch, capfd):
+    args = shlex.split(line)[1:]
+    if args and args[0] in SKIPPED:
+        pytest.skip(SKIPPED[args[0]])
+    monkeypatch.chdir(tmp_path)  # anything written beside results_dir lands in a temp dir
+    if args and args[0] in ("--help", "-h", "help"):
+        full = args
+    else:
+        full = with_budget(args, shared_results)
+    code = main(full)
+    out, err = capfd.readouterr()
+    assert code == EXIT_OK, f"{shlex.join(full)} -> exit {code}\n{err[-3000:]}"
