@@ -63,12 +63,14 @@ def _run(args: list[str]) -> int:
 
 
 def _sweep(args: list[str]) -> int:
+    from mu2e_ablate.config.compose import check_hydra_dirs
     from mu2e_ablate.experiment.sweep import named_sweep_command
 
     if not args or "=" in args[0]:
         raise UsageError(
             "sweep needs a name: accepted a file name in sweeps/ (e.g. paper_table) or a .yaml path"
         )
+    check_hydra_dirs(args[1:], multirun=True)
     return named_sweep_command(args[0], args[1:])
 
 

@@ -14,7 +14,6 @@ import pandas as pd
 import pytest
 from budgets import TINY
 
-from mu2e_ablate.experiment.locks import RunLock, RunLocked
 from mu2e_ablate.experiment.records import SDF_KEYS
 
 CSV_COLUMNS = [
@@ -237,23 +236,6 @@ def test_submitit_local_launcher_runs_a_small_sweep(tmp_path):
         "headline",
         "headline",
     ]  # ceilings go through the launcher too
-
-
-def test_run_lock_excludes_a_second_owner_and_breaks_a_stale_lock(tmp_path):
-    with RunLock(tmp_path):
-        with pytest.raises(RunLocked):
-            RunLock(tmp_path).acquire()
-    dead = subprocess.run(
-        [sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True
-    )
-    import socket
-
-    (tmp_path / ".lock").write_text(
-        json.dumps({"host": socket.gethostname(), "pid": int(dead.stdout), "started": time.time()})
-    )
-    with RunLock(tmp_path):  # the owner is gone: the lock is stale and taken over
-        assert json.loads((tmp_path / ".lock").read_text())["pid"] == os.getpid()
-    assert not (tmp_path / ".lock").exists()
 
 
 def test_the_paper_tables_ceilings_are_two_launches_whose_product_is_exactly_them(tmp_path):

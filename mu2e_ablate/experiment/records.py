@@ -24,15 +24,13 @@ experiment gets the same id wherever its results go.
 from __future__ import annotations
 
 import json
-import os
 import re
 import sys
-import tempfile
 from dataclasses import asdict
 from pathlib import Path
 from typing import Any, Literal
 
-from mu2e_ablate.config.schema import BpttConfig, ConfigError, RunConfig
+from mu2e_ablate.config.schema import BpttConfig, RunConfig
 from mu2e_ablate.util.atomic import write_text_atomic
 from mu2e_ablate.util.provenance import code_fingerprint, stable_hash
 
@@ -99,26 +97,14 @@ def group_id(run: RunConfig) -> str:
 
 def check_results_dir(path: Path) -> None:
     """``results_dir`` must be a directory this process can write, or creatable as one:
-    checked before any work (by making and removing a probe directory in its nearest
-    existing ancestor), so a bad one costs one line, not a tuned PID and a traceback.
+    checked before any work, so a bad one costs one line, not a tuned PID and a traceback.
 
     Raises:
         ConfigError: naming the path and what is wrong with it.
     """
-    probe = Path(path)
-    while not probe.exists() and probe != probe.parent:
-        probe = probe.parent
-    if not probe.is_dir():
-        raise ConfigError(
-            f"results_dir={path} is invalid: {probe} is a file; accepted a directory path"
-        )
-    try:
-        os.rmdir(tempfile.mkdtemp(prefix=".mu2e-probe-", dir=probe))
-    except OSError as err:
-        raise ConfigError(
-            f"results_dir={path} is invalid: cannot create directories in {probe} ({err.strerror}); "
-            "accepted a writable directory"
-        ) from None
+    from mu2e_ablate.config.compose import check_output_dir
+
+    check_output_dir("results_dir", str(path))
 
 
 def run_dir(run: RunConfig) -> Path:

@@ -95,7 +95,9 @@ def code_fingerprint() -> str:
     for path in source_files():
         digest.update(path.relative_to(PACKAGE_DIR).as_posix().encode() + b"\0")
         digest.update(hashlib.sha256(path.read_bytes()).digest())
-    libraries = {name: str(importlib.import_module(name).__version__) for name in FINGERPRINT_LIBRARIES}
+    libraries = {
+        name: str(importlib.import_module(name).__version__) for name in FINGERPRINT_LIBRARIES
+    }
     return stable_hash({"source": digest.hexdigest(), "libraries": libraries}, 12)
 
 
