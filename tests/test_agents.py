@@ -11,7 +11,7 @@ import torch
 from budgets import TINY
 from stable_baselines3 import PPO, SAC
 
-from mu2e_ablate.agents.build import build_model
+from mu2e_ablate.agents.algorithms import build_model
 from mu2e_ablate.agents.controller import PolicyController
 from mu2e_ablate.agents.policies import mean_layer
 from mu2e_ablate.agents.training import make_training_env

@@ -13,7 +13,7 @@ from budgets import TINY
 from scipy.signal import lfilter
 from stable_baselines3 import PPO
 
-from mu2e_ablate.agents.build import build_model
+from mu2e_ablate.agents.algorithms import build_model
 from mu2e_ablate.agents.controller import PolicyController
 from mu2e_ablate.agents.training import make_training_env
 from mu2e_ablate.config.compose import compose_run

@@ -23,7 +23,7 @@ import torch
 from stable_baselines3 import PPO
 from stable_baselines3.common.policies import ActorCriticPolicy
 
-from mu2e_ablate.agents.build import policy_spec
+from mu2e_ablate.agents.algorithms import actor_critic_spec
 from mu2e_ablate.agents.controller import DifferentiableActor
 from mu2e_ablate.agents.policies import linear_actor
 from mu2e_ablate.agents.training import LearningCurve, TrainingResult, make_training_env
@@ -37,8 +37,9 @@ from mu2e_ablate.task.linear_loop import LinearLoop
 from mu2e_ablate.util.progress import progress_bar
 
 
-def actor_parameters(policy: ActorCriticPolicy) -> list[torch.nn.Parameter]:
-    """The parameters of the actor's mean: ``action_net`` and the actor's hidden layers."""
+def mean_parameters(policy: ActorCriticPolicy) -> list[torch.nn.Parameter]:
+    """The parameters of the actor's mean action (what BPTT trains): ``action_net`` and the
+    actor's hidden layers, not its noise."""
     return list(policy.action_net.parameters()) + list(policy.mlp_extractor.policy_net.parameters())
 
 
@@ -64,7 +65,7 @@ def train_bptt(
     """Train the run's actor by BPTT; returns the model (a PPO holding it), curve, wall time."""
     algo = run.algo
     assert isinstance(algo, BpttConfig)
-    policy_class, policy_kwargs = policy_spec(run, gains)
+    policy_class, policy_kwargs = actor_critic_spec(run, gains)
     # A PPO model only as the actor's container (never learns): same policy class as a PPO run.
     env = make_training_env(run)
     model = PPO(
@@ -85,7 +86,7 @@ def train_bptt(
     sim = ReducedSpillModel(run.sim)
     resonators = feat.resonator_bank(run.state, run.sim)
     objective = actor_objective(policy, sim, list(run.state.features), resonators)
-    params = actor_parameters(policy)
+    params = mean_parameters(policy)
     curve = LearningCurve(run, every=1)  # its spills and scoring only; not a callback here
     iterations, spills = run.train.bptt_steps, run.train.bptt_spills
     steps_per_iteration = spills * run.sim.n_steps

@@ -22,6 +22,7 @@ from collections.abc import Sequence
 from typing import Any
 
 import torch
+from sb3_contrib.ars.policies import ARSPolicy
 from stable_baselines3.common.policies import ActorCriticPolicy, BasePolicy
 from stable_baselines3.common.torch_layers import FlattenExtractor
 from stable_baselines3.sac.policies import SACPolicy
@@ -43,7 +44,7 @@ def pid_feature_weights(
     ]
 
 
-def _set_linear(layer: torch.nn.Linear, weights: Sequence[float], bias: float) -> None:
+def set_linear(layer: torch.nn.Linear, weights: Sequence[float], bias: float) -> None:
     with torch.no_grad():
         layer.weight.copy_(torch.as_tensor([list(weights)], dtype=layer.weight.dtype))
         layer.bias.fill_(bias)
@@ -60,11 +61,19 @@ def mean_layer(policy: ActorCriticPolicy | SACPolicy) -> torch.nn.Linear:
 
 def linear_actor(policy: BasePolicy) -> torch.nn.Linear | None:
     """The layer ``L`` when the policy's deterministic action is exactly ``L(features)``
-    on the flat features (a PPO neuralized PID: no hidden layer, no squashing), else None.
+    on the flat features (a PPO or TRPO neuralized PID, ARS's linear policy: no hidden
+    layer, no squashing), else None.
 
     The compiled linear loop (``task.linear_loop``) runs such an actor; anything else (an
     MLP, SAC's tanh-squashed mean) goes through the torch closed loop.
     """
+    if isinstance(policy, ARSPolicy):  # ARS's linear policy: Linear, no squashing
+        layers = list(policy.action_net)
+        if policy.squash_output or len(layers) != 1 or not isinstance(layers[0], torch.nn.Linear):
+            return None
+        if not isinstance(policy.features_extractor, FlattenExtractor):
+            return None
+        return layers[0] if layers[0].out_features == 1 else None
     if not isinstance(policy, NeuralizedPidPolicy) or policy.squash_output:
         return None
     if len(policy.mlp_extractor.policy_net) or not isinstance(
@@ -88,7 +97,7 @@ class NeuralizedPidPolicy(ActorCriticPolicy):
         super().__init__(*args, **kwargs)
         head = self.action_net
         assert isinstance(head, torch.nn.Linear)
-        _set_linear(head, self.initial_weights or [0.0] * head.in_features, 0.0)
+        set_linear(head, self.initial_weights or [0.0] * head.in_features, 0.0)
 
     def _get_constructor_parameters(self) -> dict[str, Any]:
         data = super()._get_constructor_parameters()
@@ -107,10 +116,10 @@ class NeuralizedPidSacPolicy(SACPolicy):
         )
         super().__init__(*args, **kwargs)
         mean = mean_layer(self)
-        _set_linear(mean, self.initial_weights or [0.0] * mean.in_features, 0.0)
+        set_linear(mean, self.initial_weights or [0.0] * mean.in_features, 0.0)
         if isinstance(self.actor.log_std, torch.nn.Linear):
             # Without gSDE: start with the configured noise, independent of the state.
-            _set_linear(
+            set_linear(
                 self.actor.log_std, [0.0] * self.actor.log_std.in_features, self.actor.log_std_init
             )
 

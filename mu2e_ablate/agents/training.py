@@ -10,7 +10,6 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import torch
@@ -18,7 +17,7 @@ from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList
 from stable_baselines3.common.policies import BasePolicy
 
-from mu2e_ablate.agents.build import build_model
+from mu2e_ablate.agents.algorithms import algorithm, build_model
 from mu2e_ablate.agents.controller import PolicyController
 from mu2e_ablate.agents.policies import linear_actor
 from mu2e_ablate.config.schema import RunConfig
@@ -111,27 +110,17 @@ class LearningCurve(BaseCallback):
             self._record()
 
 
-def actor_parameters(model: BaseAlgorithm) -> list[torch.nn.Parameter]:
-    """Parameters of the actor alone (mean, noise and, for the MLP, its hidden layers)."""
-    policy: Any = model.policy  # PPO's ActorCriticPolicy or SAC's SACPolicy
-    if hasattr(policy, "actor"):  # SAC
-        return list(policy.actor.parameters())
-    params = list(policy.action_net.parameters()) + list(
-        policy.mlp_extractor.policy_net.parameters()
-    )
-    return params + [policy.log_std]
-
-
 class ActorWarmup(BaseCallback):
     """Freezes the actor for the first ``steps`` env-steps while the critic learns."""
 
-    def __init__(self, steps: int) -> None:
+    def __init__(self, steps: int, algo: str) -> None:
         super().__init__()
         self.steps = steps
+        self.model_name = algo
         self.frozen = False
 
     def _set(self, frozen: bool) -> None:
-        for param in actor_parameters(self.model):
+        for param in algorithm(self.model_name).actor_parameters(self.model.policy):
             param.requires_grad_(not frozen)
         self.frozen = frozen
 
@@ -161,15 +150,21 @@ class TrainingProgress(BaseCallback):
 
 
 def make_training_env(run: RunConfig) -> Mu2eSpillVecEnv:
-    """The batched training env of a run: B spills of setting ``run.seed``, training stream."""
+    """The batched training env of a run: B spills of setting ``run.seed``, training stream
+    (B and the episode reuse: ``train.spills`` and ``train.episode_reuse``, or the
+    algorithm's own layout, ARS's one spill per candidate)."""
+    layout = algorithm(run.algo.name).env_layout
+    spills, reuse = (
+        layout(run) if layout is not None else (run.train.spills, run.train.episode_reuse)
+    )
     return Mu2eSpillVecEnv(
         run.sim,
         run.state,
         run.reward,
         setting_seed=run.seed,
-        num_envs=run.train.spills,
+        num_envs=spills,
         purpose=Purpose.TRAIN,
-        episode_reuse=run.train.episode_reuse,
+        episode_reuse=reuse,
     )
 
 
@@ -203,7 +198,7 @@ def start_training(
     )
     model = build_model(run, env, gains, tensorboard_log)
     curve = LearningCurve(run, run.train.curve_every)
-    callbacks: list[BaseCallback] = [curve, ActorWarmup(run.train.actor_warmup)]
+    callbacks: list[BaseCallback] = [curve, ActorWarmup(run.train.actor_warmup, run.algo.name)]
     if show_progress:
         callbacks.append(
             TrainingProgress(run.train.timesteps, f"train {run.algo.name} seed {run.seed}", True)

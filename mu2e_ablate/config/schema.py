@@ -416,7 +416,19 @@ class SumReward:
         _require(self.kind == "sum", "reward.kind", "sum for this schema", self.kind)
 
 
-RewardConfig = EmaReward | SumReward
+@dataclass
+class SdfReward:
+    """The spill's SDF, given once at its last step (0 before): the table's objective
+    itself (see ``task.rewards``); it has no parameter."""
+
+    kind: str = "sdf"
+    """Discriminator of the reward group."""
+
+    def __post_init__(self) -> None:
+        _require(self.kind == "sdf", "reward.kind", "sdf for this schema", self.kind)
+
+
+RewardConfig = EmaReward | SumReward | SdfReward
 """A reward option: the schema named by ``reward.kind``."""
 
 
@@ -630,7 +642,95 @@ class BpttConfig:
         _require(self.warmup >= 0, "algo.warmup", "an integer >= 0 (steps)", self.warmup)
 
 
-AlgoConfig = PpoConfig | SacConfig | BpttConfig
+@dataclass
+class TrpoConfig(_RlAlgo):
+    """TRPO from sb3-contrib: PPO's actor-critic family, with the policy step bounded by a
+    KL trust region (conjugate gradient and a line search) instead of a clipped ratio."""
+
+    name: str = "trpo"
+    """Discriminator of the algo group."""
+    n_steps: int = 430
+    """Steps per env per rollout (430 = one spill per env)."""
+    batch_size: int = 1720
+    """Minibatch size of the critic's updates."""
+    gae_lambda: float = 0.95
+    """GAE lambda."""
+    target_kl: float = 0.01
+    """Largest KL divergence of one policy step (the trust region) [nats]."""
+    n_critic_updates: int = 10
+    """Critic passes over each rollout (``learning_rate`` is the critic's)."""
+    cg_max_steps: int = 15
+    """Conjugate-gradient steps of the natural-gradient direction."""
+    cg_damping: float = 0.1
+    """Damping of the Fisher-vector product."""
+
+    def __post_init__(self) -> None:
+        _require(self.name == "trpo", "algo.name", "trpo for this schema", self.name)
+        self._check_common()
+        _require(self.n_steps >= 1, "algo.n_steps", "an integer >= 1", self.n_steps)
+        _require(self.batch_size >= 2, "algo.batch_size", "an integer >= 2", self.batch_size)
+        _require(0 <= self.gae_lambda <= 1, "algo.gae_lambda", "a value in [0, 1]", self.gae_lambda)
+        _require(
+            self.target_kl > 0 and math.isfinite(self.target_kl),
+            "algo.target_kl",
+            "a finite value > 0 [nats]",
+            self.target_kl,
+        )
+        _require(
+            self.n_critic_updates >= 1,
+            "algo.n_critic_updates",
+            "an integer >= 1",
+            self.n_critic_updates,
+        )
+        _require(self.cg_max_steps >= 1, "algo.cg_max_steps", "an integer >= 1", self.cg_max_steps)
+        _require(self.cg_damping >= 0, "algo.cg_damping", "a value >= 0", self.cg_damping)
+
+
+@dataclass
+class ArsConfig:
+    """Augmented random search (Mania, Guy & Recht 2018, sb3-contrib's ``ARS``): antithetic
+    random perturbations of the actor's weights, each candidate scored by its return over
+    whole spills; no critic and no gradient. Every candidate of an iteration runs at once on
+    the batched env (``agents.ars``)."""
+
+    name: str = "ars"
+    """Discriminator of the algo group."""
+    n_delta: int = 8
+    """Random directions per iteration: 2 ``n_delta`` candidates, ``w + delta`` and ``w - delta``."""
+    n_top: int = 4
+    """Directions (the best by the larger return of their pair) that make the step."""
+    delta_std: float = 0.005
+    """Exploration: rms perturbation of each weight [the weight's own unit: command per
+    unit of scaled feature]."""
+    learning_rate: float = 0.005
+    """Step size, divided by ``n_top`` times the std of the top candidates' returns."""
+    n_eval_episodes: int = 1
+    """Spills each candidate regulates per iteration."""
+    common_spills: bool = True
+    """Both members of a pair regulate the same spills (common random numbers), so their
+    difference is the actor's and not the spills'."""
+
+    def __post_init__(self) -> None:
+        _require(self.name == "ars", "algo.name", "ars for this schema", self.name)
+        _require(self.n_delta >= 1, "algo.n_delta", "an integer >= 1", self.n_delta)
+        _require(
+            1 <= self.n_top <= self.n_delta,
+            "algo.n_top",
+            f"an integer in [1, algo.n_delta={self.n_delta}]",
+            self.n_top,
+        )
+        for key in ("delta_std", "learning_rate"):
+            value = getattr(self, key)
+            _require(value > 0 and math.isfinite(value), f"algo.{key}", "a finite value > 0", value)
+        _require(
+            self.n_eval_episodes >= 1,
+            "algo.n_eval_episodes",
+            "an integer >= 1",
+            self.n_eval_episodes,
+        )
+
+
+AlgoConfig = PpoConfig | TrpoConfig | SacConfig | ArsConfig | BpttConfig
 """An algo option: the schema named by ``algo.name``."""
 
 
@@ -837,6 +937,14 @@ class RunConfig:
                 "reduced with algo=bptt (tracking is not differentiable)",
                 self.sim.backend,
             )
+        if isinstance(self.algo, ArsConfig) and isinstance(self.policy, PidPolicy | MlpPolicy):
+            # ARS perturbs the weights themselves: it has no action noise to make state-dependent.
+            _require(
+                not self.policy.sde,
+                "policy.sde",
+                "false with algo=ars (ARS explores by perturbing the weights: add policy.sde=false)",
+                self.policy.sde,
+            )
         _require(
             self.logger in ("none", "tensorboard"),
             "logger",
@@ -853,9 +961,19 @@ class RunConfig:
 
 
 GROUP_OPTIONS: dict[str, tuple[str, dict[str, type]]] = {
-    "reward": ("kind", {"ema": EmaReward, "sum": SumReward}),
+    "reward": ("kind", {"ema": EmaReward, "sum": SumReward, "sdf": SdfReward}),
     "policy": ("kind", {"pid": PidPolicy, "nn": MlpPolicy}),
-    "algo": ("name", {"ppo": PpoConfig, "sac": SacConfig, "bptt": BpttConfig}),
+    # the schemas of agents.algorithms.REGISTRY's entries
+    "algo": (
+        "name",
+        {
+            "ppo": PpoConfig,
+            "trpo": TrpoConfig,
+            "sac": SacConfig,
+            "ars": ArsConfig,
+            "bptt": BpttConfig,
+        },
+    ),
 }
 """Groups with one schema per option: group -> (discriminator key, option -> schema)."""
 

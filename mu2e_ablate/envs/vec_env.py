@@ -98,6 +98,14 @@ class Mu2eSpillVecEnv(VecEnv):
             obs = self.task.reset(self._next_episodes()).numpy().astype(np.float32)
         return obs, rewards, dones, infos
 
+    def step_spills(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, bool]:
+        """One step of every spill without SB3's per-env bookkeeping (no infos, no
+        restart): (observations, rewards in float64, whether the spills ended), for a caller
+        that scores whole spills and calls ``reset`` itself (ARS's candidates)."""
+        commands = np.asarray(actions, dtype=np.float64).reshape(self.num_envs)
+        obs, rewards, ended = self.task.step_arrays(commands)
+        return obs.astype(np.float32), rewards, ended
+
     def close(self) -> None:
         pass
 

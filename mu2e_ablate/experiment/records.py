@@ -30,7 +30,7 @@ from dataclasses import asdict
 from pathlib import Path
 from typing import Any, Literal
 
-from mu2e_ablate.config.schema import BpttConfig, RunConfig
+from mu2e_ablate.config.schema import RunConfig
 from mu2e_ablate.util.atomic import write_text_atomic
 from mu2e_ablate.util.provenance import code_fingerprint, stable_hash
 
@@ -61,23 +61,23 @@ def identity_payload(run: RunConfig) -> dict[str, Any]:
     """What defines the experiment: the resolved config without output paths, labels and
     the settings of other commands; with a named gains file (``pid=optuna``), the gains in it,
     so a re-tuned study makes new runs instead of changing the PID under done ones."""
+    from mu2e_ablate.agents.algorithms import algorithm
     from mu2e_ablate.controllers.gains import gains_path, read_gains
 
     payload = asdict(run)
     for key in ("results_dir", "logger", "tune", "validate", "row", "reuse_records"):
         payload.pop(key)
     payload["train"].pop("progress_bar")
-    if isinstance(run.algo, BpttConfig):
-        # BPTT reads no reward, no RL training settings and no critic: only the actor.
-        payload.pop("reward")
-        payload["train"] = {
-            k: payload["train"][k] for k in ("curve_episodes", "bptt_steps", "bptt_spills")
-        }
-        payload["policy"] = {
-            k: v for k, v in payload["policy"].items() if k in ("kind", "init", "actor_hidden")
-        }
-    # An RL run keeps all of train, train.bptt_* included: its record's sdf_ceiling is the
+    # Only what the algorithm reads (agents.algorithms): BPTT no reward, no critic and no
+    # RL training settings. An RL run keeps train.bptt_*: its record's sdf_ceiling is the
     # BPTT run of that budget.
+    entry = algorithm(run.algo.name)
+    if not entry.reads_reward:
+        payload.pop("reward")
+    if entry.train_keys is not None:
+        payload["train"] = {k: payload["train"][k] for k in entry.train_keys}
+    if entry.policy_keys is not None:
+        payload["policy"] = {k: v for k, v in payload["policy"].items() if k in entry.policy_keys}
     if run.pid.gains_file != "auto":
         payload["pid"]["gains"] = asdict(read_gains(gains_path(run), run.sim)[0])
     return payload

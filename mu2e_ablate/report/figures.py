@@ -32,6 +32,11 @@ def plain(text: str) -> str:
     return str(text).replace("$", r"\$")
 
 
+def spill_steps(record: dict) -> int:
+    """Control steps of one spill of the record's simulator (env-steps per training spill)."""
+    return int(record["config"]["sim"]["n_steps"])
+
+
 def _row_records(frame_row: pd.Series, records: Records) -> list[dict]:
     """The done records of one line of the aggregated table, by its run ids."""
     return [records.done[rid] for rid in str(frame_row["run_ids"]).split() if rid in records.done]
@@ -77,14 +82,14 @@ def learning_curves(results_dir: Path, records: list[dict], label: str, path: Pa
         curve = pd.read_csv(curve_path)
         colour = cmap(seeds.index(record["seed"]) / max(len(seeds) - 1, 1))
         ax.plot(
-            curve["timesteps"],
+            curve["timesteps"] / spill_steps(record),
             curve["eval_sdf"],
             color=colour,
             lw=1.2,
             label=f"seed {record['seed']}",
         )
         ax.axhline(record["sdf_pid"], color=colour, lw=0.8, ls="--")
-    ax.set_xlabel("training env-steps")
+    ax.set_xlabel("training spills")
     ax.set_ylabel("eval SDF (curve spills)")
     ax.set_title(plain(f"{label}: learning curves (dashed: tuned PID, held-out spills)"))
     ax.legend(fontsize=7, ncol=3, frameon=False)
@@ -134,8 +139,11 @@ def curves_by_row(
             curve_path = record_file(results_dir, record, "curve.csv")
             reference = record.get("curve_pid_sdf") or _curve_pid_sdf(record)
             if curve_path.is_file():
-                curve = pd.read_csv(curve_path).set_index("timesteps")["eval_sdf"]
-                by_row.setdefault(line["row"], []).append(100.0 * (curve - reference) / reference)
+                curve = pd.read_csv(curve_path)
+                # training spills, not env-steps: algorithms that count steps differently compare
+                curve.index = curve["timesteps"] / spill_steps(record)
+                values = curve["eval_sdf"]
+                by_row.setdefault(line["row"], []).append(100.0 * (values - reference) / reference)
     rows = [(r, r) for r in frame["row"] if r in by_row]
     if not rows:
         return None
@@ -146,7 +154,7 @@ def curves_by_row(
     for ax, (name, key) in zip(axes, rows):
         table = pd.concat(by_row[key], axis=1).dropna()  # steps every seed has
         band = np.array([curve_band(table.loc[step].to_numpy()) for step in table.index])
-        steps = table.index.to_numpy() / 1e3
+        steps = table.index.to_numpy()
         ax.fill_between(steps, band[:, 1], band[:, 2], color="tab:blue", alpha=0.25, lw=0)
         ax.plot(steps, band[:, 0], color="tab:blue", lw=1.2)
         ax.axhline(0.0, color="k", lw=0.6, ls=":")
@@ -154,7 +162,7 @@ def curves_by_row(
         ax.tick_params(labelsize=7)
     for ax in axes[len(rows) :]:
         ax.set_visible(False)
-    fig.supxlabel("training env-steps [thousands]", fontsize=8)
+    fig.supxlabel("training spills", fontsize=8)
     fig.supylabel("curve SDF vs PID [%]", fontsize=8)
     fig.suptitle(
         "Learning curves relative to the PID on the same spills: mean over seeds, 95 % bootstrap band",
@@ -187,8 +195,7 @@ def sdf_vs_alpha(frame: pd.DataFrame, path: Path) -> list[Path] | None:
 
 def spill_agent(results_dir: Path, record: dict, path: Path) -> list[Path]:
     """One figure spill of the record's seed: noise, the PID the run was scored against, its agent."""
-    from stable_baselines3 import PPO, SAC
-
+    from mu2e_ablate.agents.algorithms import load_agent
     from mu2e_ablate.agents.controller import PolicyController
     from mu2e_ablate.config.schema import SimConfig, StateConfig
     from mu2e_ablate.controllers.pid import PidController, PidGains
@@ -200,8 +207,7 @@ def spill_agent(results_dir: Path, record: dict, path: Path) -> list[Path]:
 
     sim = SimConfig(**record["config"]["sim"])
     bank = resonator_bank(StateConfig(**record["config"]["state"]), sim)  # the run's resonators
-    algo = PPO if record["algo"] == "ppo" else SAC
-    model = algo.load(record_file(results_dir, record, "model.zip"), device="cpu")
+    model = load_agent(record, record_file(results_dir, record, "model.zip"))
     episode = [Episode(record["seed"], Purpose.FIGURE, 0)]
     traces = {
         "Noise": simulate(sim, episode, unregulated),
@@ -213,15 +219,33 @@ def spill_agent(results_dir: Path, record: dict, path: Path) -> list[Path]:
 
 
 STRUCTURES = {
-    "PID actor\n(P, I, D, Act)": {"PPO": "headline", "SAC": "sac", "BPTT": "bptt_headline"},
+    "PID actor\n(P, I, D, Act)": {
+        "PPO": "headline",
+        "SAC": "sac",
+        "ARS": "ars_headline",
+        "BPTT": "bptt_headline",
+    },
     "PID+R actor\n(+ resonators)": {
         "PPO": "resonator",
+        "PPO-SDF": "ppo_resonator_sdf",
+        "TRPO": "trpo_resonator",
         "SAC": "resonator_sac",
+        "ARS": "ars_resonator",
+        "ARS-0": "ars_resonator_zero",
         "BPTT": "bptt_resonator",
     },
 }
 """Rows of the structure x optimiser figure: actor structure -> optimiser -> table row."""
-OPTIMISER_COLOURS = {"fixed": "0.45", "PPO": "tab:blue", "SAC": "tab:orange", "BPTT": "tab:green"}
+OPTIMISER_COLOURS = {
+    "fixed": "0.45",
+    "PPO": "tab:blue",
+    "PPO-SDF": "tab:cyan",
+    "TRPO": "tab:purple",
+    "SAC": "tab:orange",
+    "ARS": "tab:red",
+    "ARS-0": "tab:pink",
+    "BPTT": "tab:green",
+}
 
 
 def structure_by_optimiser(frame: pd.DataFrame, records: Records, path: Path) -> list[Path] | None:
@@ -233,10 +257,11 @@ def structure_by_optimiser(frame: pd.DataFrame, records: Records, path: Path) ->
     }
     if not any(row in by_row for rows in STRUCTURES.values() for row in rows.values()):
         return None
-    fig = Figure(figsize=(8.5, 4.4))
+    fig = Figure(figsize=(12, 4.4))
     ax = fig.subplots()
     ticks, labels, x, lowest = [], [], 0.0, 1.0
     for s, (structure, rows) in enumerate(STRUCTURES.items()):
+        first = x
         present = [by_row.get(row, {}) for row in rows.values()]
         seeds = {seed: rec for recs in present for seed, rec in recs.items()}
         fixed_key, fixed_name = ("sdf_pid", "tuned PID") if s == 0 else ("sdf_pidr", "PID+R")
@@ -257,7 +282,7 @@ def structure_by_optimiser(frame: pd.DataFrame, records: Records, path: Path) ->
             labels.append(name)
             x += 1.0
         ax.text(
-            x - 2.5,
+            (first + x - 1.0) / 2,
             1.005,
             structure.replace("\n", " "),
             ha="center",

@@ -145,7 +145,7 @@ def bench_training(run: RunConfig, plain_timesteps: int = 4096) -> dict[str, Any
     from stable_baselines3 import PPO
     from stable_baselines3.common.env_util import make_vec_env
 
-    from mu2e_ablate.agents.build import build_model
+    from mu2e_ablate.agents.algorithms import build_model
     from mu2e_ablate.agents.training import make_training_env
     from mu2e_ablate.config.compose import compose_run
     from mu2e_ablate.controllers.gains import tuned_gains

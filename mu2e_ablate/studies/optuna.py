@@ -179,20 +179,21 @@ def finish_pid(run: RunConfig, study: optuna.Study) -> dict[str, Any]:
 
 
 def agent_overrides(trial: optuna.Trial, run: RunConfig) -> list[str]:
-    """The trial's hyperparameters as config overrides."""
-    lr = trial.suggest_float("learning_rate", 1e-5, 1e-3, log=True)
-    out = [f"algo.learning_rate={lr}"]
-    if run.algo.name == "ppo":
-        n_steps = trial.suggest_categorical("n_steps", [215, 430, 860])
-        minibatches = trial.suggest_categorical("minibatches", [4, 16, 64])
-        ent = trial.suggest_float("ent_coef", 1e-8, 1e-2, log=True)
-        batch = max(2, n_steps * run.train.spills // minibatches)
-        out += [f"algo.n_steps={n_steps}", f"algo.batch_size={batch}", f"algo.ent_coef={ent}"]
-    else:
-        batch = trial.suggest_categorical("batch_size", [64, 256, 1024])
-        tau = trial.suggest_float("tau", 1e-3, 5e-2, log=True)
-        out += [f"algo.batch_size={batch}", f"algo.tau={tau}"]
-    return out
+    """The trial's hyperparameters as config overrides: the search space of the run's
+    algorithm (``agents.algorithms``).
+
+    Raises:
+        StudyError: the algorithm has no search space (BPTT: its budget is its setting).
+    """
+    from mu2e_ablate.agents.algorithms import algorithm
+
+    space = algorithm(run.algo.name).search_space
+    if space is None:
+        raise StudyError(
+            f"target=agent cannot tune algo={run.algo.name}: accepted an algo with a search space "
+            "(ppo, trpo, sac, ars)"
+        )
+    return space(trial, run)
 
 
 class AgentObjective:

@@ -19,12 +19,12 @@ from typing import Any
 import numpy as np
 import torch
 
-from mu2e_ablate.config.schema import RewardConfig, SimConfig, StateConfig
+from mu2e_ablate.config.schema import EmaReward, RewardConfig, SdfReward, SimConfig, StateConfig
 from mu2e_ablate.sim import Disturbance, Episode, ReducedSpillModel, draw_disturbance, make_model
 from mu2e_ablate.task import features as feat
 from mu2e_ablate.task import rewards
 from mu2e_ablate.task.closed_loop import advance
-from mu2e_ablate.task.compiled_spills import CompiledSpills
+from mu2e_ablate.task.compiled_spills import CompiledSpills, CompiledStep
 
 
 class NonFiniteError(FloatingPointError):
@@ -62,6 +62,11 @@ class SpillTask:
         compiled: bool | None = None,
     ) -> None:
         self.sim_cfg, self.state_cfg, self.reward_cfg = sim, state, reward
+        # The whole-spill SDF reward is summed here from the delivered rates, for either
+        # stepping path; the per-step reward both paths compute is then not used.
+        self.spill_sdf: rewards.SpillSdf | None = None
+        step_reward = EmaReward() if isinstance(reward, SdfReward) else reward
+        self._step_reward = step_reward
         self.model = make_model(sim)
         self.feature_names: list[str] = list(state.features)
         self.resonators = feat.resonator_bank(state, sim)
@@ -74,7 +79,9 @@ class SpillTask:
                     f"compiled=True needs sim.backend=reduced, not {sim.backend!r} "
                     "(compiled=None picks the torch path for it)"
                 )
-            self._compiled = CompiledSpills(self.model, self.feature_names, self.resonators, reward)
+            self._compiled = CompiledSpills(
+                self.model, self.feature_names, self.resonators, step_reward
+            )
         self._disturbance: Disturbance | None = None
         self._state: Any = None
         self._features: feat.FeatureState | None = None
@@ -91,6 +98,8 @@ class SpillTask:
     def reset(self, episodes: Sequence[Episode]) -> torch.Tensor:
         """Start the spills ``episodes``; returns the first observation, shape (B, n_features)."""
         self._disturbance = draw_disturbance(self.sim_cfg, episodes)
+        if isinstance(self.reward_cfg, SdfReward):
+            self.spill_sdf = rewards.SpillSdf.start(len(episodes))
         if self._compiled is not None:
             return torch.from_numpy(self._compiled.reset(self._disturbance))
         self._state = self.model.initial_state(self._disturbance)
@@ -110,7 +119,42 @@ class SpillTask:
     def step(self, command: torch.Tensor) -> StepResult:
         """Apply commands a_t (shape (B,), clipped to [-1, 1]) and advance one step."""
         if self._compiled is not None:
-            return self._compiled_step(command)
+            out = self._compiled_arrays(command.detach().double().cpu().numpy().reshape(-1))
+            return StepResult(
+                observation=torch.from_numpy(out.observation),
+                reward=torch.from_numpy(out.reward),
+                spill_rate=torch.from_numpy(out.observed),
+                delivered_rate=torch.from_numpy(out.delivered),
+                truncated=self.step_index >= self.sim_cfg.n_steps,
+            )
+        result = self._torch_step(command)
+        result.reward = torch.from_numpy(
+            self._spill_reward(
+                result.reward.double().numpy(), result.delivered_rate.double().numpy()
+            )
+        ).to(result.reward.dtype)
+        return result
+
+    def step_arrays(self, commands: np.ndarray) -> tuple[np.ndarray, np.ndarray, bool]:
+        """``step`` for numpy callers that need only (observations (B, n), rewards (B,),
+        whether the spills ended), in float64; the compiled path then makes no tensors."""
+        if self._compiled is not None:
+            out = self._compiled_arrays(np.asarray(commands, dtype=np.float64).reshape(-1))
+            return out.observation, out.reward, self.step_index >= self.sim_cfg.n_steps
+        result = self.step(torch.from_numpy(np.asarray(commands, dtype=np.float64)))
+        return result.observation.double().numpy(), result.reward.double().numpy(), result.truncated
+
+    def _spill_reward(self, reward: np.ndarray, delivered: np.ndarray) -> np.ndarray:
+        """``reward=sdf``: the spill's SDF at its last step and 0 before (the per-step
+        reward of the stepping path is not used); any other reward as it is."""
+        if self.spill_sdf is None:
+            return reward
+        self.spill_sdf.add(delivered, self.step_index - 1, self.sim_cfg.fill_bins)
+        if self.step_index >= self.sim_cfg.n_steps:
+            return self.spill_sdf.value()
+        return np.zeros_like(reward)
+
+    def _torch_step(self, command: torch.Tensor) -> StepResult:
         if (
             self._state is None
             or self._features is None
@@ -127,7 +171,7 @@ class SpillTask:
             self.model, self._state, self._features, command, self._disturbance
         )
         self._reward, reward = rewards.reward_step(
-            self.reward_cfg, self._reward, self._features.error
+            self._step_reward, self._reward, self._features.error
         )
         observation = feat.feature_vector(self._features, self.feature_names)
         if not bool(torch.isfinite(observation).all()):
@@ -140,11 +184,12 @@ class SpillTask:
             truncated=self._state.step >= self.sim_cfg.n_steps,
         )
 
-    def _compiled_step(self, command: torch.Tensor) -> StepResult:
+    def _compiled_arrays(self, values: np.ndarray) -> CompiledStep:
+        """One compiled step of the commands ``values`` (B,), checked and clipped; the
+        reward is the run's (``_spill_reward``)."""
         compiled = self._compiled
         if compiled is None or self._disturbance is None:
             raise RuntimeError("call reset() before step()")
-        values = command.detach().double().cpu().numpy().reshape(-1)
         if not np.isfinite(values).all():
             raise NonFiniteError(
                 f"non-finite command at step {self.step_index}: {values[~np.isfinite(values)][:3].tolist()}"
@@ -152,10 +197,5 @@ class SpillTask:
         out = compiled.step(np.clip(values, -1.0, 1.0))
         if not np.isfinite(out.observation).all():
             raise NonFiniteError(f"non-finite observation at step {self.step_index - 1}")
-        return StepResult(
-            observation=torch.from_numpy(out.observation),
-            reward=torch.from_numpy(out.reward),
-            spill_rate=torch.from_numpy(out.observed),
-            delivered_rate=torch.from_numpy(out.delivered),
-            truncated=self.step_index >= self.sim_cfg.n_steps,
-        )
+        out.reward = self._spill_reward(out.reward, out.delivered)
+        return out

@@ -1,0 +1,366 @@
+"""The algorithm registry: everything the project knows of each ``algo`` option, in one place.
+
+An entry holds the option's schema (``config.schema``), its library class, how its model
+is built for each actor (neuralized PID, MLP) and initialised from the tuned PID, which
+parameters are its actor's, its Optuna search space, its training env's layout, and how a
+saved model loads. Everything else asks the registry (``algorithm(name)``); adding an
+algorithm is an entry here, its schema and ``conf/algo/<name>.yaml``.
+
+The actors:
+- PPO and TRPO (on-policy, ``ActorCriticPolicy``): ``NeuralizedPidPolicy`` (one linear
+  layer over the scaled features) or SB3's MLP, a critic beside it;
+- SAC: ``NeuralizedPidSacPolicy`` (the linear layer under SAC's tanh) or SB3's MLP;
+- ARS (no critic): sb3-contrib's linear policy with bias, clipped to [-1, 1] as the env
+  does (exactly the neuralized PID's deterministic action), or its MLP (tanh output);
+- BPTT: the actor a PPO run would have, kept in a PPO model that never learns
+  (``agents.bptt``), so its model saves and loads as PPO's.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, cast
+
+import optuna
+import torch
+from sb3_contrib import TRPO
+from stable_baselines3 import PPO, SAC
+from stable_baselines3.common.base_class import BaseAlgorithm
+from stable_baselines3.common.vec_env import VecEnv
+
+from mu2e_ablate.agents.ars import BatchedArs
+from mu2e_ablate.agents.policies import (
+    NeuralizedPidPolicy,
+    NeuralizedPidSacPolicy,
+    linear_actor,
+    pid_feature_weights,
+    set_linear,
+)
+from mu2e_ablate.config.schema import (
+    ArsConfig,
+    BpttConfig,
+    ConfigError,
+    MlpPolicy,
+    PidPolicy,
+    PpoConfig,
+    RunConfig,
+    SacConfig,
+    TrpoConfig,
+)
+from mu2e_ablate.controllers.pid import PidGains
+from mu2e_ablate.task.features import resonator_bank
+
+Builder = Callable[[RunConfig, VecEnv, PidGains | None, str | None], BaseAlgorithm]
+
+
+@dataclass(frozen=True)
+class Algorithm:
+    """One entry of the registry."""
+
+    name: str
+    schema: type
+    library: type[BaseAlgorithm]
+    """The class whose ``load`` reads the option's saved model."""
+    build: Builder | None
+    """Model of a run on its training env; None for BPTT (``agents.bptt`` trains it)."""
+    actor_parameters: Callable[[Any], list[torch.nn.Parameter]]
+    """The parameters of the actor alone, of a model's policy."""
+    search_space: Callable[[optuna.Trial, RunConfig], list[str]] | None
+    """The Optuna search of ``target=agent``, as config overrides; None: not searchable."""
+    env_layout: Callable[[RunConfig], tuple[int, int]] | None = None
+    """(spills, episode reuse) of the training env; None: ``train.spills``, ``train.episode_reuse``."""
+    reads_reward: bool = True
+    """Whether the algorithm reads ``reward`` (BPTT ascends the SDF itself)."""
+    policy_keys: tuple[str, ...] | None = None
+    """The ``policy`` keys it reads (None: all); a run's id hashes only these."""
+    train_keys: tuple[str, ...] | None = None
+    """The ``train`` keys it reads (None: all but ``progress_bar``); likewise."""
+
+    def load(self, path: Path) -> BaseAlgorithm:
+        """The saved model at ``path`` (a ``model.zip``: pickles, load only what you trust)."""
+        return self.library.load(path, device="cpu")
+
+
+def initial_weights(run: RunConfig, gains: PidGains | None) -> list[float] | None:
+    """The neuralized PID's starting weights: the tuned PID's (``policy.init=pid``,
+    resonator taps 0), or None (zero)."""
+    if not isinstance(run.policy, PidPolicy) or run.policy.init != "pid":
+        return None
+    if gains is None:
+        raise ValueError("policy.init=pid needs the tuned PID gains")
+    return pid_feature_weights(gains, run.state.features, resonator_bank(run.state, run.sim))
+
+
+def actor_critic_spec(run: RunConfig, gains: PidGains | None) -> tuple[Any, dict[str, Any]]:
+    """(policy, policy_kwargs) of the on-policy actor-critic algorithms (PPO, TRPO, BPTT's
+    container): the neuralized PID or the MLP actor, an MLP critic."""
+    critic = list(run.policy.critic_hidden)
+    if isinstance(run.policy, PidPolicy):
+        kwargs = dict(
+            net_arch=dict(pi=[], vf=critic),
+            initial_weights=initial_weights(run, gains),
+            log_std_init=run.policy.log_std_init,
+        )
+        return NeuralizedPidPolicy, kwargs
+    assert isinstance(run.policy, MlpPolicy)
+    return "MlpPolicy", dict(
+        net_arch=dict(pi=list(run.policy.actor_hidden), vf=critic),
+        log_std_init=run.policy.log_std_init,
+        activation_fn=torch.nn.Tanh,
+    )
+
+
+def _sac_spec(run: RunConfig, gains: PidGains | None) -> tuple[Any, dict[str, Any]]:
+    critic = list(run.policy.critic_hidden)
+    if isinstance(run.policy, PidPolicy):
+        kwargs = dict(
+            net_arch=dict(pi=[], qf=critic),
+            initial_weights=initial_weights(run, gains),
+            log_std_init=run.policy.log_std_init,
+        )
+        return NeuralizedPidSacPolicy, kwargs
+    assert isinstance(run.policy, MlpPolicy)
+    return "MlpPolicy", dict(
+        net_arch=dict(pi=list(run.policy.actor_hidden), qf=critic),
+        log_std_init=run.policy.log_std_init,
+    )
+
+
+def _common(run: RunConfig, env: VecEnv, tensorboard_log: str | None) -> dict[str, Any]:
+    """Arguments every SB3 gradient algorithm of the project takes."""
+    return dict(
+        env=env,
+        learning_rate=run.algo.learning_rate,
+        gamma=run.algo.gamma,
+        seed=run.seed,
+        device="cpu",
+        verbose=0,
+        tensorboard_log=tensorboard_log,
+        use_sde=run.policy.sde,
+        sde_sample_freq=run.policy.sde_sample_freq,
+    )
+
+
+def _optimizer(kwargs: dict[str, Any], adam_eps: float | None) -> dict[str, Any]:
+    # Adam's multi-tensor step: on the CPU it runs the same per-tensor kernels from one call
+    # instead of a dozen Python-level ops per parameter (the same values, bit for bit).
+    # SB3's ActorCriticPolicy uses eps 1e-5 only when given no optimizer_kwargs: keep it.
+    optimizer: dict[str, Any] = {"foreach": True}
+    if adam_eps is not None:
+        optimizer["eps"] = adam_eps
+    return {**kwargs, "optimizer_kwargs": optimizer}
+
+
+def _build_ppo(run: RunConfig, env: VecEnv, gains: PidGains | None, log: str | None) -> PPO:
+    a = run.algo
+    assert isinstance(a, PpoConfig)
+    policy, kwargs = actor_critic_spec(run, gains)
+    return PPO(
+        policy=policy,
+        policy_kwargs=_optimizer(kwargs, 1e-5),
+        n_steps=a.n_steps,
+        batch_size=a.batch_size,
+        n_epochs=a.n_epochs,
+        gae_lambda=a.gae_lambda,
+        clip_range=a.clip_range,
+        ent_coef=a.ent_coef,
+        **_common(run, env, log),
+    )
+
+
+def _build_trpo(run: RunConfig, env: VecEnv, gains: PidGains | None, log: str | None) -> TRPO:
+    a = run.algo
+    assert isinstance(a, TrpoConfig)
+    policy, kwargs = actor_critic_spec(run, gains)
+    return TRPO(
+        policy=policy,
+        policy_kwargs=_optimizer(kwargs, 1e-5),
+        n_steps=a.n_steps,
+        batch_size=a.batch_size,
+        gae_lambda=a.gae_lambda,
+        target_kl=a.target_kl,
+        n_critic_updates=a.n_critic_updates,
+        cg_max_steps=a.cg_max_steps,
+        cg_damping=a.cg_damping,
+        **_common(run, env, log),
+    )
+
+
+def _build_sac(run: RunConfig, env: VecEnv, gains: PidGains | None, log: str | None) -> SAC:
+    a = run.algo
+    assert isinstance(a, SacConfig)
+    policy, kwargs = _sac_spec(run, gains)
+    return SAC(
+        policy=policy,
+        policy_kwargs=_optimizer(kwargs, None),
+        buffer_size=a.buffer_size,
+        batch_size=a.batch_size,
+        learning_starts=a.learning_starts,
+        tau=a.tau,
+        train_freq=a.train_freq,
+        gradient_steps=a.gradient_steps,
+        target_entropy=a.target_entropy,
+        ent_coef=f"auto_{a.ent_coef}",
+        **_common(run, env, log),
+    )
+
+
+def _build_ars(run: RunConfig, env: VecEnv, gains: PidGains | None, log: str | None) -> BatchedArs:
+    a = run.algo
+    assert isinstance(a, ArsConfig)
+    weights = initial_weights(run, gains)
+    kwargs: dict[str, Any]
+    if isinstance(run.policy, PidPolicy):
+        # a = clip(K . f + b): the neuralized PID's deterministic action (the env clips)
+        policy, kwargs = "LinearPolicy", {"with_bias": True}
+    else:
+        assert isinstance(run.policy, MlpPolicy)
+        policy = "MlpPolicy"
+        kwargs = {"net_arch": list(run.policy.actor_hidden), "activation_fn": torch.nn.Tanh}
+    model = BatchedArs(
+        policy,
+        env,
+        n_delta=a.n_delta,
+        n_top=a.n_top,
+        learning_rate=a.learning_rate,
+        delta_std=a.delta_std,
+        # from zero (neuralized PID, init=zero) or the PID; the MLP from its own random init
+        zero_policy=isinstance(run.policy, PidPolicy) and weights is None,
+        n_eval_episodes=a.n_eval_episodes,
+        policy_kwargs=kwargs,
+        seed=run.seed,
+        device="cpu",
+        verbose=0,
+        tensorboard_log=log,
+    )
+    if weights is not None:
+        layer = linear_actor(model.policy)
+        assert layer is not None
+        set_linear(layer, weights, 0.0)
+        # ARS updates its own flat copy of the weights: set it too, or the first update
+        # starts from the copy taken at construction and the PID start is lost.
+        flat = torch.nn.utils.parameters_to_vector(model.policy.parameters()).detach()
+        cast(Any, model).weights = flat  # sb3-contrib annotates the attribute as None
+    return model
+
+
+def _ars_layout(run: RunConfig) -> tuple[int, int]:
+    a = run.algo
+    assert isinstance(a, ArsConfig)
+    return 2 * a.n_delta * a.n_eval_episodes, 2 if a.common_spills else 1
+
+
+def _actor_critic_actor(policy: Any) -> list[torch.nn.Parameter]:
+    params = list(policy.action_net.parameters()) + list(
+        policy.mlp_extractor.policy_net.parameters()
+    )
+    return params + [policy.log_std]
+
+
+def _ppo_space(trial: optuna.Trial, run: RunConfig) -> list[str]:
+    lr = trial.suggest_float("learning_rate", 1e-5, 1e-3, log=True)
+    n_steps = trial.suggest_categorical("n_steps", [215, 430, 860])
+    minibatches = trial.suggest_categorical("minibatches", [4, 16, 64])
+    ent = trial.suggest_float("ent_coef", 1e-8, 1e-2, log=True)
+    batch = max(2, n_steps * run.train.spills // minibatches)
+    return [
+        f"algo.learning_rate={lr}",
+        f"algo.n_steps={n_steps}",
+        f"algo.batch_size={batch}",
+        f"algo.ent_coef={ent}",
+    ]
+
+
+def _trpo_space(trial: optuna.Trial, run: RunConfig) -> list[str]:
+    lr = trial.suggest_float("learning_rate", 1e-5, 1e-2, log=True)
+    kl = trial.suggest_float("target_kl", 1e-4, 5e-2, log=True)
+    n_steps = trial.suggest_categorical("n_steps", [215, 430, 860])
+    return [f"algo.learning_rate={lr}", f"algo.target_kl={kl}", f"algo.n_steps={n_steps}"]
+
+
+def _sac_space(trial: optuna.Trial, run: RunConfig) -> list[str]:
+    lr = trial.suggest_float("learning_rate", 1e-5, 1e-3, log=True)
+    batch = trial.suggest_categorical("batch_size", [64, 256, 1024])
+    tau = trial.suggest_float("tau", 1e-3, 5e-2, log=True)
+    return [f"algo.learning_rate={lr}", f"algo.batch_size={batch}", f"algo.tau={tau}"]
+
+
+def _ars_space(trial: optuna.Trial, run: RunConfig) -> list[str]:
+    std = trial.suggest_float("delta_std", 1e-4, 5e-2, log=True)
+    step = trial.suggest_float("learning_rate", 1e-4, 5e-2, log=True)
+    n_delta = trial.suggest_categorical("n_delta", [4, 8, 16])
+    top = trial.suggest_categorical("top_share", [0.25, 0.5, 1.0])
+    return [
+        f"algo.delta_std={std}",
+        f"algo.learning_rate={step}",
+        f"algo.n_delta={n_delta}",
+        f"algo.n_top={max(1, int(n_delta * top))}",
+    ]
+
+
+ACTOR_KEYS = ("kind", "init", "actor_hidden")
+"""The ``policy`` keys of the actor alone (no critic, no exploration noise)."""
+
+REGISTRY: dict[str, Algorithm] = {
+    entry.name: entry
+    for entry in (
+        Algorithm("ppo", PpoConfig, PPO, _build_ppo, _actor_critic_actor, _ppo_space),
+        Algorithm("trpo", TrpoConfig, TRPO, _build_trpo, _actor_critic_actor, _trpo_space),
+        Algorithm(
+            "sac", SacConfig, SAC, _build_sac, lambda p: list(p.actor.parameters()), _sac_space
+        ),
+        Algorithm(
+            "ars",
+            ArsConfig,
+            BatchedArs,
+            _build_ars,
+            lambda p: list(p.parameters()),
+            _ars_space,
+            _ars_layout,
+            # no critic, no action noise; its env is one spill per candidate
+            policy_keys=ACTOR_KEYS,
+            train_keys=("timesteps", "curve_every", "curve_episodes", "bptt_steps", "bptt_spills"),
+        ),
+        Algorithm(
+            "bptt",
+            BpttConfig,
+            PPO,
+            None,
+            _actor_critic_actor,
+            None,
+            # the actor alone, its budget and its curve spills
+            reads_reward=False,
+            policy_keys=ACTOR_KEYS,
+            train_keys=("curve_episodes", "bptt_steps", "bptt_spills"),
+        ),
+    )
+}
+"""Every algorithm, by the name ``algo=`` takes."""
+
+
+def algorithm(name: str) -> Algorithm:
+    """The registry's entry of ``name``.
+
+    Raises:
+        ConfigError: no entry of that name (the message lists those that exist).
+    """
+    if name not in REGISTRY:
+        raise ConfigError(f"algo={name!r} is unknown: accepted one of: {', '.join(REGISTRY)}")
+    return REGISTRY[name]
+
+
+def build_model(
+    run: RunConfig, env: VecEnv, gains: PidGains | None, tensorboard_log: str | None = None
+) -> BaseAlgorithm:
+    """The model of the run's algorithm and actor on ``env``, seeded with ``run.seed``."""
+    entry = algorithm(run.algo.name)
+    if entry.build is None:
+        raise ValueError(f"algo={entry.name} is not an SB3 model: train it with its own trainer")
+    return entry.build(run, env, gains, tensorboard_log)
+
+
+def load_agent(record: dict[str, Any], path: Path) -> BaseAlgorithm:
+    """The trained model of a run record, from its ``model.zip`` at ``path``."""
+    return algorithm(str(record["algo"])).load(path)

@@ -1,0 +1,13 @@
+# @package _global_
+# Beyond the paper: ARS on the resonator actor, PID init (resonator weights 0), scored by each spill's SDF
+defaults:
+  - override /policy: pid
+  - override /reward: sdf
+  - override /algo: ars
+  - override /state: pid_act_res
+
+policy:
+  init: pid
+  sde: false       # ARS explores by perturbing the weights, not the actions
+
+row: ars_resonator             # the label kept in the run's saved config
