@@ -108,3 +108,4 @@ def test_headroom_captured_is_shown_only_over_a_headroom_clear_of_zero():
     assert _captured(-177.9, -0.012) == "--"  # negative headroom (the MLP's ceiling below the PID)
     assert _captured(0.5, 0.0) == "--"
     assert _captured(math.nan, 0.1) == "--"  # no ceiling
+    assert _captured(1.3, 0.05, beats_ceiling=True) == r"$130\%^{*}$"  # above it: marked

@@ -42,7 +42,18 @@ CSV_COLUMNS = [
     "headroom_captured_mean",
 ]
 PAPER_ROWS = ["ema01", "nn", "ema09", "sum", "no_act", "cd_over1", "sac", "headline"]
-ROWS = [*PAPER_ROWS, "resonator", "resonator_sac", "bptt_headline", "bptt_resonator"]
+ROWS = [
+    *PAPER_ROWS,
+    "resonator",
+    "resonator_sac",
+    "bptt_headline",
+    "bptt_resonator",
+    "ars_resonator",
+    "ars_resonator_zero",
+    "ars_headline",
+    "trpo_resonator",
+    "ppo_resonator_sdf",
+]
 STATS = [
     "p_vs_reference",
     "p_vs_reference_holm",
@@ -55,9 +66,10 @@ STATS = [
 ]
 
 
-TOTAL = 2 * len(ROWS) + 2 * 3
+TOTAL = 2 * len(ROWS) + 2 * 4
 """Done runs of the tiny paper sweep on 2 seeds: its rows, plus the ceilings of no_act,
-cd_over1 and nn (the other RL rows' ceilings are the bptt rows)."""
+cd_over1, nn and ars_resonator_zero (the resonator actor from zero); the other RL rows'
+ceilings are the bptt rows."""
 
 
 def cli(*args: str, **kwargs) -> subprocess.CompletedProcess:
@@ -256,7 +268,8 @@ def test_the_paper_tables_ceilings_are_two_launches_whose_product_is_exactly_the
     # then the other structures' ceilings (labelled as ceilings)
     rows, ceilings = ceiling_launches(plan)
     assert rows[0] == "experiment=bptt_headline,bptt_resonator" and "seed=0,1" in rows
-    assert ceilings[0] == "experiment=nn,no_act,cd_over1" and f"row={CEILING_ROW}" in ceilings
+    assert ceilings[0] == "experiment=nn,no_act,cd_over1,ars_resonator_zero"
+    assert f"row={CEILING_ROW}" in ceilings
     wanted = {run_id(r) for r in plan.runs if r.algo.name == "bptt"} | {
         run_id(ceiling_config(r)) for r in plan.runs if r.algo.name != "bptt"
     }

@@ -99,15 +99,19 @@ def train_bptt(
             [Episode(run.seed, Purpose.TRAIN, it * spills + k) for k in range(spills)],
         )
 
+    plateau = Plateau(algo.patience, algo.min_improvement, algo.lr_reductions, algo.warmup)
     start = time.perf_counter()
+    steps_done = 0
     with progress_bar(iterations + 1, f"bptt seed {run.seed}", run.train.progress_bar) as bar:
 
         def after(it: int, value: float) -> None:
-            nonlocal best_curve, best_state
+            nonlocal best_curve, best_state, steps_done
+            steps_done = it
             bar.update(1, sdf=f"{value:.4f}")
             if it % algo.curve_every == 0 or it == iterations:
                 score = curve.score(policy)  # the actor before this iteration's step
                 points.append((it * steps_per_iteration, score))
+                plateau.observe(score)
                 if score > best_curve:
                     best_curve = score
                     best_state = {k: v.detach().clone() for k, v in policy.state_dict().items()}
@@ -120,10 +124,45 @@ def train_bptt(
             algo.mlp_learning_rate if isinstance(run.policy, MlpPolicy) else algo.learning_rate,
             after,
             grad_clip=algo.grad_clip,
-            lr_decay=True,
-            warmup=algo.warmup,
+            lr_factor=plateau.factor,
+            stop=lambda: plateau.stopped,
         )
     assert best_state is not None
     policy.load_state_dict(best_state)
-    model.num_timesteps = iterations * steps_per_iteration
+    model.num_timesteps = steps_done * steps_per_iteration
     return TrainingResult(model, points, time.perf_counter() - start)
+
+
+class Plateau:
+    """BPTT's stopping rule, on the curve-spill scores (never the held-out spills): a linear
+    warm-up of the learning rate, then the rate as it is until ``patience`` curve points
+    in a row fail to beat the best by ``min_improvement``; then it halves, and after
+    ``reductions`` halvings the next such plateau ends the ascent: it has converged."""
+
+    def __init__(self, patience: int, min_improvement: float, reductions: int, warmup: int) -> None:
+        self.patience, self.min_improvement = patience, min_improvement
+        self.reductions_left, self.warmup = reductions, warmup
+        self.best = -float("inf")
+        self.since_best = 0
+        self.scale = 1.0
+        self.stopped = False
+
+    def factor(self, step: int) -> float:
+        """The learning rate of Adam step ``step`` as a factor of the configured one."""
+        return min(1.0, (step + 1) / self.warmup) * self.scale if self.warmup else self.scale
+
+    def observe(self, score: float) -> None:
+        """Take one curve point [SDF]."""
+        if score > self.best + self.min_improvement:
+            self.best, self.since_best = score, 0
+            return
+        self.best = max(self.best, score)
+        self.since_best += 1
+        if self.since_best < self.patience:
+            return
+        if self.reductions_left == 0:
+            self.stopped = True
+            return
+        self.reductions_left -= 1
+        self.scale *= 0.5
+        self.since_best = 0

@@ -612,8 +612,8 @@ class BpttConfig:
     name: str = "bptt"
     """Discriminator of the algo group."""
     learning_rate: float = 1e-2
-    """Adam learning rate of the neuralized PID's one linear layer (warm-up, then cosine
-    decay to 0 over the iterations)."""
+    """Adam learning rate of the neuralized PID's one linear layer (linear warm-up, then
+    halved at each plateau of the curve-spill score)."""
     mlp_learning_rate: float = 1e-3
     """The same for the MLP actor: its many weights on order-1 features take steps ~10x
     smaller (at 3e-3 it diverged on seed 0, at 1e-3 it passed the PID)."""
@@ -626,6 +626,14 @@ class BpttConfig:
     curve_every: int = 5
     """Steps between learning-curve points (curve spills, ``train.curve_episodes``); the
     best point on the curve spills is the actor kept (never the held-out spills)."""
+    patience: int = 4
+    """Curve points in a row without a gain of ``min_improvement`` before the learning
+    rate halves (``agents.bptt.Plateau``)."""
+    min_improvement: float = 2e-4
+    """Smallest gain of the curve-spill SDF that counts as progress [SDF]."""
+    lr_reductions: int = 2
+    """Halvings of the learning rate; the plateau after the last one stops the ascent (the
+    steps stop earlier than ``train.bptt_steps`` when it has converged)."""
 
     def __post_init__(self) -> None:
         _require(self.name == "bptt", "algo.name", "bptt for this schema", self.name)
@@ -640,6 +648,18 @@ class BpttConfig:
         )
         _require(self.curve_every >= 1, "algo.curve_every", "an integer >= 1", self.curve_every)
         _require(self.warmup >= 0, "algo.warmup", "an integer >= 0 (steps)", self.warmup)
+        _require(
+            self.patience >= 1, "algo.patience", "an integer >= 1 (curve points)", self.patience
+        )
+        _require(
+            self.min_improvement >= 0 and math.isfinite(self.min_improvement),
+            "algo.min_improvement",
+            "a finite value >= 0 [SDF]",
+            self.min_improvement,
+        )
+        _require(
+            self.lr_reductions >= 0, "algo.lr_reductions", "an integer >= 0", self.lr_reductions
+        )
 
 
 @dataclass
@@ -753,11 +773,11 @@ class TrainConfig:
     actor_warmup: int = 0
     """Env-steps at the start during which only the critic learns (the actor is frozen), so
     a PID-initialised actor is not pushed around by an untrained critic."""
-    bptt_steps: int = 40
-    """BPTT's budget, of an ``algo=bptt`` run and of every RL run's ceiling: Adam steps
-    (the ceiling grows with the steps). A step of the neuralized PID runs the compiled
-    linear loop, 0.03-0.25 s at 64 spills (4 to 15 weights) on the 2-core machine; one of the MLP goes through
-    autograd, ~1.2 s at 64 spills and about the same at 256 (per-op overhead dominates)."""
+    bptt_steps: int = 300
+    """BPTT's budget, of an ``algo=bptt`` run and of every RL run's ceiling: the most Adam
+    steps; the ascent stops before when its curve-spill score has converged (``algo.patience``,
+    ``algo.lr_reductions``). A step of the neuralized PID runs the compiled linear loop;
+    one of the MLP goes through autograd, far slower per step (docs/performance)."""
     bptt_spills: int = 64
     """BPTT's fresh training spills per Adam step (setting ``seed``, training stream)."""
     progress_bar: bool = True

@@ -114,6 +114,8 @@ def ascend_sdf(
     grad_clip: float | None = None,
     lr_decay: bool = False,
     warmup: int = 0,
+    lr_factor: Callable[[int], float] | None = None,
+    stop: Callable[[], bool] | None = None,
 ) -> tuple[list[torch.Tensor], list[float]]:
     """Adam ascent of ``mean_sdf(batches(it))`` with respect to ``params``.
 
@@ -126,6 +128,10 @@ def ascend_sdf(
         warmup: iterations over which the learning rate first rises linearly to ``lr``
             (with ``lr_decay``): Adam's first steps are ~lr per parameter whatever the
             gradient, which at a large lr can throw a PID-started loop into ringing.
+        lr_factor: instead of ``lr_decay``, the learning rate of step ``k`` as a factor of
+            ``lr`` (read anew at every step, so it may follow the ascent).
+        stop: asked after each ``progress``; True ends the ascent there (``iterations`` is
+            then a ceiling on the steps, not their number).
 
     Returns:
         (the best iterate's parameter values, objective per iteration); the best is taken
@@ -133,7 +139,9 @@ def ascend_sdf(
     """
     optimiser = torch.optim.Adam(list(params), lr=lr)
     schedule: torch.optim.lr_scheduler.LRScheduler | None = None
-    if lr_decay and warmup > 0:
+    if lr_factor is not None:
+        schedule = torch.optim.lr_scheduler.LambdaLR(optimiser, lr_factor)
+    elif lr_decay and warmup > 0:
         span = max(iterations, 1)
         schedule = torch.optim.lr_scheduler.LambdaLR(
             optimiser,
@@ -152,7 +160,7 @@ def ascend_sdf(
             best_sdf, best = value, [p.detach().clone() for p in params]
         if progress is not None:
             progress(it, value)
-        if it == iterations:
+        if it == iterations or (stop is not None and stop()):
             break
         (-objective).backward()
         if grad_clip is not None:

@@ -53,6 +53,8 @@ class Mu2eSpillVecEnv(VecEnv):
         self.episode_reuse = int(episode_reuse)
         self._episode_base = 0
         self._spills_drawn = 0
+        self.episodes: list[Episode] = []
+        """The spills of the current batch, one per env."""
         self._actions: np.ndarray | None = None
         self._episode_returns = np.zeros(num_envs)
         self._env_attrs: list[dict[str, Any]] = [{} for _ in range(num_envs)]
@@ -63,10 +65,11 @@ class Mu2eSpillVecEnv(VecEnv):
     def _next_episodes(self) -> list[Episode]:
         first = self._spills_drawn
         self._spills_drawn += self.num_envs
-        return [
+        self.episodes = [
             Episode(self.setting_seed, self.purpose, self._episode_base + k // self.episode_reuse)
             for k in range(first, first + self.num_envs)
         ]
+        return self.episodes
 
     def reset(self) -> np.ndarray:
         if self._seeds[0] is not None:

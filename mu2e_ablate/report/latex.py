@@ -35,12 +35,13 @@ def _fmt(mean: float, low: float, high: float, bold: bool) -> str:
     return f"${body}$" + (rf" {{\scriptsize ${ci}$}}" if ci else "")
 
 
-def _captured(captured: float, headroom_ci_low: float) -> str:
+def _captured(captured: float, headroom_ci_low: float, beats_ceiling: bool = False) -> str:
     """Headroom captured in %, or ``--`` where it means nothing: no ceiling, or a headroom
-    whose CI reaches 0 or below (a ratio over ~0 or a negative headroom)."""
+    whose CI reaches 0 or below (a ratio over ~0 or a negative headroom). An agent above
+    its ceiling is marked (``*``): that ceiling has not converged."""
     if not (math.isfinite(captured) and math.isfinite(headroom_ci_low)) or headroom_ci_low <= 0:
         return "--"
-    return f"${100 * captured:.0f}\\%$"
+    return f"${100 * captured:.0f}\\%" + ("^{*}$" if beats_ceiling else "$")
 
 
 def _state_name(features: str | list[str]) -> str:
@@ -92,7 +93,7 @@ def to_latex(frame: pd.DataFrame, features: dict[str, list[str]] | None = None) 
             _fmt(r["vs_pid_mean"], r["vs_pid_ci_low"], r["vs_pid_ci_high"], bold) + dagger,
             _fmt(r["vs_pidr_mean"], r["vs_pidr_ci_low"], r["vs_pidr_ci_high"], bold),
             _fmt(r["vs_ceiling_mean"], r["vs_ceiling_ci_low"], r["vs_ceiling_ci_high"], bold),
-            _captured(captured, r["headroom_ci_low"]),
+            _captured(captured, r["headroom_ci_low"], bool(r.get("beats_ceiling", False))),
             _fmt(r["vs_noise_mean"], r["vs_noise_ci_low"], r["vs_noise_ci_high"], bold),
             latex_escape(str(r["policy"]).upper()),
             reward,
@@ -108,7 +109,7 @@ def to_latex(frame: pd.DataFrame, features: dict[str, list[str]] | None = None) 
         r"\end{tabular}",
         rf"% mean over up to {n} setting seeds, 95\% bootstrap CI in brackets; ceiling = BPTT on the",
         r"% row's own actor and seed; headroom captured = (SDF_agent - SDF_PID) / (SDF_ceiling - SDF_PID),",
-        r"% -- where the headroom's CI reaches 0 or below.",
+        r"% -- where the headroom's CI reaches 0 or below; * an agent above its ceiling (not converged).",
         r"% $^\dagger$: paired t-test against the reference row (bold), Holm-adjusted p < 0.05.",
         r"% Rows below the second midrule go beyond the paper (resonator actor, BPTT ceilings).",
     ]

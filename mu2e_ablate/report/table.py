@@ -273,6 +273,9 @@ def aggregate(records: Records, request: TableRequest) -> pd.DataFrame:
         line.update(_metrics(recs))
         line.update(_versus_reference({r["seed"]: r["vs_pid"] for r in recs}, reference, own))
         line.update(_seeds(row, recs, records))
+        # A ceiling bounds its structure's agents: an agent above it (in the mean over
+        # seeds) says the ceiling has not converged, and its capture above 100 % is marked.
+        line["beats_ceiling"] = bool(line["vs_ceiling_mean"] > 0)
         line.update(
             {
                 "timesteps": int(np.mean([r["timesteps"] for r in recs])) if recs else 0,

@@ -196,6 +196,57 @@ def bench_training(run: RunConfig, plain_timesteps: int = 4096) -> dict[str, Any
     }
 
 
+def bench_ars(run: RunConfig, iterations: int = 4) -> dict[str, Any]:
+    """ARS on the resonator actor (``experiment=ars_resonator``): env-steps/s of the
+    project's batched candidates against sb3-contrib's ARS as it is, which scores its
+    candidates one after another through ``evaluate_policy`` on a one-spill VecEnv; the
+    same settings and ``iterations`` updates each, PID gains already tuned."""
+    from sb3_contrib import ARS
+
+    from mu2e_ablate.agents.training import start_training
+    from mu2e_ablate.config.compose import compose_run
+    from mu2e_ablate.controllers.gains import tuned_gains
+    from mu2e_ablate.envs import Mu2eSpillVecEnv
+
+    _, ars = compose_run(
+        [
+            "experiment=ars_resonator",
+            f"results_dir={run.results_dir}",
+            "train.progress_bar=false",
+            "train.curve_every=100000000",  # throughput of the search, not of the curve
+        ]
+    )
+    algo = ars.algo
+    steps = iterations * 2 * algo.n_delta * algo.n_eval_episodes * ars.sim.n_steps
+    session = start_training(ars, tuned_gains(ars, show_progress=False))
+    start = time.perf_counter()
+    session.learn(steps)
+    batched = steps / (time.perf_counter() - start)
+    one_env = Mu2eSpillVecEnv(ars.sim, ars.state, ars.reward, setting_seed=0, num_envs=1)
+    plain = ARS(
+        "LinearPolicy",
+        one_env,
+        n_delta=algo.n_delta,
+        n_top=algo.n_top,
+        learning_rate=algo.learning_rate,
+        delta_std=algo.delta_std,
+        n_eval_episodes=algo.n_eval_episodes,
+        policy_kwargs={"with_bias": True},
+        seed=0,
+        device="cpu",
+    )
+    start = time.perf_counter()
+    plain.learn(steps)
+    plain_rate = steps / (time.perf_counter() - start)
+    return {
+        "iterations": iterations,
+        "env_steps": steps,
+        "batched_ars_env_steps_per_s": batched,
+        "plain_sb3_contrib_ars_env_steps_per_s": plain_rate,
+        "speedup_batched_ars_vs_plain": batched / plain_rate,
+    }
+
+
 def bench_tune(run: RunConfig, trials: int = 200, workers: int = 2) -> dict[str, Any]:
     """Wall time of ``trials`` Optuna PID trials shared by ``workers`` processes on one SQLite study."""
     import subprocess
@@ -309,6 +360,13 @@ def run_bench(run: RunConfig) -> dict[str, Any]:
         f"{training['speedup_vs_plain_sb3']:.1f}x; one headline run at the default budget "
         f"({training['headline_run_timesteps']:,} steps) {training['headline_run_wall_s']:.0f} s"
     )
+    ars = bench_ars(run)
+    write_bench(path, "ars", ars)
+    print(
+        f"ARS (resonator actor): {ars['batched_ars_env_steps_per_s']:,.0f} env-steps/s with every "
+        f"candidate on one batched env vs {ars['plain_sb3_contrib_ars_env_steps_per_s']:,.0f} for "
+        f"sb3-contrib's ARS on one env: {ars['speedup_batched_ars_vs_plain']:.0f}x"
+    )
     tune = bench_tune(run)
     write_bench(path, "tune", tune)
     print(
@@ -321,4 +379,4 @@ def run_bench(run: RunConfig) -> dict[str, Any]:
         f"tracking: one spill with {tracking['particles']:,} macro-particles in {tracking['one_spill_s']:.2f} s"
     )
     print(f"wrote {path}")
-    return {**figures, "training": training, "tune": tune, "tracking": tracking}
+    return {**figures, "training": training, "ars": ars, "tune": tune, "tracking": tracking}

@@ -6,8 +6,11 @@ defaults:
   - bptt_schema   # the typed schema of this option (config/schema.py)
   - _self_
 name: bptt
-learning_rate: 1.0e-2   # Adam on the neuralized PID: linear warm-up, then cosine decay to 0
+learning_rate: 1.0e-2   # Adam on the neuralized PID: linear warm-up, then halved on each plateau
 mlp_learning_rate: 1.0e-3   # the same for the MLP actor (3e-3 diverged on seed 0)
 grad_clip: 1.0          # largest gradient norm of a step
 warmup: 15              # steps of linear warm-up (at 1e-2 with 5 of them seed 4's loop rang and stayed there)
 curve_every: 5          # steps between curve points; the best on the curve spills is kept
+patience: 4             # curve points without a gain of min_improvement before the lr halves
+min_improvement: 2.0e-4 # [SDF]
+lr_reductions: 2        # halvings; the plateau after the last one stops (train.bptt_steps is the most)

@@ -1,0 +1,202 @@
+"""The optimiser axis: the algorithm registry, TRPO and ARS end to end, ARS's batched and
+paired candidates, the whole-spill SDF reward, and BPTT's stopping rule."""
+
+from __future__ import annotations
+
+import shutil
+
+import numpy as np
+import pytest
+import torch
+from budgets import TINY
+
+from mu2e_ablate.agents.algorithms import REGISTRY, algorithm, build_model, load_agent
+from mu2e_ablate.agents.ars import BatchedArs, slot_layout
+from mu2e_ablate.agents.bptt import Plateau, train_bptt
+from mu2e_ablate.agents.controller import PolicyController
+from mu2e_ablate.agents.training import make_training_env
+from mu2e_ablate.cli import main
+from mu2e_ablate.config.compose import compose_run
+from mu2e_ablate.config.schema import GROUP_OPTIONS, ConfigError, SdfReward, StateConfig
+from mu2e_ablate.controllers.gains import tuned_gains
+from mu2e_ablate.controllers.pid import PidController
+from mu2e_ablate.envs import Mu2eSpillVecEnv
+from mu2e_ablate.experiment.records import record_file
+from mu2e_ablate.experiment.run import execute
+from mu2e_ablate.report.figures import spill_agent
+from mu2e_ablate.sim import Episode
+from mu2e_ablate.sim.seeding import Purpose
+from mu2e_ablate.task.closed_loop import unregulated
+from mu2e_ablate.task.evaluate import heldout_sdfs, simulate
+from mu2e_ablate.task.features import resonator_bank
+
+
+@pytest.fixture(scope="module")
+def pid_results(tmp_path_factory):
+    """A results dir whose PID and PID+R are tuned once (tiny budget), copied per test."""
+    root = tmp_path_factory.mktemp("pid")
+    _, run = compose_run([f"results_dir={root}", *TINY])
+    tuned_gains(run, show_progress=False)
+    return root
+
+
+def tiny(tmp_path, pid_results, *overrides):
+    shutil.copytree(pid_results / "pid", tmp_path / "pid", dirs_exist_ok=True)
+    return compose_run([f"results_dir={tmp_path}", *TINY, *overrides])[1]
+
+
+def test_the_registry_holds_every_algo_option_and_refuses_an_unknown_one():
+    assert set(REGISTRY) == set(GROUP_OPTIONS["algo"][1])
+    for name, entry in REGISTRY.items():
+        assert entry.schema is GROUP_OPTIONS["algo"][1][name]
+    with pytest.raises(ConfigError, match="algo='nope' is unknown: accepted one of: ppo, trpo"):
+        algorithm("nope")
+
+
+@pytest.mark.parametrize(
+    "bad, key",
+    [
+        (["algo=nope"], "algo=nope is unknown"),
+        (["algo=ars", "policy.sde=false", "algo.n_top=9"], "algo.n_top=9 is invalid"),
+        (["algo=ars", "policy.sde=false", "algo.delta_std=0"], "algo.delta_std=0.0 is invalid"),
+        (["algo=ars", "policy.sde=false", "algo.n_eval_episodes=0"], "algo.n_eval_episodes"),
+        (["reward=sdf", "reward.alpha=0.5"], "reward.alpha"),
+        (["algo=ars", "policy.sde=true"], "policy.sde=True is invalid"),
+        (["algo=trpo", "algo.target_kl=-1"], "algo.target_kl=-1.0 is invalid"),
+    ],
+)
+def test_bad_optimiser_settings_are_one_line_exit_2_and_write_nothing(bad, key, tmp_path, capsys):
+    code = main([*bad, f"results_dir={tmp_path / 'r'}"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and err[0].startswith("mu2e-ablate: error: ")
+    assert key in err[0] and "accepted" in err[0]
+    assert not (tmp_path / "r").exists()
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(
+    "overrides",
+    [
+        ["experiment=trpo_resonator"],
+        ["experiment=ars_resonator"],
+        ["experiment=ppo_resonator_sdf"],
+        ["policy=nn", "algo=ars", "reward=sdf", "policy.sde=false"],  # ARS with the MLP
+    ],
+    ids=["trpo", "ars", "ppo_sdf", "ars_mlp"],
+)
+def test_each_new_algorithm_trains_saves_loads_and_draws_its_spill(
+    overrides, tmp_path, pid_results
+):
+    run = tiny(tmp_path, pid_results, *overrides, "seed=0")
+    record = execute(run)
+    assert record["status"] == "done" and record["algo"] == run.algo.name
+    assert record["timesteps"] >= run.train.timesteps
+    curve = record_file(tmp_path, record, "curve.csv").read_text().splitlines()
+    assert curve[0] == "timesteps,eval_sdf" and len(curve) >= 3
+    model = load_agent(record, record_file(tmp_path, record, "model.zip"))
+    assert isinstance(model, algorithm(run.algo.name).library)
+    # the loaded agent is the one that was scored: the same held-out SDF
+    bank = resonator_bank(run.state, run.sim)
+    agent = PolicyController(model.policy, run.state.features, bank)
+    again = heldout_sdfs(run.sim, [0], run.eval.episodes, {"agent": agent})["agent"].mean()
+    assert float(again) == pytest.approx(record["sdf_agent"], rel=1e-6)
+    written = spill_agent(tmp_path, record, tmp_path / "figures" / "spill")
+    assert any(p.suffix == ".png" and p.stat().st_size > 10_000 for p in written)
+
+
+def test_ars_from_the_pid_with_zero_updates_is_the_pid_and_scores_pairs_on_one_spill(
+    tmp_path, pid_results
+):
+    run = tiny(tmp_path, pid_results, "experiment=ars_resonator", "seed=0")
+    gains = tuned_gains(run, show_progress=False)
+    model = build_model(run, make_training_env(run), gains)
+    assert isinstance(model, BatchedArs)
+    # the flat copy ARS steps from holds the PID too
+    flat = torch.nn.utils.parameters_to_vector(model.policy.parameters()).detach()
+    assert torch.equal(model.weights, flat) and float(flat.abs().sum()) > 0
+    bank = resonator_bank(run.state, run.sim)
+    agent = PolicyController(model.policy, run.state.features, bank)
+    scores = heldout_sdfs(run.sim, [0], 4, {"agent": agent, "pid": PidController(gains)})
+    np.testing.assert_allclose(scores["agent"], scores["pid"], rtol=1e-6)
+    # Every candidate = the PID: each one's return is the SDF of its own spill under the PID,
+    # and the two members of a pair share theirs (common spills).
+    n_delta = run.algo.n_delta
+    candidates = flat.repeat(2 * n_delta, 1)
+
+    class Nothing:
+        def on_rollout_start(self):
+            pass
+
+        def on_step(self):
+            return True
+
+        def on_rollout_end(self):
+            pass
+
+    model._setup_learn(total_timesteps=1)  # its episode buffers, as learn() makes them
+    returns = model.evaluate_candidates(candidates, Nothing(), None).numpy()
+    np.testing.assert_allclose(returns[:n_delta], returns[n_delta:], rtol=1e-6)
+    assert len(set(np.round(returns[:n_delta], 6))) == n_delta  # different spills per pair
+    episodes = model.env.episodes  # the spills the candidates just regulated
+    assert episodes[0::2] == episodes[1::2] and len(set(episodes)) == n_delta
+    pid_sdf = simulate(run.sim, episodes, PidController(gains)).sdf(run.sim.fill_bins).numpy()
+    per_candidate = np.zeros(2 * n_delta)
+    np.add.at(per_candidate, slot_layout(n_delta, 1), pid_sdf)
+    np.testing.assert_allclose(returns, per_candidate, rtol=1e-5)
+
+
+def test_slot_layout_puts_both_members_of_each_pair_on_one_episode():
+    layout = slot_layout(n_delta=3, n_eval_episodes=2)
+    assert sorted(layout) == sorted(list(range(6)) * 2)
+    for k in range(0, len(layout), 2):  # episode_reuse=2: slots 2j, 2j+1 share an episode
+        assert abs(int(layout[k]) - int(layout[k + 1])) == 3  # candidates i and i + n_delta
+
+
+def test_an_episode_of_the_sdf_reward_returns_the_spills_sdf(sim_cfg):
+    env = Mu2eSpillVecEnv(sim_cfg, StateConfig(), SdfReward(), setting_seed=2, num_envs=3)
+    env.reset()
+    total, last = np.zeros(3), None
+    for step in range(sim_cfg.n_steps):
+        _, rewards, dones, _ = env.step(np.zeros((3, 1), dtype=np.float32))
+        if step < sim_cfg.n_steps - 1:
+            assert not rewards.any() and not dones.any()
+        total += rewards
+        last = rewards
+    assert last is not None and dones.all()
+    episodes = [Episode(2, Purpose.TRAIN, k) for k in range(3)]
+    want = simulate(sim_cfg, episodes, unregulated).sdf(sim_cfg.fill_bins).numpy()
+    np.testing.assert_allclose(total, want, rtol=1e-6)
+
+
+def test_the_plateau_rule_halves_the_rate_then_stops():
+    plateau = Plateau(patience=2, min_improvement=0.01, reductions=1, warmup=4)
+    assert [plateau.factor(k) for k in range(5)] == [0.25, 0.5, 0.75, 1.0, 1.0]
+    for score in (0.5, 0.6, 0.7):  # progress: nothing changes
+        plateau.observe(score)
+    assert plateau.scale == 1.0 and not plateau.stopped
+    plateau.observe(0.705)  # below min_improvement: not progress
+    plateau.observe(0.70)
+    assert plateau.scale == 0.5 and not plateau.stopped  # the first plateau halves the rate
+    plateau.observe(0.80)  # progress again resets the count
+    plateau.observe(0.80)
+    assert not plateau.stopped
+    plateau.observe(0.80)
+    assert plateau.stopped and plateau.factor(10) == 0.5
+
+
+def test_bptt_stops_when_its_curve_has_converged(tmp_path, pid_results):
+    run = tiny(
+        tmp_path,
+        pid_results,
+        "experiment=bptt_headline",
+        "seed=0",
+        "train.bptt_steps=200",
+        "algo.curve_every=1",
+        "algo.patience=1",
+        "algo.lr_reductions=0",
+        "algo.min_improvement=1.0",  # nothing counts as progress: stop at the second point
+    )
+    result = train_bptt(run, tuned_gains(run, show_progress=False))
+    steps = [t // (run.train.bptt_spills * run.sim.n_steps) for t, _ in result.curve]
+    assert steps == [0, 1]
+    assert result.model.num_timesteps == 1 * run.train.bptt_spills * run.sim.n_steps
