@@ -167,3 +167,12 @@ def test_figures_draw_row_labels_as_typed(results, tmp_path):
     frame = aggregate(load_records(results, hostile), hostile)
     written = forest(frame, tmp_path / "figures" / "forest")
     assert any(p.suffix == ".png" and p.stat().st_size > 1000 for p in written)
+
+
+def test_the_markdown_page_has_the_rows_in_order_and_says_where_it_came_from(results):
+    write_tables(results, request())
+    page = (results / "tables" / "made_up.md").read_text()
+    rows = [line.split(" | ")[0].strip("| ") for line in page.splitlines() if line.startswith("| ")]
+    assert rows == ["row", "b", "**ref**", "c"]  # the header, then the request's order
+    assert "`c0ffee`" in page and code_fingerprint() in page  # the commit and code it came from
+    assert "Missing seeds: c (3)." in page

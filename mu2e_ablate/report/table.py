@@ -38,6 +38,7 @@ from mu2e_ablate.experiment.records import (
 )
 from mu2e_ablate.experiment.requests import RowRequest, TableRequest
 from mu2e_ablate.report.latex import to_latex
+from mu2e_ablate.report.markdown import to_markdown
 from mu2e_ablate.util.atomic import write_files_atomic
 from mu2e_ablate.util.provenance import code_fingerprint, utc_now
 
@@ -307,6 +308,13 @@ def table_provenance(request: TableRequest, records: Records) -> dict[str, Any]:
         "rows": [r.label for r in request.rows],
         "code": code_versions(present),
         "current_code": code_fingerprint(),
+        "machines": sorted(
+            {
+                f"{r['provenance'].get('cpu', '?')}, {r['provenance'].get('cpus', '?')} cores"
+                for r in present
+                if isinstance(r.get("provenance"), dict)
+            }
+        ),
         "reuse_records": request.reuse_records,
         "created": utc_now(),
     }
@@ -331,7 +339,8 @@ SHOWN = (
 
 
 def write_tables(results_dir: str | Path, request: TableRequest) -> pd.DataFrame:
-    """Write ``tables/<stem>.csv``, ``.tex`` and ``.json`` (provenance) of the request;
+    """Write ``tables/<stem>.csv``, ``.tex``, ``.json`` (provenance) and ``.md`` (the page
+    ``docs/results.md`` is) of the request, as one unit;
     print the table, its code versions and its gaps."""
     records = load_records(results_dir, request)
     frame = aggregate(records, request)
@@ -344,6 +353,7 @@ def write_tables(results_dir: str | Path, request: TableRequest) -> pd.DataFrame
             out / f"{request.stem}.csv": frame.to_csv(index=False),
             out / f"{request.stem}.tex": to_latex(frame, features),
             out / f"{request.stem}.json": json.dumps(provenance, indent=2) + "\n",
+            out / f"{request.stem}.md": to_markdown(frame, provenance),
         }
     )
     print(frame[list(SHOWN)].to_string(index=False, float_format=lambda v: f"{v:.3f}"))
@@ -361,5 +371,5 @@ def write_tables(results_dir: str | Path, request: TableRequest) -> pd.DataFrame
         print(
             f"failed: run {record['run_id']} seed {record.get('seed')}: {record.get('error', '?')}"
         )
-    print(f"wrote {out / request.stem}.{{csv,tex,json}}")
+    print(f"wrote {out / request.stem}.{{csv,tex,json,md}}")
     return frame
