@@ -19,6 +19,21 @@ def sim_cfg():
     return load_sim_config("mu2e")
 
 
+@pytest.fixture(scope="module")
+def pid_results(tmp_path_factory):
+    """A results dir whose PID gains are already tuned (tiny budget), copied per test
+    (``budgets.tiny_run``)."""
+    from budgets import TINY
+
+    from mu2e_ablate.config.compose import compose_run
+    from mu2e_ablate.controllers.gains import tuned_gains
+
+    root = tmp_path_factory.mktemp("pid")
+    _, run = compose_run([f"results_dir={root}", *TINY])
+    tuned_gains(run, show_progress=False)
+    return root
+
+
 # ---------------------------------------------------------------- CI: no skipped test
 
 REQUIRE_ENGINES = "MU2E_REQUIRE_ENGINES"

@@ -3,19 +3,17 @@
 from __future__ import annotations
 
 import json
-import shutil
 
 import numpy as np
 import pytest
 import torch
-from budgets import TINY
+from budgets import tiny_run
 from stable_baselines3 import PPO, SAC
 
 from mu2e_ablate.agents.algorithms import build_model
 from mu2e_ablate.agents.controller import PolicyController
 from mu2e_ablate.agents.policies import mean_layer
 from mu2e_ablate.agents.training import make_training_env
-from mu2e_ablate.config.compose import compose_run
 from mu2e_ablate.controllers.gains import tuned_gains
 from mu2e_ablate.controllers.pid import PidController
 from mu2e_ablate.experiment.records import REQUIRED_KEYS, read_record, run_dir
@@ -24,21 +22,6 @@ from mu2e_ablate.sim import ReducedSpillModel
 from mu2e_ablate.task import features as feat
 
 EXPERIMENTS = ["ema01", "nn", "ema09", "sum", "no_act", "cd_over1", "sac", "headline"]
-
-
-@pytest.fixture(scope="module")
-def pid_results(tmp_path_factory):
-    """A results dir whose PID gains are already tuned (tiny budget), copied per test."""
-    root = tmp_path_factory.mktemp("pid")
-    _, run = compose_run([f"results_dir={root}", *TINY])
-    tuned_gains(run, show_progress=False)
-    return root
-
-
-def tiny_run(tmp_path, pid_results, *overrides):
-    shutil.copytree(pid_results / "pid", tmp_path / "pid", dirs_exist_ok=True)
-    _, run = compose_run([f"results_dir={tmp_path}", *TINY, *overrides])
-    return run
 
 
 def model_of(run):

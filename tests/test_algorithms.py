@@ -3,12 +3,10 @@ paired candidates, the whole-spill SDF reward, and BPTT's stopping rule."""
 
 from __future__ import annotations
 
-import shutil
-
 import numpy as np
 import pytest
 import torch
-from budgets import TINY
+from budgets import tiny_run
 
 from mu2e_ablate.agents.algorithms import REGISTRY, algorithm, build_model, load_agent
 from mu2e_ablate.agents.ars import BatchedArs, slot_layout
@@ -16,7 +14,6 @@ from mu2e_ablate.agents.bptt import Plateau, train_bptt
 from mu2e_ablate.agents.controller import PolicyController
 from mu2e_ablate.agents.training import make_training_env
 from mu2e_ablate.cli import main
-from mu2e_ablate.config.compose import compose_run
 from mu2e_ablate.config.schema import GROUP_OPTIONS, ConfigError, SdfReward, StateConfig
 from mu2e_ablate.controllers.gains import tuned_gains
 from mu2e_ablate.controllers.pid import PidController
@@ -29,20 +26,6 @@ from mu2e_ablate.sim.seeding import Purpose
 from mu2e_ablate.task.closed_loop import unregulated
 from mu2e_ablate.task.evaluate import heldout_sdfs, simulate
 from mu2e_ablate.task.features import resonator_bank
-
-
-@pytest.fixture(scope="module")
-def pid_results(tmp_path_factory):
-    """A results dir whose PID and PID+R are tuned once (tiny budget), copied per test."""
-    root = tmp_path_factory.mktemp("pid")
-    _, run = compose_run([f"results_dir={root}", *TINY])
-    tuned_gains(run, show_progress=False)
-    return root
-
-
-def tiny(tmp_path, pid_results, *overrides):
-    shutil.copytree(pid_results / "pid", tmp_path / "pid", dirs_exist_ok=True)
-    return compose_run([f"results_dir={tmp_path}", *TINY, *overrides])[1]
 
 
 def test_the_registry_holds_every_algo_option_and_refuses_an_unknown_one():
@@ -87,7 +70,7 @@ def test_bad_optimiser_settings_are_one_line_exit_2_and_write_nothing(bad, key, 
 def test_each_new_algorithm_trains_saves_loads_and_draws_its_spill(
     overrides, tmp_path, pid_results
 ):
-    run = tiny(tmp_path, pid_results, *overrides, "seed=0")
+    run = tiny_run(tmp_path, pid_results, *overrides, "seed=0")
     record = execute(run)
     assert record["status"] == "done" and record["algo"] == run.algo.name
     assert record["timesteps"] >= run.train.timesteps
@@ -107,7 +90,7 @@ def test_each_new_algorithm_trains_saves_loads_and_draws_its_spill(
 def test_ars_from_the_pid_with_zero_updates_is_the_pid_and_scores_pairs_on_one_spill(
     tmp_path, pid_results
 ):
-    run = tiny(tmp_path, pid_results, "experiment=ars_resonator", "seed=0")
+    run = tiny_run(tmp_path, pid_results, "experiment=ars_resonator", "seed=0")
     gains = tuned_gains(run, show_progress=False)
     model = build_model(run, make_training_env(run), gains)
     assert isinstance(model, BatchedArs)
@@ -185,7 +168,7 @@ def test_the_plateau_rule_halves_the_rate_then_stops():
 
 
 def test_bptt_stops_when_its_curve_has_converged(tmp_path, pid_results):
-    run = tiny(
+    run = tiny_run(
         tmp_path,
         pid_results,
         "experiment=bptt_headline",

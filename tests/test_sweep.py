@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pandas as pd
 import pytest
-from budgets import TINY
+from budgets import TINY, cli
 
 from mu2e_ablate.experiment.records import SDF_KEYS
 
@@ -70,18 +70,6 @@ TOTAL = 2 * len(ROWS) + 2 * 4
 """Done runs of the tiny paper sweep on 2 seeds: its rows, plus the ceilings of no_act,
 cd_over1, nn and ars_resonator_zero (the resonator actor from zero); the other RL rows'
 ceilings are the bptt rows."""
-
-
-def cli(*args: str, **kwargs) -> subprocess.CompletedProcess:
-    env = {**os.environ, "PYTHONWARNINGS": "ignore"}
-    return subprocess.run(
-        [sys.executable, "-m", "mu2e_ablate", *args],
-        capture_output=True,
-        text=True,
-        timeout=900,
-        env=env,
-        **kwargs,
-    )
 
 
 def done_records(results: Path) -> list[dict]:

@@ -5,15 +5,12 @@ written. Each test fails without its fix."""
 from __future__ import annotations
 
 import json
-import os
 import shutil
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
 import yaml
-from budgets import TINY
+from budgets import TINY, cli
 
 from mu2e_ablate.config.compose import compose_run
 from mu2e_ablate.config.paths import PACKAGE_DIR, SWEEPS_DIR
@@ -34,17 +31,6 @@ from mu2e_ablate.util.provenance import code_fingerprint
 
 SECRET = "S3CRETpw"
 STORAGE = f"tune.storage=postgresql+psycopg2://alice:{SECRET}@127.0.0.1:1/db"
-
-
-def cli(*args: str, cwd: Path | None = None, env: dict | None = None):
-    return subprocess.run(
-        [sys.executable, "-m", "mu2e_ablate", *args],
-        capture_output=True,
-        text=True,
-        timeout=900,
-        cwd=cwd,
-        env={**os.environ, "PYTHONWARNINGS": "ignore", **(env or {})},
-    )
 
 
 def fake_record(results: Path, rid: str, seed: int, vs_pid: float = 1.0) -> None:
