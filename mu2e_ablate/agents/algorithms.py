@@ -19,7 +19,7 @@ The actors:
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, cast
 
@@ -93,39 +93,40 @@ def initial_weights(run: RunConfig, gains: PidGains | None) -> list[float] | Non
     return pid_feature_weights(gains, run.state.features, resonator_bank(run.state, run.sim))
 
 
-def actor_critic_spec(run: RunConfig, gains: PidGains | None) -> tuple[Any, dict[str, Any]]:
-    """(policy, policy_kwargs) of the on-policy actor-critic algorithms (PPO, TRPO, BPTT's
-    container): the neuralized PID or the MLP actor, an MLP critic."""
+def _policy_spec(
+    run: RunConfig,
+    gains: PidGains | None,
+    pid_policy: type,
+    critic_key: str,
+    mlp_kwargs: dict[str, Any],
+) -> tuple[Any, dict[str, Any]]:
+    """(policy, policy_kwargs): the neuralized PID (``pid_policy``, PID-initialised) or SB3's
+    MLP actor, beside an MLP critic under ``net_arch[critic_key]`` (``vf`` or ``qf``)."""
     critic = list(run.policy.critic_hidden)
     if isinstance(run.policy, PidPolicy):
         kwargs = dict(
-            net_arch=dict(pi=[], vf=critic),
+            net_arch={"pi": [], critic_key: critic},
             initial_weights=initial_weights(run, gains),
             log_std_init=run.policy.log_std_init,
         )
-        return NeuralizedPidPolicy, kwargs
+        return pid_policy, kwargs
     assert isinstance(run.policy, MlpPolicy)
     return "MlpPolicy", dict(
-        net_arch=dict(pi=list(run.policy.actor_hidden), vf=critic),
+        net_arch={"pi": list(run.policy.actor_hidden), critic_key: critic},
         log_std_init=run.policy.log_std_init,
-        activation_fn=torch.nn.Tanh,
+        **mlp_kwargs,
     )
+
+
+def actor_critic_spec(run: RunConfig, gains: PidGains | None) -> tuple[Any, dict[str, Any]]:
+    """(policy, policy_kwargs) of the on-policy actor-critic algorithms (PPO, TRPO, BPTT's
+    container): tanh units in the MLP, as SB3's on-policy default."""
+    return _policy_spec(run, gains, NeuralizedPidPolicy, "vf", {"activation_fn": torch.nn.Tanh})
 
 
 def _sac_spec(run: RunConfig, gains: PidGains | None) -> tuple[Any, dict[str, Any]]:
-    critic = list(run.policy.critic_hidden)
-    if isinstance(run.policy, PidPolicy):
-        kwargs = dict(
-            net_arch=dict(pi=[], qf=critic),
-            initial_weights=initial_weights(run, gains),
-            log_std_init=run.policy.log_std_init,
-        )
-        return NeuralizedPidSacPolicy, kwargs
-    assert isinstance(run.policy, MlpPolicy)
-    return "MlpPolicy", dict(
-        net_arch=dict(pi=list(run.policy.actor_hidden), qf=critic),
-        log_std_init=run.policy.log_std_init,
-    )
+    """(policy, policy_kwargs) of SAC: its tanh-squashed actor, ReLU units in the MLP."""
+    return _policy_spec(run, gains, NeuralizedPidSacPolicy, "qf", {})
 
 
 def _common(run: RunConfig, env: VecEnv, tensorboard_log: str | None) -> dict[str, Any]:
@@ -153,39 +154,26 @@ def _optimizer(kwargs: dict[str, Any], adam_eps: float | None) -> dict[str, Any]
     return {**kwargs, "optimizer_kwargs": optimizer}
 
 
-def _build_ppo(run: RunConfig, env: VecEnv, gains: PidGains | None, log: str | None) -> PPO:
-    a = run.algo
-    assert isinstance(a, PpoConfig)
-    policy, kwargs = actor_critic_spec(run, gains)
-    return PPO(
-        policy=policy,
-        policy_kwargs=_optimizer(kwargs, 1e-5),
-        n_steps=a.n_steps,
-        batch_size=a.batch_size,
-        n_epochs=a.n_epochs,
-        gae_lambda=a.gae_lambda,
-        clip_range=a.clip_range,
-        ent_coef=a.ent_coef,
-        **_common(run, env, log),
-    )
+def _actor_critic_builder(library: type[PPO] | type[TRPO]) -> Builder:
+    """The builder of PPO or TRPO: the actor-critic policy, and the option's own settings,
+    whose schema fields are the library's own argument names."""
 
+    def build(
+        run: RunConfig, env: VecEnv, gains: PidGains | None, log: str | None
+    ) -> BaseAlgorithm:
+        assert isinstance(run.algo, PpoConfig | TrpoConfig)
+        policy, kwargs = actor_critic_spec(run, gains)
+        settings = {
+            k: v for k, v in asdict(run.algo).items() if k not in ("name", "learning_rate", "gamma")
+        }
+        return library(
+            policy=policy,
+            policy_kwargs=_optimizer(kwargs, 1e-5),
+            **settings,
+            **_common(run, env, log),
+        )
 
-def _build_trpo(run: RunConfig, env: VecEnv, gains: PidGains | None, log: str | None) -> TRPO:
-    a = run.algo
-    assert isinstance(a, TrpoConfig)
-    policy, kwargs = actor_critic_spec(run, gains)
-    return TRPO(
-        policy=policy,
-        policy_kwargs=_optimizer(kwargs, 1e-5),
-        n_steps=a.n_steps,
-        batch_size=a.batch_size,
-        gae_lambda=a.gae_lambda,
-        target_kl=a.target_kl,
-        n_critic_updates=a.n_critic_updates,
-        cg_max_steps=a.cg_max_steps,
-        cg_damping=a.cg_damping,
-        **_common(run, env, log),
-    )
+    return build
 
 
 def _build_sac(run: RunConfig, env: VecEnv, gains: PidGains | None, log: str | None) -> SAC:
@@ -306,8 +294,12 @@ ACTOR_KEYS = ("kind", "init", "actor_hidden")
 REGISTRY: dict[str, Algorithm] = {
     entry.name: entry
     for entry in (
-        Algorithm("ppo", PpoConfig, PPO, _build_ppo, _actor_critic_actor, _ppo_space),
-        Algorithm("trpo", TrpoConfig, TRPO, _build_trpo, _actor_critic_actor, _trpo_space),
+        Algorithm(
+            "ppo", PpoConfig, PPO, _actor_critic_builder(PPO), _actor_critic_actor, _ppo_space
+        ),
+        Algorithm(
+            "trpo", TrpoConfig, TRPO, _actor_critic_builder(TRPO), _actor_critic_actor, _trpo_space
+        ),
         Algorithm(
             "sac", SacConfig, SAC, _build_sac, lambda p: list(p.actor.parameters()), _sac_space
         ),

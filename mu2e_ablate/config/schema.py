@@ -519,19 +519,32 @@ class _RlAlgo:
 
 
 @dataclass
-class PpoConfig(_RlAlgo):
-    """PPO from stable-baselines3. One rollout = ``n_steps`` steps of each of the B spills."""
+class _OnPolicyAlgo(_RlAlgo):
+    """Fields of the on-policy actor-critic algorithms (PPO, TRPO). One rollout =
+    ``n_steps`` steps of each of the B spills."""
 
-    name: str = "ppo"
-    """Discriminator of the algo group."""
     n_steps: int = 430
     """Steps per env per rollout (430 = one spill per env)."""
     batch_size: int = 1720
     """Minibatch size of the rollout."""
-    n_epochs: int = 10
-    """Passes over each rollout."""
     gae_lambda: float = 0.95
     """GAE lambda."""
+
+    def _check_on_policy(self) -> None:
+        self._check_common()
+        _require(self.n_steps >= 1, "algo.n_steps", "an integer >= 1", self.n_steps)
+        _require(self.batch_size >= 2, "algo.batch_size", "an integer >= 2", self.batch_size)
+        _require(0 <= self.gae_lambda <= 1, "algo.gae_lambda", "a value in [0, 1]", self.gae_lambda)
+
+
+@dataclass
+class PpoConfig(_OnPolicyAlgo):
+    """PPO from stable-baselines3: the clipped policy ratio over ``n_epochs`` passes."""
+
+    name: str = "ppo"
+    """Discriminator of the algo group."""
+    n_epochs: int = 10
+    """Passes over each rollout."""
     clip_range: float = 0.2
     """Policy-ratio clip."""
     ent_coef: float = 0.0
@@ -539,11 +552,8 @@ class PpoConfig(_RlAlgo):
 
     def __post_init__(self) -> None:
         _require(self.name == "ppo", "algo.name", "ppo for this schema", self.name)
-        self._check_common()
-        _require(self.n_steps >= 1, "algo.n_steps", "an integer >= 1", self.n_steps)
-        _require(self.batch_size >= 2, "algo.batch_size", "an integer >= 2", self.batch_size)
+        self._check_on_policy()
         _require(self.n_epochs >= 1, "algo.n_epochs", "an integer >= 1", self.n_epochs)
-        _require(0 <= self.gae_lambda <= 1, "algo.gae_lambda", "a value in [0, 1]", self.gae_lambda)
         _require(self.clip_range > 0, "algo.clip_range", "a value > 0", self.clip_range)
         _require(self.ent_coef >= 0, "algo.ent_coef", "a value >= 0", self.ent_coef)
 
@@ -663,18 +673,13 @@ class BpttConfig:
 
 
 @dataclass
-class TrpoConfig(_RlAlgo):
+class TrpoConfig(_OnPolicyAlgo):
     """TRPO from sb3-contrib: PPO's actor-critic family, with the policy step bounded by a
-    KL trust region (conjugate gradient and a line search) instead of a clipped ratio."""
+    KL trust region (conjugate gradient and a line search) instead of a clipped ratio;
+    ``batch_size`` is the critic's minibatch."""
 
     name: str = "trpo"
     """Discriminator of the algo group."""
-    n_steps: int = 430
-    """Steps per env per rollout (430 = one spill per env)."""
-    batch_size: int = 1720
-    """Minibatch size of the critic's updates."""
-    gae_lambda: float = 0.95
-    """GAE lambda."""
     target_kl: float = 0.01
     """Largest KL divergence of one policy step (the trust region) [nats]."""
     n_critic_updates: int = 10
@@ -686,10 +691,7 @@ class TrpoConfig(_RlAlgo):
 
     def __post_init__(self) -> None:
         _require(self.name == "trpo", "algo.name", "trpo for this schema", self.name)
-        self._check_common()
-        _require(self.n_steps >= 1, "algo.n_steps", "an integer >= 1", self.n_steps)
-        _require(self.batch_size >= 2, "algo.batch_size", "an integer >= 2", self.batch_size)
-        _require(0 <= self.gae_lambda <= 1, "algo.gae_lambda", "a value in [0, 1]", self.gae_lambda)
+        self._check_on_policy()
         _require(
             self.target_kl > 0 and math.isfinite(self.target_kl),
             "algo.target_kl",
