@@ -1,1 +1,2 @@
-"""RL agents: stable-baselines3 PPO and SAC with neuralized-PID or MLP actors."""
+"""Agents: neuralized-PID and MLP actors under every optimiser of ``agents.algorithms`` (PPO,
+TRPO, SAC, ARS, and BPTT through the simulator)."""

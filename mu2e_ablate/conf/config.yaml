@@ -2,12 +2,12 @@
 defaults:
   - run_schema          # the typed schema (ConfigStore): unknown keys fail at compose time
   - sim: mu2e           # simulator preset: mu2e | pathological
-  - state: pid_act      # controller state features: pid_act | pid | cd_over1
-  - reward: ema         # reward: ema | sum
+  - state: pid_act      # controller state features: pid_act | pid | cd_over1 | pid_act_res
+  - reward: ema         # reward: ema | sum | sdf (the spill's SDF at its end)
   - policy: pid         # actor: pid (neuralized PID, one linear layer) | nn (MLP)
-  - algo: ppo           # RL algorithm: ppo | sac
+  - algo: ppo           # optimiser: ppo | trpo | sac | ars | bptt (agents/algorithms.py)
   - pid: gradient       # PID baseline gains: gradient (tuned through the simulator) | optuna
-  - experiment: null            # a table row: ema01 | nn | ema09 | sum | no_act | cd_over1 | sac | headline
+  - experiment: null            # a table row: conf/experiment/*.yaml (mu2e-ablate --help lists them)
   - override hydra/launcher: joblib   # multirun: one job per core (hydra.launcher.n_jobs=N); submitit_slurm for SLURM
   # Hydra configures no logging of its own: no log file, Python's default (warnings to stderr).
   # (Overriding hydra.job_logging keys would merge into Hydra's default, whose file handler
