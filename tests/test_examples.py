@@ -1,4 +1,5 @@
-"""Every example command line of README.md's code blocks and of ``--help`` runs and exits 0.
+"""Every example command line of README.md's code blocks (and of the docs pages that hold
+README's former sections: ``DOCUMENTS``) and of ``--help`` runs and exits 0.
 
 The examples are read from the documents themselves, so a documented command that stops
 working fails here. Each runs in this process (``mu2e_ablate.cli.main``, as the console
@@ -20,7 +21,12 @@ from budgets import TINY
 
 from mu2e_ablate.cli import EXIT_OK, help_text, main
 
-README = Path(__file__).resolve().parents[1] / "README.md"
+ROOT = Path(__file__).resolve().parents[1]
+DOCUMENTS = [
+    ROOT / "README.md",
+    *(ROOT / "docs" / f"{page}.md" for page in ("optuna", "validation", "conventions", "scaling")),
+]
+"""The pages whose code blocks are examples a user copies."""
 PROGRAMS = (("mu2e-ablate",), ("python", "-m", "mu2e_ablate"))
 
 BUDGET = [
@@ -65,8 +71,9 @@ def _command_lines(text: str) -> list[str]:
 
 
 def readme_examples() -> list[str]:
-    """Command lines of README.md's fenced code blocks, in order."""
-    blocks = re.findall(r"^```[a-z]*\n(.*?)^```", README.read_text(), flags=re.S | re.M)
+    """Command lines of the documents' fenced code blocks, in order."""
+    text = "\n".join(page.read_text() for page in DOCUMENTS)
+    blocks = re.findall(r"^```[a-z]*\n(.*?)^```", text, flags=re.S | re.M)
     return [line for block in blocks for line in _command_lines(block)]
 
 

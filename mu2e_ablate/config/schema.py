@@ -626,13 +626,13 @@ class BpttConfig:
     halved at each plateau of the curve-spill score)."""
     mlp_learning_rate: float = 1e-3
     """The same for the MLP actor: its many weights on order-1 features take steps ~10x
-    smaller (at 3e-3 it diverged on seed 0, at 1e-3 it passed the PID)."""
+    smaller (docs/experiments.md: why this value)."""
     grad_clip: float = 1.0
     """Largest gradient norm of a step (the closed loop can ring; a clipped step stays sane)."""
     warmup: int = 15
-    """Steps over which the learning rate rises linearly to ``learning_rate`` before it decays.
-    At 5, seed 4's resonator actor rang in its first steps and never recovered; at 15 every
-    resonator seed improved on its start (curve spills: mean best 0.9048 vs 0.9022)."""
+    """Steps over which the learning rate rises linearly to ``learning_rate``: Adam's first
+    steps are ~lr per weight whatever the gradient, which can throw a PID-started loop into
+    ringing (docs/experiments.md: why this value)."""
     curve_every: int = 5
     """Steps between learning-curve points (curve spills, ``train.curve_episodes``); the
     best point on the curve spills is the actor kept (never the held-out spills)."""
@@ -762,8 +762,7 @@ class TrainConfig:
 
     timesteps: int = 550_400
     """Budget in env-steps (control steps summed over all spills); 550,400 = 1,280 spills = 20
-    PPO rollouts of 64 spills. Checked on seeds 0, 1, 4 to 1.1 M steps: the headline curve
-    dips in the first 100-330 k steps, is back by ~550 k and flat from there to 1.1 M."""
+    PPO rollouts of 64 spills (docs/experiments.md: why this budget)."""
     spills: int = 64
     """B: spills stepped together by the batched VecEnv."""
     episode_reuse: int = 1

@@ -1,9 +1,8 @@
 """B spills of the reduced model stepped by compiled code: the env's fast path.
 
-PPO and SAC step the VecEnv 8,600 times per run (550,400 env-steps over 64 spills).
-Through the torch model each step is ~60 small tensor ops for the physics, the features
-and the reward: interpreter overhead, 0.35 ms at B = 64 on an idle 2-core machine and ~2 ms
-on a loaded, slower one (17 s of a ~55 s PPO run there). ``CompiledSpills`` does the same
+Each RL run steps the VecEnv thousands of times, and through the torch model each step is
+dozens of small tensor ops whose interpreter overhead dominates (docs/performance.md has the
+figures and the command). ``CompiledSpills`` does the same
 step for all B spills in one numba call, in float64: the physics of ``ReducedSpillModel.step``, the timing of ``closed_loop.advance``,
 the features of ``features.observe``/``feature_vector`` and the rewards of
 ``rewards.reward_step``, line by line (the kernel: ``task.kernels.advance_spills``). The

@@ -5,8 +5,8 @@ observations (the chosen state features), rewards and spill rates, using the one
 definition of features (``mu2e_ablate.task.features``) and rewards (``mu2e_ablate.task.rewards``).
 
 On the reduced model it steps them in compiled float64 code (``task.compiled_spills``, the
-same physics, features and rewards; 4-7x the torch task's steps/s at B = 1-64 in
-``make bench``); any other backend (tracking) goes through the torch model. The results are
+same physics, features and rewards, faster: ``make bench``, docs/performance.md); any other
+backend (tracking) goes through the torch model. The results are
 then float64 tensors.
 """
 
@@ -128,11 +128,12 @@ class SpillTask:
                 truncated=self.step_index >= self.sim_cfg.n_steps,
             )
         result = self._torch_step(command)
-        result.reward = torch.from_numpy(
-            self._spill_reward(
-                result.reward.double().numpy(), result.delivered_rate.double().numpy()
-            )
-        ).to(result.reward.dtype)
+        if self.spill_sdf is not None:  # only then is there anything to convert
+            result.reward = torch.from_numpy(
+                self._spill_reward(
+                    result.reward.double().numpy(), result.delivered_rate.double().numpy()
+                )
+            ).to(result.reward.dtype)
         return result
 
     def step_arrays(self, commands: np.ndarray) -> tuple[np.ndarray, np.ndarray, bool]:

@@ -7,9 +7,9 @@ defaults:
   - _self_
 name: bptt
 learning_rate: 1.0e-2   # Adam on the neuralized PID: linear warm-up, then halved on each plateau
-mlp_learning_rate: 1.0e-3   # the same for the MLP actor (3e-3 diverged on seed 0)
+mlp_learning_rate: 1.0e-3   # the same for the MLP actor (docs/experiments.md)
 grad_clip: 1.0          # largest gradient norm of a step
-warmup: 15              # steps of linear warm-up (at 1e-2 with 5 of them seed 4's loop rang and stayed there)
+warmup: 15              # steps of linear warm-up (docs/experiments.md: why 15)
 curve_every: 5          # steps between curve points; the best on the curve spills is kept
 patience: 4             # curve points without a gain of min_improvement before the lr halves
 min_improvement: 2.0e-4 # [SDF]

@@ -4,7 +4,7 @@ defaults:
   - _self_
 name: sac
 learning_rate: 1.0e-4
-gamma: 0.9          # shorter horizon: the critic of a 430-step spill learns far faster (see README)
+gamma: 0.9          # shorter horizon: the critic of a 430-step spill learns far faster (docs/experiments.md)
 batch_size: 256
 buffer_size: 300000
 learning_starts: 4300
