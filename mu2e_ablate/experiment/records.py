@@ -187,7 +187,7 @@ RecordState = Literal["missing", "failed", "stale", "done"]
 """Where a run stands: no readable record; a failed one; done by other code; done."""
 
 
-def record_state(run: RunConfig) -> tuple[RecordState, dict[str, Any] | None]:
+def record_state(run: RunConfig, warn: bool = False) -> tuple[RecordState, dict[str, Any] | None]:
     """The run's state and its record (None when missing).
 
     ``stale``: a done record whose ``code_fingerprint`` is not the current code's. It counts
@@ -202,10 +202,14 @@ def record_state(run: RunConfig) -> tuple[RecordState, dict[str, Any] | None]:
         record = read_record(path)
     except RecordError as err:
         # Corrupt or from another version: the run is missing, and training it again
-        # replaces the file (atomically); say so once, in one line.
-        print(
-            f"mu2e-ablate: warning: {err}; the run counts as missing", file=sys.stderr, flush=True
-        )
+        # replaces the file (atomically). ``warn``: say so, in one line (a sweep asks once
+        # before it launches; its progress monitor asks every few seconds, silently).
+        if warn:
+            print(
+                f"mu2e-ablate: warning: {err}; the run counts as missing",
+                file=sys.stderr,
+                flush=True,
+            )
         return "missing", None
     if record["status"] != "done":
         return "failed", record
@@ -217,8 +221,9 @@ def record_state(run: RunConfig) -> tuple[RecordState, dict[str, Any] | None]:
 
 
 def done_record(run: RunConfig) -> dict[str, Any] | None:
-    """The run's record if it is done by the current code (or ``reuse_records``), else None."""
-    state, record = record_state(run)
+    """The run's record if it is done by the current code (or ``reuse_records``), else None;
+    an unreadable record is named in one warning line."""
+    state, record = record_state(run, warn=True)
     return record if state == "done" else None
 
 

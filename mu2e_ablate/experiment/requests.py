@@ -91,7 +91,7 @@ def table_request(
     """
     keyed: dict[tuple[str, ...], list[RunConfig]] = {}
     for over, run in zip(overrides, runs):
-        key = tuple(o for o in over if _key_values([o]).keys() != {"seed"})
+        key = tuple(o for o in over if o.partition("=")[0].lstrip("+~") != "seed")
         keyed.setdefault(key, []).append(run)
     values = {key: _key_values(key) for key in keyed}
     names = sorted({k for v in values.values() for k in v})

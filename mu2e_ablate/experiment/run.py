@@ -100,7 +100,7 @@ def execute(cfg: RunConfig) -> dict[str, Any]:
 
     An RL run needs its ceiling (the BPTT run of its actor): it is trained first when no
     done record of it exists (a sweep plans ceilings before the RL runs)."""
-    state, existing = record_state(cfg)
+    state, existing = record_state(cfg, warn=True)
     if state == "done" and existing is not None:
         return {**existing, "skipped": True}
     if state == "stale" and existing is not None:

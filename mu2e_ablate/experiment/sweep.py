@@ -18,6 +18,7 @@ import time
 import uuid
 from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
+from functools import cached_property
 from pathlib import Path
 
 import yaml
@@ -49,6 +50,15 @@ class SweepPlan:
     runs: list[RunConfig]
     args: list[str] = field(default_factory=list)
     """The multirun arguments handed to Hydra (sweep overrides plus hydra/ overrides)."""
+
+    @cached_property
+    def distinct(self) -> dict[str, RunConfig]:
+        """The runs by run id, in plan order (two overrides can name one run); hashed once,
+        not at every poll of the progress monitor."""
+        out: dict[str, RunConfig] = {}
+        for run in self.runs:
+            out.setdefault(run_id(run), run)
+        return out
 
 
 def with_default_seeds(args: Sequence[str]) -> list[str]:
@@ -186,12 +196,12 @@ class SweepStatus:
     missing: list[str] = field(default_factory=list)
 
 
-def status_of(plan: SweepPlan) -> SweepStatus:
+def status_of(plan: SweepPlan, warn: bool = False) -> SweepStatus:
     """Where each distinct run of the plan stands, from its record: a corrupt record, or a
     stale one (made by other code, see ``record_state``), counts as missing."""
     status = SweepStatus()
     for rid, run in distinct_runs(plan).items():
-        state, _ = record_state(run)
+        state, _ = record_state(run, warn)
         if state == "done":
             status.done.append(rid)
         elif state == "failed":
@@ -202,11 +212,8 @@ def status_of(plan: SweepPlan) -> SweepStatus:
 
 
 def distinct_runs(plan: SweepPlan) -> dict[str, RunConfig]:
-    """The plan's runs by run id, in plan order: two overrides can name one run."""
-    out: dict[str, RunConfig] = {}
-    for run in plan.runs:
-        out.setdefault(run_id(run), run)
-    return out
+    """The plan's runs by run id, in plan order (``SweepPlan.distinct``)."""
+    return plan.distinct
 
 
 def stale_lines(request: TableRequest, plan: SweepPlan) -> list[str]:
@@ -322,7 +329,7 @@ def run_sweep(
         if Path(results_dir).is_dir():  # what killed writers left: temp files, pending tables
             clean_stale_temps(Path(results_dir))
     ensure_pid_gains(plan)
-    before = status_of(plan)
+    before = status_of(plan, warn=True)  # an unreadable record is named once, here
     total = len(distinct_runs(plan))
     print(f"sweep: {total} runs, {len(before.done)} already done", flush=True)
     for line in stale_lines(request, plan):

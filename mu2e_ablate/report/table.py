@@ -257,9 +257,14 @@ def aggregate(records: Records, request: TableRequest) -> pd.DataFrame:
     present = [r for _, recs in by_row for r in recs]
     if not present:
         unreadable = f"; unreadable: {' | '.join(records.corrupt)}" if records.corrupt else ""
+        how = (
+            "rerun the same -m command"
+            if request.name == "multirun"
+            else f"run the sweep first (mu2e-ablate sweep {request.name})"
+        )
         raise RecordError(
             f"no done run records of {request.name} to aggregate ({len(records.failed)} failed"
-            f"{unreadable}): run the sweep first (mu2e-ablate sweep {request.name})"
+            f"{unreadable}): {how}"
         )
     check_one_code(request, present)
     reference = (
