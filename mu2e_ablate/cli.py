@@ -133,6 +133,12 @@ def _validate(args: list[str]) -> int:
     return validate_command(_compose(args))
 
 
+def _robustness(args: list[str]) -> int:
+    from mu2e_ablate.studies.robustness import robustness_command
+
+    return robustness_command(args)
+
+
 def _bench(args: list[str]) -> int:
     from mu2e_ablate.studies.bench import run_bench
 
@@ -170,6 +176,12 @@ COMMANDS: dict[str, Command] = {
         Command("tune-pid", "gradient-tune the PID gains through the simulator -> pid/", _tune_pid),
         Command(
             "optuna", "Optuna study: target=pid (PID gains) or target=agent (RL settings)", _optuna
+        ),
+        Command(
+            "robustness",
+            "robustness [SWEEP] [overrides]: score that sweep's done records on shifted "
+            "simulators (conf/shift/) -> tables/robustness.*, figures/robustness.png",
+            _robustness,
         ),
         Command("validate", "reduced model vs macro-particle tracking -> validation/", _validate),
         Command("bench", "performance benchmark -> bench/bench.json", _bench),

@@ -906,6 +906,44 @@ class ValidateConfig:
 
 
 @dataclass
+class RobustnessConfig:
+    """``mu2e-ablate robustness``: which shifts the done records are scored on; not part of a
+    run's identity."""
+
+    shifts: list[str] = field(
+        default_factory=lambda: [
+            "nominal",
+            "latency_plus1",
+            "latency_plus2",
+            "ripple_x1.5",
+            "mains_minus0.5pct",
+            "mains_plus0.5pct",
+            "extra_line",
+            "monitor_noise_x2",
+            "pathological",
+            "tracking",
+        ]
+    )
+    """Shifts, each a name of ``conf/shift/*.yaml`` or a ``.yaml`` path."""
+    n_jobs: int = -1
+    """Parallel scoring processes (-1: one per core), one torch thread each."""
+
+    def __post_init__(self) -> None:
+        _require(
+            len(self.shifts) >= 1 and len(set(self.shifts)) == len(self.shifts),
+            "robustness.shifts",
+            "a non-empty list of distinct shift names or .yaml paths",
+            list(self.shifts),
+        )
+        _require(
+            self.n_jobs >= 1 or self.n_jobs == -1,
+            "robustness.n_jobs",
+            "an integer >= 1, or -1 (one per core)",
+            self.n_jobs,
+        )
+
+
+@dataclass
 class RunConfig:
     """Top-level schema of ``conf/config.yaml``.
 
@@ -926,6 +964,7 @@ class RunConfig:
     pid: PidConfig = MISSING
     tune: TuneConfig = field(default_factory=TuneConfig)
     validate: ValidateConfig = field(default_factory=ValidateConfig)
+    robustness: RobustnessConfig = field(default_factory=RobustnessConfig)
     seed: int = 0
     """Setting seed of the run (fixes the ripple spectrum) and the training seed, in
     [0, ``MAX_SEED``]."""

@@ -23,7 +23,7 @@ from mu2e_ablate.agents.bptt import train_bptt
 from mu2e_ablate.agents.controller import PolicyController
 from mu2e_ablate.agents.training import curve_episodes, train_agent
 from mu2e_ablate.config.presets import load_option
-from mu2e_ablate.config.schema import BpttConfig, RunConfig
+from mu2e_ablate.config.schema import BpttConfig, RunConfig, SimConfig
 from mu2e_ablate.controllers.gains import tuned_gains, tuned_pidr
 from mu2e_ablate.controllers.linear import LinearController
 from mu2e_ablate.controllers.pid import PidController, PidGains
@@ -87,6 +87,11 @@ def ceiling_config(cfg: RunConfig) -> RunConfig:
     return replace(cfg, algo=load_option("algo", "bptt"), row=CEILING_ROW)
 
 
+def evaluation_sim(cfg: RunConfig) -> SimConfig:
+    """The simulator a run's held-out spills are scored on: its own, or ``eval.backend``'s."""
+    return cfg.sim if cfg.eval.backend == "sim" else replace(cfg.sim, backend=cfg.eval.backend)
+
+
 def _curve_csv(points: list[tuple[int, float]]) -> str:
     out = io.StringIO()
     writer = csv.writer(out)
@@ -140,7 +145,7 @@ def _train_evaluate_record(
         result.model.save(partial_model)
         partial_model.replace(directory / "model.zip")
         seeds, n = [cfg.seed], cfg.eval.episodes
-        sim = cfg.sim if cfg.eval.backend == "sim" else replace(cfg.sim, backend=cfg.eval.backend)
+        sim = evaluation_sim(cfg)
         agent = PolicyController(
             result.model.policy, cfg.state.features, resonator_bank(cfg.state, cfg.sim)
         )

@@ -469,6 +469,12 @@ def requested_table(args: Sequence[str]) -> tuple[TableRequest, str]:
     """The table that ``table``/``figures`` arguments ask for, and its results dir:
     ``[NAME] [overrides]`` (a named sweep, ``paper_table`` when no name is given) or
     ``-m overrides`` (the rows of that multirun)."""
+    request, plan = requested_plan(args)
+    return request, plan.runs[0].results_dir
+
+
+def requested_plan(args: Sequence[str]) -> tuple[TableRequest, SweepPlan]:
+    """The table ``args`` ask for (as ``requested_table``) and the plan of its runs."""
     args = list(args)
     if any(a in ("-m", "--multirun") for a in args):
         sweep = with_default_seeds([a for a in args if a not in ("-m", "--multirun")])
@@ -482,8 +488,7 @@ def requested_table(args: Sequence[str]) -> tuple[TableRequest, str]:
         sweep, reference, paper_rows = sweep_request_args(name, args)
         name = Path(name).stem
     plan = plan_sweep(with_default_seeds(sweep))
-    request = table_request(plan.overrides, plan.runs, name, reference, paper_rows)
-    return request, plan.runs[0].results_dir
+    return table_request(plan.overrides, plan.runs, name, reference, paper_rows), plan
 
 
 def named_sweep_command(name: str, extra: Sequence[str]) -> int:
@@ -526,6 +531,7 @@ __all__ = [
     "SweepOutcome",
     "merge_experiments",
     "named_sweep_command",
+    "requested_plan",
     "requested_table",
     "run_sweep",
     "SweepMonitor",

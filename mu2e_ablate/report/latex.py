@@ -26,7 +26,7 @@ def latex_escape(text: str) -> str:
     return str(text).translate(_LATEX_SPECIALS)
 
 
-def _fmt(mean: float, low: float, high: float, bold: bool) -> str:
+def ci_cell(mean: float, low: float, high: float, bold: bool) -> str:
     if not math.isfinite(mean):
         return "--"
     value = f"{mean:+.2f}"
@@ -90,11 +90,11 @@ def to_latex(frame: pd.DataFrame, features: dict[str, list[str]] | None = None) 
         dagger = r"$^\dagger$" if _significant(r) else ""
         captured = r["headroom_captured_mean"]
         cells = [
-            _fmt(r["vs_pid_mean"], r["vs_pid_ci_low"], r["vs_pid_ci_high"], bold) + dagger,
-            _fmt(r["vs_pidr_mean"], r["vs_pidr_ci_low"], r["vs_pidr_ci_high"], bold),
-            _fmt(r["vs_ceiling_mean"], r["vs_ceiling_ci_low"], r["vs_ceiling_ci_high"], bold),
+            ci_cell(r["vs_pid_mean"], r["vs_pid_ci_low"], r["vs_pid_ci_high"], bold) + dagger,
+            ci_cell(r["vs_pidr_mean"], r["vs_pidr_ci_low"], r["vs_pidr_ci_high"], bold),
+            ci_cell(r["vs_ceiling_mean"], r["vs_ceiling_ci_low"], r["vs_ceiling_ci_high"], bold),
             _captured(captured, r["headroom_ci_low"], bool(r.get("beats_ceiling", False))),
-            _fmt(r["vs_noise_mean"], r["vs_noise_ci_low"], r["vs_noise_ci_high"], bold),
+            ci_cell(r["vs_noise_mean"], r["vs_noise_ci_low"], r["vs_noise_ci_high"], bold),
             latex_escape(str(r["policy"]).upper()),
             reward,
             latex_escape(str(r["algo"]).upper()),

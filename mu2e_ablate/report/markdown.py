@@ -9,7 +9,7 @@ from typing import Any
 import pandas as pd
 
 
-def _ci(mean: float, low: float, high: float, digits: int = 2) -> str:
+def ci_text(mean: float, low: float, high: float, digits: int = 2) -> str:
     if not math.isfinite(mean):
         return "--"
     ci = f" [{low:+.{digits}f}, {high:+.{digits}f}]" if math.isfinite(low) else ""
@@ -66,12 +66,12 @@ def to_markdown(frame: pd.DataFrame, provenance: dict[str, Any]) -> str:
                 [
                     name,
                     str(int(r["n_seeds"])),
-                    _ci(r["vs_pid_mean"], r["vs_pid_ci_low"], r["vs_pid_ci_high"]),
-                    _ci(r["vs_pidr_mean"], r["vs_pidr_ci_low"], r["vs_pidr_ci_high"]),
-                    _ci(r["vs_ceiling_mean"], r["vs_ceiling_ci_low"], r["vs_ceiling_ci_high"]),
-                    _ci(r["headroom_mean"], r["headroom_ci_low"], r["headroom_ci_high"], 3),
+                    ci_text(r["vs_pid_mean"], r["vs_pid_ci_low"], r["vs_pid_ci_high"]),
+                    ci_text(r["vs_pidr_mean"], r["vs_pidr_ci_low"], r["vs_pidr_ci_high"]),
+                    ci_text(r["vs_ceiling_mean"], r["vs_ceiling_ci_low"], r["vs_ceiling_ci_high"]),
+                    ci_text(r["headroom_mean"], r["headroom_ci_low"], r["headroom_ci_high"], 3),
                     _captured(r),
-                    _ci(r["vs_noise_mean"], r["vs_noise_ci_low"], r["vs_noise_ci_high"]),
+                    ci_text(r["vs_noise_mean"], r["vs_noise_ci_low"], r["vs_noise_ci_high"]),
                     f"{r['sdf_agent_mean']:.3f}",
                     _p(r["p_vs_reference_holm"]),
                 ]

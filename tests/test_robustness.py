@@ -1,0 +1,201 @@
+"""Robustness: trained controllers scored on shifted simulators, untrained and untuned."""
+
+import json
+import shutil
+from dataclasses import asdict, replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+from budgets import TINY, cli
+
+from mu2e_ablate.config.schema import ConfigError
+from mu2e_ablate.sim import draw_disturbance, make_model
+from mu2e_ablate.sim.disturbance import substep_times_ms
+from mu2e_ablate.sim.seeding import Purpose
+from mu2e_ablate.sim.shifts import load_shift, parse_shift, shifted_disturbance, shifted_sim
+from mu2e_ablate.sim.tracking import TrackingSpillModel
+from mu2e_ablate.task.evaluate import heldout_episodes
+
+ROWS = ["-m", "experiment=headline,resonator", "seed=0,1"]
+"""The request: two rows (the neuralized PID and the resonator actor), two seeds."""
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory) -> Path:
+    """A results dir with the done records of ``ROWS`` (tiny budgets) and their ceilings."""
+    root = tmp_path_factory.mktemp("robustness")
+    proc = cli(*ROWS, f"results_dir={root}", *TINY)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    return root
+
+
+def robustness(results: Path, *args: str):
+    return cli("robustness", *ROWS, f"results_dir={results}", *TINY, *args)
+
+
+def entries(results: Path) -> dict[tuple[str, str], dict]:
+    out = {}
+    for path in (results / "robustness").glob("*/*.json"):
+        entry = json.loads(path.read_text())
+        out[(entry["shift"], entry["record"]["run_id"])] = entry
+    return out
+
+
+def records(results: Path) -> dict[str, dict]:
+    out = {}
+    for path in (results / "runs").glob("*/record.json"):
+        record = json.loads(path.read_text())
+        out[record["run_id"]] = record
+    return out
+
+
+def test_the_nominal_shift_reproduces_the_records_sdfs_and_a_rerun_scores_nothing_twice(trained):
+    results = trained
+    gains_before = {p.name: p.read_bytes() for p in (results / "pid").iterdir()}
+    proc = robustness(results, "robustness.shifts=[nominal,latency_plus1,tracking]")
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert "4 records x 3 shifts, 0 scored before, 12 to score" in proc.stdout
+    scored = entries(results)
+    assert len(scored) == 12
+    by_id = records(results)
+    for (shift, rid), entry in scored.items():
+        record = by_id[rid]
+        assert entry["pid_gains"] == record["pid_gains"]  # the record's own PID, never retuned
+        if shift == "nominal":
+            for name in ("agent", "pid", "pidr", "noise", "ceiling"):
+                assert entry[f"sdf_{name}"] == record[f"sdf_{name}"], (rid, name)
+        else:  # a slower loop or another backend moves every controller's SDF
+            assert entry["sdf_pid"] != record["sdf_pid"]
+        if shift == "tracking":
+            assert entry["evaluated_sim"]["backend"] == "tracking"
+            assert entry["episodes"] == 2
+    # Nothing was tuned on a shifted simulator: the gains files are the nominal ones, unchanged.
+    assert {p.name: p.read_bytes() for p in (results / "pid").iterdir()} == gains_before
+
+    table = (results / "tables" / "robustness.csv").read_text().splitlines()
+    assert len(table) == 1 + (2 + 2) * 3  # (2 rows + PID+R + unregulated) x 3 shifts
+    assert (results / "figures" / "robustness.png").stat().st_size > 10_000
+    md = (results / "tables" / "robustness.md").read_text()
+    assert "| row | nominal | latency_plus1 | tracking |" in md
+
+    stamps = {p: p.stat().st_mtime_ns for p in (results / "robustness").glob("*/*.json")}
+    again = robustness(
+        results, "robustness.shifts=[nominal,latency_plus1,tracking]", "robustness.n_jobs=1"
+    )
+    assert again.returncode == 0, again.stderr[-2000:]
+    assert "12 scored before, 0 to score" in again.stdout
+    assert {p: p.stat().st_mtime_ns for p in stamps} == stamps
+    victim = next(iter(stamps))
+    victim.unlink()
+    third = robustness(
+        results, "robustness.shifts=[nominal,latency_plus1,tracking]", "robustness.n_jobs=1"
+    )
+    assert "11 scored before, 1 to score" in third.stdout
+    assert victim.is_file()
+
+
+def test_a_frequency_shift_moves_the_ripple_lines_and_nothing_else(sim_cfg):
+    shift = load_shift("mains_plus0.5pct")
+    shifted = shifted_sim(sim_cfg, shift)
+    changed = {k for k, v in asdict(shifted).items() if asdict(sim_cfg)[k] != v}
+    assert changed == {"ripple_hz"}
+    assert shifted.ripple_hz == pytest.approx([f * 1.005 for f in sim_cfg.ripple_hz])
+    episodes = heldout_episodes([3], 2)
+    nominal, moved = (
+        draw_disturbance(sim_cfg, episodes),
+        shifted_disturbance(shifted, shift, episodes),
+    )
+    assert bool((nominal.monitor_noise == moved.monitor_noise).all())
+    assert not bool((nominal.tune == moved.tune).all())
+    # Without ripple the two simulators draw the very same spill: only the lines moved.
+    quiet = {"ripple_tune": [0.0] * len(sim_cfg.ripple_hz)}
+    assert bool(
+        (
+            draw_disturbance(replace(sim_cfg, **quiet), episodes).tune
+            == draw_disturbance(replace(shifted, **quiet), episodes).tune
+        ).all()
+    )
+
+
+def test_an_extra_line_adds_one_sinusoid_at_its_frequency_and_keeps_every_other_draw(sim_cfg):
+    shift = load_shift("extra_line")
+    sim = shifted_sim(sim_cfg, shift)
+    episodes = heldout_episodes([0, 1], 2)
+    base = draw_disturbance(sim_cfg, episodes)
+    extra = shifted_disturbance(sim, shift, episodes)
+    assert bool((base.monitor_noise == extra.monitor_noise).all())
+    added = (extra.tune - base.tune).double().numpy()
+    t_s = substep_times_ms(sim) * 1e-3
+    for row in added:  # least squares on sin/cos at 90 Hz explains all of it
+        basis = np.stack([np.sin(2 * np.pi * 90.0 * t_s), np.cos(2 * np.pi * 90.0 * t_s)], 1)
+        coef, *_ = np.linalg.lstsq(basis, row, rcond=None)
+        assert np.hypot(*coef) > 1e-5
+        assert np.abs(row - basis @ coef).max() < 1e-3 * np.abs(row).max()
+
+
+def test_the_tracking_shift_runs_the_tracking_backend(sim_cfg):
+    shift = load_shift("tracking")
+    sim = shifted_sim(sim_cfg, shift)
+    assert sim.backend == "tracking" and sim.tracking_particles == 4000
+    assert isinstance(make_model(sim), TrackingSpillModel)
+    assert shift.episodes == 2
+
+
+@pytest.mark.parametrize(
+    ("text", "message"),
+    [
+        ("add: {latency_steps: -2}", "sim.latency_steps=-1 is invalid: accepted an integer >= 0"),
+        ("extra_lines: [{hz: 5000.0, tune: 1.0e-5}]", "below the control loop's Nyquist frequency"),
+        ("scale: {ripple_hz: 9.0}", "below the control loop's Nyquist frequency"),
+        ("set: {latency: 3}", "sim key 'latency' is unknown"),
+        ("scale: {backend: 2}", "sim.backend is not numeric"),
+        ("tilt: {ripple_hz: 1.0}", "unknown operations ['tilt']"),
+        ("episodes: 0", "episodes=0 is invalid: accepted an integer >= 1"),
+    ],
+)
+def test_a_shift_that_makes_the_simulator_invalid_is_refused_naming_the_key(sim_cfg, text, message):
+    import yaml
+
+    with pytest.raises(ConfigError) as err:
+        shifted_sim(sim_cfg, parse_shift("mine", yaml.safe_load(text)))
+    assert "shift mine" in str(err.value) and message in str(err.value)
+
+
+def test_bad_input_is_one_line_exit_2_and_writes_nothing(trained, tmp_path):
+    results = tmp_path / "copy"
+    shutil.copytree(
+        trained, results, ignore=shutil.ignore_patterns("robustness", "tables", "figures")
+    )
+    bad_shift = tmp_path / "backwards.yaml"
+    bad_shift.write_text("add: {latency_steps: -5}\n")
+    rid = next(r for r, record in records(results).items() if record["algo"] == "ppo")
+    cases = [
+        (["robustness.shifts=[nope]"], "shift 'nope' is unknown: accepted ["),
+        ([f"robustness.shifts=[{bad_shift}]"], "shift backwards: sim.latency_steps=-4 is invalid"),
+    ]
+    for extra, message in cases:
+        proc = robustness(results, *extra)
+        assert proc.returncode == 2, proc.stderr
+        assert proc.stderr.strip().splitlines() == [proc.stderr.strip()]
+        assert message in proc.stderr
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    proc = robustness(empty)
+    assert proc.returncode == 2 and "no run records under" in proc.stderr
+    (results / "runs" / rid / "model.zip").unlink()
+    proc = robustness(results)
+    assert proc.returncode == 2 and f"run {rid}'s model file" in proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1
+    assert not (results / "robustness").exists() and not (results / "tables").exists()
+    assert sorted(p.name for p in empty.iterdir()) == []
+
+
+def test_shift_files_are_listed_and_read_from_a_path(tmp_path, sim_cfg):
+    mine = tmp_path / "hot_mains.yaml"
+    mine.write_text("description: a stronger 60 Hz line\nscale: {ripple_tune: 2.0}\n")
+    shift = load_shift(str(mine))
+    assert shift.name == "hot_mains"
+    assert shifted_sim(sim_cfg, shift).ripple_tune == [2 * a for a in sim_cfg.ripple_tune]
+    assert shift.key != load_shift("ripple_x1.5").key
+    assert Purpose.EVAL in {e.purpose for e in heldout_episodes([0], 1)}
