@@ -10,7 +10,8 @@ test suite checks observations, rewards and rates against the torch task in floa
 1e-10, the resonators' gain of ~200 on rounding); with ``sim.dtype=float32`` the two
 differ in the 6th-7th digit, the torch side's rounding (as for ``task.linear_loop``).
 
-The model's constants and the feature layout are shared with the compiled linear loop.
+The kernel's inputs (the model's constants, the feature layout, the disturbance, the reward)
+are built by ``task.kernel_inputs``, as for the compiled linear loop.
 """
 
 from __future__ import annotations
@@ -20,133 +21,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from mu2e_ablate.config.schema import EmaReward, RewardConfig, SumReward
+from mu2e_ablate.config.schema import RewardConfig
 from mu2e_ablate.sim import Disturbance, ReducedSpillModel
 from mu2e_ablate.task import features as feat
-from mu2e_ablate.task.kernels import (
-    CODES,
-    MEMORY_COLUMNS,
-    TAP_NOW,
-    TAP_PREV,
-    advance_spills,
-    fill_observation,
-)
-
-
-@dataclass(frozen=True)
-class FeatureColumns:
-    """The kernels' description of ``feature_vector(state, feature_names)``, column by
-    column, and the resonators behind its taps (float64 numpy arrays and floats)."""
-
-    codes: np.ndarray
-    """Column code (``kernels.CODES``, ``TAP_NOW``, ``TAP_PREV``), shape (n_columns,)."""
-    index: np.ndarray
-    """Resonator of a tap column (0 elsewhere), shape (n_columns,)."""
-    divisor: np.ndarray
-    """Scale each raw value is divided by, shape (n_columns,)."""
-    feedback: np.ndarray
-    """2 rho cos(2 pi f dt) per resonator, shape (K,) (K = 0 without resonators)."""
-    pole_squared: float
-    """rho^2 of the resonators (0 without them)."""
-
-    @property
-    def n_columns(self) -> int:
-        return int(self.codes.shape[0])
-
-    @classmethod
-    def of(
-        cls, feature_names: Sequence[str], resonators: feat.ResonatorBank | None
-    ) -> FeatureColumns:
-        codes: list[int] = []
-        index: list[int] = []
-        divisor: list[float] = []
-        for name in feature_names:
-            if name == feat.RESONATOR_TOKEN:
-                if resonators is None:
-                    raise ValueError("feature 'Res' needs a ResonatorBank")
-                for k, div in enumerate(resonators.divisors()):
-                    codes += [TAP_NOW, TAP_PREV]
-                    index += [k, k]
-                    divisor += [div, div]
-            elif name in CODES:
-                codes.append(CODES[name])
-                index.append(0)
-                divisor.append(feat.FEATURE_SCALES[name])
-            else:
-                # Also a feature the torch loop knows but the kernels do not: never skip a column.
-                raise KeyError(
-                    f"unknown state feature {name!r}: accepted {list(CODES) + [feat.RESONATOR_TOKEN]}"
-                )
-        return cls(
-            np.array(codes, np.int64),
-            np.array(index, np.int64),
-            np.array(divisor, np.float64),
-            np.array(resonators.feedback() if resonators else [], np.float64),
-            resonators.pole * resonators.pole if resonators else 0.0,
-        )
-
-
-@dataclass(frozen=True)
-class ModelConstants:
-    """What the kernels need of a ``ReducedSpillModel``, as float64 numpy arrays and floats."""
-
-    screen_decay: np.ndarray
-    """exp(-t_j / tau) at the end of each sub-step j, shape (substeps,)."""
-    transit: np.ndarray
-    """Transit weights, shape (substeps, K lags)."""
-    nominal_bin: float
-    """Extracted fraction per bin of the nominal spill."""
-    half_c2: float
-    """c^2 / 2 of the triangle, E_in = exp(-c^2 delta^2 / 2)."""
-    actuator_gain: float
-    """Tune per unit screened command [unit tune]."""
-    latency: int
-    """Control steps between a command and its application."""
-    fill_bins: int
-    """Bins of transit fill-up (error 0, not scored)."""
-
-    @classmethod
-    def of(cls, model: ReducedSpillModel) -> ModelConstants:
-        if type(model) is not ReducedSpillModel:
-            # A subclass may change ``step``; the kernels know only this one model.
-            raise TypeError(
-                f"the compiled kernels run the reduced model only, not {type(model).__name__}"
-            )
-        cfg = model.cfg
-        return cls(
-            model.screen_decay.double().cpu().numpy(),
-            model.transit_weights.double().cpu().numpy(),
-            float(model.nominal_bin),
-            float(model.half_c2),
-            float(cfg.actuator_gain),
-            int(cfg.latency_steps),
-            int(cfg.fill_bins),
-        )
-
-
-@dataclass(frozen=True)
-class SpillInputs:
-    """One batch's disturbance as the kernels read it (float64, C-contiguous)."""
-
-    uncontrolled: np.ndarray
-    """Ramp plus ripple tune at every sub-step sample, shape (B, n_steps * substeps + 1)."""
-    monitor_noise: np.ndarray
-    """Monitor noise per step, shape (B, n_steps) [nominal rate]."""
-
-    @classmethod
-    def of(cls, model: ReducedSpillModel, disturbance: Disturbance) -> SpillInputs:
-        cfg = model.cfg
-        # The torch model's own sum, in its dtype, so both start from the same numbers.
-        uncontrolled = model.initial_state(disturbance).uncontrolled_tune.double().cpu().numpy()
-        noise = disturbance.monitor_noise.to(model.dtype).double().cpu().numpy()
-        # The kernels do not check bounds: a batch drawn for another spill length must not reach them.
-        expected = (cfg.n_steps, cfg.n_steps * cfg.substeps + 1)
-        if (noise.shape[1], uncontrolled.shape[1]) != expected:
-            raise ValueError(
-                f"disturbance of {noise.shape[1]} steps and {uncontrolled.shape[1]} tune samples: "
-                f"the model expects {expected[0]} and {expected[1]}"
-            )
-        return cls(np.ascontiguousarray(uncontrolled), np.ascontiguousarray(noise))
+from mu2e_ablate.task.kernel_inputs import FeatureColumns, ModelConstants, SpillInputs, StepReward
+from mu2e_ablate.task.kernels import MEMORY_COLUMNS, advance_spills, fill_observation
 
 
 @dataclass
@@ -174,14 +53,7 @@ class CompiledSpills:
         self.model = model
         self.constants = ModelConstants.of(model)
         self.columns = FeatureColumns.of(feature_names, resonators)
-        if isinstance(reward, EmaReward):
-            self.ema_alpha = float(reward.alpha)
-        elif isinstance(reward, SumReward):
-            self.ema_alpha = -1.0
-        else:
-            raise TypeError(
-                f"unknown reward schema {type(reward).__name__}: accepted EmaReward, SumReward"
-            )
+        self.step_reward = StepReward.of(reward)
         self.step_index = 0
         self._inputs: SpillInputs | None = None
 
@@ -255,7 +127,8 @@ class CompiledSpills:
             self.columns.feedback,
             self.columns.pole_squared,
             self.accumulator,
-            self.ema_alpha,
+            self.step_reward.kind,
+            self.step_reward.ema_alpha,
             delivered,
             observed,
             reward,

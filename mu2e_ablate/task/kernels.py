@@ -1,12 +1,24 @@
 """The numba kernels of the reduced model's closed loop: one control step of B spills
 (``advance_spills``, the env's step, driven by ``task.compiled_spills``), the features it
-observes (``fill_observation``, ``column_value``) and the whole loop under a linear actor
-with its exact gradient (``linear_closed_loop``, driven by ``task.linear_loop``).
+observes (``fill_observation``) and the whole loop under a linear actor with its exact
+gradient (``linear_closed_loop``, driven by ``task.linear_loop``).
+
+The step is written once, in small helpers both kernels call: the actuator
+(``delay_command``, ``screen``), one integration sub-step (``integrate_substep``), the
+transit and the monitor (``spread_flux``, ``deliver_bin``), the features
+(``observe_rate``, ``scaled_columns``). They are the value arithmetic of
+``ReducedSpillModel.step``, ``features.observe`` / ``feature_vector`` and
+``rewards.reward_step``, operation for operation, so both kernels equal the torch model to
+float64 rounding (``tests/test_compiled_spills.py``, ``tests/test_gradient.py``). The
+linear loop's forward-mode derivatives stay in ``linear_closed_loop``: next to each helper
+call it carries the tangents of the same quantities (the screening and the queues, which are
+linear, through the same helpers). The helpers are ``inline="always"``: numba inlines
+them into each kernel before compiling, so the kernels' loops run as if written out.
 
 They are in one file because numba's on-disk cache (``cache=True``) is invalidated only
 when the file of the cached function changes, not the files of the functions it calls:
-with ``column_value`` in another file, an edit of it would leave the other kernel running
-its old compiled copy.
+with a helper in another file, an edit of it would leave the kernels running their old
+compiled copies.
 """
 
 from __future__ import annotations
@@ -15,46 +27,160 @@ import numba
 import numpy as np
 
 # Column codes of the kernels: the features of ``features.raw_feature`` and the two taps.
-CODES = {"P": 0, "I": 1, "D": 2, "Act": 3, "CD": 4, "Over1": 5}
+FEATURE_P, FEATURE_I, FEATURE_D, FEATURE_ACT, FEATURE_CD, FEATURE_OVER1 = range(6)
+CODES = {
+    "P": FEATURE_P,
+    "I": FEATURE_I,
+    "D": FEATURE_D,
+    "Act": FEATURE_ACT,
+    "CD": FEATURE_CD,
+    "Over1": FEATURE_OVER1,
+}
+"""Code of each (B,)-valued feature of ``features.FEATURE_SCALES``."""
 TAP_NOW, TAP_PREV = 6, 7
+"""Codes of a resonator's taps r_t(f) and r_{t-1}(f)."""
 
-# Columns of ``CompiledSpills.memory``: the running quantities behind the features.
+# Per-step rewards of ``rewards.reward_step`` (the SDF reward is ``SpillTask``'s own).
+REWARD_EMA, REWARD_SUM = 0, 1
+
+# Columns of a spill's feature memory (a row of ``CompiledSpills.memory``; the linear loop's
+# spill in hand): the running quantities behind the features.
 _ERROR, _ERROR_SUM, _PREV_ERROR, _RATE, _PREV_RATE, _PREV_ACTION, _OVER_ONE = range(7)
 MEMORY_COLUMNS = 7
 
 
-@numba.njit(cache=True, nogil=True)
-def column_value(
-    code: int,
-    k: int,
-    error: float,
-    error_sum: float,
-    prev_error: float,
-    prev_action: float,
-    rate: float,
-    prev_rate: float,
-    over_one: float,
-    counted: int,
+# --- The actuator -------------------------------------------------------------------------
+
+
+@numba.njit(inline="always")
+def shift_in(queue: np.ndarray, item: float | np.ndarray) -> None:
+    """Drop ``queue[0]``, move the rest one place forward and put ``item`` last (rows of a
+    2D queue); ``queue`` must not be empty."""
+    n = queue.shape[0]
+    for q in range(n - 1):
+        queue[q] = queue[q + 1]
+    queue[n - 1] = item
+
+
+@numba.njit(inline="always")
+def delay_command(pending: np.ndarray, action: float) -> float:
+    """The command applied this step: the oldest of ``pending`` (the latency queue, oldest
+    first, updated in place), or ``action`` itself without latency."""
+    if pending.shape[0] == 0:
+        return action
+    applied = pending[0]
+    shift_in(pending, action)
+    return applied
+
+
+@numba.njit(inline="always")
+def screen(applied: float, start: float, decay: float) -> float:
+    """The screening low-pass's output ``decay = exp(-s / tau)`` into a step that began at
+    ``start`` under the constant input ``applied`` (linear: also its tangent's map)."""
+    return applied + (start - applied) * decay
+
+
+# --- One integration sub-step, the transit and the monitor --------------------------------
+
+
+@numba.njit(inline="always")
+def integrate_substep(
+    uncontrolled_tune: float, command: float, actuator_gain: float, half_c2: float, running: float
+) -> tuple[float, float, float, bool]:
+    """The tune under the screened ``command``, the triangle's extracted fraction E_in
+    there and the running maximum after it: (tune, E_in, new running, whether E_in is the
+    new maximum)."""
+    tune = uncontrolled_tune + actuator_gain * command
+    extracted_in = np.exp(-half_c2 * tune * tune)
+    new_max = extracted_in >= running
+    return tune, extracted_in, extracted_in if new_max else running, new_max
+
+
+@numba.njit(inline="always")
+def spread_flux(arrivals: np.ndarray, transit: np.ndarray, j: int, flux: float) -> None:
+    """Add the flux of sub-step ``j`` to the bins it will reach (``arrivals`` (K,))."""
+    for k in range(arrivals.shape[0]):
+        arrivals[k] += flux * transit[j, k]
+
+
+@numba.njit(inline="always")
+def deliver_bin(arrivals: np.ndarray, nominal_bin: float) -> float:
+    """The current bin's delivered rate [nominal rate]; the transit queue moves one bin on."""
+    rate = arrivals[0] / nominal_bin
+    shift_in(arrivals, 0.0)
+    return rate
+
+
+# --- The features -------------------------------------------------------------------------
+
+
+@numba.njit(inline="always")
+def observe_rate(
+    memory: np.ndarray,
     res: np.ndarray,
     prev_res: np.ndarray,
+    observed: float,
+    live: bool,
+    feedback: np.ndarray,
+    pole_squared: float,
 ) -> float:
-    """Unscaled feature of column code ``code`` (resonator ``k`` for a tap), as
-    ``features.raw_feature`` / ``resonator_taps``."""
-    if code == 0:
-        return error
-    if code == 1:
-        return error_sum
-    if code == 2:
-        return error - prev_error
-    if code == 3:
-        return prev_action
-    if code == 4:
-        return rate - prev_rate
-    if code == 5:
-        return over_one / max(counted, 1)
+    """``features.observe`` of one spill's x_t: updates its memory row and resonators
+    (K,) in place and returns the error (0, as the rate, during fill-up)."""
+    error = observed - 1.0 if live else 0.0
+    if live and observed >= 1.0:
+        memory[_OVER_ONE] += 1.0
+    for r in range(res.shape[0]):
+        following = feedback[r] * res[r] - pole_squared * prev_res[r] + error
+        prev_res[r] = res[r]
+        res[r] = following
+    memory[_PREV_ERROR] = memory[_ERROR]
+    memory[_PREV_RATE] = memory[_RATE]
+    memory[_ERROR] = error
+    memory[_RATE] = observed if live else 0.0
+    memory[_ERROR_SUM] += error
+    return error
+
+
+@numba.njit(inline="always")
+def column_value(
+    code: int, k: int, memory: np.ndarray, counted: int, res: np.ndarray, prev_res: np.ndarray
+) -> float:
+    """Unscaled feature of column code ``code`` (resonator ``k`` for a tap) of one spill,
+    as ``features.raw_feature`` / ``resonator_taps``."""
+    if code == FEATURE_P:
+        return memory[_ERROR]
+    if code == FEATURE_I:
+        return memory[_ERROR_SUM]
+    if code == FEATURE_D:
+        return memory[_ERROR] - memory[_PREV_ERROR]
+    if code == FEATURE_ACT:
+        return memory[_PREV_ACTION]
+    if code == FEATURE_CD:
+        return memory[_RATE] - memory[_PREV_RATE]
+    if code == FEATURE_OVER1:
+        return memory[_OVER_ONE] / max(counted, 1)
     if code == TAP_NOW:
         return res[k]
     return prev_res[k]
+
+
+@numba.njit(inline="always")
+def scaled_columns(
+    codes: np.ndarray,
+    index: np.ndarray,
+    divisor: np.ndarray,
+    memory: np.ndarray,
+    counted: int,
+    res: np.ndarray,
+    prev_res: np.ndarray,
+    out: np.ndarray,
+) -> None:
+    """One spill's scaled features, column by column, into ``out`` (n_columns,)."""
+    for i in range(codes.shape[0]):
+        out[i] = column_value(codes[i], index[i], memory, counted, res, prev_res) / divisor[i]
+
+
+# --- The kernels --------------------------------------------------------------------------
 
 
 @numba.njit(cache=True, nogil=True)
@@ -70,23 +196,9 @@ def fill_observation(
 ) -> None:
     """The scaled features of every spill into ``observation`` (B, n_columns)."""
     for b in range(memory.shape[0]):
-        m = memory[b]
-        for i in range(codes.shape[0]):
-            value = column_value(
-                codes[i],
-                index[i],
-                m[_ERROR],
-                m[_ERROR_SUM],
-                m[_PREV_ERROR],
-                m[_PREV_ACTION],
-                m[_RATE],
-                m[_PREV_RATE],
-                m[_OVER_ONE],
-                counted,
-                res[b],
-                prev_res[b],
-            )
-            observation[b, i] = value / divisor[i]
+        scaled_columns(
+            codes, index, divisor, memory[b], counted, res[b], prev_res[b], observation[b]
+        )
 
 
 @numba.njit(cache=True, nogil=True)
@@ -111,73 +223,75 @@ def advance_spills(
     feedback: np.ndarray,
     pole_squared: float,
     accumulator: np.ndarray,
+    reward_kind: int,
     ema_alpha: float,
     delivered: np.ndarray,
     observed: np.ndarray,
     reward: np.ndarray,
 ) -> None:
     """Control step ``t`` of B spills under the clipped commands ``command`` (B,): updates
-    the state arrays in place and writes x_t (delivered, observed) and the reward.
-    ``ema_alpha < 0`` selects the running-sum reward."""
+    the state arrays in place and writes x_t (delivered, observed) and the reward of
+    ``reward_kind`` (``REWARD_EMA`` with weight ``ema_alpha``, or ``REWARD_SUM``)."""
     substeps = screen_decay.shape[0]
-    n_lags = transit.shape[1]
-    latency = pending.shape[1]
     live = t >= fill_bins
     base = t * substeps + 1
     for b in range(command.shape[0]):
+        # The transit row is held as a view across the sub-steps, the memory row is indexed:
+        # a view of it held as long slowed this loop (``make bench``, task_env_steps_per_s).
+        in_transit = arrivals[b]
         # 2. The actuator: latency queue, then the screening low-pass within the step.
         action = command[b]
         memory[b, _PREV_ACTION] = action
-        if latency == 0:
-            applied = action
-        else:
-            applied = pending[b, 0]
-            for q in range(latency - 1):
-                pending[b, q] = pending[b, q + 1]
-            pending[b, latency - 1] = action
+        applied = delay_command(pending[b], action)
         # 3. The sub-steps: tune, triangle, running maximum, flux into transit.
         start = screened[b]
         running = extracted[b]
         for j in range(substeps):
-            now = applied + (start - applied) * screen_decay[j]
-            tune = uncontrolled[b, base + j] + actuator_gain * now
-            extracted_in = np.exp(-half_c2 * tune * tune)
-            before = running
-            if extracted_in >= running:
-                running = extracted_in
-            flux = running - before
-            for k in range(n_lags):
-                arrivals[b, k] += flux * transit[j, k]
-        screened[b] = applied + (start - applied) * screen_decay[substeps - 1]
+            now = screen(applied, start, screen_decay[j])
+            _, _, after, _ = integrate_substep(
+                uncontrolled[b, base + j], now, actuator_gain, half_c2, running
+            )
+            spread_flux(in_transit, transit, j, after - running)
+            running = after
+        screened[b] = screen(applied, start, screen_decay[substeps - 1])
         extracted[b] = running
         # 4. The monitor: deliver the current bin, shift the transit queue.
-        rate = arrivals[b, 0] / nominal_bin
-        for k in range(n_lags - 1):
-            arrivals[b, k] = arrivals[b, k + 1]
-        arrivals[b, n_lags - 1] = 0.0
+        rate = deliver_bin(in_transit, nominal_bin)
         seen = rate + monitor_noise[b, t]
         delivered[b] = rate
         observed[b] = seen
         # 5. The features observe x_t (error and rate are 0 during fill-up).
-        error = seen - 1.0 if live else 0.0
-        if live and seen >= 1.0:
-            memory[b, _OVER_ONE] += 1.0
-        for r in range(res.shape[1]):
-            following = feedback[r] * res[b, r] - pole_squared * prev_res[b, r] + error
-            prev_res[b, r] = res[b, r]
-            res[b, r] = following
-        memory[b, _PREV_ERROR] = memory[b, _ERROR]
-        memory[b, _PREV_RATE] = memory[b, _RATE]
-        memory[b, _ERROR] = error
-        memory[b, _RATE] = seen if live else 0.0
-        memory[b, _ERROR_SUM] += error
+        error = observe_rate(memory[b], res[b], prev_res[b], seen, live, feedback, pole_squared)
         # 6. The reward: -EMA of |e| or minus the running sum of |e|.
         magnitude = abs(error)
-        if ema_alpha >= 0.0:
+        if reward_kind == REWARD_EMA:
             accumulator[b] = ema_alpha * magnitude + (1.0 - ema_alpha) * accumulator[b]
         else:
             accumulator[b] += magnitude
         reward[b] = -accumulator[b]
+
+
+@numba.njit(inline="always")
+def column_tangent(
+    code: int, k: int, d_memory: np.ndarray, d_res: np.ndarray, d_prev_res: np.ndarray, p: int
+) -> float:
+    """d ``column_value`` / d parameter ``p`` from the tangents of the memory (MEMORY_COLUMNS,
+    n_par) and the resonators (K, n_par); the Over1 share has none."""
+    if code == FEATURE_P:
+        return d_memory[_ERROR, p]
+    if code == FEATURE_I:
+        return d_memory[_ERROR_SUM, p]
+    if code == FEATURE_D:
+        return d_memory[_ERROR, p] - d_memory[_PREV_ERROR, p]
+    if code == FEATURE_ACT:
+        return d_memory[_PREV_ACTION, p]
+    if code == FEATURE_CD:
+        return d_memory[_RATE, p] - d_memory[_PREV_RATE, p]
+    if code == FEATURE_OVER1:
+        return 0.0
+    if code == TAP_NOW:
+        return d_res[k, p]
+    return d_prev_res[k, p]
 
 
 @numba.njit(cache=True, nogil=True)  # nogil: threads of the caller (a heartbeat) run meanwhile
@@ -211,91 +325,54 @@ def linear_closed_loop(
     n_par = n_cols + 1 if with_gradient else 0
     sdf = np.empty(n_spills)
     gradient = np.zeros((n_spills, n_par))
+    # One spill's state, laid out as a spill of ``advance_spills``.
+    memory = np.empty(MEMORY_COLUMNS)
+    pending = np.empty(latency)
+    arrivals = np.empty(n_lags)
+    res = np.empty(n_res)
+    prev_res = np.empty(n_res)
+    column = np.empty(n_cols)
     # Tangents: d(quantity) / d(w_0 .. w_{n-1}, b), one row per quantity.
+    d_memory = np.empty((MEMORY_COLUMNS, n_par))
     d_extracted = np.empty(n_par)
     d_screened = np.empty(n_par)
-    d_pending = np.empty((max(latency, 1), n_par))
+    d_pending = np.empty((latency, n_par))
     d_arrivals = np.empty((n_lags, n_par))
-    d_error = np.empty(n_par)
-    d_error_sum = np.empty(n_par)
-    d_prev_error = np.empty(n_par)
-    d_rate = np.empty(n_par)
-    d_prev_rate = np.empty(n_par)
-    d_prev_action = np.empty(n_par)
     d_res = np.empty((n_res, n_par))
     d_prev_res = np.empty((n_res, n_par))
     d_sum1 = np.empty(n_par)
     d_sum2 = np.empty(n_par)
     d_applied = np.empty(n_par)
     d_running = np.empty(n_par)
-    d_before = np.empty(n_par)
     d_column = np.empty((n_cols, n_par))
     d_action = np.empty(n_par)
     d_new = np.empty(n_par)
-    column = np.empty(n_cols)
-    pending = np.empty(max(latency, 1))
-    arrivals = np.empty(n_lags)
-    res = np.empty(n_res)
-    prev_res = np.empty(n_res)
-    new_res = np.empty(n_res)
     for b in range(n_spills):
         u0 = uncontrolled[b, 0]
         extracted = np.exp(-half_c2 * u0 * u0)
         screened = 0.0
+        memory[:] = 0.0
         pending[:] = 0.0
         arrivals[:] = 0.0
-        error = error_sum = prev_error = rate = prev_rate = prev_action = 0.0
-        over_one = 0.0
-        counted = 0
         res[:] = 0.0
         prev_res[:] = 0.0
+        counted = 0
         sum1 = sum2 = 0.0
-        for arr in (d_extracted, d_screened, d_error, d_error_sum, d_prev_error, d_rate):
+        for arr in (d_extracted, d_screened, d_sum1, d_sum2):
             arr[:] = 0.0
-        for arr in (d_prev_rate, d_prev_action, d_sum1, d_sum2):
-            arr[:] = 0.0
+        d_memory[:] = 0.0
         d_pending[:] = 0.0
         d_arrivals[:] = 0.0
         d_res[:] = 0.0
         d_prev_res[:] = 0.0
         for t in range(n_steps):
             # 1. The controller: a_t = clip(w . f + b) on the features up to x_{t-1}.
+            scaled_columns(codes, index, divisor, memory, counted, res, prev_res, column)
             action = bias
             for i in range(n_cols):
-                code = codes[i]
-                value = column_value(
-                    code,
-                    index[i],
-                    error,
-                    error_sum,
-                    prev_error,
-                    prev_action,
-                    rate,
-                    prev_rate,
-                    over_one,
-                    counted,
-                    res,
-                    prev_res,
-                )
-                column[i] = value / divisor[i]
                 action += weights[i] * column[i]
                 for p in range(n_par):
-                    if code == 0:
-                        dv = d_error[p]
-                    elif code == 1:
-                        dv = d_error_sum[p]
-                    elif code == 2:
-                        dv = d_error[p] - d_prev_error[p]
-                    elif code == 3:
-                        dv = d_prev_action[p]
-                    elif code == 4:
-                        dv = d_rate[p] - d_prev_rate[p]
-                    elif code == 5:
-                        dv = 0.0
-                    elif code == TAP_NOW:
-                        dv = d_res[index[i], p]
-                    else:
-                        dv = d_prev_res[index[i], p]
+                    dv = column_tangent(codes[i], index[i], d_memory, d_res, d_prev_res, p)
                     d_column[i, p] = dv / divisor[i]
             inside = -1.0 <= action <= 1.0
             action = min(max(action, -1.0), 1.0)
@@ -306,62 +383,49 @@ def linear_closed_loop(
                     for i in range(n_cols):
                         da += weights[i] * d_column[i, p]
                 d_action[p] = da
-            prev_action = action
-            d_prev_action[:] = d_action
+            memory[_PREV_ACTION] = action
+            d_memory[_PREV_ACTION] = d_action
             # 2. The actuator: latency queue, then the screening low-pass within the step.
+            applied = delay_command(pending, action)
             if latency == 0:
-                applied = action
                 d_applied[:] = d_action
             else:
-                applied = pending[0]
                 d_applied[:] = d_pending[0]
-                for q in range(latency - 1):
-                    pending[q] = pending[q + 1]
-                    d_pending[q] = d_pending[q + 1]
-                pending[latency - 1] = action
-                d_pending[latency - 1] = d_action
+                shift_in(d_pending, d_action)
             # 3. The sub-steps: tune, triangle, running maximum, flux into transit.
             running = extracted
             d_running[:] = d_extracted
             base = t * substeps + 1
             for j in range(substeps):
                 decay = screen_decay[j]
-                now = applied + (screened - applied) * decay
-                tune = uncontrolled[b, base + j] + actuator_gain * now
-                extracted_in = np.exp(-half_c2 * tune * tune)
-                before = running
-                d_before[:] = d_running
+                now = screen(applied, screened, decay)
+                tune, extracted_in, after, new_max = integrate_substep(
+                    uncontrolled[b, base + j], now, actuator_gain, half_c2, running
+                )
+                spread_flux(arrivals, transit, j, after - running)
+                running = after
+                # dE_in = -c^2 tune E_in d tune; the maximum follows E_in when it is E_in.
                 slope = -2.0 * half_c2 * tune * extracted_in * actuator_gain
-                new_max = extracted_in >= running
-                if new_max:
-                    running = extracted_in
-                flux = running - before
-                for k in range(n_lags):
-                    arrivals[k] += flux * transit[j, k]
                 for p in range(n_par):
-                    d_now = d_applied[p] + (d_screened[p] - d_applied[p]) * decay
+                    d_before = d_running[p]
                     if new_max:
-                        d_running[p] = slope * d_now
-                    d_flux = d_running[p] - d_before[p]
+                        d_running[p] = slope * screen(d_applied[p], d_screened[p], decay)
+                    d_flux = d_running[p] - d_before
                     for k in range(n_lags):
                         d_arrivals[k, p] += d_flux * transit[j, k]
             # The screened command at the step's end: the last sub-step's value, recomputed.
             last = screen_decay[substeps - 1]
-            screened = applied + (screened - applied) * last
+            screened = screen(applied, screened, last)
             for p in range(n_par):
-                d_screened[p] = d_applied[p] + (d_screened[p] - d_applied[p]) * last
+                d_screened[p] = screen(d_applied[p], d_screened[p], last)
             extracted = running
             d_extracted[:] = d_running
             # 4. The monitor: deliver the current bin, shift the transit queue.
-            delivered = arrivals[0] / nominal_bin
+            delivered = deliver_bin(arrivals, nominal_bin)
             observed = delivered + monitor_noise[b, t]
             for p in range(n_par):
                 d_new[p] = d_arrivals[0, p] / nominal_bin
-            for k in range(n_lags - 1):
-                arrivals[k] = arrivals[k + 1]
-                d_arrivals[k] = d_arrivals[k + 1]
-            arrivals[n_lags - 1] = 0.0
-            d_arrivals[n_lags - 1] = 0.0
+            shift_in(d_arrivals, 0.0)
             live = t >= fill_bins
             if live:
                 sum1 += delivered
@@ -373,29 +437,20 @@ def linear_closed_loop(
             # rate are 0 during fill-up, so are their tangents).
             if not live:
                 d_new[:] = 0.0
-            new_error = observed - 1.0 if live else 0.0
-            new_rate = observed if live else 0.0
             if live:
                 counted += 1
-                if observed >= 1.0:
-                    over_one += 1.0
+            observe_rate(memory, res, prev_res, observed, live, feedback, pole_squared)
             for r in range(n_res):
-                new_res[r] = feedback[r] * res[r] - pole_squared * prev_res[r] + new_error
                 for p in range(n_par):
                     d_next = feedback[r] * d_res[r, p] - pole_squared * d_prev_res[r, p] + d_new[p]
                     d_prev_res[r, p] = d_res[r, p]
                     d_res[r, p] = d_next
-                prev_res[r] = res[r]
-                res[r] = new_res[r]
-            prev_error, prev_rate = error, rate
-            error, rate = new_error, new_rate
-            error_sum += new_error
             for p in range(n_par):
-                d_prev_error[p] = d_error[p]
-                d_prev_rate[p] = d_rate[p]
-                d_error[p] = d_new[p]
-                d_rate[p] = d_new[p]
-                d_error_sum[p] += d_new[p]
+                d_memory[_PREV_ERROR, p] = d_memory[_ERROR, p]
+                d_memory[_PREV_RATE, p] = d_memory[_RATE, p]
+                d_memory[_ERROR, p] = d_new[p]
+                d_memory[_RATE, p] = d_new[p]
+                d_memory[_ERROR_SUM, p] += d_new[p]
         # SDF = <x>^2 / <x^2> = sum1^2 / (n sum2); d log SDF = 2 d sum1 / sum1 - d sum2 / sum2.
         n_live = n_steps - fill_bins
         sdf[b] = sum1 * sum1 / (n_live * sum2)

@@ -16,9 +16,9 @@ and ``closed_loop.run_closed_loop`` line by line (see their docstrings); the tes
 checks value and gradient against autograd through those modules in float64. The kernel
 always computes in float64: with ``sim.dtype=float32`` its value differs from the torch
 loop's in the 6th-7th digit. Held-out evaluation and the MLP's and SAC's learning curves
-keep to the torch model; the env steps the same physics compiled (``task.compiled_spills``,
-whose model constants and feature layout this loop shares; both kernels are in
-``task.kernels``).
+keep to the torch model; the env steps the same physics compiled (``task.compiled_spills``;
+both drivers build their kernel's inputs in ``task.kernel_inputs``, and both kernels are in
+``task.kernels``, which writes the step once for the two).
 
 Derivatives follow autograd's conventions where a function has a kink: the clip passes
 the gradient on [-1, 1] inclusive, the running maximum passes it to the latest maximiser
@@ -35,7 +35,7 @@ import torch
 
 from mu2e_ablate.sim import Disturbance, ReducedSpillModel
 from mu2e_ablate.task import features as feat
-from mu2e_ablate.task.compiled_spills import FeatureColumns, ModelConstants, SpillInputs
+from mu2e_ablate.task.kernel_inputs import FeatureColumns, ModelConstants, SpillInputs
 from mu2e_ablate.task.kernels import linear_closed_loop
 
 
