@@ -6,7 +6,7 @@ STAMP := $(VENV)/.installed-stamp
 OVERRIDES ?=
 
 .DEFAULT_GOAL := help
-.PHONY: help install test bench lint fingerprint table tune validate tune-pid figures baseline clean
+.PHONY: help install test bench lint fingerprint table tune validate tune-pid figures baseline robustness docs clean
 
 help: ## list the targets
 	@grep -E '^[a-zA-Z_-]+:.*?## ' $(MAKEFILE_LIST) | awk 'BEGIN {FS = ":.*?## "}; {printf "  make %-10s %s\n", $$1, $$2}'
@@ -48,11 +48,17 @@ baseline: $(STAMP) ## noise vs tuned PID on setting seeds 0..8 (no RL), table + 
 tune: $(STAMP) ## Optuna search over the PID gains (TARGET=agent OVERRIDES="experiment=headline" for RL settings)
 	$(PY) -m mu2e_ablate optuna target=$(or $(TARGET),pid) $(OVERRIDES)
 
+robustness: $(STAMP) ## score the table's trained controllers on shifted simulators -> results/tables/robustness.*, figures/robustness.png
+	$(PY) -m mu2e_ablate robustness $(SEED_ARG) $(OVERRIDES)
+
 validate: $(STAMP) ## reduced model vs macro-particle tracking -> results/validation/
 	$(PY) -m mu2e_ablate validate $(OVERRIDES)
 
 tune-pid: $(STAMP) ## gradient-tune the PID gains through the simulator
 	$(PY) -m mu2e_ablate tune-pid $(OVERRIDES)
+
+docs: $(STAMP) ## regenerate docs/configuration.md (every key: type, default, accepted values) from the schema
+	$(PY) -m mu2e_ablate.config.reference docs/configuration.md
 
 clean: ## remove generated results (keeps .venv)
 	rm -rf results

@@ -190,9 +190,34 @@ COMMANDS: dict[str, Command] = {
 
 
 def help_text() -> str:
-    """``--help``: the commands, the exit codes and the config groups with their options."""
-    from mu2e_ablate.config.paths import CONF_DIR
+    """``--help``: the commands, the exit codes, the config groups with their options and
+    the named sweeps; a user's own (``./conf``, ``./sweeps`` or ``$MU2E_CONF_DIR``,
+    ``$MU2E_SWEEPS_DIR``) listed beside the package's, after the directory they come from."""
+    from mu2e_ablate.config.paths import (
+        CONF_DIR,
+        SWEEPS_DIR,
+        conf_dirs,
+        config_groups,
+        option_files,
+        sweep_files,
+    )
 
+    def listing(name: str, files: dict[str, Path], package_dir: Path) -> list[str]:
+        """The package's options on the first line, then one line per user directory, a
+        user's file named as a package option marked as shadowing it."""
+        own = [option for option, path in files.items() if path.parent == package_dir]
+        out = [f"  {name:<10} {', '.join(own)}"] if own else []
+        for directory in dict.fromkeys(p.parent for p in files.values() if p.parent != package_dir):
+            mine = [
+                option + (" (shadows the package's)" if (package_dir / path.name).is_file() else "")
+                for option, path in files.items()
+                if path.parent == directory
+            ]
+            out.append(f"  {'' if own else name:<10} + {directory}: {', '.join(mine)}")
+        return out
+
+    groups = config_groups()
+    names = sorted({p.name for d in conf_dirs() for p in d.iterdir() if p.is_dir()})
     lines = [
         "usage: mu2e-ablate [COMMAND] [key=value ...]   (also: python -m mu2e_ablate ...)",
         "",
@@ -201,10 +226,21 @@ def help_text() -> str:
         "",
         "config groups (choose with group=option; any key can be overridden, e.g. train.timesteps=1e6):",
     ]
-    for group in sorted(p for p in CONF_DIR.iterdir() if p.is_dir()):
-        options = sorted(f.stem for f in group.glob("*.yaml"))
-        lines.append(f"  {group.name:<10} {', '.join(options)}")
+    for name in (n for n in names if n in groups):
+        lines += listing(name, option_files(name), CONF_DIR / name)
+    others = [n for n in names if n not in groups]
+    if others:
+        lines += ["", "other files of conf/ (read by a command, not chosen with group=option):"]
+        for name in others:
+            lines += listing(name, option_files(name), CONF_DIR / name)
     lines += [
+        "",
+        "named sweeps (mu2e-ablate sweep NAME):",
+        *listing("sweeps", sweep_files(), SWEEPS_DIR),
+        "",
+        "your own options and sweeps are searched first (a file named as a package option shadows it):",
+        "  ./conf/<group>/NAME.yaml and ./sweeps/NAME.yaml, or the dirs $MU2E_CONF_DIR, $MU2E_SWEEPS_DIR name",
+        "every key with its type, default, accepted values and meaning: docs/configuration.md (make docs)",
         "",
         "examples:",
         *(f"  mu2e-ablate {example:<40} # {what}" for example, what in HELP_EXAMPLES),

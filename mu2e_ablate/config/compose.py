@@ -2,8 +2,9 @@
 
 Hydra's own messages for a bad override span several lines and mention its search path;
 users need the key and what would be accepted. ``compose_run`` composes with Hydra's
-compose API (the same config tree as ``python -m mu2e_ablate``), then checks types and
-ranges, and turns every failure into a ``ConfigError`` with one line.
+compose API (the same config tree as ``python -m mu2e_ablate``: the user's conf dir, then
+the package's, see ``config.paths``), then checks types and ranges, and turns every failure
+into a ``ConfigError`` with one line.
 ``normalize_overrides`` runs first, on the raw command line: it refuses an overlong value,
 quotes a value Hydra's grammar cannot read unquoted (a non-ASCII path) and writes an
 integer key's ``1e6`` as ``1000000``, so every command sees overrides Hydra accepts.
@@ -28,7 +29,7 @@ from hydra.core.override_parser.overrides_parser import OverridesParser
 from hydra.errors import MissingConfigException, OverrideParseException
 from omegaconf import DictConfig, OmegaConf
 
-from mu2e_ablate.config.paths import CONF_DIR
+from mu2e_ablate.config.paths import CONF_DIR, conf_dirs, option_files, register_user_conf
 from mu2e_ablate.config.schema import (
     GROUP_OPTIONS,
     ConfigError,
@@ -38,6 +39,8 @@ from mu2e_ablate.config.schema import (
     shown,
     to_run_config,
 )
+
+register_user_conf()  # every composition of this process searches the user's conf dir first
 
 
 def _schema_at(path: str, cfg: DictConfig | None) -> type | None:
@@ -76,6 +79,7 @@ def _compose_without(overrides: Sequence[str], key: str) -> DictConfig | None:
     rest = [
         o for o in overrides if "." not in o.split("=")[0] and o.split("=")[0].lstrip("+~") != key
     ]
+    register_user_conf()
     try:
         with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
             return compose("config", overrides=rest)
@@ -96,9 +100,11 @@ def _is_dir(path: Path) -> bool:
 
 
 def _group_options(group: str) -> list[str]:
-    """The options of config group ``group`` (its YAML files), sorted; none when it is not one."""
-    path = CONF_DIR / group
-    return sorted(f.stem for f in path.glob("*.yaml")) if _is_dir(path) else []
+    """The options of config group ``group`` (its YAML files in the user's conf dir and the
+    package's), sorted; none when it is not one."""
+    if not any(_is_dir(d / group) for d in conf_dirs()):
+        return []
+    return list(option_files(group))
 
 
 def explain(err: Exception, overrides: Sequence[str]) -> ConfigError:
@@ -115,7 +121,7 @@ def explain(err: Exception, overrides: Sequence[str]) -> ConfigError:
         for override in overrides:
             key, _, value = override.partition("=")
             group = key.lstrip("+~")
-            if group and group in filename and not _is_dir(CONF_DIR / group):
+            if group and group in filename and not any(_is_dir(d / group) for d in conf_dirs()):
                 parent = group.rpartition(".")[0]
                 keys = ", ".join(sorted(_field_types(parent) or _field_types("")))
                 where = (
@@ -316,6 +322,8 @@ def check_hydra_dirs(overrides: Sequence[str], multirun: bool) -> None:
     starts the job, after the checks; an override of either is probed here, beforehand
     (``check_output_dir``). An interpolation is resolved against the run's overrides; one
     that cannot be resolved yet (``${hydra.job.num}``) is probed up to its first ``${``."""
+    conf_dirs()  # a bad MU2E_CONF_DIR: its one line before anything else
+    register_user_conf()  # again: a launch in this process may have reset Hydra's plugins
     key = "hydra.sweep.dir" if multirun else "hydra.run.dir"
     given = [o for o in overrides if o.split("=")[0].lstrip("+~") == key]
     if not given:
@@ -338,9 +346,14 @@ def check_hydra_dirs(overrides: Sequence[str], multirun: bool) -> None:
 
 
 def compose_run(overrides: Sequence[str] = ()) -> tuple[DictConfig, RunConfig]:
-    """Compose ``conf/config.yaml`` with ``overrides``; returns (DictConfig, typed RunConfig)."""
+    """Compose ``conf/config.yaml`` with ``overrides``; returns (DictConfig, typed RunConfig).
+
+    The user's conf dir (``config.paths.user_conf_dir``) is searched before the package's.
+    """
+    conf_dirs()  # a bad MU2E_CONF_DIR: its one line, not Hydra's
     overrides = normalize_overrides(overrides)
     register_configs()
+    register_user_conf()  # again: a launch in this process may have reset Hydra's plugins
     if GlobalHydra.instance().is_initialized():
         GlobalHydra.instance().clear()
     try:

@@ -1,6 +1,7 @@
 """Named presets of ``conf/sim`` and ``conf/state``, readable without Hydra (the gymnasium
 env and the tests build configs from them; composing inside a running Hydra job would
-reset Hydra's global state)."""
+reset Hydra's global state). A preset is looked up as Hydra looks it up: the user's conf
+dir first, then the package's (``config.paths.option_file``)."""
 
 from __future__ import annotations
 
@@ -9,18 +10,18 @@ from typing import Any
 
 from omegaconf import OmegaConf
 
-from mu2e_ablate.config.paths import CONF_DIR
+from mu2e_ablate.config.paths import option_file, option_files
 from mu2e_ablate.config.schema import ConfigError, SimConfig, StateConfig
 
 
 def available_presets() -> list[str]:
-    """Names of the ``conf/sim/*.yaml`` presets."""
-    return sorted(p.stem for p in (CONF_DIR / "sim").glob("*.yaml"))
+    """Names of the ``conf/sim/*.yaml`` presets (the user's and the package's)."""
+    return list(option_files("sim"))
 
 
 def _load_preset(name: str) -> dict[str, Any]:
-    path = CONF_DIR / "sim" / f"{name}.yaml"
-    if not path.is_file():
+    path = option_file("sim", name)
+    if path is None or not path.is_file():
         raise ConfigError(f"sim preset {name!r} is unknown: accepted {available_presets()}")
     node = OmegaConf.to_container(OmegaConf.load(path))
     assert isinstance(node, dict)
@@ -50,8 +51,8 @@ def load_sim_config(preset: str = "mu2e", **overrides: Any) -> SimConfig:
 
 
 def available_states() -> list[str]:
-    """Names of the ``conf/state/*.yaml`` presets."""
-    return sorted(p.stem for p in (CONF_DIR / "state").glob("*.yaml"))
+    """Names of the ``conf/state/*.yaml`` presets (the user's and the package's)."""
+    return list(option_files("state"))
 
 
 def resolve_state(state: str | list[str] | StateConfig) -> StateConfig:
@@ -59,8 +60,8 @@ def resolve_state(state: str | list[str] | StateConfig) -> StateConfig:
     if isinstance(state, StateConfig):
         return state
     if isinstance(state, str):
-        path = CONF_DIR / "state" / f"{state}.yaml"
-        if not path.is_file():
+        path = option_file("state", state)
+        if path is None or not path.is_file():
             raise ConfigError(f"state={state!r} is unknown: accepted {available_states()}")
         node = OmegaConf.to_container(OmegaConf.load(path))
         assert isinstance(node, dict)
@@ -74,8 +75,8 @@ def load_option(group: str, option: str) -> Any:
     from mu2e_ablate.config.schema import GROUP_OPTIONS, build_schema
 
     key, schemas = GROUP_OPTIONS[group]
-    path = CONF_DIR / group / f"{option}.yaml"
-    if not path.is_file() or option not in schemas:
+    path = option_file(group, option)
+    if path is None or not path.is_file() or option not in schemas:
         raise ConfigError(f"{group}={option} is unknown: accepted {group}={{{','.join(schemas)}}}")
     node = OmegaConf.to_container(OmegaConf.load(path))
     assert isinstance(node, dict)

@@ -1,7 +1,13 @@
-"""The Hydra application behind ``mu2e-ablate run``: thin, it only calls ``run``."""
+"""The Hydra application behind ``mu2e-ablate run``: thin, it only calls ``run``.
+
+Its config tree is the package's ``conf/`` with the user's conf dir searched first
+(``config.paths.UserConfSearchPath``, registered here as in ``config.compose``), so a run
+composes exactly what ``compose_run`` validated beforehand.
+"""
 
 from __future__ import annotations
 
+import os
 import sys
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
@@ -11,13 +17,14 @@ from hydra.core.hydra_config import HydraConfig
 from hydra.types import RunMode
 from omegaconf import DictConfig
 
-from mu2e_ablate.config.paths import CONF_DIR
+from mu2e_ablate.config.paths import CONF_DIR, CONF_ENV, register_user_conf, user_conf_dir
 from mu2e_ablate.config.schema import register_configs, to_run_config
 from mu2e_ablate.experiment.locks import RunLocked
 from mu2e_ablate.experiment.run import RunFailed, run
 from mu2e_ablate.util.process import configure_process
 
 register_configs()
+register_user_conf()
 
 
 @hydra.main(config_path=str(CONF_DIR), config_name="config", version_base="1.3")
@@ -58,9 +65,27 @@ def _hydra_argv(args: Sequence[str]) -> Iterator[None]:
         sys.argv = saved
 
 
+@contextmanager
+def _pinned_user_conf() -> Iterator[None]:
+    """``MU2E_CONF_DIR`` set to the user's conf dir found now (``./conf``) for the call, so
+    a launcher's workers, which read presets outside Hydra (a ceiling's ``algo=bptt``, the
+    PID+R state), find the same tree whatever their working directory; restored afterwards."""
+    user, saved = user_conf_dir(), os.environ.get(CONF_ENV)
+    if user is not None:
+        os.environ[CONF_ENV] = str(user)
+    try:
+        yield
+    finally:
+        if saved is None:
+            os.environ.pop(CONF_ENV, None)
+        else:
+            os.environ[CONF_ENV] = saved
+
+
 def launch(args: Sequence[str], multirun: bool) -> int:
     """Run the Hydra app on ``args`` (``-m``: through the configured launcher); exit code."""
-    with _hydra_argv(["-m", *args] if multirun else list(args)):
+    register_user_conf()  # an earlier launch's job in this process reset Hydra's plugins
+    with _pinned_user_conf(), _hydra_argv(["-m", *args] if multirun else list(args)):
         try:
             app()
         except SystemExit as stop:

@@ -25,7 +25,7 @@ import yaml
 from hydra.core.override_parser.overrides_parser import OverridesParser
 
 from mu2e_ablate.config.compose import compose_run
-from mu2e_ablate.config.paths import SWEEPS_DIR
+from mu2e_ablate.config.paths import conf_dirs, register_user_conf, sweep_files, sweeps_dirs
 from mu2e_ablate.config.schema import ConfigError, EvalConfig, RunConfig
 from mu2e_ablate.experiment.records import (
     CEILING_ROW,
@@ -165,11 +165,19 @@ SWEEP_KEYS = ("description", "experiments", "overrides", "seeds", "reference", "
 
 
 def named_sweep(name: str) -> dict:
-    """Read and check ``sweeps/<name>.yaml`` (or a path to a .yaml file); see ``SWEEP_KEYS``."""
-    path = Path(name) if name.endswith(".yaml") else SWEEPS_DIR / f"{name}.yaml"
-    if not path.is_file():
-        known = sorted(p.stem for p in SWEEPS_DIR.glob("*.yaml"))
-        raise ConfigError(f"sweep {name!r} is unknown: accepted {known} or a path to a .yaml file")
+    """Read and check ``sweeps/<name>.yaml`` (or a path to a .yaml file); see ``SWEEP_KEYS``.
+    A name is looked up in the user's sweeps dir first (``./sweeps`` or ``$MU2E_SWEEPS_DIR``),
+    then in the package's (``config.paths.sweep_files``)."""
+    conf_dirs()  # a bad MU2E_CONF_DIR: its one line before the sweep's runs are composed
+    register_user_conf()  # its plan composes the runs (check_hydra_overrides among them)
+    found = sweep_files()
+    path = Path(name) if name.endswith(".yaml") else found.get(name)
+    if path is None or not path.is_file():
+        dirs = ", ".join(str(d) for d in sweeps_dirs())
+        raise ConfigError(
+            f"sweep {name!r} is unknown: accepted {list(found)} (the .yaml files of {dirs}) "
+            "or a path to a .yaml file"
+        )
     spec = yaml.safe_load(path.read_text()) or {}
     unknown = set(spec) - set(SWEEP_KEYS)
     if unknown:

@@ -1,7 +1,7 @@
 """Shifts: named changes of the simulator a trained controller is scored on, untrained.
 
-A shift is a YAML file, ``conf/shift/<name>.yaml`` (or any path), applied on top of a run's
-own ``sim``. Its operations, each optional, are applied in this order:
+A shift is a YAML file, ``conf/shift/<name>.yaml`` (a project's own ``./conf/shift/`` first,
+as for every config group) or any ``.yaml`` path, applied on top of a run's own ``sim``. Its operations, each optional, are applied in this order:
 
 - ``from_preset: {preset: P, keys: [k, ...]}``: take keys ``k`` from ``conf/sim/P.yaml``;
 - ``set: {key: value}``: replace a ``SimConfig`` key;
@@ -34,13 +34,10 @@ import numpy as np
 import torch
 import yaml
 
-from mu2e_ablate.config.paths import CONF_DIR
 from mu2e_ablate.config.schema import ConfigError, SimConfig
 from mu2e_ablate.sim.disturbance import Disturbance, Episode, draw_disturbance, substep_times_ms
 from mu2e_ablate.util.provenance import stable_hash
 
-SHIFT_DIR = CONF_DIR / "shift"
-"""The package's shifts, one YAML file each."""
 NOMINAL = "nominal"
 """The identity shift: the simulator the controllers were trained on."""
 OPERATIONS = ("description", "from_preset", "set", "scale", "add", "extra_lines", "episodes")
@@ -84,8 +81,11 @@ class Shift:
 
 
 def available_shifts() -> list[str]:
-    """Names of the package's shifts (``conf/shift/*.yaml``)."""
-    return sorted(p.stem for p in SHIFT_DIR.glob("*.yaml"))
+    """Names of the shifts: the package's ``conf/shift/*.yaml`` and a project's own
+    (``./conf/shift/`` or ``$MU2E_CONF_DIR/shift/``, which come first)."""
+    from mu2e_ablate.config.paths import option_files
+
+    return list(option_files("shift"))
 
 
 def _fail(name: str, what: str) -> ConfigError:
@@ -172,13 +172,16 @@ def load_shift(name_or_path: str) -> Shift:
         ConfigError: the shift is unknown (the message lists the package's), or its file is
             unreadable or invalid.
     """
+    from mu2e_ablate.config.paths import option_file
+
     path = Path(name_or_path)
     if path.suffix not in (".yaml", ".yml"):
-        path = SHIFT_DIR / f"{name_or_path}.yaml"
-        if not path.is_file():
+        found = option_file("shift", name_or_path)
+        if found is None:
             raise ConfigError(
                 f"shift {name_or_path!r} is unknown: accepted {available_shifts()} or a .yaml path"
             )
+        path = found
     elif not path.is_file():
         raise ConfigError(
             f"shift file {path} does not exist: accepted {available_shifts()} or a .yaml path"

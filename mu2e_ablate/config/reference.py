@@ -1,0 +1,777 @@
+"""The configuration reference, ``docs/configuration.md``, generated from the schema and the
+package's config tree; ``make docs`` (``python -m mu2e_ablate.config.reference [PATH]``)
+writes it, and ``tests/test_configuration_reference.py`` fails when the committed page
+differs from what this module writes now.
+
+Everything is found, none of it listed here: the keys are the fields of ``RunConfig`` and
+of every dataclass reachable from it (through its type hints, and through
+``GROUP_OPTIONS`` for the groups with one schema per option, whose fields are typed
+``Any``); the groups are the entries of ``conf/config.yaml``'s defaults list, their
+options the YAML files of ``conf/<group>/``; any other directory of ``conf/`` (read by a
+command, not chosen with ``group=option``) is listed under its own heading without keys.
+Each key shows its type (the annotation as written), its default (the schema's, or the
+value of the group's default option where the YAML sets it), the ranges its schema checks
+and its docstring. Attribute docstrings exist only in the source, so they are read from
+it with ``ast``; so are the ranges: the ``accepted`` text of each ``_require(ok, key,
+accepted, value)`` call (and of the helpers that pass their ``key`` on to one, or raise
+``ConfigError`` with it), where ``key`` is a string literal or an f-string over a loop of
+string literals. The page ends with the checks whose key could not be read.
+
+The page describes the package alone: a user's conf dir (``./conf``, ``$MU2E_CONF_DIR``)
+never enters it, so it is the same on every machine.
+"""
+
+from __future__ import annotations
+
+import ast
+import dataclasses
+import functools
+import inspect
+import sys
+import typing
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from types import ModuleType
+from typing import Any
+
+import yaml
+
+from mu2e_ablate.config.paths import CONF_DIR, CONF_ENV, PRIMARY_CONFIG, SWEEPS_ENV, config_groups
+from mu2e_ablate.config.schema import GROUP_OPTIONS, RunConfig
+
+DOC_PATH = Path("docs/configuration.md")
+"""Where ``make docs`` writes the page, relative to the repository's root."""
+REGENERATE = "make docs"
+"""The command that regenerates the page (it runs ``python -m mu2e_ablate.config.reference``)."""
+
+CHECK = "_require"
+"""The schema's range check: ``_require(ok, key, accepted, value)``."""
+
+
+# ------------------------------------------------------------------ reading the source
+
+
+@dataclass(frozen=True)
+class Check:
+    """One range check found in the source: the key it names and what it accepts."""
+
+    key: str
+    accepted: str
+    where: str
+    """``Class.method`` and line, for the notes."""
+
+
+@dataclass
+class SourceInfo:
+    """What the source of one module says that the running objects do not."""
+
+    field_docs: dict[str, dict[str, str]] = field(default_factory=dict)
+    """Class -> field -> attribute docstring."""
+    checks: dict[str, list[Check]] = field(default_factory=dict)
+    """Class -> the checks of its methods whose key was read."""
+    unread: dict[str, list[str]] = field(default_factory=dict)
+    """Class -> its checks whose key is no string literal (nor an f-string over a loop of
+    literals)."""
+
+
+class _NotConstant(Exception):
+    """An expression that needs a config's values (``self.x``) or a local variable."""
+
+
+_OPERATORS: dict[type, Any] = {
+    ast.Add: lambda a, b: a + b,
+    ast.Sub: lambda a, b: a - b,
+    ast.Mult: lambda a, b: a * b,
+    ast.Div: lambda a, b: a / b,
+    ast.FloorDiv: lambda a, b: a // b,
+    ast.Pow: lambda a, b: a**b,
+}
+_FUNCTIONS: dict[str, Any] = {"list": list, "tuple": tuple, "len": len, "sorted": sorted}
+
+
+def _evaluate(node: ast.expr, module: ModuleType) -> Any:
+    """The value of a constant expression of ``module`` (its constants, arithmetic and a
+    few builtins); raises ``_NotConstant`` for anything else. No ``eval``."""
+    if isinstance(node, ast.Constant):
+        return node.value
+    if isinstance(node, ast.Name):
+        value = getattr(module, node.id, None)
+        if isinstance(value, int | float | str | tuple | list):
+            return value
+    if isinstance(node, ast.BinOp) and type(node.op) in _OPERATORS:
+        left, right = _evaluate(node.left, module), _evaluate(node.right, module)
+        return _OPERATORS[type(node.op)](left, right)
+    if isinstance(node, ast.UnaryOp) and isinstance(node.op, ast.USub):
+        return -_evaluate(node.operand, module)
+    if (
+        isinstance(node, ast.Call)
+        and isinstance(node.func, ast.Name)
+        and node.func.id in _FUNCTIONS
+        and not node.keywords
+    ):
+        return _FUNCTIONS[node.func.id](*(_evaluate(a, module) for a in node.args))
+    raise _NotConstant
+
+
+def _text(node: ast.expr, module: ModuleType, local: dict[str, ast.expr] | None = None) -> str:
+    """An ``accepted`` argument as text: an f-string's constants evaluated, what depends on
+    the config shown as ``{key}`` (``self.`` dropped; a local variable as the expression
+    assigned to it, ``local``)."""
+    if isinstance(node, ast.Constant) and isinstance(node.value, str):
+        return node.value
+    parts = node.values if isinstance(node, ast.JoinedStr) else [node]
+    out = []
+    for part in parts:
+        if isinstance(part, ast.Constant):
+            out.append(str(part.value))
+            continue
+        expr = part.value if isinstance(part, ast.FormattedValue) else part
+        if isinstance(expr, ast.Name) and local and expr.id in local:
+            expr = local[expr.id]
+        try:
+            out.append(str(_evaluate(expr, module)))
+        except (_NotConstant, TypeError, ArithmeticError):
+            out.append("{" + ast.unparse(expr).replace("self.", "") + "}")
+    return "".join(out)
+
+
+def _keys(node: ast.expr, loops: dict[str, list[str]]) -> list[str] | None:
+    """The keys a check's ``key`` argument stands for: a string literal, or an f-string
+    over names bound by enclosing loops over string literals; None when unreadable."""
+    if isinstance(node, ast.Constant) and isinstance(node.value, str):
+        return [node.value]
+    if isinstance(node, ast.JoinedStr):
+        keys = [""]
+        for part in node.values:
+            if isinstance(part, ast.Constant):
+                keys = [k + str(part.value) for k in keys]
+            elif (
+                isinstance(part, ast.FormattedValue)
+                and isinstance(part.value, ast.Name)
+                and part.value.id in loops
+            ):
+                keys = [k + v for k in keys for v in loops[part.value.id]]
+            else:
+                return None
+        return keys
+    return None
+
+
+def _argument(call: ast.Call, index: int, name: str) -> ast.expr | None:
+    if len(call.args) > index:
+        return call.args[index]
+    return next((k.value for k in call.keywords if k.arg == name), None)
+
+
+@dataclass(frozen=True)
+class _Checker:
+    """A function that checks a key: ``_require`` (accepted text from the call) or a
+    helper that passes its parameter ``param`` on as the key (accepted text its own)."""
+
+    index: int
+    param: str
+    accepted: str | None = None
+
+
+def _calls(node: ast.AST, loops: dict[str, list[str]]) -> Iterator[tuple[ast.Call, dict]]:
+    """Every call below ``node``, with the loop bindings over string literals around it."""
+    if isinstance(node, ast.For) and isinstance(node.target, ast.Name):
+        items = node.iter.elts if isinstance(node.iter, ast.Tuple | ast.List) else []
+        names = [v.value for v in items if isinstance(v, ast.Constant) and isinstance(v.value, str)]
+        if names and len(names) == len(items):
+            inner = {**loops, node.target.id: names}
+            for stmt in node.body:
+                yield from _calls(stmt, inner)
+            return
+    if isinstance(node, ast.Call):
+        yield node, loops
+    for child in ast.iter_child_nodes(node):
+        yield from _calls(child, loops)
+
+
+def _helpers(tree: ast.Module, module: ModuleType) -> dict[str, _Checker]:
+    """``_require`` and the module's functions that check the key they are given: they
+    call a checker with a parameter as its key, or raise ``ConfigError`` with an f-string
+    that starts with that parameter and says what is ``accepted``."""
+    checkers = {CHECK: _Checker(index=1, param="key")}
+    functions = [n for n in tree.body if isinstance(n, ast.FunctionDef) and n.name != CHECK]
+    for _ in range(3):  # a helper of a helper
+        for func in functions:
+            params = [a.arg for a in func.args.args]
+            for call, _loops in _calls(func, {}):
+                name = call.func.id if isinstance(call.func, ast.Name) else ""
+                checker = checkers.get(name)
+                key = _argument(call, checker.index, checker.param) if checker else None
+                if checker and isinstance(key, ast.Name) and key.id in params:
+                    accepted = checker.accepted
+                    if accepted is None:
+                        node = _argument(call, 2, "accepted")
+                        accepted = _text(node, module) if node is not None else None
+                    if accepted is not None:
+                        checkers[func.name] = _Checker(params.index(key.id), key.id, accepted)
+                if (
+                    name == "ConfigError"
+                    and call.args
+                    and isinstance(call.args[0], ast.JoinedStr)
+                    and isinstance(first := call.args[0].values[0], ast.FormattedValue)
+                    and isinstance(first.value, ast.Name)
+                    and first.value.id in params
+                ):
+                    said = _text(call.args[0], module)
+                    if "accepted " in said:
+                        accepted = said.split("accepted ", 1)[1]
+                        checkers[func.name] = _Checker(params.index(first.value.id), "", accepted)
+    return checkers
+
+
+@functools.cache
+def source_info(module_name: str) -> SourceInfo:
+    """Attribute docstrings and range checks of the classes of module ``module_name``."""
+    module = sys.modules[module_name]
+    tree = ast.parse(Path(inspect.getfile(module)).read_text())
+    checkers = _helpers(tree, module)
+    info = SourceInfo()
+    for cls in (n for n in tree.body if isinstance(n, ast.ClassDef)):
+        docs: dict[str, str] = {}
+        for stmt, after in zip(cls.body, [*cls.body[1:], None]):
+            if (
+                isinstance(stmt, ast.AnnAssign)
+                and isinstance(stmt.target, ast.Name)
+                and isinstance(after, ast.Expr)
+                and isinstance(after.value, ast.Constant)
+                and isinstance(after.value.value, str)
+            ):
+                docs[stmt.target.id] = inspect.cleandoc(after.value.value)
+        info.field_docs[cls.name] = docs
+        checks: list[Check] = []
+        unread: list[str] = []
+        for method in (n for n in cls.body if isinstance(n, ast.FunctionDef)):
+            local = {
+                a.targets[0].id: a.value
+                for a in ast.walk(method)
+                if isinstance(a, ast.Assign)
+                and len(a.targets) == 1
+                and isinstance(a.targets[0], ast.Name)
+            }
+            for call, loops in _calls(method, {}):
+                name = call.func.id if isinstance(call.func, ast.Name) else ""
+                if name not in checkers:
+                    continue
+                checker = checkers[name]
+                where = f"{cls.name}.{method.name} (line {call.lineno})"
+                key_node = _argument(call, checker.index, checker.param)
+                keys = _keys(key_node, loops) if key_node is not None else None
+                if keys is None:
+                    shown = ast.unparse(key_node) if key_node is not None else "?"
+                    unread.append(f"{where}: {name}(..., {shown}, ...)")
+                    continue
+                accepted = checker.accepted
+                if accepted is None:
+                    node = _argument(call, 2, "accepted")
+                    accepted = _text(node, module, local) if node is not None else "?"
+                checks += [Check(key, accepted, where) for key in keys]
+        info.checks[cls.name] = checks
+        info.unread[cls.name] = unread
+    return info
+
+
+# ------------------------------------------------------------------ the schema's tree
+
+
+def _dataclasses_in(hint: Any) -> list[type]:
+    """The dataclasses a type hint holds (``X``, ``list[X]``, ``X | None``, ``dict[str, X]``)."""
+    if isinstance(hint, type) and dataclasses.is_dataclass(hint):
+        return [hint]
+    return [dc for arg in typing.get_args(hint) for dc in _dataclasses_in(arg)]
+
+
+def _type_name(f: dataclasses.Field) -> str:
+    """A field's type as its annotation is written."""
+    return f.type if isinstance(f.type, str) else getattr(f.type, "__name__", str(f.type))
+
+
+_NO_DEFAULT = object()
+
+
+def _schema_default(f: dataclasses.Field) -> Any:
+    if f.default_factory is not dataclasses.MISSING:
+        return f.default_factory()
+    if f.default is dataclasses.MISSING or f.default == "???":  # omegaconf.MISSING
+        return _NO_DEFAULT
+    return f.default
+
+
+def _value(value: Any) -> str:
+    """A value as it is written in YAML and on the command line."""
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if value is None:
+        return "null"
+    if isinstance(value, str):
+        return value if value else '""'
+    if isinstance(value, list | tuple):
+        return "[" + ", ".join(_value(v) for v in value) + "]"
+    if isinstance(value, dict):
+        return "{" + ", ".join(f"{k}: {_value(v)}" for k, v in value.items()) + "}"
+    return repr(value)
+
+
+def _markdown(text: str) -> str:
+    """Docstring text as Markdown: RST literals (````x````) as code spans, and a ``<`` outside
+    them escaped (``<results_dir>`` would read as an HTML tag)."""
+    parts = text.replace("``", "`").split("`")
+    return "`".join(p if i % 2 else p.replace("<", "\\<") for i, p in enumerate(parts))
+
+
+def _cell(text: str) -> str:
+    """Text for one cell of a Markdown table (or one list item): one line, ``|`` escaped
+    (GitHub's tables need it even in a code span)."""
+    return " ".join(_markdown(text).replace("|", "\\|").split())
+
+
+def _code(value: Any) -> str:
+    return "`" + _value(value).replace("|", "\\|") + "`"
+
+
+# ------------------------------------------------------------------ the YAML files
+
+
+def _load(path: Path) -> dict[str, Any]:
+    node = yaml.safe_load(path.read_text()) or {}
+    return node if isinstance(node, dict) else {}
+
+
+def option_values(group: str, option: str) -> dict[str, Any]:
+    """The keys ``conf/<group>/<option>.yaml`` sets, with the options of the same group its
+    defaults list names merged in (as Hydra merges them: in list order, ``_self_`` last
+    unless placed); schema entries (``ppo_schema``) and overrides skipped."""
+    node = _load(CONF_DIR / group / f"{option}.yaml")
+    own = {str(k): v for k, v in node.items() if k != "defaults"}
+    entries = node.get("defaults", [])
+    merged: dict[str, Any] = {}
+    for entry in entries:
+        if entry == "_self_":
+            merged.update(own)
+        elif isinstance(entry, str) and (CONF_DIR / group / f"{entry}.yaml").is_file():
+            merged.update(option_values(group, entry))
+    if "_self_" not in entries:
+        merged.update(own)
+    return merged
+
+
+def describe(path: Path) -> str:
+    """What a YAML file is: its ``description`` key, else its leading comment."""
+    node = _load(path)
+    if isinstance(node.get("description"), str):
+        return node["description"]
+    lines = []
+    for line in path.read_text().splitlines():
+        if not line.startswith("#"):
+            break
+        if not line.startswith("# @package"):
+            lines.append(line.lstrip("#").strip())
+    return " ".join(lines)
+
+
+def _options(directory: str) -> list[str]:
+    return sorted(p.stem for p in (CONF_DIR / directory).glob("*.yaml"))
+
+
+def _flat(node: dict[str, Any], prefix: str = "") -> list[str]:
+    out = []
+    for key, value in node.items():
+        if isinstance(value, dict) and value:
+            out += _flat(value, f"{prefix}{key}.")
+        else:
+            out.append(f"{prefix}{key}={_value(value)}")
+    return out
+
+
+# ------------------------------------------------------------------ the page
+
+
+@dataclass
+class _Page:
+    lines: list[str] = field(default_factory=list)
+    used: set[Check] = field(default_factory=set)
+    all_checks: list[Check] = field(default_factory=list)
+
+    def add(self, *lines: str) -> None:
+        self.lines.extend(lines)
+
+
+def _checks_of(page: _Page, cls: type, key: str, parents: list[type]) -> list[str]:
+    """The ``accepted`` texts for the field at dotted ``key`` of ``cls``: the checks naming
+    that key in ``cls`` and its bases, and in the classes that hold it (``RunConfig``'s
+    checks across sections); never a sibling option's (``algo=sac``'s for ``algo=ppo``)."""
+    texts: list[str] = []
+    for owner in [*cls.__mro__, *parents]:
+        if not dataclasses.is_dataclass(owner):
+            continue
+        for check in source_info(owner.__module__).checks.get(owner.__name__, []):
+            if check.key == key:
+                page.used.add(check)
+                texts.append(check.accepted)
+    return list(dict.fromkeys(texts))
+
+
+def _docs_of(cls: type) -> dict[str, str]:
+    """Field -> attribute docstring of ``cls``, its bases' included."""
+    docs: dict[str, str] = {}
+    for base in reversed(cls.__mro__):
+        if dataclasses.is_dataclass(base):
+            docs.update(source_info(base.__module__).field_docs.get(base.__name__, {}))
+    return docs
+
+
+def _field_table(
+    page: _Page,
+    cls: type,
+    path: str,
+    preset: dict[str, Any],
+    preset_label: str,
+    parents: list[type],
+) -> list[tuple[str, type]]:
+    """The table of ``cls``'s fields at ``path``; returns the fields that hold dataclasses."""
+    docs = _docs_of(cls)
+    hints = typing.get_type_hints(cls)
+    nested: list[tuple[str, type]] = []
+    page.add(
+        f"| key | type | default{preset_label} | accepted | description |", "|---|---|---|---|---|"
+    )
+    for f in dataclasses.fields(cls):
+        key = f"{path}.{f.name}" if path else f.name
+        schema_default = _schema_default(f)
+        if f.name in preset:
+            default = _code(preset[f.name])
+            if schema_default is not _NO_DEFAULT and schema_default != preset[f.name]:
+                default += f" (schema: {_code(schema_default)})"
+        elif schema_default is not _NO_DEFAULT:
+            default = _code(schema_default)
+        else:
+            default = "none (required)"
+        accepted = "; ".join(_checks_of(page, cls, key, parents)) or "any " + _type_name(f)
+        inner = _dataclasses_in(hints.get(f.name))
+        nested += [(f.name, dc) for dc in inner]
+        doc = docs.get(f.name, "")
+        if inner:
+            doc += " " + ", ".join(f"`{dc.__name__}`: see `{key}` below" for dc in inner)
+        page.add(
+            f"| `{key}` | `{_cell(_type_name(f))}` | {default} | {_cell(accepted)} | {_cell(doc)} |"
+        )
+    return nested
+
+
+def _class_doc(cls: type) -> str:
+    return _markdown(inspect.cleandoc(cls.__doc__ or ""))
+
+
+def _section(
+    page: _Page, cls: type, path: str, preset: dict[str, Any], label: str, parents: list[type]
+) -> None:
+    page.add(_class_doc(cls), "")
+    nested = _field_table(page, cls, path, preset, label, parents)
+    page.add("")
+    for name, dc in nested:
+        page.add(f"### `{path}.{name}`: `{dc.__name__}`", "")
+        _section(page, dc, f"{path}.{name}", {}, "", [*parents, cls])
+
+
+def _options_list(page: _Page, group: str, default: str | None, schemas: bool) -> None:
+    page.add(f"Options (`{group}=NAME`, the files of `conf/{group}/`):", "")
+    for option in _options(group):
+        mark = " (default)" if option == default else ""
+        sets = "" if schemas else _sets(group, option, default)
+        page.add(
+            f"- `{option}`{mark}: {_cell(describe(CONF_DIR / group / f'{option}.yaml'))}{sets}"
+        )
+    page.add("")
+
+
+def _sets(group: str, option: str, default: str | None) -> str:
+    """What an option changes relative to the default option, for a group of one schema."""
+    if default is None or option == default:
+        return ""
+    base, mine = option_values(group, default), option_values(group, option)
+    changed = [k for k, v in mine.items() if base.get(k) != v]
+    return f" (sets {', '.join(f'`{k}`' for k in changed)})" if changed else ""
+
+
+def _top_level(page: _Page, groups: dict[str, str | None], primary: dict[str, Any]) -> None:
+    page.add(
+        "## Top-level keys",
+        "",
+        _class_doc(RunConfig),
+        "",
+        "| key | type | default | accepted | description |",
+        "|---|---|---|---|---|",
+    )
+    docs = _docs_of(RunConfig)
+    hints = typing.get_type_hints(RunConfig)
+    for f in dataclasses.fields(RunConfig):
+        inner = _dataclasses_in(hints.get(f.name))
+        if f.name in groups or f.name in GROUP_OPTIONS or inner:
+            default = _code(groups[f.name]) if groups.get(f.name) else "—"
+            kind = "group" if f.name in groups else "section"
+            options = f"options: {', '.join(_options(f.name))}" if f.name in groups else "—"
+            what = ", ".join(f"`{dc.__name__}`" for dc in inner) or "one schema per option"
+            page.add(
+                f"| `{f.name}` | {kind} | {default} | {options} | {what}: see [{f.name}](#{f.name}) |"
+            )
+            continue
+        schema_default = _schema_default(f)
+        value = primary.get(f.name, schema_default)
+        default = _code(value) if value is not _NO_DEFAULT else "none (required)"
+        accepted = "; ".join(_checks_of(page, RunConfig, f.name, [])) or "any " + _type_name(f)
+        page.add(
+            f"| `{f.name}` | `{_cell(_type_name(f))}` | {default} | {_cell(accepted)} | "
+            f"{_cell(docs.get(f.name, ''))} |"
+        )
+    for group in (g for g in groups if g not in {f.name for f in dataclasses.fields(RunConfig)}):
+        page.add(
+            f"| `{group}` | group | {_code(groups[group]) if groups[group] else 'none'} | "
+            f"options: {', '.join(_options(group))} | keys of other groups set together: see [{group}](#{group}) |"
+        )
+    page.add(
+        "",
+        "Keys under `hydra.` are Hydra's own: the launcher of a multirun and its settings "
+        "(`hydra/launcher=submitit_slurm`, `hydra.launcher.n_jobs=4`), see "
+        "[scaling.md](scaling.md).",
+        "",
+    )
+
+
+def _global_group(page: _Page, group: str) -> None:
+    """A group without a schema of its own (``experiment``: ``# @package _global_``): each
+    option's group choices and keys."""
+    page.add(
+        f"## {group}",
+        "",
+        f"A group without keys of its own: each file of `conf/{group}/` sets keys of the other "
+        "groups and chooses their options (`# @package _global_`). Keys given on the command "
+        "line override it.",
+        "",
+        "| option | chooses | sets | description |",
+        "|---|---|---|---|",
+    )
+    for option in _options(group):
+        path = CONF_DIR / group / f"{option}.yaml"
+        node = _load(path)
+        chooses = []
+        for entry in node.get("defaults", []):
+            if isinstance(entry, dict):
+                for key, value in entry.items():
+                    chooses.append(f"{str(key).removeprefix('override ').lstrip('/')}={value}")
+        sets = _flat({k: v for k, v in node.items() if k != "defaults"})
+        page.add(
+            f"| `{option}` | {_cell(' '.join(chooses)) or '—'} | {_cell(' '.join(sets)) or '—'} | "
+            f"{_cell(describe(path))} |"
+        )
+    page.add("")
+
+
+def _other_directories(page: _Page, others: list[str], docs: dict[str, str]) -> None:
+    page.add(
+        "## Other files of conf/",
+        "",
+        "Directories of `conf/` that are no config group: neither a field of `RunConfig` nor "
+        "an entry of `conf/config.yaml`'s defaults list, so no `group=NAME` chooses their "
+        "files; a command reads them by name.",
+        "",
+    )
+    for name in others:
+        readers = [f"`{key}`" for key, doc in docs.items() if f"conf/{name}/" in doc]
+        by = f" Named by {', '.join(readers)}." if readers else ""
+        page.add(f"### conf/{name}/", "", f"Files of `conf/{name}/`.{by}", "")
+        page.add("| file | keys | description |", "|---|---|---|")
+        for option in _options(name):
+            path = CONF_DIR / name / f"{option}.yaml"
+            keys = ", ".join(f"`{k}`" for k in _load(path) if k != "description") or "—"
+            page.add(f"| `{option}` | {keys} | {_cell(describe(path))} |")
+        page.add("")
+
+
+def _all_docs(cls: type, path: str, seen: set[type]) -> dict[str, str]:
+    """Dotted key -> docstring of every field below ``cls`` (to find who names a directory)."""
+    out: dict[str, str] = {}
+    if cls in seen:
+        return out
+    seen.add(cls)
+    docs = _docs_of(cls)
+    hints = typing.get_type_hints(cls)
+    for f in dataclasses.fields(cls):
+        key = f"{path}.{f.name}" if path else f.name
+        out[key] = docs.get(f.name, "")
+        for dc in _dataclasses_in(hints.get(f.name)):
+            out.update(_all_docs(dc, key, seen))
+    return out
+
+
+INTRO = f"""\
+# Configuration reference
+
+Every key of a run's config, its type, default, accepted values and meaning. Generated from
+`mu2e_ablate/config/schema.py` (types, defaults, range checks, docstrings) and the YAML files
+of `mu2e_ablate/conf/`; do not edit by hand. Regenerate with `{REGENERATE}`
+(`python -m mu2e_ablate.config.reference docs/configuration.md`);
+`tests/test_configuration_reference.py` fails when this page is out of date.
+
+Any key is set on the command line as `key=value` (`train.timesteps=1e6`, `reward.alpha=0.3`),
+a group's option as `group=NAME` (`algo=sac`, `experiment=headline`); a key the chosen
+schema does not have, a wrong type or a value out of range is refused in one line.
+*accepted* is the text of the schema's range checks (a `{{key}}` in it is that key's value);
+*any T* means the schema checks only the type.
+
+## Your own options and sweeps
+
+A project keeps its own rows, presets and sweeps outside the package:
+`conf/<group>/NAME.yaml` and `sweeps/NAME.yaml` in the working directory, or in the
+directories that `{CONF_ENV}` and `{SWEEPS_ENV}` name, are searched before the package's
+(`mu2e_ablate/conf/`, `mu2e_ablate/sweeps/`). So `conf/experiment/my_row.yaml` runs as
+`mu2e-ablate experiment=my_row` and `sweeps/my_study.yaml` as `mu2e-ablate sweep my_study`;
+`mu2e-ablate --help` lists them beside the package's, after the directory they come from.
+
+- **User first**: a user's file named as a package option (`conf/sim/mu2e.yaml`) shadows
+  it, for every command and wherever the option is read (Hydra's composition and the
+  presets read without Hydra: a ceiling's `algo=bptt`, the PID+R baseline's
+  `state=pid_act_res`), and `--help` marks it `(shadows the package's)`. A shadowed
+  option changes the resolved config and so the run ids of the runs that choose it.
+- The primary config is always the package's: a `config.yaml` at the top of the user's
+  conf dir (another Hydra project's, most likely) is refused in one line.
+- `{CONF_ENV}` or `{SWEEPS_ENV}` naming no directory is refused in one line; unset
+  (or empty), `./conf` and `./sweeps` are used when they exist.
+- The user's conf dir joins Hydra's search path before the package's through a
+  `SearchPathPlugin` (`mu2e_ablate/config/paths.py`); `hydra.searchpath` would append it
+  after the package's, so it could add options but never shadow one.
+"""
+
+
+def render() -> str:
+    """The whole page, as ``make docs`` writes it."""
+    page = _Page()
+    groups = config_groups()
+    primary = _load(CONF_DIR / f"{PRIMARY_CONFIG}.yaml")
+    page.all_checks = [
+        check
+        for cls in _reachable()
+        for check in source_info(cls.__module__).checks.get(cls.__name__, [])
+    ]
+    page.add(INTRO)
+    fields = [f.name for f in dataclasses.fields(RunConfig)]
+    hints = typing.get_type_hints(RunConfig)
+    sections = [n for n in fields if n in GROUP_OPTIONS or n in groups or _dataclasses_in(hints[n])]
+    contents = ["Top-level keys", *sections]
+    others = sorted(
+        p.name
+        for p in CONF_DIR.iterdir()
+        if p.is_dir() and p.name not in groups and p.name not in fields
+    )
+    contents += [g for g in groups if g not in fields]
+    page.add("Contents: " + " · ".join(f"[{c}](#{_anchor(c)})" for c in contents), "")
+    _top_level(page, groups, primary)
+    for name in sections:
+        default = groups.get(name)
+        if name in GROUP_OPTIONS:
+            _option_schemas(page, name, default)
+            continue
+        cls = _dataclasses_in(hints[name])[0]
+        if name in groups:
+            page.add(f"## {name}", "", f"`{cls.__name__}`, a config group.", "")
+            _options_list(page, name, default, schemas=False)
+            preset = option_values(name, default) if default else {}
+            _section(
+                page, cls, name, preset, f" (`{name}={default}`)" if default else "", [RunConfig]
+            )
+        else:
+            own = primary.get(name) if isinstance(primary.get(name), dict) else {}
+            page.add(f"## {name}", "", f"`{cls.__name__}`, set by `{name}.KEY=value`.", "")
+            _section(page, cls, name, own or {}, "", [RunConfig])
+    for group in (g for g in groups if g not in fields):
+        _global_group(page, group)
+    if others:
+        _other_directories(page, others, _all_docs(RunConfig, "", set()))
+    _notes(page)
+    return "\n".join(page.lines).rstrip() + "\n"
+
+
+def _option_schemas(page: _Page, group: str, default: str | None) -> None:
+    """A group with one schema per option: each option's own table."""
+    key, schemas = GROUP_OPTIONS[group]
+    page.add(
+        f"## {group}",
+        "",
+        f"One schema per option, named by `{group}.{key}`: a key the chosen option does not "
+        f"read is refused. Default `{group}={default}`.",
+        "",
+    )
+    _options_list(page, group, default, schemas=True)
+    for option in _options(group):
+        schema = schemas.get(option)
+        if schema is None:
+            page.add(f"### {group}={option}", "", "No schema of its own in `GROUP_OPTIONS`.", "")
+            continue
+        page.add(f"### {group}={option}: `{schema.__name__}`", "")
+        values = option_values(group, option)
+        _section(page, schema, group, values, f" (`{group}={option}`)", [RunConfig])
+
+
+def _anchor(heading: str) -> str:
+    """GitHub's anchor of a heading: lower case, spaces as dashes, punctuation dropped."""
+    kept = "".join(c for c in heading.lower() if c.isalnum() or c in " -_")
+    return kept.replace(" ", "-")
+
+
+def _reachable() -> list[type]:
+    """Every dataclass reachable from ``RunConfig``: through type hints, and through
+    ``GROUP_OPTIONS`` for the groups typed ``Any``; bases included (their checks)."""
+    found: list[type] = []
+    todo: list[type] = [
+        RunConfig,
+        *(s for _, opts in GROUP_OPTIONS.values() for s in opts.values()),
+    ]
+    while todo:
+        cls = todo.pop()
+        if cls in found:
+            continue
+        found.append(cls)
+        todo += [b for b in cls.__mro__[1:] if dataclasses.is_dataclass(b)]
+        for hint in typing.get_type_hints(cls).values():
+            todo += _dataclasses_in(hint)
+    return found
+
+
+def _notes(page: _Page) -> None:
+    unread = [
+        u for cls in _reachable() for u in source_info(cls.__module__).unread.get(cls.__name__, [])
+    ]
+    unused = [c for c in page.all_checks if c not in page.used]
+    page.add("## Checks not shown", "")
+    if not unread and not unused:
+        page.add("Every range check of the schema is shown above.")
+        return
+    page.add(
+        "Range checks whose key the generator could not read (no string literal), or whose key "
+        "is no field; see the source:",
+        "",
+    )
+    page.add(*(f"- {_cell(u)}" for u in unread))
+    page.add(*(f"- {c.where}: `{c.key}`: {_cell(c.accepted)}" for c in unused))
+
+
+def write(path: Path = DOC_PATH) -> Path:
+    """Write the page to ``path``; returns it."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(render())
+    return path
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m mu2e_ablate.config.reference [PATH]`` (default ``docs/configuration.md``)."""
+    args = sys.argv[1:] if argv is None else argv
+    print(f"wrote {write(Path(args[0]) if args else DOC_PATH)}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,198 @@
+"""A project's own options and sweeps, outside the package: ``./conf`` and ``./sweeps`` of
+the working directory (or ``$MU2E_CONF_DIR``, ``$MU2E_SWEEPS_DIR``), searched first.
+
+Every test runs from a directory outside the repository (``tmp_path``)."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import pytest
+from budgets import TINY_PPO
+
+from mu2e_ablate.cli import EXIT_BAD_INPUT, EXIT_OK, help_text, main
+from mu2e_ablate.config.compose import compose_run
+from mu2e_ablate.config.paths import CONF_DIR, CONF_ENV, SWEEPS_ENV
+from mu2e_ablate.config.presets import load_option, resolve_state
+from mu2e_ablate.config.schema import ConfigError
+from mu2e_ablate.experiment.records import run_id
+from mu2e_ablate.experiment.sweep import named_sweep, requested_table
+
+MY_ROW = """\
+# @package _global_
+# My row: the headline's actor and state, -EMA alpha=0.3
+defaults:
+  - override /policy: pid
+  - override /reward: ema
+  - override /algo: ppo
+  - override /state: pid_act
+
+reward:
+  alpha: 0.3
+
+row: my_row
+"""
+
+MY_STUDY = """\
+description: my row against the headline
+experiments: [headline, my_row]
+reference: headline
+"""
+
+
+@pytest.fixture(autouse=True)
+def _no_user_dirs_from_outside(monkeypatch):
+    """The environment of the test run names no user dirs of its own."""
+    monkeypatch.delenv(CONF_ENV, raising=False)
+    monkeypatch.delenv(SWEEPS_ENV, raising=False)
+
+
+def _project(root: Path) -> Path:
+    """A project directory with its own row and sweep."""
+    (root / "conf" / "experiment").mkdir(parents=True)
+    (root / "conf" / "experiment" / "my_row.yaml").write_text(MY_ROW)
+    (root / "sweeps").mkdir()
+    (root / "sweeps" / "my_study.yaml").write_text(MY_STUDY)
+    return root
+
+
+@pytest.mark.slow
+def test_a_users_experiment_runs_as_experiment_NAME(tmp_path, monkeypatch, pid_results):
+    """``mu2e-ablate experiment=my_row`` from the project's directory: the Hydra app
+    composes what ``compose_run`` validated (one run id), and the run is recorded."""
+    project = _project(tmp_path / "project")
+    results = tmp_path / "results"
+    shutil.copytree(pid_results / "pid", results / "pid")
+    monkeypatch.chdir(project)
+    args = ["experiment=my_row", "seed=0", f"results_dir={results}", *TINY_PPO]
+    assert main(args) == EXIT_OK
+    run = compose_run(args)[1]
+    assert (run.row, run.reward.alpha) == ("my_row", 0.3)
+    record = json.loads((results / "runs" / run_id(run) / "record.json").read_text())
+    assert record["status"] == "done" and record["config"]["row"] == "my_row"
+
+
+@pytest.mark.slow
+def test_a_users_sweep_runs_its_ceilings_then_its_rows_in_this_process(
+    tmp_path, monkeypatch, pid_results
+):
+    """``sweep my_study`` with joblib's one job, which runs each job in this process: the
+    ceilings' launch resets Hydra's plugins (``Singleton.set_state``), and the rows' launch
+    must still find the user's row."""
+    project = _project(tmp_path / "project")
+    results = tmp_path / "results"
+    shutil.copytree(pid_results / "pid", results / "pid")
+    monkeypatch.chdir(project)
+    args = ["seed=0", f"results_dir={results}", "hydra.launcher.n_jobs=1", *TINY_PPO]
+    assert main(["sweep", "my_study", *args]) == EXIT_OK
+    assert (results / "tables" / "my_study.csv").is_file()
+
+
+def test_a_users_sweep_is_planned_and_tabled_by_name(tmp_path, monkeypatch, capsys):
+    project = _project(tmp_path / "project")
+    results = tmp_path / "results"
+    monkeypatch.chdir(project)
+    request, where = requested_table(["my_study", "seed=0,1", f"results_dir={results}"])
+    assert [row.label for row in request.rows] == ["headline", "my_row"]
+    assert request.reference == "headline" and where == str(results)
+    # `table my_study` on no records: its one line, and nothing written
+    assert main(["table", "my_study", "seed=0,1", f"results_dir={results}"]) == EXIT_BAD_INPUT
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 1 and "no run records" in lines[0], lines
+    assert not results.exists()
+
+
+def test_the_package_sweeps_and_options_still_work_beside_the_users(tmp_path, monkeypatch):
+    _project(tmp_path)
+    monkeypatch.chdir(tmp_path)
+    assert named_sweep("alpha")["reference"]
+    assert compose_run(["experiment=headline"])[1].row == "headline"
+
+
+def test_help_lists_the_users_options_after_their_directory(tmp_path, monkeypatch):
+    project = _project(tmp_path)
+    (project / "conf" / "state").mkdir()
+    shutil.copy(CONF_DIR / "state" / "pid.yaml", project / "conf" / "state" / "pid_act.yaml")
+    monkeypatch.chdir(project)
+    lines = help_text().splitlines()
+    assert f"             + {project}/conf/experiment: my_row" in lines, lines
+    assert f"             + {project}/conf/state: pid_act (shadows the package's)" in lines
+    assert f"             + {project}/sweeps: my_study" in lines
+    package_experiments = next(line for line in lines if line.startswith("  experiment "))
+    assert "headline" in package_experiments and "my_row" not in package_experiments
+    assert any("docs/configuration.md" in line for line in lines)
+
+
+def test_environment_variables_name_the_dirs(tmp_path, monkeypatch):
+    project = _project(tmp_path / "elsewhere")
+    (tmp_path / "cwd").mkdir()
+    monkeypatch.chdir(tmp_path / "cwd")
+    with pytest.raises(ConfigError, match="my_row is unknown"):
+        compose_run(["experiment=my_row"])
+    monkeypatch.setenv(CONF_ENV, str(project / "conf"))
+    monkeypatch.setenv(SWEEPS_ENV, str(project / "sweeps"))
+    assert compose_run(["experiment=my_row"])[1].row == "my_row"
+    assert named_sweep("my_study")["experiments"] == ["headline", "my_row"]
+
+
+def test_a_users_file_shadows_the_package_option_everywhere(tmp_path, monkeypatch):
+    """User first, as Hydra reads the search path, and the same for the presets read
+    without Hydra (the PID+R state, a ceiling's ``algo=bptt``)."""
+    (tmp_path / "conf" / "state").mkdir(parents=True)
+    (tmp_path / "conf" / "state" / "pid_act_res.yaml").write_text(
+        "name: pid_act_res\nfeatures: [P, I, D, Res]\nresonator_hz: [60.0]\n"
+    )
+    (tmp_path / "conf" / "algo").mkdir()
+    bptt = (CONF_DIR / "algo" / "bptt.yaml").read_text()
+    assert "\nlr_reductions: 2 " in bptt
+    mine = bptt.replace("\nlr_reductions: 2 ", "\nlr_reductions: 5 ")
+    (tmp_path / "conf" / "algo" / "bptt.yaml").write_text(mine)
+    monkeypatch.chdir(tmp_path)
+    run = compose_run(["state=pid_act_res", "algo=bptt"])[1]
+    assert run.state.features == ["P", "I", "D", "Res"] and run.state.resonator_hz == [60.0]
+    assert resolve_state("pid_act_res") == run.state
+    assert load_option("algo", "bptt") == run.algo and run.algo.lr_reductions == 5
+
+
+def test_a_user_dir_that_shadows_nothing_changes_no_run_id(tmp_path, monkeypatch):
+    (tmp_path / "bare").mkdir()
+    monkeypatch.chdir(tmp_path / "bare")
+    before = run_id(compose_run(["experiment=resonator", "seed=3"])[1])
+    _project(tmp_path / "project")
+    monkeypatch.chdir(tmp_path / "project")
+    assert run_id(compose_run(["experiment=resonator", "seed=3"])[1]) == before
+
+
+BAD_ENV = [
+    ({CONF_ENV: "/no/such/conf"}, ["experiment=headline"], CONF_ENV),
+    ({CONF_ENV: "/no/such/conf"}, ["-m", "seed=0"], CONF_ENV),
+    ({CONF_ENV: "/no/such/conf"}, ["sweep", "alpha"], CONF_ENV),
+    ({SWEEPS_ENV: "/no/such/sweeps"}, ["sweep", "alpha"], SWEEPS_ENV),
+    ({SWEEPS_ENV: "/no/such/sweeps"}, ["table", "alpha"], SWEEPS_ENV),
+]
+
+
+@pytest.mark.parametrize("env, args, key", BAD_ENV, ids=lambda a: str(a)[:40])
+def test_an_env_var_naming_no_directory_is_one_line(tmp_path, monkeypatch, capsys, env, args, key):
+    for name, value in env.items():
+        monkeypatch.setenv(name, value)
+    monkeypatch.chdir(tmp_path)
+    out = tmp_path / "results"
+    assert main([*args, f"results_dir={out}"]) == EXIT_BAD_INPUT
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 1 and key in lines[0] and "/no/such/" in lines[0], lines
+    assert "accepted" in lines[0] and list(tmp_path.iterdir()) == []
+
+
+def test_a_primary_config_in_the_users_dir_is_refused(tmp_path, monkeypatch):
+    """A ``conf/config.yaml`` (another Hydra project's, most likely) would replace every
+    default: refused in one line, naming the file."""
+    (tmp_path / "conf").mkdir()
+    (tmp_path / "conf" / "config.yaml").write_text("defaults: []\n")
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(ConfigError) as refused:
+        compose_run([])
+    message = str(refused.value)
+    assert "\n" not in message and "config.yaml" in message and CONF_ENV in message
