@@ -37,6 +37,9 @@ class TrainingResult:
     curve: list[tuple[int, float]]
     """(timesteps, mean SDF of the curve spills) pairs."""
     train_seconds: float
+    selected_timesteps: int | None = None
+    """The curve point whose actor the model holds, when it keeps its best (``keep_best``);
+    None: the actor at the end of training."""
 
 
 def curve_episodes(run: RunConfig) -> list[Episode]:
@@ -46,12 +49,20 @@ def curve_episodes(run: RunConfig) -> list[Episode]:
 
 
 class LearningCurve(BaseCallback):
-    """Scores the deterministic policy every ``every`` env-steps on fixed curve spills."""
+    """Scores the deterministic policy every ``every`` env-steps on fixed curve spills.
 
-    def __init__(self, run: RunConfig, every: int) -> None:
+    With ``keep_best``, the model ends training with the actor of its best curve point
+    (the first of equal ones), as BPTT's stopping rule keeps its best: a policy is chosen on
+    the curve spills, never on the held-out ones.
+    """
+
+    def __init__(self, run: RunConfig, every: int, keep_best: bool = False) -> None:
         super().__init__()
         self.run = run
         self.every = every
+        self.keep_best = keep_best
+        self.best: tuple[int, float, dict[str, torch.Tensor]] | None = None
+        """(timesteps, curve SDF, the policy's parameters) of the best point so far."""
         # The run's own backend: a tracking run's curve is scored on tracked spills too.
         self.model_sim = make_model(run.sim)
         self.disturbance = draw_disturbance(run.sim, curve_episodes(run))
@@ -94,15 +105,38 @@ class LearningCurve(BaseCallback):
         value = self.score()
         self.points.append((int(self.num_timesteps), value))
         self.logger.record("eval/sdf", value)
+        if self.keep_best and (self.best is None or value > self.best[1]):
+            state = {k: v.detach().clone() for k, v in self.model.policy.state_dict().items()}
+            self.best = (int(self.num_timesteps), value, state)
+
+    def restore_best(self) -> int | None:
+        """Put the best curve point's actor back into the model (``keep_best``); its timesteps."""
+        if not self.keep_best or self.best is None:
+            return None
+        timesteps, _, state = self.best
+        self.model.policy.load_state_dict(state)
+        if getattr(self.model, "weights", None) is not None:  # ARS's own flat copy of them
+            flat = torch.nn.utils.parameters_to_vector(self.model.policy.parameters()).detach()
+            setattr(self.model, "weights", flat)  # noqa: B010 (an attribute of ARS only)
+        return timesteps
 
     def _on_training_start(self) -> None:
-        self._record()
-        self._next = self.every
+        # learn() may come in chunks (Optuna trials): a chunk goes on from the last point.
+        if not self.points or self.points[-1][0] != self.num_timesteps:
+            self._record()
+        self._next = (self.num_timesteps // self.every + 1) * self.every
+
+    def _on_rollout_start(self) -> None:
+        # Between an update and the next rollout (ARS: the next candidates' evaluation): a
+        # point at T env-steps scores the actor the updates of those T steps made. Scored at
+        # a step inside a rollout, it would show the actor before that rollout's update, and
+        # the last update's actor would never be scored.
+        while self.num_timesteps >= self._next:
+            if self.points[-1][0] != self.num_timesteps:
+                self._record()
+            self._next += self.every
 
     def _on_step(self) -> bool:
-        if self.num_timesteps >= self._next:
-            self._record()
-            self._next += self.every
         return True
 
     def _on_training_end(self) -> None:
@@ -197,7 +231,9 @@ def start_training(
         else None
     )
     model = build_model(run, env, gains, tensorboard_log)
-    curve = LearningCurve(run, run.train.curve_every)
+    curve = LearningCurve(
+        run, run.train.curve_every, keep_best=getattr(run.algo, "keep_best", False)
+    )
     callbacks: list[BaseCallback] = [curve, ActorWarmup(run.train.actor_warmup, run.algo.name)]
     if show_progress:
         callbacks.append(
@@ -211,4 +247,6 @@ def train_agent(run: RunConfig, gains: PidGains | None, directory: Path) -> Trai
     session = start_training(run, gains, directory, show_progress=run.train.progress_bar)
     start = time.perf_counter()
     session.learn(run.train.timesteps)
-    return TrainingResult(session.model, session.curve.points, time.perf_counter() - start)
+    seconds = time.perf_counter() - start
+    selected = session.curve.restore_best()
+    return TrainingResult(session.model, session.curve.points, seconds, selected)

@@ -731,6 +731,9 @@ class ArsConfig:
     common_spills: bool = True
     """Both members of a pair regulate the same spills (common random numbers), so their
     difference is the actor's and not the spills'."""
+    keep_best: bool = False
+    """End with the actor of the best learning-curve point (on the curve spills, as BPTT
+    keeps its best), not the last iterate's."""
 
     def __post_init__(self) -> None:
         _require(self.name == "ars", "algo.name", "ars for this schema", self.name)

@@ -188,6 +188,7 @@ def _train_evaluate_record(
             "timesteps": int(result.model.num_timesteps),
             "train_seconds": result.train_seconds,
             "curve_final_sdf": result.curve[-1][1] if result.curve else None,
+            "curve_selected_timesteps": result.selected_timesteps,
             "curve_pid_sdf": curve_pid,
             "provenance": {**provenance(started), "sweep": os.environ.get(SWEEP_ENV)},
             "versions": versions(),
