@@ -731,7 +731,7 @@ class ArsConfig:
     common_spills: bool = True
     """Both members of a pair regulate the same spills (common random numbers), so their
     difference is the actor's and not the spills'."""
-    keep_best: bool = False
+    keep_best: bool = True
     """End with the actor of the best learning-curve point (on the curve spills, as BPTT
     keeps its best), not the last iterate's."""
 

@@ -354,8 +354,10 @@ def run_sweep(
     try:
         with SweepMonitor(plan):
             for group in ceiling_launches(plan):
-                launch([*group, *hydra_args, *private_args], multirun=True)
-            launch([*sweep, *private_args], multirun=True)
+                for part in composable_launches([*group, *hydra_args]):
+                    launch([*part, *private_args], multirun=True)
+            for part in composable_launches(sweep):
+                launch([*part, *private_args], multirun=True)
     finally:
         os.environ.pop(SWEEP_ENV, None)
         if private is not None:
@@ -418,6 +420,30 @@ def ceiling_launches(plan: SweepPlan) -> list[list[str]]:
             o.removeprefix("seed=") for o in overrides if o.startswith("seed=")
         )
     return merge_experiments([[*key, "seed=" + ",".join(seeds)] for key, seeds in groups.items()])
+
+
+def composable_launches(args: Sequence[str]) -> list[list[str]]:
+    """``args`` as Hydra multiruns that Hydra can start: one, or one per ``experiment=``
+    value when the sweep's master config cannot be composed.
+
+    Before its jobs, a Hydra multirun composes the config without the sweep's swept values:
+    ``-m experiment=ars_headline,ars_resonator algo.keep_best=true`` composes
+    ``algo.keep_best=true`` on the default ``algo=ppo``, whose schema has no such key, and
+    fails though every job of it is valid (``plan_sweep`` composed each one).
+    """
+    parser = OverridesParser.create()
+    parsed = parser.parse_overrides([a for a in args if not a.startswith("hydra")])
+    master = [o.input_line for o in parsed if not o.is_sweep_override() and o.input_line]
+    experiments = [o for o in parsed if o.key_or_group == "experiment" and o.is_sweep_override()]
+    if not experiments:
+        return [list(args)]
+    try:
+        compose_run(master)
+    except ConfigError:
+        values = list(experiments[0].sweep_string_iterator())
+        line = experiments[0].input_line
+        return [[f"experiment={v}" if a == line else a for a in args] for v in values]
+    return [list(args)]
 
 
 def merge_experiments(launches: list[list[str]]) -> list[list[str]]:

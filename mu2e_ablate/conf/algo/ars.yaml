@@ -11,3 +11,4 @@ delta_std: 0.005      # rms perturbation of each weight
 learning_rate: 0.005  # step, divided by n_top x the std of the top returns
 n_eval_episodes: 1    # spills per candidate per iteration
 common_spills: true   # both members of a pair regulate the same spill
+keep_best: true       # end with the best curve point's actor (curve spills, as BPTT)
