@@ -9,7 +9,7 @@ import numpy as np
 from scipy import stats
 
 from mu2e_ablate.report.latex import _captured
-from mu2e_ablate.report.table import holm, iqm, mean_ci, paired_p, sign_flip_p
+from mu2e_ablate.report.stats import holm, iqm, mean_ci, paired_p, sign_flip_p
 
 
 def test_holm_adjusts_in_order_and_keeps_nan_out():

@@ -1,5 +1,8 @@
 """Figures of a table request, drawn from its run records (and the reference row's models).
 
+The reference row is the request's (the sweep file's ``reference:``), the last row when it has
+none.
+
 - ``spill_agent``: one held-out spill of the reference row's first seed, noise vs PID vs agent;
 - ``learning_curves``: the reference row's eval SDF against training steps per seed, with
   each seed's PID level;
@@ -14,16 +17,17 @@ labels are user text: they are drawn as plain text (``$`` is no mathtext here).
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import matplotlib
 import numpy as np
 import pandas as pd
 from matplotlib.figure import Figure
-from scipy import stats
 
 from mu2e_ablate.experiment.records import record_file
 from mu2e_ablate.experiment.requests import TableRequest
 from mu2e_ablate.report.spills import COLOURS, plot_spills, save_figure
+from mu2e_ablate.report.stats import curve_band
 from mu2e_ablate.report.table import Records, aggregate, load_records
 
 
@@ -95,20 +99,6 @@ def learning_curves(results_dir: Path, records: list[dict], label: str, path: Pa
     ax.legend(fontsize=7, ncol=3, frameon=False)
     fig.tight_layout()
     return save_figure(fig, path)
-
-
-def curve_band(values: np.ndarray) -> tuple[float, float, float]:
-    """Mean over seeds and its 95 % bootstrap band (percentile, 999 resamples, fixed rng)."""
-    if values.size < 2 or np.allclose(values, values[0]):
-        return float(values.mean()), float(values.mean()), float(values.mean())
-    res = stats.bootstrap(
-        (values,), np.mean, n_resamples=999, method="percentile", rng=np.random.default_rng(0)
-    )
-    return (
-        float(values.mean()),
-        float(res.confidence_interval.low),
-        float(res.confidence_interval.high),
-    )
 
 
 def _curve_pid_sdf(record: dict) -> float:
@@ -218,24 +208,36 @@ def spill_agent(results_dir: Path, record: dict, path: Path) -> list[Path]:
     return plot_spills(traces, sim.step_ms, sim.fill_bins, title, path)
 
 
-STRUCTURES = {
+_EMA_REWARD = {"reward": "ema", "alpha": 0.5}
+"""The RL rows' reward: the EMA reward at the paper's weight."""
+STRUCTURES: dict[str, dict[str, Any]] = {
     "PID actor\n(P, I, D, Act)": {
-        "PPO": "headline",
-        "SAC": "sac",
-        "ARS": "ars_headline",
-        "BPTT": "bptt_headline",
+        "actor": {"policy": "pid", "state": "pid_act", "init": "pid"},
+        "fixed": ("sdf_pid", "tuned PID"),
+        "optimisers": {
+            "PPO": {"algo": "ppo", **_EMA_REWARD},
+            "SAC": {"algo": "sac", **_EMA_REWARD},
+            "ARS": {"algo": "ars", "reward": "sdf"},
+            "BPTT": {"algo": "bptt"},
+        },
     },
     "PID+R actor\n(+ resonators)": {
-        "PPO": "resonator",
-        "PPO-SDF": "ppo_resonator_sdf",
-        "TRPO": "trpo_resonator",
-        "SAC": "resonator_sac",
-        "ARS": "ars_resonator",
-        "ARS-0": "ars_resonator_zero",
-        "BPTT": "bptt_resonator",
+        "actor": {"policy": "pid", "state": "pid_act_res", "init": "pid"},
+        "fixed": ("sdf_pidr", "PID+R"),
+        "optimisers": {
+            "PPO": {"algo": "ppo", **_EMA_REWARD},
+            "PPO-SDF": {"algo": "ppo", "reward": "sdf"},
+            "TRPO": {"algo": "trpo", **_EMA_REWARD},
+            "SAC": {"algo": "sac", **_EMA_REWARD},
+            "ARS": {"algo": "ars", "reward": "sdf"},
+            "ARS-0": {"algo": "ars", "reward": "sdf", "init": "zero"},
+            "BPTT": {"algo": "bptt"},
+        },
     },
 }
-"""Rows of the structure x optimiser figure: actor structure -> optimiser -> table row."""
+"""Cells of the structure x optimiser figure, by what the runs are, not by row names: actor
+structure -> its actor's axes, its fixed baseline (record key, name), and per optimiser the
+axes of its runs (over the actor's). A row fills a cell when its records have those axes."""
 OPTIMISER_COLOURS = {
     "fixed": "0.45",
     "PPO": "tab:blue",
@@ -248,27 +250,59 @@ OPTIMISER_COLOURS = {
 }
 
 
+def _axes(record: dict) -> dict[str, Any]:
+    """What a run is, as the structure x optimiser cells name it."""
+    axes = {key: record.get(key) for key in ("policy", "state", "algo", "reward", "alpha")}
+    axes["init"] = record.get("config", {}).get("policy", {}).get("init")
+    return axes
+
+
+def structure_cells(frame: pd.DataFrame, records: Records) -> dict[str, dict[str, str | None]]:
+    """Per structure and optimiser of ``STRUCTURES``, the first row of the table (by label)
+    whose first record has the cell's axes, or None."""
+    axes: dict[str, dict[str, Any]] = {}
+    for _, line in frame.iterrows():
+        recs = _row_records(line, records)
+        if recs:
+            axes.setdefault(line["row"], _axes(recs[0]))
+    cells: dict[str, dict[str, str | None]] = {}
+    for structure, spec in STRUCTURES.items():
+        cells[structure] = {}
+        for optimiser, runs in spec["optimisers"].items():
+            wanted = spec["actor"] | runs
+            cells[structure][optimiser] = next(
+                (
+                    label
+                    for label, have in axes.items()
+                    if all(have[k] == v for k, v in wanted.items())
+                ),
+                None,
+            )
+    return cells
+
+
 def structure_by_optimiser(frame: pd.DataFrame, records: Records, path: Path) -> list[Path] | None:
     """Held-out SDF per seed (points) and mean (bar) of each actor structure under each
-    optimiser, beside the fixed baselines of that structure (tuned PID, PID+R)."""
+    optimiser, beside the fixed baseline of that structure (tuned PID, PID+R); None when the
+    table has fewer than two of the cells (no optimisers to compare)."""
     by_row: dict[str, dict[int, dict]] = {
         line["row"]: {r["seed"]: r for r in _row_records(line, records)}
         for _, line in frame.iterrows()
     }
-    if not any(row in by_row for rows in STRUCTURES.values() for row in rows.values()):
+    cells = structure_cells(frame, records)
+    if sum(label is not None for rows in cells.values() for label in rows.values()) < 2:
         return None
     fig = Figure(figsize=(12, 4.4))
     ax = fig.subplots()
     ticks, labels, x, lowest = [], [], 0.0, 1.0
-    for s, (structure, rows) in enumerate(STRUCTURES.items()):
+    for structure, rows in cells.items():
         first = x
-        present = [by_row.get(row, {}) for row in rows.values()]
+        present = [by_row.get(row, {}) if row else {} for row in rows.values()]
         seeds = {seed: rec for recs in present for seed, rec in recs.items()}
-        fixed_key, fixed_name = ("sdf_pid", "tuned PID") if s == 0 else ("sdf_pidr", "PID+R")
+        fixed_key, fixed_name = STRUCTURES[structure]["fixed"]
         columns = [(fixed_name, "fixed", [r[fixed_key] for r in seeds.values()])]
         columns += [
-            (opt, opt, [r["sdf_agent"] for r in by_row.get(row, {}).values()])
-            for opt, row in rows.items()
+            (opt, opt, [r["sdf_agent"] for r in recs.values()]) for opt, recs in zip(rows, present)
         ]
         for name, kind, values in columns:
             if values:
@@ -299,6 +333,13 @@ def structure_by_optimiser(frame: pd.DataFrame, records: Records, path: Path) ->
     return save_figure(fig, path)
 
 
+def reference_line(frame: pd.DataFrame, request: TableRequest) -> pd.Series:
+    """The table's line of the request's reference row (the sweep file's ``reference:``);
+    the last line when the request has none."""
+    chosen = frame[frame["row"] == request.reference] if request.reference else frame.iloc[:0]
+    return chosen.iloc[0] if len(chosen) else frame.iloc[-1]
+
+
 def write_figures(results_dir: str | Path, request: TableRequest) -> list[Path]:
     """Draw the request's figures under ``figures/`` (``figures/<sweep>/`` for a named sweep
     other than the paper's table); returns the files written."""
@@ -310,8 +351,7 @@ def write_figures(results_dir: str | Path, request: TableRequest) -> list[Path]:
         out = out / request.stem
     written = forest(frame, out / "forest")
     # The reference row's runs (the last row's without one): its curves and one spill.
-    chosen = frame[frame["reference"]] if frame["reference"].any() else frame.iloc[[-1]]
-    line = chosen.iloc[0]
+    line = reference_line(frame, request)
     recs = _row_records(line, records)
     if recs:
         written += learning_curves(results_dir, recs, str(line["row"]), out / "learning_curves")

@@ -3,7 +3,7 @@ on that same shift.
 
 Per row and shift, over the row's seeds: the agent's mean SDF, and its improvement over the
 tuned PID on the shifted simulator (``vs_pid``, %) and over PID+R there, each with the 95 %
-bootstrap CI of ``report.table.mean_ci``; ``vs_nominal`` is how much the agent's own SDF
+bootstrap CI of ``report.stats.mean_ci``; ``vs_nominal`` is how much the agent's own SDF
 moves from the nominal simulator (%). Below the rows: PID+R and the unregulated spill on
 each shift (the baselines of each seed's first row), against the PID.
 """
@@ -25,7 +25,8 @@ from mu2e_ablate.experiment.requests import TableRequest
 from mu2e_ablate.report.latex import ci_cell, latex_escape
 from mu2e_ablate.report.markdown import ci_text
 from mu2e_ablate.report.spills import save_figure
-from mu2e_ablate.report.table import code_versions, mean_ci
+from mu2e_ablate.report.stats import mean_ci
+from mu2e_ablate.report.table import code_versions
 from mu2e_ablate.task.metrics import vs_pid
 from mu2e_ablate.util.atomic import write_files_atomic
 from mu2e_ablate.util.provenance import code_fingerprint, cpu_model, utc_now

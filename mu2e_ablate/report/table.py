@@ -4,13 +4,11 @@ Each row of the request is its planned runs' done records, found by ``run_id``; 
 planned seed without one is ``missing`` (or ``failed``), and nothing else of the results
 dir enters the table. Rows come in the request's order, with its labels.
 
-Per row and metric (``vs_pid``, ``vs_noise`` ... in %): the mean over seeds and a 95 %
-bootstrap confidence interval over seeds (``scipy.stats.bootstrap``, BCa, 9,999
-resamples, fixed generator; percentile method where BCa is undefined, none with one
-seed). ``p_vs_reference``: two-sided paired t-test (``scipy.stats.ttest_rel``) of the
-row's ``vs_pid`` against the reference row's on the seeds both have; pairing by seed
-removes the seed-to-seed spread that both rows share (same spills, same PID); Holm-adjusted
-over the rows, with an exact sign-flip test and P(improve) beside it.
+Per row and metric (``vs_pid``, ``vs_noise`` ... in %): the mean over seeds and its 95 %
+bootstrap CI; ``p_vs_reference``: the paired t-test of the row's ``vs_pid`` against the
+reference row's (the sweep file's ``reference:``) on the seeds both have, Holm-adjusted over
+the rows, with the paired difference's CI, an exact sign-flip test and P(improve) beside it.
+The statistics, and why each, are in ``report.stats``.
 
 The table names the code it aggregates (``code_fingerprint`` and commit of its records)
 and refuses records of several code versions unless ``reuse_records=true``.
@@ -20,14 +18,12 @@ from __future__ import annotations
 
 import json
 import math
-import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pandas as pd
-from scipy import stats
 
 from mu2e_ablate.experiment.records import (
     COMPARISON_KEYS,
@@ -39,6 +35,7 @@ from mu2e_ablate.experiment.records import (
 from mu2e_ablate.experiment.requests import RowRequest, TableRequest
 from mu2e_ablate.report.latex import to_latex
 from mu2e_ablate.report.markdown import to_markdown
+from mu2e_ablate.report.stats import holm, iqm, mean_ci, paired_p, sign_flip_p
 from mu2e_ablate.util.atomic import write_files_atomic
 from mu2e_ablate.util.provenance import code_fingerprint, utc_now
 
@@ -75,72 +72,8 @@ def load_records(results_dir: str | Path, request: TableRequest) -> Records:
     return Records(done, failed, corrupt)
 
 
-def mean_ci(values: np.ndarray) -> tuple[float, float, float]:
-    """Mean and 95 % bootstrap CI over seeds (NaN CI with fewer than 2 seeds)."""
-    values = np.asarray(values, dtype=float)
-    mean = float(values.mean()) if values.size else math.nan
-    if values.size < 2:
-        return mean, math.nan, math.nan
-    if np.allclose(values, values[0]):  # no spread: the bootstrap is degenerate
-        return mean, mean, mean
-    for method in ("BCa", "percentile"):
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            res = stats.bootstrap(
-                (values,),
-                np.mean,
-                confidence_level=0.95,
-                n_resamples=9999,
-                method=method,
-                rng=np.random.default_rng(0),
-            )
-        low, high = float(res.confidence_interval.low), float(res.confidence_interval.high)
-        if math.isfinite(low) and math.isfinite(high):
-            return mean, low, high
-    return mean, math.nan, math.nan
-
-
-def paired_p(row: dict[int, float], headline: dict[int, float]) -> float:
-    """Two-sided paired t-test of two rows' values on the seeds both have (NaN below 2)."""
-    seeds = sorted(set(row) & set(headline))
-    if len(seeds) < 2:
-        return math.nan
-    a, b = np.array([row[s] for s in seeds]), np.array([headline[s] for s in seeds])
-    if np.allclose(a, b):
-        return 1.0
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        return float(stats.ttest_rel(a, b).pvalue)
-
-
-def holm(p_values: list[float]) -> list[float]:
-    """Holm-Bonferroni adjusted p-values (NaN entries stay NaN and do not count)."""
-    finite = [(p, i) for i, p in enumerate(p_values) if math.isfinite(p)]
-    out = [math.nan] * len(p_values)
-    running = 0.0
-    for rank, (p, i) in enumerate(sorted(finite)):
-        running = max(running, min(1.0, (len(finite) - rank) * p))
-        out[i] = running
-    return out
-
-
-def sign_flip_p(diff: np.ndarray) -> float:
-    """Exact two-sided sign-flip (paired permutation) test of mean(diff) = 0: the share of
-    the 2^n sign patterns whose |mean| is at least the observed one."""
-    n = diff.size
-    if n < 2:
-        return math.nan
-    signs = np.array(np.meshgrid(*[[-1.0, 1.0]] * n)).reshape(n, -1)
-    means = np.abs((signs * diff[:, None]).mean(axis=0))
-    return float(np.mean(means >= abs(diff.mean()) - 1e-12))
-
-
-def iqm(values: np.ndarray) -> float:
-    """Interquartile mean: the mean of the middle 50 % (scipy.stats.trim_mean, 25 % cut each side)."""
-    return float(stats.trim_mean(values, 0.25)) if values.size else math.nan
-
-
 def _metric(recs: list[dict[str, Any]], key: str) -> np.ndarray:
+    """One value per record (NaN where a record has none, as ``headroom_captured`` may)."""
     return np.array([r[key] if r.get(key) is not None else math.nan for r in recs], dtype=float)
 
 
@@ -176,6 +109,7 @@ def check_one_code(request: TableRequest, records: list[dict[str, Any]]) -> None
 
 
 def _row_records(row: RowRequest, records: Records) -> list[dict[str, Any]]:
+    """The row's done records, in its seed order."""
     return [records.done[rid] for rid in row.run_ids if rid in records.done]
 
 
@@ -246,53 +180,75 @@ def _seeds(row: RowRequest, recs: list[dict[str, Any]], records: Records) -> dic
     }
 
 
-def aggregate(records: Records, request: TableRequest) -> pd.DataFrame:
-    """One line per row of the request, in its order: what the row is, its metrics with
-    CIs, its test against the reference row, and the run ids it aggregates.
+def _require_done(request: TableRequest, records: Records, present: list[dict[str, Any]]) -> None:
+    """Refuse a table with no done record, saying what was found and what to run.
 
     Raises:
-        RecordError: no row has a done record, or the records mix code versions.
+        RecordError: no row of the request has a done record.
     """
-    by_row = [(row, _row_records(row, records)) for row in request.rows]
-    present = [r for _, recs in by_row for r in recs]
-    if not present:
-        unreadable = f"; unreadable: {' | '.join(records.corrupt)}" if records.corrupt else ""
-        how = (
-            "rerun the same -m command"
-            if request.name == "multirun"
-            else f"run the sweep first (mu2e-ablate sweep {request.name})"
-        )
-        raise RecordError(
-            f"no done run records of {request.name} to aggregate ({len(records.failed)} failed"
-            f"{unreadable}): {how}"
-        )
-    check_one_code(request, present)
-    reference = (
-        {r["seed"]: r["vs_pid"] for r in dict(by_row)[request.row(request.reference)]}
-        if request.reference
-        else {}
+    if present:
+        return
+    unreadable = f"; unreadable: {' | '.join(records.corrupt)}" if records.corrupt else ""
+    how = (
+        "rerun the same -m command"
+        if request.name == "multirun"
+        else f"run the sweep first (mu2e-ablate sweep {request.name})"
     )
-    table = []
-    for i, (row, recs) in enumerate(by_row):
-        own = row.label == request.reference
-        line = _describe(row, recs)
-        line.update(_metrics(recs))
-        line.update(_versus_reference({r["seed"]: r["vs_pid"] for r in recs}, reference, own))
-        line.update(_seeds(row, recs, records))
-        # A ceiling bounds its structure's agents: an agent above it (in the mean over
-        # seeds) says the ceiling has not converged, and its capture above 100 % is marked.
-        line["beats_ceiling"] = bool(line["vs_ceiling_mean"] > 0)
-        line.update(
-            {
-                "timesteps": int(np.mean([r["timesteps"] for r in recs])) if recs else 0,
-                "group_id": row.group_id,
-                "reference": own,
-                "beyond_paper": i >= request.paper_rows,
-                "run_ids": " ".join(r["run_id"] for r in recs),
-            }
-        )
-        table.append(line)
-    frame = pd.DataFrame(table)
+    raise RecordError(
+        f"no done run records of {request.name} to aggregate ({len(records.failed)} failed"
+        f"{unreadable}): {how}"
+    )
+
+
+def _vs_pid_by_seed(recs: list[dict[str, Any]]) -> dict[int, float]:
+    """Each record's vs_pid by its seed: what the paired tests pair on."""
+    return {r["seed"]: r["vs_pid"] for r in recs}
+
+
+def _reference_vs_pid(
+    request: TableRequest, by_row: list[tuple[RowRequest, list[dict[str, Any]]]]
+) -> dict[int, float]:
+    """The reference row's vs_pid by seed, what every row is tested against (empty: the
+    request has no reference row, and no row is tested)."""
+    if not request.reference:
+        return {}
+    return _vs_pid_by_seed(dict(by_row)[request.row(request.reference)])
+
+
+def _line(
+    position: int,
+    row: RowRequest,
+    recs: list[dict[str, Any]],
+    records: Records,
+    request: TableRequest,
+    reference: dict[int, float],
+) -> dict[str, Any]:
+    """One line of the table: what the row is, its metrics with CIs, its test against the
+    reference row, its seeds, and the run ids it aggregates. ``position``: its index in the
+    request (the first ``paper_rows`` are the paper's)."""
+    own = row.label == request.reference
+    line = _describe(row, recs)
+    line.update(_metrics(recs))
+    line.update(_versus_reference(_vs_pid_by_seed(recs), reference, own))
+    line.update(_seeds(row, recs, records))
+    # A ceiling bounds its structure's agents: an agent above it (in the mean over
+    # seeds) says the ceiling has not converged, and its capture above 100 % is marked.
+    line["beats_ceiling"] = bool(line["vs_ceiling_mean"] > 0)
+    line.update(
+        {
+            "timesteps": int(np.mean([r["timesteps"] for r in recs])) if recs else 0,
+            "group_id": row.group_id,
+            "reference": own,
+            "beyond_paper": position >= request.paper_rows,
+            "run_ids": " ".join(r["run_id"] for r in recs),
+        }
+    )
+    return line
+
+
+def _with_holm(frame: pd.DataFrame) -> pd.DataFrame:
+    """Insert, after ``p_vs_reference``, its Holm adjustment over the table's rows and whether
+    that is below 0.05 (``significant_vs_reference``; a row without a test is not)."""
     adjusted = holm(list(frame["p_vs_reference"]))
     frame.insert(frame.columns.get_loc("p_vs_reference") + 1, "p_vs_reference_holm", adjusted)
     frame.insert(
@@ -301,6 +257,24 @@ def aggregate(records: Records, request: TableRequest) -> pd.DataFrame:
         [bool(p < 0.05) if math.isfinite(p) else False for p in adjusted],
     )
     return frame
+
+
+def aggregate(records: Records, request: TableRequest) -> pd.DataFrame:
+    """One line per row of the request, in its order (``_line``), with the Holm-adjusted
+    tests against the reference row.
+
+    Raises:
+        RecordError: no row has a done record, or the records mix code versions.
+    """
+    by_row = [(row, _row_records(row, records)) for row in request.rows]
+    present = [r for _, recs in by_row for r in recs]
+    _require_done(request, records, present)
+    check_one_code(request, present)
+    reference = _reference_vs_pid(request, by_row)
+    lines = [
+        _line(i, row, recs, records, request, reference) for i, (row, recs) in enumerate(by_row)
+    ]
+    return _with_holm(pd.DataFrame(lines))
 
 
 def table_provenance(request: TableRequest, records: Records) -> dict[str, Any]:
