@@ -1,5 +1,6 @@
 """docs/configuration.md is what ``mu2e_ablate.config.reference`` writes now, it lists every
-key of every schema reachable from ``RunConfig``, and it is the same wherever it is made."""
+key of every schema reachable from ``RunConfig`` with what the schema's bounds and checks
+accept (the texts its errors show), and it is the same wherever it is made."""
 
 from __future__ import annotations
 
@@ -8,8 +9,11 @@ import difflib
 import typing
 from pathlib import Path
 
+import pytest
+
+from mu2e_ablate.config.compose import compose_run
 from mu2e_ablate.config.reference import DOC_PATH, REGENERATE, render
-from mu2e_ablate.config.schema import GROUP_OPTIONS, RunConfig
+from mu2e_ablate.config.schema import GROUP_OPTIONS, ConfigError, RunConfig, field_bounds
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -30,22 +34,27 @@ def test_the_committed_reference_is_what_the_generator_writes():
     )
 
 
-def _keys(cls: type, path: str) -> list[str]:
-    """Dotted keys of ``cls`` and of the dataclasses its fields hold, found independently
-    of the generator (type hints, and ``GROUP_OPTIONS`` for the fields typed ``Any``)."""
+def _fields(cls: type, path: str) -> list[tuple[str, dataclasses.Field]]:
+    """Dotted key and field of every field of ``cls`` and of the dataclasses its fields
+    hold, found independently of the generator (type hints, and ``GROUP_OPTIONS`` for the
+    fields typed ``Any``)."""
     out = []
     hints = typing.get_type_hints(cls)
     for f in dataclasses.fields(cls):
         key = f"{path}.{f.name}" if path else f.name
-        out.append(key)
+        out.append((key, f))
         hint = hints[f.name]
         inner = [hint, *typing.get_args(hint)]
         if not path and f.name in GROUP_OPTIONS:
             inner = list(GROUP_OPTIONS[f.name][1].values())
         for dc in inner:
             if isinstance(dc, type) and dataclasses.is_dataclass(dc):
-                out += [k for k in _keys(dc, key) if k != key]
+                out += [(k, g) for k, g in _fields(dc, key) if k != key]
     return out
+
+
+def _keys(cls: type, path: str) -> list[str]:
+    return list(dict.fromkeys(key for key, _ in _fields(cls, path)))
 
 
 def test_every_key_of_every_schema_is_listed():
@@ -58,15 +67,17 @@ def _row(page: str, key: str) -> str:
     return next(line for line in page.splitlines() if line.startswith(f"| `{key}` |"))
 
 
-def test_ranges_are_read_from_the_checks():
+def test_ranges_are_read_from_the_bounds_and_the_checks():
     page = render()
-    # a literal key; a key of an f-string over a loop of names; a helper's check
+    # declared bounds: a field's own; one of a base class; a seed list; two on one field
     assert "a value in [0, 1]" in _row(page, "reward.alpha")
-    assert "a finite value >= 0" in _row(page, "sim.monitor_noise")
+    assert "a non-empty list of widths >= 1" in _row(page, "policy.critic_hidden")
     assert "[0, 4294967295]" in _row(page, "eval.setting_seeds")
-    assert "at most 255 bytes" in _row(page, "results_dir")
-    # a check of RunConfig's across sections lands on the key it names
-    assert "with algo=bptt" in _row(page, "sim.backend")
+    assert "a non-empty directory path; a path without NUL" in _row(page, "results_dir")
+    # a check of RunConfig's across sections lands on the key it names, after the bounds
+    assert "one of: reduced, tracking; reduced with algo=bptt" in _row(page, "sim.backend")
+    # a check that runs before the bounds is listed before them
+    assert "sim.ripple_hz ({len(ripple_hz)}); amplitudes >= 0" in _row(page, "sim.ripple_tune")
     # a sibling option's check never does: PPO's learning rate is "> 0", BPTT's "finite"
     ppo = page.split("### algo=ppo")[1].split("###")[0]
     assert "a finite value" not in _row(ppo, "algo.learning_rate")
@@ -74,6 +85,35 @@ def test_ranges_are_read_from_the_checks():
     assert "`430`" in _row(page, "sim.n_steps")
     sac = page.split("### algo=sac")[1].split("###")[0]
     assert "`0.9` (schema: `0.99`)" in _row(sac, "algo.gamma")
+
+
+@pytest.mark.parametrize(
+    "override, key",
+    [
+        ("reward.alpha=2", "reward.alpha"),
+        ("sim.monitor_noise=inf", "sim.monitor_noise"),
+        ("eval.setting_seeds=[-1]", "eval.setting_seeds"),
+        ("results_dir=" + "r" * 300, "results_dir"),
+        ("algo=bptt sim.backend=tracking", "sim.backend"),
+    ],
+)
+def test_the_page_says_what_the_error_says(override, key):
+    """The accepted text of an error is the one on the page: both come from the same bound
+    (or ``_require`` call)."""
+    with pytest.raises(ConfigError) as err:
+        compose_run(override.split())
+    message = str(err.value)
+    assert message.startswith(f"{key}=")
+    accepted = message.split(" is invalid: accepted ", 1)[1]
+    assert accepted in _row(render(), key)
+
+
+def test_every_declared_bound_is_on_its_row():
+    page = render().replace("\\<", "<").replace("\\|", "|")  # the Markdown escapes undone
+    for key, f in _fields(RunConfig, ""):
+        rows = [line for line in page.splitlines() if line.startswith(f"| `{key}` |")]
+        for bound in field_bounds(f):
+            assert any(bound.accepted in row for row in rows), (key, bound.accepted)
 
 
 def test_the_page_ignores_a_users_conf_dir(tmp_path, monkeypatch):
@@ -93,11 +133,11 @@ def _require(ok, key, accepted, value):
     pass
 
 
+def check_bounds(config, section):
+    pass
+
+
 LIMIT = 8
-
-
-def _require_small(key, value):
-    _require(value < LIMIT, key, f"a value < {LIMIT}", value)
 
 
 @dataclass
@@ -111,16 +151,18 @@ class Thing:
 
     def __post_init__(self) -> None:
         _require(self.size >= 1, "thing.size", f"an integer in [1, {LIMIT * 2}]", self.size)
-        for key in ("size", "width"):
-            _require_small(f"thing.{key}", getattr(self, key))
+        check_bounds(self, "thing")
+        limit = self.size * 2
+        _require(self.width < limit, "thing.width", f"a value < {limit}", self.width)
         which = "thing.width"
         _require(self.width > 0, which, "a value > 0", self.width)
 '''
 
 
 def test_the_source_reader_on_a_module_of_its_own(tmp_path, monkeypatch):
-    """Docstrings, literal keys, keys of a loop, a helper's text, constants evaluated; a
-    key held in a variable is reported as unread, not guessed."""
+    """Docstrings, literal keys, constants evaluated, a local shown as its expression, which
+    checks run before ``check_bounds``; a key held in a variable is reported as unread, not
+    guessed."""
     import importlib
 
     from mu2e_ablate.config.reference import source_info
@@ -130,11 +172,10 @@ def test_the_source_reader_on_a_module_of_its_own(tmp_path, monkeypatch):
     importlib.import_module("synthetic_schema")
     info = source_info("synthetic_schema")
     assert info.field_docs["Thing"] == {"size": "How big.", "width": "How wide."}
-    found = {(c.key, c.accepted) for c in info.checks["Thing"]}
-    assert found == {
-        ("thing.size", "an integer in [1, 16]"),
-        ("thing.size", "a value < 8"),
-        ("thing.width", "a value < 8"),
-    }
+    found = [(c.key, c.accepted, c.before_bounds) for c in info.checks["Thing"]]
+    assert found == [
+        ("thing.size", "an integer in [1, 16]", True),
+        ("thing.width", "a value < {size * 2}", False),
+    ]
     (unread,) = info.unread["Thing"]
     assert "which" in unread and "line" in unread

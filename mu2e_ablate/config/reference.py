@@ -10,12 +10,14 @@ of every dataclass reachable from it (through its type hints, and through
 options the YAML files of ``conf/<group>/``; any other directory of ``conf/`` (read by a
 command, not chosen with ``group=option``) is listed under its own heading without keys.
 Each key shows its type (the annotation as written), its default (the schema's, or the
-value of the group's default option where the YAML sets it), the ranges its schema checks
-and its docstring. Attribute docstrings exist only in the source, so they are read from
-it with ``ast``; so are the ranges: the ``accepted`` text of each ``_require(ok, key,
-accepted, value)`` call (and of the helpers that pass their ``key`` on to one, or raise
-``ConfigError`` with it), where ``key`` is a string literal or an f-string over a loop of
-string literals. The page ends with the checks whose key could not be read.
+value of the group's default option where the YAML sets it), what it accepts and its
+docstring. What a key accepts is the text of the bounds declared on its field
+(``schema.field_bounds``, read from the running dataclasses: the same objects that check
+the values) and of the checks that relate several fields, the ``_require(ok, key,
+accepted, value)`` calls in the schema's methods, listed in the order they run. Attribute
+docstrings and those calls exist only in the source, so they are read from it with
+``ast``; a call's ``key`` must be a string literal, and the page ends with the checks whose
+key could not be read.
 
 The page describes the package alone: a user's conf dir (``./conf``, ``$MU2E_CONF_DIR``)
 never enters it, so it is the same on every machine.
@@ -29,7 +31,7 @@ import functools
 import inspect
 import sys
 import typing
-from collections.abc import Iterator
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import ModuleType
@@ -38,7 +40,7 @@ from typing import Any
 import yaml
 
 from mu2e_ablate.config.paths import CONF_DIR, CONF_ENV, PRIMARY_CONFIG, SWEEPS_ENV, config_groups
-from mu2e_ablate.config.schema import GROUP_OPTIONS, RunConfig
+from mu2e_ablate.config.schema import GROUP_OPTIONS, RunConfig, field_bounds
 
 DOC_PATH = Path("docs/configuration.md")
 """Where ``make docs`` writes the page, relative to the repository's root."""
@@ -46,7 +48,9 @@ REGENERATE = "make docs"
 """The command that regenerates the page (it runs ``python -m mu2e_ablate.config.reference``)."""
 
 CHECK = "_require"
-"""The schema's range check: ``_require(ok, key, accepted, value)``."""
+"""The schema's check across fields: ``_require(ok, key, accepted, value)``."""
+BOUNDS_CHECK = "check_bounds"
+"""The schema's validator of the declared bounds, called from ``__post_init__``."""
 
 
 # ------------------------------------------------------------------ reading the source
@@ -54,12 +58,14 @@ CHECK = "_require"
 
 @dataclass(frozen=True)
 class Check:
-    """One range check found in the source: the key it names and what it accepts."""
+    """One ``_require`` call found in the source: the key it names and what it accepts."""
 
     key: str
     accepted: str
     where: str
     """``Class.method`` and line, for the notes."""
+    before_bounds: bool = False
+    """It runs before the method's ``check_bounds`` call (else after it)."""
 
 
 @dataclass
@@ -69,10 +75,9 @@ class SourceInfo:
     field_docs: dict[str, dict[str, str]] = field(default_factory=dict)
     """Class -> field -> attribute docstring."""
     checks: dict[str, list[Check]] = field(default_factory=dict)
-    """Class -> the checks of its methods whose key was read."""
+    """Class -> the checks of its methods whose key was read, in source order."""
     unread: dict[str, list[str]] = field(default_factory=dict)
-    """Class -> its checks whose key is no string literal (nor an f-string over a loop of
-    literals)."""
+    """Class -> its checks whose key is no string literal."""
 
 
 class _NotConstant(Exception):
@@ -136,101 +141,53 @@ def _text(node: ast.expr, module: ModuleType, local: dict[str, ast.expr] | None 
     return "".join(out)
 
 
-def _keys(node: ast.expr, loops: dict[str, list[str]]) -> list[str] | None:
-    """The keys a check's ``key`` argument stands for: a string literal, or an f-string
-    over names bound by enclosing loops over string literals; None when unreadable."""
-    if isinstance(node, ast.Constant) and isinstance(node.value, str):
-        return [node.value]
-    if isinstance(node, ast.JoinedStr):
-        keys = [""]
-        for part in node.values:
-            if isinstance(part, ast.Constant):
-                keys = [k + str(part.value) for k in keys]
-            elif (
-                isinstance(part, ast.FormattedValue)
-                and isinstance(part.value, ast.Name)
-                and part.value.id in loops
-            ):
-                keys = [k + v for k in keys for v in loops[part.value.id]]
-            else:
-                return None
-        return keys
-    return None
-
-
 def _argument(call: ast.Call, index: int, name: str) -> ast.expr | None:
     if len(call.args) > index:
         return call.args[index]
     return next((k.value for k in call.keywords if k.arg == name), None)
 
 
-@dataclass(frozen=True)
-class _Checker:
-    """A function that checks a key: ``_require`` (accepted text from the call) or a
-    helper that passes its parameter ``param`` on as the key (accepted text its own)."""
-
-    index: int
-    param: str
-    accepted: str | None = None
-
-
-def _calls(node: ast.AST, loops: dict[str, list[str]]) -> Iterator[tuple[ast.Call, dict]]:
-    """Every call below ``node``, with the loop bindings over string literals around it."""
-    if isinstance(node, ast.For) and isinstance(node.target, ast.Name):
-        items = node.iter.elts if isinstance(node.iter, ast.Tuple | ast.List) else []
-        names = [v.value for v in items if isinstance(v, ast.Constant) and isinstance(v.value, str)]
-        if names and len(names) == len(items):
-            inner = {**loops, node.target.id: names}
-            for stmt in node.body:
-                yield from _calls(stmt, inner)
-            return
-    if isinstance(node, ast.Call):
-        yield node, loops
-    for child in ast.iter_child_nodes(node):
-        yield from _calls(child, loops)
+def _calls_to(node: ast.AST, name: str) -> list[ast.Call]:
+    """The calls of the function ``name`` below ``node``, in source order."""
+    calls = [
+        n
+        for n in ast.walk(node)
+        if isinstance(n, ast.Call) and isinstance(n.func, ast.Name) and n.func.id == name
+    ]
+    return sorted(calls, key=lambda c: (c.lineno, c.col_offset))
 
 
-def _helpers(tree: ast.Module, module: ModuleType) -> dict[str, _Checker]:
-    """``_require`` and the module's functions that check the key they are given: they
-    call a checker with a parameter as its key, or raise ``ConfigError`` with an f-string
-    that starts with that parameter and says what is ``accepted``."""
-    checkers = {CHECK: _Checker(index=1, param="key")}
-    functions = [n for n in tree.body if isinstance(n, ast.FunctionDef) and n.name != CHECK]
-    for _ in range(3):  # a helper of a helper
-        for func in functions:
-            params = [a.arg for a in func.args.args]
-            for call, _loops in _calls(func, {}):
-                name = call.func.id if isinstance(call.func, ast.Name) else ""
-                checker = checkers.get(name)
-                key = _argument(call, checker.index, checker.param) if checker else None
-                if checker and isinstance(key, ast.Name) and key.id in params:
-                    accepted = checker.accepted
-                    if accepted is None:
-                        node = _argument(call, 2, "accepted")
-                        accepted = _text(node, module) if node is not None else None
-                    if accepted is not None:
-                        checkers[func.name] = _Checker(params.index(key.id), key.id, accepted)
-                if (
-                    name == "ConfigError"
-                    and call.args
-                    and isinstance(call.args[0], ast.JoinedStr)
-                    and isinstance(first := call.args[0].values[0], ast.FormattedValue)
-                    and isinstance(first.value, ast.Name)
-                    and first.value.id in params
-                ):
-                    said = _text(call.args[0], module)
-                    if "accepted " in said:
-                        accepted = said.split("accepted ", 1)[1]
-                        checkers[func.name] = _Checker(params.index(first.value.id), "", accepted)
-    return checkers
+def _method_checks(
+    method: ast.FunctionDef, where: str, module: ModuleType
+) -> tuple[list[Check], list[str]]:
+    """The ``_require`` calls of ``method``: those whose key is a string literal, and the
+    others as notes."""
+    local = {
+        a.targets[0].id: a.value
+        for a in ast.walk(method)
+        if isinstance(a, ast.Assign) and len(a.targets) == 1 and isinstance(a.targets[0], ast.Name)
+    }
+    bounds_at = [c.lineno for c in _calls_to(method, BOUNDS_CHECK)]
+    checks: list[Check] = []
+    unread: list[str] = []
+    for call in _calls_to(method, CHECK):
+        at = f"{where} (line {call.lineno})"
+        key = _argument(call, 1, "key")
+        if not (isinstance(key, ast.Constant) and isinstance(key.value, str)):
+            unread.append(f"{at}: {CHECK}(..., {ast.unparse(key) if key else '?'}, ...)")
+            continue
+        node = _argument(call, 2, "accepted")
+        accepted = _text(node, module, local) if node is not None else "?"
+        before = bool(bounds_at) and call.lineno < bounds_at[0]
+        checks.append(Check(key.value, accepted, at, before))
+    return checks, unread
 
 
 @functools.cache
 def source_info(module_name: str) -> SourceInfo:
-    """Attribute docstrings and range checks of the classes of module ``module_name``."""
+    """Attribute docstrings and ``_require`` checks of the classes of module ``module_name``."""
     module = sys.modules[module_name]
     tree = ast.parse(Path(inspect.getfile(module)).read_text())
-    checkers = _helpers(tree, module)
     info = SourceInfo()
     for cls in (n for n in tree.body if isinstance(n, ast.ClassDef)):
         docs: dict[str, str] = {}
@@ -244,35 +201,11 @@ def source_info(module_name: str) -> SourceInfo:
             ):
                 docs[stmt.target.id] = inspect.cleandoc(after.value.value)
         info.field_docs[cls.name] = docs
-        checks: list[Check] = []
-        unread: list[str] = []
+        info.checks[cls.name], info.unread[cls.name] = [], []
         for method in (n for n in cls.body if isinstance(n, ast.FunctionDef)):
-            local = {
-                a.targets[0].id: a.value
-                for a in ast.walk(method)
-                if isinstance(a, ast.Assign)
-                and len(a.targets) == 1
-                and isinstance(a.targets[0], ast.Name)
-            }
-            for call, loops in _calls(method, {}):
-                name = call.func.id if isinstance(call.func, ast.Name) else ""
-                if name not in checkers:
-                    continue
-                checker = checkers[name]
-                where = f"{cls.name}.{method.name} (line {call.lineno})"
-                key_node = _argument(call, checker.index, checker.param)
-                keys = _keys(key_node, loops) if key_node is not None else None
-                if keys is None:
-                    shown = ast.unparse(key_node) if key_node is not None else "?"
-                    unread.append(f"{where}: {name}(..., {shown}, ...)")
-                    continue
-                accepted = checker.accepted
-                if accepted is None:
-                    node = _argument(call, 2, "accepted")
-                    accepted = _text(node, module, local) if node is not None else "?"
-                checks += [Check(key, accepted, where) for key in keys]
-        info.checks[cls.name] = checks
-        info.unread[cls.name] = unread
+            checks, unread = _method_checks(method, f"{cls.name}.{method.name}", module)
+            info.checks[cls.name] += checks
+            info.unread[cls.name] += unread
     return info
 
 
@@ -401,19 +334,31 @@ class _Page:
         self.lines.extend(lines)
 
 
-def _checks_of(page: _Page, cls: type, key: str, parents: list[type]) -> list[str]:
-    """The ``accepted`` texts for the field at dotted ``key`` of ``cls``: the checks naming
-    that key in ``cls`` and its bases, and in the classes that hold it (``RunConfig``'s
-    checks across sections); never a sibling option's (``algo=sac``'s for ``algo=ppo``)."""
-    texts: list[str] = []
-    for owner in [*cls.__mro__, *parents]:
-        if not dataclasses.is_dataclass(owner):
-            continue
-        for check in source_info(owner.__module__).checks.get(owner.__name__, []):
-            if check.key == key:
-                page.used.add(check)
-                texts.append(check.accepted)
+def _checks_of(
+    page: _Page, cls: type, f: dataclasses.Field[Any], key: str, parents: list[type]
+) -> list[str]:
+    """The ``accepted`` texts for the field ``f`` of ``cls`` at dotted ``key``, in the order
+    they are checked: ``cls``'s ``_require`` checks naming it that run before the declared
+    bounds, the bounds, the rest of ``cls``'s (its bases' included), then those of the
+    classes that hold it (``RunConfig``'s checks across sections); never a sibling
+    option's (``algo=sac``'s for ``algo=ppo``)."""
+    own = _checks_named(cls.__mro__, key)
+    held = _checks_named(parents, key)
+    page.used.update(own + held)
+    texts = [c.accepted for c in own if c.before_bounds]
+    texts += [bound.accepted for bound in field_bounds(f)]
+    texts += [c.accepted for c in own if not c.before_bounds] + [c.accepted for c in held]
     return list(dict.fromkeys(texts))
+
+
+def _checks_named(classes: Sequence[type], key: str) -> list[Check]:
+    return [
+        check
+        for owner in classes
+        if dataclasses.is_dataclass(owner)
+        for check in source_info(owner.__module__).checks.get(owner.__name__, [])
+        if check.key == key
+    ]
 
 
 def _docs_of(cls: type) -> dict[str, str]:
@@ -451,7 +396,7 @@ def _field_table(
             default = _code(schema_default)
         else:
             default = "none (required)"
-        accepted = "; ".join(_checks_of(page, cls, key, parents)) or "any " + _type_name(f)
+        accepted = "; ".join(_checks_of(page, cls, f, key, parents)) or "any " + _type_name(f)
         inner = _dataclasses_in(hints.get(f.name))
         nested += [(f.name, dc) for dc in inner]
         doc = docs.get(f.name, "")
@@ -523,7 +468,7 @@ def _top_level(page: _Page, groups: dict[str, str | None], primary: dict[str, An
         schema_default = _schema_default(f)
         value = primary.get(f.name, schema_default)
         default = _code(value) if value is not _NO_DEFAULT else "none (required)"
-        accepted = "; ".join(_checks_of(page, RunConfig, f.name, [])) or "any " + _type_name(f)
+        accepted = "; ".join(_checks_of(page, RunConfig, f, f.name, [])) or "any " + _type_name(f)
         page.add(
             f"| `{f.name}` | `{_cell(_type_name(f))}` | {default} | {_cell(accepted)} | "
             f"{_cell(docs.get(f.name, ''))} |"

@@ -2,17 +2,22 @@
 
 Every parameter of a run is defined here once, with its unit and meaning. The YAML files
 under ``conf/`` only choose values; they are merged onto these typed schemas, so a typo'd
-key or a wrong type fails at compose time. Range checks live in ``__post_init__`` and run
-when a composed config is turned into these objects (``to_run_config``); they raise
-``ConfigError`` with a one-line message naming the key and what is accepted.
+key or a wrong type fails at compose time. A field's range is declared on the field itself
+(``field(metadata=bounds(AtLeast(1)))``) and checked by one validator, ``check_bounds``,
+which each ``__post_init__`` calls; the few checks that relate several fields follow it as
+``_require`` calls. They run when a composed config is turned into these objects
+(``to_run_config``) and raise ``ConfigError`` with a one-line message naming the key and
+what is accepted; ``docs/configuration.md`` shows the same texts (``config.reference``).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
+from abc import ABC, abstractmethod
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, ClassVar
 
 from hydra.core.config_store import ConfigStore
 from omegaconf import MISSING, DictConfig, OmegaConf
@@ -29,9 +34,313 @@ def shown(value: object, limit: int = 60) -> str:
     return text if len(text) <= limit else f"{text[:limit]}... ({len(text)} characters)"
 
 
+def _invalid(key: str, value: str, accepted: str) -> ConfigError:
+    """The one-line error of every check: ``key=value is invalid: accepted ...``."""
+    return ConfigError(f"{key}={shown(value)} is invalid: accepted {accepted}")
+
+
 def _require(ok: bool, key: str, accepted: str, value: Any) -> None:
+    """A check that relates several fields (a field's own range is a ``Bound``)."""
     if not ok:
-        raise ConfigError(f"{key}={shown(repr(value))} is invalid: accepted {accepted}")
+        raise _invalid(key, repr(value), accepted)
+
+
+# ------------------------------------------------------------------ declared bounds
+
+
+class Bound(ABC):
+    """What one key accepts: a test of its value and the text that says what passes, which
+    the error message and the configuration reference both show."""
+
+    quoted: ClassVar[bool] = True
+    """The message shows the value's repr (``'foo'``), else the text itself (a path)."""
+
+    @property
+    @abstractmethod
+    def accepted(self) -> str: ...
+
+    @abstractmethod
+    def test(self, value: Any) -> bool: ...
+
+    def check(self, key: str, value: Any) -> None:
+        """Raises ``ConfigError`` naming ``key`` unless ``value`` passes."""
+        if not self.test(value):
+            raise _invalid(key, repr(value) if self.quoted else value, self.accepted)
+
+
+def _number(x: int) -> str:
+    """A bound as the texts write it: a power of ten from 1e6 as ``1e9`` (as a budget is
+    written on the command line), any other number whole."""
+    digits = str(x)
+    if x >= 10**6 and x == 10 ** (len(digits) - 1):
+        return f"1e{len(digits) - 1}"
+    return digits
+
+
+def _noted(text: str, note: str) -> str:
+    return f"{text} {note}" if note else text
+
+
+class Comparison(Bound):
+    """A bound read as ``<what> <condition>`` (``a value`` ``> 0 [ms]``); ``ListOf`` puts its
+    elements' condition after a noun of its own (``frequencies > 0 [Hz]``)."""
+
+    what: str
+    note: str
+    """Appended to the condition: a unit (``[ms]``) or a gloss (``(B)``)."""
+
+    @property
+    @abstractmethod
+    def condition(self) -> str: ...
+
+    @property
+    def accepted(self) -> str:
+        return f"{self.what} {self.condition}"
+
+
+@dataclass(frozen=True)
+class AtLeast(Comparison):
+    """``value >= lo``."""
+
+    lo: int
+    note: str = ""
+    what: str = "an integer"
+
+    @property
+    def condition(self) -> str:
+        return _noted(f">= {_number(self.lo)}", self.note)
+
+    def test(self, value: Any) -> bool:
+        return bool(value >= self.lo)
+
+
+@dataclass(frozen=True)
+class FiniteAtLeast(AtLeast):
+    """``value >= lo`` and finite."""
+
+    what: str = "a finite value"
+
+    def test(self, value: Any) -> bool:
+        return value >= self.lo and math.isfinite(value)
+
+
+@dataclass(frozen=True)
+class Above(Comparison):
+    """``value > lo``."""
+
+    lo: int
+    note: str = ""
+    what: str = "a value"
+
+    @property
+    def condition(self) -> str:
+        return _noted(f"> {_number(self.lo)}", self.note)
+
+    def test(self, value: Any) -> bool:
+        return bool(value > self.lo)
+
+
+@dataclass(frozen=True)
+class FiniteAbove(Above):
+    """``value > lo`` and finite."""
+
+    what: str = "a finite value"
+
+    def test(self, value: Any) -> bool:
+        return value > self.lo and math.isfinite(value)
+
+
+@dataclass(frozen=True)
+class Between(Comparison):
+    """``value`` in the interval from ``lo`` to ``hi``, each end closed (``[``, ``]``) or
+    open (``(``, ``)``) as ``ends`` writes it."""
+
+    lo: int
+    hi: int
+    ends: str = "[]"
+    note: str = ""
+    what: str = "a value"
+
+    @property
+    def condition(self) -> str:
+        interval = f"{self.ends[0]}{_number(self.lo)}, {_number(self.hi)}{self.ends[1]}"
+        return _noted(f"in {interval}", self.note)
+
+    def test(self, value: Any) -> bool:
+        above = value >= self.lo if self.ends[0] == "[" else value > self.lo
+        return bool(above and (value <= self.hi if self.ends[1] == "]" else value < self.hi))
+
+
+@dataclass(frozen=True)
+class Finite(Bound):
+    """A finite number (not nan, not +-inf)."""
+
+    note: str = ""
+
+    @property
+    def accepted(self) -> str:
+        return _noted("a finite value", self.note)
+
+    def test(self, value: Any) -> bool:
+        return math.isfinite(value)
+
+
+class OneOf(Bound):
+    """One of a few names."""
+
+    def __init__(self, *choices: str) -> None:
+        self.choices = choices
+
+    @property
+    def accepted(self) -> str:
+        return "one of: " + ", ".join(self.choices)
+
+    def test(self, value: Any) -> bool:
+        return value in self.choices
+
+
+@dataclass(frozen=True)
+class ThisOption(Bound):
+    """The discriminator of a group with one schema per option: ``name`` and nothing else."""
+
+    name: str
+
+    @property
+    def accepted(self) -> str:
+        return f"{self.name} for this schema"
+
+    def test(self, value: Any) -> bool:
+        return bool(value == self.name)
+
+
+@dataclass(frozen=True)
+class ListOf(Bound):
+    """A list whose every element passes ``element``, named ``what`` (``widths``)."""
+
+    element: Comparison
+    what: str
+    non_empty: bool = False
+
+    @property
+    def accepted(self) -> str:
+        text = f"{self.what} {self.element.condition}"
+        return f"a non-empty list of {text}" if self.non_empty else text
+
+    def test(self, value: Any) -> bool:
+        return (len(value) >= 1 or not self.non_empty) and all(self.element.test(v) for v in value)
+
+
+@dataclass(frozen=True)
+class ListFrom(Bound):
+    """A non-empty list of names from ``names``."""
+
+    names: tuple[str, ...]
+
+    @property
+    def accepted(self) -> str:
+        return f"a non-empty list from {list(self.names)}"
+
+    def test(self, value: Any) -> bool:
+        return len(value) > 0 and all(v in self.names for v in value)
+
+
+@dataclass(frozen=True)
+class Distinct(Bound):
+    """A list without repeats, its elements named ``what``."""
+
+    what: str
+
+    @property
+    def accepted(self) -> str:
+        return f"{self.what} without repeats"
+
+    def test(self, value: Any) -> bool:
+        return len(set(value)) == len(value)
+
+
+@dataclass(frozen=True)
+class Satisfies(Bound):
+    """A one-off test, with its text given whole."""
+
+    predicate: Callable[[Any], bool]
+    text: str
+
+    @property
+    def accepted(self) -> str:
+        return self.text
+
+    def test(self, value: Any) -> bool:
+        return bool(self.predicate(value))
+
+
+NAME_MAX, PATH_MAX = 255, 4096
+"""Linux's limits: bytes of one path component, and of a whole path with its NUL."""
+
+
+@dataclass(frozen=True)
+class FilePath(Bound):
+    """A path that can name a file on Linux: no NUL, every component at most ``NAME_MAX``
+    bytes and the whole less than ``PATH_MAX`` (UTF-8); else the OS would refuse it only
+    when the first file is written, after the work."""
+
+    quoted: ClassVar[bool] = False
+
+    @property
+    def accepted(self) -> str:
+        return (
+            f"a path without NUL whose every component is at most {NAME_MAX} bytes and whole "
+            f"at most {PATH_MAX - 1} bytes (UTF-8)"
+        )
+
+    def test(self, value: Any) -> bool:
+        encoded = value.encode("utf-8", "surrogateescape")
+        longest = max((len(part) for part in encoded.split(b"/")), default=0)
+        return b"\0" not in encoded and longest <= NAME_MAX and len(encoded) < PATH_MAX
+
+
+def check_path(key: str, path: str) -> None:
+    """``path`` (the value of ``key``) can name a file on Linux (``FilePath``).
+
+    Raises:
+        ConfigError: naming ``key`` and the limits.
+    """
+    FilePath().check(key, path)
+
+
+BOUNDS = "bounds"
+"""The key of a field's metadata that holds its bounds."""
+
+
+def bounds(*checks: Bound) -> dict[str, tuple[Bound, ...]]:
+    """A field's metadata declaring what it accepts: ``field(metadata=bounds(AtLeast(1)))``;
+    several bounds are checked in the order given."""
+    return {BOUNDS: checks}
+
+
+def field_bounds(f: dataclasses.Field[Any]) -> tuple[Bound, ...]:
+    """The bounds declared on the field ``f`` (none: only its type is checked)."""
+    return tuple(f.metadata.get(BOUNDS, ()))
+
+
+def discriminator(option: str) -> Any:
+    """The field naming a group's option (``kind: str = discriminator("ema")``): ``option``
+    by default, and only that, in its schema."""
+    return field(default=option, metadata=bounds(ThisOption(option)))
+
+
+def check_bounds(config: Any, section: str) -> None:
+    """Check each field of the dataclass ``config`` against its declared bounds, in field
+    order; ``section`` (``sim``, or empty at the top level) prefixes the key in the message.
+
+    Raises:
+        ConfigError: for the first value out of its bounds.
+    """
+    for f in dataclasses.fields(config):
+        value = getattr(config, f.name)
+        if isinstance(value, Sequence) and not isinstance(value, str):
+            value = list(value)  # a tuple or an OmegaConf list is shown as the list it is
+        for bound in field_bounds(f):
+            bound.check(f"{section}.{f.name}" if section else f.name, value)
 
 
 MAX_SEED = 2**32 - 1
@@ -40,38 +349,10 @@ MAX_SEED = 2**32 - 1
 (``mu2e_ablate.sim.seeding``) and torch take more, so this is the binding limit. Every
 key holding seeds is checked against it, since any of them can become a run's ``seed``."""
 
-SEEDS = f"[0, {MAX_SEED}] (2**32 - 1, numpy's seed range)"
-
-
-def _require_seeds(key: str, seeds: list[int], non_empty: bool = True) -> None:
-    """``seeds`` (the value of ``key``) are seeds: integers in [0, MAX_SEED]."""
-    _require(
-        (len(seeds) >= 1 or not non_empty) and all(0 <= s <= MAX_SEED for s in seeds),
-        key,
-        f"a non-empty list of integers in {SEEDS}",
-        list(seeds),
-    )
-
-
-NAME_MAX, PATH_MAX = 255, 4096
-"""Linux's limits: bytes of one path component, and of a whole path with its NUL."""
-
-
-def check_path(key: str, path: str) -> None:
-    """``path`` (the value of ``key``) can name a file on Linux: no NUL, every component at
-    most ``NAME_MAX`` bytes and the whole less than ``PATH_MAX`` (UTF-8); else the OS would
-    refuse it only when the first file is written, after the work.
-
-    Raises:
-        ConfigError: naming ``key`` and the limits.
-    """
-    encoded = path.encode("utf-8", "surrogateescape")
-    longest = max((len(part) for part in encoded.split(b"/")), default=0)
-    if b"\0" in encoded or longest > NAME_MAX or len(encoded) >= PATH_MAX:
-        raise ConfigError(
-            f"{key}={shown(path)} is invalid: accepted a path without NUL whose every component "
-            f"is at most {NAME_MAX} bytes and whole at most {PATH_MAX - 1} bytes (UTF-8)"
-        )
+SEED = Between(0, MAX_SEED, note="(2**32 - 1, numpy's seed range)", what="an integer")
+"""A seed: an integer in [0, ``MAX_SEED``]."""
+SEED_LIST = ListOf(SEED, "integers", non_empty=True)
+"""A non-empty list of seeds."""
 
 
 @dataclass
@@ -83,106 +364,77 @@ class SimConfig:
 
     name: str
     """Preset name (for records only)."""
-    backend: str
+    backend: str = field(metadata=bounds(OneOf("reduced", "tracking")))
     """Simulator backend: ``reduced`` (differentiable torch model) or ``tracking``
     (macro-particles through a Henon-type one-turn map; slower, for validation)."""
-    n_steps: int
+    n_steps: int = field(metadata=bounds(AtLeast(2)))
     """Control steps per spill (one step = ``step_ms``)."""
-    step_ms: float
+    step_ms: float = field(metadata=bounds(Above(0, "[ms]")))
     """Control step and spill-rate bin width [ms] (10 kHz loop)."""
-    substeps: int
+    substeps: int = field(metadata=bounds(AtLeast(1)))
     """Integration sub-steps per control step."""
-    initial_circulating: float
+    initial_circulating: float = field(metadata=bounds(Between(0, 1, "()", what="a fraction")))
     """F0: beam fraction inside the stable triangle at the start of the spill."""
     extracted_fraction: float
     """Fraction of the beam the ramp extracts, linearly in time, over the spill."""
-    triangle_factor: float
+    triangle_factor: float = field(metadata=bounds(Above(0)))
     """c: stable-triangle size per unit tune distance, R = c * |delta| [sigma per unit tune]."""
-    ripple_hz: list[float]
+    ripple_hz: list[float] = field(metadata=bounds(ListOf(Above(0, "[Hz]"), "frequencies")))
     """Frequencies of the power-supply ripple lines [Hz]."""
-    ripple_tune: list[float]
+    ripple_tune: list[float] = field(metadata=bounds(ListOf(AtLeast(0), "amplitudes")))
     """Median tune amplitude of each ripple line [unit tune]."""
-    ripple_line_sigma: float
+    ripple_line_sigma: float = field(metadata=bounds(FiniteAtLeast(0)))
     """Log-normal spread of each line's amplitude between setting seeds [ln units]."""
-    ripple_overall_sigma: float
+    ripple_overall_sigma: float = field(metadata=bounds(FiniteAtLeast(0)))
     """Log-normal spread common to all lines between setting seeds [ln units]."""
-    episode_amplitude_jitter: float
+    episode_amplitude_jitter: float = field(metadata=bounds(FiniteAtLeast(0)))
     """Relative rms jitter of each line's amplitude from spill to spill."""
-    episode_phase_jitter: float
+    episode_phase_jitter: float = field(metadata=bounds(FiniteAtLeast(0)))
     """Rms jitter of each line's phase from spill to spill [rad]."""
-    episode_timing_jitter_ms: float
+    episode_timing_jitter_ms: float = field(metadata=bounds(FiniteAtLeast(0)))
     """Rms jitter of the spill start relative to the mains phase, common to all lines [ms]."""
-    noise_tune_rms: float
+    noise_tune_rms: float = field(metadata=bounds(FiniteAtLeast(0)))
     """Rms of the coloured tune noise [unit tune]."""
-    noise_tau_ms: float
+    noise_tau_ms: float = field(metadata=bounds(Above(0, "[ms]")))
     """Correlation time of the coloured noise (OU process, then a first-order low-pass) [ms]."""
-    actuator_gain: float
+    actuator_gain: float = field(metadata=bounds(Above(0, "[unit tune]")))
     """g: tune shift per unit normalised quad-current command [unit tune]."""
-    screening_cutoff_hz: float
+    screening_cutoff_hz: float = field(metadata=bounds(Above(0, "[Hz]")))
     """f_c: first-order cutoff of the beam-pipe eddy-current screening [Hz]."""
-    latency_steps: int
+    latency_steps: int = field(metadata=bounds(AtLeast(0)))
     """L: control steps between a command and its application."""
-    transit_delay_ms: float
+    transit_delay_ms: float = field(metadata=bounds(FiniteAtLeast(0)))
     """Pure delay from the septum to the spill monitor [ms]."""
-    transit_tail_ms: float
+    transit_tail_ms: float = field(metadata=bounds(Above(0, "[ms]")))
     """Time constant of the exponential tail of the transit-time kernel [ms]."""
-    monitor_noise: float
+    monitor_noise: float = field(metadata=bounds(FiniteAtLeast(0)))
     """Rms additive noise of the spill monitor, in units of the nominal spill rate."""
     fill_bins: int
     """Bins at the spill start excluded from the SDF and from the error signal (transit fill-up)."""
-    dtype: str
+    dtype: str = field(
+        metadata=bounds(Satisfies(lambda d: d in ("float32", "float64"), "float32 or float64"))
+    )
     """Torch dtype of the simulation: ``float32`` or ``float64``."""
-    revolution_us: float
+    revolution_us: float = field(metadata=bounds(Above(0, "[us]")))
     """Tracking: Delivery Ring revolution period [us]."""
-    tracking_particles: int
+    tracking_particles: int = field(metadata=bounds(AtLeast(1)))
     """Tracking: macro-particles per spill."""
-    sextupole_strength: float
+    sextupole_strength: float = field(metadata=bounds(Above(0)))
     """Tracking: normalised thin-sextupole kick S, p <- p + S x^2 [1 / sigma]."""
-    septum_sigma: float
+    septum_sigma: float = field(metadata=bounds(Above(0, "[sigma]")))
     """Tracking: septum position; a particle with x beyond it is extracted [sigma]."""
-    tracking_prep_turns: int
+    tracking_prep_turns: int = field(metadata=bounds(AtLeast(0)))
     """Tracking: turns at the initial tune before the spill, to let the unstable tail leave."""
 
     def __post_init__(self) -> None:
+        # before the lists' own bounds: lists of two lengths are reported as that
         _require(
-            self.backend in ("reduced", "tracking"),
-            "sim.backend",
-            "one of: reduced, tracking",
-            self.backend,
+            len(self.ripple_hz) == len(self.ripple_tune),
+            "sim.ripple_tune",
+            f"a list as long as sim.ripple_hz ({len(self.ripple_hz)})",
+            list(self.ripple_tune),
         )
-        _require(
-            self.revolution_us > 0, "sim.revolution_us", "a value > 0 [us]", self.revolution_us
-        )
-        _require(
-            self.tracking_particles >= 1,
-            "sim.tracking_particles",
-            "an integer >= 1",
-            self.tracking_particles,
-        )
-        _require(
-            self.sextupole_strength > 0,
-            "sim.sextupole_strength",
-            "a value > 0",
-            self.sextupole_strength,
-        )
-        _require(
-            self.septum_sigma > 0, "sim.septum_sigma", "a value > 0 [sigma]", self.septum_sigma
-        )
-        _require(
-            self.tracking_prep_turns >= 0,
-            "sim.tracking_prep_turns",
-            "an integer >= 0",
-            self.tracking_prep_turns,
-        )
-        _require(self.n_steps >= 2, "sim.n_steps", "an integer >= 2", self.n_steps)
-        _require(self.step_ms > 0, "sim.step_ms", "a value > 0 [ms]", self.step_ms)
-        _require(self.substeps >= 1, "sim.substeps", "an integer >= 1", self.substeps)
-        _require(
-            0 < self.initial_circulating < 1,
-            "sim.initial_circulating",
-            "a fraction in (0, 1)",
-            self.initial_circulating,
-        )
+        check_bounds(self, "sim")
         _require(
             0 < self.extracted_fraction < self.initial_circulating,
             "sim.extracted_fraction",
@@ -190,70 +442,10 @@ class SimConfig:
             self.extracted_fraction,
         )
         _require(
-            self.triangle_factor > 0, "sim.triangle_factor", "a value > 0", self.triangle_factor
-        )
-        _require(
-            len(self.ripple_hz) == len(self.ripple_tune),
-            "sim.ripple_tune",
-            f"a list as long as sim.ripple_hz ({len(self.ripple_hz)})",
-            list(self.ripple_tune),
-        )
-        _require(
-            all(f > 0 for f in self.ripple_hz),
-            "sim.ripple_hz",
-            "frequencies > 0 [Hz]",
-            list(self.ripple_hz),
-        )
-        _require(
-            all(a >= 0 for a in self.ripple_tune),
-            "sim.ripple_tune",
-            "amplitudes >= 0",
-            list(self.ripple_tune),
-        )
-        for key in (
-            "ripple_line_sigma",
-            "ripple_overall_sigma",
-            "episode_amplitude_jitter",
-            "episode_phase_jitter",
-            "episode_timing_jitter_ms",
-            "noise_tune_rms",
-            "monitor_noise",
-            "transit_delay_ms",
-        ):
-            value = getattr(self, key)
-            _require(
-                value >= 0 and math.isfinite(value), f"sim.{key}", "a finite value >= 0", value
-            )
-        _require(self.noise_tau_ms > 0, "sim.noise_tau_ms", "a value > 0 [ms]", self.noise_tau_ms)
-        _require(
-            self.transit_tail_ms > 0,
-            "sim.transit_tail_ms",
-            "a value > 0 [ms]",
-            self.transit_tail_ms,
-        )
-        _require(
-            self.actuator_gain > 0,
-            "sim.actuator_gain",
-            "a value > 0 [unit tune]",
-            self.actuator_gain,
-        )
-        _require(
-            self.screening_cutoff_hz > 0,
-            "sim.screening_cutoff_hz",
-            "a value > 0 [Hz]",
-            self.screening_cutoff_hz,
-        )
-        _require(
-            self.latency_steps >= 0, "sim.latency_steps", "an integer >= 0", self.latency_steps
-        )
-        _require(
             0 <= self.fill_bins < self.n_steps - 1,
             "sim.fill_bins",
             f"an integer in [0, n_steps-1={self.n_steps - 1})",
             self.fill_bins,
-        )
-        _require(
-            self.dtype in ("float32", "float64"), "sim.dtype", "float32 or float64", self.dtype
         )
 
 
@@ -266,78 +458,47 @@ class StateConfig:
 
     name: str = "pid_act"
     """Preset name (for records and tables)."""
-    features: list[str] = field(default_factory=lambda: ["P", "I", "D", "Act"])
+    features: list[str] = field(
+        default_factory=lambda: ["P", "I", "D", "Act"],
+        metadata=bounds(ListFrom(STATE_FEATURES), Distinct("names")),
+    )
     """Ordered feature names, from: P, I, D, Act, CD, Over1, Res (``Res`` expands to the
     2 * len(resonator_hz) resonator taps R<f>a = r_t(f), R<f>b = r_{t-1}(f))."""
-    resonator_hz: list[float] = field(default_factory=lambda: [60.0, 120.0, 180.0, 360.0, 720.0])
+    resonator_hz: list[float] = field(
+        default_factory=lambda: [60.0, 120.0, 180.0, 360.0, 720.0],
+        metadata=bounds(
+            ListOf(Above(0, "[Hz]"), "frequencies", non_empty=True), Distinct("frequencies")
+        ),
+    )
     """Frequencies of the damped resonators on the error behind ``Res`` [Hz]."""
-    resonator_pole: float = 0.995
+    resonator_pole: float = field(
+        default=0.995, metadata=bounds(Between(0, 1, "()", what="a pole radius"))
+    )
     """Pole radius rho of every resonator (decay time step_ms / (1 - rho): 20 ms at 0.995)."""
-    resonator_scale: float = 1.0
+    resonator_scale: float = field(default=1.0, metadata=bounds(FiniteAbove(0)))
     """Extra divisor of the resonator taps, on top of the documented order-1 scale
     (``mu2e_ablate.features``); > 1 shrinks the features (and the actor's step on their weights)."""
 
     def __post_init__(self) -> None:
-        _require(
-            len(self.resonator_hz) >= 1 and all(0 < f for f in self.resonator_hz),
-            "state.resonator_hz",
-            "a non-empty list of frequencies > 0 [Hz]",
-            list(self.resonator_hz),
-        )
-        _require(
-            len(set(self.resonator_hz)) == len(self.resonator_hz),
-            "state.resonator_hz",
-            "frequencies without repeats",
-            list(self.resonator_hz),
-        )
-        _require(
-            0 < self.resonator_pole < 1,
-            "state.resonator_pole",
-            "a pole radius in (0, 1)",
-            self.resonator_pole,
-        )
-        _require(
-            self.resonator_scale > 0 and math.isfinite(self.resonator_scale),
-            "state.resonator_scale",
-            "a finite value > 0",
-            self.resonator_scale,
-        )
-        bad = [f for f in self.features if f not in STATE_FEATURES]
-        _require(
-            not bad and len(self.features) > 0,
-            "state.features",
-            f"a non-empty list from {list(STATE_FEATURES)}",
-            list(self.features),
-        )
-        _require(
-            len(set(self.features)) == len(self.features),
-            "state.features",
-            "names without repeats",
-            list(self.features),
-        )
+        check_bounds(self, "state")
 
 
 @dataclass
 class EvalConfig:
     """Held-out evaluation."""
 
-    episodes: int = 32
+    episodes: int = field(default=32, metadata=bounds(AtLeast(1)))
     """Held-out spills per setting seed."""
-    setting_seeds: list[int] = field(default_factory=lambda: list(range(9)))
+    setting_seeds: list[int] = field(
+        default_factory=lambda: list(range(9)), metadata=bounds(SEED_LIST)
+    )
     """Setting seeds evaluated by ``make table`` and used to tune the PID."""
-    backend: str = "sim"
+    backend: str = field(default="sim", metadata=bounds(OneOf("sim", "reduced", "tracking")))
     """Simulator of the held-out evaluation: ``sim`` (as ``sim.backend``), ``reduced`` or
     ``tracking`` (macro-particles; ~1 s per spill, for final tables)."""
 
     def __post_init__(self) -> None:
-        _require(self.episodes >= 1, "eval.episodes", "an integer >= 1", self.episodes)
-        _require(
-            self.backend in ("sim", "reduced", "tracking"),
-            "eval.backend",
-            "one of: sim, reduced, tracking",
-            self.backend,
-        )
-        _require_seeds("eval.setting_seeds", list(self.setting_seeds))
+        check_bounds(self, "eval")
 
 
 @dataclass
@@ -353,67 +514,48 @@ class PidConfig:
     """Untuned starting K_I [command per unit error per step]."""
     kd: float
     """Untuned starting K_D [command per unit error change per step]."""
-    gains_file: str
+    gains_file: str = field(metadata=bounds(FilePath()))
     """Gains file that ``tune-pid`` writes and evaluation reads; ``auto`` =
     ``<results_dir>/pid/<sim.name>-<hash of the sim config>.yaml``, so a changed simulator
     never reuses gains tuned for another."""
-    tune_iterations: int
+    tune_iterations: int = field(metadata=bounds(AtLeast(1)))
     """Adam iterations of the gradient tuning."""
-    tune_episodes: int
+    tune_episodes: int = field(metadata=bounds(AtLeast(1)))
     """Spills per setting seed in each tuning batch (fresh tuning episodes every iteration)."""
-    tune_lr: float
+    tune_lr: float = field(metadata=bounds(Above(0)))
     """Adam learning rate on the scaled gains."""
-    pidr_iterations: int
+    pidr_iterations: int = field(metadata=bounds(AtLeast(1)))
     """Adam iterations of the PID+R baseline's tuning (PID plus the resonators of the
     ``pid_act_res`` state preset, one gain set for all settings, on the same tuning spills)."""
-    pidr_lr: float
+    pidr_lr: float = field(metadata=bounds(Above(0)))
     """Adam learning rate on the PID+R weights (cosine decay to 0)."""
 
     def __post_init__(self) -> None:
-        _require(
-            self.tune_iterations >= 1,
-            "pid.tune_iterations",
-            "an integer >= 1",
-            self.tune_iterations,
-        )
-        _require(
-            self.tune_episodes >= 1, "pid.tune_episodes", "an integer >= 1", self.tune_episodes
-        )
-        _require(self.tune_lr > 0, "pid.tune_lr", "a value > 0", self.tune_lr)
-        _require(
-            self.pidr_iterations >= 1,
-            "pid.pidr_iterations",
-            "an integer >= 1",
-            self.pidr_iterations,
-        )
-        _require(self.pidr_lr > 0, "pid.pidr_lr", "a value > 0", self.pidr_lr)
-        if self.gains_file != "auto":
-            check_path("pid.gains_file", self.gains_file)
+        check_bounds(self, "pid")
 
 
 @dataclass
 class EmaReward:
     """Reward ``-EMA_t``, ``EMA_t = alpha |e_t| + (1 - alpha) EMA_{t-1}`` (see ``task.rewards``)."""
 
-    kind: str = "ema"
+    kind: str = discriminator("ema")
     """Discriminator of the reward group."""
-    alpha: float = 0.5
+    alpha: float = field(default=0.5, metadata=bounds(Between(0, 1)))
     """EMA weight of the newest |e|, in [0, 1]."""
 
     def __post_init__(self) -> None:
-        _require(self.kind == "ema", "reward.kind", "ema for this schema", self.kind)
-        _require(0.0 <= self.alpha <= 1.0, "reward.alpha", "a value in [0, 1]", self.alpha)
+        check_bounds(self, "reward")
 
 
 @dataclass
 class SumReward:
     """Reward minus the running sum of |e| (see ``task.rewards``); it has no parameter."""
 
-    kind: str = "sum"
+    kind: str = discriminator("sum")
     """Discriminator of the reward group."""
 
     def __post_init__(self) -> None:
-        _require(self.kind == "sum", "reward.kind", "sum for this schema", self.kind)
+        check_bounds(self, "reward")
 
 
 @dataclass
@@ -421,11 +563,11 @@ class SdfReward:
     """The spill's SDF, given once at its last step (0 before): the table's objective
     itself (see ``task.rewards``); it has no parameter."""
 
-    kind: str = "sdf"
+    kind: str = discriminator("sdf")
     """Discriminator of the reward group."""
 
     def __post_init__(self) -> None:
-        _require(self.kind == "sdf", "reward.kind", "sdf for this schema", self.kind)
+        check_bounds(self, "reward")
 
 
 RewardConfig = EmaReward | SumReward | SdfReward
@@ -436,9 +578,12 @@ RewardConfig = EmaReward | SumReward | SdfReward
 class _ActorCritic:
     """Fields every actor shares: the critic and the exploration noise."""
 
-    critic_hidden: list[int] = field(default_factory=lambda: [64, 64])
+    critic_hidden: list[int] = field(
+        default_factory=lambda: [64, 64],
+        metadata=bounds(ListOf(AtLeast(1), "widths", non_empty=True)),
+    )
     """Hidden layers of the critic (value function for PPO, Q-functions for SAC)."""
-    log_std_init: float = -2.5
+    log_std_init: float = field(default=-2.5, metadata=bounds(Finite()))
     """Initial log standard deviation of the exploration noise: of the command [ln command],
     or with ``sde`` of the noise weights per (scaled) feature."""
     sde: bool = False
@@ -447,35 +592,18 @@ class _ActorCritic:
     sde_sample_freq: int = -1
     """Steps between redraws of W_noise (-1: once per rollout, i.e. per spill with PPO)."""
 
-    def _check_common(self) -> None:
-        widths = list(self.critic_hidden)
-        _require(
-            len(widths) >= 1 and all(h >= 1 for h in widths),
-            "policy.critic_hidden",
-            "a non-empty list of widths >= 1",
-            widths,
-        )
-        _require(
-            math.isfinite(self.log_std_init),
-            "policy.log_std_init",
-            "a finite value",
-            self.log_std_init,
-        )
+    def __post_init__(self) -> None:
+        check_bounds(self, "policy")
 
 
 @dataclass
 class PidPolicy(_ActorCritic):
     """Neuralized PID: the actor is one linear layer over the state features, a = K . f + b."""
 
-    kind: str = "pid"
+    kind: str = discriminator("pid")
     """Discriminator of the policy group."""
-    init: str = "pid"
+    init: str = field(default="pid", metadata=bounds(OneOf("pid", "zero")))
     """Initial actor weights: ``pid`` (the tuned PID gains; other features 0) or ``zero``."""
-
-    def __post_init__(self) -> None:
-        _require(self.kind == "pid", "policy.kind", "pid for this schema", self.kind)
-        _require(self.init in ("pid", "zero"), "policy.init", "one of: pid, zero", self.init)
-        self._check_common()
 
 
 @dataclass
@@ -483,21 +611,13 @@ class MlpPolicy(_ActorCritic):
     """MLP actor over the state features (tanh hidden units with PPO, ReLU with SAC: SB3's
     defaults for each), randomly initialised."""
 
-    kind: str = "nn"
+    kind: str = discriminator("nn")
     """Discriminator of the policy group."""
-    actor_hidden: list[int] = field(default_factory=lambda: [64, 64])
+    actor_hidden: list[int] = field(
+        default_factory=lambda: [64, 64],
+        metadata=bounds(ListOf(AtLeast(1), "widths", non_empty=True)),
+    )
     """Hidden layers of the actor."""
-
-    def __post_init__(self) -> None:
-        _require(self.kind == "nn", "policy.kind", "nn for this schema", self.kind)
-        widths = list(self.actor_hidden)
-        _require(
-            len(widths) >= 1 and all(h >= 1 for h in widths),
-            "policy.actor_hidden",
-            "a non-empty list of widths >= 1",
-            widths,
-        )
-        self._check_common()
 
 
 PolicyConfig = PidPolicy | MlpPolicy
@@ -508,14 +628,13 @@ PolicyConfig = PidPolicy | MlpPolicy
 class _RlAlgo:
     """Fields both stable-baselines3 algorithms read."""
 
-    learning_rate: float = 1e-4
+    learning_rate: float = field(default=1e-4, metadata=bounds(Above(0)))
     """Adam learning rate (the paper's 1e-4)."""
-    gamma: float = 0.99
+    gamma: float = field(default=0.99, metadata=bounds(Between(0, 1, "(]")))
     """Discount factor per control step."""
 
-    def _check_common(self) -> None:
-        _require(self.learning_rate > 0, "algo.learning_rate", "a value > 0", self.learning_rate)
-        _require(0 < self.gamma <= 1, "algo.gamma", "a value in (0, 1]", self.gamma)
+    def __post_init__(self) -> None:
+        check_bounds(self, "algo")
 
 
 @dataclass
@@ -523,94 +642,54 @@ class _OnPolicyAlgo(_RlAlgo):
     """Fields of the on-policy actor-critic algorithms (PPO, TRPO). One rollout =
     ``n_steps`` steps of each of the B spills."""
 
-    n_steps: int = 430
+    n_steps: int = field(default=430, metadata=bounds(AtLeast(1)))
     """Steps per env per rollout (430 = one spill per env)."""
-    batch_size: int = 1720
+    batch_size: int = field(default=1720, metadata=bounds(AtLeast(2)))
     """Minibatch size of the rollout."""
-    gae_lambda: float = 0.95
+    gae_lambda: float = field(default=0.95, metadata=bounds(Between(0, 1)))
     """GAE lambda."""
-
-    def _check_on_policy(self) -> None:
-        self._check_common()
-        _require(self.n_steps >= 1, "algo.n_steps", "an integer >= 1", self.n_steps)
-        _require(self.batch_size >= 2, "algo.batch_size", "an integer >= 2", self.batch_size)
-        _require(0 <= self.gae_lambda <= 1, "algo.gae_lambda", "a value in [0, 1]", self.gae_lambda)
 
 
 @dataclass
 class PpoConfig(_OnPolicyAlgo):
     """PPO from stable-baselines3: the clipped policy ratio over ``n_epochs`` passes."""
 
-    name: str = "ppo"
+    name: str = discriminator("ppo")
     """Discriminator of the algo group."""
-    n_epochs: int = 10
+    n_epochs: int = field(default=10, metadata=bounds(AtLeast(1)))
     """Passes over each rollout."""
-    clip_range: float = 0.2
+    clip_range: float = field(default=0.2, metadata=bounds(Above(0)))
     """Policy-ratio clip."""
-    ent_coef: float = 0.0
+    ent_coef: float = field(default=0.0, metadata=bounds(AtLeast(0, what="a value")))
     """Entropy coefficient."""
-
-    def __post_init__(self) -> None:
-        _require(self.name == "ppo", "algo.name", "ppo for this schema", self.name)
-        self._check_on_policy()
-        _require(self.n_epochs >= 1, "algo.n_epochs", "an integer >= 1", self.n_epochs)
-        _require(self.clip_range > 0, "algo.clip_range", "a value > 0", self.clip_range)
-        _require(self.ent_coef >= 0, "algo.ent_coef", "a value >= 0", self.ent_coef)
 
 
 @dataclass
 class SacConfig(_RlAlgo):
     """SAC from stable-baselines3 with the entropy coefficient tuned automatically."""
 
-    name: str = "sac"
+    name: str = discriminator("sac")
     """Discriminator of the algo group."""
-    batch_size: int = 256
+    batch_size: int = field(default=256, metadata=bounds(AtLeast(2)))
     """Minibatch size of the replay buffer."""
-    buffer_size: int = 300000
+    buffer_size: int = field(default=300000, metadata=bounds(AtLeast(1)))
     """Replay buffer size [transitions]."""
-    learning_starts: int = 4300
+    learning_starts: int = field(default=4300, metadata=bounds(AtLeast(0)))
     """Transitions collected before learning starts."""
-    tau: float = 0.005
+    tau: float = field(default=0.005, metadata=bounds(Between(0, 1, "(]")))
     """Target-network soft-update coefficient."""
-    train_freq: int = 1
+    train_freq: int = field(default=1, metadata=bounds(AtLeast(1)))
     """Vec-env steps between updates."""
-    gradient_steps: int = 4
+    gradient_steps: int = field(default=4, metadata=bounds(AtLeast(1)))
     """Gradient steps per update."""
-    target_entropy: float = -4.0
+    target_entropy: float = field(default=-4.0, metadata=bounds(Finite("[nats]")))
     """Entropy target of the automatic entropy tuning [nats]; SB3's default -dim(A) = -1
     asks for a command noise of ~0.1, which alone ruins the spill."""
-    ent_coef: float = 1e-3
+    ent_coef: float = field(
+        default=1e-3, metadata=bounds(Above(0, "(initial entropy coefficient)"))
+    )
     """Initial value of the automatically tuned entropy coefficient (SB3 starts at 1.0,
     which next to rewards of ~-0.4 per step swamps the reward)."""
-
-    def __post_init__(self) -> None:
-        _require(self.name == "sac", "algo.name", "sac for this schema", self.name)
-        self._check_common()
-        _require(self.batch_size >= 2, "algo.batch_size", "an integer >= 2", self.batch_size)
-        _require(self.buffer_size >= 1, "algo.buffer_size", "an integer >= 1", self.buffer_size)
-        _require(
-            self.learning_starts >= 0,
-            "algo.learning_starts",
-            "an integer >= 0",
-            self.learning_starts,
-        )
-        _require(0 < self.tau <= 1, "algo.tau", "a value in (0, 1]", self.tau)
-        _require(self.train_freq >= 1, "algo.train_freq", "an integer >= 1", self.train_freq)
-        _require(
-            self.gradient_steps >= 1, "algo.gradient_steps", "an integer >= 1", self.gradient_steps
-        )
-        _require(
-            math.isfinite(self.target_entropy),
-            "algo.target_entropy",
-            "a finite value [nats]",
-            self.target_entropy,
-        )
-        _require(
-            self.ent_coef > 0,
-            "algo.ent_coef",
-            "a value > 0 (initial entropy coefficient)",
-            self.ent_coef,
-        )
 
 
 @dataclass
@@ -619,57 +698,34 @@ class BpttConfig:
     differentiable simulator, on the run's actor (the analytic-gradient method; each actor
     structure's ceiling). Needs ``sim.backend=reduced``; reads no reward."""
 
-    name: str = "bptt"
+    name: str = discriminator("bptt")
     """Discriminator of the algo group."""
-    learning_rate: float = 1e-2
+    learning_rate: float = field(default=1e-2, metadata=bounds(FiniteAbove(0)))
     """Adam learning rate of the neuralized PID's one linear layer (linear warm-up, then
     halved at each plateau of the curve-spill score)."""
-    mlp_learning_rate: float = 1e-3
+    mlp_learning_rate: float = field(default=1e-3, metadata=bounds(FiniteAbove(0)))
     """The same for the MLP actor: its many weights on order-1 features take steps ~10x
     smaller (docs/experiments.md: why this value)."""
-    grad_clip: float = 1.0
+    grad_clip: float = field(default=1.0, metadata=bounds(FiniteAbove(0)))
     """Largest gradient norm of a step (the closed loop can ring; a clipped step stays sane)."""
-    warmup: int = 15
+    warmup: int = field(default=15, metadata=bounds(AtLeast(0, "(steps)")))
     """Steps over which the learning rate rises linearly to ``learning_rate``: Adam's first
     steps are ~lr per weight whatever the gradient, which can throw a PID-started loop into
     ringing (docs/experiments.md: why this value)."""
-    curve_every: int = 5
+    curve_every: int = field(default=5, metadata=bounds(AtLeast(1)))
     """Steps between learning-curve points (curve spills, ``train.curve_episodes``); the
     best point on the curve spills is the actor kept (never the held-out spills)."""
-    patience: int = 4
+    patience: int = field(default=4, metadata=bounds(AtLeast(1, "(curve points)")))
     """Curve points in a row without a gain of ``min_improvement`` before the learning
     rate halves (``agents.bptt.Plateau``)."""
-    min_improvement: float = 2e-4
+    min_improvement: float = field(default=2e-4, metadata=bounds(FiniteAtLeast(0, "[SDF]")))
     """Smallest gain of the curve-spill SDF that counts as progress [SDF]."""
-    lr_reductions: int = 2
+    lr_reductions: int = field(default=2, metadata=bounds(AtLeast(0)))
     """Halvings of the learning rate; the plateau after the last one stops the ascent (the
     steps stop earlier than ``train.bptt_steps`` when it has converged)."""
 
     def __post_init__(self) -> None:
-        _require(self.name == "bptt", "algo.name", "bptt for this schema", self.name)
-        for key in ("learning_rate", "mlp_learning_rate"):
-            value = getattr(self, key)
-            _require(value > 0 and math.isfinite(value), f"algo.{key}", "a finite value > 0", value)
-        _require(
-            self.grad_clip > 0 and math.isfinite(self.grad_clip),
-            "algo.grad_clip",
-            "a finite value > 0",
-            self.grad_clip,
-        )
-        _require(self.curve_every >= 1, "algo.curve_every", "an integer >= 1", self.curve_every)
-        _require(self.warmup >= 0, "algo.warmup", "an integer >= 0 (steps)", self.warmup)
-        _require(
-            self.patience >= 1, "algo.patience", "an integer >= 1 (curve points)", self.patience
-        )
-        _require(
-            self.min_improvement >= 0 and math.isfinite(self.min_improvement),
-            "algo.min_improvement",
-            "a finite value >= 0 [SDF]",
-            self.min_improvement,
-        )
-        _require(
-            self.lr_reductions >= 0, "algo.lr_reductions", "an integer >= 0", self.lr_reductions
-        )
+        check_bounds(self, "algo")
 
 
 @dataclass
@@ -678,34 +734,16 @@ class TrpoConfig(_OnPolicyAlgo):
     KL trust region (conjugate gradient and a line search) instead of a clipped ratio;
     ``batch_size`` is the critic's minibatch."""
 
-    name: str = "trpo"
+    name: str = discriminator("trpo")
     """Discriminator of the algo group."""
-    target_kl: float = 0.01
+    target_kl: float = field(default=0.01, metadata=bounds(FiniteAbove(0, "[nats]")))
     """Largest KL divergence of one policy step (the trust region) [nats]."""
-    n_critic_updates: int = 10
+    n_critic_updates: int = field(default=10, metadata=bounds(AtLeast(1)))
     """Critic passes over each rollout (``learning_rate`` is the critic's)."""
-    cg_max_steps: int = 15
+    cg_max_steps: int = field(default=15, metadata=bounds(AtLeast(1)))
     """Conjugate-gradient steps of the natural-gradient direction."""
-    cg_damping: float = 0.1
+    cg_damping: float = field(default=0.1, metadata=bounds(AtLeast(0, what="a value")))
     """Damping of the Fisher-vector product."""
-
-    def __post_init__(self) -> None:
-        _require(self.name == "trpo", "algo.name", "trpo for this schema", self.name)
-        self._check_on_policy()
-        _require(
-            self.target_kl > 0 and math.isfinite(self.target_kl),
-            "algo.target_kl",
-            "a finite value > 0 [nats]",
-            self.target_kl,
-        )
-        _require(
-            self.n_critic_updates >= 1,
-            "algo.n_critic_updates",
-            "an integer >= 1",
-            self.n_critic_updates,
-        )
-        _require(self.cg_max_steps >= 1, "algo.cg_max_steps", "an integer >= 1", self.cg_max_steps)
-        _require(self.cg_damping >= 0, "algo.cg_damping", "a value >= 0", self.cg_damping)
 
 
 @dataclass
@@ -715,18 +753,18 @@ class ArsConfig:
     whole spills; no critic and no gradient. Every candidate of an iteration runs at once on
     the batched env (``agents.ars``)."""
 
-    name: str = "ars"
+    name: str = discriminator("ars")
     """Discriminator of the algo group."""
-    n_delta: int = 8
+    n_delta: int = field(default=8, metadata=bounds(AtLeast(1)))
     """Random directions per iteration: 2 ``n_delta`` candidates, ``w + delta`` and ``w - delta``."""
     n_top: int = 4
     """Directions (the best by the larger return of their pair) that make the step."""
-    delta_std: float = 0.005
+    delta_std: float = field(default=0.005, metadata=bounds(FiniteAbove(0)))
     """Exploration: rms perturbation of each weight [the weight's own unit: command per
     unit of scaled feature]."""
-    learning_rate: float = 0.005
+    learning_rate: float = field(default=0.005, metadata=bounds(FiniteAbove(0)))
     """Step size, divided by ``n_top`` times the std of the top candidates' returns."""
-    n_eval_episodes: int = 1
+    n_eval_episodes: int = field(default=1, metadata=bounds(AtLeast(1)))
     """Spills each candidate regulates per iteration."""
     common_spills: bool = True
     """Both members of a pair regulate the same spills (common random numbers), so their
@@ -736,22 +774,12 @@ class ArsConfig:
     keeps its best), not the last iterate's."""
 
     def __post_init__(self) -> None:
-        _require(self.name == "ars", "algo.name", "ars for this schema", self.name)
-        _require(self.n_delta >= 1, "algo.n_delta", "an integer >= 1", self.n_delta)
+        check_bounds(self, "algo")
         _require(
             1 <= self.n_top <= self.n_delta,
             "algo.n_top",
             f"an integer in [1, algo.n_delta={self.n_delta}]",
             self.n_top,
-        )
-        for key in ("delta_std", "learning_rate"):
-            value = getattr(self, key)
-            _require(value > 0 and math.isfinite(value), f"algo.{key}", "a finite value > 0", value)
-        _require(
-            self.n_eval_episodes >= 1,
-            "algo.n_eval_episodes",
-            "an integer >= 1",
-            self.n_eval_episodes,
         )
 
 
@@ -763,149 +791,101 @@ AlgoConfig = PpoConfig | TrpoConfig | SacConfig | ArsConfig | BpttConfig
 class TrainConfig:
     """Training budget and data."""
 
-    timesteps: int = 550_400
+    timesteps: int = field(default=550_400, metadata=bounds(Between(1, 10**9, what="an integer")))
     """Budget in env-steps (control steps summed over all spills); 550,400 = 1,280 spills = 20
     PPO rollouts of 64 spills (docs/experiments.md: why this budget)."""
-    spills: int = 64
+    spills: int = field(default=64, metadata=bounds(AtLeast(1, "(B)")))
     """B: spills stepped together by the batched VecEnv."""
-    episode_reuse: int = 1
+    episode_reuse: int = field(default=1, metadata=bounds(AtLeast(1)))
     """Spills that share one disturbance episode (the paper rotated its seed every 1000)."""
-    curve_every: int = 27520
+    curve_every: int = field(default=27520, metadata=bounds(AtLeast(1)))
     """Env-steps between learning-curve points (eval SDF on ``curve_episodes`` spills)."""
-    curve_episodes: int = 16
+    curve_episodes: int = field(default=16, metadata=bounds(AtLeast(1)))
     """Spills of the curve stream (disjoint from the held-out evaluation spills)."""
-    actor_warmup: int = 0
+    actor_warmup: int = field(default=0, metadata=bounds(AtLeast(0)))
     """Env-steps at the start during which only the critic learns (the actor is frozen), so
     a PID-initialised actor is not pushed around by an untrained critic."""
-    bptt_steps: int = 300
+    bptt_steps: int = field(default=300, metadata=bounds(Between(1, 100_000, what="an integer")))
     """BPTT's budget, of an ``algo=bptt`` run and of every RL run's ceiling: the most Adam
     steps; the ascent stops before when its curve-spill score has converged (``algo.patience``,
     ``algo.lr_reductions``). A step of the neuralized PID runs the compiled linear loop;
     one of the MLP goes through autograd, far slower per step (docs/performance)."""
-    bptt_spills: int = 64
+    bptt_spills: int = field(default=64, metadata=bounds(Between(1, 4096, what="an integer")))
     """BPTT's fresh training spills per Adam step (setting ``seed``, training stream)."""
     progress_bar: bool = True
     """Show a progress bar while training."""
 
     def __post_init__(self) -> None:
-        _require(
-            1 <= self.timesteps <= 10**9,
-            "train.timesteps",
-            "an integer in [1, 1e9]",
-            self.timesteps,
-        )
-        _require(self.spills >= 1, "train.spills", "an integer >= 1 (B)", self.spills)
-        _require(
-            self.episode_reuse >= 1, "train.episode_reuse", "an integer >= 1", self.episode_reuse
-        )
-        _require(self.curve_every >= 1, "train.curve_every", "an integer >= 1", self.curve_every)
-        _require(
-            self.curve_episodes >= 1, "train.curve_episodes", "an integer >= 1", self.curve_episodes
-        )
-        _require(self.actor_warmup >= 0, "train.actor_warmup", "an integer >= 0", self.actor_warmup)
-        _require(
-            1 <= self.bptt_steps <= 100_000,
-            "train.bptt_steps",
-            "an integer in [1, 100000]",
-            self.bptt_steps,
-        )
-        _require(
-            1 <= self.bptt_spills <= 4096,
-            "train.bptt_spills",
-            "an integer in [1, 4096]",
-            self.bptt_spills,
-        )
+        check_bounds(self, "train")
 
 
 MAX_STUDY_NAME = 512
 """Longest Optuna study name: its RDB storage keeps names in a VARCHAR(512) column."""
 
 
+def _is_storage(url: str) -> bool:
+    """Empty (the default file), an RDB URL or a journal file (``TuneConfig.storage``)."""
+    return not url or url.startswith("journal:") or "://" in url
+
+
 @dataclass
 class TuneConfig:
     """Optuna search (``python -m mu2e_ablate.studies.optuna``); not part of a run's identity."""
 
-    target: str = "pid"
+    target: str = field(default="pid", metadata=bounds(OneOf("pid", "agent")))
     """``pid``: K_P, K_I, K_D on closed-loop spills; ``agent``: RL hyperparameters."""
-    n_trials: int = 50
+    n_trials: int = field(default=50, metadata=bounds(AtLeast(1)))
     """Trials this invocation adds to the study."""
-    total_trials: int = 0
+    total_trials: int = field(default=0, metadata=bounds(AtLeast(0)))
     """If > 0: stop when the study holds this many complete trials (for several workers)."""
-    storage: str = ""
+    storage: str = field(
+        default="",
+        metadata=bounds(
+            Satisfies(_is_storage, "empty, an RDB URL (dialect://...) or journal:<path>")
+        ),
+    )
     """Optuna storage: empty = SQLite file ``<results_dir>/tune/<target>/study.db``; an RDB URL
     (``postgresql://...``, ``mysql://...``, ``sqlite:///...``) or ``journal:<path>``."""
-    study_name: str = ""
+    study_name: str = field(
+        default="",
+        metadata=bounds(
+            Satisfies(
+                lambda name: len(name) <= MAX_STUDY_NAME,
+                f"a name of at most {MAX_STUDY_NAME} characters (Optuna's RDB column)",
+            )
+        ),
+    )
     """Study name; empty = ``<target>-<hash of the base config>``."""
-    sampler_seed: int = 0
+    sampler_seed: int = field(default=0, metadata=bounds(SEED))
     """Seed of the TPE sampler."""
-    pruner: str = "median"
+    pruner: str = field(default="median", metadata=bounds(OneOf("median", "hyperband", "none")))
     """Agent target: ``median``, ``hyperband`` or ``none``."""
-    seeds: list[int] = field(default_factory=lambda: [0, 1])
+    seeds: list[int] = field(default_factory=lambda: [0, 1], metadata=bounds(SEED_LIST))
     """Agent target: setting seeds each trial trains on (its value is their mean)."""
-    reports: int = 4
+    reports: int = field(default=4, metadata=bounds(AtLeast(1)))
     """Agent target: intermediate evaluations per trial (pruning points)."""
-    pid_episodes: int = 8
+    pid_episodes: int = field(default=8, metadata=bounds(AtLeast(1)))
     """PID target: tuning spills per setting seed scored by each trial."""
-    heartbeat_s: int = 10
+    heartbeat_s: int = field(default=10, metadata=bounds(AtLeast(1, "[s]")))
     """Heartbeat interval on RDB storages: a trial whose worker died is failed and retried."""
 
     def __post_init__(self) -> None:
-        _require(self.target in ("pid", "agent"), "tune.target", "one of: pid, agent", self.target)
-        _require(self.n_trials >= 1, "tune.n_trials", "an integer >= 1", self.n_trials)
-        _require(self.total_trials >= 0, "tune.total_trials", "an integer >= 0", self.total_trials)
-        _require(
-            self.pruner in ("median", "hyperband", "none"),
-            "tune.pruner",
-            "one of: median, hyperband, none",
-            self.pruner,
-        )
-        _require_seeds("tune.seeds", list(self.seeds))
-        _require(
-            0 <= self.sampler_seed <= MAX_SEED,
-            "tune.sampler_seed",
-            f"an integer in {SEEDS}",
-            self.sampler_seed,
-        )
-        _require(
-            len(self.study_name) <= MAX_STUDY_NAME,
-            "tune.study_name",
-            f"a name of at most {MAX_STUDY_NAME} characters (Optuna's RDB column)",
-            self.study_name,
-        )
-        _require(self.reports >= 1, "tune.reports", "an integer >= 1", self.reports)
-        _require(self.pid_episodes >= 1, "tune.pid_episodes", "an integer >= 1", self.pid_episodes)
-        _require(self.heartbeat_s >= 1, "tune.heartbeat_s", "an integer >= 1 [s]", self.heartbeat_s)
-        ok = not self.storage or self.storage.startswith("journal:") or "://" in self.storage
-        _require(
-            ok, "tune.storage", "empty, an RDB URL (dialect://...) or journal:<path>", self.storage
-        )
+        check_bounds(self, "tune")
 
 
 @dataclass
 class ValidateConfig:
     """Tracking validation (``python -m mu2e_ablate.studies.validate``); not part of a run's identity."""
 
-    particles: int = 100000
+    particles: int = field(default=100000, metadata=bounds(Between(1000, 10**7, what="an integer")))
     """Macro-particles per tracked spill (counting noise per bin ~ 1/sqrt(particles/430))."""
-    setting_seed: int = 0
+    setting_seed: int = field(default=0, metadata=bounds(SEED))
     """Setting whose disturbance both backends get."""
-    episodes: int = 3
+    episodes: int = field(default=3, metadata=bounds(AtLeast(1)))
     """Spills of that setting compared (open loop), and run in closed loop with the PID."""
 
     def __post_init__(self) -> None:
-        _require(
-            1000 <= self.particles <= 10_000_000,
-            "validate.particles",
-            "an integer in [1000, 1e7]",
-            self.particles,
-        )
-        _require(
-            0 <= self.setting_seed <= MAX_SEED,
-            "validate.setting_seed",
-            f"an integer in {SEEDS}",
-            self.setting_seed,
-        )
-        _require(self.episodes >= 1, "validate.episodes", "an integer >= 1", self.episodes)
+        check_bounds(self, "validate")
 
 
 @dataclass
@@ -925,25 +905,25 @@ class RobustnessConfig:
             "monitor_noise_x2",
             "pathological",
             "tracking",
-        ]
+        ],
+        metadata=bounds(
+            Satisfies(
+                lambda shifts: len(shifts) >= 1 and len(set(shifts)) == len(shifts),
+                "a non-empty list of distinct shift names or .yaml paths",
+            )
+        ),
     )
     """Shifts, each a name of ``conf/shift/*.yaml`` or a ``.yaml`` path."""
-    n_jobs: int = -1
+    n_jobs: int = field(
+        default=-1,
+        metadata=bounds(
+            Satisfies(lambda n: n >= 1 or n == -1, "an integer >= 1, or -1 (one per core)")
+        ),
+    )
     """Parallel scoring processes (-1: one per core), one torch thread each."""
 
     def __post_init__(self) -> None:
-        _require(
-            len(self.shifts) >= 1 and len(set(self.shifts)) == len(self.shifts),
-            "robustness.shifts",
-            "a non-empty list of distinct shift names or .yaml paths",
-            list(self.shifts),
-        )
-        _require(
-            self.n_jobs >= 1 or self.n_jobs == -1,
-            "robustness.n_jobs",
-            "an integer >= 1, or -1 (one per core)",
-            self.n_jobs,
-        )
+        check_bounds(self, "robustness")
 
 
 @dataclass
@@ -968,12 +948,17 @@ class RunConfig:
     tune: TuneConfig = field(default_factory=TuneConfig)
     validate: ValidateConfig = field(default_factory=ValidateConfig)
     robustness: RobustnessConfig = field(default_factory=RobustnessConfig)
-    seed: int = 0
+    seed: int = field(default=0, metadata=bounds(SEED))
     """Setting seed of the run (fixes the ripple spectrum) and the training seed, in
     [0, ``MAX_SEED``]."""
-    results_dir: str = "results"
+    results_dir: str = field(
+        default="results",
+        metadata=bounds(
+            Satisfies(lambda path: bool(path.strip()), "a non-empty directory path"), FilePath()
+        ),
+    )
     """Root of everything a run writes."""
-    logger: str = "none"
+    logger: str = field(default="none", metadata=bounds(OneOf("none", "tensorboard")))
     """Training logger: ``none`` or ``tensorboard`` (event files under the run directory)."""
     row: str = ""
     """Label of ``conf/experiment/<row>.yaml``, kept in the saved config only: a table names
@@ -984,7 +969,7 @@ class RunConfig:
     aggregate such a mix. Off by default; the table's provenance says when it was on."""
 
     def __post_init__(self) -> None:
-        _require(0 <= self.seed <= MAX_SEED, "seed", f"an integer in {SEEDS}", self.seed)
+        check_bounds(self, "")
         if isinstance(self.sim, SimConfig) and isinstance(self.state, StateConfig):
             nyquist = 0.5e3 / self.sim.step_ms
             _require(
@@ -1008,19 +993,6 @@ class RunConfig:
                 "false with algo=ars (ARS explores by perturbing the weights: add policy.sde=false)",
                 self.policy.sde,
             )
-        _require(
-            self.logger in ("none", "tensorboard"),
-            "logger",
-            "one of: none, tensorboard",
-            self.logger,
-        )
-        _require(
-            bool(self.results_dir.strip()),
-            "results_dir",
-            "a non-empty directory path",
-            self.results_dir,
-        )
-        check_path("results_dir", self.results_dir)
 
 
 GROUP_OPTIONS: dict[str, tuple[str, dict[str, type]]] = {
