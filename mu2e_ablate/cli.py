@@ -63,21 +63,30 @@ def _run(args: list[str]) -> int:
 
 
 def _sweep(args: list[str]) -> int:
+    """``sweep NAME [overrides]``: run what is missing of ``sweeps/NAME.yaml``, then its
+    table and figures."""
     from mu2e_ablate.config.compose import check_hydra_dirs
-    from mu2e_ablate.experiment.sweep import named_sweep_command
+    from mu2e_ablate.experiment.sweep import run_named_sweep
+    from mu2e_ablate.report.figures import write_figures
+    from mu2e_ablate.report.table import write_tables
 
     if not args or "=" in args[0]:
         raise UsageError(
             "sweep needs a name: accepted a file name in sweeps/ (e.g. paper_table) or a .yaml path"
         )
     check_hydra_dirs(args[1:], multirun=True)
-    return named_sweep_command(args[0], args[1:])
+    outcome = run_named_sweep(args[0], args[1:])
+    assert outcome.plan is not None and outcome.request is not None
+    results_dir = Path(outcome.plan.runs[0].results_dir)
+    write_tables(results_dir, outcome.request)
+    write_figures(results_dir, outcome.request)
+    return outcome.code
 
 
 def _requested_table(args: list[str]):
     """The table ``[SWEEP] [overrides]`` or ``-m overrides`` asks for, and its results dir."""
+    from mu2e_ablate.experiment.named_sweeps import requested_table
     from mu2e_ablate.experiment.records import check_results_dir
-    from mu2e_ablate.experiment.sweep import requested_table
 
     request, results_dir = requested_table(args)
     check_results_dir(Path(results_dir))

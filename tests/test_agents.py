@@ -128,7 +128,7 @@ def test_nan_in_observations_stops_the_run_and_leaves_no_done_record(
     tmp_path, pid_results, monkeypatch
 ):
     run = tiny_run(tmp_path, pid_results, "experiment=headline")
-    from mu2e_ablate.experiment.run import ceiling_config
+    from mu2e_ablate.experiment.ceilings import ceiling_config
     from mu2e_ablate.task.compiled_spills import CompiledSpills
 
     execute(ceiling_config(run))  # the run's ceiling first, unpoisoned: the RL run is under test

@@ -1,4 +1,5 @@
-"""Sweeps end to end: the tiny paper sweep, kill -9 and resume, failures, locks, SLURM-style launcher."""
+"""Sweeps end to end: a tiny sweep of 4 rows (the paper table's rows only planned), kill -9
+and resume, failures, locks, SLURM-style launcher."""
 
 from __future__ import annotations
 
@@ -67,9 +68,24 @@ STATS = [
 
 
 TOTAL = 2 * len(ROWS) + 2 * 4
-"""Done runs of the tiny paper sweep on 2 seeds: its rows, plus the ceilings of no_act,
-cd_over1, nn and ars_resonator_zero (the resonator actor from zero); the other RL rows'
-ceilings are the bptt rows."""
+"""Runs of the paper sweep on 2 seeds: its rows, plus the ceilings of no_act, cd_over1, nn
+and ars_resonator_zero (the resonator actor from zero); the other RL rows' ceilings are the
+bptt rows."""
+
+TINY_ROWS = ["ema01", "no_act", "headline", "bptt_headline"]
+"""Rows of the tiny sweep that is trained (``tiny_sweep``): three of the paper's (two EMA
+weights, for the alpha figure; an actor without Act, whose ceiling is no row) with the
+headline, the reference, last among them in bold, then a row beyond the paper: the BPTT row
+that is the ceiling of ema01 and of the headline."""
+TINY_PAPER_ROWS = 3
+TINY_TOTAL = 2 * len(TINY_ROWS) + 2 * 1
+"""Done runs of the tiny sweep on 2 seeds: its rows, plus the ceiling of no_act."""
+TINY_SWEEP = f"""description: the tiny sweep of tests/test_sweep.py
+experiments: [{", ".join(TINY_ROWS)}]
+reference: headline
+paper_rows: {TINY_PAPER_ROWS}
+seeds: [0, 1]
+"""
 
 
 def done_records(results: Path) -> list[dict]:
@@ -82,46 +98,49 @@ def done_records(results: Path) -> list[dict]:
 
 
 @pytest.fixture(scope="module")
-def paper_sweep(tmp_path_factory) -> Path:
-    """An uninterrupted tiny paper sweep over seeds 0 and 1."""
-    results = tmp_path_factory.mktemp("paper") / "results"
-    proc = cli("sweep", "paper_table", "seed=0,1", f"results_dir={results}", *TINY)
+def tiny_sweep(tmp_path_factory) -> Path:
+    """An uninterrupted tiny sweep (``TINY_SWEEP``, named ``tiny``) over seeds 0 and 1."""
+    root = tmp_path_factory.mktemp("tiny")
+    sweep = root / "tiny.yaml"
+    sweep.write_text(TINY_SWEEP)
+    results = root / "results"
+    proc = cli("sweep", str(sweep), f"results_dir={results}", *TINY)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     return results
 
 
 @pytest.mark.slow
-def test_tiny_paper_sweep_writes_16_records_a_table_and_figures(paper_sweep):
-    records = done_records(paper_sweep)
-    assert len(records) == TOTAL
+def test_tiny_sweep_writes_its_records_a_table_and_figures(tiny_sweep):
+    records = done_records(tiny_sweep)
+    assert len(records) == TINY_TOTAL
     assert sorted({r["seed"] for r in records}) == [0, 1]
-    table = pd.read_csv(paper_sweep / "tables" / "ablation.csv")
+    table = pd.read_csv(tiny_sweep / "tables" / "tiny.csv")
     assert list(table.columns[: len(CSV_COLUMNS)]) == CSV_COLUMNS
-    assert list(table["row"]) == ROWS and (table["n_seeds"] == 2).all()
+    assert list(table["row"]) == TINY_ROWS and (table["n_seeds"] == 2).all()
     # where the time went: every row and the ceilings, from the records' training times
-    by_row = json.loads((paper_sweep / "bench" / "bench.json").read_text())["sweep_paper_table"][
+    by_row = json.loads((tiny_sweep / "bench" / "bench.json").read_text())["sweep_tiny"][
         "train_s_by_row"
     ]
-    assert set(by_row) == {*ROWS, "ceiling"} and all(v > 0 for v in by_row.values())
+    assert set(by_row) == {*TINY_ROWS, "ceiling"} and all(v > 0 for v in by_row.values())
     assert set(STATS) <= set(table.columns)
-    # An RL row's ceiling is the BPTT row of its actor: another run, trained before it
+    # An RL row's ceiling is the BPTT row of its actor: another run, trained before it (the
+    # paper table's RL rows and their BPTT rows, planned: test_the_paper_tables_ceilings_...)
     rows = table.set_index("row")
-    for rl, bptt in (("headline", "bptt_headline"), ("resonator", "bptt_resonator")):
-        assert rows.loc[rl, "sdf_ceiling_mean"] == rows.loc[bptt, "sdf_agent_mean"]
-        assert rows.loc[rl, "headroom_mean"] == pytest.approx(
-            rows.loc[bptt, "sdf_agent_mean"] - rows.loc[rl, "sdf_pid_mean"]
-        )
+    assert rows.loc["headline", "sdf_ceiling_mean"] == rows.loc["bptt_headline", "sdf_agent_mean"]
+    assert rows.loc["headline", "headroom_mean"] == pytest.approx(
+        rows.loc["bptt_headline", "sdf_agent_mean"] - rows.loc["headline", "sdf_pid_mean"]
+    )
     # rows that share an actor structure share one ceiling
-    shared = rows.loc[["headline", "ema01", "sum", "sac", "bptt_headline"], "sdf_ceiling_mean"]
+    shared = rows.loc[["headline", "ema01", "bptt_headline"], "sdf_ceiling_mean"]
     assert shared.nunique() == 1
-    provenance = json.loads((paper_sweep / "tables" / "ablation.json").read_text())
-    assert provenance["reference"] == "headline" and provenance["rows"] == ROWS
+    provenance = json.loads((tiny_sweep / "tables" / "tiny.json").read_text())
+    assert provenance["reference"] == "headline" and provenance["rows"] == TINY_ROWS
     assert len(provenance["code"]) == 1
-    tex = (paper_sweep / "tables" / "ablation.tex").read_text()
+    tex = (tiny_sweep / "tables" / "tiny.tex").read_text()
     assert r"\toprule" in tex and r"\bottomrule" in tex
     body = [line for line in tex.splitlines() if line.endswith(r"\\") and "&" in line][1:]
-    assert len(body) == len(ROWS) and r"\textbf" in body[len(PAPER_ROWS) - 1]
-    assert r"\textbf" not in "".join(body[: len(PAPER_ROWS) - 1] + body[len(PAPER_ROWS) :])
+    assert len(body) == len(TINY_ROWS) and r"\textbf" in body[TINY_PAPER_ROWS - 1]
+    assert r"\textbf" not in "".join(body[: TINY_PAPER_ROWS - 1] + body[TINY_PAPER_ROWS:])
     assert tex.count(r"\midrule") == 2  # the rows beyond the paper are set apart
     for name in (
         "forest",
@@ -131,16 +150,17 @@ def test_tiny_paper_sweep_writes_16_records_a_table_and_figures(paper_sweep):
         "structure_optimiser",
         "curves_by_row",
     ):
-        assert (paper_sweep / "figures" / f"{name}.png").stat().st_size > 10_000
-        assert (paper_sweep / "figures" / f"{name}.pdf").is_file()
+        assert (tiny_sweep / "figures" / "tiny" / f"{name}.png").stat().st_size > 10_000
+        assert (tiny_sweep / "figures" / "tiny" / f"{name}.pdf").is_file()
 
 
-KILL_ROWS = ["headline", "no_act", "resonator"]
-"""Rows of the kill -9 sweep: with their ceilings (one is bptt_resonator's run), 12 runs."""
+KILL_ROWS = ["headline", "no_act"]
+"""Rows of the kill -9 sweep: with their ceilings (the headline's is bptt_headline's run),
+8 runs, each one of the tiny sweep's."""
 
 
 @pytest.mark.slow
-def test_kill_9_then_rerun_trains_only_the_missing_runs(paper_sweep, tmp_path):
+def test_kill_9_then_rerun_trains_only_the_missing_runs(tiny_sweep, tmp_path):
     sweep = tmp_path / "kill.yaml"
     sweep.write_text(f"experiments: [{', '.join(KILL_ROWS)}]\nseeds: [0, 1]\n")
     results = tmp_path / "results"
@@ -173,8 +193,8 @@ def test_kill_9_then_rerun_trains_only_the_missing_runs(paper_sweep, tmp_path):
     assert len(after) == total and all(
         after[i]["created"] == created for i, created in before.items()
     )
-    # resumed or not, a run is the same run: the uninterrupted paper sweep's records agree
-    uninterrupted = {r["run_id"]: r for r in done_records(paper_sweep)}
+    # resumed or not, a run is the same run: the uninterrupted tiny sweep's records agree
+    uninterrupted = {r["run_id"]: r for r in done_records(tiny_sweep)}
     for rid, record in after.items():
         assert {k: record[k] for k in SDF_KEYS} == {k: uninterrupted[rid][k] for k in SDF_KEYS}
 
@@ -239,8 +259,11 @@ def test_submitit_local_launcher_runs_a_small_sweep(tmp_path):
 
 
 def test_the_paper_tables_ceilings_are_two_launches_whose_product_is_exactly_them(tmp_path):
-    from mu2e_ablate.experiment.records import CEILING_ROW, run_id
-    from mu2e_ablate.experiment.run import ceiling_config
+    """``sweep paper_table seed=0,1`` planned, not trained (the tiny sweep trains 4 of its
+    rows): its 17 rows in order, 42 runs, and the ceilings it launches first."""
+    from mu2e_ablate.experiment.ceilings import CEILING_ROW, ceiling_config
+    from mu2e_ablate.experiment.records import run_id
+    from mu2e_ablate.experiment.requests import table_request
     from mu2e_ablate.experiment.sweep import (
         ceiling_launches,
         merge_experiments,
@@ -249,9 +272,27 @@ def test_the_paper_tables_ceilings_are_two_launches_whose_product_is_exactly_the
         sweep_args,
     )
 
-    plan = plan_sweep(
-        sweep_args(named_sweep("paper_table"), ["seed=0,1", f"results_dir={tmp_path}"])
+    spec = named_sweep("paper_table")
+    plan = plan_sweep(sweep_args(spec, ["seed=0,1", f"results_dir={tmp_path}"]))
+    request = table_request(
+        plan.overrides, plan.runs, "paper_table", spec["reference"], spec["paper_rows"]
     )
+    assert [row.label for row in request.rows] == ROWS
+    assert all(row.seeds == (0, 1) for row in request.rows)
+    assert request.reference == "headline" and request.paper_rows == len(PAPER_ROWS)
+    runs = {run_id(r): r for r in plan.runs}
+    ceiling_ids = {run_id(ceiling_config(r)) for r in plan.runs if r.algo.name != "bptt"}
+    assert len(runs) == 2 * len(ROWS) and len(set(runs) | ceiling_ids) == TOTAL
+
+    def ceilings_of(label: str) -> list[str]:
+        return [run_id(ceiling_config(runs[rid])) for rid in request.row(label).run_ids]
+
+    # An RL row's ceiling is the BPTT row of its actor: another run of the sweep; rows that
+    # share an actor structure share one ceiling
+    for rl, bptt in (("headline", "bptt_headline"), ("resonator", "bptt_resonator")):
+        assert ceilings_of(rl) == list(request.row(bptt).run_ids)
+    for label in ("ema01", "sum", "sac"):
+        assert ceilings_of(label) == ceilings_of("headline")
     # two launches, not one per actor structure: the bptt rows (labelled as their rows),
     # then the other structures' ceilings (labelled as ceilings)
     rows, ceilings = ceiling_launches(plan)

@@ -16,6 +16,7 @@ from mu2e_ablate.config.compose import compose_run
 from mu2e_ablate.config.paths import PACKAGE_DIR, SWEEPS_DIR
 from mu2e_ablate.config.schema import ConfigError
 from mu2e_ablate.controllers import gains
+from mu2e_ablate.experiment.ceilings import ceiling_config
 from mu2e_ablate.experiment.locks import RunLock
 from mu2e_ablate.experiment.records import (
     RECORD_SCHEMA_VERSION,
@@ -24,7 +25,6 @@ from mu2e_ablate.experiment.records import (
     record_file,
     run_id,
 )
-from mu2e_ablate.experiment.run import ceiling_config
 from mu2e_ablate.experiment.sweep import plan_sweep, requested_table
 from mu2e_ablate.report.table import aggregate, load_records
 from mu2e_ablate.util.provenance import code_fingerprint

@@ -35,7 +35,6 @@ from mu2e_ablate.agents.policies import (
     NeuralizedPidPolicy,
     NeuralizedPidSacPolicy,
     linear_actor,
-    pid_feature_weights,
     set_linear,
 )
 from mu2e_ablate.config.schema import (
@@ -50,6 +49,7 @@ from mu2e_ablate.config.schema import (
     TrpoConfig,
 )
 from mu2e_ablate.controllers.pid import PidGains
+from mu2e_ablate.controllers.pid_weights import pid_feature_weights
 from mu2e_ablate.task.features import resonator_bank
 
 Builder = Callable[[RunConfig, VecEnv, PidGains | None, str | None], BaseAlgorithm]
@@ -66,7 +66,8 @@ class Algorithm:
     build: Builder | None
     """Model of a run on its training env; None for BPTT (``agents.bptt`` trains it)."""
     actor_parameters: Callable[[Any], list[torch.nn.Parameter]]
-    """The parameters of the actor alone, of a model's policy."""
+    """The parameters of the actor alone (its mean and its noise, no critic) of a model's
+    policy: what ``train.actor_warmup`` freezes."""
     search_space: Callable[[optuna.Trial, RunConfig], list[str]] | None
     """The Optuna search of ``target=agent``, as config overrides; None: not searchable."""
     env_layout: Callable[[RunConfig], tuple[int, int]] | None = None
@@ -240,7 +241,9 @@ def _ars_layout(run: RunConfig) -> tuple[int, int]:
     return 2 * a.n_delta * a.n_eval_episodes, 2 if a.common_spills else 1
 
 
-def _actor_critic_actor(policy: Any) -> list[torch.nn.Parameter]:
+def _actor_critic_actor_parameters(policy: Any) -> list[torch.nn.Parameter]:
+    """The actor's parameters of an actor-critic policy: its mean (``action_net``, the actor's
+    hidden layers) and its ``log_std``, not the critic's (BPTT's ``mean_parameters``: the mean only)."""
     params = list(policy.action_net.parameters()) + list(
         policy.mlp_extractor.policy_net.parameters()
     )
@@ -295,10 +298,20 @@ REGISTRY: dict[str, Algorithm] = {
     entry.name: entry
     for entry in (
         Algorithm(
-            "ppo", PpoConfig, PPO, _actor_critic_builder(PPO), _actor_critic_actor, _ppo_space
+            "ppo",
+            PpoConfig,
+            PPO,
+            _actor_critic_builder(PPO),
+            _actor_critic_actor_parameters,
+            _ppo_space,
         ),
         Algorithm(
-            "trpo", TrpoConfig, TRPO, _actor_critic_builder(TRPO), _actor_critic_actor, _trpo_space
+            "trpo",
+            TrpoConfig,
+            TRPO,
+            _actor_critic_builder(TRPO),
+            _actor_critic_actor_parameters,
+            _trpo_space,
         ),
         Algorithm(
             "sac", SacConfig, SAC, _build_sac, lambda p: list(p.actor.parameters()), _sac_space
@@ -320,7 +333,7 @@ REGISTRY: dict[str, Algorithm] = {
             BpttConfig,
             PPO,
             None,
-            _actor_critic_actor,
+            _actor_critic_actor_parameters,
             None,
             # the actor alone, its budget and its curve spills
             reads_reward=False,

@@ -4,8 +4,8 @@ Neuralized PID: the actor has no hidden layer; its mean action is one linear lay
 the (scaled) state features, ``a = K . f + b``. With P, I, D and Act this is a learnable
 PID plus a linear term in the previous action. ``init=pid`` sets K from the tuned PID
 gains (``K_P``, ``K_I * INTEGRAL_SCALE``, ``K_D``, and ``K_D`` for CD, which equals D after
-fill-up; 0 for Act, Over1 and every resonator tap of ``Res``) and b = 0, so
-the untrained agent *is* the tuned PID.
+fill-up; 0 for Act, Over1 and every resonator tap of ``Res``:
+``controllers.pid_weights``) and b = 0, so the untrained agent *is* the tuned PID.
 
 - PPO: ``NeuralizedPidPolicy`` subclasses ``ActorCriticPolicy`` with ``net_arch =
   dict(pi=[], vf=critic)``: SB3's ``action_net`` is then the single linear layer. Its
@@ -26,22 +26,6 @@ from sb3_contrib.ars.policies import ARSPolicy
 from stable_baselines3.common.policies import ActorCriticPolicy, BasePolicy
 from stable_baselines3.common.torch_layers import FlattenExtractor
 from stable_baselines3.sac.policies import SACPolicy
-
-from mu2e_ablate.controllers.pid import PidGains
-from mu2e_ablate.task.features import FEATURE_SCALES, ResonatorBank, feature_columns
-
-
-def pid_feature_weights(
-    gains: PidGains, feature_names: Sequence[str], resonators: ResonatorBank | None = None
-) -> list[float]:
-    """Weights K of the linear actor that reproduce the PID on scaled features, one per
-    column of ``feature_columns(feature_names, resonators)``; resonator taps get 0."""
-    # CD (x_t - x_{t-1}) equals D after fill-up, so it takes the derivative gain.
-    raw = {"P": gains.kp, "I": gains.ki, "D": gains.kd, "CD": gains.kd}
-    return [
-        raw.get(name, 0.0) * FEATURE_SCALES[name] if name in FEATURE_SCALES else 0.0
-        for name in feature_columns(feature_names, resonators)
-    ]
 
 
 def set_linear(layer: torch.nn.Linear, weights: Sequence[float], bias: float) -> None:

@@ -23,6 +23,7 @@ import yaml
 from mu2e_ablate.config.schema import RunConfig, SimConfig
 from mu2e_ablate.controllers.linear import LinearController
 from mu2e_ablate.controllers.pid import PidGains
+from mu2e_ablate.controllers.pid_weights import pid_feature_weights
 from mu2e_ablate.controllers.tuning import tune_pid_gradient
 from mu2e_ablate.util.atomic import write_text_atomic
 from mu2e_ablate.util.progress import Progress, progress_bar
@@ -179,7 +180,6 @@ def pidr_path(run: RunConfig) -> Path:
 def tuned_pidr(run: RunConfig, show_progress: bool = True) -> LinearController:
     """The PID+R baseline of the run's simulator: read, or gradient-tuned over every setting
     seed on the tuning spills from the tuned PID (resonator weights 0) and written."""
-    from mu2e_ablate.agents.policies import pid_feature_weights
     from mu2e_ablate.config.presets import resolve_state
     from mu2e_ablate.controllers.tuning import tune_linear_gradient
     from mu2e_ablate.task.features import resonator_bank

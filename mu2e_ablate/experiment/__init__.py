@@ -1,1 +1,2 @@
-"""Experiments: one run, its record and lock, sweeps over runs, the Hydra application."""
+"""Experiments: one run, its record, lock and ceiling; sweeps over runs (the plan, named
+sweeps, the progress monitor, the launch); the Hydra application."""

@@ -40,8 +40,6 @@ RECORD_SCHEMA_VERSION = 3
 counts as missing, with one line saying so, and its run trains again."""
 RUN_ID = re.compile(r"[0-9a-f]{12}")
 """The fixed form of a run id (``run_id``): 12 lowercase hex digits, nothing else."""
-CEILING_ROW = "ceiling"
-"""Row label of a BPTT run planned as another row's ceiling (not a table row of its own)."""
 SDF_KEYS = ("sdf_agent", "sdf_pid", "sdf_pidr", "sdf_noise", "sdf_ceiling")
 """Held-out SDFs of a done record: the agent and its baselines on the same spills."""
 COMPARISON_KEYS = ("vs_pid", "vs_noise", "vs_pidr", "vs_ceiling", "headroom", "headroom_captured")

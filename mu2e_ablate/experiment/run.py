@@ -22,14 +22,13 @@ import yaml
 from mu2e_ablate.agents.bptt import train_bptt
 from mu2e_ablate.agents.controller import PolicyController
 from mu2e_ablate.agents.training import curve_episodes, train_agent
-from mu2e_ablate.config.presets import load_option
 from mu2e_ablate.config.schema import BpttConfig, RunConfig, SimConfig
 from mu2e_ablate.controllers.gains import tuned_gains, tuned_pidr
 from mu2e_ablate.controllers.linear import LinearController
 from mu2e_ablate.controllers.pid import PidController, PidGains
+from mu2e_ablate.experiment.ceilings import ceiling_config, ceiling_run_id
 from mu2e_ablate.experiment.locks import RunLock
 from mu2e_ablate.experiment.records import (
-    CEILING_ROW,
     RECORD_SCHEMA_VERSION,
     done_record,
     group_id,
@@ -79,12 +78,6 @@ def _identity(cfg: RunConfig) -> dict[str, Any]:
 def saved_config(cfg: RunConfig) -> dict[str, Any]:
     """The resolved config as a record and ``config.yaml`` keep it: storage passwords as ``***``."""
     return redact_tree(asdict(cfg))
-
-
-def ceiling_config(cfg: RunConfig) -> RunConfig:
-    """The run's ceiling: BPTT (``conf/algo/bptt.yaml``, the run's own ``train.bptt_*``
-    budget) on the same actor, state, sim and seed."""
-    return replace(cfg, algo=load_option("algo", "bptt"), row=CEILING_ROW)
 
 
 def evaluation_sim(cfg: RunConfig) -> SimConfig:
@@ -175,7 +168,7 @@ def _train_evaluate_record(
             "sdf_pidr": scores["pidr"],
             "sdf_noise": scores["noise"],
             "sdf_ceiling": sdf_ceiling,
-            "ceiling_run_id": run_id(cfg) if ceiling is None else ceiling["run_id"],
+            "ceiling_run_id": ceiling_run_id(cfg, ceiling),
             "vs_pid": vs_pid(sdf_agent, sdf_pid),
             "vs_noise": vs_noise(sdf_agent, scores["noise"]),
             "vs_pidr": vs_pid(sdf_agent, scores["pidr"]),

@@ -1,15 +1,12 @@
 """Performance benchmark: throughput of the simulator and environments.
 
-Writes ``<results_dir>/bench/bench.json`` (merging into an existing file, so later
-sections can add their own figures) and prints a summary. Speed-ups are ratios measured
+Writes ``<results_dir>/bench/bench.json`` (through ``util.bench_file``, which merges each
+section into the file, so later sections add their own figures) and prints a summary. Speed-ups are ratios measured
 in the same run, so a noisy machine shifts both sides alike.
 """
 
 from __future__ import annotations
 
-import json
-import os
-import platform
 import shutil
 import time
 from collections.abc import Callable
@@ -27,8 +24,7 @@ from mu2e_ablate.sim.seeding import Purpose
 from mu2e_ablate.task.closed_loop import run_closed_loop
 from mu2e_ablate.task.features import FEATURE_SCALES
 from mu2e_ablate.task.linear_loop import LinearLoop
-from mu2e_ablate.util.atomic import write_text_atomic
-from mu2e_ablate.util.provenance import utc_now, versions
+from mu2e_ablate.util.bench_file import write_bench
 
 BENCH_GAINS = PidGains(0.0, 0.02, 0.02)
 
@@ -111,25 +107,6 @@ def bench_gym_env(run: RunConfig, repeats: int) -> float:
 def copy_pid_gains(run: RunConfig, results_dir: Path) -> None:
     """Give a scratch results dir the tuned PID gains, so timed work does not include tuning."""
     shutil.copytree(Path(run.results_dir) / "pid", results_dir / "pid", dirs_exist_ok=True)
-
-
-def write_bench(path: Path, section: str, figures: dict[str, Any]) -> dict[str, Any]:
-    """Merge ``figures`` under ``section`` into the bench file (atomic replace)."""
-    data: dict[str, Any] = {}
-    if path.is_file():
-        try:
-            data = json.loads(path.read_text())
-        except json.JSONDecodeError:
-            data = {}
-    data[section] = {**figures, "measured": utc_now()}
-    data["versions"] = versions()
-    data["machine"] = {
-        "cpus": os.cpu_count(),
-        "platform": platform.platform(),
-        "torch_threads": torch.get_num_threads(),
-    }
-    write_text_atomic(path, json.dumps(data, indent=2))
-    return data
 
 
 def bench_training(run: RunConfig, plain_timesteps: int = 4096) -> dict[str, Any]:

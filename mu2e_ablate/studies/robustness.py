@@ -376,10 +376,10 @@ def nominal_mismatches(
 
 def robustness_command(args: Sequence[str]) -> int:
     """``robustness [SWEEP] [overrides]``: score what is missing, then the table and heatmap."""
+    from mu2e_ablate.experiment.named_sweeps import requested_plan
     from mu2e_ablate.experiment.records import check_results_dir
-    from mu2e_ablate.experiment.sweep import requested_plan
     from mu2e_ablate.report.robustness import write_robustness
-    from mu2e_ablate.studies.bench import write_bench
+    from mu2e_ablate.util.bench_file import write_bench
 
     start = time.perf_counter()
     request, plan = requested_plan(args)
@@ -387,6 +387,13 @@ def robustness_command(args: Sequence[str]) -> int:
     check_results_dir(Path(results_dir))
     settings = plan.runs[0].robustness
     subjects = subjects_of(request, plan.distinct, results_dir)
+    planned = {rid for row in request.rows for rid in row.run_ids}
+    if len(planned) > len(subjects):
+        print(
+            f"robustness: {len(planned) - len(subjects)} of the {len(planned)} planned runs have "
+            "no done record: scoring the others (rerun the sweep to train them)",
+            flush=True,
+        )
     shifts = load_shifts(settings.shifts, subjects)
     reuse = request.reuse_records
     jobs = plan_jobs(results_dir, shifts, subjects, reuse)

@@ -1,0 +1,119 @@
+"""Ceilings: the BPTT run that bounds an RL run's actor, what it is, and when it is trained.
+
+An RL run's ceiling is BPTT through the differentiable simulator on the same actor, state,
+sim and seed (``ceiling_config``), with the run's own ``train.bptt_*`` budget; a BPTT run is
+its own. A record keeps its ceiling's SDF and run id (``ceiling_run_id``). RL runs that
+share an actor structure share a ceiling, and a ceiling is often a row of the table too
+(``bptt_headline`` is the headline's); one that is not is labelled ``row=ceiling``
+(``CEILING_ROW``), which its run id does not read.
+
+A sweep trains its BPTT runs and the ceilings of its RL runs first (``ceiling_launches``),
+so every RL job finds its ceiling done and no two jobs train one ceiling; a run started on
+its own trains its ceiling itself (``experiment.run.execute``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from typing import Any
+
+from mu2e_ablate.config.compose import compose_run
+from mu2e_ablate.config.presets import load_option
+from mu2e_ablate.config.schema import BpttConfig, ConfigError, RunConfig
+from mu2e_ablate.experiment.planning import SweepPlan
+from mu2e_ablate.experiment.records import done_record, run_id
+
+CEILING_ROW = "ceiling"
+"""Row label of a BPTT run planned as another row's ceiling (not a table row of its own)."""
+
+
+def ceiling_config(cfg: RunConfig) -> RunConfig:
+    """The run's ceiling: BPTT (``conf/algo/bptt.yaml``, the run's own ``train.bptt_*``
+    budget) on the same actor, state, sim and seed."""
+    return replace(cfg, algo=load_option("algo", "bptt"), row=CEILING_ROW)
+
+
+def ceiling_run_id(cfg: RunConfig, ceiling: dict[str, Any] | None) -> str:
+    """The ``ceiling_run_id`` of the run's record: its ceiling's (``ceiling``: that run's
+    done record), or its own when it has none (a BPTT run is its structure's ceiling)."""
+    return run_id(cfg) if ceiling is None else ceiling["run_id"]
+
+
+def ceiling_launches(plan: SweepPlan) -> list[list[str]]:
+    """Multirun arguments that train the plan's BPTT runs and the ceilings of its RL runs
+    that are not done yet, one launch per config (its seeds together)."""
+    planned = {run_id(r) for r in plan.runs}
+    wanted: dict[str, tuple[list[str], RunConfig]] = {}  # run_id -> (overrides, config), plan order
+    for overrides, run in zip(plan.overrides, plan.runs):
+        if isinstance(run.algo, BpttConfig):
+            wanted.setdefault(run_id(run), (overrides, run))
+    for overrides, run in zip(plan.overrides, plan.runs):
+        if isinstance(run.algo, BpttConfig):
+            continue
+        ceiling = ceiling_config(run)
+        rid = run_id(ceiling)
+        if rid in planned or rid in wanted:
+            continue
+        # The ceiling takes conf/algo/bptt.yaml as it is: the RL run's algo.* settings are
+        # not BPTT's (and most are not even keys of its schema).
+        rest = [o for o in overrides if not o.startswith(("algo=", "algo.", "row="))]
+        launched = [*rest, "algo=bptt", f"row={CEILING_ROW}"]
+        if run_id(compose_run(launched)[1]) != rid:
+            raise ConfigError(
+                f"the ceiling of {' '.join(overrides)} cannot be expressed as overrides "
+                f"({' '.join(launched)} is another run): set its bptt settings in conf/algo/bptt.yaml"
+            )
+        wanted[rid] = (launched, ceiling)
+    groups: dict[tuple[str, ...], list[str]] = {}
+    for overrides, cfg in wanted.values():
+        if done_record(cfg) is not None:
+            continue
+        key = tuple(o for o in overrides if not o.startswith("seed="))
+        groups.setdefault(key, []).extend(
+            o.removeprefix("seed=") for o in overrides if o.startswith("seed=")
+        )
+    return merge_experiments([[*key, "seed=" + ",".join(seeds)] for key, seeds in groups.items()])
+
+
+def merge_experiments(launches: list[list[str]]) -> list[list[str]]:
+    """Join launches that differ only in their ``experiment=`` into one (``experiment=a,b``).
+
+    Each launch ends with a tail where one worker waits for the last job and starts a pool
+    of workers that import torch anew. A table's ceilings would be one launch per actor
+    structure; joined, every core stays busy until the last ceiling. The product of the
+    joined launch is exactly the union of the launches it replaces.
+    """
+    # launch with its experiment= as a placeholder -> the experiments (first-seen order);
+    # a launch without exactly one experiment= is its own key and is kept as it is
+    groups: dict[tuple[str, ...], list[str]] = {}
+    for launch in launches:
+        names = [o for o in launch if o.startswith("experiment=")]
+        if len(names) != 1:
+            groups.setdefault(tuple(launch), [])
+            continue
+        template = tuple("experiment=*" if o == names[0] else o for o in launch)
+        groups.setdefault(template, []).append(names[0].removeprefix("experiment="))
+    return [
+        [f"experiment={','.join(names)}" if o == "experiment=*" else o for o in template]
+        for template, names in groups.items()
+    ]
+
+
+def ceiling_only_runs(runs: dict[str, RunConfig]) -> dict[str, RunConfig]:
+    """The ceilings of the RL runs among ``runs`` (by run id) that are no run of ``runs``
+    themselves: what a sweep trains beyond its rows, by run id, first-seen order."""
+    ceilings: dict[str, RunConfig] = {}
+    for run in runs.values():
+        if not isinstance(run.algo, BpttConfig):
+            ceiling = ceiling_config(run)
+            ceilings.setdefault(run_id(ceiling), ceiling)
+    return {rid: c for rid, c in ceilings.items() if rid not in runs}
+
+
+def ceiling_only_train_seconds(runs: dict[str, RunConfig]) -> float | None:
+    """Training wall time of the done ``ceiling_only_runs(runs)``, summed [s]; None when
+    none of them is done."""
+    records = [done_record(c) for c in ceiling_only_runs(runs).values()]
+    if not any(r is not None for r in records):
+        return None
+    return sum(float(r["train_seconds"]) for r in records if r is not None)

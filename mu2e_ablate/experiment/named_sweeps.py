@@ -1,0 +1,90 @@
+"""Named sweeps: the files of ``sweeps/`` read into multirun arguments, and the table that
+the ``table``, ``figures`` and ``robustness`` commands ask for (a named sweep, or ``-m``
+overrides) with the plan of its runs.
+
+A sweep file (``sweeps/<name>.yaml``, the user's sweeps dir searched before the package's)
+names its rows' experiments and overrides, its seeds, its reference row and how many of its
+first rows are the paper's; see ``SWEEP_KEYS``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+
+import yaml
+
+from mu2e_ablate.config.paths import conf_dirs, register_user_conf, sweep_files, sweeps_dirs
+from mu2e_ablate.config.schema import ConfigError
+from mu2e_ablate.experiment.planning import DEFAULT_SEEDS, SweepPlan, plan_sweep, with_default_seeds
+from mu2e_ablate.experiment.requests import PAPER_TABLE, TableRequest, table_request
+
+SWEEP_KEYS = ("description", "experiments", "overrides", "seeds", "reference", "paper_rows")
+"""Keys of a sweep file: ``experiments`` (list), ``overrides`` (list of sweep overrides),
+``seeds`` (list), ``reference`` (the label of the row the others are tested against),
+``paper_rows`` (how many of the first rows are the paper's table)."""
+
+
+def named_sweep(name: str) -> dict:
+    """Read and check ``sweeps/<name>.yaml`` (or a path to a .yaml file); see ``SWEEP_KEYS``.
+    A name is looked up in the user's sweeps dir first (``./sweeps`` or ``$MU2E_SWEEPS_DIR``),
+    then in the package's (``config.paths.sweep_files``)."""
+    conf_dirs()  # a bad MU2E_CONF_DIR: its one line before the sweep's runs are composed
+    register_user_conf()  # its plan composes the runs (check_hydra_overrides among them)
+    found = sweep_files()
+    path = Path(name) if name.endswith(".yaml") else found.get(name)
+    if path is None or not path.is_file():
+        dirs = ", ".join(str(d) for d in sweeps_dirs())
+        raise ConfigError(
+            f"sweep {name!r} is unknown: accepted {list(found)} (the .yaml files of {dirs}) "
+            "or a path to a .yaml file"
+        )
+    spec = yaml.safe_load(path.read_text()) or {}
+    unknown = set(spec) - set(SWEEP_KEYS)
+    if unknown:
+        raise ConfigError(
+            f"sweep file {path} has unknown keys {sorted(unknown)}: accepted {', '.join(SWEEP_KEYS)}"
+        )
+    return spec
+
+
+def sweep_args(spec: dict, extra: Sequence[str]) -> list[str]:
+    """Multirun arguments of a named sweep; ``extra`` overrides (``seed=0,1`` among them) win."""
+    args = [f"experiment={','.join(spec['experiments'])}"] if spec.get("experiments") else []
+    args += [str(o) for o in spec.get("overrides", [])]
+    extra = list(extra)
+    if not any(a.startswith("seed=") for a in extra):
+        args.append("seed=" + ",".join(str(s) for s in spec.get("seeds", DEFAULT_SEEDS)))
+    return args + extra
+
+
+def sweep_request_args(name: str, extra: Sequence[str]) -> tuple[list[str], str | None, int]:
+    """A named sweep's multirun arguments, reference row and paper-row count."""
+    spec = named_sweep(name)
+    return sweep_args(spec, extra), spec.get("reference"), int(spec.get("paper_rows", 0))
+
+
+def requested_table(args: Sequence[str]) -> tuple[TableRequest, str]:
+    """The table that ``table``/``figures`` arguments ask for, and its results dir:
+    ``[NAME] [overrides]`` (a named sweep, ``paper_table`` when no name is given) or
+    ``-m overrides`` (the rows of that multirun)."""
+    request, plan = requested_plan(args)
+    return request, plan.runs[0].results_dir
+
+
+def requested_plan(args: Sequence[str]) -> tuple[TableRequest, SweepPlan]:
+    """The table ``args`` ask for (as ``requested_table``) and the plan of its runs."""
+    args = list(args)
+    if any(a in ("-m", "--multirun") for a in args):
+        sweep = with_default_seeds([a for a in args if a not in ("-m", "--multirun")])
+        name, reference, paper_rows = "multirun", None, 0
+    else:
+        name = (
+            args.pop(0)
+            if args and "=" not in args[0] and not args[0].startswith("-")
+            else PAPER_TABLE
+        )
+        sweep, reference, paper_rows = sweep_request_args(name, args)
+        name = Path(name).stem
+    plan = plan_sweep(with_default_seeds(sweep))
+    return table_request(plan.overrides, plan.runs, name, reference, paper_rows), plan
