@@ -143,9 +143,14 @@ def _validate(args: list[str]) -> int:
 
 
 def _robustness(args: list[str]) -> int:
-    from mu2e_ablate.studies.robustness import robustness_command
+    from mu2e_ablate.report.robustness import write_robustness
+    from mu2e_ablate.studies.robustness import score_robustness
 
-    return robustness_command(args)
+    scores = score_robustness(args)
+    write_robustness(
+        scores.results_dir, scores.request, scores.shifts, scores.subjects, scores.entries
+    )
+    return EXIT_OK
 
 
 def _bench(args: list[str]) -> int:

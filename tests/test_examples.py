@@ -24,7 +24,10 @@ from mu2e_ablate.cli import EXIT_OK, help_text, main
 ROOT = Path(__file__).resolve().parents[1]
 DOCUMENTS = [
     ROOT / "README.md",
-    *(ROOT / "docs" / f"{page}.md" for page in ("optuna", "validation", "conventions", "scaling")),
+    *(
+        ROOT / "docs" / f"{page}.md"
+        for page in ("usage", "optuna", "validation", "conventions", "scaling")
+    ),
 ]
 """The pages whose code blocks are examples a user copies."""
 PROGRAMS = (("mu2e-ablate",), ("python", "-m", "mu2e_ablate"))
@@ -37,6 +40,7 @@ BUDGET = [
     "tune.pid_episodes=1",
     "validate.particles=1000",  # validate: the fewest macro-particles it accepts
     "validate.episodes=1",
+    "robustness.shifts=[nominal,latency_plus1]",  # robustness: two reduced-model shifts
 ]
 """Tiny budgets of every command: keys every algorithm and command reads (``TINY``), the
 Optuna study's and the tracking validation's (outside a run's identity)."""
@@ -49,7 +53,7 @@ SKIPPED = {
 table`` and the SLURM and Ray launchers are documented outside code blocks or as make
 targets, and are not extracted; tests/test_engines.py runs the launchers.)"""
 
-FAN_OUT = ("-m", "--multirun", "sweep", "table", "figures")
+FAN_OUT = ("-m", "--multirun", "sweep", "table", "figures", "robustness")
 
 
 def _command_lines(text: str) -> list[str]:

@@ -105,3 +105,30 @@ def test_a_run_can_be_scored_on_tracked_spills(tmp_path):
     record = execute(run)
     assert record["status"] == "done" and record["eval_backend"] == "tracking"
     assert 0 < record["sdf_noise"] < record["sdf_pid"] <= 1
+
+
+def _track_numpy(x, p, tunes, strength, septum):
+    """The tracking loop as it was written in numpy: ``one_turn``, then the extracted removed."""
+    counts = np.zeros(len(tunes), dtype=np.int64)
+    for turn, delta in enumerate(tunes):
+        x, p = one_turn(x, p, float(delta), strength)
+        out = np.flatnonzero(x > septum)
+        if out.size:
+            counts[turn] = out.size
+            keep = np.ones(x.size, dtype=bool)
+            keep[out] = False
+            x, p = x[keep], p[keep]
+    return x, p, counts
+
+
+def test_the_compiled_tracking_loop_is_the_numpy_one_to_the_last_bit():
+    from mu2e_ablate.sim.tracking import track
+
+    rng = np.random.default_rng(5)
+    x, p = rng.standard_normal(3000), rng.standard_normal(3000)
+    tunes = 2.5e-3 - 1e-3 * np.linspace(0.0, 1.0, 4000) + 1e-5 * rng.standard_normal(4000)
+    got = track(x, p, tunes, 0.042, 8.0)
+    want = _track_numpy(x, p, tunes, 0.042, 8.0)
+    assert want[2].sum() > 100  # particles were extracted, on many turns
+    for a, b in zip(got, want):
+        assert a.dtype == b.dtype and np.array_equal(a, b)

@@ -11,7 +11,7 @@ from typing import Any
 from omegaconf import OmegaConf
 
 from mu2e_ablate.config.paths import option_file, option_files
-from mu2e_ablate.config.schema import ConfigError, SimConfig, StateConfig
+from mu2e_ablate.config.schema import ConfigError, SimConfig, StateConfig, build_schema
 
 
 def available_presets() -> list[str]:
@@ -47,7 +47,8 @@ def load_sim_config(preset: str = "mu2e", **overrides: Any) -> SimConfig:
             f"sim keys {sorted(unknown)} are unknown: accepted {sorted(SimConfig.__dataclass_fields__)}"
         )
     values.update(overrides)
-    return SimConfig(**values)
+    # The schema's own loader, as composition uses: the same type conversion and checks.
+    return build_schema(SimConfig, values)
 
 
 def available_states() -> list[str]:
@@ -65,14 +66,14 @@ def resolve_state(state: str | list[str] | StateConfig) -> StateConfig:
             raise ConfigError(f"state={state!r} is unknown: accepted {available_states()}")
         node = OmegaConf.to_container(OmegaConf.load(path))
         assert isinstance(node, dict)
-        return StateConfig(**{str(k): v for k, v in node.items() if k != "defaults"})
+        return build_schema(StateConfig, {str(k): v for k, v in node.items() if k != "defaults"})
     return StateConfig(name="custom", features=list(state))
 
 
 def load_option(group: str, option: str) -> Any:
     """The typed schema object of ``conf/<group>/<option>.yaml`` (for a group with one
     schema per option, e.g. ``load_option("algo", "bptt")``)."""
-    from mu2e_ablate.config.schema import GROUP_OPTIONS, build_schema
+    from mu2e_ablate.config.schema import GROUP_OPTIONS
 
     key, schemas = GROUP_OPTIONS[group]
     path = option_file(group, option)

@@ -13,7 +13,7 @@ screening, and scaled by ``sim.actuator_gain`` [unit tune]. Positive slows the s
 
 ## Observation space
 ``Box(-inf, inf, (n,), float32)``: the chosen state features, scaled as documented in
-``mu2e_ablate.task.features`` (P, I, D, Act, CD, Over1; default P, I, D, Act).
+``mu2e_ablate.task.features`` (P, I, D, Act, CD, Over1 and the resonator taps of Res; default P, I, D, Act).
 
 ## Rewards
 ``reward="ema"``: -EMA_t with ``EMA_t = alpha |e_t| + (1 - alpha) EMA_{t-1}``;

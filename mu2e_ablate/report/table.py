@@ -18,19 +18,22 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pandas as pd
 
+from mu2e_ablate.experiment.record_sets import (  # noqa: F401 (re-exported for the figures)
+    Records,
+    check_one_code,
+    code_versions,
+    load_records,
+)
 from mu2e_ablate.experiment.records import (
     COMPARISON_KEYS,
-    RECORD,
     SDF_KEYS,
     RecordError,
-    read_record,
 )
 from mu2e_ablate.experiment.requests import RowRequest, TableRequest
 from mu2e_ablate.report.latex import to_latex
@@ -40,72 +43,9 @@ from mu2e_ablate.util.atomic import write_files_atomic
 from mu2e_ablate.util.provenance import code_fingerprint, utc_now
 
 
-@dataclass
-class Records:
-    """The records of a request's runs, by run id."""
-
-    done: dict[str, dict[str, Any]]
-    failed: dict[str, dict[str, Any]]
-    corrupt: list[str]
-    """One line per unreadable record (corrupt, or of another version): counted as missing."""
-
-
-def load_records(results_dir: str | Path, request: TableRequest) -> Records:
-    """The records of every run the request names; an unreadable one is named in
-    ``corrupt`` and its run counts as missing."""
-    runs = Path(results_dir) / "runs"
-    if not runs.is_dir():
-        raise RecordError(f"no run records under {runs}: run a sweep first (make table)")
-    done: dict[str, dict[str, Any]] = {}
-    failed: dict[str, dict[str, Any]] = {}
-    corrupt: list[str] = []
-    for rid in dict.fromkeys(rid for row in request.rows for rid in row.run_ids):
-        path = runs / rid / RECORD
-        if not path.is_file():
-            continue
-        try:
-            record = read_record(path)
-        except RecordError as err:
-            corrupt.append(str(err))
-            continue
-        (done if record["status"] == "done" else failed)[rid] = record
-    return Records(done, failed, corrupt)
-
-
 def _metric(recs: list[dict[str, Any]], key: str) -> np.ndarray:
     """One value per record (NaN where a record has none, as ``headroom_captured`` may)."""
     return np.array([r[key] if r.get(key) is not None else math.nan for r in recs], dtype=float)
-
-
-def code_versions(records: list[dict[str, Any]]) -> dict[str, dict[str, Any]]:
-    """The code fingerprints of ``records``: per fingerprint, its commits and run count."""
-    out: dict[str, dict[str, Any]] = {}
-    for record in records:
-        entry = out.setdefault(record["code_fingerprint"], {"commits": [], "runs": 0})
-        commit = record.get("versions", {}).get("git_commit", "unknown")
-        if commit not in entry["commits"]:
-            entry["commits"].append(commit)
-        entry["runs"] += 1
-    return out
-
-
-def check_one_code(request: TableRequest, records: list[dict[str, Any]]) -> None:
-    """Refuse to aggregate records of several code versions unless ``reuse_records``.
-
-    Raises:
-        RecordError: naming each fingerprint with its commits and run count.
-    """
-    versions = code_versions(records)
-    if len(versions) > 1 and not request.reuse_records:
-        listed = "; ".join(
-            f"{fp} ({v['runs']} runs, commit {', '.join(c[:12] for c in v['commits'])})"
-            for fp, v in versions.items()
-        )
-        raise RecordError(
-            f"the records of {request.name} were made by {len(versions)} versions of the code: "
-            f"{listed}; rerun the sweep to retrain the stale ones (the current code is "
-            f"{code_fingerprint()}), or accept the mix with reuse_records=true"
-        )
 
 
 def _row_records(row: RowRequest, records: Records) -> list[dict[str, Any]]:

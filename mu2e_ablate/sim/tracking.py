@@ -33,6 +33,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
+from numba import njit
 
 from mu2e_ablate.config.schema import SimConfig
 from mu2e_ablate.sim.actuator import delay_command, screened_response, screening_tau_ms
@@ -65,20 +66,36 @@ def one_turn(
     return x, p
 
 
+@njit(cache=True)
 def track(
     x: np.ndarray, p: np.ndarray, tunes: np.ndarray, strength: float, septum: float
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Track particles through ``len(tunes)`` turns; returns (x, p, extracted per turn)."""
+    """Track particles through ``len(tunes)`` turns; returns (x, p, extracted per turn).
+
+    ``one_turn`` on every particle, then the extracted ones (x beyond ``septum``) removed,
+    the others kept in their order: compiled, since a spill is 25,369 turns of a few
+    thousand particles and numpy's per-call overhead per turn was most of the time. The
+    arithmetic is ``one_turn``'s, operation for operation (tests/test_tracking.py holds the
+    two to the last bit).
+    """
+    n = x.size
+    x, p = x.copy(), p.copy()
     counts = np.zeros(len(tunes), dtype=np.int64)
-    for turn, delta in enumerate(tunes):
-        x, p = one_turn(x, p, float(delta), strength)
-        out = np.flatnonzero(x > septum)
-        if out.size:
-            counts[turn] = out.size
-            keep = np.ones(x.size, dtype=bool)
-            keep[out] = False
-            x, p = x[keep], p[keep]
-    return x, p, counts
+    for turn in range(len(tunes)):
+        mu = 2.0 * math.pi * (1.0 / 3.0 + tunes[turn])
+        c, s = math.cos(mu), math.sin(mu)
+        kept = 0
+        for i in range(n):
+            xi = x[i] * c + p[i] * s
+            pi = p[i] * c - x[i] * s
+            pi = pi + strength * xi * xi
+            if xi > septum:
+                counts[turn] += 1
+            else:
+                x[kept], p[kept] = xi, pi
+                kept += 1
+        n = kept
+    return x[:n], p[:n], counts
 
 
 class TrackingSpillModel:

@@ -109,7 +109,7 @@ def subjects_of(
         RecordError: no done record, records of several code versions (unless
             ``reuse_records``), or a record whose model file or ceiling is missing.
     """
-    from mu2e_ablate.report.table import check_one_code, load_records
+    from mu2e_ablate.experiment.record_sets import check_one_code, load_records
 
     records = load_records(results_dir, request)
     done = [records.done[rid] for row in request.rows for rid in row.run_ids if rid in records.done]
@@ -374,11 +374,24 @@ def nominal_mismatches(
     return out
 
 
-def robustness_command(args: Sequence[str]) -> int:
-    """``robustness [SWEEP] [overrides]``: score what is missing, then the table and heatmap."""
+@dataclass(frozen=True)
+class Scores:
+    """Every (shift, record) entry of a request, with what the table needs to name them."""
+
+    results_dir: str
+    request: TableRequest
+    shifts: list[Shift]
+    subjects: list[Subject]
+    entries: dict[tuple[str, str], dict[str, Any]]
+    """(shift name, run id) -> cache entry."""
+
+
+def score_robustness(args: Sequence[str]) -> Scores:
+    """``robustness [SWEEP] [overrides]``: score what is missing of the request's done
+    records on its shifts (``bench.json`` gets the wall time); every entry, scored now or
+    before. The command line writes the table and heatmap from it (``report.robustness``)."""
     from mu2e_ablate.experiment.named_sweeps import requested_plan
     from mu2e_ablate.experiment.records import check_results_dir
-    from mu2e_ablate.report.robustness import write_robustness
     from mu2e_ablate.util.bench_file import write_bench
 
     start = time.perf_counter()
@@ -421,7 +434,6 @@ def robustness_command(args: Sequence[str]) -> int:
             f"mu2e-ablate: warning: the nominal shift differs from the record: {line}",
             file=sys.stderr,
         )
-    write_robustness(results_dir, request, shifts, subjects, entries)
     wall = time.perf_counter() - start
     bench_path = Path(results_dir) / "bench" / "bench.json"
     table = _table_wall_s(bench_path)
@@ -444,7 +456,7 @@ def robustness_command(args: Sequence[str]) -> int:
         },
     )
     print(f"robustness: {todo} scored in {wall:.0f} s", flush=True)
-    return 0
+    return Scores(results_dir, request, shifts, subjects, entries)
 
 
 def _table_wall_s(path: Path) -> float | None:
