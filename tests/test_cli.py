@@ -36,7 +36,15 @@ BAD = [
 ]
 
 
-@pytest.mark.parametrize("args, key", BAD)
+IN_A_PROCESS = {"foo", "hydra.run.dir", "validate.setting_seed", "hydra/launcher", "tune.storage"}
+"""Keys of the ``BAD`` cases that also run as a real process (``python -m mu2e_ablate``):
+one for each command path (a run, ``validate``, ``-m``, ``optuna``) and Hydra's own output
+dir. What only a process shows (its exit status, whatever the imports print on stderr)
+depends on the command path, not on the bad key. Every case runs in this process too
+(``test_bad_override_in_process_...``), without a process's seconds of imports."""
+
+
+@pytest.mark.parametrize("args, key", [case for case in BAD if case[1] in IN_A_PROCESS])
 def test_bad_override_is_one_line_exit_2_and_writes_nothing(tmp_path, args, key):
     out = tmp_path / "results"
     lead = 1 if "=" not in args[0] else 0
@@ -52,6 +60,24 @@ def test_bad_override_is_one_line_exit_2_and_writes_nothing(tmp_path, args, key)
     assert proc.returncode == 2, proc.stderr
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and key in lines[0] and "accepted" in lines[0], proc.stderr
+    assert not out.exists() and list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize("args, key", BAD)
+def test_bad_override_in_process_is_one_line_exit_2_and_writes_nothing(
+    tmp_path, monkeypatch, capsys, args, key
+):
+    """Every ``BAD`` case through ``main``, as the console script calls it."""
+    from mu2e_ablate.cli import main
+
+    monkeypatch.chdir(tmp_path)
+    out = tmp_path / "results"
+    lead = 1 if "=" not in args[0] else 0
+    code = main([*args[:lead], f"results_dir={out}", *args[lead:]])
+    err = capsys.readouterr().err
+    assert code == 2, err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and key in lines[0] and "accepted" in lines[0], err
     assert not out.exists() and list(tmp_path.iterdir()) == []
 
 

@@ -200,10 +200,11 @@ def test_kill_9_then_rerun_trains_only_the_missing_runs(tiny_sweep, tmp_path):
 
 
 def test_corrupt_record_is_named_in_one_line(tmp_path):
-    from mu2e_ablate.experiment.sweep import requested_table
+    from mu2e_ablate.config.compose import compose_run
+    from mu2e_ablate.experiment.records import run_id
 
-    request, _ = requested_table(["paper_table", "seed=0", f"results_dir={tmp_path}"])
-    rid = request.row("headline").run_ids[0]
+    # the paper table's headline run of seed 0 (its id, without planning the whole table)
+    rid = run_id(compose_run(["experiment=headline", "seed=0", f"results_dir={tmp_path}"])[1])
     path = tmp_path / "runs" / rid / "record.json"
     path.parent.mkdir(parents=True)
     path.write_text(f'{{"run_id": "{rid}", "status": "do')
@@ -240,22 +241,18 @@ def test_a_failing_job_is_recorded_the_sweep_goes_on_and_exits_nonzero(tmp_path)
 
 @pytest.mark.slow
 def test_submitit_local_launcher_runs_a_small_sweep(tmp_path):
+    # one seed: a launch of the ceiling, then one of the row (each job a process of its own)
     proc = cli(
         "-m",
         "experiment=headline",
-        "seed=0,1",
+        "seed=0",
         "hydra/launcher=submitit_local",
         f"results_dir={tmp_path}",
         *TINY,
     )
     assert proc.returncode == 0, proc.stderr[-3000:]
     rows = sorted(r["config"]["row"] for r in done_records(tmp_path))
-    assert rows == [
-        "ceiling",
-        "ceiling",
-        "headline",
-        "headline",
-    ]  # ceilings go through the launcher too
+    assert rows == ["ceiling", "headline"]  # ceilings go through the launcher too
 
 
 def test_the_paper_tables_ceilings_are_two_launches_whose_product_is_exactly_them(tmp_path):

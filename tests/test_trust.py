@@ -67,7 +67,10 @@ def fake_record(results: Path, rid: str, seed: int, vs_pid: float = 1.0) -> None
 def test_a_code_change_retrains_the_done_run_unless_reuse_records(tmp_path):
     """In a copy of the package: train, change the ripple's physics, rerun."""
     copy = tmp_path / "src"
-    shutil.copytree(PACKAGE_DIR, copy / "mu2e_ablate", ignore=shutil.ignore_patterns("__pycache__"))
+    # __pycache__ too: numba's compiled kernels (valid while kernels.py is unchanged) and the
+    # bytecode, not compiled again in the copy; an edited file's bytecode is rebuilt, and the
+    # code fingerprint reads the sources, not the caches
+    shutil.copytree(PACKAGE_DIR, copy / "mu2e_ablate")
     results = tmp_path / "results"
     args = ["experiment=headline", "seed=0", f"results_dir={results}", *TINY]
     env = {"PYTHONPATH": str(copy)}
@@ -197,8 +200,8 @@ def test_a_record_whose_run_id_is_a_path_is_refused(tmp_path):
     outside.mkdir()
     (outside / "curve.csv").write_text("timesteps,eval_sdf\n1,0.5\n")
     results = tmp_path / "results"
-    request, _ = requested_table(["paper_table", "seed=0", f"results_dir={results}"])
-    rid = request.row("headline").run_ids[0]
+    # the paper table's headline run of seed 0 (its id, without planning the whole table)
+    rid = run_id(compose_run(["experiment=headline", "seed=0", f"results_dir={results}"])[1])
     fake_record(results, rid, 0)
     path = results / "runs" / rid / "record.json"
     record = json.loads(path.read_text())

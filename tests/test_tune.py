@@ -213,7 +213,9 @@ def test_kill_9_of_a_worker_leaves_a_failed_or_retried_trial_and_the_study_reach
     # A trial is stale once its heartbeat is older than the grace period (3 heartbeats):
     # a lower bound, so a loaded machine only makes it staler.
     time.sleep(4.0)
-    n = len(study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,))) + 6
+    # The second worker's first trial is the queued retry of the killed one; one new trial
+    # after it shows the study goes on
+    n = len(study.get_trials(deepcopy=False, states=(TrialState.COMPLETE,))) + 2
     second = worker(tmp_path, *slow, f"tune.n_trials={n + 5}", f"tune.total_trials={n}")
     _, err = second.communicate(timeout=600)
     assert second.returncode == 0, err[-2000:]
