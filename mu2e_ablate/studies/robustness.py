@@ -320,10 +320,12 @@ def load_shifts(names: Sequence[str], subjects: Sequence[Subject]) -> list[Shift
         raise ConfigError(
             f"robustness.shifts={list(names)} is invalid: accepted shifts of distinct names"
         )
+    sims: dict[str, Any] = {}  # each distinct nominal simulator once
+    for s in subjects:
+        sim = evaluation_sim(s.run)
+        sims.setdefault(stable_hash(asdict(sim)), sim)
     for shift in shifts:
-        for sim in {
-            stable_hash(asdict(evaluation_sim(s.run))): evaluation_sim(s.run) for s in subjects
-        }.values():
+        for sim in sims.values():
             shifted_sim(sim, shift)
     return shifts
 
