@@ -137,7 +137,7 @@ def _optuna(args: list[str]) -> int:
 
 
 def _validate(args: list[str]) -> int:
-    from mu2e_ablate.studies.validate import validate_command
+    from mu2e_ablate.report.validation import validate_command
 
     return validate_command(_compose(args))
 

@@ -178,8 +178,50 @@ def test_bptt_stops_when_its_curve_has_converged(tmp_path, pid_results):
         "algo.patience=1",
         "algo.lr_reductions=0",
         "algo.min_improvement=1.0",  # nothing counts as progress: stop at the second point
+        "algo.zero_start=false",
     )
     result = train_bptt(run, tuned_gains(run, show_progress=False))
     steps = [t // (run.train.bptt_spills * run.sim.n_steps) for t, _ in result.curve]
     assert steps == [0, 1]
     assert result.model.num_timesteps == 1 * run.train.bptt_spills * run.sim.n_steps
+
+
+def test_bptt_keeps_the_better_of_its_pid_and_zero_starts(tmp_path, pid_results):
+    """The neuralized PID ascends from the PID and from zero on the same spills; the start
+    kept is the one with the better curve-spill score, and the PID start is the one-start
+    ascent, bit for bit."""
+    budget = ["experiment=cd_over1", "algo=bptt", "seed=1", "train.bptt_steps=6"]
+    budget += ["algo.curve_every=2", "algo.warmup=0"]
+    both = tiny_run(tmp_path, pid_results, *budget)
+    gains = tuned_gains(both, show_progress=False)
+    two = train_bptt(both, gains)
+    one = train_bptt(tiny_run(tmp_path, pid_results, *budget, "algo.zero_start=false"), gains)
+    starts = two.bptt_starts
+    assert starts is not None and list(starts) == ["pid", "zero"]
+    assert one.bptt_starts is not None and list(one.bptt_starts) == ["pid"]
+    assert starts["pid"]["curve_best_sdf"] == one.bptt_starts["pid"]["curve_best_sdf"]
+    kept = max(starts, key=lambda k: starts[k]["curve_best_sdf"])
+    assert [k for k, v in starts.items() if v["kept"]] == [kept]
+    assert max(s for _, s in two.curve) == starts[kept]["curve_best_sdf"]
+    per_step = both.train.bptt_spills * both.sim.n_steps
+    assert two.model.num_timesteps == sum(v["steps"] for v in starts.values()) * per_step
+    # from zero the actor is all zeros before its first step: its first curve point is the
+    # unregulated spill on the curve spills, below the PID start's
+    zero_first = train_bptt(
+        tiny_run(tmp_path, pid_results, *budget, "policy.init=zero", "train.bptt_steps=1"), gains
+    ).curve[0][1]
+    assert zero_first < one.curve[0][1]
+
+
+def test_a_structures_ceiling_does_not_depend_on_the_runs_start(pid_results):
+    from mu2e_ablate.config.compose import compose_run
+    from mu2e_ablate.experiment.ceilings import ceiling_config
+    from mu2e_ablate.experiment.records import run_id
+
+    pid_start = compose_run(["experiment=ars_resonator"])[1]
+    zero_start = compose_run(["experiment=ars_resonator_zero"])[1]
+    assert zero_start.policy.init == "zero"
+    assert run_id(ceiling_config(pid_start)) == run_id(ceiling_config(zero_start))
+    assert run_id(ceiling_config(pid_start)) == run_id(
+        compose_run(["experiment=bptt_resonator"])[1]
+    )

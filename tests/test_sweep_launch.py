@@ -23,3 +23,21 @@ def test_a_sweep_whose_master_config_does_not_compose_is_launched_per_experiment
     records = [json.loads(p.read_text()) for p in tmp_path.glob("runs/*/record.json")]
     ars = [r for r in records if r["algo"] == "ars"]
     assert len(ars) == 2 and all(r["config"]["algo"]["keep_best"] for r in ars)
+
+
+def test_two_sweeps_in_one_process_each_count_what_they_trained(tmp_path, pid_results, capsys):
+    """The sweep's id reaches its jobs in their config, not the environment: joblib's workers
+    outlive a sweep, and a second sweep in the same process must still count its own runs."""
+    import shutil
+
+    from mu2e_ablate.cli import main
+
+    for name in ("first", "second"):
+        results = tmp_path / name
+        shutil.copytree(pid_results / "pid", results / "pid")
+        code = main(["-m", "experiment=bptt_headline", "seed=0", f"results_dir={results}", *TINY])
+        out = capsys.readouterr().out
+        assert code == 0
+        assert "1 done (1 trained, 0 skipped)" in out, out[-2000:]
+        records = [json.loads(p.read_text()) for p in results.glob("runs/*/record.json")]
+        assert len({r["provenance"]["sweep"] for r in records}) == 1

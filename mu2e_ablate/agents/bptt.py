@@ -7,7 +7,8 @@ treat it the same. Each of the ``train.bptt_steps`` Adam steps runs ``train.bptt
 fresh training spills of setting ``seed`` (``Purpose.TRAIN``) in closed loop under the
 deterministic actor and ascends their mean SDF; every ``algo.curve_every`` steps the actor
 is scored on the curve spills and the best one there is kept (the held-out spills are
-never looked at). This is the analytic-gradient method of the differentiable-simulator
+never looked at). A neuralized PID ascends twice, from the PID and from zero weights
+(``algo.zero_start``), and keeps the better start on the curve spills. This is the analytic-gradient method of the differentiable-simulator
 literature and each actor structure's ceiling in the table.
 
 The neuralized PID's actor is one linear layer, so its gradient comes from the compiled
@@ -17,6 +18,7 @@ loop of ``task.linear_loop``; an MLP actor goes through autograd of ``run_closed
 from __future__ import annotations
 
 import time
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import torch
@@ -27,7 +29,7 @@ from mu2e_ablate.agents.algorithms import actor_critic_spec
 from mu2e_ablate.agents.controller import DifferentiableActor
 from mu2e_ablate.agents.policies import linear_actor
 from mu2e_ablate.agents.training import LearningCurve, TrainingResult, make_training_env
-from mu2e_ablate.config.schema import BpttConfig, MlpPolicy, RunConfig
+from mu2e_ablate.config.schema import BpttConfig, MlpPolicy, PidPolicy, RunConfig
 from mu2e_ablate.controllers.pid import PidGains
 from mu2e_ablate.controllers.tuning import MeanSdf, ascend_sdf, closed_loop_mean_sdf
 from mu2e_ablate.sim import Episode, ReducedSpillModel, draw_disturbance
@@ -62,7 +64,63 @@ def actor_objective(
 def train_bptt(
     run: RunConfig, gains: PidGains | None, directory: Path | None = None
 ) -> TrainingResult:
-    """Train the run's actor by BPTT; returns the model (a PPO holding it), curve, wall time."""
+    """Train the run's actor by BPTT; returns the model (a PPO holding it), curve, wall time.
+
+    The neuralized PID ascends from each of ``bptt_starts(run)`` in turn, on the same
+    training spills, and keeps the start whose best actor scores higher on the curve spills
+    (the PID's basin is not always the best one); the model's ``num_timesteps`` counts the
+    env-steps of every start, the curve is the kept start's."""
+    algo = run.algo
+    assert isinstance(algo, BpttConfig)
+    start = time.perf_counter()
+    ascents = {init: _ascend(_from(run, init), gains) for init in bptt_starts(run)}
+    kept = max(ascents, key=lambda init: ascents[init].best_curve)  # first on a tie
+    model = ascents[kept].model
+    model.num_timesteps = sum(a.timesteps for a in ascents.values())
+    starts = {
+        init: {"curve_best_sdf": a.best_curve, "steps": a.steps, "kept": init == kept}
+        for init, a in ascents.items()
+    }
+    return TrainingResult(
+        model, ascents[kept].curve, time.perf_counter() - start, bptt_starts=starts
+    )
+
+
+def bptt_starts(run: RunConfig) -> list[str]:
+    """The ``policy.init`` values BPTT ascends from: the run's own, then zero weights for a
+    neuralized PID with ``algo.zero_start`` (an MLP has one start)."""
+    algo = run.algo
+    assert isinstance(algo, BpttConfig)
+    own = run.policy.init if isinstance(run.policy, PidPolicy) else "random"
+    if isinstance(run.policy, PidPolicy) and algo.zero_start and own != "zero":
+        return [own, "zero"]
+    return [own]
+
+
+def _from(run: RunConfig, init: str) -> RunConfig:
+    """The run with its neuralized PID started from ``init`` (an MLP run as it is)."""
+    if not isinstance(run.policy, PidPolicy) or run.policy.init == init:
+        return run
+    return replace(run, policy=replace(run.policy, init=init))
+
+
+@dataclass
+class _Ascent:
+    """One start's ascent: the model holding its best actor on the curve spills."""
+
+    model: PPO
+    curve: list[tuple[int, float]]
+    best_curve: float
+    """The kept actor's curve-spill score [SDF]."""
+    steps: int
+    """Adam steps taken (the plateau may stop before ``train.bptt_steps``)."""
+    timesteps: int
+    """Env-steps simulated: steps x ``train.bptt_spills`` x steps per spill."""
+
+
+def _ascend(run: RunConfig, gains: PidGains | None) -> _Ascent:
+    """Gradient ascent of the run's actor from its initialisation until the plateau rule
+    stops it (or ``train.bptt_steps``); the best actor on the curve spills is kept."""
     algo = run.algo
     assert isinstance(algo, BpttConfig)
     policy_class, policy_kwargs = actor_critic_spec(run, gains)
@@ -100,9 +158,11 @@ def train_bptt(
         )
 
     plateau = Plateau(algo.patience, algo.min_improvement, algo.lr_reductions, algo.warmup)
-    start = time.perf_counter()
     steps_done = 0
-    with progress_bar(iterations + 1, f"bptt seed {run.seed}", run.train.progress_bar) as bar:
+    label = f"bptt seed {run.seed}"
+    if isinstance(run.policy, PidPolicy):
+        label += f" from {run.policy.init}"
+    with progress_bar(iterations + 1, label, run.train.progress_bar) as bar:
 
         def after(it: int, value: float) -> None:
             nonlocal best_curve, best_state, steps_done
@@ -129,8 +189,7 @@ def train_bptt(
         )
     assert best_state is not None
     policy.load_state_dict(best_state)
-    model.num_timesteps = steps_done * steps_per_iteration
-    return TrainingResult(model, points, time.perf_counter() - start)
+    return _Ascent(model, points, best_curve, steps_done, steps_done * steps_per_iteration)
 
 
 class Plateau:

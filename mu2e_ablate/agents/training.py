@@ -10,6 +10,7 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -40,6 +41,9 @@ class TrainingResult:
     selected_timesteps: int | None = None
     """The curve point whose actor the model holds, when it keeps its best (``keep_best``);
     None: the actor at the end of training."""
+    bptt_starts: dict[str, dict[str, Any]] | None = None
+    """BPTT: each start (``policy.init``) with its best curve-spill score, its Adam steps and
+    whether it was kept; None for the other algorithms."""
 
 
 def curve_episodes(run: RunConfig) -> list[Episode]:

@@ -13,6 +13,7 @@ what is accepted; ``docs/configuration.md`` shows the same texts (``config.refer
 from __future__ import annotations
 
 import dataclasses
+import re
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -415,6 +416,11 @@ class BpttConfig:
     lr_reductions: int = field(default=2, metadata=bounds(AtLeast(0)))
     """Halvings of the learning rate; the plateau after the last one stops the ascent (the
     steps stop earlier than ``train.bptt_steps`` when it has converged)."""
+    zero_start: bool = True
+    """Neuralized PID: ascend from zero weights too (after the run's ``policy.init``) and keep
+    the start whose actor scores better on the curve spills, so a ceiling is not held to the
+    PID's basin (on cd_over1's features the zero start ends higher on some seeds). The MLP
+    has one start."""
 
     def __post_init__(self) -> None:
         check_bounds(self, "algo")
@@ -567,7 +573,7 @@ class TuneConfig:
 
 @dataclass
 class ValidateConfig:
-    """Tracking validation (``python -m mu2e_ablate.studies.validate``); not part of a run's identity."""
+    """Tracking validation (``mu2e-ablate validate``); not part of a run's identity."""
 
     particles: int = field(default=100000, metadata=bounds(Between(1000, 10**7, what="an integer")))
     """Macro-particles per tracked spill (counting noise per bin ~ 1/sqrt(particles/430))."""
@@ -659,6 +665,17 @@ class RunConfig:
     """Accept done records made by other code (another ``code_fingerprint``: the package's
     source or the numeric libraries changed) instead of retraining them, and let ``table``
     aggregate such a mix. Off by default; the table's provenance says when it was on."""
+    sweep_id: str = field(
+        default="",
+        metadata=bounds(
+            Satisfies(
+                lambda s: s == "" or re.fullmatch(r"[0-9a-f]{32}", s) is not None,
+                "empty or 32 hex digits",
+            )
+        ),
+    )
+    """Set by ``sweep`` (and ``-m``) on each of its jobs and kept in the record's provenance,
+    so the sweep's report counts what it trained itself; not part of the run's identity."""
 
     def __post_init__(self) -> None:
         check_bounds(self, "")

@@ -19,7 +19,7 @@ from typing import Any
 
 from mu2e_ablate.config.compose import compose_run
 from mu2e_ablate.config.presets import load_option
-from mu2e_ablate.config.schema import BpttConfig, ConfigError, RunConfig
+from mu2e_ablate.config.schema import BpttConfig, ConfigError, PidPolicy, RunConfig
 from mu2e_ablate.experiment.planning import SweepPlan
 from mu2e_ablate.experiment.records import done_record, run_id
 
@@ -29,8 +29,11 @@ CEILING_ROW = "ceiling"
 
 def ceiling_config(cfg: RunConfig) -> RunConfig:
     """The run's ceiling: BPTT (``conf/algo/bptt.yaml``, the run's own ``train.bptt_*``
-    budget) on the same actor, state, sim and seed."""
-    return replace(cfg, algo=load_option("algo", "bptt"), row=CEILING_ROW)
+    budget) on the same actor, state, sim and seed. A neuralized PID's ceiling starts from
+    the PID (and from zero, ``algo.zero_start``) whatever the run's ``policy.init``: the
+    bound belongs to the actor's structure, so runs that differ only in their start share it."""
+    policy = replace(cfg.policy, init="pid") if isinstance(cfg.policy, PidPolicy) else cfg.policy
+    return replace(cfg, algo=load_option("algo", "bptt"), policy=policy, row=CEILING_ROW)
 
 
 def ceiling_run_id(cfg: RunConfig, ceiling: dict[str, Any] | None) -> str:
@@ -58,6 +61,8 @@ def ceiling_launches(plan: SweepPlan) -> list[list[str]]:
         # not BPTT's (and most are not even keys of its schema).
         rest = [o for o in overrides if not o.startswith(("algo=", "algo.", "row="))]
         launched = [*rest, "algo=bptt", f"row={CEILING_ROW}"]
+        if isinstance(run.policy, PidPolicy) and run.policy.init != "pid":
+            launched.append("policy.init=pid")
         if run_id(compose_run(launched)[1]) != rid:
             raise ConfigError(
                 f"the ceiling of {' '.join(overrides)} cannot be expressed as overrides "

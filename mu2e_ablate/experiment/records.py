@@ -17,7 +17,8 @@ A record is what it claims to be:
 
 ``run_id`` is a hash of the resolved config without what only moves output or changes
 how a run is watched or which records it accepts (``results_dir``, ``logger``,
-``train.progress_bar``, ``tune``, ``validate``, ``robustness``, ``row``, ``reuse_records``): the same
+``train.progress_bar``, ``tune``, ``validate``, ``robustness``, ``row``, ``reuse_records``,
+``sweep_id``): the same
 experiment gets the same id wherever its results go.
 """
 
@@ -63,7 +64,16 @@ def identity_payload(run: RunConfig) -> dict[str, Any]:
     from mu2e_ablate.controllers.gains import gains_path, read_gains
 
     payload = asdict(run)
-    for key in ("results_dir", "logger", "tune", "validate", "robustness", "row", "reuse_records"):
+    for key in (
+        "results_dir",
+        "logger",
+        "tune",
+        "validate",
+        "robustness",
+        "row",
+        "reuse_records",
+        "sweep_id",
+    ):
         payload.pop(key)
     payload["train"].pop("progress_bar")
     # Only what the algorithm reads (agents.algorithms): BPTT no reward, no critic and no

@@ -11,7 +11,6 @@ from __future__ import annotations
 import csv
 import io
 import math
-import os
 import traceback
 from dataclasses import asdict, replace
 from pathlib import Path
@@ -46,7 +45,6 @@ from mu2e_ablate.util.atomic import write_text_atomic
 from mu2e_ablate.util.provenance import code_fingerprint, provenance, utc_now, versions
 from mu2e_ablate.util.redact import redact, redact_tree
 
-SWEEP_ENV = "MU2E_SWEEP_ID"
 """Environment variable by which a sweep tells its jobs its id; a record names the sweep
 that trained it (``provenance.sweep``), so the sweep's report counts what it trained."""
 
@@ -182,8 +180,9 @@ def _train_evaluate_record(
             "train_seconds": result.train_seconds,
             "curve_final_sdf": result.curve[-1][1] if result.curve else None,
             "curve_selected_timesteps": result.selected_timesteps,
+            "bptt_starts": result.bptt_starts,
             "curve_pid_sdf": curve_pid,
-            "provenance": {**provenance(started), "sweep": os.environ.get(SWEEP_ENV)},
+            "provenance": {**provenance(started), "sweep": cfg.sweep_id or None},
             "versions": versions(),
             "created": utc_now(),
         }

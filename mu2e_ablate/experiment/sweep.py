@@ -11,7 +11,6 @@ are importable from here too.
 
 from __future__ import annotations
 
-import os
 import shutil
 import sys
 import tempfile
@@ -99,7 +98,6 @@ def run_sweep(
     """Validate every run of the sweep, launch it through Hydra, report; code 1 if any run
     failed or is missing at the end."""
     from mu2e_ablate.experiment.app import launch
-    from mu2e_ablate.experiment.run import SWEEP_ENV
 
     sweep = with_default_seeds(args)
     plan = plan_sweep(sweep)
@@ -121,17 +119,18 @@ def run_sweep(
     hydra_args = [a for a in sweep if a.startswith("hydra")]
     private = tempfile.mkdtemp(prefix="mu2e-sweep-") if any(redact(a) != a for a in sweep) else None
     private_args = [f"hydra.sweep.dir={private}"] if private else []
+    # Each job's config names this sweep (whichever launcher or reused worker runs it), so
+    # its record says who trained it.
     sweep_id = uuid.uuid4().hex
-    os.environ[SWEEP_ENV] = sweep_id  # the jobs inherit it, whichever launcher starts them
+    own = [*private_args, f"sweep_id={sweep_id}"]
     try:
         with SweepMonitor(plan):
             for group in ceiling_launches(plan):
                 for part in composable_launches([*group, *hydra_args]):
-                    launch([*part, *private_args], multirun=True)
+                    launch([*part, *own], multirun=True)
             for part in composable_launches(sweep):
-                launch([*part, *private_args], multirun=True)
+                launch([*part, *own], multirun=True)
     finally:
-        os.environ.pop(SWEEP_ENV, None)
         if private is not None:
             shutil.rmtree(private, ignore_errors=True)
     after = status_of(plan)

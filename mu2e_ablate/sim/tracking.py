@@ -18,7 +18,7 @@ The reduced model compresses this into two constants: ``triangle_factor`` c (the
 fraction is exp(-(c delta)^2 / 2)) and the transit kernel (septum crossing after a delay and
 an exponential tail). ``fit_triangle_factor`` and ``fit_transit`` measure them from
 tracking; with S = 0.042 the fitted c is close to the preset 372 (see
-``python -m mu2e_ablate.studies.validate``).
+``mu2e-ablate validate``).
 
 Particles: a Gaussian beam of ``tracking_particles`` macro-particles per spill, drawn from
 a generator keyed by the spill's episode, held ``tracking_prep_turns`` turns at the initial

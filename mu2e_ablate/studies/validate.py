@@ -1,4 +1,5 @@
-"""Validate the reduced model against macro-particle tracking: ``mu2e-ablate validate``.
+"""Validate the reduced model against macro-particle tracking (``mu2e-ablate validate``;
+its figure and summary line are ``report.validation``).
 
 For ``validate.episodes`` spills of setting ``validate.setting_seed`` at the default
 ripple, both backends get the same disturbance. Written to
@@ -12,7 +13,8 @@ ripple, both backends get the same disturbance. Written to
   ``correlation_fitted``: the correlation with those constants put into the reduced model;
 - ``closed_loop``: SDF of the tracked spills unregulated and under the tuned PID.
 
-and ``tracking.png``/``.pdf`` overlaying the spills of the first episode.
+``validate`` returns that record and the first episode's spills, reduced and tracked, which
+``report.validation`` overlays in ``tracking.png``/``.pdf``.
 """
 
 from __future__ import annotations
@@ -37,10 +39,11 @@ def _pearson(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.corrcoef(a, b)[0, 1])
 
 
-def validate(run: RunConfig) -> dict[str, Any]:
+def validate(run: RunConfig) -> tuple[dict[str, Any], dict[str, SpillTrace]]:
+    """Run the comparison, write ``<results_dir>/validation/tracking.json``; return its record
+    and the first episode's spills by label (``reduced model``, ``tracking (N particles)``)."""
     from mu2e_ablate.controllers.gains import tuned_gains
     from mu2e_ablate.controllers.pid import PidController
-    from mu2e_ablate.report.spills import plot_spills
     from mu2e_ablate.sim.tracking import fit_transit, fit_triangle_factor
     from mu2e_ablate.task.evaluate import simulate
 
@@ -98,30 +101,8 @@ def validate(run: RunConfig) -> dict[str, Any]:
     def first_spill(trace: SpillTrace) -> SpillTrace:
         return SpillTrace(trace.delivered[:1], trace.observed[:1], trace.command[:1])
 
-    plot_spills(
-        {
-            "reduced model": first_spill(modelled),
-            f"tracking ({v.particles:,} particles)": first_spill(tracked),
-        },
-        run.sim.step_ms,
-        fill,
-        f"Unregulated spill, setting seed {v.setting_seed}: reduced vs tracking",
-        out / "tracking",
-    )
-    return result
-
-
-def validate_command(run: RunConfig) -> int:
-    """``mu2e-ablate validate [overrides]``: run the validation and print its figures."""
-    r = validate(run)
-    cl = r["closed_loop"]
-    print(
-        f"validation (setting {r['setting_seed']}, {r['episodes']} spills, {r['particles']:,} particles): "
-        f"correlation {r['correlation']:.3f}, SDF reduced {r['sdf_reduced']:.3f} vs tracking {r['sdf_tracking']:.3f}; "
-        f"fitted c {r['fitted']['triangle_factor']:.0f} (preset {r['preset']['triangle_factor']:.0f}), transit "
-        f"{r['fitted']['transit_delay_ms']:.2f} + {r['fitted']['transit_tail_ms']:.2f} ms (preset "
-        f"{r['preset']['transit_delay_ms']:.2f} + {r['preset']['transit_tail_ms']:.2f}), correlation with them "
-        f"{r['correlation_fitted']:.3f}; tracked PID {cl['sdf_tracking_pid']:.3f} vs noise {cl['sdf_tracking_noise']:.3f}; "
-        f"wrote {Path(run.results_dir) / 'validation'}"
-    )
-    return 0
+    spills = {
+        "reduced model": first_spill(modelled),
+        f"tracking ({v.particles:,} particles)": first_spill(tracked),
+    }
+    return result, spills
