@@ -55,10 +55,10 @@ def _run(args: list[str]) -> int:
         overrides = [a for a in args if a not in ("-m", "--multirun")]
         check_hydra_dirs(overrides, multirun=True)
         return run_sweep(overrides).code
-    from mu2e_ablate.experiment.app import launch
-
     _compose(args)  # validate first: one line and exit 2 on a bad override
     check_hydra_dirs(args, multirun=False)
+    from mu2e_ablate.experiment.app import launch  # the numerics: imported only for a run
+
     return launch(args, multirun=False)
 
 
@@ -280,10 +280,9 @@ HELP_EXAMPLES = (
 def _expected_errors() -> tuple[type[BaseException], ...]:
     """Failures a user can cause and fix: reported in one line with exit code 2."""
     from mu2e_ablate.config.schema import ConfigError
-    from mu2e_ablate.controllers.gains import GainsError
+    from mu2e_ablate.errors import GainsError, StudyError
     from mu2e_ablate.experiment.locks import RunLocked
     from mu2e_ablate.experiment.records import RecordError
-    from mu2e_ablate.studies.errors import StudyError
 
     return (UsageError, ConfigError, GainsError, RecordError, RunLocked, StudyError)
 
@@ -317,7 +316,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     from omegaconf.errors import OmegaConfBaseException
 
     from mu2e_ablate.config.schema import shown
-    from mu2e_ablate.experiment.run import RunFailed
+    from mu2e_ablate.errors import RunFailed
 
     expected = _expected_errors()
     started = time.perf_counter()

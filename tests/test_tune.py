@@ -95,7 +95,7 @@ def test_a_storage_password_never_reaches_the_error(tmp_path, capsys):
 
 def test_a_password_quoted_by_the_storage_error_is_redacted_too(tmp_path, monkeypatch):
     import mu2e_ablate.studies.optuna as studies
-    from mu2e_ablate.studies.errors import StudyError
+    from mu2e_ablate.errors import StudyError
 
     url = "postgresql+psycopg2://alice:SECRETPW@127.0.0.1:1/db"
     _, run = compose_run([f"results_dir={tmp_path}", *FAST, f"tune.storage={url}"])

@@ -25,6 +25,7 @@ from mu2e_ablate.config.schema import BpttConfig, RunConfig, SimConfig
 from mu2e_ablate.controllers.gains import tuned_gains, tuned_pidr
 from mu2e_ablate.controllers.linear import LinearController
 from mu2e_ablate.controllers.pid import PidController, PidGains
+from mu2e_ablate.errors import RunFailed as RunFailed  # raised here; its home is errors.py
 from mu2e_ablate.experiment.ceilings import ceiling_config, ceiling_run_id
 from mu2e_ablate.experiment.locks import RunLock
 from mu2e_ablate.experiment.records import (
@@ -44,13 +45,6 @@ from mu2e_ablate.task.metrics import headroom_captured, vs_noise, vs_pid
 from mu2e_ablate.util.atomic import write_text_atomic
 from mu2e_ablate.util.provenance import code_fingerprint, provenance, utc_now, versions
 from mu2e_ablate.util.redact import redact, redact_tree
-
-"""Environment variable by which a sweep tells its jobs its id; a record names the sweep
-that trained it (``provenance.sweep``), so the sweep's report counts what it trained."""
-
-
-class RunFailed(RuntimeError):
-    """A run stopped with an error; its record says ``failed``."""
 
 
 def _identity(cfg: RunConfig) -> dict[str, Any]:

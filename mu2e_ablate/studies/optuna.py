@@ -43,8 +43,8 @@ from optuna.study import MaxTrialsCallback
 from optuna.trial import TrialState
 
 from mu2e_ablate.config.schema import RunConfig
+from mu2e_ablate.errors import StudyError
 from mu2e_ablate.experiment.records import identity_payload
-from mu2e_ablate.studies.errors import StudyError
 from mu2e_ablate.util.atomic import write_text_atomic
 from mu2e_ablate.util.provenance import stable_hash, utc_now, versions
 from mu2e_ablate.util.redact import redact
