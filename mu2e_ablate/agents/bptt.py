@@ -78,7 +78,12 @@ def train_bptt(
     model = ascents[kept].model
     model.num_timesteps = sum(a.timesteps for a in ascents.values())
     starts = {
-        init: {"curve_best_sdf": a.best_curve, "steps": a.steps, "kept": init == kept}
+        init: {
+            "curve_best_sdf": a.best_curve,
+            "steps": a.steps,
+            "converged": a.converged,
+            "kept": init == kept,
+        }
         for init, a in ascents.items()
     }
     return TrainingResult(
@@ -116,6 +121,8 @@ class _Ascent:
     """Adam steps taken (the plateau may stop before ``train.bptt_steps``)."""
     timesteps: int
     """Env-steps simulated: steps x ``train.bptt_spills`` x steps per spill."""
+    converged: bool
+    """The plateau rule stopped it (False: it ran out of ``train.bptt_steps``)."""
 
 
 def _ascend(run: RunConfig, gains: PidGains | None) -> _Ascent:
@@ -189,7 +196,9 @@ def _ascend(run: RunConfig, gains: PidGains | None) -> _Ascent:
         )
     assert best_state is not None
     policy.load_state_dict(best_state)
-    return _Ascent(model, points, best_curve, steps_done, steps_done * steps_per_iteration)
+    return _Ascent(
+        model, points, best_curve, steps_done, steps_done * steps_per_iteration, plateau.stopped
+    )
 
 
 class Plateau:

@@ -42,8 +42,8 @@ class TrainingResult:
     """The curve point whose actor the model holds, when it keeps its best (``keep_best``);
     None: the actor at the end of training."""
     bptt_starts: dict[str, dict[str, Any]] | None = None
-    """BPTT: each start (``policy.init``) with its best curve-spill score, its Adam steps and
-    whether it was kept; None for the other algorithms."""
+    """BPTT: each start (``policy.init``) with its best curve-spill score, its Adam steps,
+    whether the plateau rule stopped it and whether it was kept; None for the others."""
 
 
 def curve_episodes(run: RunConfig) -> list[Episode]:

@@ -503,7 +503,7 @@ class TrainConfig:
     actor_warmup: int = field(default=0, metadata=bounds(AtLeast(0)))
     """Env-steps at the start during which only the critic learns (the actor is frozen), so
     a PID-initialised actor is not pushed around by an untrained critic."""
-    bptt_steps: int = field(default=300, metadata=bounds(Between(1, 100_000, what="an integer")))
+    bptt_steps: int = field(default=400, metadata=bounds(Between(1, 100_000, what="an integer")))
     """BPTT's budget, of an ``algo=bptt`` run and of every RL run's ceiling: the most Adam
     steps; the ascent stops before when its curve-spill score has converged (``algo.patience``,
     ``algo.lr_reductions``). A step of the neuralized PID runs the compiled linear loop;
