@@ -19,8 +19,9 @@ $(STAMP): pyproject.toml
 
 install: $(STAMP) ## make .venv and install the package into it (idempotent)
 
-test: $(STAMP) ## run the test suite
-	$(PY) -m pytest -q
+TEST_JOBS ?= 2
+test: $(STAMP) ## run the test suite, one test file per worker process (TEST_JOBS=2)
+	$(PY) -m pytest -q -n $(TEST_JOBS) --dist loadfile
 
 bench: $(STAMP) ## performance benchmark -> results/bench/bench.json
 	$(PY) -m mu2e_ablate bench $(OVERRIDES)

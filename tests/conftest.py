@@ -1,5 +1,6 @@
-"""Shared fixtures: the process settings of every entry point, small configs; in CI
-(``MU2E_REQUIRE_ENGINES=1``) a skipped test fails the run."""
+"""Shared fixtures: the process settings of every entry point, small configs; the order in
+which test files reach ``make test``'s workers; in CI (``MU2E_REQUIRE_ENGINES=1``) a skipped
+test fails the run."""
 
 from __future__ import annotations
 
@@ -32,6 +33,27 @@ def pid_results(tmp_path_factory):
     _, run = compose_run([f"results_dir={root}", *TINY])
     tuned_gains(run, show_progress=False)
     return root
+
+
+# ------------------------------------------------ the order of the files (pytest-xdist)
+
+LONG_FILES = (
+    "test_sweep.py",
+    "test_robustness.py",
+    "test_tune.py",
+    "test_engines.py",
+    "test_trust.py",
+    "test_examples.py",
+    "test_faults.py",
+)
+"""The files that train sweeps or start engines (a minute or more each). ``make test`` hands
+whole files to its workers (``--dist loadfile``) in collection order: these go first, so the
+short files fill the gaps and the workers finish together. Only the order changes."""
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    rank = {name: i for i, name in enumerate(LONG_FILES)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: file order kept
 
 
 # ---------------------------------------------------------------- CI: no skipped test

@@ -178,7 +178,7 @@ def test_bptt_stops_when_its_curve_has_converged(tmp_path, pid_results):
         "algo.patience=1",
         "algo.lr_reductions=0",
         "algo.min_improvement=1.0",  # nothing counts as progress: stop at the second point
-        "algo.zero_start=false",
+        "algo.start=init",
     )
     result = train_bptt(run, tuned_gains(run, show_progress=False))
     steps = [t // (run.train.bptt_spills * run.sim.n_steps) for t, _ in result.curve]
@@ -186,31 +186,46 @@ def test_bptt_stops_when_its_curve_has_converged(tmp_path, pid_results):
     assert result.model.num_timesteps == 1 * run.train.bptt_spills * run.sim.n_steps
 
 
-def test_bptt_keeps_the_better_of_its_pid_and_zero_starts(tmp_path, pid_results):
-    """The neuralized PID ascends from the PID and from zero on the same spills; the start
-    kept is the one with the better curve-spill score, and the PID start is the one-start
-    ascent, bit for bit."""
+def test_bptt_starts_from_the_better_of_the_pid_and_zero_or_ascends_from_both(
+    tmp_path, pid_results
+):
+    """``algo.start``: ``better`` scores both starts on the curve spills and ascends the
+    better; ``both`` ascends each on the same spills and keeps the better end; either start's
+    ascent is the one-start ascent (``init``), bit for bit."""
     budget = ["experiment=cd_over1", "algo=bptt", "seed=1", "train.bptt_steps=6"]
     budget += ["algo.curve_every=2", "algo.warmup=0"]
-    both = tiny_run(tmp_path, pid_results, *budget)
-    gains = tuned_gains(both, show_progress=False)
-    two = train_bptt(both, gains)
-    one = train_bptt(tiny_run(tmp_path, pid_results, *budget, "algo.zero_start=false"), gains)
-    starts = two.bptt_starts
-    assert starts is not None and list(starts) == ["pid", "zero"]
-    assert one.bptt_starts is not None and list(one.bptt_starts) == ["pid"]
-    assert starts["pid"]["curve_best_sdf"] == one.bptt_starts["pid"]["curve_best_sdf"]
-    kept = max(starts, key=lambda k: starts[k]["curve_best_sdf"])
-    assert [k for k, v in starts.items() if v["kept"]] == [kept]
-    assert max(s for _, s in two.curve) == starts[kept]["curve_best_sdf"]
-    per_step = both.train.bptt_spills * both.sim.n_steps
-    assert two.model.num_timesteps == sum(v["steps"] for v in starts.values()) * per_step
-    # from zero the actor is all zeros before its first step: its first curve point is the
-    # unregulated spill on the curve spills, below the PID start's
-    zero_first = train_bptt(
-        tiny_run(tmp_path, pid_results, *budget, "policy.init=zero", "train.bptt_steps=1"), gains
-    ).curve[0][1]
-    assert zero_first < one.curve[0][1]
+    runs = {
+        start: tiny_run(tmp_path, pid_results, *budget, f"algo.start={start}")
+        for start in ("init", "better", "both")
+    }
+    gains = tuned_gains(runs["init"], show_progress=False)
+    result = {start: train_bptt(run, gains) for start, run in runs.items()}
+    zero = train_bptt(
+        tiny_run(tmp_path, pid_results, *budget, "algo.start=init", "policy.init=zero"), gains
+    )
+    one, better, both = (result[k].bptt_starts for k in ("init", "better", "both"))
+    assert one is not None and better is not None and both is not None
+    assert list(one) == ["pid"] and list(better) == list(both) == ["pid", "zero"]
+    # the initial scores: the PID's (the one-start ascent's first point) and zero's
+    assert better["pid"]["initial_sdf"] == result["init"].curve[0][1] == one["pid"]["initial_sdf"]
+    assert better["zero"]["initial_sdf"] == zero.curve[0][1]
+    chosen = max(better, key=lambda k: better[k]["initial_sdf"])
+    assert [k for k, v in better.items() if v["ascended"]] == [chosen]
+    assert (
+        better[chosen]["curve_best_sdf"]
+        == (one if chosen == "pid" else zero.bptt_starts)[chosen]["curve_best_sdf"]
+    )
+    assert result["better"].curve == (result["init"] if chosen == "pid" else zero).curve
+    # both: each start's ascent is its one-start ascent; the better end is kept
+    assert both["pid"]["curve_best_sdf"] == one["pid"]["curve_best_sdf"]
+    assert both["zero"]["curve_best_sdf"] == zero.bptt_starts["zero"]["curve_best_sdf"]
+    kept = max(both, key=lambda k: both[k]["curve_best_sdf"])
+    assert [k for k, v in both.items() if v["kept"]] == [kept]
+    per_step = runs["both"].train.bptt_spills * runs["both"].sim.n_steps
+    steps = sum(v["steps"] for v in both.values())
+    assert result["both"].model.num_timesteps == steps * per_step
+    # zero weights before any step are the unregulated spill: another score than the PID init
+    assert better["zero"]["initial_sdf"] != better["pid"]["initial_sdf"]
 
 
 def test_a_structures_ceiling_does_not_depend_on_the_runs_start(pid_results):
@@ -219,9 +234,9 @@ def test_a_structures_ceiling_does_not_depend_on_the_runs_start(pid_results):
     from mu2e_ablate.experiment.records import run_id
 
     pid_start = compose_run(["experiment=ars_resonator"])[1]
-    zero_start = compose_run(["experiment=ars_resonator_zero"])[1]
-    assert zero_start.policy.init == "zero"
-    assert run_id(ceiling_config(pid_start)) == run_id(ceiling_config(zero_start))
+    from_zero = compose_run(["experiment=ars_resonator_zero"])[1]
+    assert from_zero.policy.init == "zero"
+    assert run_id(ceiling_config(pid_start)) == run_id(ceiling_config(from_zero))
     assert run_id(ceiling_config(pid_start)) == run_id(
         compose_run(["experiment=bptt_resonator"])[1]
     )

@@ -50,7 +50,9 @@ def records(results: Path) -> dict[str, dict]:
     return out
 
 
-def test_the_nominal_shift_reproduces_the_records_sdfs_and_a_rerun_scores_nothing_twice(trained):
+def test_the_nominal_shift_reproduces_the_records_sdfs_and_a_rerun_scores_nothing_twice(
+    trained, capsys
+):
     results = trained
     gains_before = {p.name: p.read_bytes() for p in (results / "pid").iterdir()}
     proc = robustness(results, "robustness.shifts=[nominal,latency_plus1,tracking]")
@@ -79,19 +81,20 @@ def test_the_nominal_shift_reproduces_the_records_sdfs_and_a_rerun_scores_nothin
     md = (results / "tables" / "robustness.md").read_text()
     assert "| row | nominal | latency_plus1 | tracking |" in md
 
+    # the reruns in this process (``cli.main``), one job at a time
+    from mu2e_ablate.cli import main
+
+    rerun = ["robustness", *ROWS, f"results_dir={results}", *TINY, "robustness.n_jobs=1"]
+    rerun.append("robustness.shifts=[nominal,latency_plus1,tracking]")
     stamps = {p: p.stat().st_mtime_ns for p in (results / "robustness").glob("*/*.json")}
-    again = robustness(
-        results, "robustness.shifts=[nominal,latency_plus1,tracking]", "robustness.n_jobs=1"
-    )
-    assert again.returncode == 0, again.stderr[-2000:]
-    assert "12 scored before, 0 to score" in again.stdout
+    capsys.readouterr()
+    assert main(rerun) == 0
+    assert "12 scored before, 0 to score" in capsys.readouterr().out
     assert {p: p.stat().st_mtime_ns for p in stamps} == stamps
     victim = next(iter(stamps))
     victim.unlink()
-    third = robustness(
-        results, "robustness.shifts=[nominal,latency_plus1,tracking]", "robustness.n_jobs=1"
-    )
-    assert "11 scored before, 1 to score" in third.stdout
+    assert main(rerun) == 0
+    assert "11 scored before, 1 to score" in capsys.readouterr().out
     assert victim.is_file()
 
 
@@ -162,7 +165,10 @@ def test_a_shift_that_makes_the_simulator_invalid_is_refused_naming_the_key(sim_
     assert "shift mine" in str(err.value) and message in str(err.value)
 
 
-def test_bad_input_is_one_line_exit_2_and_writes_nothing(trained, tmp_path):
+def test_bad_input_is_one_line_exit_2_and_writes_nothing(trained, tmp_path, capsys):
+    """In this process (``cli.main``): each case fails before any scoring starts."""
+    from mu2e_ablate.cli import main
+
     results = tmp_path / "copy"
     shutil.copytree(
         trained, results, ignore=shutil.ignore_patterns("robustness", "tables", "figures")
@@ -170,23 +176,22 @@ def test_bad_input_is_one_line_exit_2_and_writes_nothing(trained, tmp_path):
     bad_shift = tmp_path / "backwards.yaml"
     bad_shift.write_text("add: {latency_steps: -5}\n")
     rid = next(r for r, record in records(results).items() if record["algo"] == "ppo")
-    cases = [
-        (["robustness.shifts=[nope]"], "shift 'nope' is unknown: accepted ["),
-        ([f"robustness.shifts=[{bad_shift}]"], "shift backwards: sim.latency_steps=-4 is invalid"),
-    ]
-    for extra, message in cases:
-        proc = robustness(results, *extra)
-        assert proc.returncode == 2, proc.stderr
-        assert proc.stderr.strip().splitlines() == [proc.stderr.strip()]
-        assert message in proc.stderr
+
+    def refused(where: Path, *extra: str) -> str:
+        code = main(["robustness", *ROWS, f"results_dir={where}", *TINY, *extra])
+        err = capsys.readouterr().err.strip()
+        assert code == 2 and len(err.splitlines()) == 1, err
+        return err
+
+    assert "shift 'nope' is unknown: accepted [" in refused(results, "robustness.shifts=[nope]")
+    assert "shift backwards: sim.latency_steps=-4 is invalid" in refused(
+        results, f"robustness.shifts=[{bad_shift}]"
+    )
     empty = tmp_path / "empty"
     empty.mkdir()
-    proc = robustness(empty)
-    assert proc.returncode == 2 and "no run records under" in proc.stderr
+    assert "no run records under" in refused(empty)
     (results / "runs" / rid / "model.zip").unlink()
-    proc = robustness(results)
-    assert proc.returncode == 2 and f"run {rid}'s model file" in proc.stderr
-    assert len(proc.stderr.strip().splitlines()) == 1
+    assert f"run {rid}'s model file" in refused(results)
     assert not (results / "robustness").exists() and not (results / "tables").exists()
     assert sorted(p.name for p in empty.iterdir()) == []
 

@@ -67,10 +67,10 @@ STATS = [
 ]
 
 
-TOTAL = 2 * len(ROWS) + 2 * 4
-"""Runs of the paper sweep on 2 seeds: its rows, plus the ceilings of no_act, cd_over1, nn
-and ars_resonator_zero (the resonator actor from zero); the other RL rows' ceilings are the
-bptt rows."""
+TOTAL = 2 * len(ROWS) + 2 * 3
+"""Runs of the paper sweep on 2 seeds: its rows, plus the ceilings of no_act, cd_over1 and
+nn; the other RL rows' ceilings are the bptt rows (ars_resonator_zero's too: a ceiling
+starts from the PID and from zero whatever the run's start)."""
 
 TINY_ROWS = ["ema01", "no_act", "headline", "bptt_headline"]
 """Rows of the tiny sweep that is trained (``tiny_sweep``): three of the paper's (two EMA
@@ -257,7 +257,7 @@ def test_submitit_local_launcher_runs_a_small_sweep(tmp_path):
 
 def test_the_paper_tables_ceilings_are_two_launches_whose_product_is_exactly_them(tmp_path):
     """``sweep paper_table seed=0,1`` planned, not trained (the tiny sweep trains 4 of its
-    rows): its 17 rows in order, 42 runs, and the ceilings it launches first."""
+    rows): its 17 rows in order, 40 runs, and the ceilings it launches first."""
     from mu2e_ablate.experiment.ceilings import CEILING_ROW, ceiling_config
     from mu2e_ablate.experiment.records import run_id
     from mu2e_ablate.experiment.requests import table_request
@@ -294,7 +294,7 @@ def test_the_paper_tables_ceilings_are_two_launches_whose_product_is_exactly_the
     # then the other structures' ceilings (labelled as ceilings)
     rows, ceilings = ceiling_launches(plan)
     assert rows[0] == "experiment=bptt_headline,bptt_resonator" and "seed=0,1" in rows
-    assert ceilings[0] == "experiment=nn,no_act,cd_over1,ars_resonator_zero"
+    assert ceilings[0] == "experiment=nn,no_act,cd_over1"
     assert f"row={CEILING_ROW}" in ceilings
     wanted = {run_id(r) for r in plan.runs if r.algo.name == "bptt"} | {
         run_id(ceiling_config(r)) for r in plan.runs if r.algo.name != "bptt"

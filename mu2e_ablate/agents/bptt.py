@@ -7,8 +7,8 @@ treat it the same. Each of the ``train.bptt_steps`` Adam steps runs ``train.bptt
 fresh training spills of setting ``seed`` (``Purpose.TRAIN``) in closed loop under the
 deterministic actor and ascends their mean SDF; every ``algo.curve_every`` steps the actor
 is scored on the curve spills and the best one there is kept (the held-out spills are
-never looked at). A neuralized PID ascends twice, from the PID and from zero weights
-(``algo.zero_start``), and keeps the better start on the curve spills. This is the analytic-gradient method of the differentiable-simulator
+never looked at). A neuralized PID starts from the better of the PID and zero weights on
+the curve spills (``algo.start``). This is the analytic-gradient method of the differentiable-simulator
 literature and each actor structure's ceiling in the table.
 
 The neuralized PID's actor is one linear layer, so its gradient comes from the compiled
@@ -66,38 +66,42 @@ def train_bptt(
 ) -> TrainingResult:
     """Train the run's actor by BPTT; returns the model (a PPO holding it), curve, wall time.
 
-    The neuralized PID ascends from each of ``bptt_starts(run)`` in turn, on the same
-    training spills, and keeps the start whose best actor scores higher on the curve spills
-    (the PID's basin is not always the best one); the model's ``num_timesteps`` counts the
-    env-steps of every start, the curve is the kept start's."""
+    A neuralized PID has two starts (``bptt_starts``: the run's ``policy.init`` and zero
+    weights). With ``algo.start=better`` both are scored on the curve spills and the better
+    one ascends; with ``both`` each ascends, on the same training spills, and the better end
+    is kept. The model's ``num_timesteps`` counts the env-steps of every ascent; the curve is
+    the kept one's."""
     algo = run.algo
     assert isinstance(algo, BpttConfig)
     start = time.perf_counter()
-    ascents = {init: _ascend(_from(run, init), gains) for init in bptt_starts(run)}
+    inits = bptt_starts(run)
+    containers = {init: _container(_from(run, init), gains) for init in inits}
+    curve = LearningCurve(run, every=1)  # its spills and scoring only; not a callback here
+    initial = {init: curve.score(model.policy) for init, model in containers.items()}
+    if algo.start == "better":  # the first (the run's own) on a tie
+        chosen = max(inits, key=lambda init: initial[init])
+        containers = {chosen: containers[chosen]}
+    ascents = {init: _ascend(_from(run, init), model, curve) for init, model in containers.items()}
     kept = max(ascents, key=lambda init: ascents[init].best_curve)  # first on a tie
     model = ascents[kept].model
     model.num_timesteps = sum(a.timesteps for a in ascents.values())
-    starts = {
-        init: {
-            "curve_best_sdf": a.best_curve,
-            "steps": a.steps,
-            "converged": a.converged,
-            "kept": init == kept,
-        }
-        for init, a in ascents.items()
-    }
+    starts = {init: {"initial_sdf": initial[init], "ascended": init in ascents} for init in inits}
+    for init, a in ascents.items():
+        starts[init].update(
+            curve_best_sdf=a.best_curve, steps=a.steps, converged=a.converged, kept=init == kept
+        )
     return TrainingResult(
         model, ascents[kept].curve, time.perf_counter() - start, bptt_starts=starts
     )
 
 
 def bptt_starts(run: RunConfig) -> list[str]:
-    """The ``policy.init`` values BPTT ascends from: the run's own, then zero weights for a
-    neuralized PID with ``algo.zero_start`` (an MLP has one start)."""
+    """The ``policy.init`` values BPTT may start from: the run's own, then zero weights for a
+    neuralized PID unless ``algo.start=init`` (an MLP has one start, ``random``)."""
     algo = run.algo
     assert isinstance(algo, BpttConfig)
     own = run.policy.init if isinstance(run.policy, PidPolicy) else "random"
-    if isinstance(run.policy, PidPolicy) and algo.zero_start and own != "zero":
+    if isinstance(run.policy, PidPolicy) and algo.start != "init" and own != "zero":
         return [own, "zero"]
     return [own]
 
@@ -125,15 +129,12 @@ class _Ascent:
     """The plateau rule stopped it (False: it ran out of ``train.bptt_steps``)."""
 
 
-def _ascend(run: RunConfig, gains: PidGains | None) -> _Ascent:
-    """Gradient ascent of the run's actor from its initialisation until the plateau rule
-    stops it (or ``train.bptt_steps``); the best actor on the curve spills is kept."""
-    algo = run.algo
-    assert isinstance(algo, BpttConfig)
+def _container(run: RunConfig, gains: PidGains | None) -> PPO:
+    """The run's actor, initialised, in a PPO model only as its container (never learns):
+    the same policy class as a PPO run, so the result saves and loads as one."""
     policy_class, policy_kwargs = actor_critic_spec(run, gains)
-    # A PPO model only as the actor's container (never learns): same policy class as a PPO run.
     env = make_training_env(run)
-    model = PPO(
+    return PPO(
         policy_class,
         env,
         policy_kwargs=policy_kwargs,
@@ -146,13 +147,20 @@ def _ascend(run: RunConfig, gains: PidGains | None) -> _Ascent:
         # minibatch otherwise, about settings the user never chose.
         batch_size=run.sim.n_steps * env.num_envs,
     )
+
+
+def _ascend(run: RunConfig, model: PPO, curve: LearningCurve) -> _Ascent:
+    """Gradient ascent of the model's actor from where it is until the plateau rule stops
+    it (or ``train.bptt_steps``), scored every ``algo.curve_every`` steps by ``curve``; the
+    best actor on the curve spills is kept in ``model``."""
+    algo = run.algo
+    assert isinstance(algo, BpttConfig)
     policy = model.policy
     assert isinstance(policy, ActorCriticPolicy)
     sim = ReducedSpillModel(run.sim)
     resonators = feat.resonator_bank(run.state, run.sim)
     objective = actor_objective(policy, sim, list(run.state.features), resonators)
     params = mean_parameters(policy)
-    curve = LearningCurve(run, every=1)  # its spills and scoring only; not a callback here
     iterations, spills = run.train.bptt_steps, run.train.bptt_spills
     steps_per_iteration = spills * run.sim.n_steps
     best_curve, best_state = -float("inf"), None

@@ -42,8 +42,9 @@ class TrainingResult:
     """The curve point whose actor the model holds, when it keeps its best (``keep_best``);
     None: the actor at the end of training."""
     bptt_starts: dict[str, dict[str, Any]] | None = None
-    """BPTT: each start (``policy.init``) with its best curve-spill score, its Adam steps,
-    whether the plateau rule stopped it and whether it was kept; None for the others."""
+    """BPTT: each start (``policy.init``) with its curve-spill score before any step, whether
+    it ascended, and for those that did their best curve-spill score, Adam steps, whether the
+    plateau rule stopped them and whether they were kept; None for the other algorithms."""
 
 
 def curve_episodes(run: RunConfig) -> list[Episode]:

@@ -416,11 +416,12 @@ class BpttConfig:
     lr_reductions: int = field(default=2, metadata=bounds(AtLeast(0)))
     """Halvings of the learning rate; the plateau after the last one stops the ascent (the
     steps stop earlier than ``train.bptt_steps`` when it has converged)."""
-    zero_start: bool = True
-    """Neuralized PID: ascend from zero weights too (after the run's ``policy.init``) and keep
-    the start whose actor scores better on the curve spills, so a ceiling is not held to the
-    PID's basin (on cd_over1's features the zero start ends higher on some seeds). The MLP
-    has one start."""
+    start: str = field(default="better", metadata=bounds(OneOf("init", "better", "both")))
+    """Neuralized PID: where the ascent starts. ``init``: the run's ``policy.init``.
+    ``better``: the run's ``policy.init`` or zero weights, whichever scores higher on the
+    curve spills. ``both``: an ascent from each, on the same spills, and the better end on the
+    curve spills is kept (the strongest bound, about three times the time: docs/results-notes.md).
+    The MLP has one start."""
 
     def __post_init__(self) -> None:
         check_bounds(self, "algo")

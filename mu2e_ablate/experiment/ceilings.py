@@ -30,7 +30,7 @@ CEILING_ROW = "ceiling"
 def ceiling_config(cfg: RunConfig) -> RunConfig:
     """The run's ceiling: BPTT (``conf/algo/bptt.yaml``, the run's own ``train.bptt_*``
     budget) on the same actor, state, sim and seed. A neuralized PID's ceiling starts from
-    the PID (and from zero, ``algo.zero_start``) whatever the run's ``policy.init``: the
+    the better of the PID and zero (``algo.start``) whatever the run's ``policy.init``: the
     bound belongs to the actor's structure, so runs that differ only in their start share it."""
     policy = replace(cfg.policy, init="pid") if isinstance(cfg.policy, PidPolicy) else cfg.policy
     return replace(cfg, algo=load_option("algo", "bptt"), policy=policy, row=CEILING_ROW)
