@@ -77,11 +77,14 @@ def train_bptt(
     inits = bptt_starts(run)
     containers = {init: _container(_from(run, init), gains) for init in inits}
     curve = LearningCurve(run, every=1)  # its spills and scoring only; not a callback here
-    initial = {init: curve.score(model.policy) for init, model in containers.items()}
-    if algo.start == "better":  # the first (the run's own) on a tie
+    initial: dict[str, float] = {}
+    if algo.start == "better" and len(inits) > 1:  # the first (the run's own) on a tie
+        initial = {init: curve.score(model.policy) for init, model in containers.items()}
         chosen = max(inits, key=lambda init: initial[init])
         containers = {chosen: containers[chosen]}
     ascents = {init: _ascend(_from(run, init), model, curve) for init, model in containers.items()}
+    for init, a in ascents.items():  # an ascent's first curve point is its start's score
+        initial.setdefault(init, a.curve[0][1])
     kept = max(ascents, key=lambda init: ascents[init].best_curve)  # first on a tie
     model = ascents[kept].model
     model.num_timesteps = sum(a.timesteps for a in ascents.values())

@@ -420,7 +420,7 @@ class BpttConfig:
     """Neuralized PID: where the ascent starts. ``init``: the run's ``policy.init``.
     ``better``: the run's ``policy.init`` or zero weights, whichever scores higher on the
     curve spills. ``both``: an ascent from each, on the same spills, and the better end on the
-    curve spills is kept (the strongest bound, about three times the time: docs/results-notes.md).
+    curve spills is kept (the strongest bound, about twice the time: docs/performance.md).
     The MLP has one start."""
 
     def __post_init__(self) -> None:
