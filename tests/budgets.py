@@ -27,6 +27,14 @@ TINY = [
     "train.bptt_steps=2",
     "train.bptt_spills=4",
 ]
+SERIAL = "hydra.launcher.n_jobs=1"
+"""A multirun's jobs one after the other in the sweep's own process (Hydra's joblib launcher
+with one job runs them in place): a test beside ``make test``'s other worker has no core to
+spare, and a pool of two would import torch, SB3 and the kernels again in each process. The
+tests of the pool itself (SIGTERM to its workers, the Ray and SLURM launchers) leave it out."""
+TRAINED_ROWS = ["-m", "experiment=headline,resonator", "seed=0,1"]
+"""The request of the ``trained_rows`` fixture (conftest.py): two actors (the neuralized PID,
+the resonator actor) on two seeds, tiny budgets; with their ceilings, 8 done records."""
 TINY_PPO = [*TINY, "algo.batch_size=430", "algo.n_epochs=2"]
 TINY_SAC = [
     *TINY,
@@ -58,3 +66,35 @@ def tiny_run(tmp_path: Path, pid_results: Path, *overrides: str):
 
     shutil.copytree(pid_results / "pid", tmp_path / "pid", dirs_exist_ok=True)
     return compose_run([f"results_dir={tmp_path}", *TINY, *overrides])[1]
+
+
+def fake_record(results: Path, rid: str, seed: int, vs_pid: float = 1.0) -> None:
+    """A done record of the current code at ``rid`` (with a model file, as done runs have)."""
+    import json
+
+    from mu2e_ablate.experiment.records import RECORD_SCHEMA_VERSION
+    from mu2e_ablate.util.provenance import code_fingerprint
+
+    record = {
+        "run_id": rid,
+        "schema_version": RECORD_SCHEMA_VERSION,
+        "code_fingerprint": code_fingerprint(),
+        "status": "done",
+        "seed": seed,
+        **{k: "x" for k in ("policy", "reward", "algo", "state")},
+        "alpha": None,
+        "features": ["P"],
+        "group_id": "g",
+        **{k: 0.8 for k in ("sdf_agent", "sdf_pid", "sdf_pidr", "sdf_noise", "sdf_ceiling")},
+        "vs_pid": vs_pid,
+        **{k: 0.0 for k in ("vs_noise", "vs_pidr", "vs_ceiling", "headroom")},
+        "headroom_captured": None,
+        "timesteps": 1,
+        "train_seconds": 1.0,
+        "versions": {"git_commit": "c0ffee"},
+        "created": "2026-12-17T00:00:00+00:00",
+    }
+    directory = results / "runs" / rid
+    directory.mkdir(parents=True, exist_ok=True)
+    (directory / "record.json").write_text(json.dumps(record))
+    (directory / "model.zip").write_bytes(b"")

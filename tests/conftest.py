@@ -4,7 +4,9 @@ test fails the run."""
 
 from __future__ import annotations
 
+import fcntl
 import os
+from pathlib import Path
 from typing import Any
 
 import pytest
@@ -33,6 +35,25 @@ def pid_results(tmp_path_factory):
     _, run = compose_run([f"results_dir={root}", *TINY])
     tuned_gains(run, show_progress=False)
     return root
+
+
+@pytest.fixture(scope="session")
+def trained_rows(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A results dir with the done records of ``TRAINED_ROWS``, trained once per ``make test``
+    for every worker that asks (the first builds it under a file lock, the others wait and
+    read it). Read-only: a test that writes beside the records copies it first."""
+    from budgets import SERIAL, TINY, TRAINED_ROWS, cli
+
+    base = tmp_path_factory.getbasetemp()
+    shared = base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base  # the session's
+    results, complete = shared / "trained_rows", shared / "trained_rows.complete"
+    with open(shared / "trained_rows.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)  # released when the file closes
+        if not complete.is_file():
+            proc = cli(*TRAINED_ROWS, f"results_dir={results}", *TINY, SERIAL)
+            assert proc.returncode == 0, proc.stderr[-3000:]
+            complete.touch()
+    return results
 
 
 # ------------------------------------------------ the order of the files (pytest-xdist)

@@ -11,7 +11,7 @@ import sys
 from pathlib import Path
 
 import pytest
-from budgets import TINY
+from budgets import TINY, TRAINED_ROWS
 from engines import _missing
 
 
@@ -28,9 +28,7 @@ def _sweep(results: Path, *extra: str) -> subprocess.CompletedProcess:
         sys.executable,
         "-m",
         "mu2e_ablate",
-        "-m",
-        "experiment=headline,resonator",
-        "seed=0,1",
+        *TRAINED_ROWS,
         f"results_dir={results}",
         *TINY,
         *extra,
@@ -42,11 +40,10 @@ def _sweep(results: Path, *extra: str) -> subprocess.CompletedProcess:
 
 
 @pytest.mark.slow
-def test_ray_launcher_gives_the_joblib_launchers_results(tmp_path):
+def test_ray_launcher_gives_the_joblib_launchers_results(trained_rows, tmp_path):
+    """The same sweep as ``trained_rows`` (joblib's launcher, its jobs in one process), on Ray."""
     if importlib.util.find_spec("hydra_plugins.hydra_ray_launcher") is None:
         _missing("hydra-ray-launcher (the [ray] extra)")
-    joblib = _sweep(tmp_path / "joblib")
-    assert joblib.returncode == 0, joblib.stderr[-3000:]
     # A local Ray cluster of 2 CPUs, started by the launcher itself (no dashboard: faster).
     ray = _sweep(
         tmp_path / "ray",
@@ -55,7 +52,7 @@ def test_ray_launcher_gives_the_joblib_launchers_results(tmp_path):
         "+hydra.launcher.ray.init.include_dashboard=false",
     )
     assert ray.returncode == 0, ray.stderr[-3000:]
-    a, b = _records(tmp_path / "joblib"), _records(tmp_path / "ray")
+    a, b = _records(trained_rows), _records(tmp_path / "ray")
     assert set(a) == set(b) and len(a) == 2 * 2 + 2 * 2  # 2 rows x 2 seeds + their 2 x 2 ceilings
     for run_id, record in a.items():
         for key in ("sdf_agent", "sdf_pid", "sdf_pidr", "sdf_ceiling"):

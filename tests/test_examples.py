@@ -17,7 +17,7 @@ import shlex
 from pathlib import Path
 
 import pytest
-from budgets import TINY
+from budgets import SERIAL, TINY
 
 from mu2e_ablate.cli import EXIT_OK, help_text, main
 
@@ -54,6 +54,8 @@ table`` and the SLURM and Ray launchers are documented outside code blocks or as
 targets, and are not extracted; tests/test_engines.py runs the launchers.)"""
 
 FAN_OUT = ("-m", "--multirun", "sweep", "table", "figures", "robustness")
+LAUNCHES = ("-m", "--multirun", "sweep")
+"""The fan-outs that launch jobs: in this process, one after the other (``budgets.SERIAL``)."""
 
 
 def _command_lines(text: str) -> list[str]:
@@ -104,10 +106,14 @@ def _scientific(value: int) -> str:
 def with_budget(args: list[str], results_dir: Path) -> list[str]:
     """``args`` with ``BUDGET`` and ``results_dir``: a key the example sets gets the tiny
     value, written as the example wrote it (``train.timesteps=1e6`` -> ``=3.44e3``, so the
-    notation is still exercised); a fan-out runs seed 0 only."""
+    notation is still exercised); a fan-out runs seed 0 only, and a launch runs its jobs in
+    this process."""
     budget = dict(o.split("=", 1) for o in [*BUDGET, f"results_dir={results_dir}"])
     if any(a in FAN_OUT for a in args[:2]):
         budget["seed"] = "0"
+    if any(a in LAUNCHES for a in args[:2]):
+        key, value = SERIAL.split("=")
+        budget[key] = value
     out = []
     for arg in args:
         key, sep, value = arg.partition("=")

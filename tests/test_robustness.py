@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from budgets import TINY, cli
+from budgets import TINY, TRAINED_ROWS, cli
 
 from mu2e_ablate.config.schema import ConfigError
 from mu2e_ablate.sim import draw_disturbance, make_model
@@ -17,16 +17,16 @@ from mu2e_ablate.sim.shifts import load_shift, parse_shift, shifted_disturbance,
 from mu2e_ablate.sim.tracking import TrackingSpillModel
 from mu2e_ablate.task.evaluate import heldout_episodes
 
-ROWS = ["-m", "experiment=headline,resonator", "seed=0,1"]
+ROWS = TRAINED_ROWS
 """The request: two rows (the neuralized PID and the resonator actor), two seeds."""
 
 
 @pytest.fixture(scope="module")
-def trained(tmp_path_factory) -> Path:
-    """A results dir with the done records of ``ROWS`` (tiny budgets) and their ceilings."""
-    root = tmp_path_factory.mktemp("robustness")
-    proc = cli(*ROWS, f"results_dir={root}", *TINY)
-    assert proc.returncode == 0, proc.stderr[-2000:]
+def trained(trained_rows, tmp_path_factory) -> Path:
+    """A copy of the session's results dir with the done records of ``ROWS`` (tiny budgets)
+    and their ceilings: the robustness scores are written beside them."""
+    root = tmp_path_factory.mktemp("robustness") / "results"
+    shutil.copytree(trained_rows, root)
     return root
 
 

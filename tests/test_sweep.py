@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pandas as pd
 import pytest
-from budgets import TINY, cli
+from budgets import SERIAL, TINY, cli, fake_record
 
 from mu2e_ablate.experiment.records import SDF_KEYS
 
@@ -104,7 +104,7 @@ def tiny_sweep(tmp_path_factory) -> Path:
     sweep = root / "tiny.yaml"
     sweep.write_text(TINY_SWEEP)
     results = root / "results"
-    proc = cli("sweep", str(sweep), f"results_dir={results}", *TINY)
+    proc = cli("sweep", str(sweep), f"results_dir={results}", *TINY, SERIAL)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     return results
 
@@ -164,7 +164,7 @@ def test_kill_9_then_rerun_trains_only_the_missing_runs(tiny_sweep, tmp_path):
     sweep = tmp_path / "kill.yaml"
     sweep.write_text(f"experiments: [{', '.join(KILL_ROWS)}]\nseeds: [0, 1]\n")
     results = tmp_path / "results"
-    args = ["sweep", str(sweep), f"results_dir={results}", *TINY]
+    args = ["sweep", str(sweep), f"results_dir={results}", *TINY, SERIAL]
     proc = subprocess.Popen(
         [sys.executable, "-m", "mu2e_ablate", *args],
         stdout=subprocess.DEVNULL,
@@ -227,6 +227,7 @@ def test_a_failing_job_is_recorded_the_sweep_goes_on_and_exits_nonzero(tmp_path)
         "train.timesteps=80",  # 10 rollouts of 8 one-step spills: 80 minibatches, not 17,200
         f"results_dir={tmp_path}",
         *[a for a in TINY if not a.startswith(("train.spills", "train.timesteps"))],
+        SERIAL,
     ]
     proc = cli(*args)
     assert proc.returncode == 1
@@ -255,10 +256,15 @@ def test_submitit_local_launcher_runs_a_small_sweep(tmp_path):
     assert rows == ["ceiling", "headline"]  # ceilings go through the launcher too
 
 
-def test_the_paper_tables_ceilings_are_two_launches_whose_product_is_exactly_them(tmp_path):
+def test_the_paper_tables_shared_ceilings_are_one_launch_and_its_rows_train_their_own(tmp_path):
     """``sweep paper_table seed=0,1`` planned, not trained (the tiny sweep trains 4 of its
-    rows): its 17 rows in order, 40 runs, and the ceilings it launches first."""
-    from mu2e_ablate.experiment.ceilings import CEILING_ROW, ceiling_config
+    rows): its 17 rows in order, 40 runs; the ceilings it launches first (those RL runs
+    share) and the rows' launch, led by the rows whose jobs train their own ceiling."""
+    from mu2e_ablate.experiment.ceilings import (
+        ceiling_config,
+        own_ceilings,
+        own_ceilings_first,
+    )
     from mu2e_ablate.experiment.records import run_id
     from mu2e_ablate.experiment.requests import table_request
     from mu2e_ablate.experiment.sweep import (
@@ -270,7 +276,8 @@ def test_the_paper_tables_ceilings_are_two_launches_whose_product_is_exactly_the
     )
 
     spec = named_sweep("paper_table")
-    plan = plan_sweep(sweep_args(spec, ["seed=0,1", f"results_dir={tmp_path}"]))
+    args = sweep_args(spec, ["seed=0,1", f"results_dir={tmp_path}"])
+    plan = plan_sweep(args)
     request = table_request(
         plan.overrides, plan.runs, "paper_table", spec["reference"], spec["paper_rows"]
     )
@@ -290,18 +297,30 @@ def test_the_paper_tables_ceilings_are_two_launches_whose_product_is_exactly_the
         assert ceilings_of(rl) == list(request.row(bptt).run_ids)
     for label in ("ema01", "sum", "sac"):
         assert ceilings_of(label) == ceilings_of("headline")
-    # two launches, not one per actor structure: the bptt rows (labelled as their rows),
-    # then the other structures' ceilings (labelled as ceilings)
-    rows, ceilings = ceiling_launches(plan)
-    assert rows[0] == "experiment=bptt_headline,bptt_resonator" and "seed=0,1" in rows
-    assert ceilings[0] == "experiment=nn,no_act,cd_over1"
-    assert f"row={CEILING_ROW}" in ceilings
-    wanted = {run_id(r) for r in plan.runs if r.algo.name == "bptt"} | {
-        run_id(ceiling_config(r)) for r in plan.runs if r.algo.name != "bptt"
-    }
-    launched = [r for launch in (rows, ceilings) for r in plan_sweep(launch).runs]
-    assert sorted(run_id(r) for r in launched) == sorted(wanted)  # each ceiling once
+    # One launch first: the bptt rows, the ceilings that RL rows share. The other structures'
+    # ceilings (nn's MLP, no_act's, cd_over1's) each serve one run, whose job trains it
+    (launch,) = ceiling_launches(plan)
+    assert launch[0] == "experiment=bptt_headline,bptt_resonator" and "seed=0,1" in launch
+    own = own_ceilings(plan)
+    assert sorted(plan.runs[i].row for i in own.values()) == sorted(
+        ["nn", "no_act", "cd_over1"] * 2
+    )
+    assert all(run_id(ceiling_config(plan.runs[i])) == c for c, i in own.items())
+    launched = plan_sweep(launch).runs
+    assert {run_id(r) for r in launched} | set(own) == {
+        run_id(r) for r in plan.runs if r.algo.name == "bptt"
+    } | ceiling_ids  # each ceiling once, by a launch or by its one run
     assert all(r.algo.name == "bptt" for r in launched)
+    # the rows' launch: the same runs, those three rows first (the MLP's, minutes long, at once)
+    rows = own_ceilings_first(plan, args)
+    swept = next(a for a in rows if a.startswith("experiment="))
+    assert swept.split("=")[1].split(",")[:3] == ["nn", "no_act", "cd_over1"]
+    assert sorted(run_id(r) for r in plan_sweep(rows).runs) == sorted(runs)
+    # once those ceilings are done, the launch is the sweep's own
+    for i in own.values():
+        ceiling = ceiling_config(plan.runs[i])
+        fake_record(tmp_path, run_id(ceiling), ceiling.seed)
+    assert own_ceilings_first(plan, args) == list(args)
     # launches that differ in more than the experiment stay apart
     apart = [["experiment=a", "sim=mu2e", "seed=0"], ["experiment=b", "sim=pathological", "seed=0"]]
     assert merge_experiments(apart) == apart

@@ -4,7 +4,7 @@ jobs, so such a sweep is launched once per experiment."""
 
 import json
 
-from budgets import TINY, cli
+from budgets import SERIAL, TINY, cli
 
 from mu2e_ablate.experiment.sweep import composable_launches
 
@@ -17,7 +17,7 @@ def test_a_sweep_whose_master_config_does_not_compose_is_launched_per_experiment
     ]
     composable = ["experiment=headline,sum", "seed=0,1"]
     assert composable_launches(composable) == [composable]  # one launch where Hydra can
-    proc = cli("-m", *args, f"results_dir={tmp_path}", *TINY)
+    proc = cli("-m", *args, f"results_dir={tmp_path}", *TINY, SERIAL)
     assert proc.returncode == 0, proc.stderr[-2000:]
     assert "2 done (2 trained" in proc.stdout
     records = [json.loads(p.read_text()) for p in tmp_path.glob("runs/*/record.json")]

@@ -6,11 +6,10 @@ from __future__ import annotations
 
 import json
 import shutil
-from pathlib import Path
 
 import pytest
 import yaml
-from budgets import TINY, cli
+from budgets import SERIAL, TINY, cli, fake_record
 
 from mu2e_ablate.config.compose import compose_run
 from mu2e_ablate.config.paths import PACKAGE_DIR, SWEEPS_DIR
@@ -19,7 +18,6 @@ from mu2e_ablate.controllers import gains
 from mu2e_ablate.experiment.ceilings import ceiling_config
 from mu2e_ablate.experiment.locks import RunLock
 from mu2e_ablate.experiment.records import (
-    RECORD_SCHEMA_VERSION,
     RecordError,
     read_record,
     record_file,
@@ -27,37 +25,9 @@ from mu2e_ablate.experiment.records import (
 )
 from mu2e_ablate.experiment.sweep import plan_sweep, requested_table
 from mu2e_ablate.report.table import aggregate, load_records
-from mu2e_ablate.util.provenance import code_fingerprint
 
 SECRET = "S3CRETpw"
 STORAGE = f"tune.storage=postgresql+psycopg2://alice:{SECRET}@127.0.0.1:1/db"
-
-
-def fake_record(results: Path, rid: str, seed: int, vs_pid: float = 1.0) -> None:
-    """A done record of the current code at ``rid`` (with a model file, as done runs have)."""
-    record = {
-        "run_id": rid,
-        "schema_version": RECORD_SCHEMA_VERSION,
-        "code_fingerprint": code_fingerprint(),
-        "status": "done",
-        "seed": seed,
-        **{k: "x" for k in ("policy", "reward", "algo", "state")},
-        "alpha": None,
-        "features": ["P"],
-        "group_id": "g",
-        **{k: 0.8 for k in ("sdf_agent", "sdf_pid", "sdf_pidr", "sdf_noise", "sdf_ceiling")},
-        "vs_pid": vs_pid,
-        **{k: 0.0 for k in ("vs_noise", "vs_pidr", "vs_ceiling", "headroom")},
-        "headroom_captured": None,
-        "timesteps": 1,
-        "train_seconds": 1.0,
-        "versions": {"git_commit": "c0ffee"},
-        "created": "2026-12-17T00:00:00+00:00",
-    }
-    directory = results / "runs" / rid
-    directory.mkdir(parents=True, exist_ok=True)
-    (directory / "record.json").write_text(json.dumps(record))
-    (directory / "model.zip").write_bytes(b"")
 
 
 # -- identity: a record of other code is not reused --------------------------------------
@@ -243,7 +213,9 @@ def test_a_storage_password_is_never_written_and_a_held_run_is_missing_not_an_er
     # reports the run missing (exit 1), and Hydra's bookkeeping keeps no copy of the URL.
     _, cfg = compose_run(["experiment=headline", "seed=1", f"results_dir={results}", *TINY])
     with RunLock(results / "runs" / run_id(cfg)):
-        sweep = cli("-m", "experiment=headline", "seed=1", f"results_dir={results}", STORAGE, *TINY)
+        sweep = cli(
+            "-m", "experiment=headline", "seed=1", f"results_dir={results}", STORAGE, *TINY, SERIAL
+        )
     assert sweep.returncode == 1, sweep.stderr[-2000:]
     assert (
         "mu2e-ablate: warning: run" in sweep.stderr and "being trained by another" in sweep.stderr

@@ -7,13 +7,17 @@ share an actor structure share a ceiling, and a ceiling is often a row of the ta
 (``bptt_headline`` is the headline's); one that is not is labelled ``row=ceiling``
 (``CEILING_ROW``), which its run id does not read.
 
-A sweep trains its BPTT runs and the ceilings of its RL runs first (``ceiling_launches``),
-so every RL job finds its ceiling done and no two jobs train one ceiling; a run started on
-its own trains its ceiling itself (``experiment.run.execute``).
+A sweep trains its BPTT runs and the ceilings that two or more of its RL runs share first
+(``ceiling_launches``), so those RL jobs find their ceiling done and no two jobs train one
+ceiling. A ceiling only one RL run needs is trained by that run's job, before its own
+training (``experiment.run.execute``, as for a run started on its own), and those jobs go
+first in the rows' launch (``own_ceilings_first``): such a ceiling, the MLP's above all,
+then overlaps the other jobs instead of ending the ceilings' launch alone on one core.
 """
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import replace
 from typing import Any
 
@@ -42,10 +46,22 @@ def ceiling_run_id(cfg: RunConfig, ceiling: dict[str, Any] | None) -> str:
     return run_id(cfg) if ceiling is None else ceiling["run_id"]
 
 
-def ceiling_launches(plan: SweepPlan) -> list[list[str]]:
-    """Multirun arguments that train the plan's BPTT runs and the ceilings of its RL runs
-    that are not done yet, one launch per config (its seeds together)."""
+def own_ceilings(plan: SweepPlan) -> dict[str, int]:
+    """The ceilings that exactly one RL run of the plan needs and that are no BPTT run of it:
+    ceiling run id -> the index in the plan of the RL run whose job trains it."""
     planned = {run_id(r) for r in plan.runs}
+    users: dict[str, dict[str, int]] = {}  # ceiling -> {RL run id: its first index}
+    for i, run in enumerate(plan.runs):
+        if not isinstance(run.algo, BpttConfig):
+            users.setdefault(run_id(ceiling_config(run)), {}).setdefault(run_id(run), i)
+    return {c: next(iter(u.values())) for c, u in users.items() if len(u) == 1 and c not in planned}
+
+
+def ceiling_launches(plan: SweepPlan) -> list[list[str]]:
+    """Multirun arguments that train the plan's BPTT runs and the ceilings its RL runs share
+    (not ``own_ceilings``) that are not done yet, one launch per config (its seeds together)."""
+    planned = {run_id(r) for r in plan.runs}
+    own = own_ceilings(plan)
     wanted: dict[str, tuple[list[str], RunConfig]] = {}  # run_id -> (overrides, config), plan order
     for overrides, run in zip(plan.overrides, plan.runs):
         if isinstance(run.algo, BpttConfig):
@@ -55,7 +71,7 @@ def ceiling_launches(plan: SweepPlan) -> list[list[str]]:
             continue
         ceiling = ceiling_config(run)
         rid = run_id(ceiling)
-        if rid in planned or rid in wanted:
+        if rid in planned or rid in wanted or rid in own:
             continue
         # The ceiling takes conf/algo/bptt.yaml as it is: the RL run's algo.* settings are
         # not BPTT's (and most are not even keys of its schema).
@@ -78,6 +94,27 @@ def ceiling_launches(plan: SweepPlan) -> list[list[str]]:
             o.removeprefix("seed=") for o in overrides if o.startswith("seed=")
         )
     return merge_experiments([[*key, "seed=" + ",".join(seeds)] for key, seeds in groups.items()])
+
+
+def own_ceilings_first(plan: SweepPlan, args: Sequence[str]) -> list[str]:
+    """The rows' launch ``args`` with the experiments whose jobs train their own ceiling
+    first (``experiment=a,b,c`` reordered, the given order kept within each part): Hydra
+    starts a multirun's jobs in order, so the long jobs start while every worker is free.
+    ``args`` as they are when they hold no single ``experiment=`` list or no such ceiling
+    is left to train."""
+    first = {
+        o.removeprefix("experiment=")
+        for i in own_ceilings(plan).values()
+        if done_record(ceiling_config(plan.runs[i])) is None
+        for o in plan.overrides[i]
+        if o.startswith("experiment=")
+    }
+    swept = [a for a in args if a.startswith("experiment=") and "," in a]
+    if not first or len(swept) != 1:
+        return list(args)
+    names = swept[0].removeprefix("experiment=").split(",")
+    ordered = [n for n in names if n in first] + [n for n in names if n not in first]
+    return [f"experiment={','.join(ordered)}" if a == swept[0] else a for a in args]
 
 
 def merge_experiments(launches: list[list[str]]) -> list[list[str]]:

@@ -25,6 +25,7 @@ from mu2e_ablate.experiment.ceilings import (
     ceiling_launches,
     ceiling_only_train_seconds,
     merge_experiments,
+    own_ceilings_first,
 )
 from mu2e_ablate.experiment.monitor import SweepMonitor, SweepStatus, stale_lines, status_of
 from mu2e_ablate.experiment.named_sweeps import (
@@ -112,8 +113,9 @@ def run_sweep(
     print(f"sweep: {total} runs, {len(before.done)} already done", flush=True)
     for line in stale_lines(request, plan):
         print(line, flush=True)
-    # BPTT runs first (the sweep's own and the RL runs' ceilings), so every RL job finds its
-    # ceiling done and no two jobs train one ceiling. Hydra's multirun bookkeeping goes to
+    # BPTT runs first (the sweep's own and the ceilings RL runs share), so those RL jobs find
+    # their ceiling done and no two jobs train one ceiling; then the rows, those that train
+    # a ceiling of their own first (``own_ceilings_first``). Hydra's multirun bookkeeping goes to
     # hydra.sweep.dir = <results_dir>/multirun (config.yaml), unless the arguments hold a
     # secret (a storage URL's password): then to a private temporary folder, removed after.
     hydra_args = [a for a in sweep if a.startswith("hydra")]
@@ -128,7 +130,7 @@ def run_sweep(
             for group in ceiling_launches(plan):
                 for part in composable_launches([*group, *hydra_args]):
                     launch([*part, *own], multirun=True)
-            for part in composable_launches(sweep):
+            for part in composable_launches(own_ceilings_first(plan, sweep)):
                 launch([*part, *own], multirun=True)
     finally:
         if private is not None:
