@@ -242,7 +242,8 @@ def test_a_failing_job_is_recorded_the_sweep_goes_on_and_exits_nonzero(tmp_path)
 
 @pytest.mark.slow
 def test_submitit_local_launcher_runs_a_small_sweep(tmp_path):
-    # one seed: a launch of the ceiling, then one of the row (each job a process of its own)
+    # one seed: one job, a process of its own, that trains the row's ceiling (no other run
+    # needs it) and then the row
     proc = cli(
         "-m",
         "experiment=headline",
@@ -253,7 +254,7 @@ def test_submitit_local_launcher_runs_a_small_sweep(tmp_path):
     )
     assert proc.returncode == 0, proc.stderr[-3000:]
     rows = sorted(r["config"]["row"] for r in done_records(tmp_path))
-    assert rows == ["ceiling", "headline"]  # ceilings go through the launcher too
+    assert rows == ["ceiling", "headline"]  # the ceiling too, in the launcher's job
 
 
 def test_the_paper_tables_shared_ceilings_are_one_launch_and_its_rows_train_their_own(tmp_path):
