@@ -41,6 +41,7 @@ BUDGET = [
     "validate.particles=1000",  # validate: the fewest macro-particles it accepts
     "validate.episodes=1",
     "robustness.shifts=[nominal,latency_plus1]",  # robustness: two reduced-model shifts
+    "robustness.n_jobs=1",  # in this process
 ]
 """Tiny budgets of every command: keys every algorithm and command reads (``TINY``), the
 Optuna study's and the tracking validation's (outside a run's identity)."""

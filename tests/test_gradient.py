@@ -137,3 +137,67 @@ def test_compiled_loop_refuses_another_model_and_a_batch_of_another_length():
         loop.sdf_and_gradient(short, np.zeros(3), 0.0)
     with pytest.raises(FloatingPointError, match="non-finite linear actor"):
         loop.sdf_and_gradient(dist, np.array([np.nan, 0.0, 0.0]), 0.0)
+
+
+class _MlpController:
+    """A float64 tanh MLP on the scaled features, as a ``run_closed_loop`` controller."""
+
+    def __init__(self, mlp: torch.nn.Module, features: list[str], bank) -> None:
+        self.mlp, self.features, self.resonators = mlp, features, bank
+
+    def __call__(self, state):
+        from mu2e_ablate.task.features import feature_vector
+
+        return self.mlp(feature_vector(state, self.features)).reshape(-1)
+
+
+@pytest.mark.parametrize(
+    ("features", "latency", "fill_bins", "bias"),
+    [
+        (["P", "I", "D", "Act", "Res"], 1, 5, 0.0),
+        (["Res", "P", "CD", "Over1", "I"], 1, 0, 0.0),
+        (["P", "I", "D", "Act"], 0, 5, 0.0),
+        (["P", "I", "Act"], 3, 5, 0.0),
+        # The clip saturates early in the spill: its zero-gradient branch.
+        (["P", "I", "D"], 1, 5, 1.0),
+    ],
+)
+def test_compiled_actor_loop_matches_autograd_through_the_torch_loop(
+    features, latency, fill_bins, bias
+):
+    """The reverse-mode loop of an MLP (``ActorLoop``): value and gradient with respect to
+    every weight equal autograd's through ``run_closed_loop`` in float64, over every feature
+    kind and order, latency 0, 1 and 3, no fill-up, and a saturated command."""
+    from mu2e_ablate.task.actor_loop import ActorLoop
+
+    cfg = load_sim_config("mu2e", dtype="float64", latency_steps=latency, fill_bins=fill_bins)
+    model = ReducedSpillModel(cfg)
+    dist = draw_disturbance(cfg, [Episode(s, Purpose.TRAIN, 0) for s in (0, 3, 8)])
+    bank = resonator_bank(resolve_state("pid_act_res"), cfg) if "Res" in features else None
+    n_in = len(feature_columns(features, bank))
+    values, grads = [], []
+    for engine in ("autograd", "compiled"):
+        torch.manual_seed(0)
+        mlp = torch.nn.Sequential(
+            torch.nn.Linear(n_in, 16), torch.nn.Tanh(), torch.nn.Linear(16, 1)
+        ).double()
+        with torch.no_grad():
+            mlp[2].weight.mul_(0.05)  # a gentle actor (SDF ~0.7), not a ringing one
+            mlp[2].bias.fill_(bias)
+        if engine == "autograd":
+            trace = run_closed_loop(model, dist, _MlpController(mlp, features, bank))
+            value = trace.sdf(cfg.fill_bins).mean()
+            saturated = float(trace.command.detach().abs().max()) == 1.0
+            assert saturated == (bias > 0.5)
+        else:
+            loop = ActorLoop(model, features, bank, input_dtype=torch.float64)
+            value = loop.mean_sdf(dist, mlp)
+        value.backward()
+        values.append(float(value.detach()))
+        grads.append(torch.cat([p.grad.reshape(-1) for p in mlp.parameters()]))
+    assert 0.4 < values[0] < 1.0
+    assert values[1] == pytest.approx(values[0], rel=1e-12)
+    assert float(grads[0].norm()) > 1e-3  # a gradient that could disagree
+    assert torch.allclose(grads[1], grads[0], rtol=1e-7, atol=1e-12), (
+        (grads[0] - grads[1]).abs().max()
+    )

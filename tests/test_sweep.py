@@ -199,7 +199,7 @@ def test_kill_9_then_rerun_trains_only_the_missing_runs(tiny_sweep, tmp_path):
         assert {k: record[k] for k in SDF_KEYS} == {k: uninterrupted[rid][k] for k in SDF_KEYS}
 
 
-def test_corrupt_record_is_named_in_one_line(tmp_path):
+def test_corrupt_record_is_named_in_one_line(tmp_path, capsys):
     from mu2e_ablate.config.compose import compose_run
     from mu2e_ablate.experiment.records import run_id
 
@@ -208,9 +208,11 @@ def test_corrupt_record_is_named_in_one_line(tmp_path):
     path = tmp_path / "runs" / rid / "record.json"
     path.parent.mkdir(parents=True)
     path.write_text(f'{{"run_id": "{rid}", "status": "do')
-    proc = cli("table", f"results_dir={tmp_path}")
-    assert proc.returncode == 2
-    assert str(path) in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
+    from mu2e_ablate.cli import main  # in this process, as the console script calls it
+
+    assert main(["table", f"results_dir={tmp_path}"]) == 2
+    err = capsys.readouterr().err
+    assert str(path) in err and len(err.strip().splitlines()) == 1
 
 
 @pytest.mark.slow

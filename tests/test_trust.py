@@ -11,6 +11,7 @@ import pytest
 import yaml
 from budgets import SERIAL, TINY, cli, fake_record
 
+from mu2e_ablate.cli import main
 from mu2e_ablate.config.compose import compose_run
 from mu2e_ablate.config.paths import PACKAGE_DIR, SWEEPS_DIR
 from mu2e_ablate.config.schema import ConfigError
@@ -73,22 +74,25 @@ def test_a_code_change_retrains_the_done_run_unless_reuse_records(tmp_path):
     assert reuse.returncode == 0 and "skipped (done before)" in reuse.stdout
 
 
-def test_table_refuses_a_mix_of_code_versions_in_one_line(tmp_path):
+def test_table_refuses_a_mix_of_code_versions_in_one_line(tmp_path, capsys):
     request, _ = requested_table(["alpha", "seed=0", f"results_dir={tmp_path}"])
     for i, row in enumerate(request.rows):
         fake_record(tmp_path, row.run_ids[0], 0, float(i))
     other = tmp_path / "runs" / request.rows[0].run_ids[0] / "record.json"
     record = json.loads(other.read_text())
     other.write_text(json.dumps({**record, "code_fingerprint": "00000000abcd"}))
-    proc = cli("table", "alpha", "seed=0", f"results_dir={tmp_path}")
-    assert proc.returncode == 2, proc.stderr
-    lines = proc.stderr.strip().splitlines()
+    # in this process, as the console script calls it
+    code = main(["table", "alpha", "seed=0", f"results_dir={tmp_path}"])
+    err = capsys.readouterr().err
+    assert code == 2, err
+    lines = err.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("mu2e-ablate: error: ")
     assert "00000000abcd" in lines[0] and "reuse_records=true" in lines[0]
     assert not (tmp_path / "tables").exists()
-    ok = cli("table", "alpha", "seed=0", f"results_dir={tmp_path}", "reuse_records=true")
-    assert ok.returncode == 0, ok.stderr
-    assert "00000000abcd" in ok.stdout and "mixes records of several code versions" in ok.stdout
+    code = main(["table", "alpha", "seed=0", f"results_dir={tmp_path}", "reuse_records=true"])
+    out, err = capsys.readouterr()
+    assert code == 0, err
+    assert "00000000abcd" in out and "mixes records of several code versions" in out
 
 
 # -- caches keyed by what they read ---------------------------------------------------------
@@ -165,7 +169,7 @@ def test_a_repeated_sweep_value_is_refused_in_one_line():
 # -- nothing outside results_dir --------------------------------------------------------
 
 
-def test_a_record_whose_run_id_is_a_path_is_refused(tmp_path):
+def test_a_record_whose_run_id_is_a_path_is_refused(tmp_path, capsys):
     outside = tmp_path / "outside"
     outside.mkdir()
     (outside / "curve.csv").write_text("timesteps,eval_sdf\n1,0.5\n")
@@ -178,10 +182,12 @@ def test_a_record_whose_run_id_is_a_path_is_refused(tmp_path):
     path.write_text(json.dumps({**record, "run_id": "../../outside"}))
     with pytest.raises(RecordError, match="run_id='../../outside'.*12 hex digits"):
         read_record(path)
-    # the command line: one line, exit 2, nothing drawn
-    proc = cli("figures", "seed=0", f"results_dir={results}")
-    assert proc.returncode == 2, proc.stderr
-    assert len(proc.stderr.strip().splitlines()) == 1 and "12 hex digits" in proc.stderr
+    # the command line (in this process, as the console script calls it): one line, exit 2,
+    # nothing drawn
+    code = main(["figures", "seed=0", f"results_dir={results}"])
+    err = capsys.readouterr().err
+    assert code == 2, err
+    assert len(err.strip().splitlines()) == 1 and "12 hex digits" in err
     assert not (results / "figures").exists()
     # a run directory that is a link to elsewhere is refused too
     path.write_text(json.dumps(record))

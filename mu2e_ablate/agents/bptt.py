@@ -12,7 +12,8 @@ the curve spills (``algo.start``). This is the analytic-gradient method of the d
 literature and each actor structure's ceiling in the table.
 
 The neuralized PID's actor is one linear layer, so its gradient comes from the compiled
-loop of ``task.linear_loop``; an MLP actor goes through autograd of ``run_closed_loop``.
+loop of ``task.linear_loop`` (forward mode); any other actor, the MLP, from the compiled
+loop of ``task.actor_loop`` (reverse mode, the actor's own passes batched in autograd).
 """
 
 from __future__ import annotations
@@ -26,15 +27,16 @@ from stable_baselines3 import PPO
 from stable_baselines3.common.policies import ActorCriticPolicy
 
 from mu2e_ablate.agents.algorithms import actor_critic_spec
-from mu2e_ablate.agents.controller import DifferentiableActor
+from mu2e_ablate.agents.controller import deterministic_action
 from mu2e_ablate.agents.policies import linear_actor
 from mu2e_ablate.agents.training import LearningCurve, TrainingResult, make_training_env
 from mu2e_ablate.config.schema import BpttConfig, MlpPolicy, PidPolicy, RunConfig
 from mu2e_ablate.controllers.pid import PidGains
-from mu2e_ablate.controllers.tuning import MeanSdf, ascend_sdf, closed_loop_mean_sdf
+from mu2e_ablate.controllers.tuning import MeanSdf, ascend_sdf
 from mu2e_ablate.sim import Episode, ReducedSpillModel, draw_disturbance
 from mu2e_ablate.sim.seeding import Purpose
 from mu2e_ablate.task import features as feat
+from mu2e_ablate.task.actor_loop import ActorLoop
 from mu2e_ablate.task.linear_loop import LinearLoop
 from mu2e_ablate.util.progress import progress_bar
 
@@ -52,13 +54,14 @@ def actor_objective(
     resonators: feat.ResonatorBank | None,
 ) -> MeanSdf:
     """Mean SDF of a batch under the policy's deterministic actor, differentiable w.r.t. its
-    parameters: the compiled linear loop for the neuralized PID, autograd otherwise."""
+    parameters: the compiled linear loop for the neuralized PID, the compiled reverse-mode
+    loop for any other actor."""
     layer = linear_actor(policy)
     if layer is not None:
         loop = LinearLoop(sim, feature_names, resonators)
         return lambda batch: loop.mean_sdf(batch, layer.weight.reshape(-1), layer.bias.reshape(()))
-    actor = DifferentiableActor(policy, feature_names, resonators)
-    return closed_loop_mean_sdf(sim, lambda: actor)
+    actor_loop = ActorLoop(sim, feature_names, resonators)
+    return lambda batch: actor_loop.mean_sdf(batch, lambda obs: deterministic_action(policy, obs))
 
 
 def train_bptt(

@@ -53,11 +53,3 @@ class PolicyController:
                 f"non-finite observation at step {state.step}: {obs[~torch.isfinite(obs)][:3].tolist()}"
             )
         return deterministic_action(self.policy, obs).reshape(-1).to(state.error.dtype)
-
-
-class DifferentiableActor(PolicyController):
-    """The policy's deterministic action with gradients, for BPTT (``PolicyController`` has none)."""
-
-    def __call__(self, state: feat.FeatureState) -> torch.Tensor:
-        action = deterministic_action(self.policy, self.observation(state))
-        return action.reshape(-1).to(state.error.dtype)

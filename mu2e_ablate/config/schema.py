@@ -507,8 +507,8 @@ class TrainConfig:
     bptt_steps: int = field(default=400, metadata=bounds(Between(1, 100_000, what="an integer")))
     """BPTT's budget, of an ``algo=bptt`` run and of every RL run's ceiling: the most Adam
     steps; the ascent stops before when its curve-spill score has converged (``algo.patience``,
-    ``algo.lr_reductions``). A step of the neuralized PID runs the compiled linear loop;
-    one of the MLP goes through autograd, far slower per step (docs/performance)."""
+    ``algo.lr_reductions``). A step runs a compiled loop with its exact gradient: forward
+    mode for the neuralized PID, reverse mode for the MLP (docs/performance)."""
     bptt_spills: int = field(default=64, metadata=bounds(Between(1, 4096, what="an integer")))
     """BPTT's fresh training spills per Adam step (setting ``seed``, training stream)."""
     progress_bar: bool = True

@@ -1,0 +1,185 @@
+"""The closed loop under any differentiable actor (the MLP), compiled, with its exact
+gradient by reverse mode.
+
+Autograd through ``run_closed_loop`` records ~60 small tensor ops per control step and
+replays them backwards: ~1 s of interpreter overhead per Adam step of an MLP ceiling (64
+spills of 430 steps), not arithmetic. The linear loop's forward mode (``task.linear_loop``)
+carries one tangent per parameter, which an MLP's thousands of weights make dearer still.
+Reverse mode needs one pass each way, whatever the number of parameters:
+
+1. forward: the env's compiled step (``kernels.advance_spills``) with the actor in between,
+   recording what the backward pass needs (per spill and step: the applied command, the
+   screened command and extracted fraction at the step's start, the delivered rate,
+   whether the actor's command lay in [-1, 1], its input features);
+2. the actor's Jacobian d command / d features at every recorded input, by one batched
+   autograd pass through the actor (n_spills x n_steps rows at once);
+3. backward: the loop's adjoint (``kernels.closed_loop_adjoint``) gives d SDF / d command
+   at every step;
+4. the parameters' gradient: one batched autograd pass through the actor with those
+   command adjoints as the output's gradient.
+
+The physics is ``advance_spills``'s (float64, equal to the torch model to rounding:
+``tests/test_compiled_spills.py``); the actor sees float32 features, as a policy does in
+the torch loop. ``tests/test_gradient.py`` holds value and gradient to autograd through the
+torch loop.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+
+import numpy as np
+import torch
+
+from mu2e_ablate.sim import Disturbance, ReducedSpillModel
+from mu2e_ablate.task import features as feat
+from mu2e_ablate.task.kernel_inputs import FeatureColumns, ModelConstants, SpillInputs
+from mu2e_ablate.task.kernels import (
+    MEMORY_COLUMNS,
+    REWARD_SUM,
+    advance_spills,
+    closed_loop_adjoint,
+    fill_observation,
+)
+
+Actor = Callable[[torch.Tensor], torch.Tensor]
+"""Commands before the clip, shape (N,) or (N, 1), of scaled features (N, n_columns) in
+the loop's ``input_dtype``, differentiable with respect to the actor's parameters and its
+input."""
+
+
+class ActorLoop:
+    """The compiled closed loop of ``model`` under an actor on the scaled features
+    ``feature_names`` (with the resonators of ``resonators``)."""
+
+    def __init__(
+        self,
+        model: ReducedSpillModel,
+        feature_names: Sequence[str],
+        resonators: feat.ResonatorBank | None = None,
+        input_dtype: torch.dtype = torch.float32,
+    ) -> None:
+        self.model = model
+        self.constants = ModelConstants.of(model)
+        self.columns = FeatureColumns.of(feature_names, resonators)
+        self.input_dtype = input_dtype
+        """The dtype the actor reads its features in: float32 for an SB3 policy."""
+
+    def mean_sdf(self, disturbance: Disturbance, actor: Actor) -> torch.Tensor:
+        """Mean SDF of the batch as a float64 scalar whose gradient with respect to the
+        actor's parameters is the exact one (``.backward()`` puts it in their ``.grad``)."""
+        inputs = SpillInputs.of(self.model, disturbance)
+        features, (applied, screened_start, extracted_start, delivered, inside) = self._forward(
+            inputs, actor
+        )
+        n_steps, n_spills, n_cols = features.shape
+        x = torch.from_numpy(features.reshape(-1, n_cols)).requires_grad_(True)
+        command = actor(x).reshape(-1)  # rows step-major: (t, b)
+        (jacobian,) = torch.autograd.grad(command.sum(), x, retain_graph=True)
+        by_spill = jacobian.double().numpy().reshape(n_steps, n_spills, n_cols).transpose(1, 0, 2)
+        c, columns = self.constants, self.columns
+        sdf, command_adjoint = closed_loop_adjoint(
+            inputs.uncontrolled,
+            c.screen_decay,
+            c.transit,
+            c.nominal_bin,
+            c.half_c2,
+            c.actuator_gain,
+            c.latency,
+            c.fill_bins,
+            columns.codes,
+            columns.index,
+            columns.divisor,
+            columns.feedback,
+            columns.pole_squared,
+            applied,
+            screened_start,
+            extracted_start,
+            delivered,
+            inside,
+            np.ascontiguousarray(by_spill),
+        )
+        if not (np.isfinite(sdf).all() and np.isfinite(command_adjoint).all()):
+            raise FloatingPointError("non-finite SDF or gradient of the compiled actor loop")
+        # Value: the mean SDF. Gradient: sum over spills and steps of d mean SDF / d command
+        # times d command / d parameters, which autograd forms from the actor's batch.
+        weights = torch.from_numpy(command_adjoint.T.reshape(-1) / n_spills)
+        surrogate = (command.double() * weights).sum()
+        return surrogate - surrogate.detach() + float(sdf.mean())
+
+    def _forward(
+        self, inputs: SpillInputs, actor: Actor
+    ) -> tuple[np.ndarray, tuple[np.ndarray, ...]]:
+        """Step the batch under ``actor``; returns its input features (n_steps, B, n_columns,
+        in ``input_dtype``) and the record ``closed_loop_adjoint`` reads (each (B, n_steps))."""
+        c, columns = self.constants, self.columns
+        n_spills, n_steps = inputs.monitor_noise.shape
+        u0 = inputs.uncontrolled[:, 0]
+        extracted = np.exp(-c.half_c2 * u0 * u0)  # the triangle at t = 0, nothing in transit
+        screened = np.zeros(n_spills)
+        pending = np.zeros((n_spills, c.latency))
+        arrivals = np.zeros((n_spills, c.transit.shape[1]))
+        memory = np.zeros((n_spills, MEMORY_COLUMNS))
+        res = np.zeros((n_spills, columns.feedback.shape[0]))
+        prev_res = np.zeros_like(res)
+        accumulator, reward = np.zeros(n_spills), np.empty(n_spills)  # a reward nobody reads
+        rate, seen = np.empty(n_spills), np.empty(n_spills)
+        observation = np.empty((n_spills, columns.n_columns))
+        features = np.empty(
+            (n_steps, n_spills, columns.n_columns),
+            torch.empty(0, dtype=self.input_dtype).numpy().dtype,
+        )
+        applied, screened_start, extracted_start, delivered = (
+            np.empty((n_spills, n_steps)) for _ in range(4)
+        )
+        inside = np.empty((n_spills, n_steps), np.bool_)
+        for t in range(n_steps):
+            fill_observation(
+                memory,
+                res,
+                prev_res,
+                max(t - c.fill_bins, 0),
+                columns.codes,
+                columns.index,
+                columns.divisor,
+                observation,
+            )
+            features[t] = observation  # in the actor's dtype, as a policy sees them
+            with torch.no_grad():
+                wanted = actor(torch.from_numpy(features[t])).reshape(-1).double().numpy()
+            if not np.isfinite(wanted).all():
+                raise FloatingPointError(f"non-finite command at step {t} of the actor loop")
+            inside[:, t] = (wanted >= -1.0) & (wanted <= 1.0)
+            command = np.clip(wanted, -1.0, 1.0)
+            applied[:, t] = pending[:, 0] if c.latency else command
+            screened_start[:, t] = screened
+            extracted_start[:, t] = extracted
+            advance_spills(
+                t,
+                command,
+                inputs.uncontrolled,
+                inputs.monitor_noise,
+                c.screen_decay,
+                c.transit,
+                c.nominal_bin,
+                c.half_c2,
+                c.actuator_gain,
+                c.fill_bins,
+                extracted,
+                screened,
+                pending,
+                arrivals,
+                memory,
+                res,
+                prev_res,
+                columns.feedback,
+                columns.pole_squared,
+                accumulator,
+                REWARD_SUM,
+                0.0,
+                rate,
+                seen,
+                reward,
+            )
+            delivered[:, t] = rate
+        return features, (applied, screened_start, extracted_start, delivered, inside)
