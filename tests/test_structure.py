@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import subprocess
 import sys
@@ -84,6 +85,26 @@ def test_bptt_improves_on_its_start_and_loads_with_ppo_load(tmp_path):
     assert curve.shape[0] >= 3 and curve[:, 1].max() > curve[0, 1]
     loaded = PPO.load(directory / "model.zip", device="cpu")
     assert loaded.policy.action_net.in_features == 4 + 10
+
+
+def test_bptt_of_the_mlp_climbs_and_its_curve_is_the_torch_loops_score(tmp_path):
+    """The MLP's ascent (the compiled reverse-mode loop): its kept actor beats its random
+    start on the curve spills, and each curve point is what the torch loop scores."""
+    from mu2e_ablate.agents.bptt import train_bptt
+    from mu2e_ablate.agents.training import LearningCurve
+    from mu2e_ablate.experiment.ceilings import ceiling_config
+
+    run = ceiling_config(
+        compose_run(
+            [f"results_dir={tmp_path}", "experiment=nn", "seed=0", *TINY, "train.bptt_steps=8"]
+        )[1]
+    )
+    run = dataclasses.replace(run, algo=dataclasses.replace(run.algo, curve_every=4))
+    result = train_bptt(run, None)
+    curve = [value for _, value in result.curve]
+    assert len(curve) == 3 and max(curve) > curve[0]
+    torch_score = LearningCurve(run, every=1).score(result.model.policy)  # the torch loop
+    assert torch_score == pytest.approx(max(curve), rel=1e-5)
 
 
 def test_rl_record_carries_pidr_and_its_ceiling(tmp_path):

@@ -19,6 +19,7 @@ loop of ``task.actor_loop`` (reverse mode, the actor's own passes batched in aut
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -62,6 +63,25 @@ def actor_objective(
         return lambda batch: loop.mean_sdf(batch, layer.weight.reshape(-1), layer.bias.reshape(()))
     actor_loop = ActorLoop(sim, feature_names, resonators)
     return lambda batch: actor_loop.mean_sdf(batch, lambda obs: deterministic_action(policy, obs))
+
+
+def curve_scorer(
+    policy: ActorCriticPolicy,
+    curve: LearningCurve,
+    sim: ReducedSpillModel,
+    feature_names: list[str],
+    resonators: feat.ResonatorBank | None,
+) -> Callable[[], float]:
+    """The actor's score on the curve spills [SDF], as ``actor_objective`` runs it: the
+    learning curve's own for the neuralized PID (its compiled linear loop), the compiled
+    actor loop's forward pass for any other actor (float64 physics, float32 features; the
+    torch loop's value to ~1e-7)."""
+    if linear_actor(policy) is not None:
+        return lambda: curve.score(policy)
+    loop = ActorLoop(sim, feature_names, resonators)
+    return lambda: float(
+        loop.sdf(curve.disturbance, lambda obs: deterministic_action(policy, obs)).mean()
+    )
 
 
 def train_bptt(
@@ -166,6 +186,7 @@ def _ascend(run: RunConfig, model: PPO, curve: LearningCurve) -> _Ascent:
     sim = ReducedSpillModel(run.sim)
     resonators = feat.resonator_bank(run.state, run.sim)
     objective = actor_objective(policy, sim, list(run.state.features), resonators)
+    curve_score = curve_scorer(policy, curve, sim, list(run.state.features), resonators)
     params = mean_parameters(policy)
     iterations, spills = run.train.bptt_steps, run.train.bptt_spills
     steps_per_iteration = spills * run.sim.n_steps
@@ -190,7 +211,7 @@ def _ascend(run: RunConfig, model: PPO, curve: LearningCurve) -> _Ascent:
             steps_done = it
             bar.update(1, sdf=f"{value:.4f}")
             if it % algo.curve_every == 0 or it == iterations:
-                score = curve.score(policy)  # the actor before this iteration's step
+                score = curve_score()  # the actor before this iteration's step
                 points.append((it * steps_per_iteration, score))
                 plateau.observe(score)
                 if score > best_curve:

@@ -224,6 +224,58 @@ def bench_ars(run: RunConfig, iterations: int = 4) -> dict[str, Any]:
     }
 
 
+def bench_mlp_gradient(run: RunConfig, repeats: int = 3) -> dict[str, Any]:
+    """One Adam step's objective and gradient of the MLP ceiling (``experiment=nn``'s actor
+    and its ``train.bptt_spills`` spills): the compiled reverse-mode loop BPTT uses
+    (``agents.bptt.actor_objective``) against autograd through the torch loop, in the same
+    run; and their relative difference (the compiled loop runs the physics in float64)."""
+    from mu2e_ablate.agents.bptt import _container, actor_objective, mean_parameters
+    from mu2e_ablate.agents.controller import deterministic_action
+    from mu2e_ablate.config.compose import compose_run
+    from mu2e_ablate.controllers.tuning import closed_loop_mean_sdf
+    from mu2e_ablate.experiment.ceilings import ceiling_config
+    from mu2e_ablate.task.features import FeatureState, feature_vector
+
+    _, nn = compose_run(["experiment=nn", f"results_dir={run.results_dir}"])
+    ceiling = ceiling_config(nn)
+    policy = _container(ceiling, None).policy
+    sim = ReducedSpillModel(ceiling.sim)
+    dist = draw_disturbance(ceiling.sim, episodes(ceiling.train.bptt_spills))
+    names = list(ceiling.state.features)
+
+    class TorchActor:  # the policy's mean action as a controller of the torch loop
+        resonators = None
+
+        def __call__(self, state: FeatureState) -> torch.Tensor:
+            obs = feature_vector(state, names).to(torch.float32)
+            return deterministic_action(policy, obs).reshape(-1).to(state.error.dtype)
+
+    params = mean_parameters(policy)
+    gradients: dict[str, torch.Tensor] = {}
+
+    def step(objective: Callable[[Any], torch.Tensor], name: str) -> Callable[[], None]:
+        def work() -> None:
+            for p in params:
+                p.grad = None
+            objective(dist).backward()
+            gradients[name] = torch.cat([p.grad.reshape(-1) for p in params if p.grad is not None])
+
+        return work
+
+    compiled = best_of(repeats, step(actor_objective(policy, sim, names, None), "compiled"))
+    autograd = best_of(repeats, step(closed_loop_mean_sdf(sim, TorchActor), "autograd"))
+    difference = (gradients["compiled"] - gradients["autograd"]).norm() / gradients[
+        "autograd"
+    ].norm()
+    return {
+        "spills": ceiling.train.bptt_spills,
+        "compiled_reverse_mode_step_s": compiled,
+        "autograd_torch_loop_step_s": autograd,
+        "speedup_compiled_vs_autograd": autograd / compiled,
+        "gradient_relative_difference": float(difference),
+    }
+
+
 def bench_tune(run: RunConfig, trials: int = 200, workers: int = 2) -> dict[str, Any]:
     """Wall time of ``trials`` Optuna PID trials shared by ``workers`` processes on one SQLite study."""
     import subprocess
@@ -344,6 +396,15 @@ def run_bench(run: RunConfig) -> dict[str, Any]:
         f"candidate on one batched env vs {ars['plain_sb3_contrib_ars_env_steps_per_s']:,.0f} for "
         f"sb3-contrib's ARS on one env: {ars['speedup_batched_ars_vs_plain']:.0f}x"
     )
+    mlp = bench_mlp_gradient(run)
+    write_bench(path, "mlp_gradient", mlp)
+    print(
+        f"BPTT of the MLP ({mlp['spills']} spills): one objective and gradient in "
+        f"{mlp['compiled_reverse_mode_step_s']:.3f} s compiled (reverse mode) vs "
+        f"{mlp['autograd_torch_loop_step_s']:.3f} s through autograd: "
+        f"{mlp['speedup_compiled_vs_autograd']:.1f}x (gradients differ by "
+        f"{mlp['gradient_relative_difference']:.1e}, relative)"
+    )
     tune = bench_tune(run)
     write_bench(path, "tune", tune)
     print(
@@ -356,4 +417,11 @@ def run_bench(run: RunConfig) -> dict[str, Any]:
         f"tracking: one spill with {tracking['particles']:,} macro-particles in {tracking['one_spill_s']:.2f} s"
     )
     print(f"wrote {path}")
-    return {**figures, "training": training, "ars": ars, "tune": tune, "tracking": tracking}
+    return {
+        **figures,
+        "training": training,
+        "ars": ars,
+        "mlp_gradient": mlp,
+        "tune": tune,
+        "tracking": tracking,
+    }

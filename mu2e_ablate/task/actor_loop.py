@@ -107,6 +107,19 @@ class ActorLoop:
         surrogate = (command.double() * weights).sum()
         return surrogate - surrogate.detach() + float(sdf.mean())
 
+    def sdf(self, disturbance: Disturbance, actor: Actor) -> np.ndarray:
+        """SDF of each spill of the batch under ``actor`` (B,): the forward pass alone, no
+        gradient (a learning curve's score)."""
+        with torch.no_grad():
+            _, (_, _, _, delivered, _) = self._forward(
+                SpillInputs.of(self.model, disturbance), actor
+            )
+        live = delivered[:, self.constants.fill_bins :]
+        sdf = live.mean(axis=1) ** 2 / (live * live).mean(axis=1)
+        if not np.isfinite(sdf).all():
+            raise FloatingPointError("non-finite SDF of the compiled actor loop")
+        return sdf
+
     def _forward(
         self, inputs: SpillInputs, actor: Actor
     ) -> tuple[np.ndarray, tuple[np.ndarray, ...]]:
