@@ -40,10 +40,11 @@ def _sweep(results: Path, *extra: str) -> subprocess.CompletedProcess:
 
 
 @pytest.mark.slow
-def test_ray_launcher_gives_the_joblib_launchers_results(trained_rows, tmp_path):
+def test_ray_launcher_gives_the_joblib_launchers_results(request, tmp_path):
     """The same sweep as ``trained_rows`` (joblib's launcher, its jobs in one process), on Ray."""
     if importlib.util.find_spec("hydra_plugins.hydra_ray_launcher") is None:
         _missing("hydra-ray-launcher (the [ray] extra)")
+    trained_rows = request.getfixturevalue("trained_rows")  # trained only when Ray is here
     # A local Ray cluster of 2 CPUs, started by the launcher itself (no dashboard: faster).
     ray = _sweep(
         tmp_path / "ray",

@@ -309,16 +309,24 @@ def test_the_paper_tables_shared_ceilings_are_one_launch_and_its_rows_train_thei
         ["nn", "no_act", "cd_over1"] * 2
     )
     assert all(run_id(ceiling_config(plan.runs[i])) == c for c, i in own.items())
-    launched = plan_sweep(launch).runs
-    assert {run_id(r) for r in launched} | set(own) == {
-        run_id(r) for r in plan.runs if r.algo.name == "bptt"
-    } | ceiling_ids  # each ceiling once, by a launch or by its one run
-    assert all(r.algo.name == "bptt" for r in launched)
+    launched = [run_id(r) for r in plan_sweep(launch).runs]
+    # each ceiling once: by the launch or by its one run, never both, never twice
+    assert len(set(launched)) == len(launched) and not set(launched) & set(own)
+    assert (
+        set(launched) | set(own)
+        == {run_id(r) for r in plan.runs if r.algo.name == "bptt"} | ceiling_ids
+    )
+    assert all(r.algo.name == "bptt" for r in plan_sweep(launch).runs)
     # the rows' launch: the same runs, those three rows first (the MLP's, minutes long, at once)
     rows = own_ceilings_first(plan, args)
     swept = next(a for a in rows if a.startswith("experiment="))
     assert swept.split("=")[1].split(",")[:3] == ["nn", "no_act", "cd_over1"]
     assert sorted(run_id(r) for r in plan_sweep(rows).runs) == sorted(runs)
+    # a sweep that is no plain comma list keeps Hydra's order
+    chosen = [
+        f"experiment=choice({','.join(spec['experiments'])})" if a == swept else a for a in rows
+    ]
+    assert own_ceilings_first(plan, chosen) == chosen
     # once those ceilings are done, the launch is the sweep's own
     for i in own.values():
         ceiling = ceiling_config(plan.runs[i])

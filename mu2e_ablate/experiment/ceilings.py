@@ -21,6 +21,9 @@ from collections.abc import Sequence
 from dataclasses import replace
 from typing import Any
 
+from hydra.core.override_parser.overrides_parser import OverridesParser
+from hydra.core.override_parser.types import ValueType
+
 from mu2e_ablate.config.compose import compose_run
 from mu2e_ablate.config.presets import load_option
 from mu2e_ablate.config.schema import BpttConfig, ConfigError, PidPolicy, RunConfig
@@ -109,12 +112,24 @@ def own_ceilings_first(plan: SweepPlan, args: Sequence[str]) -> list[str]:
         for o in plan.overrides[i]
         if o.startswith("experiment=")
     }
-    swept = [a for a in args if a.startswith("experiment=") and "," in a]
-    if not first or len(swept) != 1:
+    if not first:
         return list(args)
-    names = swept[0].removeprefix("experiment=").split(",")
+    # Only a plain comma list (experiment=a,b,c) is reordered: choice(...), a range or a
+    # glob keep Hydra's own order. Its values as the plan read them (quotes kept).
+    parsed = OverridesParser.create().parse_overrides(
+        [a for a in args if not a.startswith("hydra")]
+    )
+    swept = [
+        o
+        for o in parsed
+        if o.key_or_group == "experiment" and o.value_type == ValueType.SIMPLE_CHOICE_SWEEP
+    ]
+    if len(swept) != 1 or swept[0].input_line not in args:
+        return list(args)
+    names = [str(v) for v in swept[0].sweep_string_iterator()]
     ordered = [n for n in names if n in first] + [n for n in names if n not in first]
-    return [f"experiment={','.join(ordered)}" if a == swept[0] else a for a in args]
+    line = swept[0].input_line
+    return [f"experiment={','.join(ordered)}" if a == line else a for a in args]
 
 
 def merge_experiments(launches: list[list[str]]) -> list[list[str]]:

@@ -228,13 +228,15 @@ def bench_mlp_gradient(run: RunConfig, repeats: int = 3) -> dict[str, Any]:
     """One Adam step's objective and gradient of the MLP ceiling (``experiment=nn``'s actor
     and its ``train.bptt_spills`` spills): the compiled reverse-mode loop BPTT uses
     (``agents.bptt.actor_objective``) against autograd through the torch loop, in the same
-    run; and their relative difference (the compiled loop runs the physics in float64)."""
+    run; and their gradients' relative difference, which is the gap between the compiled
+    loop's float64 physics and the torch loop's ``sim.dtype`` (float32 by default), not an
+    error of either (``tests/test_gradient.py`` holds the two to 1e-7 in float64)."""
     from mu2e_ablate.agents.bptt import _container, actor_objective, mean_parameters
     from mu2e_ablate.agents.controller import deterministic_action
     from mu2e_ablate.config.compose import compose_run
     from mu2e_ablate.controllers.tuning import closed_loop_mean_sdf
     from mu2e_ablate.experiment.ceilings import ceiling_config
-    from mu2e_ablate.task.features import FeatureState, feature_vector
+    from mu2e_ablate.task.features import FeatureState, feature_vector, resonator_bank
 
     _, nn = compose_run(["experiment=nn", f"results_dir={run.results_dir}"])
     ceiling = ceiling_config(nn)
@@ -242,9 +244,10 @@ def bench_mlp_gradient(run: RunConfig, repeats: int = 3) -> dict[str, Any]:
     sim = ReducedSpillModel(ceiling.sim)
     dist = draw_disturbance(ceiling.sim, episodes(ceiling.train.bptt_spills))
     names = list(ceiling.state.features)
+    bank = resonator_bank(ceiling.state, ceiling.sim)
 
     class TorchActor:  # the policy's mean action as a controller of the torch loop
-        resonators = None
+        resonators = bank
 
         def __call__(self, state: FeatureState) -> torch.Tensor:
             obs = feature_vector(state, names).to(torch.float32)
@@ -262,7 +265,7 @@ def bench_mlp_gradient(run: RunConfig, repeats: int = 3) -> dict[str, Any]:
 
         return work
 
-    compiled = best_of(repeats, step(actor_objective(policy, sim, names, None), "compiled"))
+    compiled = best_of(repeats, step(actor_objective(policy, sim, names, bank), "compiled"))
     autograd = best_of(repeats, step(closed_loop_mean_sdf(sim, TorchActor), "autograd"))
     difference = (gradients["compiled"] - gradients["autograd"]).norm() / gradients[
         "autograd"
@@ -402,8 +405,8 @@ def run_bench(run: RunConfig) -> dict[str, Any]:
         f"BPTT of the MLP ({mlp['spills']} spills): one objective and gradient in "
         f"{mlp['compiled_reverse_mode_step_s']:.3f} s compiled (reverse mode) vs "
         f"{mlp['autograd_torch_loop_step_s']:.3f} s through autograd: "
-        f"{mlp['speedup_compiled_vs_autograd']:.1f}x (gradients differ by "
-        f"{mlp['gradient_relative_difference']:.1e}, relative)"
+        f"{mlp['speedup_compiled_vs_autograd']:.1f}x (gradients {mlp['gradient_relative_difference']:.1e} "
+        "apart, relative: float64 physics against the torch loop's sim.dtype)"
     )
     tune = bench_tune(run)
     write_bench(path, "tune", tune)
