@@ -41,6 +41,7 @@ from mu2e_ablate.task.kernels import (
     closed_loop_adjoint,
     fill_observation,
 )
+from mu2e_ablate.task.metrics import sdf_numpy
 
 Actor = Callable[[torch.Tensor], torch.Tensor]
 """Commands before the clip, shape (N,) or (N, 1), of scaled features (N, n_columns) in
@@ -114,8 +115,7 @@ class ActorLoop:
             _, (_, _, _, delivered, _) = self._forward(
                 SpillInputs.of(self.model, disturbance), actor
             )
-        live = delivered[:, self.constants.fill_bins :]
-        sdf = live.mean(axis=1) ** 2 / (live * live).mean(axis=1)
+        sdf = sdf_numpy(delivered, self.constants.fill_bins)
         if not np.isfinite(sdf).all():
             raise FloatingPointError("non-finite SDF of the compiled actor loop")
         return sdf
