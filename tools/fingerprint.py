@@ -2,7 +2,7 @@
 
 Prints one SHA-256 prefix per item: a PID closed loop and its gradient, the tuned PID and
 PID+R (tiny budgets), tiny PPO / MLP / SAC / resonator runs (curve, weights, a held-out
-trace), tiny BPTT runs and the env's observations and rewards. Run it before and after a
+trace), tiny BPTT runs (the neuralized PID's, the MLP's) and the env's observations and rewards. Run it before and after a
 change and diff the two outputs (``make fingerprint > before.txt``); a speed-up that keeps
 every hash keeps every table number. Deterministic on a given machine; about a minute.
 """
@@ -27,6 +27,7 @@ from mu2e_ablate.config.compose import compose_run  # noqa: E402
 from mu2e_ablate.controllers.gains import tuned_gains, tuned_pidr  # noqa: E402
 from mu2e_ablate.controllers.pid import PidController  # noqa: E402
 from mu2e_ablate.envs import Mu2eSpillVecEnv  # noqa: E402
+from mu2e_ablate.experiment.ceilings import ceiling_config  # noqa: E402
 from mu2e_ablate.sim import Episode, ReducedSpillModel, draw_disturbance  # noqa: E402
 from mu2e_ablate.sim.seeding import Purpose  # noqa: E402
 from mu2e_ablate.task.closed_loop import run_closed_loop  # noqa: E402
@@ -84,6 +85,11 @@ def main() -> None:
         result = train_bptt(cfg, gains)
         curve = [v for point in result.curve for v in point]
         out[name] = digest(curve, *result.model.policy.parameters())
+    # The MLP's ceiling: BPTT through the compiled actor loop (reverse mode)
+    _, cfg = compose_run(["experiment=nn", *seed, *TINY, "train.bptt_steps=3"])
+    result = train_bptt(ceiling_config(cfg), gains)
+    curve = [v for point in result.curve for v in point]
+    out["bptt_nn"] = digest(curve, *result.model.policy.parameters())
     _, cfg = compose_run(["experiment=resonator", *seed, *TINY_PPO])
     env = Mu2eSpillVecEnv(cfg.sim, cfg.state, cfg.reward, 3, 4)
     rng = np.random.default_rng(0)

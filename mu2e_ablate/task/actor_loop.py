@@ -7,7 +7,7 @@ spills of 430 steps), not arithmetic. The linear loop's forward mode (``task.lin
 carries one tangent per parameter, which an MLP's thousands of weights make dearer still.
 Reverse mode needs one pass each way, whatever the number of parameters:
 
-1. forward: the env's compiled step (``kernels.advance_spills``) with the actor in between,
+1. forward: the env's compiled step (``CompiledSpills``) with the actor in between,
    recording what the backward pass needs (per spill and step: the applied command, the
    screened command and extracted fraction at the step's start, the delivered rate,
    whether the actor's command lay in [-1, 1], its input features);
@@ -33,14 +33,9 @@ import torch
 
 from mu2e_ablate.sim import Disturbance, ReducedSpillModel
 from mu2e_ablate.task import features as feat
-from mu2e_ablate.task.kernel_inputs import FeatureColumns, ModelConstants, SpillInputs
-from mu2e_ablate.task.kernels import (
-    MEMORY_COLUMNS,
-    REWARD_SUM,
-    advance_spills,
-    closed_loop_adjoint,
-    fill_observation,
-)
+from mu2e_ablate.task.compiled_spills import CompiledSpills
+from mu2e_ablate.task.kernel_inputs import loop_arguments
+from mu2e_ablate.task.kernels import closed_loop_adjoint
 from mu2e_ablate.task.metrics import sdf_numpy
 
 Actor = Callable[[torch.Tensor], torch.Tensor]
@@ -60,39 +55,25 @@ class ActorLoop:
         resonators: feat.ResonatorBank | None = None,
         input_dtype: torch.dtype = torch.float32,
     ) -> None:
-        self.model = model
-        self.constants = ModelConstants.of(model)
-        self.columns = FeatureColumns.of(feature_names, resonators)
+        self.spills = CompiledSpills(model, feature_names, resonators, reward=None)
+        """The env's compiled step, which the forward pass drives (its reward unread)."""
         self.input_dtype = input_dtype
         """The dtype the actor reads its features in: float32 for an SB3 policy."""
 
     def mean_sdf(self, disturbance: Disturbance, actor: Actor) -> torch.Tensor:
         """Mean SDF of the batch as a float64 scalar whose gradient with respect to the
         actor's parameters is the exact one (``.backward()`` puts it in their ``.grad``)."""
-        inputs = SpillInputs.of(self.model, disturbance)
         features, (applied, screened_start, extracted_start, delivered, inside) = self._forward(
-            inputs, actor
+            disturbance, actor
         )
         n_steps, n_spills, n_cols = features.shape
         x = torch.from_numpy(features.reshape(-1, n_cols)).requires_grad_(True)
         command = actor(x).reshape(-1)  # rows step-major: (t, b)
         (jacobian,) = torch.autograd.grad(command.sum(), x, retain_graph=True)
         by_spill = jacobian.double().numpy().reshape(n_steps, n_spills, n_cols).transpose(1, 0, 2)
-        c, columns = self.constants, self.columns
         sdf, command_adjoint = closed_loop_adjoint(
-            inputs.uncontrolled,
-            c.screen_decay,
-            c.transit,
-            c.nominal_bin,
-            c.half_c2,
-            c.actuator_gain,
-            c.latency,
-            c.fill_bins,
-            columns.codes,
-            columns.index,
-            columns.divisor,
-            columns.feedback,
-            columns.pole_squared,
+            self.spills.inputs.uncontrolled,
+            *loop_arguments(self.spills.constants, self.spills.columns),
             applied,
             screened_start,
             extracted_start,
@@ -112,34 +93,23 @@ class ActorLoop:
         """SDF of each spill of the batch under ``actor`` (B,): the forward pass alone, no
         gradient (a learning curve's score)."""
         with torch.no_grad():
-            _, (_, _, _, delivered, _) = self._forward(
-                SpillInputs.of(self.model, disturbance), actor
-            )
-        sdf = sdf_numpy(delivered, self.constants.fill_bins)
+            _, (_, _, _, delivered, _) = self._forward(disturbance, actor)
+        sdf = sdf_numpy(delivered, self.spills.constants.fill_bins)
         if not np.isfinite(sdf).all():
             raise FloatingPointError("non-finite SDF of the compiled actor loop")
         return sdf
 
     def _forward(
-        self, inputs: SpillInputs, actor: Actor
+        self, disturbance: Disturbance, actor: Actor
     ) -> tuple[np.ndarray, tuple[np.ndarray, ...]]:
         """Step the batch under ``actor``; returns its input features (n_steps, B, n_columns,
         in ``input_dtype``) and the record ``closed_loop_adjoint`` reads (each (B, n_steps))."""
-        c, columns = self.constants, self.columns
-        n_spills, n_steps = inputs.monitor_noise.shape
-        u0 = inputs.uncontrolled[:, 0]
-        extracted = np.exp(-c.half_c2 * u0 * u0)  # the triangle at t = 0, nothing in transit
-        screened = np.zeros(n_spills)
-        pending = np.zeros((n_spills, c.latency))
-        arrivals = np.zeros((n_spills, c.transit.shape[1]))
-        memory = np.zeros((n_spills, MEMORY_COLUMNS))
-        res = np.zeros((n_spills, columns.feedback.shape[0]))
-        prev_res = np.zeros_like(res)
-        accumulator, reward = np.zeros(n_spills), np.empty(n_spills)  # a reward nobody reads
-        rate, seen = np.empty(n_spills), np.empty(n_spills)
-        observation = np.empty((n_spills, columns.n_columns))
+        spills = self.spills
+        observation = spills.reset(disturbance)
+        n_spills, n_steps = spills.inputs.monitor_noise.shape
+        latency = spills.constants.latency
         features = np.empty(
-            (n_steps, n_spills, columns.n_columns),
+            (n_steps, n_spills, spills.columns.n_columns),
             torch.empty(0, dtype=self.input_dtype).numpy().dtype,
         )
         applied, screened_start, extracted_start, delivered = (
@@ -147,16 +117,6 @@ class ActorLoop:
         )
         inside = np.empty((n_spills, n_steps), np.bool_)
         for t in range(n_steps):
-            fill_observation(
-                memory,
-                res,
-                prev_res,
-                max(t - c.fill_bins, 0),
-                columns.codes,
-                columns.index,
-                columns.divisor,
-                observation,
-            )
             features[t] = observation  # in the actor's dtype, as a policy sees them
             with torch.no_grad():
                 wanted = actor(torch.from_numpy(features[t])).reshape(-1).double().numpy()
@@ -164,35 +124,11 @@ class ActorLoop:
                 raise FloatingPointError(f"non-finite command at step {t} of the actor loop")
             inside[:, t] = (wanted >= -1.0) & (wanted <= 1.0)
             command = np.clip(wanted, -1.0, 1.0)
-            applied[:, t] = pending[:, 0] if c.latency else command
-            screened_start[:, t] = screened
-            extracted_start[:, t] = extracted
-            advance_spills(
-                t,
-                command,
-                inputs.uncontrolled,
-                inputs.monitor_noise,
-                c.screen_decay,
-                c.transit,
-                c.nominal_bin,
-                c.half_c2,
-                c.actuator_gain,
-                c.fill_bins,
-                extracted,
-                screened,
-                pending,
-                arrivals,
-                memory,
-                res,
-                prev_res,
-                columns.feedback,
-                columns.pole_squared,
-                accumulator,
-                REWARD_SUM,
-                0.0,
-                rate,
-                seen,
-                reward,
-            )
-            delivered[:, t] = rate
+            # the state at the step's start, which the adjoint recomputes the step from
+            applied[:, t] = spills.pending[:, 0] if latency else command
+            screened_start[:, t] = spills.screened
+            extracted_start[:, t] = spills.extracted
+            step = spills.step(command)
+            delivered[:, t] = step.delivered
+            observation = step.observation
         return features, (applied, screened_start, extracted_start, delivered, inside)

@@ -11,7 +11,9 @@ test suite checks observations, rewards and rates against the torch task in floa
 differ in the 6th-7th digit, the torch side's rounding (as for ``task.linear_loop``).
 
 The kernel's inputs (the model's constants, the feature layout, the disturbance, the reward)
-are built by ``task.kernel_inputs``, as for the compiled linear loop.
+are built by ``task.kernel_inputs``, as for the compiled linear loop. The actor loop
+(``task.actor_loop``) steps its spills through this class too, reading the state between
+steps for its adjoint.
 """
 
 from __future__ import annotations
@@ -21,7 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from mu2e_ablate.config.schema import RewardConfig
+from mu2e_ablate.config.schema import RewardConfig, SumReward
 from mu2e_ablate.sim import Disturbance, ReducedSpillModel
 from mu2e_ablate.task import features as feat
 from mu2e_ablate.task.kernel_inputs import FeatureColumns, ModelConstants, SpillInputs, StepReward
@@ -41,19 +43,24 @@ class CompiledStep:
 
 class CompiledSpills:
     """B synchronised spills of ``model`` with the features ``feature_names`` and the
-    reward ``reward``, stepped in compiled float64 code (see module docstring)."""
+    reward ``reward``, stepped in compiled float64 code (see module docstring).
+
+    Between steps, ``extracted`` (B,), ``screened`` (B,) and ``pending`` (B, latency) are the
+    spills' extracted fraction, screened command and queue of commands not yet applied
+    (oldest first); a driver may read them, never write them."""
 
     def __init__(
         self,
         model: ReducedSpillModel,
         feature_names: Sequence[str],
         resonators: feat.ResonatorBank | None,
-        reward: RewardConfig,
+        reward: RewardConfig | None,
     ) -> None:
+        """``reward=None``: the driver reads no reward (the kernel computes the sum's, cheap)."""
         self.model = model
         self.constants = ModelConstants.of(model)
         self.columns = FeatureColumns.of(feature_names, resonators)
-        self.step_reward = StepReward.of(reward)
+        self.step_reward = StepReward.of(reward if reward is not None else SumReward())
         self.step_index = 0
         self._inputs: SpillInputs | None = None
 
@@ -74,6 +81,13 @@ class CompiledSpills:
         self.accumulator = np.zeros(batch)
         self.step_index = 0
         return self._observation()
+
+    @property
+    def inputs(self) -> SpillInputs:
+        """The batch's disturbance as the kernels read it (since the last ``reset``)."""
+        if self._inputs is None:
+            raise RuntimeError("call reset() before reading the inputs")
+        return self._inputs
 
     def _observation(self) -> np.ndarray:
         batch = self.memory.shape[0]

@@ -3,15 +3,17 @@ feature layout (``FeatureColumns``), the reduced model's constants (``ModelConst
 batch's disturbance (``SpillInputs``) and the per-step reward (``StepReward``), as float64
 numpy arrays, floats and the kernels' integer codes.
 
-Both compiled drivers build their kernel arguments here, the env's step
-(``task.compiled_spills``) and the linear loop (``task.linear_loop``), so the two read one
-model, one feature layout and one disturbance the same way.
+Every compiled driver builds its kernel arguments here, the env's step
+(``task.compiled_spills``), the linear loop (``task.linear_loop``) and the actor loop
+(``task.actor_loop``), so all read one model, one feature layout and one disturbance the
+same way.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import TypeAlias
 
 import numpy as np
 
@@ -110,6 +112,33 @@ class ModelConstants:
             int(cfg.latency_steps),
             int(cfg.fill_bins),
         )
+
+
+LoopArguments: TypeAlias = tuple[
+    np.ndarray, np.ndarray, float, float, float, int, int,
+    np.ndarray, np.ndarray, np.ndarray, np.ndarray, float,
+]  # fmt: skip
+
+
+def loop_arguments(constants: ModelConstants, columns: FeatureColumns) -> LoopArguments:
+    """The model's and the feature layout's arguments of the whole-loop kernels
+    (``linear_closed_loop``, ``closed_loop_adjoint``), in their order: numba takes flat
+    arguments, and this is the one place that lists them."""
+    c = constants
+    return (
+        c.screen_decay,
+        c.transit,
+        c.nominal_bin,
+        c.half_c2,
+        c.actuator_gain,
+        c.latency,
+        c.fill_bins,
+        columns.codes,
+        columns.index,
+        columns.divisor,
+        columns.feedback,
+        columns.pole_squared,
+    )
 
 
 @dataclass(frozen=True)

@@ -35,7 +35,12 @@ import torch
 
 from mu2e_ablate.sim import Disturbance, ReducedSpillModel
 from mu2e_ablate.task import features as feat
-from mu2e_ablate.task.kernel_inputs import FeatureColumns, ModelConstants, SpillInputs
+from mu2e_ablate.task.kernel_inputs import (
+    FeatureColumns,
+    ModelConstants,
+    SpillInputs,
+    loop_arguments,
+)
 from mu2e_ablate.task.kernels import linear_closed_loop
 
 
@@ -67,22 +72,11 @@ class LinearLoop:
             raise FloatingPointError(
                 f"non-finite linear actor: weights {weights.tolist()}, bias {bias}"
             )
-        inputs, c = SpillInputs.of(self.model, disturbance), self.constants
+        inputs = SpillInputs.of(self.model, disturbance)
         sdf, gradient = linear_closed_loop(
             inputs.uncontrolled,
             inputs.monitor_noise,
-            c.screen_decay,
-            c.transit,
-            c.nominal_bin,
-            c.half_c2,
-            c.actuator_gain,
-            c.latency,
-            c.fill_bins,
-            self.columns.codes,
-            self.columns.index,
-            self.columns.divisor,
-            self.columns.feedback,
-            self.columns.pole_squared,
+            *loop_arguments(self.constants, self.columns),
             np.ascontiguousarray(weights, dtype=np.float64),
             float(bias),
             with_gradient,
