@@ -137,9 +137,12 @@ def _optuna(args: list[str]) -> int:
 
 
 def _validate(args: list[str]) -> int:
-    from mu2e_ablate.report.validation import validate_command
+    from mu2e_ablate.report.validation import report_validation
+    from mu2e_ablate.studies.validate import validate
 
-    return validate_command(_compose(args))
+    run = _compose(args)
+    report_validation(run, *validate(run))
+    return EXIT_OK
 
 
 def _robustness(args: list[str]) -> int:

@@ -29,8 +29,7 @@ from hydra.core.config_search_path import ConfigSearchPath
 from hydra.plugins.search_path_plugin import SearchPathPlugin
 
 from mu2e_ablate.config.schema import ConfigError, shown
-
-PACKAGE_DIR = Path(__file__).resolve().parent.parent
+from mu2e_ablate.util.provenance import PACKAGE_DIR
 CONF_DIR = PACKAGE_DIR / "conf"
 """Hydra config tree (``conf/config.yaml`` and its groups)."""
 SWEEPS_DIR = PACKAGE_DIR / "sweeps"

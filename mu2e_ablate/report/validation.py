@@ -1,19 +1,20 @@
-"""``mu2e-ablate validate``: the tracking comparison of ``studies.validate``, its figure
-(``<results_dir>/validation/tracking.png``/``.pdf``, the first episode's unregulated spill,
-reduced against tracked) and its one-line summary."""
+"""The report of ``mu2e-ablate validate``: the figure of the tracking comparison that
+``studies.validate`` made (``<results_dir>/validation/tracking.png``/``.pdf``, the first
+episode's unregulated spill, reduced against tracked) and its one-line summary."""
 
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 from mu2e_ablate.config.schema import RunConfig
 from mu2e_ablate.report.spills import plot_spills
-from mu2e_ablate.studies.validate import validate
+from mu2e_ablate.task.closed_loop import SpillTrace
 
 
-def validate_command(run: RunConfig) -> int:
-    """Run the validation, draw its figure and print its figures; exit code."""
-    r, spills = validate(run)
+def report_validation(run: RunConfig, r: dict[str, Any], spills: dict[str, SpillTrace]) -> None:
+    """Draw the comparison's figure and print its summary line (``r`` and ``spills``: what
+    ``studies.validate.validate`` returned)."""
     out = Path(run.results_dir) / "validation"
     plot_spills(
         spills,
@@ -32,4 +33,3 @@ def validate_command(run: RunConfig) -> int:
         f"{r['correlation_fitted']:.3f}; tracked PID {cl['sdf_tracking_pid']:.3f} vs noise {cl['sdf_tracking_noise']:.3f}; "
         f"wrote {out}"
     )
-    return 0

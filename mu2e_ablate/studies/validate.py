@@ -1,5 +1,5 @@
 """Validate the reduced model against macro-particle tracking (``mu2e-ablate validate``;
-its figure and summary line are ``report.validation``).
+its figure and summary line are ``report.validation``'s, composed by the command line).
 
 For ``validate.episodes`` spills of setting ``validate.setting_seed`` at the default
 ripple, both backends get the same disturbance. Written to

@@ -13,7 +13,8 @@ from functools import lru_cache
 from pathlib import Path
 from typing import Any
 
-from mu2e_ablate.config.paths import PACKAGE_DIR
+PACKAGE_DIR = Path(__file__).resolve().parent.parent
+"""The package's directory: the sources the code fingerprint reads, the checkout git asks."""
 
 
 @lru_cache(maxsize=1)
