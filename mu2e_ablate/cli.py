@@ -156,6 +156,30 @@ def _robustness(args: list[str]) -> int:
     return EXIT_OK
 
 
+def _reference(args: list[str]) -> int:
+    """``reference [PATH]``: the configuration reference with the user's options beside the
+    package's, to PATH (a Markdown file) or to standard output."""
+    from mu2e_ablate.config.reference import Tree, render
+
+    if len(args) > 1 or (args and "=" in args[0]):
+        raise UsageError(
+            f"reference takes at most one argument, a path to write: accepted e.g. "
+            f"'reference my_config.md', not {' '.join(args)!r}"
+        )
+    page = render(Tree(user=True))
+    if not args:
+        sys.stdout.write(page)
+        return EXIT_OK
+    from mu2e_ablate.util.atomic import write_text_atomic
+
+    path = Path(args[0])
+    if not path.parent.is_dir():
+        raise UsageError(f"reference: no directory {path.parent} to write {path.name} into")
+    write_text_atomic(path, page)
+    print(f"wrote {path}")
+    return EXIT_OK
+
+
 def _bench(args: list[str]) -> int:
     from mu2e_ablate.studies.bench import run_bench
 
@@ -202,6 +226,12 @@ COMMANDS: dict[str, Command] = {
         ),
         Command("validate", "reduced model vs macro-particle tracking -> validation/", _validate),
         Command("bench", "performance benchmark -> bench/bench.json", _bench),
+        Command(
+            "reference",
+            "reference [PATH]: every config key (type, default, accepted values, meaning), "
+            "your options beside the package's -> PATH or standard output",
+            _reference,
+        ),
     )
 }
 
@@ -257,7 +287,8 @@ def help_text() -> str:
         "",
         "your own options and sweeps are searched first (a file named as a package option shadows it):",
         "  ./conf/<group>/NAME.yaml and ./sweeps/NAME.yaml, or the dirs $MU2E_CONF_DIR, $MU2E_SWEEPS_DIR name",
-        "every key with its type, default, accepted values and meaning: docs/configuration.md (make docs)",
+        "every key with its type, default, accepted values and meaning: mu2e-ablate reference",
+        "  (yours listed too; the package's alone: docs/configuration.md in the repository)",
         "",
         "examples:",
         *(f"  mu2e-ablate {example:<40} # {what}" for example, what in HELP_EXAMPLES),
@@ -276,6 +307,7 @@ HELP_EXAMPLES = (
     ("sweep alpha", "the named sweep sweeps/alpha.yaml, then its table and figures"),
     ("table", "the paper's table from the records (tables/ablation.*)"),
     ("tune-pid", "the tuned PID gains alone (results/pid/)"),
+    ("reference config.md", "every config key, your own options beside the package's"),
 )
 """``--help``'s examples, each a whole command line (tests/test_examples.py runs them)."""
 

@@ -125,6 +125,33 @@ def test_the_page_ignores_a_users_conf_dir(tmp_path, monkeypatch):
     assert render() == before and "`mine`" not in before
 
 
+def test_the_reference_command_lists_a_users_options_beside_the_packages(
+    tmp_path, monkeypatch, capsys
+):
+    from mu2e_ablate.cli import main
+
+    package_page = render()
+    (tmp_path / "conf" / "experiment").mkdir(parents=True)
+    (tmp_path / "conf" / "sim").mkdir()
+    mine = tmp_path / "conf" / "experiment" / "mine.yaml"
+    mine.write_text("# My row.\n# @package _global_\nrow: mine\n")
+    shadow = tmp_path / "conf" / "sim" / "mu2e.yaml"
+    shadow.write_text("# My machine.\nrevolution_us: 1.7\n")
+    monkeypatch.chdir(tmp_path)
+    assert main(["reference", "page.md"]) == 0
+    page = (tmp_path / "page.md").read_text()
+    assert f"| `mine` (yours: `{mine}`) | — | row=mine | My row. |" in page
+    assert f"- `mu2e` (default) (yours, shadows the package's: `{shadow}`): My machine." in page
+    assert "| `headline` |" in page  # the package's options stay
+    assert render() == package_page  # the committed page is still the package's alone
+    capsys.readouterr()
+    assert main(["reference"]) == 0
+    assert capsys.readouterr().out == page
+    assert main(["reference", "a.md", "b.md"]) == 2
+    assert "reference takes at most one argument" in capsys.readouterr().err
+    assert not (tmp_path / "a.md").exists()
+
+
 SYNTHETIC = '''
 from dataclasses import dataclass
 

@@ -54,6 +54,8 @@ SKIPPED = {
 table`` and the SLURM and Ray launchers are documented outside code blocks or as make
 targets, and are not extracted; tests/test_engines.py runs the launchers.)"""
 
+WITHOUT_OVERRIDES = ("--help", "-h", "help", "reference")
+"""Commands that take no ``key=value`` (the budget is not appended)."""
 FAN_OUT = ("-m", "--multirun", "sweep", "table", "figures", "robustness")
 LAUNCHES = ("-m", "--multirun", "sweep")
 """The fan-outs that launch jobs: in this process, one after the other (``budgets.SERIAL``)."""
@@ -142,18 +144,18 @@ def shared_results(tmp_path_factory) -> Path:
     return tmp_path_factory.mktemp("examples") / "results"
 
 
-@pytest.mark.slow
 def _run_here(line: str) -> bool:
     """Every example but the allow-listed long jobs (left out, not skipped: in CI a skip fails)."""
     args = shlex.split(line)[1:]
     return not (args and args[0] in SKIPPED)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("line", [line for line in examples() if _run_here(line)])
 def test_documented_example_exits_0(line, shared_results, tmp_path, monkeypatch, capfd):
     args = shlex.split(line)[1:]
     monkeypatch.chdir(tmp_path)  # anything written beside results_dir lands in a temp dir
-    if args and args[0] in ("--help", "-h", "help"):
+    if args and args[0] in WITHOUT_OVERRIDES:
         full = args
     else:
         full = with_budget(args, shared_results)

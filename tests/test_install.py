@@ -71,6 +71,11 @@ def test_the_installed_wheel_runs_a_users_row_and_finds_their_sweep(tmp_path):
     assert shown.returncode == 0, shown.stderr[-2000:]
     assert f"+ {project}/conf/experiment: my_row" in shown.stdout
     assert f"+ {project}/sweeps: my_study" in shown.stdout
+    # the reference, read from the wheel's sources, lists the user's row beside the package's
+    reference = _run(["-m", "mu2e_ablate", "reference"], project, site)
+    assert reference.returncode == 0, reference.stderr[-2000:]
+    assert f"| `my_row` (yours: `{project}/conf/experiment/my_row.yaml`) |" in reference.stdout
+    assert "| `headline` |" in reference.stdout
 
     results = tmp_path / "results"
     # the user's row, on BPTT (the package's conf/algo/bptt.yaml, read from the wheel)

@@ -30,6 +30,7 @@ from hydra.plugins.search_path_plugin import SearchPathPlugin
 
 from mu2e_ablate.config.schema import ConfigError, shown
 from mu2e_ablate.util.provenance import PACKAGE_DIR
+
 CONF_DIR = PACKAGE_DIR / "conf"
 """Hydra config tree (``conf/config.yaml`` and its groups)."""
 SWEEPS_DIR = PACKAGE_DIR / "sweeps"

@@ -19,8 +19,10 @@ docstrings and those calls exist only in the source, so they are read from it wi
 ``ast``; a call's ``key`` must be a string literal, and the page ends with the checks whose
 key could not be read.
 
-The page describes the package alone: a user's conf dir (``./conf``, ``$MU2E_CONF_DIR``)
-never enters it, so it is the same on every machine.
+The committed page describes the package alone, so it is the same on every machine.
+``mu2e-ablate reference`` renders it with a user's conf dir (``./conf``,
+``$MU2E_CONF_DIR``) searched first, as Hydra searches it: their options listed beside the
+package's, each marked with the file it comes from.
 """
 
 from __future__ import annotations
@@ -39,7 +41,16 @@ from typing import Any
 
 import yaml
 
-from mu2e_ablate.config.paths import CONF_DIR, CONF_ENV, PRIMARY_CONFIG, SWEEPS_ENV, config_groups
+from mu2e_ablate.config.paths import (
+    CONF_DIR,
+    CONF_ENV,
+    PRIMARY_CONFIG,
+    SWEEPS_ENV,
+    conf_dirs,
+    config_groups,
+    option_file,
+    option_files,
+)
 from mu2e_ablate.config.schema import GROUP_OPTIONS, RunConfig, field_bounds
 
 DOC_PATH = Path("docs/configuration.md")
@@ -270,24 +281,60 @@ def _code(value: Any) -> str:
 # ------------------------------------------------------------------ the YAML files
 
 
+@dataclass(frozen=True)
+class Tree:
+    """Where the page reads the YAML files: the package's ``conf/`` alone (the committed
+    page), or with ``user`` the user's conf dir first, as Hydra searches it."""
+
+    user: bool = False
+
+    def options(self, directory: str) -> list[str]:
+        """The options of ``conf/<directory>/``."""
+        if self.user:
+            return sorted(option_files(directory))
+        return sorted(p.stem for p in (CONF_DIR / directory).glob("*.yaml"))
+
+    def path(self, directory: str, option: str) -> Path:
+        """The file of ``directory/option`` that a run reads."""
+        found = option_file(directory, option) if self.user else None
+        return found if found is not None else CONF_DIR / directory / f"{option}.yaml"
+
+    def mark(self, directory: str, option: str) -> str:
+        """`` (yours: PATH)`` for a user's file (``, shadows the package's`` when the package
+        has one of that name); empty for the package's."""
+        path = self.path(directory, option)
+        if path.parent == CONF_DIR / directory:
+            return ""
+        shadows = ", shadows the package's" if (CONF_DIR / directory / path.name).is_file() else ""
+        return f" (yours{shadows}: `{path}`)"
+
+    def directories(self) -> list[str]:
+        """The directories of ``conf/`` (the user's too, with ``user``)."""
+        roots = conf_dirs() if self.user else [CONF_DIR]
+        return sorted({p.name for root in roots for p in root.iterdir() if p.is_dir()})
+
+
+PACKAGE_TREE = Tree()
+
+
 def _load(path: Path) -> dict[str, Any]:
     node = yaml.safe_load(path.read_text()) or {}
     return node if isinstance(node, dict) else {}
 
 
-def option_values(group: str, option: str) -> dict[str, Any]:
+def option_values(group: str, option: str, tree: Tree = PACKAGE_TREE) -> dict[str, Any]:
     """The keys ``conf/<group>/<option>.yaml`` sets, with the options of the same group its
     defaults list names merged in (as Hydra merges them: in list order, ``_self_`` last
     unless placed); schema entries (``ppo_schema``) and overrides skipped."""
-    node = _load(CONF_DIR / group / f"{option}.yaml")
+    node = _load(tree.path(group, option))
     own = {str(k): v for k, v in node.items() if k != "defaults"}
     entries = node.get("defaults", [])
     merged: dict[str, Any] = {}
     for entry in entries:
         if entry == "_self_":
             merged.update(own)
-        elif isinstance(entry, str) and (CONF_DIR / group / f"{entry}.yaml").is_file():
-            merged.update(option_values(group, entry))
+        elif isinstance(entry, str) and tree.path(group, entry).is_file():
+            merged.update(option_values(group, entry, tree))
     if "_self_" not in entries:
         merged.update(own)
     return merged
@@ -307,10 +354,6 @@ def describe(path: Path) -> str:
     return " ".join(lines)
 
 
-def _options(directory: str) -> list[str]:
-    return sorted(p.stem for p in (CONF_DIR / directory).glob("*.yaml"))
-
-
 def _flat(node: dict[str, Any], prefix: str = "") -> list[str]:
     out = []
     for key, value in node.items():
@@ -326,6 +369,7 @@ def _flat(node: dict[str, Any], prefix: str = "") -> list[str]:
 
 @dataclass
 class _Page:
+    tree: Tree = PACKAGE_TREE
     lines: list[str] = field(default_factory=list)
     used: set[Check] = field(default_factory=set)
     all_checks: list[Check] = field(default_factory=list)
@@ -425,20 +469,18 @@ def _section(
 
 def _options_list(page: _Page, group: str, default: str | None, schemas: bool) -> None:
     page.add(f"Options (`{group}=NAME`, the files of `conf/{group}/`):", "")
-    for option in _options(group):
-        mark = " (default)" if option == default else ""
-        sets = "" if schemas else _sets(group, option, default)
-        page.add(
-            f"- `{option}`{mark}: {_cell(describe(CONF_DIR / group / f'{option}.yaml'))}{sets}"
-        )
+    for option in page.tree.options(group):
+        mark = (" (default)" if option == default else "") + page.tree.mark(group, option)
+        sets = "" if schemas else _sets(page.tree, group, option, default)
+        page.add(f"- `{option}`{mark}: {_cell(describe(page.tree.path(group, option)))}{sets}")
     page.add("")
 
 
-def _sets(group: str, option: str, default: str | None) -> str:
+def _sets(tree: Tree, group: str, option: str, default: str | None) -> str:
     """What an option changes relative to the default option, for a group of one schema."""
     if default is None or option == default:
         return ""
-    base, mine = option_values(group, default), option_values(group, option)
+    base, mine = option_values(group, default, tree), option_values(group, option, tree)
     changed = [k for k, v in mine.items() if base.get(k) != v]
     return f" (sets {', '.join(f'`{k}`' for k in changed)})" if changed else ""
 
@@ -459,7 +501,9 @@ def _top_level(page: _Page, groups: dict[str, str | None], primary: dict[str, An
         if f.name in groups or f.name in GROUP_OPTIONS or inner:
             default = _code(groups[f.name]) if groups.get(f.name) else "—"
             kind = "group" if f.name in groups else "section"
-            options = f"options: {', '.join(_options(f.name))}" if f.name in groups else "—"
+            options = (
+                f"options: {', '.join(page.tree.options(f.name))}" if f.name in groups else "—"
+            )
             what = ", ".join(f"`{dc.__name__}`" for dc in inner) or "one schema per option"
             page.add(
                 f"| `{f.name}` | {kind} | {default} | {options} | {what}: see [{f.name}](#{f.name}) |"
@@ -476,7 +520,7 @@ def _top_level(page: _Page, groups: dict[str, str | None], primary: dict[str, An
     for group in (g for g in groups if g not in {f.name for f in dataclasses.fields(RunConfig)}):
         page.add(
             f"| `{group}` | group | {_code(groups[group]) if groups[group] else 'none'} | "
-            f"options: {', '.join(_options(group))} | keys of other groups set together: see [{group}](#{group}) |"
+            f"options: {', '.join(page.tree.options(group))} | keys of other groups set together: see [{group}](#{group}) |"
         )
     page.add(
         "",
@@ -500,8 +544,8 @@ def _global_group(page: _Page, group: str) -> None:
         "| option | chooses | sets | description |",
         "|---|---|---|---|",
     )
-    for option in _options(group):
-        path = CONF_DIR / group / f"{option}.yaml"
+    for option in page.tree.options(group):
+        path = page.tree.path(group, option)
         node = _load(path)
         chooses = []
         for entry in node.get("defaults", []):
@@ -510,8 +554,8 @@ def _global_group(page: _Page, group: str) -> None:
                     chooses.append(f"{str(key).removeprefix('override ').lstrip('/')}={value}")
         sets = _flat({k: v for k, v in node.items() if k != "defaults"})
         page.add(
-            f"| `{option}` | {_cell(' '.join(chooses)) or '—'} | {_cell(' '.join(sets)) or '—'} | "
-            f"{_cell(describe(path))} |"
+            f"| `{option}`{page.tree.mark(group, option)} | {_cell(' '.join(chooses)) or '—'} | "
+            f"{_cell(' '.join(sets)) or '—'} | {_cell(describe(path))} |"
         )
     page.add("")
 
@@ -530,10 +574,11 @@ def _other_directories(page: _Page, others: list[str], docs: dict[str, str]) -> 
         by = f" Named by {', '.join(readers)}." if readers else ""
         page.add(f"### conf/{name}/", "", f"Files of `conf/{name}/`.{by}", "")
         page.add("| file | keys | description |", "|---|---|---|")
-        for option in _options(name):
-            path = CONF_DIR / name / f"{option}.yaml"
+        for option in page.tree.options(name):
+            path = page.tree.path(name, option)
             keys = ", ".join(f"`{k}`" for k in _load(path) if k != "description") or "—"
-            page.add(f"| `{option}` | {keys} | {_cell(describe(path))} |")
+            mark = page.tree.mark(name, option)
+            page.add(f"| `{option}`{mark} | {keys} | {_cell(describe(path))} |")
         page.add("")
 
 
@@ -575,7 +620,8 @@ A project keeps its own rows, presets and sweeps outside the package:
 directories that `{CONF_ENV}` and `{SWEEPS_ENV}` name, are searched before the package's
 (`mu2e_ablate/conf/`, `mu2e_ablate/sweeps/`). So `conf/experiment/my_row.yaml` runs as
 `mu2e-ablate experiment=my_row` and `sweeps/my_study.yaml` as `mu2e-ablate sweep my_study`;
-`mu2e-ablate --help` lists them beside the package's, after the directory they come from.
+`mu2e-ablate --help` lists them beside the package's, after the directory they come from,
+and `mu2e-ablate reference [PATH]` writes this page with them in it, each marked with its file.
 
 - **User first**: a user's file named as a package option (`conf/sim/mu2e.yaml`) shadows
   it, for every command and wherever the option is read (Hydra's composition and the
@@ -592,9 +638,10 @@ directories that `{CONF_ENV}` and `{SWEEPS_ENV}` name, are searched before the p
 """
 
 
-def render() -> str:
-    """The whole page, as ``make docs`` writes it."""
-    page = _Page()
+def render(tree: Tree = PACKAGE_TREE) -> str:
+    """The whole page, as ``make docs`` writes it (with ``Tree(user=True)``: as
+    ``mu2e-ablate reference`` prints it, the user's options beside the package's)."""
+    page = _Page(tree)
     groups = config_groups()
     primary = _load(CONF_DIR / f"{PRIMARY_CONFIG}.yaml")
     page.all_checks = [
@@ -607,11 +654,7 @@ def render() -> str:
     hints = typing.get_type_hints(RunConfig)
     sections = [n for n in fields if n in GROUP_OPTIONS or n in groups or _dataclasses_in(hints[n])]
     contents = ["Top-level keys", *sections]
-    others = sorted(
-        p.name
-        for p in CONF_DIR.iterdir()
-        if p.is_dir() and p.name not in groups and p.name not in fields
-    )
+    others = [n for n in tree.directories() if n not in groups and n not in fields]
     contents += [g for g in groups if g not in fields]
     page.add("Contents: " + " · ".join(f"[{c}](#{_anchor(c)})" for c in contents), "")
     _top_level(page, groups, primary)
@@ -624,7 +667,7 @@ def render() -> str:
         if name in groups:
             page.add(f"## {name}", "", f"`{cls.__name__}`, a config group.", "")
             _options_list(page, name, default, schemas=False)
-            preset = option_values(name, default) if default else {}
+            preset = option_values(name, default, tree) if default else {}
             _section(
                 page, cls, name, preset, f" (`{name}={default}`)" if default else "", [RunConfig]
             )
@@ -651,13 +694,13 @@ def _option_schemas(page: _Page, group: str, default: str | None) -> None:
         "",
     )
     _options_list(page, group, default, schemas=True)
-    for option in _options(group):
+    for option in page.tree.options(group):
         schema = schemas.get(option)
         if schema is None:
             page.add(f"### {group}={option}", "", "No schema of its own in `GROUP_OPTIONS`.", "")
             continue
         page.add(f"### {group}={option}: `{schema.__name__}`", "")
-        values = option_values(group, option)
+        values = option_values(group, option, page.tree)
         _section(page, schema, group, values, f" (`{group}={option}`)", [RunConfig])
 
 
