@@ -314,7 +314,7 @@ HELP_EXAMPLES = (
 
 def _expected_errors() -> tuple[type[BaseException], ...]:
     """Failures a user can cause and fix: reported in one line with exit code 2."""
-    from mu2e_ablate.config.schema import ConfigError
+    from mu2e_ablate.config.bounds import ConfigError
     from mu2e_ablate.errors import GainsError, StudyError
     from mu2e_ablate.experiment.locks import RunLocked
     from mu2e_ablate.experiment.records import RecordError
@@ -350,7 +350,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     from hydra.errors import HydraException
     from omegaconf.errors import OmegaConfBaseException
 
-    from mu2e_ablate.config.schema import shown
+    from mu2e_ablate.config.bounds import shown
     from mu2e_ablate.errors import RunFailed
 
     expected = _expected_errors()

@@ -16,8 +16,9 @@ from mu2e_ablate.agents.policies import mean_layer
 from mu2e_ablate.agents.training import make_training_env
 from mu2e_ablate.controllers.gains import tuned_gains
 from mu2e_ablate.controllers.pid import PidController
+from mu2e_ablate.errors import RunFailed
 from mu2e_ablate.experiment.records import REQUIRED_KEYS, read_record, run_dir
-from mu2e_ablate.experiment.run import RunFailed, execute
+from mu2e_ablate.experiment.run import execute
 from mu2e_ablate.sim import ReducedSpillModel
 from mu2e_ablate.task import features as feat
 

@@ -14,7 +14,8 @@ from mu2e_ablate.agents.bptt import Plateau, train_bptt
 from mu2e_ablate.agents.controller import PolicyController
 from mu2e_ablate.agents.training import make_training_env
 from mu2e_ablate.cli import main
-from mu2e_ablate.config.schema import GROUP_OPTIONS, ConfigError, SdfReward, StateConfig
+from mu2e_ablate.config.bounds import ConfigError
+from mu2e_ablate.config.schema import GROUP_OPTIONS, SdfReward, StateConfig
 from mu2e_ablate.controllers.gains import tuned_gains
 from mu2e_ablate.controllers.pid import PidController
 from mu2e_ablate.envs import Mu2eSpillVecEnv

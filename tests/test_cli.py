@@ -183,8 +183,8 @@ def test_a_path_with_spaces_or_non_ascii_works_as_typed(value):
 def test_the_quoting_an_unparsable_value_is_shown_works(value):
     """The error names the quoting; typed as shown (the shell's outer quotes removed),
     the value arrives whole."""
+    from mu2e_ablate.config.bounds import ConfigError
     from mu2e_ablate.config.compose import compose_run
-    from mu2e_ablate.config.schema import ConfigError
 
     with pytest.raises(ConfigError) as refused:
         compose_run([f"results_dir={value}"])

@@ -11,9 +11,10 @@ from pathlib import Path
 
 import pytest
 
+from mu2e_ablate.config.bounds import ConfigError, field_bounds
 from mu2e_ablate.config.compose import compose_run
 from mu2e_ablate.config.reference import DOC_PATH, REGENERATE, render
-from mu2e_ablate.config.schema import GROUP_OPTIONS, ConfigError, RunConfig, field_bounds
+from mu2e_ablate.config.schema import GROUP_OPTIONS, RunConfig
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -18,8 +18,8 @@ import pytest
 from budgets import TINY
 
 import mu2e_ablate  # noqa: F401  (registers the env)
+from mu2e_ablate.config.bounds import ConfigError
 from mu2e_ablate.config.compose import compose_run
-from mu2e_ablate.config.schema import ConfigError
 from mu2e_ablate.experiment.records import done_record, run_dir
 
 
@@ -62,7 +62,8 @@ def test_a_corrupt_record_counts_as_missing_and_the_run_replaces_it(tmp_path, ca
 
 
 def test_a_full_disk_leaves_no_half_record_no_temp_and_no_lock(tmp_path, monkeypatch):
-    from mu2e_ablate.experiment.run import RunFailed, execute
+    from mu2e_ablate.errors import RunFailed
+    from mu2e_ablate.experiment.run import execute
 
     run = _tiny(tmp_path)
     real_fsync = os.fsync

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from budgets import TINY, TRAINED_ROWS, cli
 
-from mu2e_ablate.config.schema import ConfigError
+from mu2e_ablate.config.bounds import ConfigError
 from mu2e_ablate.sim import draw_disturbance, make_model
 from mu2e_ablate.sim.disturbance import substep_times_ms
 from mu2e_ablate.sim.seeding import Purpose

@@ -17,16 +17,11 @@ from stable_baselines3 import PPO
 from mu2e_ablate.agents.algorithms import build_model
 from mu2e_ablate.agents.controller import PolicyController
 from mu2e_ablate.agents.training import make_training_env
+from mu2e_ablate.config.bounds import ConfigError
 from mu2e_ablate.config.compose import compose_run
-from mu2e_ablate.config.schema import ConfigError
-from mu2e_ablate.controllers.gains import (
-    GainsError,
-    gains_path,
-    read_gains,
-    tuned_gains,
-    write_gains,
-)
+from mu2e_ablate.controllers.gains import gains_path, read_gains, tuned_gains, write_gains
 from mu2e_ablate.controllers.pid import PidController
+from mu2e_ablate.errors import GainsError
 from mu2e_ablate.experiment.records import run_id
 from mu2e_ablate.task import features as feat
 from mu2e_ablate.task.evaluate import heldout_sdfs

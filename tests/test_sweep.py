@@ -265,18 +265,15 @@ def test_the_paper_tables_shared_ceilings_are_one_launch_and_its_rows_train_thei
     share) and the rows' launch, led by the rows whose jobs train their own ceiling."""
     from mu2e_ablate.experiment.ceilings import (
         ceiling_config,
+        ceiling_launches,
+        merge_experiments,
         own_ceilings,
         own_ceilings_first,
     )
+    from mu2e_ablate.experiment.named_sweeps import named_sweep, sweep_args
+    from mu2e_ablate.experiment.planning import plan_sweep
     from mu2e_ablate.experiment.records import run_id
     from mu2e_ablate.experiment.requests import table_request
-    from mu2e_ablate.experiment.sweep import (
-        ceiling_launches,
-        merge_experiments,
-        named_sweep,
-        plan_sweep,
-        sweep_args,
-    )
 
     spec = named_sweep("paper_table")
     args = sweep_args(spec, ["seed=0,1", f"results_dir={tmp_path}"])

@@ -6,7 +6,7 @@ import json
 
 from budgets import SERIAL, TINY, cli
 
-from mu2e_ablate.experiment.sweep import composable_launches
+from mu2e_ablate.experiment.planning import composable_launches
 
 
 def test_a_sweep_whose_master_config_does_not_compose_is_launched_per_experiment(tmp_path):

@@ -13,9 +13,10 @@ import numpy as np
 import pytest
 from scipy import stats
 
+from mu2e_ablate.experiment.record_sets import load_records
 from mu2e_ablate.experiment.records import RECORD_SCHEMA_VERSION, RecordError
 from mu2e_ablate.experiment.requests import RowRequest, TableRequest
-from mu2e_ablate.report.table import aggregate, load_records, write_tables
+from mu2e_ablate.report.table import aggregate, write_tables
 from mu2e_ablate.util.provenance import code_fingerprint
 
 

@@ -12,20 +12,23 @@ import yaml
 from budgets import SERIAL, TINY, cli, fake_record
 
 from mu2e_ablate.cli import main
+from mu2e_ablate.config.bounds import ConfigError
 from mu2e_ablate.config.compose import compose_run
-from mu2e_ablate.config.paths import PACKAGE_DIR, SWEEPS_DIR
-from mu2e_ablate.config.schema import ConfigError
+from mu2e_ablate.config.paths import SWEEPS_DIR
 from mu2e_ablate.controllers import gains
 from mu2e_ablate.experiment.ceilings import ceiling_config
 from mu2e_ablate.experiment.locks import RunLock
+from mu2e_ablate.experiment.named_sweeps import requested_table
+from mu2e_ablate.experiment.planning import plan_sweep
+from mu2e_ablate.experiment.record_sets import load_records
 from mu2e_ablate.experiment.records import (
     RecordError,
     read_record,
     record_file,
     run_id,
 )
-from mu2e_ablate.experiment.sweep import plan_sweep, requested_table
-from mu2e_ablate.report.table import aggregate, load_records
+from mu2e_ablate.report.table import aggregate
+from mu2e_ablate.util.provenance import PACKAGE_DIR
 
 SECRET = "S3CRETpw"
 STORAGE = f"tune.storage=postgresql+psycopg2://alice:{SECRET}@127.0.0.1:1/db"

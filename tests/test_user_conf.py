@@ -13,12 +13,12 @@ import pytest
 from budgets import TINY_PPO
 
 from mu2e_ablate.cli import EXIT_BAD_INPUT, EXIT_OK, help_text, main
+from mu2e_ablate.config.bounds import ConfigError
 from mu2e_ablate.config.compose import compose_run
 from mu2e_ablate.config.paths import CONF_DIR, CONF_ENV, SWEEPS_ENV
 from mu2e_ablate.config.presets import load_option, resolve_state
-from mu2e_ablate.config.schema import ConfigError
+from mu2e_ablate.experiment.named_sweeps import named_sweep, requested_table
 from mu2e_ablate.experiment.records import run_id
-from mu2e_ablate.experiment.sweep import named_sweep, requested_table
 
 MY_ROW = """\
 # @package _global_

@@ -37,10 +37,10 @@ from mu2e_ablate.agents.policies import (
     linear_actor,
     set_linear,
 )
+from mu2e_ablate.config.bounds import ConfigError
 from mu2e_ablate.config.schema import (
     ArsConfig,
     BpttConfig,
-    ConfigError,
     MlpPolicy,
     PidPolicy,
     PpoConfig,

@@ -29,16 +29,9 @@ from hydra.core.override_parser.overrides_parser import OverridesParser
 from hydra.errors import MissingConfigException, OverrideParseException
 from omegaconf import DictConfig, OmegaConf
 
+from mu2e_ablate.config.bounds import ConfigError, check_path, shown
 from mu2e_ablate.config.paths import CONF_DIR, conf_dirs, option_files, register_user_conf
-from mu2e_ablate.config.schema import (
-    GROUP_OPTIONS,
-    ConfigError,
-    RunConfig,
-    check_path,
-    register_configs,
-    shown,
-    to_run_config,
-)
+from mu2e_ablate.config.schema import GROUP_OPTIONS, RunConfig, register_configs, to_run_config
 
 register_user_conf()  # every composition of this process searches the user's conf dir first
 

@@ -28,7 +28,7 @@ import yaml
 from hydra.core.config_search_path import ConfigSearchPath
 from hydra.plugins.search_path_plugin import SearchPathPlugin
 
-from mu2e_ablate.config.schema import ConfigError, shown
+from mu2e_ablate.config.bounds import ConfigError, shown
 from mu2e_ablate.util.provenance import PACKAGE_DIR
 
 CONF_DIR = PACKAGE_DIR / "conf"

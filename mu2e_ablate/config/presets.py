@@ -10,8 +10,9 @@ from typing import Any
 
 from omegaconf import OmegaConf
 
+from mu2e_ablate.config.bounds import ConfigError
 from mu2e_ablate.config.paths import option_file, option_files
-from mu2e_ablate.config.schema import ConfigError, SimConfig, StateConfig, build_schema
+from mu2e_ablate.config.schema import SimConfig, StateConfig, build_schema
 
 
 def available_presets() -> list[str]:

@@ -41,6 +41,7 @@ from typing import Any
 
 import yaml
 
+from mu2e_ablate.config.bounds import field_bounds
 from mu2e_ablate.config.paths import (
     CONF_DIR,
     CONF_ENV,
@@ -51,7 +52,7 @@ from mu2e_ablate.config.paths import (
     option_file,
     option_files,
 )
-from mu2e_ablate.config.schema import GROUP_OPTIONS, RunConfig, field_bounds
+from mu2e_ablate.config.schema import GROUP_OPTIONS, RunConfig
 
 DOC_PATH = Path("docs/configuration.md")
 """Where ``make docs`` writes the page, relative to the repository's root."""

@@ -188,7 +188,7 @@ class EvalConfig:
     """Setting seeds evaluated by ``make table`` and used to tune the PID."""
     backend: str = field(default="sim", metadata=bounds(OneOf("sim", "reduced", "tracking")))
     """Simulator of the held-out evaluation: ``sim`` (as ``sim.backend``), ``reduced`` or
-    ``tracking`` (macro-particles; ~1 s per spill, for final tables)."""
+    ``tracking`` (macro-particles, far dearer per spill: for final tables)."""
 
     def __post_init__(self) -> None:
         check_bounds(self, "eval")

@@ -7,9 +7,9 @@ gains ``gain / GAIN_SCALES``) and the PID+R baseline on a fixed set of tuning sp
 set for all settings as one SRS regulator must; ``agents.bptt`` uses it to train an actor.
 
 Every controller here is linear in its features, so the objective and its gradient come
-from the compiled loop of ``task.linear_loop`` (PID tuning: 11 s for 81 iterations on 108
-spills, against 87 s through autograd of ``run_closed_loop``); ``mean_sdf_of_gains`` keeps
-the autograd path.
+from the compiled loop of ``task.linear_loop`` (an order of magnitude faster than autograd
+through ``run_closed_loop``: docs/performance.md); ``mean_sdf_of_gains`` keeps the autograd
+path.
 """
 
 from __future__ import annotations

@@ -46,8 +46,9 @@ import numpy as np
 import torch
 from gymnasium import spaces
 
+from mu2e_ablate.config.bounds import ConfigError
 from mu2e_ablate.config.presets import load_sim_config, resolve_state
-from mu2e_ablate.config.schema import ConfigError, EmaReward, RewardConfig, StateConfig, SumReward
+from mu2e_ablate.config.schema import EmaReward, RewardConfig, StateConfig, SumReward
 from mu2e_ablate.sim import Episode
 from mu2e_ablate.sim.seeding import Purpose
 from mu2e_ablate.task.spill_task import SpillTask

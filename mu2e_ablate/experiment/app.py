@@ -19,8 +19,9 @@ from omegaconf import DictConfig
 
 from mu2e_ablate.config.paths import CONF_DIR, CONF_ENV, register_user_conf, user_conf_dir
 from mu2e_ablate.config.schema import register_configs, to_run_config
+from mu2e_ablate.errors import RunFailed
 from mu2e_ablate.experiment.locks import RunLocked
-from mu2e_ablate.experiment.run import RunFailed, run
+from mu2e_ablate.experiment.run import run
 from mu2e_ablate.util.process import configure_process
 
 register_configs()

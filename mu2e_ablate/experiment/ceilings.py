@@ -24,9 +24,10 @@ from typing import Any
 from hydra.core.override_parser.overrides_parser import OverridesParser
 from hydra.core.override_parser.types import ValueType
 
+from mu2e_ablate.config.bounds import ConfigError
 from mu2e_ablate.config.compose import compose_run
 from mu2e_ablate.config.presets import load_option
-from mu2e_ablate.config.schema import BpttConfig, ConfigError, PidPolicy, RunConfig
+from mu2e_ablate.config.schema import BpttConfig, PidPolicy, RunConfig
 from mu2e_ablate.experiment.planning import SweepPlan
 from mu2e_ablate.experiment.records import done_record, run_id
 

@@ -14,8 +14,8 @@ from pathlib import Path
 
 import yaml
 
+from mu2e_ablate.config.bounds import ConfigError
 from mu2e_ablate.config.paths import conf_dirs, register_user_conf, sweep_files, sweeps_dirs
-from mu2e_ablate.config.schema import ConfigError
 from mu2e_ablate.experiment.planning import DEFAULT_SEEDS, SweepPlan, plan_sweep, with_default_seeds
 from mu2e_ablate.experiment.requests import PAPER_TABLE, TableRequest, table_request
 

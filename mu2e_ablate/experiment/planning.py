@@ -16,8 +16,9 @@ from functools import cached_property
 
 from hydra.core.override_parser.overrides_parser import OverridesParser
 
+from mu2e_ablate.config.bounds import ConfigError
 from mu2e_ablate.config.compose import compose_run
-from mu2e_ablate.config.schema import ConfigError, EvalConfig, RunConfig
+from mu2e_ablate.config.schema import EvalConfig, RunConfig
 from mu2e_ablate.experiment.records import run_id
 
 DEFAULT_SEEDS = EvalConfig().setting_seeds

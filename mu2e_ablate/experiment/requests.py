@@ -16,7 +16,8 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass
 
-from mu2e_ablate.config.schema import ConfigError, RunConfig
+from mu2e_ablate.config.bounds import ConfigError
+from mu2e_ablate.config.schema import RunConfig
 from mu2e_ablate.experiment.records import group_id, run_id
 
 PAPER_TABLE = "paper_table"

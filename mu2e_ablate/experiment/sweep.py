@@ -1,12 +1,11 @@
-"""Sweeps: run a multirun (``run_sweep``) or a named sweep (``named_sweep_command``) from a
+"""Sweeps: run a multirun (``run_sweep``) or a named sweep (``run_named_sweep``) from a
 validated plan, ceilings first, watching the records while Hydra's launcher runs the jobs,
 and report at the end.
 
 Hydra does the launching (joblib on the local cores by default, submitit for SLURM); a
 sweep only knows runs by their records, so a rerun trains only what has no ``done`` record.
-The parts live in their own modules: the plan (``planning``), the sweep files
-(``named_sweeps``), the ceilings (``ceilings``) and the progress (``monitor``); their names
-are importable from here too.
+The parts live in their own modules, imported from there: the plan (``planning``), the
+sweep files (``named_sweeps``), the ceilings (``ceilings``) and the progress (``monitor``).
 """
 
 from __future__ import annotations
@@ -24,24 +23,15 @@ from mu2e_ablate.experiment.ceilings import (
     CEILING_ROW,
     ceiling_launches,
     ceiling_only_train_seconds,
-    merge_experiments,
     own_ceilings_first,
 )
-from mu2e_ablate.experiment.monitor import SweepMonitor, SweepStatus, stale_lines, status_of
+from mu2e_ablate.experiment.monitor import SweepMonitor, stale_lines, status_of
 from mu2e_ablate.experiment.named_sweeps import (
-    SWEEP_KEYS,
-    named_sweep,
-    requested_plan,
-    requested_table,
-    sweep_args,
     sweep_request_args,
 )
 from mu2e_ablate.experiment.planning import (
-    DEFAULT_SEEDS,
     SweepPlan,
-    check_hydra_overrides,
     composable_launches,
-    compose_runs,
     distinct_runs,
     plan_sweep,
     with_default_seeds,
@@ -204,33 +194,10 @@ def run_named_sweep(name: str, extra: Sequence[str]) -> SweepOutcome:
 
 
 __all__ = [
-    # this module's own
     "SweepOutcome",
     "ensure_pid_gains",
     "run_named_sweep",
     "run_sweep",
     "train_seconds_by_row",
     "trained_by",
-    # from planning, named_sweeps, ceilings and monitor, where they live
-    "CEILING_ROW",
-    "DEFAULT_SEEDS",
-    "SWEEP_KEYS",
-    "SweepMonitor",
-    "SweepPlan",
-    "SweepStatus",
-    "ceiling_launches",
-    "check_hydra_overrides",
-    "compose_runs",
-    "composable_launches",
-    "distinct_runs",
-    "merge_experiments",
-    "named_sweep",
-    "plan_sweep",
-    "requested_plan",
-    "requested_table",
-    "stale_lines",
-    "status_of",
-    "sweep_args",
-    "sweep_request_args",
-    "with_default_seeds",
 ]

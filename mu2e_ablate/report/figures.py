@@ -24,11 +24,12 @@ import numpy as np
 import pandas as pd
 from matplotlib.figure import Figure
 
+from mu2e_ablate.experiment.record_sets import Records, load_records
 from mu2e_ablate.experiment.records import record_file
 from mu2e_ablate.experiment.requests import TableRequest
 from mu2e_ablate.report.spills import COLOURS, plot_spills, save_figure
 from mu2e_ablate.report.stats import curve_band
-from mu2e_ablate.report.table import Records, aggregate, load_records
+from mu2e_ablate.report.table import aggregate
 
 
 def plain(text: str) -> str:

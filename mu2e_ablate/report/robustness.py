@@ -21,12 +21,12 @@ import matplotlib
 import numpy as np
 import pandas as pd
 
+from mu2e_ablate.experiment.record_sets import code_versions
 from mu2e_ablate.experiment.requests import TableRequest
 from mu2e_ablate.report.latex import ci_cell, latex_escape
 from mu2e_ablate.report.markdown import ci_text, records_stamp
 from mu2e_ablate.report.spills import save_figure
 from mu2e_ablate.report.stats import mean_ci
-from mu2e_ablate.report.table import code_versions
 from mu2e_ablate.task.metrics import vs_pid
 from mu2e_ablate.util.atomic import write_files_atomic
 from mu2e_ablate.util.provenance import code_fingerprint, cpu_model, utc_now

@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from mu2e_ablate.experiment.record_sets import (  # noqa: F401 (re-exported for the figures)
+from mu2e_ablate.experiment.record_sets import (
     Records,
     check_one_code,
     code_versions,

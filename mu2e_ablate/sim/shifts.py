@@ -34,7 +34,8 @@ import numpy as np
 import torch
 import yaml
 
-from mu2e_ablate.config.schema import ConfigError, SimConfig
+from mu2e_ablate.config.bounds import ConfigError
+from mu2e_ablate.config.schema import SimConfig
 from mu2e_ablate.sim.disturbance import Disturbance, Episode, draw_disturbance, substep_times_ms
 from mu2e_ablate.util.provenance import stable_hash
 

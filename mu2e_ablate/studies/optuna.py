@@ -113,7 +113,7 @@ def study_name(run: RunConfig) -> str:
 
 class PidObjective:
     """Mean tuning-spill SDF of a PID with the trial's gains (the compiled closed loop of
-    ``task.linear_loop``, no gradients: ~10 ms a trial instead of ~0.5 s)."""
+    ``task.linear_loop``, no gradients: far cheaper than the torch loop)."""
 
     def __init__(self, run: RunConfig) -> None:
         from mu2e_ablate.controllers.tuning import PID_FEATURES

@@ -31,7 +31,8 @@ from functools import lru_cache, partial
 from pathlib import Path
 from typing import Any
 
-from mu2e_ablate.config.schema import ConfigError, RunConfig
+from mu2e_ablate.config.bounds import ConfigError
+from mu2e_ablate.config.schema import RunConfig
 from mu2e_ablate.experiment.records import RecordError, read_record, record_file
 from mu2e_ablate.experiment.requests import TableRequest
 from mu2e_ablate.sim.shifts import NOMINAL, Shift, load_shift, shifted_disturbance, shifted_sim
@@ -284,7 +285,8 @@ class Job:
 
     @property
     def cost(self) -> float:
-        """Relative cost, to start the longest jobs first (tracking ~ 0.5 s per spill)."""
+        """Relative cost, to start the longest jobs first: a tracked spill counts as 25
+        reduced ones (the ratio of their costs, roughly: docs/performance.md, Robustness)."""
         per_spill = 25.0 if self.shift.set.get("backend") == "tracking" else 1.0
         return per_spill * (self.shift.episodes or 32) * len(self.subjects)
 

@@ -2,9 +2,10 @@
 gradient by reverse mode.
 
 Autograd through ``run_closed_loop`` records ~60 small tensor ops per control step and
-replays them backwards: ~1 s of interpreter overhead per Adam step of an MLP ceiling (64
-spills of 430 steps), not arithmetic. The linear loop's forward mode (``task.linear_loop``)
-carries one tangent per parameter, which an MLP's thousands of weights make dearer still.
+replays them backwards: interpreter overhead, not arithmetic, fills an Adam step of an MLP
+ceiling (64 spills of 430 steps; docs/performance.md has the figures). The linear loop's
+forward mode (``task.linear_loop``) carries one tangent per parameter, which an MLP's
+thousands of weights make dearer still.
 Reverse mode needs one pass each way, whatever the number of parameters:
 
 1. forward: the env's compiled step (``CompiledSpills``) with the actor in between,

@@ -1,8 +1,8 @@
 """The closed loop under a linear controller, compiled, with its exact gradient.
 
-``run_closed_loop`` records ~60 small tensor ops per control step, so one forward and
-backward pass over 64 spills costs ~1.2 s of interpreter and autograd overhead, not
-arithmetic. Every gradient user with a linear actor, ``a = clip(w . f + b, -1, 1)`` on
+``run_closed_loop`` records ~60 small tensor ops per control step, so a forward and
+backward pass over 64 spills is interpreter and autograd overhead, not arithmetic
+(docs/performance.md has the figures). Every gradient user with a linear actor, ``a = clip(w . f + b, -1, 1)`` on
 scaled features ``f`` (the PID and PID+R tuning, the ``algo=bptt`` runs and ceilings of
 the neuralized PID over any state), needs only d SDF / d(w, b), a handful of numbers.
 This module computes them in one compiled pass (numba) by *forward-mode*

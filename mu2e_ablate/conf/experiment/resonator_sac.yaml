@@ -9,7 +9,7 @@ defaults:
 reward:
   alpha: 0.5
 train:
-  timesteps: 88064     # as the sac row: SAC is ~10x slower per env-step than PPO here
+  timesteps: 88064     # as the sac row: an env-step of SAC costs several of PPO
   actor_warmup: 44032  # the critic learns alone for the first half
 
 row: resonator_sac             # the table row these runs belong to

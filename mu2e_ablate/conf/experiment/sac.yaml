@@ -9,7 +9,7 @@ defaults:
 reward:
   alpha: 0.5
 train:
-  timesteps: 88064     # SAC is ~10x slower per env-step than PPO here (4 gradient steps per 64 transitions)
+  timesteps: 88064     # an env-step of SAC costs several of PPO (4 gradient steps per 64 transitions)
   actor_warmup: 44032  # the critic learns alone for the first half: an untrained critic wrecks the PID init
 
 row: sac             # the table row these runs belong to
