@@ -5,6 +5,7 @@ dir first, then the package's (``config.paths.option_file``)."""
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -20,23 +21,43 @@ def available_presets() -> list[str]:
     return list(option_files("sim"))
 
 
-def _load_preset(name: str) -> dict[str, Any]:
-    path = option_file("sim", name)
+OptionFinder = Callable[[str, str], Path | None]
+"""(group, option) -> its YAML file, None when there is none."""
+
+
+def option_values(group: str, option: str, find: OptionFinder = option_file) -> dict[str, Any]:
+    """The keys ``conf/<group>/<option>.yaml`` sets, with the options of the same group that
+    its defaults list names merged in as Hydra merges them (in list order, ``_self_`` last
+    unless placed); the schema entries (``ppo_schema``) and overrides skipped. ``find``
+    looks a file up (by default the user's conf dir first, as Hydra does).
+
+    Raises:
+        ConfigError: ``group=option`` has no file.
+    """
+    path = find(group, option)
     if path is None or not path.is_file():
-        raise ConfigError(f"sim preset {name!r} is unknown: accepted {available_presets()}")
+        raise ConfigError(f"{group}={option} has no file conf/{group}/{option}.yaml")
     node = OmegaConf.to_container(OmegaConf.load(path))
-    assert isinstance(node, dict)
-    merged: dict[str, Any] = {}
+    node = node if isinstance(node, dict) else {}
     own = {str(k): v for k, v in node.items() if k != "defaults"}
-    # Hydra-style defaults list within the group: base presets first, then _self_.
-    for entry in node.get("defaults", ["_self_"]):
+    entries = node.get("defaults", [])
+    merged: dict[str, Any] = {}
+    for entry in entries:
         if entry == "_self_":
             merged.update(own)
-        else:
-            merged.update(_load_preset(Path(str(entry)).name))
-    if "_self_" not in node.get("defaults", ["_self_"]):
+        elif isinstance(entry, str):
+            base = find(group, Path(entry).name)
+            if base is not None and base.is_file():  # else a schema entry, not an option
+                merged.update(option_values(group, Path(entry).name, find))
+    if "_self_" not in entries:
         merged.update(own)
     return merged
+
+
+def _load_preset(name: str) -> dict[str, Any]:
+    if option_file("sim", name) is None:
+        raise ConfigError(f"sim preset {name!r} is unknown: accepted {available_presets()}")
+    return option_values("sim", name)
 
 
 def load_sim_config(preset: str = "mu2e", **overrides: Any) -> SimConfig:
@@ -62,12 +83,9 @@ def resolve_state(state: str | list[str] | StateConfig) -> StateConfig:
     if isinstance(state, StateConfig):
         return state
     if isinstance(state, str):
-        path = option_file("state", state)
-        if path is None or not path.is_file():
+        if option_file("state", state) is None:
             raise ConfigError(f"state={state!r} is unknown: accepted {available_states()}")
-        node = OmegaConf.to_container(OmegaConf.load(path))
-        assert isinstance(node, dict)
-        return build_schema(StateConfig, {str(k): v for k, v in node.items() if k != "defaults"})
+        return build_schema(StateConfig, option_values("state", state))
     return StateConfig(name="custom", features=list(state))
 
 
@@ -77,9 +95,6 @@ def load_option(group: str, option: str) -> Any:
     from mu2e_ablate.config.schema import GROUP_OPTIONS
 
     key, schemas = GROUP_OPTIONS[group]
-    path = option_file(group, option)
-    if path is None or not path.is_file() or option not in schemas:
+    if option_file(group, option) is None or option not in schemas:
         raise ConfigError(f"{group}={option} is unknown: accepted {group}={{{','.join(schemas)}}}")
-    node = OmegaConf.to_container(OmegaConf.load(path))
-    assert isinstance(node, dict)
-    return build_schema(schemas[option], {str(k): v for k, v in node.items() if k != "defaults"})
+    return build_schema(schemas[option], option_values(group, option))

@@ -41,6 +41,7 @@ from typing import Any
 
 import yaml
 
+from mu2e_ablate.config import presets
 from mu2e_ablate.config.bounds import field_bounds
 from mu2e_ablate.config.paths import (
     CONF_DIR,
@@ -324,21 +325,9 @@ def _load(path: Path) -> dict[str, Any]:
 
 
 def option_values(group: str, option: str, tree: Tree = PACKAGE_TREE) -> dict[str, Any]:
-    """The keys ``conf/<group>/<option>.yaml`` sets, with the options of the same group its
-    defaults list names merged in (as Hydra merges them: in list order, ``_self_`` last
-    unless placed); schema entries (``ppo_schema``) and overrides skipped."""
-    node = _load(tree.path(group, option))
-    own = {str(k): v for k, v in node.items() if k != "defaults"}
-    entries = node.get("defaults", [])
-    merged: dict[str, Any] = {}
-    for entry in entries:
-        if entry == "_self_":
-            merged.update(own)
-        elif isinstance(entry, str) and tree.path(group, entry).is_file():
-            merged.update(option_values(group, entry, tree))
-    if "_self_" not in entries:
-        merged.update(own)
-    return merged
+    """The keys ``conf/<group>/<option>.yaml`` sets, its group's base options merged in
+    (``presets.option_values``, reading the files of ``tree``)."""
+    return presets.option_values(group, option, tree.path)
 
 
 def describe(path: Path) -> str:

@@ -13,12 +13,14 @@ ceiling. A ceiling only one RL run needs is trained by that run's job, before it
 training (``experiment.run.execute``, as for a run started on its own), and those jobs go
 first in the rows' launch (``own_ceilings_first``): such a ceiling, the MLP's above all,
 then overlaps the other jobs instead of ending the ceilings' launch alone on one core.
+Once trained, a record's ceiling is read back by ``ceiling_record``.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import replace
+from pathlib import Path
 from typing import Any
 
 from hydra.core.override_parser.overrides_parser import OverridesParser
@@ -29,7 +31,14 @@ from mu2e_ablate.config.compose import compose_run
 from mu2e_ablate.config.presets import load_option
 from mu2e_ablate.config.schema import BpttConfig, PidPolicy, RunConfig
 from mu2e_ablate.experiment.planning import SweepPlan
-from mu2e_ablate.experiment.records import done_record, run_id
+from mu2e_ablate.experiment.records import (
+    RECORD,
+    RecordError,
+    done_record,
+    read_record,
+    record_file,
+    run_id,
+)
 
 CEILING_ROW = "ceiling"
 """Row label of a BPTT run planned as another row's ceiling (not a table row of its own)."""
@@ -48,6 +57,28 @@ def ceiling_run_id(cfg: RunConfig, ceiling: dict[str, Any] | None) -> str:
     """The ``ceiling_run_id`` of the run's record: its ceiling's (``ceiling``: that run's
     done record), or its own when it has none (a BPTT run is its structure's ceiling)."""
     return run_id(cfg) if ceiling is None else ceiling["run_id"]
+
+
+def ceiling_record(results_dir: str | Path, record: dict[str, Any]) -> dict[str, Any]:
+    """The done record of a record's ceiling (``ceiling_run_id``; a BPTT run's is its own),
+    with its model file.
+
+    Raises:
+        RecordError: the ceiling's record is missing, not done, or has no model.
+    """
+    ceiling_id = str(record.get("ceiling_run_id") or record["run_id"])
+    path = Path(results_dir) / "runs" / ceiling_id / RECORD
+    if not path.is_file():
+        raise RecordError(
+            f"run {record['run_id']}'s ceiling record {path} is missing: rerun its sweep"
+        )
+    ceiling = read_record(path)
+    if ceiling["status"] != "done" or not record_file(results_dir, ceiling, "model.zip").is_file():
+        raise RecordError(
+            f"run {record['run_id']}'s ceiling {ceiling_id} has no done record with a model: "
+            "rerun its sweep"
+        )
+    return ceiling
 
 
 def own_ceilings(plan: SweepPlan) -> dict[str, int]:

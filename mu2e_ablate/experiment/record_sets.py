@@ -8,6 +8,7 @@ read records through here.
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -25,6 +26,10 @@ class Records:
     failed: dict[str, dict[str, Any]]
     corrupt: list[str]
     """One line per unreadable record (corrupt, or of another version): counted as missing."""
+
+    def done_of(self, run_ids: Iterable[str]) -> list[dict[str, Any]]:
+        """The done records of ``run_ids`` (a row's), in their order; missing ones left out."""
+        return [self.done[rid] for rid in run_ids if rid in self.done]
 
 
 def load_records(results_dir: str | Path, request: TableRequest) -> Records:

@@ -39,7 +39,7 @@ from mu2e_ablate.experiment.planning import (
 from mu2e_ablate.experiment.records import check_results_dir, record_state
 from mu2e_ablate.experiment.requests import TableRequest, table_request
 from mu2e_ablate.util.atomic import clean_stale_temps
-from mu2e_ablate.util.bench_file import write_bench
+from mu2e_ablate.util.bench_file import bench_path, write_bench
 from mu2e_ablate.util.redact import redact
 
 
@@ -187,9 +187,9 @@ def run_named_sweep(name: str, extra: Sequence[str]) -> SweepOutcome:
             flush=True,
         )
     section = f"sweep_{Path(name).stem}"
-    write_bench(results_dir / "bench" / "bench.json", section, figures)
+    write_bench(bench_path(results_dir), section, figures)
     if outcome.done_before == 0:
-        write_bench(results_dir / "bench" / "bench.json", f"{section}_from_empty", figures)
+        write_bench(bench_path(results_dir), f"{section}_from_empty", figures)
     return outcome
 
 

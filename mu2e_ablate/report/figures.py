@@ -42,9 +42,9 @@ def spill_steps(record: dict) -> int:
     return int(record["config"]["sim"]["n_steps"])
 
 
-def _row_records(frame_row: pd.Series, records: Records) -> list[dict]:
-    """The done records of one line of the aggregated table, by its run ids."""
-    return [records.done[rid] for rid in str(frame_row["run_ids"]).split() if rid in records.done]
+def line_records(line: pd.Series, records: Records) -> list[dict]:
+    """The done records of one line of the aggregated table (its ``run_ids``, space-separated)."""
+    return records.done_of(str(line["run_ids"]).split())
 
 
 def forest(frame: pd.DataFrame, path: Path) -> list[Path]:
@@ -126,7 +126,7 @@ def curves_by_row(
     the mean over seeds with a 95 % bootstrap band, one panel per row."""
     by_row: dict[str, list[pd.Series]] = {}
     for _, line in frame.iterrows():
-        for record in _row_records(line, records):
+        for record in line_records(line, records):
             curve_path = record_file(results_dir, record, "curve.csv")
             reference = record.get("curve_pid_sdf") or _curve_pid_sdf(record)
             if curve_path.is_file():
@@ -263,7 +263,7 @@ def structure_cells(frame: pd.DataFrame, records: Records) -> dict[str, dict[str
     whose first record has the cell's axes, or None."""
     axes: dict[str, dict[str, Any]] = {}
     for _, line in frame.iterrows():
-        recs = _row_records(line, records)
+        recs = line_records(line, records)
         if recs:
             axes.setdefault(line["row"], _axes(recs[0]))
     cells: dict[str, dict[str, str | None]] = {}
@@ -287,7 +287,7 @@ def structure_by_optimiser(frame: pd.DataFrame, records: Records, path: Path) ->
     optimiser, beside the fixed baseline of that structure (tuned PID, PID+R); None when the
     table has fewer than two of the cells (no optimisers to compare)."""
     by_row: dict[str, dict[int, dict]] = {
-        line["row"]: {r["seed"]: r for r in _row_records(line, records)}
+        line["row"]: {r["seed"]: r for r in line_records(line, records)}
         for _, line in frame.iterrows()
     }
     cells = structure_cells(frame, records)
@@ -353,7 +353,7 @@ def write_figures(results_dir: str | Path, request: TableRequest) -> list[Path]:
     written = forest(frame, out / "forest")
     # The reference row's runs (the last row's without one): its curves and one spill.
     line = reference_line(frame, request)
-    recs = _row_records(line, records)
+    recs = line_records(line, records)
     if recs:
         written += learning_curves(results_dir, recs, str(line["row"]), out / "learning_curves")
     written += sdf_vs_alpha(frame, out / "sdf_vs_alpha") or []

@@ -142,7 +142,9 @@ def worst_shifts(frame: pd.DataFrame) -> dict[str, str]:
     return out
 
 
-def to_markdown(frame: pd.DataFrame, shifts: Sequence[Any], provenance: dict[str, Any]) -> str:
+def robustness_markdown(
+    frame: pd.DataFrame, shifts: Sequence[Any], provenance: dict[str, Any]
+) -> str:
     """The vs-PID table (rows x shifts) with CIs and each row's worst shift, the PID's own
     SDF per shift, the shifts described, and a stamp of its making."""
     names = [s.name for s in shifts]
@@ -180,7 +182,7 @@ def to_markdown(frame: pd.DataFrame, shifts: Sequence[Any], provenance: dict[str
     return "\n".join(lines) + "\n"
 
 
-def to_latex(frame: pd.DataFrame, shifts: Sequence[Any]) -> str:
+def robustness_latex(frame: pd.DataFrame, shifts: Sequence[Any]) -> str:
     """Booktabs table, rows x shifts, cells vs PID on that shift [%] with their CIs."""
     names = [s.name for s in shifts]
     lines = [
@@ -282,8 +284,8 @@ def write_robustness(
     write_files_atomic(
         {
             out / f"{stem}.csv": frame.to_csv(index=False),
-            out / f"{stem}.tex": to_latex(frame, shifts),
-            out / f"{stem}.md": to_markdown(frame, shifts, provenance),
+            out / f"{stem}.tex": robustness_latex(frame, shifts),
+            out / f"{stem}.md": robustness_markdown(frame, shifts, provenance),
             out / f"{stem}.json": json.dumps(provenance, indent=2, default=list) + "\n",
         }
     )

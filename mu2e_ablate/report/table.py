@@ -48,11 +48,6 @@ def _metric(recs: list[dict[str, Any]], key: str) -> np.ndarray:
     return np.array([r[key] if r.get(key) is not None else math.nan for r in recs], dtype=float)
 
 
-def _row_records(row: RowRequest, records: Records) -> list[dict[str, Any]]:
-    """The row's done records, in its seed order."""
-    return [records.done[rid] for rid in row.run_ids if rid in records.done]
-
-
 def _metrics(recs: list[dict[str, Any]]) -> dict[str, Any]:
     """Mean and CI of every comparison, the IQM of vs_pid, and the mean SDFs of a row."""
     out: dict[str, Any] = {}
@@ -206,7 +201,7 @@ def aggregate(records: Records, request: TableRequest) -> pd.DataFrame:
     Raises:
         RecordError: no row has a done record, or the records mix code versions.
     """
-    by_row = [(row, _row_records(row, records)) for row in request.rows]
+    by_row = [(row, records.done_of(row.run_ids)) for row in request.rows]
     present = [r for _, recs in by_row for r in recs]
     _require_done(request, records, present)
     check_one_code(request, present)

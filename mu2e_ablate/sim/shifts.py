@@ -104,7 +104,7 @@ def _sim_key(name: str, key: Any, numeric: bool = False) -> str:
     return str(key)
 
 
-def _number(name: str, where: str, value: Any) -> float:
+def _as_number(name: str, where: str, value: Any) -> float:
     if isinstance(value, bool) or not isinstance(value, int | float):
         raise _fail(name, f"{where}={value!r} is invalid: accepted a number")
     return float(value)
@@ -137,16 +137,16 @@ def parse_shift(name: str, data: Any) -> Shift:
         if not isinstance(value, dict):
             raise _fail(name, f"{op} is invalid: accepted a mapping of sim keys")
         mappings[op] = {_sim_key(name, k, numeric=op != "set"): v for k, v in value.items()}
-    scale = {k: _number(name, f"scale.{k}", v) for k, v in mappings["scale"].items()}
-    add = {k: _number(name, f"add.{k}", v) for k, v in mappings["add"].items()}
+    scale = {k: _as_number(name, f"scale.{k}", v) for k, v in mappings["scale"].items()}
+    add = {k: _as_number(name, f"add.{k}", v) for k, v in mappings["add"].items()}
     lines = []
     for i, line in enumerate(data.get("extra_lines") or []):
         if not isinstance(line, dict) or set(line) != {"hz", "tune"}:
             raise _fail(name, f"extra_lines[{i}] is invalid: accepted {{hz: Hz, tune: unit tune}}")
         lines.append(
             ExtraLine(
-                _number(name, f"extra_lines[{i}].hz", line["hz"]),
-                _number(name, f"extra_lines[{i}].tune", line["tune"]),
+                _as_number(name, f"extra_lines[{i}].hz", line["hz"]),
+                _as_number(name, f"extra_lines[{i}].tune", line["tune"]),
             )
         )
     episodes = data.get("episodes")

@@ -24,7 +24,7 @@ from mu2e_ablate.sim.seeding import Purpose
 from mu2e_ablate.task.closed_loop import run_closed_loop
 from mu2e_ablate.task.features import FEATURE_SCALES
 from mu2e_ablate.task.linear_loop import LinearLoop
-from mu2e_ablate.util.bench_file import write_bench
+from mu2e_ablate.util.bench_file import bench_path, write_bench
 
 BENCH_GAINS = PidGains(0.0, 0.02, 0.02)
 
@@ -364,7 +364,7 @@ def run_bench(run: RunConfig) -> dict[str, Any]:
     figures["speedup_batched_B1024_vs_gym_env"] = (
         figures["task_env_steps_per_s"]["B=1024"] / figures["gym_env_steps_per_s"]
     )
-    path = Path(run.results_dir) / "bench" / "bench.json"
+    path = bench_path(run.results_dir)
     write_bench(path, "simulation", figures)
     for batch in (1, 64, 1024):
         sim = figures["simulator"][f"B={batch}"]

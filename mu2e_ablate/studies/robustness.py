@@ -33,7 +33,8 @@ from typing import Any
 
 from mu2e_ablate.config.bounds import ConfigError
 from mu2e_ablate.config.schema import RunConfig
-from mu2e_ablate.experiment.records import RecordError, read_record, record_file
+from mu2e_ablate.experiment.ceilings import ceiling_record
+from mu2e_ablate.experiment.records import RecordError, record_file
 from mu2e_ablate.experiment.requests import TableRequest
 from mu2e_ablate.sim.shifts import NOMINAL, Shift, load_shift, shifted_disturbance, shifted_sim
 from mu2e_ablate.util.atomic import write_text_atomic
@@ -134,21 +135,9 @@ def subjects_of(
                 f"run {record['run_id']}'s model file {model} is missing: rerun its sweep to "
                 "train it again (delete its record.json first)"
             )
-        ceiling_id = str(record.get("ceiling_run_id") or record["run_id"])
-        ceiling_path = Path(results_dir) / "runs" / ceiling_id / "record.json"
-        if not ceiling_path.is_file():
-            raise RecordError(
-                f"run {record['run_id']}'s ceiling record {ceiling_path} is missing: rerun its sweep"
-            )
-        ceiling = read_record(ceiling_path)
-        if (
-            ceiling["status"] != "done"
-            or not record_file(results_dir, ceiling, "model.zip").is_file()
-        ):
-            raise RecordError(
-                f"run {record['run_id']}'s ceiling {ceiling_id} has no done record with a model: rerun its sweep"
-            )
-        subjects[record["run_id"]] = Subject(runs[record["run_id"]], record, ceiling)
+        subjects[record["run_id"]] = Subject(
+            runs[record["run_id"]], record, ceiling_record(results_dir, record)
+        )
     return list(subjects.values())
 
 
@@ -396,7 +385,7 @@ def score_robustness(args: Sequence[str]) -> Scores:
     before. The command line writes the table and heatmap from it (``report.robustness``)."""
     from mu2e_ablate.experiment.named_sweeps import requested_plan
     from mu2e_ablate.experiment.records import check_results_dir
-    from mu2e_ablate.util.bench_file import write_bench
+    from mu2e_ablate.util.bench_file import bench_path, write_bench
 
     start = time.perf_counter()
     request, plan = requested_plan(args)
@@ -439,10 +428,10 @@ def score_robustness(args: Sequence[str]) -> Scores:
             file=sys.stderr,
         )
     wall = time.perf_counter() - start
-    bench_path = Path(results_dir) / "bench" / "bench.json"
-    table = _table_wall_s(bench_path)
+    bench = bench_path(results_dir)
+    table = _table_wall_s(bench)
     write_bench(
-        bench_path,
+        bench,
         f"robustness_{request.stem}",
         {
             "wall_s": wall,

@@ -111,6 +111,13 @@ def deliver_bin(arrivals: np.ndarray, nominal_bin: float) -> float:
     return rate
 
 
+@numba.njit(inline="always")
+def sdf_of_sums(sum1: float, sum2: float, n_live: int) -> float:
+    """SDF = <x>^2 / <x^2> = sum1^2 / (n sum2) of ``n_live`` bins whose rates sum to ``sum1``
+    and their squares to ``sum2`` (``task.metrics.sdf``)."""
+    return sum1 * sum1 / (n_live * sum2)
+
+
 # --- The features -------------------------------------------------------------------------
 
 
@@ -451,9 +458,9 @@ def linear_closed_loop(
                 d_memory[_ERROR, p] = d_new[p]
                 d_memory[_RATE, p] = d_new[p]
                 d_memory[_ERROR_SUM, p] += d_new[p]
-        # SDF = <x>^2 / <x^2> = sum1^2 / (n sum2); d log SDF = 2 d sum1 / sum1 - d sum2 / sum2.
+        # d log SDF = 2 d sum1 / sum1 - d sum2 / sum2 (``sdf_of_sums``).
         n_live = n_steps - fill_bins
-        sdf[b] = sum1 * sum1 / (n_live * sum2)
+        sdf[b] = sdf_of_sums(sum1, sum2, n_live)
         for p in range(n_par):
             gradient[b, p] = sdf[b] * (2.0 * d_sum1[p] / sum1 - d_sum2[p] / sum2)
     return sdf, gradient
@@ -517,7 +524,7 @@ def closed_loop_adjoint(
         for t in range(fill_bins, n_steps):
             sum1 += delivered[b, t]
             sum2 += delivered[b, t] * delivered[b, t]
-        sdf[b] = sum1 * sum1 / (n_live * sum2)
+        sdf[b] = sdf_of_sums(sum1, sum2, n_live)
         sum1_bar = 2.0 * sum1 / (n_live * sum2)
         sum2_bar = -sum1 * sum1 / (n_live * sum2 * sum2)
         m_bar[:] = 0.0

@@ -18,6 +18,11 @@ from mu2e_ablate.util.atomic import write_text_atomic
 from mu2e_ablate.util.provenance import utc_now, versions
 
 
+def bench_path(results_dir: str | Path) -> Path:
+    """The bench file of a results dir."""
+    return Path(results_dir) / "bench" / "bench.json"
+
+
 def write_bench(path: Path, section: str, figures: dict[str, Any]) -> dict[str, Any]:
     """Merge ``figures`` under ``section`` into the bench file (atomic replace)."""
     import torch  # here, not at the top: ``table`` imports this module and needs no torch
