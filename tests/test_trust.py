@@ -120,6 +120,22 @@ def test_gains_files_are_keyed_by_the_tuning_settings_and_the_code(tmp_path, mon
 # -- rows belong to the request ---------------------------------------------------------
 
 
+def test_a_records_ceiling_is_read_back_only_when_done_with_its_model(tmp_path):
+    from mu2e_ablate.experiment.ceilings import ceiling_record
+
+    fake_record(tmp_path, "aaaaaaaaaaaa", 0)
+    rl = json.loads((tmp_path / "runs" / "aaaaaaaaaaaa" / "record.json").read_text())
+    assert ceiling_record(tmp_path, rl)["run_id"] == "aaaaaaaaaaaa"  # no ceiling id: its own
+    rl["ceiling_run_id"] = "bbbbbbbbbbbb"
+    with pytest.raises(RecordError, match="ceiling record .*bbbbbbbbbbbb.* is missing"):
+        ceiling_record(tmp_path, rl)
+    fake_record(tmp_path, "bbbbbbbbbbbb", 0)
+    assert ceiling_record(tmp_path, rl)["run_id"] == "bbbbbbbbbbbb"
+    (tmp_path / "runs" / "bbbbbbbbbbbb" / "model.zip").unlink()
+    with pytest.raises(RecordError, match="has no done record with a model"):
+        ceiling_record(tmp_path, rl)
+
+
 def test_a_row_served_by_another_rows_ceiling_does_not_vanish(tmp_path):
     """bptt_headline's run is the headline's ceiling: one record, two places in the table."""
     request, _ = requested_table(["paper_table", "seed=3", f"results_dir={tmp_path}"])
