@@ -158,25 +158,29 @@ def _robustness(args: list[str]) -> int:
 
 def _reference(args: list[str]) -> int:
     """``reference [PATH]``: the configuration reference with the user's options beside the
-    package's, to PATH (a Markdown file) or to standard output."""
-    from mu2e_ablate.config.reference import Tree, render
+    package's, to PATH (a new ``.md`` file, or a page this command wrote) or to standard
+    output."""
+    from mu2e_ablate.config.reference import TITLE, Tree, render, write
 
-    if len(args) > 1 or (args and "=" in args[0]):
+    if len(args) > 1 or (args and ("=" in args[0] or args[0].startswith("-"))):
         raise UsageError(
-            f"reference takes at most one argument, a path to write: accepted e.g. "
+            "reference takes at most one argument, the .md file to write: accepted e.g. "
             f"'reference my_config.md', not {' '.join(args)!r}"
         )
-    page = render(Tree(user=True))
     if not args:
-        sys.stdout.write(page)
+        sys.stdout.write(render(Tree(user=True)))
         return EXIT_OK
-    from mu2e_ablate.util.atomic import write_text_atomic
-
     path = Path(args[0])
+    if path.suffix != ".md" or path.is_dir():
+        raise UsageError(f"reference: {path} is no .md file path: accepted e.g. my_config.md")
     if not path.parent.is_dir():
         raise UsageError(f"reference: no directory {path.parent} to write {path.name} into")
-    write_text_atomic(path, page)
-    print(f"wrote {path}")
+    if path.is_file() and not path.read_text(errors="replace").startswith(TITLE):
+        raise UsageError(
+            f"reference: {path} exists and is no configuration reference: accepted a new path, "
+            "or a page this command wrote (it is replaced)"
+        )
+    print(f"wrote {write(path, Tree(user=True))}")
     return EXIT_OK
 
 

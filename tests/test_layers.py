@@ -26,20 +26,30 @@ LAYERS = [
 
 def package_imports(root: Path) -> list[tuple[str, str, str]]:
     """(importing file, its layer, the imported layer) for every import of the package by
-    itself under ``root`` (the package's directory), lazy ones inside functions included."""
+    itself under ``root`` (the package's directory): absolute, ``from mu2e_ablate import x``
+    and relative ones, lazy ones inside functions included."""
     out = []
     for path in sorted(root.rglob("*.py")):
         parts = path.relative_to(root).parts
         layer = parts[0] if len(parts) > 1 else path.stem
         for node in ast.walk(ast.parse(path.read_text())):
-            names = []
-            if isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
-                names = [node.module]
-            elif isinstance(node, ast.Import):
+            modules = []  # dotted names inside the package, without "mu2e_ablate."
+            if isinstance(node, ast.Import):
                 names = [a.name for a in node.names]
-            for name in names:
-                if name.startswith("mu2e_ablate."):
-                    out.append((str(path.relative_to(root)), layer, name.split(".")[1]))
+                modules = [n.split(".", 1)[1] for n in names if n.startswith("mu2e_ablate.")]
+            elif isinstance(node, ast.ImportFrom):
+                if node.level:  # relative: from the file's own package, level - 1 up
+                    base = list(parts[:-1])[: len(parts) - node.level]
+                    stem = ".".join([*base, node.module] if node.module else base)
+                elif node.module and node.module.startswith("mu2e_ablate."):
+                    stem = node.module.split(".", 1)[1]
+                elif node.module == "mu2e_ablate":
+                    stem = ""
+                else:
+                    continue
+                modules = [stem] if stem else [a.name for a in node.names]
+            for module in modules:
+                out.append((str(path.relative_to(root)), layer, module.split(".")[0]))
     return out
 
 
@@ -69,3 +79,16 @@ def test_the_check_finds_a_lazy_upward_import(tmp_path):
         "def f():\n    from mu2e_ablate.studies.bench import run_bench\n"
     )
     assert upward(package_imports(tmp_path)) == ["util/files.py imports mu2e_ablate.studies"]
+
+
+def test_the_check_resolves_package_and_relative_imports(tmp_path):
+    (tmp_path / "sim").mkdir()
+    (tmp_path / "sim" / "a.py").write_text(
+        "from mu2e_ablate import agents\nfrom ..report import table\nfrom . import shifts\n"
+        "import mu2e_ablate.config.schema\n"
+    )
+    assert [dst for _, _, dst in package_imports(tmp_path)] == ["agents", "report", "sim", "config"]
+    assert upward(package_imports(tmp_path)) == [
+        "sim/a.py imports mu2e_ablate.agents",
+        "sim/a.py imports mu2e_ablate.report",
+    ]

@@ -196,3 +196,76 @@ def test_a_primary_config_in_the_users_dir_is_refused(tmp_path, monkeypatch):
         compose_run([])
     message = str(refused.value)
     assert "\n" not in message and "config.yaml" in message and CONF_ENV in message
+
+
+def test_an_options_defaults_list_merges_its_groups_options_and_refuses_a_bad_one(
+    tmp_path, monkeypatch
+):
+    """``presets.option_values``, the one reader of an option's file without Hydra: a base
+    option merged before ``_self_``, the user's shadowing base read first, another group's
+    choice and the schema entry adding no keys; a typo, a loop and a broken file refused."""
+    from mu2e_ablate.config.presets import load_sim_config, option_values
+
+    sim = tmp_path / "conf" / "sim"
+    sim.mkdir(parents=True)
+    (sim / "base.yaml").write_text(
+        "defaults:\n  - mu2e\n  - _self_\nname: base\nlatency_steps: 2\n"
+    )
+    (sim / "top.yaml").write_text("defaults:\n  - base\n  - _self_\nname: top\n")
+    monkeypatch.chdir(tmp_path)
+    values = option_values("sim", "top")
+    assert values["name"] == "top" and values["latency_steps"] == 2
+    assert load_sim_config("top").latency_steps == 2  # the mu2e preset's keys under both
+    assert option_values("algo", "bptt")["name"] == "bptt"  # bptt_schema: no file, no keys
+    experiment = option_values("experiment", "headline")  # override /policy: ... entries
+    assert "defaults" not in experiment and experiment["row"] == "headline"
+
+    (sim / "typo.yaml").write_text("defaults:\n  - mu2e_typo\n  - _self_\nname: typo\n")
+    with pytest.raises(ConfigError, match="defaults entry 'mu2e_typo' names no option"):
+        load_sim_config("typo")
+    (sim / "loop.yaml").write_text("defaults:\n  - loop\n  - _self_\n")
+    with pytest.raises(ConfigError, match=r"its defaults list loops \(loop -> loop\)"):
+        option_values("sim", "loop")
+    (sim / "broken.yaml").write_text("name: [unclosed\n")
+    with pytest.raises(ConfigError, match=r"broken.yaml is no valid YAML \(line 2\)"):
+        load_sim_config("broken")
+    (sim / "listed.yaml").write_text("- a\n- b\n")
+    with pytest.raises(ConfigError, match="holds a list: accepted a mapping of keys"):
+        option_values("sim", "listed")
+
+
+@pytest.mark.parametrize(
+    "args, says",
+    [
+        (["a.md", "b.md"], "takes at most one argument"),
+        (["seed=3"], "takes at most one argument"),
+        (["--help"], "takes at most one argument"),
+        (["page.txt"], "is no .md file path"),
+        (["folder.md"], "is no .md file path"),
+        (["nowhere/page.md"], "no directory nowhere"),
+        (["notes.md"], "exists and is no configuration reference"),
+    ],
+)
+def test_the_reference_command_refuses_a_bad_path_in_one_line_and_writes_nothing(
+    tmp_path, monkeypatch, capsys, args, says
+):
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "folder.md").mkdir()
+    (tmp_path / "notes.md").write_text("# My notes\n")
+    before = sorted(p.name for p in tmp_path.rglob("*"))
+    assert main(["reference", *args]) == EXIT_BAD_INPUT
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and says in err[0], err
+    assert sorted(p.name for p in tmp_path.rglob("*")) == before
+    assert (tmp_path / "notes.md").read_text() == "# My notes\n"
+
+
+def test_the_reference_command_replaces_a_page_it_wrote(tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    assert main(["reference", "page.md"]) == EXIT_OK
+    first = (tmp_path / "page.md").read_text()
+    (tmp_path / "conf" / "experiment").mkdir(parents=True)
+    (tmp_path / "conf" / "experiment" / "mine.yaml").write_text("# @package _global_\nrow: mine\n")
+    assert main(["reference", "page.md"]) == EXIT_OK
+    second = (tmp_path / "page.md").read_text()
+    assert "`mine` (yours" in second and "`mine`" not in first

@@ -12,7 +12,7 @@ command, not chosen with ``group=option``) is listed under its own heading witho
 Each key shows its type (the annotation as written), its default (the schema's, or the
 value of the group's default option where the YAML sets it), what it accepts and its
 docstring. What a key accepts is the text of the bounds declared on its field
-(``schema.field_bounds``, read from the running dataclasses: the same objects that check
+(``bounds.field_bounds``, read from the running dataclasses: the same objects that check
 the values) and of the checks that relate several fields, the ``_require(ok, key,
 accepted, value)`` calls in the schema's methods, listed in the order they run. Attribute
 docstrings and those calls exist only in the source, so they are read from it with
@@ -39,8 +39,6 @@ from pathlib import Path
 from types import ModuleType
 from typing import Any
 
-import yaml
-
 from mu2e_ablate.config import presets
 from mu2e_ablate.config.bounds import field_bounds
 from mu2e_ablate.config.paths import (
@@ -54,6 +52,10 @@ from mu2e_ablate.config.paths import (
     option_files,
 )
 from mu2e_ablate.config.schema import GROUP_OPTIONS, RunConfig
+
+TITLE = "# Configuration reference"
+"""The page's first line: a file that starts with it may be replaced by a new page."""
+
 
 DOC_PATH = Path("docs/configuration.md")
 """Where ``make docs`` writes the page, relative to the repository's root."""
@@ -320,8 +322,7 @@ PACKAGE_TREE = Tree()
 
 
 def _load(path: Path) -> dict[str, Any]:
-    node = yaml.safe_load(path.read_text()) or {}
-    return node if isinstance(node, dict) else {}
+    return presets.read_yaml_mapping(path)
 
 
 def option_values(group: str, option: str, tree: Tree = PACKAGE_TREE) -> dict[str, Any]:
@@ -589,7 +590,7 @@ def _all_docs(cls: type, path: str, seen: set[type]) -> dict[str, str]:
 
 
 INTRO = f"""\
-# Configuration reference
+{TITLE}
 
 Every key of a run's config, its type, default, accepted values and meaning. Generated from
 `mu2e_ablate/config/schema.py` (types, defaults, range checks, docstrings) and the YAML files
@@ -737,10 +738,11 @@ def _notes(page: _Page) -> None:
     page.add(*(f"- {c.where}: `{c.key}`: {_cell(c.accepted)}" for c in unused))
 
 
-def write(path: Path = DOC_PATH) -> Path:
-    """Write the page to ``path``; returns it."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(render())
+def write(path: Path = DOC_PATH, tree: Tree = PACKAGE_TREE) -> Path:
+    """Write the page to ``path`` (atomically: a reader never sees half a page); returns it."""
+    from mu2e_ablate.util.atomic import write_text_atomic
+
+    write_text_atomic(path, render(tree))
     return path
 
 

@@ -20,8 +20,7 @@ from typing import Any
 from hydra.core.config_store import ConfigStore
 from omegaconf import MISSING, DictConfig, OmegaConf
 
-from mu2e_ablate.config.bounds import (  # noqa: F401 (re-exported: the schema's public names)
-    MAX_SEED,
+from mu2e_ablate.config.bounds import (
     SEED,
     SEED_LIST,
     Above,
@@ -37,14 +36,10 @@ from mu2e_ablate.config.bounds import (  # noqa: F401 (re-exported: the schema's
     ListOf,
     OneOf,
     Satisfies,
-    ThisOption,
     _require,
     bounds,
     check_bounds,
-    check_path,
     discriminator,
-    field_bounds,
-    shown,
 )
 
 

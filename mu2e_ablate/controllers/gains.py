@@ -25,7 +25,7 @@ from mu2e_ablate.controllers.linear import LinearController
 from mu2e_ablate.controllers.pid import PidGains
 from mu2e_ablate.controllers.pid_weights import pid_feature_weights
 from mu2e_ablate.controllers.tuning import tune_pid_gradient
-from mu2e_ablate.errors import GainsError as GainsError  # raised here; its home is errors.py
+from mu2e_ablate.errors import GainsError
 from mu2e_ablate.util.atomic import write_text_atomic
 from mu2e_ablate.util.progress import Progress, progress_bar
 from mu2e_ablate.util.provenance import code_fingerprint, stable_hash, utc_now, versions

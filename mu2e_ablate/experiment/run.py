@@ -25,7 +25,7 @@ from mu2e_ablate.config.schema import BpttConfig, RunConfig, SimConfig
 from mu2e_ablate.controllers.gains import tuned_gains, tuned_pidr
 from mu2e_ablate.controllers.linear import LinearController
 from mu2e_ablate.controllers.pid import PidController, PidGains
-from mu2e_ablate.errors import RunFailed as RunFailed  # raised here; its home is errors.py
+from mu2e_ablate.errors import RunFailed
 from mu2e_ablate.experiment.ceilings import ceiling_config, ceiling_run_id
 from mu2e_ablate.experiment.locks import RunLock
 from mu2e_ablate.experiment.records import (
