@@ -193,7 +193,7 @@ def test_the_source_reader_on_a_module_of_its_own(tmp_path, monkeypatch):
     guessed."""
     import importlib
 
-    from mu2e_ablate.config.reference import source_info
+    from mu2e_ablate.config.schema_source import source_info
 
     (tmp_path / "synthetic_schema.py").write_text(SYNTHETIC)
     monkeypatch.syspath_prepend(str(tmp_path))
