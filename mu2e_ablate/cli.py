@@ -156,6 +156,11 @@ def _robustness(args: list[str]) -> int:
     return EXIT_OK
 
 
+def _first_line(path: Path) -> str:
+    with path.open(errors="replace") as f:
+        return f.readline().rstrip("\n")
+
+
 def _reference(args: list[str]) -> int:
     """``reference [PATH]``: the configuration reference with the user's options beside the
     package's, to PATH (a new ``.md`` file, or a page this command wrote) or to standard
@@ -175,7 +180,7 @@ def _reference(args: list[str]) -> int:
         raise UsageError(f"reference: {path} is no .md file path: accepted e.g. my_config.md")
     if not path.parent.is_dir():
         raise UsageError(f"reference: no directory {path.parent} to write {path.name} into")
-    if path.is_file() and not path.read_text(errors="replace").startswith(TITLE):
+    if path.is_file() and _first_line(path) != TITLE:
         raise UsageError(
             f"reference: {path} exists and is no configuration reference: accepted a new path, "
             "or a page this command wrote (it is replaced)"

@@ -201,9 +201,10 @@ def test_a_primary_config_in_the_users_dir_is_refused(tmp_path, monkeypatch):
 def test_an_options_defaults_list_merges_its_groups_options_and_refuses_a_bad_one(
     tmp_path, monkeypatch
 ):
-    """``presets.option_values``, the one reader of an option's file without Hydra: a base
-    option merged before ``_self_``, the user's shadowing base read first, another group's
-    choice and the schema entry adding no keys; a typo, a loop and a broken file refused."""
+    """``presets.option_values``, the one reader of an option's file without Hydra: a chain
+    of bases merged before ``_self_`` (the user's options on the package's ``mu2e``),
+    another group's choice and the schema entry adding no keys; a typo, a loop, a broken
+    file and a list refused."""
     from mu2e_ablate.config.presets import load_sim_config, option_values
 
     sim = tmp_path / "conf" / "sim"

@@ -2,9 +2,10 @@
 
 Prints one SHA-256 prefix per item: a PID closed loop and its gradient, the tuned PID and
 PID+R (tiny budgets), tiny PPO / MLP / SAC / resonator runs (curve, weights, a held-out
-trace), tiny BPTT runs (the neuralized PID's, the MLP's) and the env's observations and rewards. Run it before and after a
-change and diff the two outputs (``make fingerprint > before.txt``); a speed-up that keeps
-every hash keeps every table number. Deterministic on a given machine; about a minute.
+trace), tiny BPTT runs (the neuralized PID's, the MLP's) and the env's observations and
+rewards. Run it before and after a change and diff the two outputs (``make fingerprint >
+before.txt``); a speed-up that keeps every hash keeps every table number. Deterministic on
+a given machine.
 """
 
 from __future__ import annotations

@@ -85,28 +85,20 @@ def option_values(
         if entry == "_self_":
             merged.update(own)
         elif isinstance(entry, str) and entry not in schemas:
-            name = Path(entry).name
-            base = find(group, name)
-            if base is None or not base.is_file():
-                raise ConfigError(
-                    f"{path}: defaults entry {entry!r} names no option of conf/{group}/: "
-                    "accepted an option of the group, _self_, or another group's choice"
-                )
-            merged.update(option_values(group, name, find, None, (*_chain, path)))
+            no_option = (
+                f"{path}: defaults entry {entry!r} names no option of conf/{group}/: "
+                "accepted an option of the group, _self_, or another group's choice"
+            )
+            merged.update(option_values(group, Path(entry).name, find, no_option, (*_chain, path)))
     if "_self_" not in entries:
         merged.update(own)
     return merged
 
 
-def _load_preset(name: str) -> dict[str, Any]:
-    return option_values(
-        "sim", name, unknown=f"sim preset {name!r} is unknown: accepted {available_presets()}"
-    )
-
-
 def load_sim_config(preset: str = "mu2e", **overrides: Any) -> SimConfig:
     """The ``SimConfig`` of a preset, with keyword overrides, validated."""
-    values = _load_preset(preset)
+    missing = f"sim preset {preset!r} is unknown: accepted {available_presets()}"
+    values = option_values("sim", preset, unknown=missing)
     unknown = set(overrides) - set(SimConfig.__dataclass_fields__)
     if unknown:
         raise ConfigError(

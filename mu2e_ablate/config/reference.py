@@ -36,7 +36,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from mu2e_ablate.config import presets
 from mu2e_ablate.config.bounds import field_bounds
 from mu2e_ablate.config.paths import (
     CONF_DIR,
@@ -48,6 +47,7 @@ from mu2e_ablate.config.paths import (
     option_file,
     option_files,
 )
+from mu2e_ablate.config.presets import option_values, read_yaml_mapping
 from mu2e_ablate.config.schema import GROUP_OPTIONS, RunConfig
 from mu2e_ablate.config.schema_source import Check, source_info
 
@@ -148,6 +148,11 @@ class Tree:
         shadows = ", shadows the package's" if (CONF_DIR / directory / path.name).is_file() else ""
         return f" (yours{shadows}: `{path}`)"
 
+    def values(self, group: str, option: str) -> dict[str, Any]:
+        """The keys ``group/option`` sets, its group's base options merged in
+        (``presets.option_values`` on this tree's files)."""
+        return option_values(group, option, self.path)
+
     def directories(self) -> list[str]:
         """The directories of ``conf/`` (the user's too, with ``user``)."""
         roots = conf_dirs() if self.user else [CONF_DIR]
@@ -157,19 +162,9 @@ class Tree:
 PACKAGE_TREE = Tree()
 
 
-def _load(path: Path) -> dict[str, Any]:
-    return presets.read_yaml_mapping(path)
-
-
-def option_values(group: str, option: str, tree: Tree = PACKAGE_TREE) -> dict[str, Any]:
-    """The keys ``conf/<group>/<option>.yaml`` sets, its group's base options merged in
-    (``presets.option_values``, reading the files of ``tree``)."""
-    return presets.option_values(group, option, tree.path)
-
-
 def describe(path: Path) -> str:
     """What a YAML file is: its ``description`` key, else its leading comment."""
-    node = _load(path)
+    node = read_yaml_mapping(path)
     if isinstance(node.get("description"), str):
         return node["description"]
     lines = []
@@ -307,7 +302,7 @@ def _sets(tree: Tree, group: str, option: str, default: str | None) -> str:
     """What an option changes relative to the default option, for a group of one schema."""
     if default is None or option == default:
         return ""
-    base, mine = option_values(group, default, tree), option_values(group, option, tree)
+    base, mine = tree.values(group, default), tree.values(group, option)
     changed = [k for k, v in mine.items() if base.get(k) != v]
     return f" (sets {', '.join(f'`{k}`' for k in changed)})" if changed else ""
 
@@ -373,7 +368,7 @@ def _global_group(page: _Page, group: str) -> None:
     )
     for option in page.tree.options(group):
         path = page.tree.path(group, option)
-        node = _load(path)
+        node = read_yaml_mapping(path)
         chooses = []
         for entry in node.get("defaults", []):
             if isinstance(entry, dict):
@@ -403,7 +398,7 @@ def _other_directories(page: _Page, others: list[str], docs: dict[str, str]) -> 
         page.add("| file | keys | description |", "|---|---|---|")
         for option in page.tree.options(name):
             path = page.tree.path(name, option)
-            keys = ", ".join(f"`{k}`" for k in _load(path) if k != "description") or "—"
+            keys = ", ".join(f"`{k}`" for k in read_yaml_mapping(path) if k != "description") or "—"
             mark = page.tree.mark(name, option)
             page.add(f"| `{option}`{mark} | {keys} | {_cell(describe(path))} |")
         page.add("")
@@ -470,7 +465,7 @@ def render(tree: Tree = PACKAGE_TREE) -> str:
     ``mu2e-ablate reference`` prints it, the user's options beside the package's)."""
     page = _Page(tree)
     groups = config_groups()
-    primary = _load(CONF_DIR / f"{PRIMARY_CONFIG}.yaml")
+    primary = read_yaml_mapping(CONF_DIR / f"{PRIMARY_CONFIG}.yaml")
     page.all_checks = [
         check
         for cls in _reachable()
@@ -494,7 +489,7 @@ def render(tree: Tree = PACKAGE_TREE) -> str:
         if name in groups:
             page.add(f"## {name}", "", f"`{cls.__name__}`, a config group.", "")
             _options_list(page, name, default, schemas=False)
-            preset = option_values(name, default, tree) if default else {}
+            preset = tree.values(name, default) if default else {}
             _section(
                 page, cls, name, preset, f" (`{name}={default}`)" if default else "", [RunConfig]
             )
@@ -527,7 +522,7 @@ def _option_schemas(page: _Page, group: str, default: str | None) -> None:
             page.add(f"### {group}={option}", "", "No schema of its own in `GROUP_OPTIONS`.", "")
             continue
         page.add(f"### {group}={option}: `{schema.__name__}`", "")
-        values = option_values(group, option, page.tree)
+        values = page.tree.values(group, option)
         _section(page, schema, group, values, f" (`{group}={option}`)", [RunConfig])
 
 

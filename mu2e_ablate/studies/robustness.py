@@ -114,7 +114,7 @@ def subjects_of(
     from mu2e_ablate.experiment.record_sets import check_one_code, load_records
 
     records = load_records(results_dir, request)
-    done = [records.done[rid] for row in request.rows for rid in row.run_ids if rid in records.done]
+    done = [record for row in request.rows for record in records.done_of(row.run_ids)]
     if not done:
         how = (
             "run that -m command first"
@@ -274,8 +274,9 @@ class Job:
 
     @property
     def cost(self) -> float:
-        """Relative cost, to start the longest jobs first: a tracked spill counts as 25
-        reduced ones (the ratio of their costs, roughly: docs/performance.md, Robustness)."""
+        """Relative cost, to start the longest jobs first: a tracked spill weighs 25 reduced
+        ones (an ordering weight, not a measured ratio; docs/performance.md, Robustness,
+        has the costs per spill)."""
         per_spill = 25.0 if self.shift.set.get("backend") == "tracking" else 1.0
         return per_spill * (self.shift.episodes or 32) * len(self.subjects)
 

@@ -2,9 +2,10 @@
 
 ``run_closed_loop`` records ~60 small tensor ops per control step, so a forward and
 backward pass over 64 spills is interpreter and autograd overhead, not arithmetic
-(docs/performance.md has the figures). Every gradient user with a linear actor, ``a = clip(w . f + b, -1, 1)`` on
-scaled features ``f`` (the PID and PID+R tuning, the ``algo=bptt`` runs and ceilings of
-the neuralized PID over any state), needs only d SDF / d(w, b), a handful of numbers.
+(docs/performance.md has the figures). Every gradient user with a linear actor,
+``a = clip(w . f + b, -1, 1)`` on scaled features ``f`` (the PID and PID+R tuning, the
+``algo=bptt`` runs and ceilings of the neuralized PID over any state), needs only
+d SDF / d(w, b), a handful of numbers.
 This module computes them in one compiled pass (numba) by *forward-mode*
 differentiation: next to every state variable of the loop (extracted fraction, screened
 command, latency queue, arrivals in transit, the features' running sums and resonators)
