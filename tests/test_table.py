@@ -5,6 +5,7 @@ request (a record serving two rows), and the code versions a table may mix."""
 from __future__ import annotations
 
 import hashlib
+import itertools
 import json
 import math
 from pathlib import Path
@@ -177,3 +178,40 @@ def test_the_markdown_page_has_the_rows_in_order_and_says_where_it_came_from(res
     assert rows == ["row", "b", "**ref**", "c"]  # the header, then the request's order
     assert "`c0ffee`" in page and code_fingerprint() in page  # the commit and code it came from
     assert "Missing seeds: c (3)." in page
+
+
+MIXED = {0: 0.6, 1: -0.2, 2: 0.9, 3: 0.4}
+"""Row ``m`` minus the reference, per seed [%]: of mixed sign, so P(improve) is 3/4."""
+
+
+def test_the_paired_statistics_pair_by_seed_whatever_the_order_and_the_gaps(tmp_path):
+    """Row ``m``'s seeds come in another order than the reference's, one of them (seed 5) the
+    reference lacks, and the reference lacks nothing of ``m`` but row ``g`` misses seed 1:
+    pairing by position would give other differences (and other statistics)."""
+    for seed in range(4):
+        write_record(tmp_path, rid("ref", seed), seed, REF[seed])
+        write_record(tmp_path, rid("m", seed), seed, REF[seed] + MIXED[seed])
+    write_record(tmp_path, rid("m", 5), 5, 50.0)  # no reference for seed 5: left out
+    for seed in (0, 2, 3):  # seed 1 of row g is missing: its seeds 2 and 3 shift by position
+        write_record(tmp_path, rid("g", seed), seed, REF[seed] + MIXED[seed])
+    rows = (row("ref", range(4)), row("m", (3, 5, 1, 0, 2)), row("g", range(4)))
+    req = TableRequest("made_up", rows, reference="ref", paper_rows=1)
+    frame = aggregate(load_records(tmp_path, req), req).set_index("row")
+    by_hand = {"m": [0, 1, 2, 3], "g": [0, 2, 3]}
+    for label, seeds in by_hand.items():
+        d = np.array([MIXED[s] for s in seeds])
+        line = frame.loc[label]
+        assert line["diff_vs_reference_mean"] == pytest.approx(d.mean())
+        assert line["p_improve_vs_reference"] == pytest.approx(np.mean(d > 0))
+        # the exact sign flip, counted by hand over the 2^n sign patterns
+        patterns = [np.array(s) for s in itertools.product((-1.0, 1.0), repeat=d.size)]
+        reach = sum(abs((s * d).mean()) >= abs(d.mean()) - 1e-12 for s in patterns)
+        assert line["p_signflip_vs_reference"] == pytest.approx(reach / len(patterns))
+        t = d.mean() / (d.std(ddof=1) / math.sqrt(d.size))
+        assert line["p_vs_reference"] == pytest.approx(2 * stats.t.sf(abs(t), d.size - 1))
+        # the difference's CI is the bootstrap of these differences: inside their range,
+        # around their mean
+        low, high = line["diff_vs_reference_ci_low"], line["diff_vs_reference_ci_high"]
+        assert d.min() - 1e-9 <= low < d.mean() < high <= d.max() + 1e-9
+    assert frame.loc["m", "p_improve_vs_reference"] == 0.75  # 3 of the 4 shared seeds
+    assert frame.loc["g", "n_seeds"] == 3 and frame.loc["g", "missing_seeds"] == "1"
