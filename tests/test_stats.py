@@ -80,6 +80,36 @@ def _percentile_bootstrap(values: np.ndarray, resamples: int = 200_000) -> tuple
     return float(np.percentile(means, 2.5)), float(np.percentile(means, 97.5))
 
 
+def _bca_bootstrap(values: np.ndarray, resamples: int = 200_000) -> tuple[float, float]:
+    """The BCa interval by its textbook formulas (Efron & Tibshirani ch. 14): the bias
+    correction z0 from the share of resampled means below the mean, the acceleration from
+    the jackknife, and the percentile levels they move."""
+    rng = np.random.default_rng(12345)
+    means = values[rng.integers(0, values.size, (resamples, values.size))].mean(axis=1)
+    z0 = stats.norm.ppf(np.mean(means < values.mean()))
+    jack = np.array([np.delete(values, i).mean() for i in range(values.size)])
+    dev = jack.mean() - jack
+    a = (dev**3).sum() / (6 * (dev**2).sum() ** 1.5)
+    low, high = (
+        float(np.percentile(means, 100 * stats.norm.cdf(z0 + (z0 + z) / (1 - a * (z0 + z)))))
+        for z in stats.norm.ppf([0.025, 0.975])
+    )
+    return low, high
+
+
+def test_mean_ci_of_a_skewed_sample_is_bca_not_the_percentile_interval():
+    # 9 seeds skewed to the right (as vs_pid is when one seed gains much): BCa moves both
+    # bounds up from the percentile interval's, the upper one by about a third of the spread
+    values = np.array([0.1, 0.2, 0.3, 0.4, 0.6, 0.9, 1.5, 2.8, 6.0])
+    spread = values.std()
+    _, low, high = mean_ci(values)
+    bca_low, bca_high = _bca_bootstrap(values)
+    pct_low, pct_high = _percentile_bootstrap(values)
+    assert bca_high - pct_high > 0.2 * spread  # the two intervals are told apart
+    assert abs(low - bca_low) < 0.03 * spread and abs(high - bca_high) < 0.03 * spread
+    assert abs(high - pct_high) > 0.2 * spread and low > pct_low + 0.05 * spread
+
+
 def test_mean_ci_matches_a_bootstrap_done_by_hand_and_shrinks_with_n():
     # A symmetric sample: BCa's bias and acceleration corrections vanish, so its interval
     # is the plain percentile bootstrap's.
