@@ -215,3 +215,37 @@ def test_the_paired_statistics_pair_by_seed_whatever_the_order_and_the_gaps(tmp_
         assert d.min() - 1e-9 <= low < d.mean() < high <= d.max() + 1e-9
     assert frame.loc["m", "p_improve_vs_reference"] == 0.75  # 3 of the 4 shared seeds
     assert frame.loc["g", "n_seeds"] == 3 and frame.loc["g", "missing_seeds"] == "1"
+
+
+ABOVE = [14.0, 11.0, 15.0, 13.0]
+"""vs_pid per seed [%] of a row above its ceiling (SDF 0.9, vs_pid 12.5 %) in the mean over
+seeds, though one seed (11 %) is below it."""
+BELOW = [12.0, 10.0, 13.0, 11.0]
+"""... and of a row below it in the mean, though one seed (13 %) is above."""
+
+
+def test_a_row_above_its_ceiling_is_flagged_from_its_records_and_marked(tmp_path):
+    for seed in range(4):
+        write_record(tmp_path, rid("above", seed), seed, ABOVE[seed])
+        write_record(tmp_path, rid("below", seed), seed, BELOW[seed])
+    req = TableRequest(
+        "made_up", (row("below", range(4)), row("above", range(4))), "below", paper_rows=2
+    )
+    frame = write_tables(tmp_path, req).set_index("row")
+    # from the records: each one's vs_ceiling = 100 (SDF_agent - SDF_ceiling) / SDF_ceiling
+    records = {r["run_id"]: r for r in load_records(tmp_path, req).done.values()}
+    for label in ("above", "below"):
+        vs_ceiling = [records[rid(label, s)]["vs_ceiling"] for s in range(4)]
+        assert min(vs_ceiling) < 0 < max(vs_ceiling)  # seeds on both sides of the ceiling
+        assert frame.loc[label, "vs_ceiling_mean"] == pytest.approx(np.mean(vs_ceiling))
+        assert bool(frame.loc[label, "beats_ceiling"]) is bool(np.mean(vs_ceiling) > 0)
+    assert bool(frame.loc["above", "beats_ceiling"]) and not frame.loc["below", "beats_ceiling"]
+    # the mark on the headroom captured, in the Markdown and LaTeX tables: the row above only
+    md = {
+        line.split(" | ")[0].strip("| *"): line
+        for line in (tmp_path / "tables" / "made_up.md").read_text().splitlines()
+        if line.startswith("| ")
+    }
+    assert " * |" in md["above"] and " * |" not in md["below"]
+    tex = (tmp_path / "tables" / "made_up.tex").read_text()
+    assert tex.count(r"\%^{*}$") == 1
