@@ -108,6 +108,9 @@ def test_each_experiment_writes_a_valid_record(tmp_path, pid_results, experiment
     assert record["vs_pid"] == pytest.approx(
         100 * (record["sdf_agent"] - record["sdf_pid"]) / record["sdf_pid"]
     )
+    assert record["vs_noise"] == pytest.approx(
+        100 * (record["sdf_agent"] - record["sdf_noise"]) / record["sdf_noise"]
+    )
     assert record["timesteps"] >= 3440 and record["versions"]["torch"].startswith("2.13.0")
     # a rerun returns the done record without training
     again = execute(run)

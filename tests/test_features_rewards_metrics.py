@@ -66,6 +66,12 @@ def test_sdf_is_one_over_one_plus_variance():
 def test_relative_improvements():
     assert vs_pid(0.8, 0.75) == pytest.approx(100 * 0.05 / 0.75)
     assert vs_noise(0.6, 0.6) == 0.0
+    # 100 (SDF_agent - SDF_noise) / SDF_noise, worked by hand: relative to the noise's SDF,
+    # so swapping the two is not the negative (+50 % one way, -33.3 % the other)
+    assert vs_noise(0.9, 0.6) == pytest.approx(50.0)
+    assert vs_noise(0.45, 0.6) == pytest.approx(-25.0)
+    assert vs_noise(0.6, 0.9) == pytest.approx(-100.0 / 3)
+    assert vs_noise(0.75, 0.5) == pytest.approx(50.0)  # a ratio: the same gain at any scale
 
 
 def test_band_shares_find_a_line():
