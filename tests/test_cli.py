@@ -214,3 +214,38 @@ def test_help_shows_examples_that_parse():
 
     text = help_text()
     assert "examples:" in text and "train.timesteps=1e6" in text
+
+
+HYDRA_OVERRIDE_FIRST = [
+    ["table", "-m", "experiment=headline", "seed=0"],
+    ["figures", "-m", "experiment=headline", "seed=0"],
+    ["robustness", "-m", "experiment=headline", "seed=0"],
+    ["table", "paper_table", "seed=0"],  # a named sweep
+]
+
+
+@pytest.mark.parametrize("args", HYDRA_OVERRIDE_FIRST, ids=" ".join)
+def test_a_hydra_override_composes_in_a_fresh_process(tmp_path, args):
+    """A command whose first composition is Hydra's own config (``hydra.*`` overrides, checked
+    with the plan) finds the schemas registered: a fresh interpreter, since registration is
+    process state, on an empty results dir, so the one line is the normal "no records" one,
+    not ``Could not load 'algo/ppo_schema'``."""
+    out = tmp_path / "results"
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "mu2e_ablate",
+            *args,
+            "hydra.launcher.n_jobs=1",
+            f"results_dir={out}",
+        ],
+        capture_output=True,
+        text=True,
+        cwd=tmp_path,
+        timeout=120,
+    )
+    lines = proc.stderr.strip().splitlines()
+    assert proc.returncode == 2, proc.stderr
+    assert len(lines) == 1 and "_schema" not in lines[0], proc.stderr
+    assert lines[0].startswith("mu2e-ablate: error: no run records under "), proc.stderr

@@ -8,6 +8,9 @@ into a ``ConfigError`` with one line.
 ``normalize_overrides`` runs first, on the raw command line: it refuses an overlong value,
 quotes a value Hydra's grammar cannot read unquoted (a non-ASCII path) and writes an
 integer key's ``1e6`` as ``1000000``, so every command sees overrides Hydra accepts.
+Every composition of this package goes through ``hydra_compose``, which registers the
+schemas and the user's conf dir first (``register``): which command composes first does
+not matter.
 """
 
 from __future__ import annotations
@@ -33,7 +36,32 @@ from mu2e_ablate.config.bounds import ConfigError, check_path, shown
 from mu2e_ablate.config.paths import CONF_DIR, conf_dirs, option_files, register_user_conf
 from mu2e_ablate.config.schema import GROUP_OPTIONS, RunConfig, register_configs, to_run_config
 
-register_user_conf()  # every composition of this process searches the user's conf dir first
+
+def register() -> None:
+    """Register with Hydra what a composition of ``conf/config.yaml`` needs: the schemas
+    (``register_configs``; a second call stores the same entries again) and the user's conf
+    dir (``register_user_conf``). Idempotent and cheap, so called before every composition
+    (``hydra_compose``) and before the Hydra app starts (``experiment.app.launch``), not once
+    at some import: a plan composed before any run (``table -m ... hydra.launcher.n_jobs=1``)
+    needs the schemas as much as a run does, and a launcher's job run in this process resets
+    Hydra's plugins."""
+    register_configs()
+    register_user_conf()
+
+
+def hydra_compose(overrides: Sequence[str], *, return_hydra_config: bool = False) -> DictConfig:
+    """``conf/config.yaml`` composed with ``overrides`` by Hydra's compose API, registered
+    first (``register``), Hydra's global state cleared before and after: the one place this
+    package composes. Hydra's exceptions pass through (``compose_run`` explains them)."""
+    register()
+    GlobalHydra.instance().clear()
+    try:
+        with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
+            return compose(
+                "config", overrides=list(overrides), return_hydra_config=return_hydra_config
+            )
+    finally:
+        GlobalHydra.instance().clear()
 
 
 def _schema_at(path: str, cfg: DictConfig | None) -> type | None:
@@ -72,10 +100,8 @@ def _compose_without(overrides: Sequence[str], key: str) -> DictConfig | None:
     rest = [
         o for o in overrides if "." not in o.split("=")[0] and o.split("=")[0].lstrip("+~") != key
     ]
-    register_user_conf()
     try:
-        with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
-            return compose("config", overrides=rest)
+        return hydra_compose(rest)
     except Exception:
         return None
 
@@ -316,7 +342,6 @@ def check_hydra_dirs(overrides: Sequence[str], multirun: bool) -> None:
     (``check_output_dir``). An interpolation is resolved against the run's overrides; one
     that cannot be resolved yet (``${hydra.job.num}``) is probed up to its first ``${``."""
     conf_dirs()  # a bad MU2E_CONF_DIR: its one line before anything else
-    register_user_conf()  # again: a launch in this process may have reset Hydra's plugins
     key = "hydra.sweep.dir" if multirun else "hydra.run.dir"
     given = [o for o in overrides if o.split("=")[0].lstrip("+~") == key]
     if not given:
@@ -326,15 +351,9 @@ def check_hydra_dirs(overrides: Sequence[str], multirun: bool) -> None:
     if "${" in value:
         plain = [o for o in overrides if "=" in o and not o.startswith("-") and "," not in o]
         try:
-            register_configs()
-            GlobalHydra.instance().clear()
-            with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
-                cfg = compose("config", overrides=plain, return_hydra_config=True)
-            path = str(OmegaConf.select(cfg, key))
+            path = str(OmegaConf.select(hydra_compose(plain, return_hydra_config=True), key))
         except Exception:
             path = value.split("${")[0] or "."
-        finally:
-            GlobalHydra.instance().clear()
     check_output_dir(key, path.strip().strip("'\""))
 
 
@@ -345,13 +364,8 @@ def compose_run(overrides: Sequence[str] = ()) -> tuple[DictConfig, RunConfig]:
     """
     conf_dirs()  # a bad MU2E_CONF_DIR: its one line, not Hydra's
     overrides = normalize_overrides(overrides)
-    register_configs()
-    register_user_conf()  # again: a launch in this process may have reset Hydra's plugins
-    if GlobalHydra.instance().is_initialized():
-        GlobalHydra.instance().clear()
     try:
-        with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
-            cfg = compose("config", overrides=list(overrides))
+        cfg = hydra_compose(overrides)
         return cfg, to_run_config(cfg)
     except Exception as err:  # whatever composing the command line raises: one line
         raise explain(err, overrides) from None

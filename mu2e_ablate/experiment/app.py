@@ -1,8 +1,9 @@
 """The Hydra application behind ``mu2e-ablate run``: thin, it only calls ``run``.
 
 Its config tree is the package's ``conf/`` with the user's conf dir searched first
-(``config.paths.UserConfSearchPath``, registered here as in ``config.compose``), so a run
-composes exactly what ``compose_run`` validated beforehand.
+(``config.paths.UserConfSearchPath``), registered with the schemas by ``config.compose.register``
+before the app starts, as before every composition, so a run composes exactly what
+``compose_run`` validated beforehand.
 """
 
 from __future__ import annotations
@@ -17,15 +18,13 @@ from hydra.core.hydra_config import HydraConfig
 from hydra.types import RunMode
 from omegaconf import DictConfig
 
-from mu2e_ablate.config.paths import CONF_DIR, CONF_ENV, register_user_conf, user_conf_dir
-from mu2e_ablate.config.schema import register_configs, to_run_config
+from mu2e_ablate.config.compose import register
+from mu2e_ablate.config.paths import CONF_DIR, CONF_ENV, user_conf_dir
+from mu2e_ablate.config.schema import to_run_config
 from mu2e_ablate.errors import RunFailed
 from mu2e_ablate.experiment.locks import RunLocked
 from mu2e_ablate.experiment.run import run
 from mu2e_ablate.util.process import configure_process
-
-register_configs()
-register_user_conf()
 
 
 @hydra.main(config_path=str(CONF_DIR), config_name="config", version_base="1.3")
@@ -85,7 +84,7 @@ def _pinned_user_conf() -> Iterator[None]:
 
 def launch(args: Sequence[str], multirun: bool) -> int:
     """Run the Hydra app on ``args`` (``-m``: through the configured launcher); exit code."""
-    register_user_conf()  # an earlier launch's job in this process reset Hydra's plugins
+    register()  # the schemas, and the plugins an earlier launch's job in this process reset
     with _pinned_user_conf(), _hydra_argv(["-m", *args] if multirun else list(args)):
         try:
             app()

@@ -15,7 +15,7 @@ from pathlib import Path
 import yaml
 
 from mu2e_ablate.config.bounds import ConfigError
-from mu2e_ablate.config.paths import conf_dirs, register_user_conf, sweep_files, sweeps_dirs
+from mu2e_ablate.config.paths import conf_dirs, sweep_files, sweeps_dirs
 from mu2e_ablate.experiment.planning import DEFAULT_SEEDS, SweepPlan, plan_sweep, with_default_seeds
 from mu2e_ablate.experiment.requests import PAPER_TABLE, TableRequest, table_request
 
@@ -30,7 +30,6 @@ def named_sweep(name: str) -> dict:
     A name is looked up in the user's sweeps dir first (``./sweeps`` or ``$MU2E_SWEEPS_DIR``),
     then in the package's (``config.paths.sweep_files``)."""
     conf_dirs()  # a bad MU2E_CONF_DIR: its one line before the sweep's runs are composed
-    register_user_conf()  # its plan composes the runs (check_hydra_overrides among them)
     found = sweep_files()
     path = Path(name) if name.endswith(".yaml") else found.get(name)
     if path is None or not path.is_file():

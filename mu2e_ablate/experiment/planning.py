@@ -17,7 +17,7 @@ from functools import cached_property
 from hydra.core.override_parser.overrides_parser import OverridesParser
 
 from mu2e_ablate.config.bounds import ConfigError
-from mu2e_ablate.config.compose import compose_run
+from mu2e_ablate.config.compose import compose_run, hydra_compose
 from mu2e_ablate.config.schema import EvalConfig, RunConfig
 from mu2e_ablate.experiment.records import run_id
 
@@ -122,23 +122,14 @@ def check_hydra_overrides(hydra_args: Sequence[str], overrides: Sequence[str]) -
     launcher's ``n_jobs`` must be a positive count or -1 (all cores)."""
     if not hydra_args:
         return
-    from hydra import compose, initialize_config_dir
-    from hydra.core.global_hydra import GlobalHydra
-
-    from mu2e_ablate.config.paths import CONF_DIR
-
-    GlobalHydra.instance().clear()
-    try:
-        with initialize_config_dir(config_dir=str(CONF_DIR), version_base="1.3"):
-            cfg = compose("config", overrides=[*overrides, *hydra_args], return_hydra_config=True)
+    try:  # registered there, so it does not matter whether a run was composed before
+        cfg = hydra_compose([*overrides, *hydra_args], return_hydra_config=True)
     except Exception as err:
         first = str(err).splitlines()[0] if str(err) else type(err).__name__
         raise ConfigError(
             f"{' '.join(hydra_args)} is invalid ({first}): accepted hydra/launcher=joblib, submitit_local, "
             "submitit_slurm (ray with the [ray] extra) and the hydra.launcher.* settings of that launcher"
         ) from None
-    finally:
-        GlobalHydra.instance().clear()
     n_jobs = cfg.hydra.launcher.get("n_jobs") if "launcher" in cfg.hydra else None
     if n_jobs is not None and not (isinstance(n_jobs, int) and (n_jobs >= 1 or n_jobs == -1)):
         raise ConfigError(
