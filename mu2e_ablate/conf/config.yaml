@@ -7,6 +7,7 @@ defaults:
   - policy: pid         # actor: pid (neuralized PID, one linear layer) | nn (MLP)
   - algo: ppo           # optimiser: ppo | trpo | sac | ars | bptt (agents/algorithms.py)
   - pid: gradient       # PID baseline gains: gradient (tuned through the simulator) | optuna
+  - deploy: fpga18      # fixed-point builds of exported controllers (export, quantize): fpga18
   - experiment: null            # a table row: conf/experiment/*.yaml (mu2e-ablate --help lists them)
   - override hydra/launcher: joblib   # multirun: one job per core (hydra.launcher.n_jobs=N); submitit_slurm for SLURM
   # Hydra configures no logging of its own: no log file, Python's default (warnings to stderr).

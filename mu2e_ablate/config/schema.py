@@ -621,6 +621,63 @@ class RobustnessConfig:
 
 
 @dataclass
+class DeployConfig:
+    """Fixed-point builds of the exported controllers (``mu2e-ablate export``, ``quantize``;
+    ``mu2e_ablate.deploy``, docs/deployment.md); not part of a run's identity. Values live in
+    ``conf/deploy/<preset>.yaml``; the fraction bits of the states and coefficients follow
+    from their ranges (``deploy.plan``)."""
+
+    data_bits: int = field(metadata=bounds(Between(4, 64, what="an integer")))
+    """Input, state and command words [bits, sign included]."""
+    coef_bits: int = field(metadata=bounds(Between(4, 64, what="an integer")))
+    """Coefficient words [bits]."""
+    acc_bits: int = field(metadata=bounds(Between(8, 128, what="an integer")))
+    """Accumulator words [bits]."""
+    input_frac_bits: int = field(metadata=bounds(AtLeast(0)))
+    """Fraction bits of the monitor's sample x (data_bits - input_frac_bits integer bits)."""
+    output_frac_bits: int = field(metadata=bounds(AtLeast(0)))
+    """Fraction bits of the command word."""
+    rounding: str = field(metadata=bounds(OneOf("half_up", "truncate")))
+    """Rounding of every right shift: half_up, or truncate (toward -inf)."""
+    realisation: str = field(metadata=bounds(OneOf("direct", "coupled")))
+    """Resonator realisation: direct (r_t, r_{t-1}) or coupled (the normal form)."""
+    headroom_bits: int = field(metadata=bounds(Between(0, 8, what="an integer")))
+    """Integer bits of a state word over its measured peak (each doubles its range)."""
+    range_spills: int = field(metadata=bounds(AtLeast(1)))
+    """Training spills of the record's setting on which the float step's peaks are measured."""
+    word_bits: list[int] = field(
+        metadata=bounds(ListOf(Between(4, 64, what="an integer"), "word lengths", non_empty=True))
+    )
+    """``quantize``: the data and coefficient word lengths of the study [bits]; the input and
+    command keep the integer bits above, the accumulator max(acc_bits, 2 w + 8) up to 62."""
+    realisations: list[str] = field(
+        metadata=bounds(ListFrom(("direct", "coupled")), Distinct("realisations"))
+    )
+    """``quantize``: the realisations compared."""
+    n_jobs: int = field(
+        metadata=bounds(
+            Satisfies(lambda n: n >= 1 or n == -1, "an integer >= 1, or -1 (one per core)")
+        ),
+    )
+    """``quantize``: parallel scoring processes (-1: one per core), one torch thread each."""
+
+    def __post_init__(self) -> None:
+        check_bounds(self, "deploy")
+        _require(
+            self.input_frac_bits < self.data_bits,
+            "deploy.input_frac_bits",
+            f"an integer below deploy.data_bits={self.data_bits}",
+            self.input_frac_bits,
+        )
+        _require(
+            self.output_frac_bits < self.data_bits - 1,
+            "deploy.output_frac_bits",
+            f"an integer below deploy.data_bits - 1 = {self.data_bits - 1} (the command reaches 1)",
+            self.output_frac_bits,
+        )
+
+
+@dataclass
 class RunConfig:
     """Top-level schema of ``conf/config.yaml``.
 
@@ -642,6 +699,7 @@ class RunConfig:
     tune: TuneConfig = field(default_factory=TuneConfig)
     validate: ValidateConfig = field(default_factory=ValidateConfig)
     robustness: RobustnessConfig = field(default_factory=RobustnessConfig)
+    deploy: DeployConfig = MISSING
     seed: int = field(default=0, metadata=bounds(SEED))
     """Setting seed of the run (fixes the ripple spectrum) and the training seed, in
     [0, ``MAX_SEED``]."""

@@ -52,6 +52,8 @@ class WordLengths:
     """Extra integer bits of a state word over its measured peak (each doubles the range)."""
     input_int_bits: int = 3
     """Integer bits of the input word, sign included: x in [-2^(n-1), 2^(n-1))."""
+    output_int_bits: int = 2
+    """Integer bits of the command word, sign included (2: [-2, 2) before the clip)."""
 
     def __post_init__(self) -> None:
         for name in ("data_bits", "coef_bits", "acc_bits"):
@@ -60,8 +62,9 @@ class WordLengths:
                 raise ValueError(f"{name}={bits}: accepted an integer in [4, 128]")
         if self.rounding not in ROUNDINGS:
             raise ValueError(f"rounding={self.rounding!r}: accepted one of {list(ROUNDINGS)}")
-        if not 1 <= self.input_int_bits < self.data_bits:
-            raise ValueError(f"input_int_bits={self.input_int_bits}: accepted [1, data_bits)")
+        for name in ("input_int_bits", "output_int_bits"):
+            if not 1 <= getattr(self, name) < self.data_bits:
+                raise ValueError(f"{name}={getattr(self, name)}: accepted [1, data_bits)")
 
     @property
     def wide(self) -> bool:
@@ -143,7 +146,7 @@ def fixed_plan(program: Program, ranges: dict[str, float], words: WordLengths) -
     (peak |value| of each state word on representative spills)."""
     w = words
     inp = QFormat(w.data_bits, w.data_bits - w.input_int_bits)
-    out = QFormat(w.data_bits, w.data_bits - 2)
+    out = QFormat(w.data_bits, w.data_bits - w.output_int_bits)
     formats = {name: inp for name in INPUTS + ("D", "CD")}
     formats["Over1"] = out
     formats["act"] = out
@@ -154,7 +157,7 @@ def fixed_plan(program: Program, ranges: dict[str, float], words: WordLengths) -
             formats[state] = signal_format(ranges.get(state, 0.0), w.data_bits, w.headroom_bits)
 
     def fix(d: Dot, target: QFormat) -> FixedDot:
-        coded = []
+        coded: list[tuple[str, int | None, int, int]] = []
         worst = abs(d.constant)
         for t in d.terms:
             sig = formats[t.signal]

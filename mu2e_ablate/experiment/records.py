@@ -17,7 +17,7 @@ A record is what it claims to be:
 
 ``run_id`` is a hash of the resolved config without what only moves output or changes
 how a run is watched or which records it accepts (``results_dir``, ``logger``,
-``train.progress_bar``, ``tune``, ``validate``, ``robustness``, ``row``, ``reuse_records``,
+``train.progress_bar``, ``tune``, ``validate``, ``robustness``, ``deploy``, ``row``, ``reuse_records``,
 ``sweep_id``): the same
 experiment gets the same id wherever its results go.
 """
@@ -70,6 +70,7 @@ def identity_payload(run: RunConfig) -> dict[str, Any]:
         "tune",
         "validate",
         "robustness",
+        "deploy",
         "row",
         "reuse_records",
         "sweep_id",
