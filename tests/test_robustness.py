@@ -204,3 +204,189 @@ def test_shift_files_are_listed_and_read_from_a_path(tmp_path, sim_cfg):
     assert shifted_sim(sim_cfg, shift).ripple_tune == [2 * a for a in sim_cfg.ripple_tune]
     assert shift.key != load_shift("ripple_x1.5").key
     assert Purpose.EVAL in {e.purpose for e in heldout_episodes([0], 1)}
+
+
+# -- each shift does what its name says -------------------------------------------------
+
+
+def _changed(sim, shifted) -> dict:
+    """The keys the shift changed: {key: (nominal, shifted)}."""
+    before, after = asdict(sim), asdict(shifted)
+    return {k: (before[k], v) for k, v in after.items() if before[k] != v}
+
+
+def _quiet(sim):
+    """``sim`` without any disturbance and with a short transit: a command's first effect on
+    the spill is seen at the step it acts (as in test_sim's latency test)."""
+    return replace(
+        sim,
+        ripple_tune=[0.0] * len(sim.ripple_hz),
+        noise_tune_rms=0.0,
+        monitor_noise=0.0,
+        transit_delay_ms=0.0,
+        transit_tail_ms=0.01,
+    )
+
+
+def _first_response(sim) -> int:
+    """The step at which a step command given at step 50 first moves the spill."""
+    import torch
+
+    from mu2e_ablate.sim import Episode, ReducedSpillModel
+    from mu2e_ablate.task.closed_loop import run_closed_loop, unregulated
+
+    model = ReducedSpillModel(sim)
+    dist = draw_disturbance(sim, [Episode(0, Purpose.EVAL, 0)])
+
+    def kick(state):
+        return torch.full_like(state.error, 0.5 if state.step >= 50 else 0.0)
+
+    base = run_closed_loop(model, dist, unregulated).delivered[0]
+    kicked = run_closed_loop(model, dist, kick).delivered[0]
+    return int(torch.nonzero((kicked - base).abs() > 1e-3).flatten()[0])
+
+
+@pytest.mark.parametrize("name, steps", [("latency_plus1", 1), ("latency_plus2", 2)])
+def test_a_latency_shift_delays_the_loop_by_exactly_its_steps(sim_cfg, name, steps):
+    shift = load_shift(name)
+    shifted = shifted_sim(sim_cfg, shift)
+    assert _changed(sim_cfg, shifted) == {
+        "latency_steps": (sim_cfg.latency_steps, sim_cfg.latency_steps + steps)
+    }
+    # what the spill sees: a command moves it exactly `steps` control steps later, whatever
+    # the latency it starts from
+    for latency in (sim_cfg.latency_steps, 3):
+        quiet = replace(_quiet(sim_cfg), latency_steps=latency)
+        assert shifted_sim(quiet, shift).latency_steps == latency + steps
+        assert _first_response(quiet) == 50 + latency
+        assert _first_response(shifted_sim(quiet, shift)) == 50 + latency + steps
+
+
+@pytest.mark.parametrize(
+    "name, factor", [("mains_plus0.5pct", 1.005), ("mains_minus0.5pct", 0.995)]
+)
+def test_a_mains_shift_moves_every_line_by_its_percent_and_nothing_else(sim_cfg, name, factor):
+    shift = load_shift(name)
+    shifted = shifted_sim(sim_cfg, shift)
+    assert set(_changed(sim_cfg, shifted)) == {"ripple_hz"}
+    assert shifted.ripple_hz == pytest.approx([f * factor for f in sim_cfg.ripple_hz], rel=1e-12)
+    # one line alone, noise off: the shifted spill's tune is a sinusoid of the moved
+    # frequency (least squares leaves nothing), not of the nominal one
+    episodes = heldout_episodes([2], 1)
+    t_s = substep_times_ms(sim_cfg) * 1e-3
+
+    def residual(tune: np.ndarray, hz: float) -> float:
+        basis = np.stack([np.sin(2 * np.pi * hz * t_s), np.cos(2 * np.pi * hz * t_s)], 1)
+        coef, *_ = np.linalg.lstsq(basis, tune, rcond=None)
+        return float(np.abs(tune - basis @ coef).max() / np.abs(tune).max())
+
+    for k, hz in enumerate(sim_cfg.ripple_hz):
+        one = [a if i == k else 0.0 for i, a in enumerate(sim_cfg.ripple_tune)]
+        line = replace(shifted, ripple_tune=one, noise_tune_rms=0.0, dtype="float64")
+        tune = shifted_disturbance(line, shift, episodes).tune[0].numpy()
+        assert residual(tune, hz * factor) < 1e-9, (hz, residual(tune, hz * factor))
+        assert residual(tune, hz) > 1e-3, (hz, residual(tune, hz))
+
+
+def test_ripple_x1_5_scales_every_line_by_1_5_and_keeps_the_noise(sim_cfg):
+    shift = load_shift("ripple_x1.5")
+    shifted = shifted_sim(sim_cfg, shift)
+    assert set(_changed(sim_cfg, shifted)) == {"ripple_tune"}
+    assert shifted.ripple_tune == pytest.approx([1.5 * a for a in sim_cfg.ripple_tune], rel=1e-12)
+    episodes = heldout_episodes([0, 5], 2)
+    nominal, moved = (
+        draw_disturbance(sim_cfg, episodes),
+        shifted_disturbance(shifted, shift, episodes),
+    )
+    assert bool((nominal.monitor_noise == moved.monitor_noise).all())
+    # the ripple, noise off: 1.5 times the nominal's, sample for sample
+    quiet = {"noise_tune_rms": 0.0, "dtype": "float64"}
+    ripple = draw_disturbance(replace(sim_cfg, **quiet), episodes).tune
+    scaled = shifted_disturbance(replace(shifted, **quiet), shift, episodes).tune
+    assert float(ripple.abs().max()) > 1e-4
+    assert np.allclose(scaled.numpy(), 1.5 * ripple.numpy(), rtol=1e-12, atol=1e-18)
+
+
+def test_monitor_noise_x2_doubles_the_monitor_noise_and_nothing_else(sim_cfg):
+    shift = load_shift("monitor_noise_x2")
+    shifted = shifted_sim(sim_cfg, shift)
+    assert _changed(sim_cfg, shifted) == {
+        "monitor_noise": (sim_cfg.monitor_noise, 2 * sim_cfg.monitor_noise)
+    }
+    episodes = heldout_episodes([1, 7], 2)
+    nominal, moved = (
+        draw_disturbance(sim_cfg, episodes),
+        shifted_disturbance(shifted, shift, episodes),
+    )
+    assert bool((nominal.tune == moved.tune).all())
+    assert float(nominal.monitor_noise.abs().max()) > 0
+    assert np.allclose(moved.monitor_noise.numpy(), 2 * nominal.monitor_noise.numpy(), rtol=1e-6)
+
+
+def test_the_extra_line_is_one_line_of_its_frequency_and_amplitude(sim_cfg):
+    shift = load_shift("extra_line")
+    ((line,),) = [shift.extra_lines]  # one line
+    # as its description says: off the mains harmonics, at the 120 Hz line's median amplitude
+    assert line.hz % 60.0 != 0.0
+    assert line.tune == sim_cfg.ripple_tune[sim_cfg.ripple_hz.index(120.0)]
+    shifted = shifted_sim(sim_cfg, shift)
+    assert _changed(sim_cfg, shifted) == {}  # the preset's lines and draws are kept
+    # no spread between settings or spills: the added tune is a sinusoid of exactly that
+    # frequency and amplitude
+    still = replace(
+        shifted,
+        ripple_line_sigma=0.0,
+        episode_amplitude_jitter=0.0,
+        episode_phase_jitter=0.0,
+        dtype="float64",
+    )
+    episodes = heldout_episodes([0, 3], 2)
+    added = (
+        shifted_disturbance(still, shift, episodes).tune - draw_disturbance(still, episodes).tune
+    )
+    t_s = substep_times_ms(still) * 1e-3
+    basis = np.stack([np.sin(2 * np.pi * line.hz * t_s), np.cos(2 * np.pi * line.hz * t_s)], 1)
+    for row in added.numpy():
+        coef, *_ = np.linalg.lstsq(basis, row, rcond=None)
+        assert np.hypot(*coef) == pytest.approx(line.tune, rel=1e-9)
+        assert np.abs(row - basis @ coef).max() < 1e-9 * line.tune
+
+
+def test_the_pathological_shift_takes_its_keys_from_the_pathological_preset(sim_cfg):
+    from mu2e_ablate.config.presets import load_sim_config
+
+    shift = load_shift("pathological")
+    shifted, other = shifted_sim(sim_cfg, shift), load_sim_config("pathological")
+    keys = ("ripple_hz", "ripple_tune", "noise_tune_rms")
+    assert shift.from_preset == ("pathological", keys)
+    changed = _changed(sim_cfg, shifted)
+    assert changed and set(changed) <= set(keys)
+    assert all(getattr(shifted, k) == getattr(other, k) for k in keys)
+
+
+def test_the_nominal_shift_changes_nothing(sim_cfg):
+    shift = load_shift("nominal")
+    assert shifted_sim(sim_cfg, shift) == sim_cfg
+    episodes = heldout_episodes([4], 2)
+    nominal = draw_disturbance(sim_cfg, episodes)
+    same = shifted_disturbance(sim_cfg, shift, episodes)
+    assert bool((nominal.tune == same.tune).all())
+    assert bool((nominal.monitor_noise == same.monitor_noise).all())
+
+
+def test_every_package_shift_has_a_test_of_what_its_name_says():
+    from mu2e_ablate.config.paths import CONF_DIR
+
+    tested = {
+        "nominal",
+        "latency_plus1",
+        "latency_plus2",
+        "mains_plus0.5pct",
+        "mains_minus0.5pct",
+        "ripple_x1.5",
+        "monitor_noise_x2",
+        "extra_line",
+        "pathological",
+        "tracking",  # test_the_tracking_shift_runs_the_tracking_backend
+    }
+    assert {p.stem for p in (CONF_DIR / "shift").glob("*.yaml")} == tested
