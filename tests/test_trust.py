@@ -4,8 +4,10 @@ written. Each test fails without its fix."""
 
 from __future__ import annotations
 
+import copy
 import json
 import shutil
+from dataclasses import asdict, fields, is_dataclass
 
 import pytest
 import yaml
@@ -161,6 +163,100 @@ def test_gains_files_are_keyed_by_the_tuning_settings_and_the_code(tmp_path, mon
     before = (gains.gains_path(three), gains.pidr_path(three))
     monkeypatch.setattr(gains, "code_fingerprint", lambda: "another-code")
     assert gains.gains_path(three) != before[0] and gains.pidr_path(three) != before[1]
+
+
+class _Captured(Exception):
+    """Raised by a stand-in for a tuning function, with the arguments it was given."""
+
+
+def _plain(value):
+    """A tuning argument as plain data, to compare two calls."""
+    if is_dataclass(value):
+        return asdict(value)
+    if isinstance(value, tuple | list):
+        return [_plain(v) for v in value]
+    return value
+
+
+def _tuning_inputs(run, monkeypatch) -> tuple[list, list]:
+    """What the PID's gradient tuning is given for ``run`` (its simulator, start gains,
+    setting seeds, episodes, iterations, learning rate), and what PID+R's is given (the
+    tuned PID standing for the gains of ``pid.kp``... as they start), captured from the calls."""
+    from mu2e_ablate.controllers import tuning
+    from mu2e_ablate.controllers.pid import PidGains
+
+    def capture(*args, **kwargs):
+        kwargs.pop("progress", None)
+        raise _Captured([_plain(a) for a in (*args, *kwargs.values())])
+
+    monkeypatch.setattr(gains, "tune_pid_gradient", capture)
+    monkeypatch.setattr(tuning, "tune_linear_gradient", capture)
+    with pytest.raises(_Captured) as pid:
+        gains.tune_and_write(run, show_progress=False)
+    start = PidGains(run.pid.kp, run.pid.ki, run.pid.kd)
+    monkeypatch.setattr(gains, "tuned_gains", lambda *_, **__: start)
+    with pytest.raises(_Captured) as pidr:
+        gains.tuned_pidr(run, show_progress=False)
+    monkeypatch.undo()
+    return pid.value.args[0], pidr.value.args[0]
+
+
+def _another(value):
+    """A different value of the same type (a list: its last element changed)."""
+    if isinstance(value, bool):
+        return not value
+    if isinstance(value, int):
+        return value + 1
+    if isinstance(value, float):
+        return value * 1.1 + 1e-3
+    if isinstance(value, str):
+        return value + "x"
+    if isinstance(value, list):
+        if all(isinstance(v, int) for v in value):
+            return [*value, max(value, default=0) + 1]  # one more setting seed
+        return [*value[:-1], _another(value[-1])]
+    raise TypeError(value)
+
+
+def test_the_gains_keys_cover_every_input_of_the_pid_and_pidr_tunings(tmp_path, monkeypatch):
+    """Every key of ``sim``, ``pid`` and ``eval`` changed in turn: wherever the PID's tuning
+    is given something else, the gains file's key changes, and wherever PID+R's is, its
+    weights file's key."""
+    run = compose_run(["experiment=headline", f"results_dir={tmp_path}"])[1]
+    base_pid, base_pidr = _tuning_inputs(run, monkeypatch)
+    base = (gains.gains_path(run), gains.pidr_path(run))
+    read_pid, read_pidr = set(), set()
+    for section in ("sim", "pid", "eval"):
+        for f in fields(getattr(run, section)):
+            key = f"{section}.{f.name}"
+            if key == "pid.gains_file":  # "auto": the key's own file
+                continue
+            other = copy.deepcopy(run)
+            setattr(
+                getattr(other, section), f.name, _another(getattr(getattr(run, section), f.name))
+            )
+            pid_inputs, pidr_inputs = _tuning_inputs(other, monkeypatch)
+            if pid_inputs != base_pid:
+                read_pid.add(key)
+                assert gains.gains_path(other) != base[0], f"{key} is not in the PID's key"
+            if pid_inputs != base_pid or pidr_inputs != base_pidr:
+                read_pidr.add(key)
+                assert gains.pidr_path(other) != base[1], f"{key} is not in PID+R's key"
+    # the PID's tuning reads every simulator key, the start gains, its settings and the
+    # seeds; PID+R's those and its own settings
+    sim_keys = {f"sim.{f.name}" for f in fields(run.sim)}
+    pid_keys = {
+        f"pid.{k}" for k in ("kp", "ki", "kd", "tune_iterations", "tune_episodes", "tune_lr")
+    }
+    assert sim_keys | pid_keys | {"eval.setting_seeds"} <= read_pid
+    assert read_pid | {"pid.pidr_iterations", "pid.pidr_lr"} <= read_pidr
+    # what they do not read leaves the gains files shared
+    for override in ("seed=3", "eval.episodes=5", "train.timesteps=1000", "pid.pidr_lr=0.5"):
+        other = compose_run(["experiment=headline", f"results_dir={tmp_path}", override])[1]
+        assert gains.gains_path(other) == base[0], override
+    for override in ("seed=3", "eval.episodes=5", "train.timesteps=1000", "state=pid"):
+        other = compose_run(["experiment=headline", f"results_dir={tmp_path}", override])[1]
+        assert gains.pidr_path(other) == base[1], override
 
 
 # -- rows belong to the request ---------------------------------------------------------
