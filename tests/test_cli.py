@@ -209,11 +209,82 @@ def test_an_exact_integer_in_scientific_notation_is_an_integer():
     assert normalize_overrides(kept) == kept
 
 
-def test_help_shows_examples_that_parse():
-    from mu2e_ablate.cli import help_text
+def _help_sections(text: str) -> dict[str, list[str]]:
+    """``--help``'s sections: heading (up to its colon or parenthesis) -> its indented lines."""
+    sections: dict[str, list[str]] = {}
+    current = None
+    for line in text.splitlines():
+        if line and not line.startswith(" "):
+            current = line.split(":", 1)[0].split(" (", 1)[0]
+            sections[current] = []
+        elif line.strip() and current is not None:
+            sections[current].append(line)
+    return sections
 
-    text = help_text()
-    assert "examples:" in text and "train.timesteps=1e6" in text
+
+def _listing(lines: list[str]) -> dict[str, list[str]]:
+    """``  name       a, b, c`` lines -> {name: [a, b, c]}."""
+    out = {}
+    for line in lines:
+        name, _, options = line.strip().partition(" ")
+        out[name] = [o.strip() for o in options.split(",")]
+    return out
+
+
+def test_help_lists_the_commands_options_and_sweeps_there_are_and_its_examples_parse(
+    monkeypatch, tmp_path
+):
+    """Every line of ``--help`` parsed: its commands are the registry's, each group's options
+    are the files of its directory, its sweeps load, and each example's command and
+    overrides parse (a run's compose into the row it names)."""
+    import shlex
+
+    from mu2e_ablate.cli import COMMANDS, help_text
+    from mu2e_ablate.config.compose import compose_run, normalize_overrides
+    from mu2e_ablate.config.paths import CONF_DIR, SWEEPS_DIR, config_groups
+    from mu2e_ablate.experiment.named_sweeps import named_sweep
+
+    monkeypatch.chdir(tmp_path)  # no user dirs: the package's options alone
+    for env in ("MU2E_CONF_DIR", "MU2E_SWEEPS_DIR"):
+        monkeypatch.delenv(env, raising=False)
+    sections = _help_sections(help_text())
+    commands = [line.split()[0] for line in sections["commands"]]
+    assert commands == list(COMMANDS)
+    for line, name in zip(sections["commands"], commands):
+        assert line.split(None, 1)[1] == COMMANDS[name].summary
+    groups = _listing(sections["config groups"])
+    assert set(groups) == set(config_groups())
+    for group, options in groups.items():
+        assert options == sorted(p.stem for p in (CONF_DIR / group).glob("*.yaml")), group
+    other = _listing(sections["other files of conf/"])
+    assert other["shift"] == sorted(p.stem for p in (CONF_DIR / "shift").glob("*.yaml"))
+    sweeps = _listing(sections["named sweeps"])["sweeps"]
+    assert sweeps == sorted(p.stem for p in SWEEPS_DIR.glob("*.yaml"))
+    for sweep in sweeps:
+        assert named_sweep(sweep)["reference"]
+    # the examples: mu2e-ablate, a command or an override, and overrides that compose
+    examples = [line.split("#")[0].split() for line in sections["examples"] if "#" in line]
+    assert len(examples) >= 5 and all(e[0] == "mu2e-ablate" for e in examples)
+    kinds = set()
+    for example in examples:
+        args = shlex.split(" ".join(example[1:]))
+        if args[0] in COMMANDS:
+            kinds.add(args[0])
+            if args[0] == "sweep":
+                assert args[1] in sweeps
+            continue
+        multirun = args[0] == "-m"
+        overrides = normalize_overrides(args[1:] if multirun else args)
+        assert all("=" in o for o in overrides), example
+        kinds.add("-m" if multirun else "run")
+        if multirun:  # each value of each swept key is a listed option or a seed
+            for key, values in (o.split("=", 1) for o in overrides):
+                for value in values.split(","):
+                    assert value in groups.get(key, []) or (key == "seed" and value.isdigit())
+        else:
+            run = compose_run(overrides)[1]
+            assert f"experiment={run.row}" in overrides and run.row in groups["experiment"]
+    assert {"run", "-m", "sweep", "table"} <= kinds
 
 
 HYDRA_OVERRIDE_FIRST = [
