@@ -153,22 +153,50 @@ def test_records_of_two_code_versions_are_refused_unless_reuse_records(results, 
     assert "mixes records of several code versions" in capsys.readouterr().out
 
 
-def test_figures_draw_row_labels_as_typed(results, tmp_path):
-    """A ``$`` in a row label would start matplotlib's mathtext (and crash on a lone one)."""
-    from mu2e_ablate.report.figures import forest
+def test_figures_draw_row_labels_as_typed(results, tmp_path, monkeypatch):
+    """The forest plot's row labels, read back from the figure it saves: each row's label as
+    typed with its seed count, top to bottom in the request's order beside that row's
+    points. A ``$`` in a label would start matplotlib's mathtext (and crash on a lone one)."""
+    from matplotlib import cbook
 
+    from mu2e_ablate.report import figures
+
+    saved = []
+    real_save = figures.save_figure
+    monkeypatch.setattr(
+        figures, "save_figure", lambda fig, path: saved.append(fig) or real_save(fig, path)
+    )
+    typed = ["a$b_{c}", r"$\nope{x}$", "plain"]
     hostile = TableRequest(
         "made_up",
-        (
-            RowRequest("a$b_{c}", tuple(range(4)), tuple(rid("ref", s) for s in range(4)), "g"),
-            RowRequest(r"$\nope{x}$", tuple(range(4)), tuple(rid("b", s) for s in range(4)), "g"),
+        tuple(
+            RowRequest(label, tuple(range(4)), tuple(rid(src, s) for s in range(4)), "g")
+            for label, src in zip(typed, ("ref", "b", "c"))
         ),
         reference="a$b_{c}",
         paper_rows=0,
     )
     frame = aggregate(load_records(results, hostile), hostile)
-    written = forest(frame, tmp_path / "figures" / "forest")
+    written = figures.forest(frame, tmp_path / "figures" / "forest")
     assert any(p.suffix == ".png" and p.stat().st_size > 1000 for p in written)
+    (fig,) = saved
+    pid_axes, noise_axes = fig.axes
+    assert pid_axes.get_xlabel() == "v.s. PID [%]" and noise_axes.get_xlabel() == "v.s. Noise [%]"
+    ticks = sorted(zip(pid_axes.get_yticks(), pid_axes.get_yticklabels()), key=lambda t: -t[0])
+    shown = [label.get_text() for _, label in ticks]  # top to bottom
+    # drawn as plain text (no mathtext), which shows an escaped \$ as $: the label as typed
+    assert not any(cbook.is_math_text(text) for text in shown)
+    assert [text.replace(r"\$", "$") for text in shown] == [
+        f"{t} (n={n})" for t, n in zip(typed, (4, 4, 3))
+    ]
+    # each label beside its own row's point: the mean vs_pid at the label's height
+    points = {}
+    for container in pid_axes.containers:  # one errorbar per row: its data line, then its caps
+        x, y = container.lines[0].get_xdata(), container.lines[0].get_ydata()
+        points[float(y[0])] = float(x[0])
+    assert len(points) == len(typed)
+    for (y, _), mean in zip(ticks, frame["vs_pid_mean"]):
+        assert points[float(y)] == pytest.approx(mean)
 
 
 def test_the_markdown_page_has_the_rows_in_order_and_says_where_it_came_from(results):
