@@ -111,3 +111,58 @@ def test_compiled_task_refuses_misuse_with_clear_errors():
         task.step(torch.zeros(BATCH))
     with pytest.raises(IndexError, match="spill is over"):
         task.step(torch.zeros(BATCH))
+
+
+def test_every_feature_code_is_one_enumeration_of_both_sides():
+    """The torch side's feature names are the config's, each with its codes in the kernels'
+    one enumeration; every code is some feature's, and every (B,)-valued feature has a scale."""
+    from mu2e_ablate.config.schema import STATE_FEATURES
+    from mu2e_ablate.task import features as feat
+    from mu2e_ablate.task.kernels import Column
+
+    assert tuple(feat.FEATURE_CODES) == STATE_FEATURES
+    assert sorted(c for codes in feat.FEATURE_CODES.values() for c in codes) == list(Column)
+    single = [name for name, codes in feat.FEATURE_CODES.items() if len(codes) == 1]
+    assert list(feat.FEATURE_SCALES) == single
+    assert feat.FEATURE_CODES[feat.RESONATOR_TOKEN] == (Column.Ra, Column.Rb)
+
+
+def test_an_unknown_feature_code_or_name_is_refused_where_the_kernel_inputs_are_built():
+    """A code outside ``kernels.Column`` (or a name outside the features) is refused in one
+    line naming it and what is accepted, and the kernels raise on one that reaches them:
+    never a column of zeros or of another feature."""
+    from mu2e_ablate.task.kernel_inputs import FeatureColumns
+    from mu2e_ablate.task.kernels import UNKNOWN_CODE, fill_observation
+
+    def columns(codes: list[int]) -> FeatureColumns:
+        n = len(codes)
+        return FeatureColumns(
+            np.array(codes, np.int64), np.zeros(n, np.int64), np.ones(n), np.zeros(0), 0.0
+        )
+
+    assert columns([0, 1, 2, 3, 4, 5]).n_columns == 6
+    with pytest.raises(ValueError) as refused:
+        columns([0, 8, 1])
+    message = str(refused.value)
+    assert "\n" not in message and "code 8 (column 1)" in message
+    assert "accepted 0 (P), 1 (I), 2 (D), 3 (Act), 4 (CD), 5 (Over1), 6 (Ra), 7 (Rb)" in message
+    with pytest.raises(KeyError) as refused_name:
+        FeatureColumns.of(["P", "Q", "D"], None)
+    message = str(refused_name.value)
+    assert "'Q'" in message and "accepted P, I, D, Act, CD, Over1, Res" in message
+    # The kernels' own guard, for arguments that did not come through FeatureColumns.
+    memory, res = np.ones((2, 7)), np.ones((2, 1))
+    observation = np.full((2, 1), np.nan)
+    for code in (-1, 8, 99):
+        with pytest.raises(ValueError, match="unknown feature column code"):
+            fill_observation(
+                memory,
+                res,
+                res,
+                1,
+                np.array([code]),
+                np.zeros(1, np.int64),
+                np.ones(1),
+                observation,
+            )
+    assert "kernels.Column" in UNKNOWN_CODE

@@ -36,6 +36,9 @@ def test_features_follow_their_definitions():
     assert vec.shape == (1, 2) and float(vec[0, 0]) == pytest.approx(
         sum(errors) / feat.INTEGRAL_SCALE
     )
+    # the torch side refuses what the kernels refuse: a name outside the one enumeration
+    with pytest.raises(KeyError, match="'Q': accepted P, I, D, Act, CD, Over1, Res"):
+        feat.feature_vector(state, ["P", "Q"])
 
 
 def test_ema_and_sum_rewards():

@@ -44,14 +44,47 @@ from dataclasses import dataclass, replace
 
 import torch
 
+from mu2e_ablate.task.kernels import Column
+
+RESONATOR_TOKEN = "Res"
+"""The feature token that expands to the 2 K resonator taps."""
+
+FEATURE_CODES: dict[str, tuple[Column, ...]] = {
+    **{c.name: (c,) for c in Column if c not in (Column.Ra, Column.Rb)},
+    RESONATOR_TOKEN: (Column.Ra, Column.Rb),
+}
+"""Every feature name (P, I, D, Act, CD, Over1, Res), each with the codes of its columns in
+the one enumeration ``kernels.Column`` (``Res``: both taps, for each resonator)."""
+
 INTEGRAL_SCALE = 10.0
 """Divisor of the integral feature I (sum of errors)."""
 
 FEATURE_SCALES = {"P": 1.0, "I": INTEGRAL_SCALE, "D": 1.0, "Act": 1.0, "CD": 1.0, "Over1": 1.0}
-"""Divisor of each (B,)-valued feature; ``Res`` columns are scaled by their ``ResonatorBank``."""
+"""Divisor of each (B,)-valued feature (every name of ``FEATURE_CODES`` with one code); ``Res``
+columns are scaled by their ``ResonatorBank``."""
 
-RESONATOR_TOKEN = "Res"
-"""The feature token that expands to the 2 K resonator taps."""
+
+def unknown_feature(name: object) -> KeyError:
+    """The one-line refusal of a feature name outside ``FEATURE_CODES``."""
+    return KeyError(f"unknown state feature {name!r}: accepted {', '.join(FEATURE_CODES)}")
+
+
+def feature_code(name: str) -> Column:
+    """The column code of the (B,)-valued feature ``name``.
+
+    Raises:
+        KeyError: a name outside ``FEATURE_CODES``, or ``Res`` (two columns per resonator,
+            ``resonator_taps``), in one line.
+    """
+    codes = FEATURE_CODES.get(name)
+    if codes is None:
+        raise unknown_feature(name)
+    if len(codes) != 1:
+        raise KeyError(
+            f"feature {name!r} has {len(codes)} columns per resonator: read by resonator_taps"
+        )
+    return codes[0]
+
 
 RESONATOR_LINE_AMPLITUDE = 0.1
 """Typical residual line amplitude of the error on a PID-regulated spill (see module doc)."""
@@ -221,22 +254,21 @@ def act(state: FeatureState, action: torch.Tensor) -> FeatureState:
 
 
 def raw_feature(state: FeatureState, name: str) -> torch.Tensor:
-    """Unscaled feature ``name`` of B spills, shape (B,)."""
-    if name == "P":
+    """Unscaled feature ``name`` of B spills, shape (B,) (``kernels.column_value``'s twin)."""
+    code = feature_code(name)
+    if code is Column.P:
         return state.error
-    if name == "I":
+    if code is Column.I:
         return state.error_sum
-    if name == "D":
+    if code is Column.D:
         return state.error - state.prev_error
-    if name == "Act":
+    if code is Column.Act:
         return state.prev_action
-    if name == "CD":
+    if code is Column.CD:
         return state.rate - state.prev_rate
-    if name == "Over1":
+    if code is Column.Over1:
         return state.over_one / max(state.counted, 1)
-    raise KeyError(
-        f"unknown state feature {name!r}: accepted {list(FEATURE_SCALES) + [RESONATOR_TOKEN]}"
-    )
+    raise unknown_feature(name)  # a code of Column with no value here: never a silent zero
 
 
 def resonator_taps(state: FeatureState) -> torch.Tensor:

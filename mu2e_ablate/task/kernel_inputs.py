@@ -20,7 +20,7 @@ import numpy as np
 from mu2e_ablate.config.schema import EmaReward, RewardConfig, SumReward
 from mu2e_ablate.sim import Disturbance, ReducedSpillModel
 from mu2e_ablate.task import features as feat
-from mu2e_ablate.task.kernels import CODES, REWARD_EMA, REWARD_SUM, TAP_NOW, TAP_PREV
+from mu2e_ablate.task.kernels import REWARD_EMA, REWARD_SUM, Column
 
 
 @dataclass(frozen=True)
@@ -29,7 +29,7 @@ class FeatureColumns:
     column, and the resonators behind its taps (float64 numpy arrays and floats)."""
 
     codes: np.ndarray
-    """Column code (``kernels.CODES``, ``TAP_NOW``, ``TAP_PREV``), shape (n_columns,)."""
+    """Column code (``kernels.Column``), shape (n_columns,)."""
     index: np.ndarray
     """Resonator of a tap column (0 elsewhere), shape (n_columns,)."""
     divisor: np.ndarray
@@ -38,6 +38,16 @@ class FeatureColumns:
     """2 rho cos(2 pi f dt) per resonator, shape (K,) (K = 0 without resonators)."""
     pole_squared: float
     """rho^2 of the resonators (0 without them)."""
+
+    def __post_init__(self) -> None:
+        # The kernels' last guard is a compiled raise without the column: refuse here first.
+        known = {int(c) for c in Column}
+        for i, code in enumerate(self.codes.tolist()):
+            if code not in known:
+                raise ValueError(
+                    f"unknown feature column code {code!r} (column {i}): accepted "
+                    + ", ".join(f"{int(c)} ({c.name})" for c in Column)
+                )
 
     @property
     def n_columns(self) -> int:
@@ -51,22 +61,20 @@ class FeatureColumns:
         index: list[int] = []
         divisor: list[float] = []
         for name in feature_names:
+            if name not in feat.FEATURE_CODES:  # never a skipped column, nor one of zeros
+                raise feat.unknown_feature(name)
             if name == feat.RESONATOR_TOKEN:
                 if resonators is None:
                     raise ValueError("feature 'Res' needs a ResonatorBank")
+                taps = [int(c) for c in feat.FEATURE_CODES[name]]
                 for k, div in enumerate(resonators.divisors()):
-                    codes += [TAP_NOW, TAP_PREV]
-                    index += [k, k]
-                    divisor += [div, div]
-            elif name in CODES:
-                codes.append(CODES[name])
+                    codes += taps
+                    index += [k] * len(taps)
+                    divisor += [div] * len(taps)
+            else:
+                codes.append(int(feat.feature_code(name)))
                 index.append(0)
                 divisor.append(feat.FEATURE_SCALES[name])
-            else:
-                # Also a feature the torch loop knows but the kernels do not: never skip a column.
-                raise KeyError(
-                    f"unknown state feature {name!r}: accepted {list(CODES) + [feat.RESONATOR_TOKEN]}"
-                )
         return cls(
             np.array(codes, np.int64),
             np.array(index, np.int64),

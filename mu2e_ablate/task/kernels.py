@@ -23,22 +23,32 @@ compiled copies.
 
 from __future__ import annotations
 
+import enum
+
 import numba
 import numpy as np
 
-# Column codes of the kernels: the features of ``features.raw_feature`` and the two taps.
-FEATURE_P, FEATURE_I, FEATURE_D, FEATURE_ACT, FEATURE_CD, FEATURE_OVER1 = range(6)
-CODES = {
-    "P": FEATURE_P,
-    "I": FEATURE_I,
-    "D": FEATURE_D,
-    "Act": FEATURE_ACT,
-    "CD": FEATURE_CD,
-    "Over1": FEATURE_OVER1,
-}
-"""Code of each (B,)-valued feature of ``features.FEATURE_SCALES``."""
-TAP_NOW, TAP_PREV = 6, 7
-"""Codes of a resonator's taps r_t(f) and r_{t-1}(f)."""
+
+class Column(enum.IntEnum):
+    """Code of each kind of feature column, the one enumeration of the torch side and the
+    kernels (``features.FEATURE_CODES``: each feature name's codes, ``Res``'s taps ``Ra``,
+    ``Rb``); any other code is refused. Here, as numba compiles the members into the
+    kernels as constants: an edit of them must recompile the kernels (the cache, above)."""
+
+    P = 0
+    I = 1  # noqa: E741 (the feature's name)
+    D = 2
+    Act = 3
+    CD = 4
+    Over1 = 5
+    Ra = 6  # tap r_t(f) of a resonator
+    Rb = 7  # tap r_{t-1}(f)
+
+
+UNKNOWN_CODE = (
+    f"unknown feature column code: accepted those of kernels.Column, {list(map(int, Column))}"
+)
+"""What a kernel raises on another code (``kernel_inputs.FeatureColumns`` refuses it first)."""
 
 # Per-step rewards of ``rewards.reward_step`` (the SDF reward is ``SpillTask``'s own).
 REWARD_EMA, REWARD_SUM = 0, 1
@@ -154,21 +164,23 @@ def column_value(
 ) -> float:
     """Unscaled feature of column code ``code`` (resonator ``k`` for a tap) of one spill,
     as ``features.raw_feature`` / ``resonator_taps``."""
-    if code == FEATURE_P:
+    if code == Column.P:
         return memory[_ERROR]
-    if code == FEATURE_I:
+    if code == Column.I:
         return memory[_ERROR_SUM]
-    if code == FEATURE_D:
+    if code == Column.D:
         return memory[_ERROR] - memory[_PREV_ERROR]
-    if code == FEATURE_ACT:
+    if code == Column.Act:
         return memory[_PREV_ACTION]
-    if code == FEATURE_CD:
+    if code == Column.CD:
         return memory[_RATE] - memory[_PREV_RATE]
-    if code == FEATURE_OVER1:
+    if code == Column.Over1:
         return memory[_OVER_ONE] / max(counted, 1)
-    if code == TAP_NOW:
+    if code == Column.Ra:
         return res[k]
-    return prev_res[k]
+    if code == Column.Rb:
+        return prev_res[k]
+    raise ValueError(UNKNOWN_CODE)
 
 
 @numba.njit(inline="always")
@@ -284,21 +296,21 @@ def column_tangent(
 ) -> float:
     """d ``column_value`` / d parameter ``p`` from the tangents of the memory (MEMORY_COLUMNS,
     n_par) and the resonators (K, n_par); the Over1 share has none."""
-    if code == FEATURE_P:
+    if code == Column.P:
         return d_memory[_ERROR, p]
-    if code == FEATURE_I:
+    if code == Column.I:
         return d_memory[_ERROR_SUM, p]
-    if code == FEATURE_D:
+    if code == Column.D:
         return d_memory[_ERROR, p] - d_memory[_PREV_ERROR, p]
-    if code == FEATURE_ACT:
+    if code == Column.Act:
         return d_memory[_PREV_ACTION, p]
-    if code == FEATURE_CD:
+    if code == Column.CD:
         return d_memory[_RATE, p] - d_memory[_PREV_RATE, p]
-    if code == FEATURE_OVER1:
+    if code == Column.Over1:
         return 0.0
-    if code == TAP_NOW:
+    if code == Column.Ra:
         return d_res[k, p]
-    return d_prev_res[k, p]
+    return d_prev_res[k, p]  # Column.Rb: column_value, first on every code, raised on another
 
 
 @numba.njit(cache=True, nogil=True)  # nogil: threads of the caller (a heartbeat) run meanwhile
@@ -603,20 +615,24 @@ def closed_loop_adjoint(
             for i in range(n_cols):
                 raw_bar = action_bar * jacobian[b, t, i] / divisor[i]
                 code = codes[i]
-                if code == FEATURE_P:
+                if code == Column.P:
                     m_bar[_ERROR] += raw_bar
-                elif code == FEATURE_I:
+                elif code == Column.I:
                     m_bar[_ERROR_SUM] += raw_bar
-                elif code == FEATURE_D:
+                elif code == Column.D:
                     m_bar[_ERROR] += raw_bar
                     m_bar[_PREV_ERROR] -= raw_bar
-                elif code == FEATURE_ACT:
+                elif code == Column.Act:
                     m_bar[_PREV_ACTION] += raw_bar
-                elif code == FEATURE_CD:
+                elif code == Column.CD:
                     m_bar[_RATE] += raw_bar
                     m_bar[_PREV_RATE] -= raw_bar
-                elif code == TAP_NOW:
+                elif code == Column.Over1:
+                    pass  # the share has no derivative
+                elif code == Column.Ra:
                     res_bar[index[i]] += raw_bar
-                elif code == TAP_PREV:
+                elif code == Column.Rb:
                     prev_res_bar[index[i]] += raw_bar
+                else:
+                    raise ValueError(UNKNOWN_CODE)
     return sdf, command_adjoint
