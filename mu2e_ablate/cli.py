@@ -156,6 +156,21 @@ def _robustness(args: list[str]) -> int:
     return EXIT_OK
 
 
+def _export(args: list[str]) -> int:
+    from mu2e_ablate.studies.export import export
+
+    export(args)
+    return EXIT_OK
+
+
+def _quantize(args: list[str]) -> int:
+    from mu2e_ablate.report.quantization import write_quantization
+    from mu2e_ablate.studies.quantize import score_quantization
+
+    write_quantization(score_quantization(args))
+    return EXIT_OK
+
+
 def _first_line(path: Path) -> str:
     with path.open(errors="replace") as f:
         return f.readline().rstrip("\n")
@@ -232,6 +247,18 @@ COMMANDS: dict[str, Command] = {
             "robustness [SWEEP] [overrides]: score that sweep's done records on shifted "
             "simulators (conf/shift/) -> tables/robustness.*, figures/robustness.png",
             _robustness,
+        ),
+        Command(
+            "export",
+            "export [SWEEP] [overrides] [--run ID]: each done record's linear controllers "
+            "(agent, ceiling, PID, PID+R) as C99 fixed point checked bit for bit -> exports/",
+            _export,
+        ),
+        Command(
+            "quantize",
+            "quantize [SWEEP] [overrides]: the SDF each exported controller loses in fixed "
+            "point, per word length (deploy.word_bits) -> tables/quantization.*",
+            _quantize,
         ),
         Command("validate", "reduced model vs macro-particle tracking -> validation/", _validate),
         Command("bench", "performance benchmark -> bench/bench.json", _bench),
@@ -324,11 +351,11 @@ HELP_EXAMPLES = (
 def _expected_errors() -> tuple[type[BaseException], ...]:
     """Failures a user can cause and fix: reported in one line with exit code 2."""
     from mu2e_ablate.config.bounds import ConfigError
-    from mu2e_ablate.errors import GainsError, StudyError
+    from mu2e_ablate.errors import ExportError, GainsError, StudyError
     from mu2e_ablate.experiment.locks import RunLocked
     from mu2e_ablate.experiment.records import RecordError
 
-    return (UsageError, ConfigError, GainsError, RecordError, RunLocked, StudyError)
+    return (UsageError, ConfigError, GainsError, RecordError, RunLocked, StudyError, ExportError)
 
 
 def dispatch(args: list[str]) -> int:

@@ -19,3 +19,7 @@ class StudyError(ValueError):
 
 class RunFailed(RuntimeError):
     """A run stopped with an error; its record says ``failed`` (exit code 1)."""
+
+
+class ExportError(ValueError):
+    """An export that cannot be written: a directory in the way, a build C cannot hold (one line)."""

@@ -21,14 +21,11 @@ from mu2e_ablate.deploy import c_source
 from mu2e_ablate.deploy.cost import step_cost
 from mu2e_ablate.deploy.emulate import FixedStep, FloatStep
 from mu2e_ablate.deploy.plan import FixedPlan
+from mu2e_ablate.errors import ExportError
 
 MARKER = ".mu2e-export"
 """The file that says a directory was written by ``export``."""
 SCHEMA = 1
-
-
-class ExportError(ValueError):
-    """An export that cannot be written; the message names the path and what is accepted."""
 
 
 def trace_csv(plan: FixedPlan, sample_codes: np.ndarray, command_codes: np.ndarray) -> str:

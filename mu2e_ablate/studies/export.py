@@ -1,0 +1,140 @@
+"""``mu2e-ablate export [SWEEP] [overrides] [--run ID ...]``: every done record's exportable
+controllers (``studies.deployment``) as directories a firmware engineer can take:
+``<results_dir>/exports/<run_id>/<agent|ceiling|pid|pidr>/`` (``deploy.bundle``), built
+with the ``deploy`` config's word lengths and realisation, each with the trace of the
+record's first held-out spill in the loop with the fixed-point build.
+"""
+
+from __future__ import annotations
+
+import re
+import time
+from collections.abc import Sequence
+from dataclasses import asdict
+from pathlib import Path
+
+from mu2e_ablate.experiment.records import RecordError
+from mu2e_ablate.studies.robustness import Subject
+
+RUN_ID = re.compile(r"[0-9a-f]{12}")
+
+
+def split_runs(args: Sequence[str]) -> tuple[list[str], list[str]]:
+    """(the request's arguments, the run ids of ``--run ID`` / ``--run=ID``), each id checked.
+
+    Raises:
+        RecordError: ``--run`` without an id, or an id that is not 12 hex digits.
+    """
+    rest, runs = [], []
+    items = list(args)
+    while items:
+        arg = items.pop(0)
+        if arg == "--run" or arg.startswith("--run="):
+            value = arg.partition("=")[2] if "=" in arg else (items.pop(0) if items else "")
+            if not RUN_ID.fullmatch(value):
+                raise RecordError(
+                    f"--run {value!r} is invalid: accepted a run id of 12 hex digits "
+                    "(a record's run_id, as the table's records list them)"
+                )
+            runs.append(value)
+        else:
+            rest.append(arg)
+    return rest, runs
+
+
+def chosen(subjects: list[Subject], runs: list[str], planned: set[str]) -> list[Subject]:
+    """The subjects of ``runs`` (all when empty).
+
+    Raises:
+        RecordError: a run id that has no done record in the request.
+    """
+    if not runs:
+        return subjects
+    by_id = {s.run_id: s for s in subjects}
+    for rid in runs:
+        if rid not in by_id:
+            where = (
+                "is planned but has no done record" if rid in planned else "is not in the request"
+            )
+            raise RecordError(
+                f"run {rid} {where}: accepted the done runs {', '.join(sorted(by_id)) or '(none)'}"
+            )
+    return [by_id[r] for r in dict.fromkeys(runs)]
+
+
+def export(args: Sequence[str]) -> list[Path]:
+    """Write the exports of the request's done records; the directories written."""
+    from mu2e_ablate.deploy.bundle import MARKER, write_bundle
+    from mu2e_ablate.deploy.emulate import FixedStep, closed_loop
+    from mu2e_ablate.errors import ExportError
+    from mu2e_ablate.experiment.named_sweeps import requested_plan
+    from mu2e_ablate.experiment.run import evaluation_sim
+    from mu2e_ablate.sim import draw_disturbance
+    from mu2e_ablate.studies.deployment import ranged, record_specs, word_lengths
+    from mu2e_ablate.studies.robustness import _pidr_of, subjects_of
+    from mu2e_ablate.task.evaluate import heldout_episodes
+    from mu2e_ablate.util.progress import progress_bar
+    from mu2e_ablate.util.provenance import code_fingerprint, utc_now, versions
+
+    start = time.perf_counter()
+    request_args, runs = split_runs(args)
+    request, plan = requested_plan(request_args)
+    results_dir = plan.runs[0].results_dir
+    planned = {rid for row in request.rows for rid in row.run_ids}
+    subjects = chosen(subjects_of(request, plan.distinct, results_dir), runs, planned)
+    root = Path(results_dir) / "exports"
+    # Refuse before any work: a directory in the way that export did not write.
+    for s in subjects:
+        for kind in ("agent", "ceiling", "pid", "pidr"):
+            d = root / s.run_id / kind
+            if d.exists() and not (d / MARKER).is_file():
+                raise ExportError(
+                    f"{d} exists and was not written by mu2e-ablate export: accepted a new "
+                    "path or an earlier export's directory (move it away first)"
+                )
+    show = plan.runs[0].train.progress_bar
+    pidr = _pidr_of(subjects, show)
+    written: list[Path] = []
+    fingerprint = code_fingerprint()
+    with progress_bar(len(subjects), "export", show) as bar:
+        for s in subjects:
+            deploy = s.run.deploy
+            sim = evaluation_sim(s.run)
+            words = word_lengths(deploy)
+            spill = draw_disturbance(sim, heldout_episodes([s.seed], 1))
+            for kind, spec in record_specs(results_dir, s, pidr[s.run_id]["controller"]).items():
+                fixed = ranged(spec, deploy.realisation, sim, s.seed, deploy.range_spills).plan(
+                    words
+                )
+                trace = closed_loop(sim, spill, FixedStep(fixed))
+                assert trace.sample_codes is not None and trace.command_codes is not None
+                meta = {
+                    "run_id": s.run_id,
+                    "controller": kind,
+                    "row": s.record.get("config", {}).get("row", ""),
+                    "seed": s.seed,
+                    "algo": s.record["algo"] if kind == "agent" else None,
+                    "source_run_id": s.ceiling["run_id"] if kind == "ceiling" else s.run_id,
+                    "code_fingerprint": fingerprint,
+                    "record_code_fingerprint": s.record["code_fingerprint"],
+                    "deploy": asdict(deploy),
+                    "trace_spill": {"setting_seed": s.seed, "purpose": "eval", "index": 0},
+                    "versions": versions(),
+                    "created": utc_now(),
+                }
+                written.append(
+                    write_bundle(
+                        root / s.run_id / kind,
+                        fixed,
+                        meta,
+                        trace.sample_codes[0],
+                        trace.command_codes[0],
+                    )
+                )
+            bar.update(1)
+    print(
+        f"export: {len(written)} controllers of {len(subjects)} records -> {root} "
+        f"in {time.perf_counter() - start:.0f} s",
+        flush=True,
+    )
+    return written
