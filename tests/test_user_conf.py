@@ -81,13 +81,42 @@ def test_a_users_sweep_runs_its_ceilings_then_its_rows_in_this_process(
     """``sweep my_study`` with joblib's one job, which runs each job in this process: the
     ceilings' launch resets Hydra's plugins (``Singleton.set_state``), and the rows' launch
     must still find the user's row."""
+    from mu2e_ablate.experiment import app
+
     project = _project(tmp_path / "project")
     results = tmp_path / "results"
     shutil.copytree(pid_results / "pid", results / "pid")
     monkeypatch.chdir(project)
+
+    def done() -> dict[str, dict]:
+        records = (json.loads(p.read_text()) for p in results.glob("runs/*/record.json"))
+        return {r["run_id"]: r for r in records if r["status"] == "done"}
+
+    after_each: list[dict[str, dict]] = []  # the done records after each of Hydra's launches
+    real_launch = app.launch
+
+    def launch(args, multirun):
+        code = real_launch(args, multirun)
+        after_each.append(done())
+        return code
+
+    monkeypatch.setattr(app, "launch", launch)
     args = ["seed=0", f"results_dir={results}", "hydra.launcher.n_jobs=1", *TINY_PPO]
     assert main(["sweep", "my_study", *args]) == EXIT_OK
     assert (results / "tables" / "my_study.csv").is_file()
+    # two launches: the ceiling the two rows share (BPTT on their actor), then the rows
+    assert len(after_each) == 2
+    first, second = after_each
+    ((ceiling_id, ceiling),) = first.items()  # the ceiling alone, before any row
+    assert ceiling["config"]["row"] == "ceiling" and ceiling["algo"] == "bptt"
+    rows = {r["config"]["row"]: r for rid, r in second.items() if rid != ceiling_id}
+    assert set(rows) == {"headline", "my_row"} and len(second) == 3
+    for row in rows.values():  # each row scored against that ceiling
+        assert row["ceiling_run_id"] == ceiling_id
+        assert row["sdf_ceiling"] == ceiling["sdf_agent"]
+        assert row["vs_ceiling"] == pytest.approx(
+            100 * (row["sdf_agent"] - ceiling["sdf_agent"]) / ceiling["sdf_agent"]
+        )
 
 
 def test_a_users_sweep_is_planned_and_tabled_by_name(tmp_path, monkeypatch, capsys):
