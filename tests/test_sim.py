@@ -76,12 +76,16 @@ def test_same_episode_same_spill_and_streams_differ(sim_cfg):
 
 
 def test_float64_matches_float32(sim_cfg):
+    """The float32 spill's SDF is the float64 one's to float32 rounding: 0.6e-7 to 0.9e-7 apart
+    measured (seeds 0, 4, 7; 2026-12-19), so 1e-6 leaves a 10x margin for another CPU's
+    rounding, and a loss of precision of 1e-5 (0.001 points of vs PID) fails."""
     cfg64 = load_sim_config("mu2e", dtype="float64")
     episodes = [Episode(4, Purpose.EVAL, i) for i in range(4)]
     sdf32 = simulate(sim_cfg, episodes, unregulated).sdf(sim_cfg.fill_bins)
     sdf64 = simulate(cfg64, episodes, unregulated).sdf(cfg64.fill_bins)
-    assert sdf64.dtype == torch.float64
-    assert torch.allclose(sdf32.double(), sdf64, atol=2e-3)
+    assert sdf32.dtype == torch.float32 and sdf64.dtype == torch.float64
+    assert torch.allclose(sdf32.double(), sdf64, rtol=0, atol=1e-6)
+    assert float((sdf32.double() - sdf64).abs().max()) > 0  # two precisions, really
 
 
 @pytest.mark.parametrize("latency", [0, 2])
