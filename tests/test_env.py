@@ -83,10 +83,48 @@ def test_vec_env_steps_all_spills_and_matches_single_env():
     assert vec.task.step_index == 0
 
 
+def _vec_spills(vec, batches: int) -> list[np.ndarray]:
+    """The spill rates of ``batches`` whole batches of ``vec``, every env given the same
+    commands: (430, num_envs) each."""
+    commands = np.random.default_rng(2).uniform(-0.2, 0.2, 430).astype(np.float32)
+    out = []
+    for _ in range(batches):
+        rates = []
+        for t in range(430):
+            _, _, done, infos = vec.step(np.full((vec.num_envs, 1), commands[t]))
+            rates.append([i["spill_rate"] for i in infos])
+        assert done.all()
+        out.append(np.array(rates))
+    return out
+
+
+def _single_spill(episode: int) -> np.ndarray:
+    """The spill rate of training episode ``episode`` of setting 0 in the single env, under
+    ``_vec_spills``'s commands."""
+    commands = np.random.default_rng(2).uniform(-0.2, 0.2, 430).astype(np.float32)
+    env = Mu2eSpillEnv(setting_seed=0, purpose=Purpose.TRAIN)
+    env.reset(options={"episode": episode})
+    return np.array([env.step(commands[t : t + 1])[4]["spill_rate"] for t in range(430)])
+
+
 def test_vec_env_episode_reuse_replays_disturbances():
+    """``episode_reuse=2``: envs 0 and 1 run one spill (the same disturbance, monitor noise
+    included), envs 2 and 3 the next; the next batch goes on with the episodes after them."""
     sim = load_sim_config("mu2e")
     vec = Mu2eSpillVecEnv(
         sim, StateConfig(), EmaReward(), setting_seed=0, num_envs=4, episode_reuse=2
     )
-    episodes = vec._next_episodes()
-    assert [e.index for e in episodes] == [0, 0, 1, 1]
+    vec.reset()
+    first, second = _vec_spills(vec, 2)
+    for batch in (first, second):
+        assert np.array_equal(batch[:, 0], batch[:, 1]) and np.array_equal(batch[:, 2], batch[:, 3])
+        assert np.abs(batch[:, 0] - batch[:, 2]).max() > 0.05  # two spills, not one
+    # ... which are training episodes 0, 1, then 2, 3 of the setting
+    for batch, episodes in ((first, (0, 1)), (second, (2, 3))):
+        for env, episode in zip((0, 2), episodes):
+            assert np.allclose(batch[:, env], _single_spill(episode), atol=1e-6)
+    # seed(s): the next reset starts at episode s * 2**20
+    vec.seed(1)
+    vec.reset()
+    (seeded,) = _vec_spills(vec, 1)
+    assert np.allclose(seeded[:, 0], _single_spill(2**20), atol=1e-6)
