@@ -6,7 +6,7 @@ STAMP := $(VENV)/.installed-stamp
 OVERRIDES ?=
 
 .DEFAULT_GOAL := help
-.PHONY: help install test bench lint fingerprint table tune validate tune-pid figures baseline robustness docs clean
+.PHONY: help install test bench lint fingerprint table tune validate tune-pid figures baseline robustness export quantize docs clean
 
 help: ## list the targets
 	@grep -E '^[a-zA-Z_-]+:.*?## ' $(MAKEFILE_LIST) | awk 'BEGIN {FS = ":.*?## "}; {printf "  make %-10s %s\n", $$1, $$2}'
@@ -51,6 +51,12 @@ tune: $(STAMP) ## Optuna search over the PID gains (TARGET=agent OVERRIDES="expe
 
 robustness: $(STAMP) ## score the table's trained controllers on shifted simulators -> results/tables/robustness.*, figures/robustness.png
 	$(PY) -m mu2e_ablate robustness $(SEED_ARG) $(OVERRIDES)
+
+export: $(STAMP) ## the table's linear controllers as C99 fixed point, checked bit for bit -> results/exports/<run_id>/
+	$(PY) -m mu2e_ablate export $(SEED_ARG) $(OVERRIDES)
+
+quantize: $(STAMP) ## the SDF each exported controller loses per word length -> results/tables/quantization.*, figures/quantization.png
+	$(PY) -m mu2e_ablate quantize $(SEED_ARG) $(OVERRIDES)
 
 validate: $(STAMP) ## reduced model vs macro-particle tracking -> results/validation/
 	$(PY) -m mu2e_ablate validate $(OVERRIDES)

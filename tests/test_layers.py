@@ -15,6 +15,7 @@ LAYERS = [
     "envs",  # the gymnasium env
     "controllers",  # the PID and PID+R, their tuning
     "agents",  # the RL and BPTT trainers
+    "deploy",  # a controller as fixed point, its emulation and its C
     "experiment",  # a run, its record, the sweep
     "report",  # tables and figures of finished records
     "studies",  # robustness, validation, Optuna, the bench

@@ -7,11 +7,16 @@ record's first held-out spill in the loop with the fixed-point build.
 
 from __future__ import annotations
 
+import json
+import os
 import re
+import shutil
+import tempfile
 import time
 from collections.abc import Sequence
 from dataclasses import asdict
 from pathlib import Path
+from typing import Any
 
 from mu2e_ablate.experiment.records import RecordError
 from mu2e_ablate.studies.robustness import Subject
@@ -102,7 +107,12 @@ def export(args: Sequence[str]) -> list[Path]:
             sim = evaluation_sim(s.run)
             words = word_lengths(deploy)
             spill = draw_disturbance(sim, heldout_episodes([s.seed], 1))
-            for kind, spec in record_specs(results_dir, s, pidr[s.run_id]["controller"]).items():
+            specs = record_specs(results_dir, s, pidr[s.run_id]["controller"])
+            if "agent" not in specs:
+                onnx_dir = _export_onnx(root / s.run_id / "agent", results_dir, s, sim, spill)
+                if onnx_dir is not None:
+                    written.append(onnx_dir)
+            for kind, spec in specs.items():
                 fixed = ranged(spec, deploy.realisation, sim, s.seed, deploy.range_spills).plan(
                     words
                 )
@@ -138,3 +148,78 @@ def export(args: Sequence[str]) -> list[Path]:
         flush=True,
     )
     return written
+
+
+class _Recording:
+    """A controller that records the policy's input at every step (the features of a spill)."""
+
+    def __init__(self, controller: Any) -> None:
+        self.controller, self.resonators = controller, controller.resonators
+        self.rows: list[Any] = []
+
+    def __call__(self, state: Any) -> Any:
+        self.rows.append(self.controller.observation(state).numpy().copy())
+        return self.controller(state)
+
+
+def _export_onnx(
+    directory: Path, results_dir: str, s: Subject, sim: Any, spill: Any
+) -> Path | None:
+    """An MLP agent (the ``nn`` row) as ``policy.onnx`` with its features along the trace
+    spill, checked by onnxruntime against torch; None for an actor ONNX does not hold here
+    (SAC's squashed mean)."""
+    import numpy as np
+    from stable_baselines3.common.policies import ActorCriticPolicy
+
+    from mu2e_ablate.agents.controller import PolicyController
+    from mu2e_ablate.deploy.bundle import MARKER
+    from mu2e_ablate.deploy.onnx_policy import export_policy_onnx, max_onnx_error
+    from mu2e_ablate.experiment.records import record_file
+    from mu2e_ablate.sim import make_model
+    from mu2e_ablate.studies.robustness import _policy
+    from mu2e_ablate.task.closed_loop import run_closed_loop
+    from mu2e_ablate.task.features import feature_columns, resonator_bank
+    from mu2e_ablate.util.provenance import code_fingerprint
+
+    path = record_file(results_dir, s.record, "model.zip")
+    policy = _policy(str(path), str(s.record["algo"]), str(s.record["created"]))
+    if not isinstance(policy, ActorCriticPolicy):
+        return None
+    bank = resonator_bank(s.run.state, s.run.sim)
+    recording = _Recording(PolicyController(policy, s.record["features"], bank))
+    run_closed_loop(make_model(sim), spill, recording)
+    features = np.concatenate(recording.rows, axis=0)
+    directory.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{directory.name}.", dir=directory.parent))
+    try:
+        export_policy_onnx(policy, features.shape[1], tmp / "policy.onnx")
+        error = max_onnx_error(policy, tmp / "policy.onnx", features)
+        columns = feature_columns(s.record["features"], bank)
+        np.savetxt(
+            tmp / "features.csv", features, delimiter=",", header=",".join(columns), comments=""
+        )
+        doc = {
+            "run_id": s.run_id,
+            "controller": "agent",
+            "format": "onnx",
+            "input": "features (batch, n) float32: the scaled state features, computed outside the graph",
+            "output": "action (batch, 1) float32, unclipped: clip to [-1, 1] outside the graph",
+            "columns": columns,
+            "max_abs_error_onnxruntime_vs_torch": error,
+            "trace_rows": int(features.shape[0]),
+            "code_fingerprint": code_fingerprint(),
+        }
+        (tmp / "controller.json").write_text(json.dumps(doc, indent=2) + "\n")
+        (tmp / MARKER).write_text(json.dumps({"run_id": s.run_id, "controller": "agent"}) + "\n")
+        if directory.exists():
+            shutil.rmtree(directory)
+        os.replace(tmp, directory)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    if error > 1e-6:
+        print(
+            f"export: warning: run {s.run_id}'s ONNX policy differs from torch by {error:.2e}",
+            flush=True,
+        )
+    return directory
