@@ -64,20 +64,88 @@ def versions() -> dict[str, str]:
 FINGERPRINT_LIBRARIES = ("torch", "numpy", "scipy", "numba", "stable_baselines3", "gymnasium")
 """The libraries whose version is part of the code fingerprint: the ones whose numerics a
 run's numbers go through."""
-OUTSIDE_FINGERPRINT = ("report",)
-"""Package folders left out of the source hash: ``report`` only reads finished records (a
-new figure must not retrain a table)."""
+NUMERIC_CODE = (
+    # the physics: the spill models, their disturbance, the robustness shifts, tracking
+    "sim",
+    # the task: features, rewards, metrics, the closed loop and its compiled kernels
+    "task",
+    # the gymnasium env the RL agents train in
+    "envs",
+    # the baselines: the PID, PID+R and their tuning
+    "controllers",
+    # the agents: policies, RL and BPTT training
+    "agents",
+    # the fixed-point emulation of an exported controller (absent from an older checkout)
+    "deploy",
+    # the config's derived quantities (a property such as the spill's step count) and the
+    # presets read outside Hydra (the env's, a ceiling's algo=bptt, the PID+R state)
+    "config/schema.py",
+    "config/presets.py",
+    # a run: training, the held-out evaluation, the record's figures; which BPTT run is a
+    # record's ceiling (its sdf_ceiling, vs_ceiling, headroom)
+    "experiment/run.py",
+    "experiment/ceilings.py",
+    # the studies' own numbers, cached under the code that made them: robustness scores,
+    # the fixed-point builds (quantize, export), Optuna's trials and gains, the validation
+    "studies/robustness.py",
+    "studies/deployment.py",
+    "studies/quantize.py",
+    "studies/export.py",
+    "studies/optuna.py",
+    "studies/validate.py",
+    # one torch thread per process: the order of a reduction's sums, hence its rounding
+    "util/process.py",
+)
+"""The package's code that can move a number of a record, a gains file or a study's cache,
+by path inside the package: a folder stands for every ``.py`` under it. Listed, not
+derived: everything else (``OUTSIDE_FINGERPRINT``) can change what is shown, checked or
+written, never a number, so an edit of it leaves every record current. A listed folder
+that does not exist hashes nothing."""
+
+OUTSIDE_FINGERPRINT = (
+    # what is shown: --help, the configuration reference and its reading of the schema's
+    # source, errors, the package's version string
+    "cli.py",
+    "__main__.py",
+    "__init__.py",
+    "errors.py",
+    "config/reference.py",
+    "config/schema_source.py",
+    # what is checked, found and composed (a config's values are in its run id)
+    "config/__init__.py",
+    "config/bounds.py",
+    "config/compose.py",
+    "config/paths.py",
+    # the record's identity and files, the sweep's plan, launch, locks and progress, the
+    # table's request and its reading of records
+    "experiment",
+    # tables and figures, from finished records only (a new figure must not retrain a table)
+    "report",
+    # the benchmark's timings, and the studies' package
+    "studies/__init__.py",
+    "studies/bench.py",
+    # files, progress, provenance, the redaction of secrets
+    "util",
+)
+"""The rest of the package, by path inside it (a folder: every ``.py`` under it not in
+``NUMERIC_CODE``): outside the code fingerprint. Every source file is in one of the two
+lists (``tests/test_fingerprint_scope.py``), so a new module is placed by a decision."""
+
+
+def _listed(relative: Path, entries: tuple[str, ...]) -> bool:
+    """Whether the path inside the package is one of ``entries`` or under one of them."""
+    return any(relative == Path(e) or Path(e) in relative.parents for e in entries)
 
 
 @lru_cache(maxsize=1)
 def source_files() -> tuple[Path, ...]:
-    """The package's Python sources that a run's numbers can depend on, in a fixed order."""
+    """The package's Python sources that can move a number (``NUMERIC_CODE``), in a fixed
+    order."""
     files = []
     for path in sorted(PACKAGE_DIR.rglob("*.py")):
-        parts = path.relative_to(PACKAGE_DIR).parts
-        if "__pycache__" in parts or parts[0] in OUTSIDE_FINGERPRINT:
-            continue
-        files.append(path)
+        relative = path.relative_to(PACKAGE_DIR)
+        if "__pycache__" not in relative.parts and _listed(relative, NUMERIC_CODE):
+            files.append(path)
     return tuple(files)
 
 
