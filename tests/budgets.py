@@ -45,16 +45,22 @@ TINY_SAC = [
 ]
 
 
+HUNG_S = 4 * 3600
+"""The ceiling of a wait on ``cli``'s process: no deadline on its work, which a loaded machine
+may stretch many times over (the robustness test's setup ran out of a 900 s limit beside
+other work), only a stop for a child that hangs."""
+
+
 def cli(
     *args: str, env: dict[str, str] | None = None, **kwargs: Any
 ) -> subprocess.CompletedProcess:
-    """``python -m mu2e_ablate ARGS`` in a subprocess, output captured (a generous ceiling:
-    the machine may be loaded)."""
+    """``python -m mu2e_ablate ARGS`` in a subprocess, output captured, waited on until it
+    exits (``HUNG_S``: only a hung child reaches that ceiling)."""
     return subprocess.run(
         [sys.executable, "-m", "mu2e_ablate", *args],
         capture_output=True,
         text=True,
-        timeout=900,
+        timeout=HUNG_S,
         env={**os.environ, "PYTHONWARNINGS": "ignore", **(env or {})},
         **kwargs,
     )
