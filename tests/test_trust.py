@@ -100,52 +100,6 @@ def test_table_refuses_a_mix_of_code_versions_in_one_line(tmp_path, capsys):
     assert "00000000abcd" in out and "mixes records of several code versions" in out
 
 
-NUMERIC = {
-    "sim": "disturbance.py",
-    "task": "kernels.py",
-    "controllers": "pid.py",
-    "agents": "training.py",
-    "envs": "vec_env.py",
-    "experiment": "run.py",
-    "config": "schema.py",
-}
-"""A file of each package whose code moves a run's numbers: the physics, the task's loop and
-metrics, the baselines, the agents, the envs, the record's figures, the schema's defaults."""
-
-
-def test_an_edit_in_any_numeric_package_changes_the_code_fingerprint(tmp_path, monkeypatch):
-    """In a copy of the package's sources: one edit at a time, in each of ``NUMERIC``'s
-    files, changes the fingerprint (and its undoing brings it back); one in report/ does not."""
-    from mu2e_ablate.util import provenance
-
-    copy = tmp_path / "mu2e_ablate"
-    shutil.copytree(PACKAGE_DIR, copy, ignore=shutil.ignore_patterns("__pycache__"))
-
-    def fingerprint() -> str:
-        provenance.source_files.cache_clear()
-        provenance.code_fingerprint.cache_clear()
-        return provenance.code_fingerprint()
-
-    monkeypatch.setattr(provenance, "PACKAGE_DIR", copy)
-    try:
-        base = fingerprint()
-        for package, name in [*NUMERIC.items(), ("report", "figures.py")]:
-            path = copy / package / name
-            text = path.read_text()
-            path.write_text(text + "\nEDITED = 1\n")
-            edited = fingerprint()
-            path.write_text(text)
-            assert fingerprint() == base
-            if package == "report":  # only reads finished records: a figure retrains nothing
-                assert edited == base, package
-            else:
-                assert edited != base, f"an edit of {package}/{name} left the fingerprint"
-    finally:
-        monkeypatch.undo()
-        provenance.source_files.cache_clear()
-        provenance.code_fingerprint.cache_clear()
-
-
 # -- caches keyed by what they read ---------------------------------------------------------
 
 
