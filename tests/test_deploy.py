@@ -289,3 +289,54 @@ def test_quantize_tables_every_controller_and_a_rerun_scores_nothing(trained, ca
     # A longer list scores only what is missing.
     assert main([*args[:-1], "deploy.word_bits=[10,18,24]"]) == 0
     assert "0 records scored before, 4 to score" in capsys.readouterr().out
+
+
+def test_export_of_a_planned_run_without_a_done_record_is_refused(trained_rows, tmp_path, capsys):
+    from mu2e_ablate.cli import main
+
+    where = tmp_path / "results"
+    shutil.copytree(trained_rows, where)
+    # A row's record (PPO), not a ceiling's (BPTT, not in the request's rows).
+    record = next(
+        p
+        for p in sorted((where / "runs").glob("*/record.json"))
+        if json.loads(p.read_text())["algo"] == "ppo"
+    )
+    rid = json.loads(record.read_text())["run_id"]
+    record.unlink()
+    code = main(["export", *TRAINED_ROWS, f"results_dir={where}", *TINY, "--run", rid])
+    err = capsys.readouterr().err.strip()
+    assert code == 2 and "\n" not in err and f"run {rid} is planned but has no done record" in err
+    assert not (where / "exports").exists()
+
+
+def test_robustness_scores_the_fixed_point_builds_on_every_shift(trained, capsys):
+    """Each (record, shift) entry holds the deploy build's SDF of every exportable controller;
+    on the nominal simulator at 18 bits it keeps the float SDF to 0.1 %."""
+    from mu2e_ablate.cli import main
+
+    shifts = "robustness.shifts=[nominal,latency_plus1]"
+    assert main(["robustness", *TRAINED_ROWS, f"results_dir={trained}", *TINY, shifts]) == 0
+    entries = [json.loads(p.read_text()) for p in (trained / "robustness").glob("*/*.json")]
+    assert len(entries) == 8
+    for entry in entries:
+        assert entry["deploy"]["data_bits"] == 18
+        for kind in ("agent", "ceiling", "pid", "pidr"):
+            fixed, flt = entry[f"sdf_{kind}_fixed"], entry[f"sdf_{kind}"]
+            assert fixed != flt and abs(fixed - flt) / flt < 1e-3, (kind, fixed, flt)
+    text = (trained / "tables" / "robustness.md").read_text()
+    assert "SDF lost by each controller's fixed-point build" in text
+    # Another build is another entry: scored again, not read from the cache.
+    args = [
+        "robustness",
+        *TRAINED_ROWS,
+        f"results_dir={trained}",
+        *TINY,
+        shifts,
+        "deploy.data_bits=12",
+        "deploy.input_frac_bits=9",
+        "deploy.output_frac_bits=10",
+    ]
+    capsys.readouterr()
+    assert main(args) == 0
+    assert "0 scored before, 8 to score" in capsys.readouterr().out

@@ -675,6 +675,16 @@ class DeployConfig:
             f"an integer below deploy.data_bits - 1 = {self.data_bits - 1} (the command reaches 1)",
             self.output_frac_bits,
         )
+        # The study keeps the input's and the command's integer bits: each word must hold them.
+        integer_bits = max(
+            self.data_bits - self.input_frac_bits, self.data_bits - self.output_frac_bits
+        )
+        _require(
+            min(self.word_bits) > integer_bits,
+            "deploy.word_bits",
+            f"word lengths above {integer_bits} (the input's and command's integer bits) in [4, 64]",
+            list(self.word_bits),
+        )
 
 
 @dataclass

@@ -33,6 +33,8 @@ from mu2e_ablate.util.provenance import code_fingerprint, cpu_model, utc_now
 
 BASELINES = {"PID+R": "sdf_pidr", "unregulated": "sdf_noise"}
 """Baseline rows below the table's rows: label -> the entry's SDF key."""
+FIXED_OF = {"sdf_agent": "sdf_agent_fixed", "sdf_pidr": "sdf_pidr_fixed"}
+"""The entry key of a controller's fixed-point build (``deploy``)."""
 
 
 def _line(
@@ -43,14 +45,18 @@ def _line(
     pid: dict[int, float],
     pidr: dict[int, float],
     nominal: dict[int, float],
+    fixed: dict[int, float | None] | None = None,
 ) -> dict[str, Any]:
     seeds = sorted(agent)
+    fixed = fixed or {}
     out: dict[str, Any] = {"row": label, "shift": shift, "kind": kind, "n_seeds": len(seeds)}
     out["sdf_mean"] = float(np.mean([agent[s] for s in seeds])) if seeds else math.nan
     metrics = {
         "vs_pid": [vs_pid(agent[s], pid[s]) for s in seeds],
         "vs_pidr": [vs_pid(agent[s], pidr[s]) for s in seeds],
         "vs_nominal": [vs_pid(agent[s], nominal[s]) for s in seeds if s in nominal],
+        # SDF lost by the fixed-point build at the deploy config's words [%] (vs_pid < 0: a loss)
+        "fixed_loss": [-vs_pid(f, agent[s]) for s in seeds if (f := fixed.get(s)) is not None],
     }
     for name, values in metrics.items():
         mean, low, high = mean_ci(np.array(values, dtype=float))
@@ -72,9 +78,9 @@ def robustness_frame(
                 first_of_seed.setdefault(seed, rid)
     nominal_name = "nominal" if any(s.name == "nominal" for s in shifts) else None
 
-    def per_seed(rids: dict[int, str], shift: str, key: str) -> dict[int, float]:
+    def per_seed(rids: dict[int, str], shift: str, key: str) -> dict[int, Any]:
         return {
-            seed: entries[(shift, rid)][key]
+            seed: entries[(shift, rid)].get(key)
             for seed, rid in rids.items()
             if (shift, rid) in entries
         }
@@ -96,6 +102,7 @@ def robustness_frame(
                     per_seed(rids, shift.name, "sdf_pid"),
                     per_seed(rids, shift.name, "sdf_pidr"),
                     nominal,
+                    per_seed(rids, shift.name, "sdf_agent_fixed"),
                 )
             )
     for label, key in BASELINES.items():
@@ -110,6 +117,7 @@ def robustness_frame(
                     per_seed(first_of_seed, shift.name, "sdf_pid"),
                     per_seed(first_of_seed, shift.name, "sdf_pidr"),
                     nominal,
+                    per_seed(first_of_seed, shift.name, FIXED_OF[key]) if key in FIXED_OF else None,
                 )
             )
     frame = pd.DataFrame(lines)
@@ -177,6 +185,26 @@ def robustness_markdown(
         "|---" * (len(names) + 1) + "|",
         "| tuned PID | " + " | ".join(f"{pid[n]:.3f}" for n in names) + " |",
     ]
+    fixed = frame[frame["fixed_loss_mean"].notna()]
+    if len(fixed):
+        lines += [
+            "",
+            "SDF lost by each controller's fixed-point build (`deploy`: "
+            f"{provenance.get('deploy', 'the deploy config')}) on each shift [%]: "
+            "100 (SDF float - SDF fixed) / SDF float, mean over seeds with its 95 % CI "
+            "(docs/deployment.md):",
+            "",
+            "| row | " + " | ".join(names) + " |",
+            "|---" * (len(names) + 1) + "|",
+        ]
+        for cells in _wide(
+            fixed,
+            names,
+            lambda r: ci_text(
+                r["fixed_loss_mean"], r["fixed_loss_ci_low"], r["fixed_loss_ci_high"], 3
+            ),
+        ):
+            lines.append("| " + " | ".join(cells) + " |")
     lines += ["", "Shifts:", ""]
     lines += [f"- `{s.name}`: {s.description}" for s in shifts]
     return "\n".join(lines) + "\n"
@@ -256,6 +284,20 @@ def heatmap(
     return save_figure(fig, path)
 
 
+def _deploy_text(entries: dict[tuple[str, str], dict[str, Any]]) -> str:
+    """The fixed-point build the entries' ``sdf_*_fixed`` are of, in a few words."""
+    builds = {
+        json.dumps(e.get("deploy"), sort_keys=True) for e in entries.values() if e.get("deploy")
+    }
+    if len(builds) != 1:
+        return f"{len(builds)} builds"
+    d = json.loads(builds.pop())
+    return (
+        f"{d['data_bits']}-bit data, {d['coef_bits']}-bit coefficients, {d['acc_bits']}-bit "
+        f"accumulators, {d['rounding']}, {d['realisation']} resonators"
+    )
+
+
 def write_robustness(
     results_dir: str | Path,
     request: TableRequest,
@@ -278,6 +320,7 @@ def write_robustness(
         "machines": [f"{cpu_model()}, {os.cpu_count()} cores"],
         "current_code": code_fingerprint(),
         "reuse_records": request.reuse_records,
+        "deploy": _deploy_text(entries),
         "created": utc_now(),
     }
     out = results_dir / "tables"

@@ -280,6 +280,26 @@ def score_quantization(args: Sequence[str]) -> Quantization:
                 )
             entries[(s.run_id, kind)] = entry
     wall = time.perf_counter() - start
+    from mu2e_ablate.studies.robustness import _table_wall_s
+    from mu2e_ablate.util.bench_file import bench_path, write_bench
+
+    bench = bench_path(results_dir)
+    table = _table_wall_s(bench)
+    write_bench(
+        bench,
+        f"quantize_{request.stem}",
+        {
+            "wall_s": wall,
+            "scored_records": len(todo),
+            "records": len(subjects),
+            "word_bits": list(deploy.word_bits),
+            "realisations": list(deploy.realisations),
+            "n_jobs": deploy.n_jobs,
+            "ratio_to_table_from_empty": wall / table
+            if table and len(todo) == len(subjects)
+            else None,
+        },
+    )
     print(f"quantize: {len(todo)} records scored in {wall:.0f} s", flush=True)
     return Quantization(
         results_dir,

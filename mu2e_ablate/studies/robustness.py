@@ -40,10 +40,12 @@ from mu2e_ablate.sim.shifts import NOMINAL, Shift, load_shift, shifted_disturban
 from mu2e_ablate.util.atomic import write_text_atomic
 from mu2e_ablate.util.provenance import code_fingerprint, stable_hash, utc_now, versions
 
-CACHE_SCHEMA = 1
+CACHE_SCHEMA = 2
 """Version of a cache entry's layout; an entry of another version is scored again."""
 CONTROLLERS = ("agent", "pid", "pidr", "noise", "ceiling")
 """What each (record, shift) entry scores, as ``sdf_<name>``."""
+FIXED_CONTROLLERS = ("agent", "ceiling", "pid", "pidr")
+"""Their fixed-point builds (``deploy``), as ``sdf_<name>_fixed`` (None: not exportable)."""
 
 
 @dataclass(frozen=True)
@@ -93,9 +95,19 @@ def cached_entry(
         return None
     if entry.get("ceiling") != record_key(subject.ceiling):
         return None
+    if entry.get("deploy") != deploy_key(subject):
+        return None
     if entry.get("code_fingerprint") != code_fingerprint() and not reuse:
         return None
     return entry
+
+
+def deploy_key(subject: Subject) -> dict[str, Any]:
+    """The fixed-point build an entry's ``sdf_*_fixed`` are of (the study's lists aside)."""
+    out = asdict(subject.run.deploy)
+    for key in ("word_bits", "realisations", "n_jobs"):
+        out.pop(key)
+    return out
 
 
 def _spec(shift: Shift) -> Any:
@@ -192,6 +204,7 @@ def score_job(
         for s in members:
             gains = PidGains(**s.record["pid_gains"])
             pidr_file = pidr[s.run_id]["file"]
+            fixed = _fixed_sdfs(results_dir, s, pidr[s.run_id]["controller"], nominal, sim, scorer)
             sdf = {
                 "agent": scorer(("actor", s.run_id), partial(_actor, results_dir, s.record, s.run)),
                 "ceiling": scorer(
@@ -217,6 +230,8 @@ def score_job(
                 "pid_gains": asdict(gains),
                 "pidr_file": pidr_file,
                 **{f"sdf_{k}": sdf[k] for k in CONTROLLERS},
+                "deploy": deploy_key(s),
+                **{f"sdf_{k}_fixed": fixed.get(k) for k in FIXED_CONTROLLERS},
                 "code_fingerprint": code_fingerprint(),
                 "versions": versions(),
                 "created": utc_now(),
@@ -226,6 +241,30 @@ def score_job(
             )
             written += 1
     return written
+
+
+def _fixed_sdfs(
+    results_dir: str, s: Subject, pidr: Any, nominal: Any, sim: Any, scorer: _Scorer
+) -> dict[str, float]:
+    """The mean held-out SDF on ``sim`` of each exportable controller's fixed-point build at
+    the ``deploy`` config's word lengths, its state words sized on the nominal simulator's
+    training spills (as it would be deployed: built once, then run on the shifted machine)."""
+    from mu2e_ablate.deploy.emulate import FixedStep, closed_loop
+    from mu2e_ablate.studies.deployment import ranged, record_specs, spec_key, word_lengths
+
+    deploy = s.run.deploy
+    out = {}
+    for kind, spec in record_specs(results_dir, s, pidr).items():
+        realisation = deploy.realisation if spec.resonator_hz else "direct"
+        key = ("fixed", spec_key(spec), realisation, stable_hash(deploy_key(s)))
+        if key not in scorer.memo:
+            plan = ranged(spec, realisation, nominal, s.seed, deploy.range_spills).plan(
+                word_lengths(deploy)
+            )
+            trace = closed_loop(sim, scorer.disturbance, FixedStep(plan))
+            scorer.memo[key] = float(trace.sdf(sim.fill_bins).mean())
+        out[kind] = scorer.memo[key]
+    return out
 
 
 class _Scorer:
