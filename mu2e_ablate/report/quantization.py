@@ -57,7 +57,7 @@ def quantization_frame(q: Any) -> pd.DataFrame:
                     flt = np.array([entries[s]["sdf_float"] for s in have])
                     fix = np.array([entries[s]["entries"][name] for s in have])
                     mean, low, high = mean_ci(100.0 * (flt - fix) / flt)
-                    cost = first["cost"]
+                    cost = first["cost"][realisation]
                     lines.append(
                         {
                             "row": row.label,

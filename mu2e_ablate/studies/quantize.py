@@ -28,7 +28,7 @@ from mu2e_ablate.studies.robustness import Subject, record_key
 from mu2e_ablate.util.atomic import write_text_atomic
 from mu2e_ablate.util.provenance import code_fingerprint, utc_now, versions
 
-CACHE_SCHEMA = 1
+CACHE_SCHEMA = 2
 
 
 def cache_path(results_dir: str | Path, rid: str, kind: str) -> Path:
@@ -146,12 +146,12 @@ def score_job(
             ]
             if not wanted and "sdf_float" in entry:
                 continue
-            own = s.run.deploy.realisation if spec.resonator_hz else "direct"
+            realisations = realisations_of(spec_json, s.run.deploy.realisations)
             memo_key = f"{spec_key(spec)}|{hash(sim_key)}|{n}|{_settings(s.run.deploy)}"
             if (memo_key, "float") not in memo:
                 trace = closed_loop(sim, disturbance, FloatStep(_program(spec)))
                 memo[(memo_key, "float")] = trace.sdf(sim.fill_bins).tolist()
-            for realisation in {r for r, _ in wanted} | {own}:
+            for realisation in realisations:
                 if (memo_key, realisation) not in ranges:
                     ranges[(memo_key, realisation)] = ranged(
                         spec, realisation, sim, seed, s.run.deploy.range_spills
@@ -163,9 +163,12 @@ def score_job(
                     trace = closed_loop(sim, disturbance, FixedStep(plan))
                     memo[(memo_key, name)] = trace.sdf(sim.fill_bins).tolist()
                 entry["entries"][name] = float(np.mean(memo[(memo_key, name)]))
-            # The cost at the deploy config's own build (it depends on the words only
-            # through the divider's width).
-            cost = step_cost(ranges[(memo_key, own)].plan(word_lengths(s.run.deploy)))
+            # The cost of each realisation at the deploy config's own words (the words
+            # change it only through the divider's width).
+            cost = {
+                r: step_cost(ranges[(memo_key, r)].plan(word_lengths(s.run.deploy))).to_json()
+                for r in realisations
+            }
             document = {
                 "schema_version": CACHE_SCHEMA,
                 "key": key,
@@ -173,7 +176,7 @@ def score_job(
                 "controller": kind,
                 "sdf_float": float(np.mean(memo[(memo_key, "float")])),
                 "entries": entry["entries"],
-                "cost": cost.to_json(),
+                "cost": cost,
                 "code_fingerprint": code_fingerprint(),
                 "versions": versions(),
                 "created": utc_now(),
