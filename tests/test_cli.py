@@ -142,6 +142,14 @@ BAD_IN_PROCESS = [
     # a non-integer for an integer key, plain and in a sweep
     (["train.timesteps=1.5"], "train.timesteps", "not 1.5"),
     (["-m", "seed=0", "train.timesteps=1e5,2.5"], "train.timesteps=2.5", "an integer"),
+    # nan or inf for a float key: refused before the run starts, not inside the job
+    (["pid.kp=nan"], "pid.kp=nan", "a finite number"),
+    (["sim.step_ms=inf"], "sim.step_ms=inf", "a finite number"),
+    (["sim.noise_tau_ms=-inf"], "sim.noise_tau_ms=-inf", "a finite number"),
+    (["algo.learning_rate=inf"], "algo.learning_rate=inf", "a finite number"),
+    (["algo.ent_coef=inf"], "algo.ent_coef=inf", "a finite number"),
+    (["state.resonator_hz=[60,inf]"], "state.resonator_hz", "a finite number"),
+    (["-m", "seed=0", "pid.ki=0,nan"], "pid.ki=nan", "a finite number"),
     # a typo'd key, an out-of-range value
     (["train.timestep=100"], "train.timestep", "accepted keys under 'train'"),
     (["reward.alpha=2"], "reward.alpha", "[0, 1]"),

@@ -299,3 +299,34 @@ def test_the_reference_command_replaces_a_page_it_wrote(tmp_path, monkeypatch, c
     assert main(["reference", "page.md"]) == EXIT_OK
     second = (tmp_path / "page.md").read_text()
     assert "`mine` (yours" in second and "`mine`" not in first
+
+
+BROKEN_SWEEPS = [
+    ("experiments: [headline\n  x: : :\n", "no valid YAML (line 2"),
+    (bytes(range(128, 256)), "no UTF-8 text"),
+    ("- headline\n- sum\n", "holds a list, not a mapping"),
+    ("experiments: [headline]\nseeds: 0\n", "seeds: 0 is invalid: accepted a non-empty list"),
+    ("experiments: [headline]\nseeds: [0, 1.5]\n", "seeds: [0, 1.5] is invalid"),
+    ("experiments: [headline]\nseeds: [true]\n", "seeds: [True] is invalid"),
+    ("experiments: headline\n", "experiments: 'headline' is invalid: accepted a list"),
+    ("experiments: [headline]\npaper_rows: two\n", "paper_rows: 'two' is invalid"),
+    ("experiments: [headline]\nreference: [a]\n", "reference: ['a'] is invalid"),
+]
+
+
+@pytest.mark.parametrize("command", ["sweep", "table"])
+@pytest.mark.parametrize("text, message", BROKEN_SWEEPS, ids=lambda v: str(v)[:24])
+def test_a_broken_sweep_file_is_one_line_naming_it_and_what_is_accepted(
+    tmp_path, monkeypatch, capsys, command, text, message
+):
+    """Broken YAML, no text at all, or a key of the wrong type: one line naming the file,
+    the key and what it accepts, exit 2, before any run (nothing written)."""
+    monkeypatch.chdir(tmp_path)
+    path = tmp_path / "broken.yaml"
+    path.write_bytes(text if isinstance(text, bytes) else text.encode())
+    results = tmp_path / "results"
+    assert main([command, str(path), f"results_dir={results}"]) == EXIT_BAD_INPUT
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("mu2e-ablate: error: sweep file "), lines
+    assert str(path) in lines[0] and message in lines[0] and "accepted" in lines[0], lines
+    assert not results.exists() and sorted(tmp_path.iterdir()) == [path]

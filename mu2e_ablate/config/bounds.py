@@ -332,8 +332,30 @@ def check_bounds(config: Any, section: str) -> None:
         value = getattr(config, f.name)
         if isinstance(value, Sequence) and not isinstance(value, str):
             value = list(value)  # a tuple or an OmegaConf list is shown as the list it is
+        key = f"{section}.{f.name}" if section else f.name
+        check_finite(key, value, field_bounds(f))
         for bound in field_bounds(f):
-            bound.check(f"{section}.{f.name}" if section else f.name, value)
+            bound.check(key, value)
+
+
+def _non_finite(value: Any) -> bool:
+    """A float that is nan or +-inf, or a list holding one."""
+    if isinstance(value, list):
+        return any(_non_finite(v) for v in value)
+    return isinstance(value, float) and not math.isfinite(value)
+
+
+def check_finite(key: str, value: Any, declared: Sequence[Bound] = ()) -> None:
+    """No key of the config takes nan or +-inf (a gain, a rate, a simulator constant): one
+    line before any work, not a ``FloatingPointError`` inside the job; the message adds what
+    the key's bounds accept.
+
+    Raises:
+        ConfigError: naming ``key``.
+    """
+    if _non_finite(value):
+        also = "".join(f"; {b.accepted}" for b in declared)
+        raise _invalid(key, repr(value), f"a finite number (not nan or inf){also}")
 
 
 MAX_SEED = 2**32 - 1

@@ -9,12 +9,12 @@ first rows are the paper's; see ``SWEEP_KEYS``.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import yaml
 
-from mu2e_ablate.config.bounds import ConfigError
+from mu2e_ablate.config.bounds import ConfigError, shown
 from mu2e_ablate.config.paths import conf_dirs, sweep_files, sweeps_dirs
 from mu2e_ablate.experiment.planning import DEFAULT_SEEDS, SweepPlan, plan_sweep, with_default_seeds
 from mu2e_ablate.experiment.requests import PAPER_TABLE, TableRequest, table_request
@@ -38,12 +38,74 @@ def named_sweep(name: str) -> dict:
             f"sweep {name!r} is unknown: accepted {list(found)} (the .yaml files of {dirs}) "
             "or a path to a .yaml file"
         )
-    spec = yaml.safe_load(path.read_text()) or {}
+    return check_sweep_spec(path, _read_yaml(path))
+
+
+def _read_yaml(path: Path) -> object:
+    """The YAML of the sweep file ``path``; one line if it is no UTF-8 text or no YAML."""
+    try:
+        return yaml.safe_load(path.read_text(encoding="utf-8"))
+    except UnicodeDecodeError:
+        raise ConfigError(
+            f"sweep file {path} is no UTF-8 text: accepted a YAML mapping of {', '.join(SWEEP_KEYS)}"
+        ) from None
+    except yaml.YAMLError as err:
+        mark = getattr(err, "problem_mark", None)
+        where = f" (line {mark.line + 1}, column {mark.column + 1})" if mark is not None else ""
+        raise ConfigError(
+            f"sweep file {path} is no valid YAML{where}: accepted a YAML mapping of "
+            f"{', '.join(SWEEP_KEYS)}"
+        ) from None
+
+
+def _is_int(value: object) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
+_SWEEP_TYPES: dict[str, tuple[str, Callable[[object], bool]]] = {
+    "description": ("a string", lambda v: isinstance(v, str)),
+    "experiments": (
+        "a list of experiment names",
+        lambda v: isinstance(v, list) and all(isinstance(e, str) for e in v),
+    ),
+    "overrides": (
+        "a list of key=value overrides",
+        lambda v: isinstance(v, list) and all(isinstance(o, str | int | float) for o in v),
+    ),
+    "seeds": (
+        "a non-empty list of integer seeds",
+        lambda v: isinstance(v, list) and len(v) > 0 and all(_is_int(s) for s in v),
+    ),
+    "reference": ("a row label (a string)", lambda v: isinstance(v, str)),
+    "paper_rows": (
+        "an integer >= 0",
+        lambda v: isinstance(v, int) and not isinstance(v, bool) and v >= 0,
+    ),
+}
+"""What each key of a sweep file accepts: the text of the message, and its test."""
+
+
+def check_sweep_spec(path: Path, spec: object) -> dict:
+    """``spec``, read from the sweep file ``path``, as a mapping of ``SWEEP_KEYS`` each of
+    the type it needs (``_SWEEP_TYPES``); else one line naming the file and the key."""
+    if spec is None:
+        return {}
+    if not isinstance(spec, dict):
+        raise ConfigError(
+            f"sweep file {path} holds a {type(spec).__name__}, not a mapping: accepted a YAML "
+            f"mapping of {', '.join(SWEEP_KEYS)}"
+        )
     unknown = set(spec) - set(SWEEP_KEYS)
     if unknown:
         raise ConfigError(
-            f"sweep file {path} has unknown keys {sorted(unknown)}: accepted {', '.join(SWEEP_KEYS)}"
+            f"sweep file {path} has unknown keys {sorted(map(str, unknown))}: accepted "
+            f"{', '.join(SWEEP_KEYS)}"
         )
+    for key, (accepted, test) in _SWEEP_TYPES.items():
+        if key in spec and not test(spec[key]):
+            raise ConfigError(
+                f"sweep file {path}: {key}: {shown(repr(spec[key]))} is invalid: accepted {accepted}"
+            )
     return spec
 
 
