@@ -340,3 +340,12 @@ def test_robustness_scores_the_fixed_point_builds_on_every_shift(trained, capsys
     capsys.readouterr()
     assert main(args) == 0
     assert "0 scored before, 8 to score" in capsys.readouterr().out
+
+
+def test_min_bits_is_the_shortest_word_from_which_every_longer_one_is_within_target():
+    from mu2e_ablate.report.quantization import _min_bits
+
+    bits = np.array([16, 10, 14, 12])  # any order
+    assert _min_bits(bits, np.array([0.01, 5.0, 0.2, 0.05])) == 16  # 12 passes, 14 does not
+    assert _min_bits(bits, np.array([0.01, 0.1, 0.0, -0.02])) == 10  # the target itself passes
+    assert np.isnan(_min_bits(bits, np.array([0.5, 5.0, 0.2, 0.3])))
