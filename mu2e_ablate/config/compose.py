@@ -327,12 +327,30 @@ def check_output_dir(key: str, path: str) -> None:
             raise ConfigError(
                 f"{key}={shown(path)} is invalid: {shown(str(probe))} is a file; accepted a directory path"
             )
-        os.rmdir(tempfile.mkdtemp(prefix=".mu2e-probe-", dir=probe))
     except OSError as err:
         reason = err.strerror or os.strerror(err.errno or errno.EIO)
         raise ConfigError(
-            f"{key}={shown(path)} is invalid: cannot create directories in {shown(str(probe))} "
-            f"({reason}); accepted a writable directory"
+            f"{key}={shown(path)} is invalid: {shown(str(probe))}: {reason}; accepted a "
+            "writable directory"
+        ) from None
+    check_writable(key, path, probe)
+
+
+def check_writable(key: str, path: str, directory: Path) -> None:
+    """``directory`` (``path`` itself, an ancestor, or a folder below it that a command
+    writes into) takes a new directory: made and removed, since a mode bit says nothing of
+    a read-only mount, and root passes every mode check.
+
+    Raises:
+        ConfigError: naming ``key``, the directory and why.
+    """
+    try:
+        os.rmdir(tempfile.mkdtemp(prefix=".mu2e-probe-", dir=directory))
+    except OSError as err:
+        reason = err.strerror or os.strerror(err.errno or errno.EIO)
+        raise ConfigError(
+            f"{key}={shown(path)} is invalid: cannot create directories in "
+            f"{shown(str(directory), 200)} ({reason}); accepted a writable directory"
         ) from None
 
 

@@ -111,9 +111,25 @@ def check_results_dir(path: Path) -> None:
     Raises:
         ConfigError: naming the path and what is wrong with it.
     """
-    from mu2e_ablate.config.compose import check_output_dir
+    from mu2e_ablate.config.bounds import PATH_MAX, ConfigError, shown
+    from mu2e_ablate.config.compose import check_output_dir, check_writable
 
     check_output_dir("results_dir", str(path))
+    size = len(str(path).encode("utf-8", "surrogateescape"))
+    if size > PATH_MAX - 1 - RESULTS_ROOM:
+        raise ConfigError(
+            f"results_dir={shown(str(path))} is invalid: {size} bytes leave no room for the files "
+            f"written below it; accepted a path of at most {PATH_MAX - 1 - RESULTS_ROOM} bytes"
+        )
+    if path.is_dir():  # each folder a command writes into (runs/, pid/, tables/, ...)
+        for sub in sorted(p for p in path.iterdir() if p.is_dir() and not p.name.startswith(".")):
+            check_writable("results_dir", str(path), sub)
+
+
+RESULTS_ROOM = 256
+"""Bytes of path kept free below ``results_dir`` for what a command writes there
+(``runs/<run_id>/model.partial.<owner>.zip``, ``figures/<sweep>/...``, a temp file's
+suffix): a longer ``results_dir`` would fail with ``File name too long`` inside the job."""
 
 
 def run_dir(run: RunConfig) -> Path:

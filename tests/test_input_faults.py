@@ -1,0 +1,66 @@
+"""Bad input found by a probe of a new user's mistakes (issue 30, items 3 and 4): each is one
+line ``mu2e-ablate: error: ...`` naming the key or file and what is accepted, exit 2, before
+any work where it can be known, and nothing half-written."""
+
+from __future__ import annotations
+
+import errno
+import os
+from pathlib import Path
+
+from budgets import TINY
+
+from mu2e_ablate.cli import EXIT_BAD_INPUT, main
+from mu2e_ablate.config.bounds import PATH_MAX
+from mu2e_ablate.experiment.records import RESULTS_ROOM
+
+BPTT = ["experiment=bptt_headline", *TINY, "train.bptt_steps=1", "train.bptt_spills=2"]
+
+
+def _one_line(capsys) -> str:
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("mu2e-ablate: error: "), lines
+    return lines[0]
+
+
+def _tree(root: Path) -> list[str]:
+    return sorted(str(p.relative_to(root)) for p in root.rglob("*"))
+
+
+def test_a_read_only_runs_dir_is_one_line_before_any_work(tmp_path, monkeypatch, capsys):
+    """``runs/`` that takes no new directory (a read-only mount; a mode bit would not stop
+    root): refused before the PID is tuned, not an ``OSError`` inside the job."""
+    results = tmp_path / "results"
+    runs = results / "runs"
+    runs.mkdir(parents=True)
+    real_mkdir = os.mkdir
+
+    def read_only(path, *args, **kwargs):
+        if Path(path).parent == runs:
+            raise OSError(errno.EROFS, os.strerror(errno.EROFS), str(path))
+        return real_mkdir(path, *args, **kwargs)
+
+    monkeypatch.setattr(os, "mkdir", read_only)
+    monkeypatch.chdir(tmp_path)
+    assert main([f"results_dir={results}", *BPTT]) == EXIT_BAD_INPUT
+    line = _one_line(capsys)
+    assert "results_dir" in line and str(runs) in line and "Read-only" in line, line
+    assert "accepted a writable directory" in line
+    assert _tree(tmp_path) == ["results", "results/runs"]
+
+
+def test_a_results_dir_too_long_for_the_files_below_it_is_one_line(tmp_path, monkeypatch, capsys):
+    """A ``results_dir`` the OS takes, but whose run files would pass PATH_MAX: refused
+    before the work (it was ``File name too long`` inside the job, then a second message)."""
+    monkeypatch.chdir(tmp_path)
+    room = PATH_MAX - 1 - RESULTS_ROOM
+    parts, size = [], len(str(tmp_path)) + 1
+    while size < room + 10:
+        parts.append("d" * min(200, room + 10 - size))
+        size += len(parts[-1]) + 1
+    results = tmp_path.joinpath(*parts)
+    assert room < len(str(results)) < PATH_MAX - 100
+    assert main([f"results_dir={results}", *BPTT]) == EXIT_BAD_INPUT
+    line = _one_line(capsys)
+    assert "results_dir=" in line and f"accepted a path of at most {room} bytes" in line, line
+    assert list(tmp_path.iterdir()) == []
