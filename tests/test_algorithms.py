@@ -15,7 +15,7 @@ from mu2e_ablate.agents.controller import PolicyController
 from mu2e_ablate.agents.training import make_training_env
 from mu2e_ablate.cli import main
 from mu2e_ablate.config.bounds import ConfigError
-from mu2e_ablate.config.schema import GROUP_OPTIONS, SdfReward, StateConfig
+from mu2e_ablate.config.schema import SdfReward, StateConfig
 from mu2e_ablate.controllers.gains import tuned_gains
 from mu2e_ablate.controllers.pid import PidController
 from mu2e_ablate.envs import Mu2eSpillVecEnv
@@ -29,12 +29,13 @@ from mu2e_ablate.task.evaluate import heldout_sdfs, simulate
 from mu2e_ablate.task.features import resonator_bank
 
 
-def test_the_registry_holds_every_algo_option_and_refuses_an_unknown_one():
-    assert set(REGISTRY) == set(GROUP_OPTIONS["algo"][1])
-    for name, entry in REGISTRY.items():
-        assert entry.schema is GROUP_OPTIONS["algo"][1][name]
+def test_the_registry_refuses_an_unknown_algo_and_names_a_schema_without_an_entry(monkeypatch):
     with pytest.raises(ConfigError, match="algo='nope' is unknown: accepted one of: ppo, trpo"):
         algorithm("nope")
+    # an option whose schema is registered but which has no registry entry says so
+    monkeypatch.delitem(REGISTRY, "trpo")
+    with pytest.raises(ConfigError, match="algo='trpo' is unknown .it has a schema, but no entry"):
+        algorithm("trpo")
 
 
 @pytest.mark.parametrize(

@@ -4,12 +4,16 @@ An entry holds the option's schema (``config.schema``), its library class, how i
 is built for each actor (neuralized PID, MLP) and initialised from the tuned PID, which
 parameters are its actor's, its Optuna search space, its training env's layout, and how a
 saved model loads. Everything else asks the registry (``algorithm(name)``); adding an
-algorithm is an entry here, its schema and ``conf/algo/<name>.yaml``.
+algorithm is an entry here, its schema (``@algo_option`` in ``config.schema``, whose name the
+entry takes) and ``conf/algo/<name>.yaml``. An SB3-style library needs no code of its own:
+``sb3_builder`` passes the schema's fields (named as the library's arguments) to it, and
+puts the neuralized PID (``agents.policies.neuralized_pid``) on its policy class.
 
 The actors:
 - PPO and TRPO (on-policy, ``ActorCriticPolicy``): ``NeuralizedPidPolicy`` (one linear
   layer over the scaled features) or SB3's MLP, a critic beside it;
-- SAC: ``NeuralizedPidSacPolicy`` (the linear layer under SAC's tanh) or SB3's MLP;
+- SAC and TQC: the neuralized PID over their policy class (the linear layer under the
+  actor's tanh) or SB3's MLP, beside their Q-function critics;
 - ARS (no critic): sb3-contrib's linear policy with bias, clipped to [-1, 1] as the env
   does (exactly the neuralized PID's deterministic action), or its MLP (tanh output);
 - BPTT: the actor a PPO run would have, kept in a PPO model that never learns
@@ -19,7 +23,7 @@ The actors:
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import Any, cast
 
@@ -28,17 +32,15 @@ import torch
 from sb3_contrib import TRPO
 from stable_baselines3 import PPO, SAC
 from stable_baselines3.common.base_class import BaseAlgorithm
+from stable_baselines3.common.policies import ActorCriticPolicy, BasePolicy
 from stable_baselines3.common.vec_env import VecEnv
+from stable_baselines3.sac.policies import SACPolicy
 
 from mu2e_ablate.agents.ars import BatchedArs
-from mu2e_ablate.agents.policies import (
-    NeuralizedPidPolicy,
-    NeuralizedPidSacPolicy,
-    linear_actor,
-    set_linear,
-)
+from mu2e_ablate.agents.policies import linear_actor, neuralized_pid, set_linear
 from mu2e_ablate.config.bounds import ConfigError
 from mu2e_ablate.config.schema import (
+    ALGO_OPTIONS,
     ArsConfig,
     BpttConfig,
     MlpPolicy,
@@ -57,9 +59,8 @@ Builder = Callable[[RunConfig, VecEnv, PidGains | None, str | None], BaseAlgorit
 
 @dataclass(frozen=True)
 class Algorithm:
-    """One entry of the registry."""
+    """One entry of the registry, named by its schema's ``name`` (``config.schema.algo_option``)."""
 
-    name: str
     schema: type
     library: type[BaseAlgorithm]
     """The class whose ``load`` reads the option's saved model."""
@@ -79,6 +80,11 @@ class Algorithm:
     train_keys: tuple[str, ...] | None = None
     """The ``train`` keys it reads (None: all but ``progress_bar``); likewise."""
 
+    @property
+    def name(self) -> str:
+        """The option ``algo=`` takes: the schema's discriminator."""
+        return next(str(f.default) for f in fields(self.schema) if f.name == "name")
+
     def load(self, path: Path) -> BaseAlgorithm:
         """The saved model at ``path`` (a ``model.zip``: pickles, load only what you trust)."""
         return self.library.load(path, device="cpu")
@@ -97,12 +103,12 @@ def initial_weights(run: RunConfig, gains: PidGains | None) -> list[float] | Non
 def _policy_spec(
     run: RunConfig,
     gains: PidGains | None,
-    pid_policy: type,
+    policy_base: type[BasePolicy],
     critic_key: str,
     mlp_kwargs: dict[str, Any],
 ) -> tuple[Any, dict[str, Any]]:
-    """(policy, policy_kwargs): the neuralized PID (``pid_policy``, PID-initialised) or SB3's
-    MLP actor, beside an MLP critic under ``net_arch[critic_key]`` (``vf`` or ``qf``)."""
+    """(policy, policy_kwargs): the neuralized PID over ``policy_base`` (PID-initialised) or
+    SB3's MLP actor, beside an MLP critic under ``net_arch[critic_key]`` (``vf`` or ``qf``)."""
     critic = list(run.policy.critic_hidden)
     if isinstance(run.policy, PidPolicy):
         kwargs = dict(
@@ -110,7 +116,7 @@ def _policy_spec(
             initial_weights=initial_weights(run, gains),
             log_std_init=run.policy.log_std_init,
         )
-        return pid_policy, kwargs
+        return neuralized_pid(policy_base), kwargs
     assert isinstance(run.policy, MlpPolicy)
     return "MlpPolicy", dict(
         net_arch={"pi": list(run.policy.actor_hidden), critic_key: critic},
@@ -119,15 +125,14 @@ def _policy_spec(
     )
 
 
+ON_POLICY_MLP = {"activation_fn": torch.nn.Tanh}
+"""The on-policy algorithms' MLP units: tanh, as SB3's on-policy default."""
+
+
 def actor_critic_spec(run: RunConfig, gains: PidGains | None) -> tuple[Any, dict[str, Any]]:
     """(policy, policy_kwargs) of the on-policy actor-critic algorithms (PPO, TRPO, BPTT's
     container): tanh units in the MLP, as SB3's on-policy default."""
-    return _policy_spec(run, gains, NeuralizedPidPolicy, "vf", {"activation_fn": torch.nn.Tanh})
-
-
-def _sac_spec(run: RunConfig, gains: PidGains | None) -> tuple[Any, dict[str, Any]]:
-    """(policy, policy_kwargs) of SAC: its tanh-squashed actor, ReLU units in the MLP."""
-    return _policy_spec(run, gains, NeuralizedPidSacPolicy, "qf", {})
+    return _policy_spec(run, gains, ActorCriticPolicy, "vf", ON_POLICY_MLP)
 
 
 def _common(run: RunConfig, env: VecEnv, tensorboard_log: str | None) -> dict[str, Any]:
@@ -155,45 +160,40 @@ def _optimizer(kwargs: dict[str, Any], adam_eps: float | None) -> dict[str, Any]
     return {**kwargs, "optimizer_kwargs": optimizer}
 
 
-def _actor_critic_builder(library: type[PPO] | type[TRPO]) -> Builder:
-    """The builder of PPO or TRPO: the actor-critic policy, and the option's own settings,
-    whose schema fields are the library's own argument names."""
+def sb3_builder(
+    library: type[BaseAlgorithm],
+    policy_base: type[BasePolicy],
+    critic_key: str,
+    *,
+    mlp_kwargs: dict[str, Any] | None = None,
+    adam_eps: float | None = None,
+    policy_settings: tuple[str, ...] = (),
+    auto_entropy: bool = False,
+) -> Builder:
+    """The builder of an SB3-style ``library``: the neuralized PID over ``policy_base`` or the
+    MLP (``mlp_kwargs``), the critic under ``net_arch[critic_key]``, and every field of the
+    option's schema but ``name`` passed to the library under its own name, those of
+    ``policy_settings`` to its policy instead (TQC's ``n_quantiles``); with ``auto_entropy``
+    ``ent_coef`` is the initial value of the tuned coefficient (``auto_<value>``)."""
 
     def build(
         run: RunConfig, env: VecEnv, gains: PidGains | None, log: str | None
     ) -> BaseAlgorithm:
-        assert isinstance(run.algo, PpoConfig | TrpoConfig)
-        policy, kwargs = actor_critic_spec(run, gains)
+        policy, kwargs = _policy_spec(run, gains, policy_base, critic_key, mlp_kwargs or {})
         settings = {
             k: v for k, v in asdict(run.algo).items() if k not in ("name", "learning_rate", "gamma")
         }
+        kwargs.update({k: settings.pop(k) for k in policy_settings})
+        if auto_entropy:
+            settings["ent_coef"] = f"auto_{settings['ent_coef']}"
         return library(
             policy=policy,
-            policy_kwargs=_optimizer(kwargs, 1e-5),
+            policy_kwargs=_optimizer(kwargs, adam_eps),
             **settings,
             **_common(run, env, log),
         )
 
     return build
-
-
-def _build_sac(run: RunConfig, env: VecEnv, gains: PidGains | None, log: str | None) -> SAC:
-    a = run.algo
-    assert isinstance(a, SacConfig)
-    policy, kwargs = _sac_spec(run, gains)
-    return SAC(
-        policy=policy,
-        policy_kwargs=_optimizer(kwargs, None),
-        buffer_size=a.buffer_size,
-        batch_size=a.batch_size,
-        learning_starts=a.learning_starts,
-        tau=a.tau,
-        train_freq=a.train_freq,
-        gradient_steps=a.gradient_steps,
-        target_entropy=a.target_entropy,
-        ent_coef=f"auto_{a.ent_coef}",
-        **_common(run, env, log),
-    )
 
 
 def _build_ars(run: RunConfig, env: VecEnv, gains: PidGains | None, log: str | None) -> BatchedArs:
@@ -271,7 +271,12 @@ def _trpo_space(trial: optuna.Trial, run: RunConfig) -> list[str]:
     return [f"algo.learning_rate={lr}", f"algo.target_kl={kl}", f"algo.n_steps={n_steps}"]
 
 
-def _sac_space(trial: optuna.Trial, run: RunConfig) -> list[str]:
+def _actor_module_parameters(policy: Any) -> list[torch.nn.Parameter]:
+    """The actor's parameters of an off-policy policy (SAC's, TQC's): its ``actor`` module."""
+    return list(policy.actor.parameters())
+
+
+def _off_policy_space(trial: optuna.Trial, run: RunConfig) -> list[str]:
     lr = trial.suggest_float("learning_rate", 1e-5, 1e-3, log=True)
     batch = trial.suggest_categorical("batch_size", [64, 256, 1024])
     tau = trial.suggest_float("tau", 1e-3, 5e-2, log=True)
@@ -298,26 +303,27 @@ REGISTRY: dict[str, Algorithm] = {
     entry.name: entry
     for entry in (
         Algorithm(
-            "ppo",
             PpoConfig,
             PPO,
-            _actor_critic_builder(PPO),
+            sb3_builder(PPO, ActorCriticPolicy, "vf", mlp_kwargs=ON_POLICY_MLP, adam_eps=1e-5),
             _actor_critic_actor_parameters,
             _ppo_space,
         ),
         Algorithm(
-            "trpo",
             TrpoConfig,
             TRPO,
-            _actor_critic_builder(TRPO),
+            sb3_builder(TRPO, ActorCriticPolicy, "vf", mlp_kwargs=ON_POLICY_MLP, adam_eps=1e-5),
             _actor_critic_actor_parameters,
             _trpo_space,
         ),
         Algorithm(
-            "sac", SacConfig, SAC, _build_sac, lambda p: list(p.actor.parameters()), _sac_space
+            SacConfig,
+            SAC,
+            sb3_builder(SAC, SACPolicy, "qf", auto_entropy=True),
+            _actor_module_parameters,
+            _off_policy_space,
         ),
         Algorithm(
-            "ars",
             ArsConfig,
             BatchedArs,
             _build_ars,
@@ -329,7 +335,6 @@ REGISTRY: dict[str, Algorithm] = {
             train_keys=("timesteps", "curve_every", "curve_episodes", "bptt_steps", "bptt_spills"),
         ),
         Algorithm(
-            "bptt",
             BpttConfig,
             PPO,
             None,
@@ -352,7 +357,10 @@ def algorithm(name: str) -> Algorithm:
         ConfigError: no entry of that name (the message lists those that exist).
     """
     if name not in REGISTRY:
-        raise ConfigError(f"algo={name!r} is unknown: accepted one of: {', '.join(REGISTRY)}")
+        why = (
+            " (it has a schema, but no entry in agents.algorithms)" if name in ALGO_OPTIONS else ""
+        )
+        raise ConfigError(f"algo={name!r} is unknown{why}: accepted one of: {', '.join(REGISTRY)}")
     return REGISTRY[name]
 
 

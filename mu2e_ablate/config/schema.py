@@ -15,7 +15,7 @@ from __future__ import annotations
 import dataclasses
 import re
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, TypeVar
 
 from hydra.core.config_store import ConfigStore
 from omegaconf import MISSING, DictConfig, OmegaConf
@@ -308,8 +308,23 @@ class MlpPolicy(_ActorCritic):
     """Hidden layers of the actor."""
 
 
-PolicyConfig = PidPolicy | MlpPolicy
-"""A policy option: the schema named by ``policy.kind``."""
+ALGO_OPTIONS: dict[str, type] = {}
+"""The ``algo`` group's schemas by option (``GROUP_OPTIONS["algo"]``), in the order they are
+defined: each registers itself with ``@algo_option``, and the algorithm registry
+(``agents.algorithms``) names its entries by their schemas. Adding an algorithm is its schema
+here, its registry entry and ``conf/algo/<name>.yaml``."""
+
+_Schema = TypeVar("_Schema", bound=type)
+
+
+def algo_option(schema: _Schema) -> _Schema:
+    """Class decorator: ``schema`` is the ``algo`` option its ``name`` discriminator names."""
+    name = {f.name: f.default for f in dataclasses.fields(schema)}.get("name")
+    if not isinstance(name, str) or not name:
+        raise TypeError(f"{schema.__name__} has no name = discriminator(...) field")
+    if ALGO_OPTIONS.setdefault(name, schema) is not schema:
+        raise TypeError(f"algo={name} has a schema already: {ALGO_OPTIONS[name].__name__}")
+    return schema
 
 
 @dataclass
@@ -338,6 +353,7 @@ class _OnPolicyAlgo(_RlAlgo):
     """GAE lambda."""
 
 
+@algo_option
 @dataclass
 class PpoConfig(_OnPolicyAlgo):
     """PPO from stable-baselines3: the clipped policy ratio over ``n_epochs`` passes."""
@@ -352,6 +368,7 @@ class PpoConfig(_OnPolicyAlgo):
     """Entropy coefficient."""
 
 
+@algo_option
 @dataclass
 class SacConfig(_RlAlgo):
     """SAC from stable-baselines3 with the entropy coefficient tuned automatically."""
@@ -380,6 +397,7 @@ class SacConfig(_RlAlgo):
     which next to rewards of ~-0.4 per step swamps the reward)."""
 
 
+@algo_option
 @dataclass
 class BpttConfig:
     """Back-propagation through time: gradient ascent of the mean SDF through the
@@ -422,6 +440,7 @@ class BpttConfig:
         check_bounds(self, "algo")
 
 
+@algo_option
 @dataclass
 class TrpoConfig(_OnPolicyAlgo):
     """TRPO from sb3-contrib: PPO's actor-critic family, with the policy step bounded by a
@@ -440,6 +459,7 @@ class TrpoConfig(_OnPolicyAlgo):
     """Damping of the Fisher-vector product."""
 
 
+@algo_option
 @dataclass
 class ArsConfig:
     """Augmented random search (Mania, Guy & Recht 2018, sb3-contrib's ``ARS``): antithetic
@@ -475,10 +495,6 @@ class ArsConfig:
             f"an integer in [1, algo.n_delta={self.n_delta}]",
             self.n_top,
         )
-
-
-AlgoConfig = PpoConfig | TrpoConfig | SacConfig | ArsConfig | BpttConfig
-"""An algo option: the schema named by ``algo.name``."""
 
 
 @dataclass
@@ -692,7 +708,7 @@ class RunConfig:
     """Top-level schema of ``conf/config.yaml``.
 
     ``reward``, ``policy`` and ``algo`` hold the schema of the chosen option (``EmaReward``
-    or ``SumReward``, ``PidPolicy`` or ``MlpPolicy``, ``PpoConfig`` or ``SacConfig``): each
+    or ``SumReward``, ``PidPolicy`` or ``MlpPolicy``, one of ``ALGO_OPTIONS``): each
     group YAML names its schema in its defaults list, so a key the option does not read is
     rejected at compose time and never enters the run's identity. OmegaConf has no unions
     of structured types, hence ``Any`` here; ``to_run_config`` builds the typed object.
@@ -771,17 +787,7 @@ class RunConfig:
 GROUP_OPTIONS: dict[str, tuple[str, dict[str, type]]] = {
     "reward": ("kind", {"ema": EmaReward, "sum": SumReward, "sdf": SdfReward}),
     "policy": ("kind", {"pid": PidPolicy, "nn": MlpPolicy}),
-    # the schemas of agents.algorithms.REGISTRY's entries
-    "algo": (
-        "name",
-        {
-            "ppo": PpoConfig,
-            "trpo": TrpoConfig,
-            "sac": SacConfig,
-            "ars": ArsConfig,
-            "bptt": BpttConfig,
-        },
-    ),
+    "algo": ("name", ALGO_OPTIONS),  # the schemas of agents.algorithms.REGISTRY's entries
 }
 """Groups with one schema per option: group -> (discriminator key, option -> schema)."""
 

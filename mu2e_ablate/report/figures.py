@@ -16,6 +16,7 @@ labels are user text: they are drawn as plain text (``$`` is no mathtext here).
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -164,19 +165,25 @@ def curves_by_row(
 
 
 def sdf_vs_alpha(frame: pd.DataFrame, path: Path) -> list[Path] | None:
+    """Agent, PID and noise SDF against the EMA weight alpha of the neuralized PID's rows
+    (state P, I, D, Act), one agent line per algorithm with two alphas or more; None when
+    no algorithm has them."""
     ema = frame[
-        (frame["reward"] == "ema")
-        & (frame["policy"] == "pid")
-        & (frame["algo"] == "ppo")
-        & (frame["state"] == "pid_act")
+        (frame["reward"] == "ema") & (frame["policy"] == "pid") & (frame["state"] == "pid_act")
     ].sort_values("alpha")
-    if ema["alpha"].nunique() < 2:
+    swept = [algo for algo, rows in ema.groupby("algo", sort=False) if rows["alpha"].nunique() > 1]
+    if not swept:
         return None
     fig = Figure(figsize=(6, 4))
     ax = fig.subplots()
-    ax.plot(ema["alpha"], ema["sdf_agent_mean"], "o-", color=COLOURS["Agent"], label="agent")
-    ax.plot(ema["alpha"], ema["sdf_pid_mean"], "s--", color=COLOURS["PID"], label="tuned PID")
-    ax.plot(ema["alpha"], ema["sdf_noise_mean"], "^:", color=COLOURS["Noise"], label="noise")
+    for algo in swept:
+        rows = ema[ema["algo"] == algo]
+        label = "agent" if len(swept) == 1 else f"{str(algo).upper()} agent"
+        colour = COLOURS["Agent"] if len(swept) == 1 else optimiser_colour(str(algo))
+        ax.plot(rows["alpha"], rows["sdf_agent_mean"], "o-", color=colour, label=label)
+    rows = ema[ema["algo"] == swept[0]]
+    ax.plot(rows["alpha"], rows["sdf_pid_mean"], "s--", color=COLOURS["PID"], label="tuned PID")
+    ax.plot(rows["alpha"], rows["sdf_noise_mean"], "^:", color=COLOURS["Noise"], label="noise")
     ax.set_xlabel(r"EMA weight $\alpha$ of the reward")
     ax.set_ylabel("mean held-out SDF over seeds")
     ax.legend(frameon=False)
@@ -209,46 +216,38 @@ def spill_agent(results_dir: Path, record: dict, path: Path) -> list[Path]:
     return plot_spills(traces, sim.step_ms, sim.fill_bins, title, path)
 
 
-_EMA_REWARD = {"reward": "ema", "alpha": 0.5}
-"""The RL rows' reward: the EMA reward at the paper's weight."""
 STRUCTURES: dict[str, dict[str, Any]] = {
     "PID actor\n(P, I, D, Act)": {
-        "actor": {"policy": "pid", "state": "pid_act", "init": "pid"},
+        "actor": {"policy": "pid", "state": "pid_act"},
         "fixed": ("sdf_pid", "tuned PID"),
-        "optimisers": {
-            "PPO": {"algo": "ppo", **_EMA_REWARD},
-            "SAC": {"algo": "sac", **_EMA_REWARD},
-            "ARS": {"algo": "ars", "reward": "sdf"},
-            "BPTT": {"algo": "bptt"},
-        },
     },
     "PID+R actor\n(+ resonators)": {
-        "actor": {"policy": "pid", "state": "pid_act_res", "init": "pid"},
+        "actor": {"policy": "pid", "state": "pid_act_res"},
         "fixed": ("sdf_pidr", "PID+R"),
-        "optimisers": {
-            "PPO": {"algo": "ppo", **_EMA_REWARD},
-            "PPO-SDF": {"algo": "ppo", "reward": "sdf"},
-            "TRPO": {"algo": "trpo", **_EMA_REWARD},
-            "SAC": {"algo": "sac", **_EMA_REWARD},
-            "ARS": {"algo": "ars", "reward": "sdf"},
-            "ARS-0": {"algo": "ars", "reward": "sdf", "init": "zero"},
-            "BPTT": {"algo": "bptt"},
-        },
     },
 }
-"""Cells of the structure x optimiser figure, by what the runs are, not by row names: actor
-structure -> its actor's axes, its fixed baseline (record key, name), and per optimiser the
-axes of its runs (over the actor's). A row fills a cell when its records have those axes."""
-OPTIMISER_COLOURS = {
-    "fixed": "0.45",
-    "PPO": "tab:blue",
-    "PPO-SDF": "tab:cyan",
-    "TRPO": "tab:purple",
-    "SAC": "tab:orange",
-    "ARS": "tab:red",
-    "ARS-0": "tab:pink",
-    "BPTT": "tab:green",
-}
+"""The actor structures of the structure x optimiser figure: the axes of their runs' actor,
+and their fixed baseline (record key, name)."""
+OPTIMISER_REWARDS: tuple[dict[str, Any], ...] = (
+    {"reward": "ema", "alpha": 0.5},
+    {"reward": "sdf", "alpha": None},
+)
+"""The rewards optimisers are compared under: the RL rows' (-EMA at the paper's weight) and
+the SDF itself; an algorithm that reads no reward (BPTT) fills its cell under none."""
+INITS = ("pid", "zero")
+"""The starts of a structure's runs, in cell order."""
+
+
+@dataclass(frozen=True)
+class Cell:
+    """One optimiser of a structure: a table row whose runs have its axes."""
+
+    label: str
+    """``ALGO``, ``-SDF`` under the SDF reward, ``-0`` from zero weights (``PPO-SDF``)."""
+    row: str
+    algo: str
+    variant: bool
+    """Not the algorithm's first cell in its structure: another reward or start (hatched)."""
 
 
 def _axes(record: dict) -> dict[str, Any]:
@@ -258,28 +257,70 @@ def _axes(record: dict) -> dict[str, Any]:
     return axes
 
 
-def structure_cells(frame: pd.DataFrame, records: Records) -> dict[str, dict[str, str | None]]:
-    """Per structure and optimiser of ``STRUCTURES``, the first row of the table (by label)
-    whose first record has the cell's axes, or None."""
+def _cell_key(axes: dict[str, Any]) -> tuple[int, int, int, str] | None:
+    """The sort key of an optimiser cell: the algorithm's place in the registry, the
+    reward's in ``OPTIMISER_REWARDS``, the start's in ``INITS``; None for runs of no cell."""
+    from mu2e_ablate.agents.algorithms import REGISTRY
+
+    algos = list(REGISTRY)
+    if axes["init"] not in INITS:
+        return None
+    if axes["reward"] is None:  # an algorithm that reads no reward
+        reward = 0
+    else:
+        wanted = [
+            k for k, r in enumerate(OPTIMISER_REWARDS) if all(axes[a] == v for a, v in r.items())
+        ]
+        if not wanted:
+            return None
+        reward = wanted[0]
+    algo = str(axes["algo"])
+    place = algos.index(algo) if algo in algos else len(algos)
+    return place, reward, INITS.index(axes["init"]), algo
+
+
+def _label(axes: dict[str, Any]) -> str:
+    sdf = "-SDF" if axes["reward"] == "sdf" else ""
+    return f"{str(axes['algo']).upper()}{sdf}{'-0' if axes['init'] == 'zero' else ''}"
+
+
+def structure_cells(frame: pd.DataFrame, records: Records) -> dict[str, list[Cell]]:
+    """Per structure of ``STRUCTURES``, its optimiser cells found in the table: every algorithm
+    of the registry (and any other a record names) under each reward of ``OPTIMISER_REWARDS``
+    and start of ``INITS`` that a row's runs have, filled by the first such row (by label)."""
     axes: dict[str, dict[str, Any]] = {}
     for _, line in frame.iterrows():
         recs = line_records(line, records)
         if recs:
             axes.setdefault(line["row"], _axes(recs[0]))
-    cells: dict[str, dict[str, str | None]] = {}
+    cells: dict[str, list[Cell]] = {}
     for structure, spec in STRUCTURES.items():
-        cells[structure] = {}
-        for optimiser, runs in spec["optimisers"].items():
-            wanted = spec["actor"] | runs
-            cells[structure][optimiser] = next(
-                (
-                    label
-                    for label, have in axes.items()
-                    if all(have[k] == v for k, v in wanted.items())
-                ),
-                None,
-            )
+        found: dict[tuple[int, int, int, str], str] = {}
+        for row, have in axes.items():
+            key = _cell_key(have)
+            if key is not None and all(have[k] == v for k, v in spec["actor"].items()):
+                found.setdefault(key, row)
+        cells[structure], seen = [], set()
+        for key, row in sorted(found.items()):
+            cells[structure].append(Cell(_label(axes[row]), row, key[3], key[3] in seen))
+            seen.add(key[3])
     return cells
+
+
+def optimiser_colour(algo: str) -> Any:
+    """The colour of an algorithm's cells: its place in the registry on ``tab10`` (grey, the
+    fixed baselines' colour, left out)."""
+    from mu2e_ablate.agents.algorithms import REGISTRY
+
+    tab10 = matplotlib.colormaps["tab10"]
+    palette = [tab10(k) for k in range(10) if k != 7]
+    algos = list(REGISTRY)
+    place = algos.index(algo) if algo in algos else len(algos)
+    return palette[place % len(palette)]
+
+
+FIXED_COLOUR = "0.45"
+"""The fixed baselines' colour in the structure x optimiser figure."""
 
 
 def structure_by_optimiser(frame: pd.DataFrame, records: Records, path: Path) -> list[Path] | None:
@@ -291,28 +332,48 @@ def structure_by_optimiser(frame: pd.DataFrame, records: Records, path: Path) ->
         for _, line in frame.iterrows()
     }
     cells = structure_cells(frame, records)
-    if sum(label is not None for rows in cells.values() for label in rows.values()) < 2:
+    if sum(len(found) for found in cells.values()) < 2:
         return None
-    fig = Figure(figsize=(12, 4.4))
+    fig = Figure(figsize=(max(12.0, 0.75 * sum(len(c) + 1 for c in cells.values()) + 2), 4.4))
     ax = fig.subplots()
     ticks, labels, x, lowest = [], [], 0.0, 1.0
-    for structure, rows in cells.items():
+    for structure, found in cells.items():
+        if not found:
+            continue
         first = x
-        present = [by_row.get(row, {}) if row else {} for row in rows.values()]
+        present = [by_row.get(cell.row, {}) for cell in found]
         seeds = {seed: rec for recs in present for seed, rec in recs.items()}
         fixed_key, fixed_name = STRUCTURES[structure]["fixed"]
-        columns = [(fixed_name, "fixed", [r[fixed_key] for r in seeds.values()])]
+        columns = [(fixed_name, FIXED_COLOUR, False, [r[fixed_key] for r in seeds.values()])]
         columns += [
-            (opt, opt, [r["sdf_agent"] for r in recs.values()]) for opt, recs in zip(rows, present)
+            (
+                cell.label,
+                optimiser_colour(cell.algo),
+                cell.variant,
+                [r["sdf_agent"] for r in recs.values()],
+            )
+            for cell, recs in zip(found, present)
         ]
-        for name, kind, values in columns:
+        for name, colour, variant, values in columns:
             if values:
                 lowest = min(lowest, *values)
                 ax.bar(
-                    x, float(np.mean(values)), width=0.7, color=OPTIMISER_COLOURS[kind], alpha=0.35
+                    x,
+                    float(np.mean(values)),
+                    width=0.7,
+                    color=colour,
+                    alpha=0.35,
+                    hatch="//" if variant else None,
                 )
                 jitter = np.linspace(-0.18, 0.18, len(values)) if len(values) > 1 else np.zeros(1)
-                ax.plot(x + jitter, values, "o", ms=3.5, color=OPTIMISER_COLOURS[kind])
+                ax.plot(
+                    x + jitter,
+                    values,
+                    "o",
+                    ms=3.5,
+                    color=colour,
+                    mfc="none" if variant else colour,
+                )
             ticks.append(x)
             labels.append(name)
             x += 1.0

@@ -28,7 +28,7 @@ import inspect
 import math
 import sys
 import warnings
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import asdict
 from pathlib import Path
 from typing import Any
@@ -178,22 +178,28 @@ def finish_pid(run: RunConfig, study: optuna.Study) -> dict[str, Any]:
 # ---------------------------------------------------------------- agent target
 
 
-def agent_overrides(trial: optuna.Trial, run: RunConfig) -> list[str]:
-    """The trial's hyperparameters as config overrides: the search space of the run's
-    algorithm (``agents.algorithms``).
+def agent_search_space(run: RunConfig) -> Callable[[optuna.Trial, RunConfig], list[str]]:
+    """The search space of the run's algorithm (``agents.algorithms``), as config overrides.
 
     Raises:
-        StudyError: the algorithm has no search space (BPTT: its budget is its setting).
+        StudyError: the algorithm has none (BPTT: its budget is its setting); the message
+            names those that have one.
     """
-    from mu2e_ablate.agents.algorithms import algorithm
+    from mu2e_ablate.agents.algorithms import REGISTRY, algorithm
 
     space = algorithm(run.algo.name).search_space
     if space is None:
+        searchable = ", ".join(n for n, e in REGISTRY.items() if e.search_space is not None)
         raise StudyError(
             f"target=agent cannot tune algo={run.algo.name}: accepted an algo with a search space "
-            "(ppo, trpo, sac, ars)"
+            f"({searchable})"
         )
-    return space(trial, run)
+    return space
+
+
+def agent_overrides(trial: optuna.Trial, run: RunConfig) -> list[str]:
+    """The trial's hyperparameters as config overrides (``agent_search_space``)."""
+    return agent_search_space(run)(trial, run)
 
 
 class AgentObjective:
@@ -324,6 +330,8 @@ def tune(run: RunConfig, base_overrides: Sequence[str] = ()) -> dict[str, Any]:
         "hyperband": optuna.pruners.HyperbandPruner(min_resource=1, max_resource=t.reports),
         "none": optuna.pruners.NopPruner(),
     }[t.pruner if t.target == "agent" else "none"]
+    if t.target == "agent":
+        agent_search_space(run)  # an algo without one: one line, before any study is made
     study = open_study(run, pruner)  # first: a bad storage costs one line, not a tuned PID
     if t.target == "pid":
         from mu2e_ablate.controllers.gains import tuned_gains
