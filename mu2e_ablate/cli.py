@@ -102,9 +102,11 @@ def _table(args: list[str]) -> int:
 
 
 def _figures(args: list[str]) -> int:
+    from mu2e_ablate.experiment.record_sets import check_models
     from mu2e_ablate.report.figures import write_figures
 
     request, results_dir = _requested_table(args)
+    check_models(results_dir, request)  # a truncated model.zip: one line, before any figure
     write_figures(results_dir, request)
     return EXIT_OK
 
@@ -146,9 +148,11 @@ def _validate(args: list[str]) -> int:
 
 
 def _robustness(args: list[str]) -> int:
+    from mu2e_ablate.experiment.record_sets import check_models
     from mu2e_ablate.report.robustness import write_robustness
     from mu2e_ablate.studies.robustness import score_robustness
 
+    check_models(*reversed(_requested_table(args)))  # a truncated model.zip: one line, first
     scores = score_robustness(args)
     write_robustness(
         scores.results_dir, scores.request, scores.shifts, scores.subjects, scores.entries

@@ -6,12 +6,15 @@ from __future__ import annotations
 
 import errno
 import os
+import zipfile
 from pathlib import Path
 
-from budgets import TINY
+import pytest
+from budgets import TINY, fake_record
 
 from mu2e_ablate.cli import EXIT_BAD_INPUT, main
 from mu2e_ablate.config.bounds import PATH_MAX
+from mu2e_ablate.experiment.named_sweeps import requested_table
 from mu2e_ablate.experiment.records import RESULTS_ROOM
 
 BPTT = ["experiment=bptt_headline", *TINY, "train.bptt_steps=1", "train.bptt_spills=2"]
@@ -64,3 +67,31 @@ def test_a_results_dir_too_long_for_the_files_below_it_is_one_line(tmp_path, mon
     line = _one_line(capsys)
     assert "results_dir=" in line and f"accepted a path of at most {room} bytes" in line, line
     assert list(tmp_path.iterdir()) == []
+
+
+def _fake_rows(results: Path, args: list[str]) -> list[Path]:
+    """Done records of every row of the table ``args`` ask for, each with a model.zip that
+    is a whole zip archive; their model files."""
+    request, _ = requested_table(args)
+    models = []
+    for i, row in enumerate(request.rows):
+        fake_record(results, row.run_ids[0], 0, float(i))
+        model = results / "runs" / row.run_ids[0] / "model.zip"
+        with zipfile.ZipFile(model, "w") as archive:
+            archive.writestr("data", "{}" * 500)
+        models.append(model)
+    return models
+
+
+@pytest.mark.parametrize("command", ["figures", "robustness"])
+def test_a_truncated_model_is_one_line_before_anything_is_written(tmp_path, capsys, command):
+    """A ``model.zip`` cut short (a copy that stopped, a full disk): one line naming it,
+    before the first figure or score, not SB3's ``ValueError`` after some are written."""
+    args = ["alpha", "seed=0", f"results_dir={tmp_path}"]
+    model = _fake_rows(tmp_path, args)[-1]
+    model.write_bytes(model.read_bytes()[: model.stat().st_size // 2])
+    before = _tree(tmp_path)
+    assert main([command, *args]) == EXIT_BAD_INPUT
+    line = _one_line(capsys)
+    assert f"model file {model} is corrupt" in line and "accepted the model.zip" in line, line
+    assert _tree(tmp_path) == before

@@ -8,12 +8,13 @@ read records through here.
 
 from __future__ import annotations
 
+import zipfile
 from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from mu2e_ablate.experiment.records import RECORD, RecordError, read_record
+from mu2e_ablate.experiment.records import RECORD, RecordError, read_record, record_file
 from mu2e_ablate.experiment.requests import TableRequest
 from mu2e_ablate.util.provenance import code_fingerprint
 
@@ -82,4 +83,53 @@ def check_one_code(request: TableRequest, records: list[dict[str, Any]]) -> None
             f"the records of {request.name} were made by {len(versions)} versions of the code: "
             f"{listed}; rerun the sweep to retrain the stale ones (the current code is "
             f"{code_fingerprint()}), or accept the mix with reuse_records=true"
+        )
+
+
+def check_models(results_dir: str | Path, request: TableRequest) -> None:
+    """Every done record of the request, and its ceiling's, has a ``model.zip`` that is a
+    whole zip archive: checked before ``figures`` or ``robustness`` writes or scores
+    anything, so a truncated file is one line naming it, not SB3's ``ValueError`` after
+    some figures are written.
+
+    Raises:
+        RecordError: naming the record's model file and what is wrong with it.
+    """
+    records = load_records(results_dir, request)
+    done = [records.done[rid] for rid in records.done]
+    ceilings = {str(r["ceiling_run_id"]) for r in done if r.get("ceiling_run_id")}
+    runs = Path(results_dir) / "runs"
+    for rid in sorted(ceilings - set(records.done)):
+        path = runs / rid / RECORD
+        if path.is_file():
+            try:
+                record = read_record(path)
+            except RecordError:
+                continue  # the command names an unreadable ceiling itself
+            if record["status"] == "done":
+                done.append(record)
+    for record in done:
+        path = record_file(results_dir, record, "model.zip")
+        if path.is_file():
+            check_model_file(path)
+
+
+def check_model_file(path: Path) -> None:
+    """``path`` is a whole zip archive (SB3's model format), each member's CRC as stored.
+
+    Raises:
+        RecordError: naming ``path``, what is wrong and what to do.
+    """
+    try:
+        with zipfile.ZipFile(path) as archive:
+            bad = archive.testzip()
+    except (zipfile.BadZipFile, EOFError, OSError) as err:
+        why = err.strerror if isinstance(err, OSError) and err.strerror else "not a zip archive"
+        bad, reason = None, f"corrupt ({why}: truncated or overwritten)"
+    else:
+        reason = f"corrupt (member {bad} fails its CRC)" if bad is not None else ""
+    if reason:
+        raise RecordError(
+            f"model file {path} is {reason}: accepted the model.zip its run wrote; delete "
+            f"{path.parent} and rerun its sweep to train it again"
         )
