@@ -16,6 +16,7 @@ from __future__ import annotations
 import signal
 import sys
 import time
+import traceback
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -387,16 +388,36 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     configure_process()
     args = list(sys.argv[1:] if argv is None else argv)
+    from mu2e_ablate.util.redact import forget_secrets, redacted_output, remember_secrets
+
+    expected = _expected_errors()
+    started = time.perf_counter()
+    # SIGTERM (a scheduler's cancel, kill) stops the work like Ctrl-C does.
+    previous = signal.signal(signal.SIGTERM, _interrupt)
+    # Every line this command prints, Hydra's and a traceback's included, shows a storage
+    # URL's password as *** (util.redact).
+    remember_secrets(args)
+    try:
+        with redacted_output():
+            try:
+                return _main(args, expected, started)
+            except Exception:
+                # A bug's traceback, shown as Python would, but through the redacted stream.
+                traceback.print_exc()
+                return EXIT_RUNS_FAILED
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+        forget_secrets()
+
+
+def _main(args: list[str], expected: tuple[type[BaseException], ...], started: float) -> int:
+    """``main``'s work: the command, its expected failures each as one line and its code."""
     from hydra.errors import HydraException
     from omegaconf.errors import OmegaConfBaseException
 
     from mu2e_ablate.config.bounds import shown
     from mu2e_ablate.errors import RunFailed
 
-    expected = _expected_errors()
-    started = time.perf_counter()
-    # SIGTERM (a scheduler's cancel, kill) stops the work like Ctrl-C does.
-    previous = signal.signal(signal.SIGTERM, _interrupt)
     try:
         return dispatch(args)
     except expected as err:
@@ -434,8 +455,6 @@ def main(argv: Sequence[str] | None = None) -> int:
             flush=True,
         )
         return EXIT_INTERRUPTED
-    finally:
-        signal.signal(signal.SIGTERM, previous)
 
 
 def _interrupt(signum: int, frame: object) -> None:

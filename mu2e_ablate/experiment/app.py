@@ -25,13 +25,20 @@ from mu2e_ablate.errors import RunFailed
 from mu2e_ablate.experiment.locks import RunLocked
 from mu2e_ablate.experiment.run import run
 from mu2e_ablate.util.process import configure_process
+from mu2e_ablate.util.redact import redact, redacted_output
 
 
 @hydra.main(config_path=str(CONF_DIR), config_name="config", version_base="1.3")
 def app(cfg: DictConfig) -> float:
     """Run one configured job; returns the metric a sweeper would optimise."""
-    # A job is an entry point of its own (a joblib, SLURM or Ray worker process).
+    # A job is an entry point of its own (a joblib, SLURM or Ray worker process), whose
+    # output shows no storage password either (util.redact).
     configure_process()
+    with redacted_output():
+        return _job(cfg)
+
+
+def _job(cfg: DictConfig) -> float:
     try:
         return run(to_run_config(cfg))
     except RunLocked as err:
@@ -85,6 +92,10 @@ def _pinned_user_conf() -> Iterator[None]:
 def launch(args: Sequence[str], multirun: bool) -> int:
     """Run the Hydra app on ``args`` (``-m``: through the configured launcher); exit code."""
     register()  # the schemas, and the plugins an earlier launch's job in this process reset
+    # Hydra sees no storage password: not its multirun.yaml, a job's config, nor its line
+    # "Error executing job with overrides: [...]". No job opens ``tune.storage`` (``optuna``
+    # does, in its own process), and ``tune`` is no part of a run's identity.
+    args = [redact(a) for a in args]
     with _pinned_user_conf(), _hydra_argv(["-m", *args] if multirun else list(args)):
         try:
             app()

@@ -10,9 +10,7 @@ sweep files (``named_sweeps``), the ceilings (``ceilings``) and the progress (``
 
 from __future__ import annotations
 
-import shutil
 import sys
-import tempfile
 import time
 import uuid
 from collections.abc import Sequence
@@ -40,7 +38,6 @@ from mu2e_ablate.experiment.records import check_results_dir, record_state
 from mu2e_ablate.experiment.requests import TableRequest, table_request
 from mu2e_ablate.util.atomic import clean_stale_temps
 from mu2e_ablate.util.bench_file import bench_path, write_bench
-from mu2e_ablate.util.redact import redact
 
 
 def ensure_pid_gains(plan: SweepPlan) -> None:
@@ -106,25 +103,19 @@ def run_sweep(
     # BPTT runs first (the sweep's own and the ceilings RL runs share), so those RL jobs find
     # their ceiling done and no two jobs train one ceiling; then the rows, those that train
     # a ceiling of their own first (``own_ceilings_first``). Hydra's multirun bookkeeping goes to
-    # hydra.sweep.dir = <results_dir>/multirun (config.yaml), unless the arguments hold a
-    # secret (a storage URL's password): then to a private temporary folder, removed after.
+    # hydra.sweep.dir = <results_dir>/multirun (multirun.yaml), inside the results dir; it
+    # holds no storage password (``launch`` hands Hydra the arguments redacted).
     hydra_args = [a for a in sweep if a.startswith("hydra")]
-    private = tempfile.mkdtemp(prefix="mu2e-sweep-") if any(redact(a) != a for a in sweep) else None
-    private_args = [f"hydra.sweep.dir={private}"] if private else []
     # Each job's config names this sweep (whichever launcher or reused worker runs it), so
     # its record says who trained it.
     sweep_id = uuid.uuid4().hex
-    own = [*private_args, f"sweep_id={sweep_id}"]
-    try:
-        with SweepMonitor(plan):
-            for group in ceiling_launches(plan):
-                for part in composable_launches([*group, *hydra_args]):
-                    launch([*part, *own], multirun=True)
-            for part in composable_launches(own_ceilings_first(plan, sweep)):
+    own = [f"sweep_id={sweep_id}"]
+    with SweepMonitor(plan):
+        for group in ceiling_launches(plan):
+            for part in composable_launches([*group, *hydra_args]):
                 launch([*part, *own], multirun=True)
-    finally:
-        if private is not None:
-            shutil.rmtree(private, ignore_errors=True)
+        for part in composable_launches(own_ceilings_first(plan, sweep)):
+            launch([*part, *own], multirun=True)
     after = status_of(plan)
     trained = len(trained_by(plan, sweep_id))
     elsewhere = len(after.done) - trained - len(before.done)

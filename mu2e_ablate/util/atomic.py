@@ -7,6 +7,8 @@ renamed into place. A process killed before the marker leaves the old files; one
 among the renames leaves a marked pending directory that ``recover_pending`` finishes. A
 reader that calls ``recover_pending`` first sees all old or all new files.
 
+Every text written is ``util.redact``-ed first: no storage password reaches a file.
+
 ``clean_stale_temps`` removes what killed writers leave behind: ``write_text_atomic`` temps
 and pending directories. A leftover is stale when the pid in its name is not alive on this
 host and it is older than ``min_age_s``: the results tree may be shared with writers on other
@@ -22,6 +24,8 @@ import tempfile
 import time
 from collections.abc import Mapping
 from pathlib import Path
+
+from mu2e_ablate.util.redact import redact
 
 PENDING_PREFIX = ".pending-"
 COMMIT_MARKER = "commit"  # inside a pending directory, beside its ``files`` directory
@@ -39,7 +43,7 @@ def write_text_atomic(path: Path, text: str) -> None:
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     try:
         with open(tmp, "w") as handle:
-            handle.write(text)
+            handle.write(redact(text))  # no storage password reaches a file (util.redact)
             handle.flush()
             os.fsync(handle.fileno())
         tmp.replace(path)
@@ -204,7 +208,7 @@ def _unlink(path: Path) -> bool:
 
 def _write_synced(path: Path, text: str) -> None:
     with open(path, "w") as handle:
-        handle.write(text)
+        handle.write(redact(text))  # no storage password reaches a file (util.redact)
         handle.flush()
         os.fsync(handle.fileno())
 
