@@ -142,6 +142,10 @@ BAD_IN_PROCESS = [
     # a non-integer for an integer key, plain and in a sweep
     (["train.timesteps=1.5"], "train.timesteps", "not 1.5"),
     (["-m", "seed=0", "train.timesteps=1e5,2.5"], "train.timesteps=2.5", "an integer"),
+    # a comma in results_dir is no sweep over results dirs (table would label B's row with A's
+    # numbers)
+    (["table", "-m", "experiment=headline", "seed=0", "results_dir=A,B"], "results_dir=A,B", "one"),
+    (["-m", "seed=0", "results_dir=A,B"], "results_dir=A,B", "accepted one directory"),
     # nan or inf for a float key: refused before the run starts, not inside the job
     (["pid.kp=nan"], "pid.kp=nan", "a finite number"),
     (["sim.step_ms=inf"], "sim.step_ms=inf", "a finite number"),

@@ -77,6 +77,12 @@ def plan_sweep(args: Sequence[str]) -> SweepPlan:
                     f"{override.input_line} cannot be swept by the basic sweeper: accepted a comma "
                     "list (a=1,2,3), range(start,stop[,step]) or choice(...); use `mu2e-ablate optuna` to search a range"
                 ) from None
+            if key.lstrip("+~") == "results_dir":
+                # one sweep, one results dir: its table and figures read and write there
+                raise ConfigError(
+                    f"{override.input_line} is invalid: a sweep over results dirs; accepted one "
+                    "directory (quote a path that holds a comma: 'results_dir=\"A,B\"')"
+                )
             repeated = sorted({v for v in values if values.count(v) > 1})
             if repeated:
                 raise ConfigError(
