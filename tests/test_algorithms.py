@@ -6,16 +6,25 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from budgets import tiny_run
+from budgets import TINY, TINY_SAC, tiny_run
+from sb3_contrib import TQC
+from sb3_contrib.tqc.policies import TQCPolicy
 
-from mu2e_ablate.agents.algorithms import REGISTRY, algorithm, build_model, load_agent
+from mu2e_ablate.agents.algorithms import (
+    REGISTRY,
+    algorithm,
+    build_model,
+    initial_weights,
+    load_agent,
+)
 from mu2e_ablate.agents.ars import BatchedArs, slot_layout
 from mu2e_ablate.agents.bptt import Plateau, train_bptt
 from mu2e_ablate.agents.controller import PolicyController
+from mu2e_ablate.agents.policies import NeuralizedPid, mean_layer
 from mu2e_ablate.agents.training import make_training_env
 from mu2e_ablate.cli import main
 from mu2e_ablate.config.bounds import ConfigError
-from mu2e_ablate.config.schema import SdfReward, StateConfig
+from mu2e_ablate.config.schema import SdfReward, StateConfig, TqcConfig
 from mu2e_ablate.controllers.gains import tuned_gains
 from mu2e_ablate.controllers.pid import PidController
 from mu2e_ablate.envs import Mu2eSpillVecEnv
@@ -87,6 +96,53 @@ def test_each_new_algorithm_trains_saves_loads_and_draws_its_spill(
     assert float(again) == pytest.approx(record["sdf_agent"], rel=1e-6)
     written = spill_agent(tmp_path, record, tmp_path / "figures" / "spill")
     assert any(p.suffix == ".png" and p.stat().st_size > 10_000 for p in written)
+
+
+TINY_TQC = [*TINY_SAC[len(TINY) :], "train.actor_warmup=860"]
+"""SAC's tiny budget (TQC reads SAC's keys), the actor frozen for the first 860 steps only."""
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("policy", ["pid", "nn"])
+def test_tqc_trains_a_tiny_run_of_either_actor_that_saves_and_loads(policy, tmp_path, pid_results):
+    """``algo=tqc`` (sb3-contrib), the fourth SB3 entry: the neuralized PID over its policy
+    class (the tuned PID's weights under the actor's tanh before training), whose tiny run of
+    ``tqc_resonator`` is trained, recorded, loaded and scored again; or the MLP, which saves
+    and loads."""
+    run = tiny_run(
+        tmp_path, pid_results, "experiment=tqc_resonator", f"policy={policy}", *TINY_TQC, "seed=0"
+    )
+    assert isinstance(run.algo, TqcConfig) and run.state.name == "pid_act_res"
+    gains = tuned_gains(run, show_progress=False)
+    model = build_model(run, make_training_env(run), gains)
+    assert isinstance(model, TQC) and isinstance(model.policy, TQCPolicy)
+    assert model.critic.n_quantiles == run.algo.n_quantiles == 25
+    assert len(model.critic.q_networks) == run.algo.n_critics == 2
+    assert model.top_quantiles_to_drop_per_net == 2 and model.target_entropy == -4.0
+    if policy == "pid":
+        assert isinstance(model.policy, NeuralizedPid)
+        weights = mean_layer(model.policy).weight.detach().double().reshape(-1)
+        want = torch.tensor(initial_weights(run, gains), dtype=torch.float64)
+        torch.testing.assert_close(weights, want.to(weights.dtype), rtol=1e-6, atol=1e-7)
+    else:  # SB3's MLP actor: it saves and loads as TQC's own policy
+        assert not isinstance(model.policy, NeuralizedPid)
+        model.save(tmp_path / "m.zip")
+        width = model.observation_space.shape[0]
+        obs = np.random.default_rng(0).normal(size=(16, width)).astype(np.float32)
+        again = TQC.load(tmp_path / "m.zip", device="cpu").predict(obs, deterministic=True)[0]
+        np.testing.assert_allclose(again, model.predict(obs, deterministic=True)[0], atol=1e-7)
+        return
+    record = execute(run)
+    assert record["status"] == "done" and record["algo"] == "tqc"
+    assert record["timesteps"] >= run.train.timesteps
+    curve = record_file(tmp_path, record, "curve.csv").read_text().splitlines()
+    assert curve[0] == "timesteps,eval_sdf" and len(curve) >= 3
+    loaded = load_agent(record, record_file(tmp_path, record, "model.zip"))
+    assert isinstance(loaded, TQC) and type(loaded.policy).__name__ == type(model.policy).__name__
+    bank = resonator_bank(run.state, run.sim)
+    agent = PolicyController(loaded.policy, run.state.features, bank)
+    again = heldout_sdfs(run.sim, [0], run.eval.episodes, {"agent": agent})["agent"].mean()
+    assert float(again) == pytest.approx(record["sdf_agent"], rel=1e-6)
 
 
 def test_ars_from_the_pid_with_zero_updates_is_the_pid_and_scores_pairs_on_one_spill(

@@ -29,7 +29,8 @@ from typing import Any, cast
 
 import optuna
 import torch
-from sb3_contrib import TRPO
+from sb3_contrib import TQC, TRPO
+from sb3_contrib.tqc.policies import TQCPolicy
 from stable_baselines3 import PPO, SAC
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.policies import ActorCriticPolicy, BasePolicy
@@ -48,6 +49,7 @@ from mu2e_ablate.config.schema import (
     PpoConfig,
     RunConfig,
     SacConfig,
+    TqcConfig,
     TrpoConfig,
 )
 from mu2e_ablate.controllers.pid import PidGains
@@ -320,6 +322,19 @@ REGISTRY: dict[str, Algorithm] = {
             SacConfig,
             SAC,
             sb3_builder(SAC, SACPolicy, "qf", auto_entropy=True),
+            _actor_module_parameters,
+            _off_policy_space,
+        ),
+        Algorithm(
+            TqcConfig,
+            TQC,
+            sb3_builder(
+                TQC,
+                TQCPolicy,
+                "qf",
+                auto_entropy=True,
+                policy_settings=("n_quantiles", "n_critics"),
+            ),
             _actor_module_parameters,
             _off_policy_space,
         ),

@@ -399,6 +399,32 @@ class SacConfig(_RlAlgo):
 
 @algo_option
 @dataclass
+class TqcConfig(SacConfig):
+    """TQC from sb3-contrib (Kuznetsov et al. 2020): SAC's actor and entropy tuning, with
+    critics that learn quantiles of the return, the top ones of each dropped from the target
+    (truncation against the overestimation of Q)."""
+
+    name: str = discriminator("tqc")
+    """Discriminator of the algo group."""
+    top_quantiles_to_drop_per_net: int = field(default=2, metadata=bounds(AtLeast(0)))
+    """Quantiles of each critic dropped from the top of the target."""
+    n_quantiles: int = field(default=25, metadata=bounds(AtLeast(1)))
+    """Quantiles each critic learns."""
+    n_critics: int = field(default=2, metadata=bounds(AtLeast(1)))
+    """Critic networks."""
+
+    def __post_init__(self) -> None:
+        check_bounds(self, "algo")
+        _require(
+            self.top_quantiles_to_drop_per_net < self.n_quantiles,
+            "algo.top_quantiles_to_drop_per_net",
+            f"an integer in [0, algo.n_quantiles={self.n_quantiles})",
+            self.top_quantiles_to_drop_per_net,
+        )
+
+
+@algo_option
+@dataclass
 class BpttConfig:
     """Back-propagation through time: gradient ascent of the mean SDF through the
     differentiable simulator, on the run's actor (the analytic-gradient method; each actor
