@@ -56,7 +56,10 @@ def _run(args: list[str]) -> int:
         overrides = [a for a in args if a not in ("-m", "--multirun")]
         check_hydra_dirs(overrides, multirun=True)
         return run_sweep(overrides).code
-    _compose(args)  # validate first: one line and exit 2 on a bad override
+    from mu2e_ablate.experiment.records import record_state
+
+    record_state(_compose(args))  # validate first: one line and exit 2 on a bad override,
+    # or on a run directory linked outside the results dir
     check_hydra_dirs(args, multirun=False)
     from mu2e_ablate.experiment.app import launch  # the numerics: imported only for a run
 

@@ -10,6 +10,7 @@ import zipfile
 from pathlib import Path
 
 import pytest
+from budgets import SERIAL as SERIAL_ARG
 from budgets import TINY, fake_record
 
 from mu2e_ablate.cli import EXIT_BAD_INPUT, main
@@ -94,4 +95,24 @@ def test_a_truncated_model_is_one_line_before_anything_is_written(tmp_path, caps
     assert main([command, *args]) == EXIT_BAD_INPUT
     line = _one_line(capsys)
     assert f"model file {model} is corrupt" in line and "accepted the model.zip" in line, line
+    assert _tree(tmp_path) == before
+
+
+def test_a_run_dir_linked_outside_the_results_dir_is_neither_tabled_nor_skipped(tmp_path, capsys):
+    """``runs/<id>`` a symbolic link to a done run elsewhere: ``table`` refuses it, a run
+    refuses to skip it as done, a sweep refuses before launching; one line each."""
+    results, elsewhere = tmp_path / "results", tmp_path / "elsewhere"
+    args = ["alpha", "seed=0", f"results_dir={results}"]
+    _fake_rows(results, args)
+    request, _ = requested_table(args)
+    rid = request.rows[0].run_ids[0]
+    elsewhere.mkdir()
+    (results / "runs" / rid).rename(elsewhere / rid)
+    (results / "runs" / rid).symlink_to(elsewhere / rid)
+    before = _tree(tmp_path)
+    assert main(["table", *args]) == EXIT_BAD_INPUT
+    line = _one_line(capsys)
+    assert f"{results / 'runs' / rid} leads outside" in line and "accepted run dir" in line, line
+    assert main(["sweep", *args, SERIAL_ARG]) == EXIT_BAD_INPUT
+    assert "leads outside" in _one_line(capsys)
     assert _tree(tmp_path) == before

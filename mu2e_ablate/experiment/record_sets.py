@@ -14,7 +14,13 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from mu2e_ablate.experiment.records import RECORD, RecordError, read_record, record_file
+from mu2e_ablate.experiment.records import (
+    RECORD,
+    RecordError,
+    inside_runs,
+    read_record,
+    record_file,
+)
 from mu2e_ablate.experiment.requests import TableRequest
 from mu2e_ablate.util.provenance import code_fingerprint
 
@@ -43,7 +49,7 @@ def load_records(results_dir: str | Path, request: TableRequest) -> Records:
     failed: dict[str, dict[str, Any]] = {}
     corrupt: list[str] = []
     for rid in dict.fromkeys(rid for row in request.rows for rid in row.run_ids):
-        path = runs / rid / RECORD
+        path = inside_runs(runs / rid) / RECORD
         if not path.is_file():
             continue
         try:

@@ -208,6 +208,23 @@ def record_file(results_dir: Path | str, record: dict[str, Any], name: str) -> P
     return path
 
 
+def inside_runs(directory: Path) -> Path:
+    """``directory`` (``<results_dir>/runs/<run_id>``) if it stays inside ``runs`` once every
+    symbolic link is resolved: a run directory linked elsewhere is neither aggregated nor
+    skipped as done.
+
+    Raises:
+        RecordError: naming the link and where it leads.
+    """
+    runs = directory.parent
+    if directory.is_symlink() and not directory.resolve().is_relative_to(runs.resolve()):
+        raise RecordError(
+            f"{directory} leads outside {runs} (to {directory.resolve()}): accepted run "
+            "directories inside the results dir only; remove the link"
+        )
+    return directory
+
+
 RecordState = Literal["missing", "failed", "stale", "done"]
 """Where a run stands: no readable record; a failed one; done by other code; done."""
 
@@ -220,7 +237,7 @@ def record_state(run: RunConfig, warn: bool = False) -> tuple[RecordState, dict[
     makes it ``done``. A done record without its model counts as missing too: figures and
     evaluation load it.
     """
-    path = run_dir(run) / RECORD
+    path = inside_runs(run_dir(run)) / RECORD
     if not path.is_file():
         return "missing", None
     try:
