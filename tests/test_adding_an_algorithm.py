@@ -197,3 +197,51 @@ def test_a_tiny_toy_run_trains_records_and_loads(toy, tmp_path, pid_results):
         "n_steps": 430,
         "ent_coef": 0.0,
     }
+
+
+def test_the_figure_finds_the_shipped_rows_cells_in_registry_order():
+    """The shipped rows' cells, as the figure used to list them by hand, and ``tqc_resonator``
+    among them; rows of another reward or state (ema01, sum, no_act) fill none."""
+    rows = {  # row -> (algo, reward, alpha, state, init)
+        "headline": ("ppo", "ema", 0.5, "pid_act", "pid"),
+        "ema01": ("ppo", "ema", 0.1, "pid_act", "pid"),
+        "sum": ("ppo", "sum", None, "pid_act", "pid"),
+        "no_act": ("ppo", "ema", 0.5, "pid", "pid"),
+        "sac": ("sac", "ema", 0.5, "pid_act", "pid"),
+        "ars_headline": ("ars", "sdf", None, "pid_act", "pid"),
+        "bptt_headline": ("bptt", None, None, "pid_act", "pid"),
+        "resonator": ("ppo", "ema", 0.5, "pid_act_res", "pid"),
+        "ppo_resonator_sdf": ("ppo", "sdf", None, "pid_act_res", "pid"),
+        "trpo_resonator": ("trpo", "ema", 0.5, "pid_act_res", "pid"),
+        "resonator_sac": ("sac", "ema", 0.5, "pid_act_res", "pid"),
+        "tqc_resonator": ("tqc", "ema", 0.5, "pid_act_res", "pid"),
+        "ars_resonator": ("ars", "sdf", None, "pid_act_res", "pid"),
+        "ars_resonator_zero": ("ars", "sdf", None, "pid_act_res", "zero"),
+        "bptt_resonator": ("bptt", None, None, "pid_act_res", "pid"),
+    }
+    records = {}
+    for row, (algo, reward, alpha, state, init) in rows.items():
+        record = _record(algo, row, 0, 0.8)
+        record.update(reward=reward, alpha=alpha, state=state, config={"policy": {"init": init}})
+        records[record["run_id"]] = record
+    frame = pd.DataFrame({"row": list(rows), "run_ids": [f"{r}-0" for r in rows]})
+    cells = figures.structure_cells(frame, Records(records, {}, []))
+    found = {s: [(c.label, c.row, c.variant) for c in cells[s]] for s in cells}
+    assert found == {
+        "PID actor\n(P, I, D, Act)": [
+            ("PPO", "headline", False),
+            ("SAC", "sac", False),
+            ("ARS-SDF", "ars_headline", False),
+            ("BPTT", "bptt_headline", False),
+        ],
+        "PID+R actor\n(+ resonators)": [
+            ("PPO", "resonator", False),
+            ("PPO-SDF", "ppo_resonator_sdf", True),
+            ("TRPO", "trpo_resonator", False),
+            ("SAC", "resonator_sac", False),
+            ("TQC", "tqc_resonator", False),
+            ("ARS-SDF", "ars_resonator", False),
+            ("ARS-SDF-0", "ars_resonator_zero", True),
+            ("BPTT", "bptt_resonator", False),
+        ],
+    }

@@ -3,6 +3,9 @@ paired candidates, the whole-spill SDF reward, and BPTT's stopping rule."""
 
 from __future__ import annotations
 
+import subprocess
+import sys
+
 import numpy as np
 import pytest
 import torch
@@ -137,8 +140,17 @@ def test_tqc_trains_a_tiny_run_of_either_actor_that_saves_and_loads(policy, tmp_
     assert record["timesteps"] >= run.train.timesteps
     curve = record_file(tmp_path, record, "curve.csv").read_text().splitlines()
     assert curve[0] == "timesteps,eval_sdf" and len(curve) >= 3
-    loaded = load_agent(record, record_file(tmp_path, record, "model.zip"))
+    zip_path = record_file(tmp_path, record, "model.zip")
+    loaded = load_agent(record, zip_path)
     assert isinstance(loaded, TQC) and type(loaded.policy).__name__ == type(model.policy).__name__
+    # TQC's own load, in a process that never imported the registry, finds the policy class
+    script = (
+        f"from sb3_contrib import TQC; print(type(TQC.load({str(zip_path)!r}).policy).__name__)"
+    )
+    proc = subprocess.run(
+        [sys.executable, "-W", "ignore", "-c", script], capture_output=True, text=True
+    )
+    assert proc.stdout.strip() == "NeuralizedPidTQCPolicy", proc.stderr[-2000:]
     bank = resonator_bank(run.state, run.sim)
     agent = PolicyController(loaded.policy, run.state.features, bank)
     again = heldout_sdfs(run.sim, [0], run.eval.episodes, {"agent": agent})["agent"].mean()

@@ -105,12 +105,12 @@ def initial_weights(run: RunConfig, gains: PidGains | None) -> list[float] | Non
 def _policy_spec(
     run: RunConfig,
     gains: PidGains | None,
-    policy_base: type[BasePolicy],
+    pid_policy: type[BasePolicy],
     critic_key: str,
     mlp_kwargs: dict[str, Any],
 ) -> tuple[Any, dict[str, Any]]:
-    """(policy, policy_kwargs): the neuralized PID over ``policy_base`` (PID-initialised) or
-    SB3's MLP actor, beside an MLP critic under ``net_arch[critic_key]`` (``vf`` or ``qf``)."""
+    """(policy, policy_kwargs): the neuralized PID (``pid_policy``, PID-initialised) or SB3's
+    MLP actor, beside an MLP critic under ``net_arch[critic_key]`` (``vf`` or ``qf``)."""
     critic = list(run.policy.critic_hidden)
     if isinstance(run.policy, PidPolicy):
         kwargs = dict(
@@ -118,7 +118,7 @@ def _policy_spec(
             initial_weights=initial_weights(run, gains),
             log_std_init=run.policy.log_std_init,
         )
-        return neuralized_pid(policy_base), kwargs
+        return pid_policy, kwargs
     assert isinstance(run.policy, MlpPolicy)
     return "MlpPolicy", dict(
         net_arch={"pi": list(run.policy.actor_hidden), critic_key: critic},
@@ -134,7 +134,7 @@ ON_POLICY_MLP = {"activation_fn": torch.nn.Tanh}
 def actor_critic_spec(run: RunConfig, gains: PidGains | None) -> tuple[Any, dict[str, Any]]:
     """(policy, policy_kwargs) of the on-policy actor-critic algorithms (PPO, TRPO, BPTT's
     container): tanh units in the MLP, as SB3's on-policy default."""
-    return _policy_spec(run, gains, ActorCriticPolicy, "vf", ON_POLICY_MLP)
+    return _policy_spec(run, gains, neuralized_pid(ActorCriticPolicy), "vf", ON_POLICY_MLP)
 
 
 def _common(run: RunConfig, env: VecEnv, tensorboard_log: str | None) -> dict[str, Any]:
@@ -176,12 +176,15 @@ def sb3_builder(
     MLP (``mlp_kwargs``), the critic under ``net_arch[critic_key]``, and every field of the
     option's schema but ``name`` passed to the library under its own name, those of
     ``policy_settings`` to its policy instead (TQC's ``n_quantiles``); with ``auto_entropy``
-    ``ent_coef`` is the initial value of the tuned coefficient (``auto_<value>``)."""
+    ``ent_coef`` is the initial value of the tuned coefficient (``auto_<value>``). The
+    neuralized PID's class is made here, when the registry is imported: a saved model's
+    pickled policy class finds it (``agents.policies.__getattr__``)."""
+    pid_policy = neuralized_pid(policy_base)
 
     def build(
         run: RunConfig, env: VecEnv, gains: PidGains | None, log: str | None
     ) -> BaseAlgorithm:
-        policy, kwargs = _policy_spec(run, gains, policy_base, critic_key, mlp_kwargs or {})
+        policy, kwargs = _policy_spec(run, gains, pid_policy, critic_key, mlp_kwargs or {})
         settings = {
             k: v for k, v in asdict(run.algo).items() if k not in ("name", "learning_rate", "gamma")
         }
