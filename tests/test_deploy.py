@@ -3,6 +3,7 @@ the float step and the torch controllers, the generated C checked bit for bit, t
 and quantize commands on trained records, and their refusals."""
 
 import json
+import math
 import shutil
 import subprocess
 from pathlib import Path
@@ -86,8 +87,10 @@ def test_rounding_and_saturation_at_the_edges():
     # A coefficient keeps all its bits: 1e-4 in 18 bits is a code near 2^17, not 0.
     f = coefficient_format(1e-4, 18)
     assert 2**16 <= f.code(1e-4) < 2**17 and abs(f.value(f.code(1e-4)) - 1e-4) < 1e-4 * 2**-15
-    # The largest value that still fits: 0.99999 rounds to 2^17 - 1 at frac 17, not 2^17.
-    assert coefficient_format(0.99999, 18).code(0.99999) <= 2**17 - 1
+    # A value that would round up to 2^17 at frac 17 takes frac 16 instead of saturating.
+    near = 1 - 2**-19
+    f = coefficient_format(near, 18)
+    assert f.frac == 16 and math.floor(math.ldexp(near, f.frac) + 0.5) == 2**16
 
 
 # --------------------------------------------------------------- the emulation, the floats
@@ -261,7 +264,9 @@ def test_quantize_tables_every_controller_and_a_rerun_scores_nothing(trained, ca
 
     args = ["quantize", *TRAINED_ROWS, f"results_dir={trained}", *TINY, "deploy.word_bits=[10,18]"]
     assert main(args) == 0
-    assert "4 to score" in capsys.readouterr().out
+    first = capsys.readouterr().out
+    assert "4 to score" in first
+    builds = int(first.split("(")[-1].split(" fixed-point builds")[0])
     import pandas as pd
 
     frame = pd.read_csv(trained / "tables" / "quantization.csv")
@@ -286,9 +291,11 @@ def test_quantize_tables_every_controller_and_a_rerun_scores_nothing(trained, ca
     assert (trained / "figures" / "quantization.png").is_file()
     assert main(args) == 0
     assert "4 records scored before, 0 to score" in capsys.readouterr().out
-    # A longer list scores only what is missing.
+    # A longer list scores only what is missing: one word length of three.
     assert main([*args[:-1], "deploy.word_bits=[10,18,24]"]) == 0
-    assert "0 records scored before, 4 to score" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert "0 records scored before, 4 to score" in out
+    assert f"({builds // 2} fixed-point builds)" in out and builds % 2 == 0
 
 
 def test_export_of_a_planned_run_without_a_done_record_is_refused(trained_rows, tmp_path, capsys):
@@ -349,3 +356,32 @@ def test_min_bits_is_the_shortest_word_from_which_every_longer_one_is_within_tar
     assert _min_bits(bits, np.array([0.01, 5.0, 0.2, 0.05])) == 16  # 12 passes, 14 does not
     assert _min_bits(bits, np.array([0.01, 0.1, 0.0, -0.02])) == 10  # the target itself passes
     assert np.isnan(_min_bits(bits, np.array([0.5, 5.0, 0.2, 0.3])))
+
+
+def test_the_c_step_is_the_emulation_at_the_edges_of_the_input(tmp_path, sim, pidr):
+    """Samples at the input word's lowest and highest codes and jumps between them: every
+    saturation and clip of the step is reached, and the C still agrees."""
+    spec = pidr[0]
+    for realisation, bits in (("direct", 12), ("coupled", 18), ("direct", 32)):
+        step = FloatStep(build_program(spec, realisation))
+        closed_loop(sim, draw_disturbance(sim, heldout_episodes([1], 2)), step)
+        plan = fixed_plan(step.program, step.peaks, words(bits))
+        x = plan.formats["x"]
+        rng = np.random.default_rng(bits)
+        codes = rng.integers(x.lo, x.hi, 430, endpoint=True)
+        codes[rng.random(430) < 0.2] = x.lo
+        codes[rng.random(430) < 0.2] = x.hi
+        replay = FixedStep(plan)
+        replay.reset(1)
+        commands = []
+        for t in range(430):
+            if t:
+                replay.observe(np.array([codes[t - 1]]))
+            commands.append(int(replay.command()[0]))
+        assert {min(commands), max(commands)} & {-plan.clip, plan.clip}  # a clip is reached
+        meta = {"run_id": "0" * 12, "controller": "pidr", "code_fingerprint": "test"}
+        directory = write_bundle(
+            tmp_path / f"{realisation}{bits}", plan, meta, codes, np.array(commands)
+        )
+        proc = _check(directory)
+        assert proc.returncode == 0, proc.stdout + proc.stderr

@@ -706,10 +706,18 @@ class DeployConfig:
     def __post_init__(self) -> None:
         check_bounds(self, "deploy")
         _require(
-            self.input_frac_bits < self.data_bits,
+            self.input_frac_bits <= self.data_bits - 2,
             "deploy.input_frac_bits",
-            f"an integer below deploy.data_bits={self.data_bits}",
+            f"an integer up to deploy.data_bits - 2 = {self.data_bits - 2} (the input holds the "
+            "setpoint 1 and a sign)",
             self.input_frac_bits,
+        )
+        _require(
+            self.acc_bits >= self.data_bits + self.coef_bits,
+            "deploy.acc_bits",
+            f"at least deploy.data_bits + deploy.coef_bits = {self.data_bits + self.coef_bits} "
+            "(a product's width)",
+            self.acc_bits,
         )
         _require(
             self.output_frac_bits < self.data_bits - 1,

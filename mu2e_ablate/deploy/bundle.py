@@ -1,6 +1,8 @@
 """One export directory: ``controller.json``, ``controller.h``/``.c``, ``trace.csv``,
-``check.c`` and a ``README``, written into a temporary directory and renamed into place,
-so a kill leaves either the old directory or the new one, never half of one.
+``check.c`` and a ``README``, written into a temporary directory and renamed into place:
+a kill leaves the old directory or the new one, never half of one (between the two renames
+of a replacement, the old one sits beside the path as ``.NAME.old`` and the path is free: a
+rerun writes it again).
 
 A directory is replaced only when it holds this module's ``MARKER`` (written by
 ``export``); anything else at that path is refused.
@@ -68,8 +70,10 @@ Written by `mu2e-ablate export` (code fingerprint {meta["code_fingerprint"]}).
 - `controller.json`: every number of the step with its unit, the formats, the cost.
 - `controller.h`, `controller.c`: C99, no dynamic memory; the fixed-point build by default,
   the float build with `-DMU2E_CTL_FLOAT`.
-- `trace.csv`: one held-out spill of the emulation in the loop: per step the command word,
-  then the monitor's sample and its word.
+- `trace.csv`: one held-out spill of the emulation in the loop, per step (columns `step,
+  sample, sample_code, command_code, command_float`): the monitor's sample after the step
+  and its word, the command word issued before it, and the float build's command on the
+  same samples.
 
 Check the C against the emulation, bit for bit:
 
@@ -116,7 +120,7 @@ def write_bundle(
         "fixed_point": plan.describe(),
         "cost": cost.to_json(),
     }
-    files = {
+    files: dict[str, str | bytes] = {
         "controller.json": json.dumps(document, indent=2) + "\n",
         "controller.h": c_source.header(plan, banner),
         "controller.c": c_source.source(plan, banner),
@@ -125,11 +129,20 @@ def write_bundle(
         "README.md": readme(meta),
         MARKER: json.dumps({"run_id": meta["run_id"], "controller": meta["controller"]}) + "\n",
     }
+    return write_directory(directory, files)
+
+
+def write_directory(directory: Path, files: dict[str, str | bytes]) -> Path:
+    """``files`` (name -> text or bytes) as the directory ``directory``, atomically (see the
+    module docstring); an earlier export's directory there is replaced whole."""
     directory.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{directory.name}.", dir=directory.parent))
     try:
-        for name, text in files.items():
-            (tmp / name).write_text(text)
+        for name, content in files.items():
+            if isinstance(content, bytes):
+                (tmp / name).write_bytes(content)
+            else:
+                (tmp / name).write_text(content)
         if directory.exists():
             old = directory.with_name(f".{directory.name}.old")
             shutil.rmtree(old, ignore_errors=True)

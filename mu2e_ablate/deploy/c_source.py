@@ -6,8 +6,8 @@ rounding and saturation of ``deploy.formats`` written out; ``-DMU2E_CTL_FLOAT`` 
 the same source in double precision with the float coefficients. Right shifts of negative
 numbers go through ``MU2E_SHR`` (floor division by 2^s written without the
 implementation-defined ``>>`` of a negative value) and left shifts are multiplications, so
-the integers are those of C99 on any compiler. Words wider than 32 bits or accumulators
-wider than 62 use ``__int128`` (a GCC and Clang extension).
+the integers are those of C99 on any C99 compiler. Words wider than 32 bits or
+accumulators wider than 62 use ``__int128``, a GCC and Clang extension, not C99.
 
 ``check.c`` replays ``trace.csv`` through the step: it exits 0 when every command is
 bit-identical to the emulation's, else prints the first step that differs and exits 1.

@@ -52,12 +52,13 @@ class QFormat:
     def codes(self, values: np.ndarray, dtype: Any = np.int64) -> np.ndarray:
         """``code`` of every element (float64 scaling by 2^frac is exact)."""
         scaled = np.floor(np.ldexp(np.asarray(values, dtype=np.float64), self.frac) + 0.5)
-        clipped = np.clip(scaled, float(self.lo), float(self.hi))
         if dtype is object:
-            return np.array([int(v) for v in clipped.reshape(-1)], dtype=object).reshape(
-                clipped.shape
-            )
-        return clipped.astype(np.int64)
+            # Clamped as integers: float(hi) of a word over 53 bits rounds up past hi.
+            flat = [min(max(int(v), self.lo), self.hi) for v in scaled.reshape(-1)]
+            return np.array(flat, dtype=object).reshape(scaled.shape)
+        if self.bits > 53:
+            raise ValueError(f"a {self.bits}-bit word needs dtype=object")
+        return np.clip(scaled, float(self.lo), float(self.hi)).astype(np.int64)
 
     def value(self, code: Any) -> Any:
         """The real value of a word (array or int) [the signal's unit]."""
@@ -68,11 +69,12 @@ class QFormat:
 
 
 def int_bits_for(magnitude: float, headroom_bits: int) -> int:
-    """Bits left of the binary point (sign included) for values up to ``magnitude`` with
-    ``headroom_bits`` more (each doubles the range): ceil(log2(m)) + 1 + headroom, >= 1."""
+    """Bits left of the binary point (sign included) for every value of magnitude up to and
+    including ``magnitude``, with ``headroom_bits`` more (each doubles the range):
+    floor(log2(m)) + 2 + headroom (2^k itself needs k + 2 bits), >= 1."""
     if not magnitude > 0.0:
         return 1 + headroom_bits
-    return max(math.ceil(math.log2(magnitude)), 0) + 1 + headroom_bits
+    return max(math.floor(math.log2(magnitude)) + 2, 1) + headroom_bits
 
 
 def signal_format(magnitude: float, bits: int, headroom_bits: int) -> QFormat:

@@ -171,7 +171,9 @@ def fixed_plan(program: Program, ranges: dict[str, float], words: WordLengths) -
                 coded.append((t.signal, code, cf.frac, cf.frac + sig.frac))
                 worst += abs(math.ldexp(code, -cf.frac)) * span
         finest = max(frac for *_, frac in coded) if coded else target.frac
-        acc_frac = min(finest, w.acc_bits - int_bits_for(worst, 0))
+        # Room for the worst case and for the rounding of each term (half an LSB each).
+        slack = math.ceil(math.log2(len(coded) + 1))
+        acc_frac = min(finest, w.acc_bits - int_bits_for(worst, 0) - slack)
         terms = tuple(FixedTerm(s, c, f, pf - acc_frac) for s, c, f, pf in coded)
         constant = math.floor(math.ldexp(d.constant, acc_frac) + 0.5)
         return FixedDot(d.target, terms, acc_frac, constant, target)

@@ -104,7 +104,7 @@ class Program:
             words.append("I")
         if self.reads("Over1"):
             words += ["over", "counted"]
-        if self.reads("Act"):
+        if self.reads("act"):
             words.append("act")
         words += [s for r in self.resonators for s in r.states]
         return tuple(words)

@@ -48,7 +48,8 @@ def quantization_frame(q: Any) -> pd.DataFrame:
                 continue
             seeds = sorted(entries)
             first = entries[seeds[0]]
-            for realisation in q.realisations:
+            found = {name.split("/")[0] for e in entries.values() for name in e["entries"]}
+            for realisation in [r for r in q.realisations if r in found]:
                 for bits in q.word_bits:
                     name = f"{realisation}/{bits}"
                     have = [s for s in seeds if name in entries[s]["entries"]]
@@ -57,7 +58,7 @@ def quantization_frame(q: Any) -> pd.DataFrame:
                     flt = np.array([entries[s]["sdf_float"] for s in have])
                     fix = np.array([entries[s]["entries"][name] for s in have])
                     mean, low, high = mean_ci(100.0 * (flt - fix) / flt)
-                    cost = first["cost"][realisation]
+                    cost = first["cost"][realisation]  # present: _missing rescored otherwise
                     lines.append(
                         {
                             "row": row.label,
@@ -115,6 +116,7 @@ def _summary(frame: pd.DataFrame) -> pd.DataFrame:
 
 def quantization_markdown(frame: pd.DataFrame, provenance: dict[str, Any]) -> str:
     summary = _summary(frame)
+    longest = max(provenance["word_bits"])
     lines = [
         "# Word length: the SDF each exported controller loses in fixed point",
         "",
@@ -129,7 +131,7 @@ def quantization_markdown(frame: pd.DataFrame, provenance: dict[str, Any]) -> st
         "|---|---|---|---|---|---|---|---|",
     ]
     for _, r in summary.iterrows():
-        mb = "> 32" if not math.isfinite(r["min_bits"]) else f"{int(r['min_bits'])}"
+        mb = f"> {longest}" if not math.isfinite(r["min_bits"]) else f"{int(r['min_bits'])}"
         loss = r["loss_pct_mean_18"]
         at18 = (
             "--"

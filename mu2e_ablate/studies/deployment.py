@@ -63,8 +63,8 @@ def spec_key(spec: ControllerSpec) -> str:
 
 def word_lengths(deploy: DeployConfig, bits: int | None = None) -> WordLengths:
     """The build of ``deploy`` (``bits``: the study's data and coefficient words, with the
-    input and command keeping their integer bits and the accumulator max(acc_bits, 2 bits
-    + 8), at most 62)."""
+    input and command keeping their integer bits and the accumulator max(acc_bits,
+    min(2 bits + 8, 62)))."""
     in_int = deploy.data_bits - deploy.input_frac_bits
     out_int = deploy.data_bits - deploy.output_frac_bits
     if bits is None:

@@ -7,8 +7,8 @@ record's first held-out spill in the loop with the fixed-point build.
 
 from __future__ import annotations
 
+import io
 import json
-import os
 import re
 import shutil
 import tempfile
@@ -22,6 +22,8 @@ from mu2e_ablate.experiment.records import RecordError
 from mu2e_ablate.studies.robustness import Subject
 
 RUN_ID = re.compile(r"[0-9a-f]{12}")
+ONNX_TOLERANCE = 1e-6
+"""The largest |onnxruntime - torch| an exported ONNX policy may have [command]."""
 
 
 def split_runs(args: Sequence[str]) -> tuple[list[str], list[str]]:
@@ -172,8 +174,9 @@ def _export_onnx(
     from stable_baselines3.common.policies import ActorCriticPolicy
 
     from mu2e_ablate.agents.controller import PolicyController
-    from mu2e_ablate.deploy.bundle import MARKER
+    from mu2e_ablate.deploy.bundle import MARKER, write_directory
     from mu2e_ablate.deploy.onnx_policy import export_policy_onnx, max_onnx_error
+    from mu2e_ablate.errors import ExportError
     from mu2e_ablate.experiment.records import record_file
     from mu2e_ablate.sim import make_model
     from mu2e_ablate.studies.robustness import _policy
@@ -189,37 +192,38 @@ def _export_onnx(
     recording = _Recording(PolicyController(policy, s.record["features"], bank))
     run_closed_loop(make_model(sim), spill, recording)
     features = np.concatenate(recording.rows, axis=0)
-    directory.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{directory.name}.", dir=directory.parent))
+    work = Path(tempfile.mkdtemp(prefix=".onnx.", dir=Path(results_dir)))
     try:
-        export_policy_onnx(policy, features.shape[1], tmp / "policy.onnx")
-        error = max_onnx_error(policy, tmp / "policy.onnx", features)
-        columns = feature_columns(s.record["features"], bank)
-        np.savetxt(
-            tmp / "features.csv", features, delimiter=",", header=",".join(columns), comments=""
+        export_policy_onnx(policy, features.shape[1], work / "policy.onnx")
+        error = max_onnx_error(policy, work / "policy.onnx", features)
+        onnx_bytes = (work / "policy.onnx").read_bytes()
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+    if not error <= ONNX_TOLERANCE:
+        raise ExportError(
+            f"run {s.run_id}'s ONNX policy differs from torch by {error:.2e} on its trace "
+            f"features: accepted at most {ONNX_TOLERANCE:g}; nothing written"
         )
-        doc = {
-            "run_id": s.run_id,
-            "controller": "agent",
-            "format": "onnx",
-            "input": "features (batch, n) float32: the scaled state features, computed outside the graph",
-            "output": "action (batch, 1) float32, unclipped: clip to [-1, 1] outside the graph",
-            "columns": columns,
-            "max_abs_error_onnxruntime_vs_torch": error,
-            "trace_rows": int(features.shape[0]),
-            "code_fingerprint": code_fingerprint(),
-        }
-        (tmp / "controller.json").write_text(json.dumps(doc, indent=2) + "\n")
-        (tmp / MARKER).write_text(json.dumps({"run_id": s.run_id, "controller": "agent"}) + "\n")
-        if directory.exists():
-            shutil.rmtree(directory)
-        os.replace(tmp, directory)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-    if error > 1e-6:
-        print(
-            f"export: warning: run {s.run_id}'s ONNX policy differs from torch by {error:.2e}",
-            flush=True,
-        )
-    return directory
+    columns = feature_columns(s.record["features"], bank)
+    table = io.StringIO()
+    np.savetxt(table, features, delimiter=",", header=",".join(columns), comments="")
+    doc = {
+        "run_id": s.run_id,
+        "controller": "agent",
+        "format": "onnx",
+        "input": "features (batch, n) float32: the scaled state features, computed outside the graph",
+        "output": "action (batch, 1) float32, unclipped: clip to [-1, 1] outside the graph",
+        "columns": columns,
+        "max_abs_error_onnxruntime_vs_torch": error,
+        "trace_rows": int(features.shape[0]),
+        "code_fingerprint": code_fingerprint(),
+    }
+    return write_directory(
+        directory,
+        {
+            "policy.onnx": onnx_bytes,
+            "features.csv": table.getvalue(),
+            "controller.json": json.dumps(doc, indent=2) + "\n",
+            MARKER: json.dumps({"run_id": s.run_id, "controller": "agent"}) + "\n",
+        },
+    )

@@ -42,19 +42,42 @@ def entry_name(realisation: str, bits: int) -> str:
 def _settings(deploy: Any) -> dict[str, Any]:
     """The build settings an entry depends on (not the study's lists or its pool)."""
     out = asdict(deploy)
+    # The study sets the data and coefficient words itself, and keeps the input's and the
+    # command's integer bits: those, not their fraction bits, are what its builds read.
+    out["input_int_bits"] = deploy.data_bits - deploy.input_frac_bits
+    out["output_int_bits"] = deploy.data_bits - deploy.output_frac_bits
     for key in ("word_bits", "realisations", "n_jobs", "realisation", "data_bits", "coef_bits"):
+        out.pop(key)
+    for key in ("input_frac_bits", "output_frac_bits"):
         out.pop(key)
     return out
 
 
-def _key(subject: Subject, spec_json: dict[str, Any], episodes: int) -> dict[str, Any]:
+def _subject_key(subject: Subject) -> dict[str, Any]:
+    """What an entry's numbers depend on besides its controller's spec: the record, its
+    ceiling, its PID+R's weights file, the build settings and the held-out spills."""
+    from mu2e_ablate.controllers.gains import pidr_path
+
     return {
         "record": record_key(subject.record),
         "ceiling": record_key(subject.ceiling),
-        "spec": spec_json,
+        "pidr_file": pidr_path(subject.run).name,
         "settings": _settings(subject.run.deploy),
-        "episodes": episodes,
+        "episodes": int(subject.record["eval_episodes"]),
     }
+
+
+def _key(subject: Subject, spec_json: dict[str, Any] | None) -> dict[str, Any]:
+    return {**_subject_key(subject), "spec": spec_json}
+
+
+def _of_subject(entry: dict[str, Any] | None, subject: Subject) -> bool:
+    """Whether ``entry`` was scored for ``subject`` as it is now (its spec aside)."""
+    if entry is None:
+        return False
+    key = dict(entry.get("key", {}))
+    key.pop("spec", None)
+    return key == _subject_key(subject)
 
 
 def _read(path: Path) -> dict[str, Any] | None:
@@ -95,7 +118,8 @@ class Job:
 def score_job(
     results_dir: str, seed: int, subjects: Sequence[Subject], pidr: dict[str, Any], reuse: bool
 ) -> int:
-    """Score what is missing of ``subjects`` (all of setting ``seed``); entries written."""
+    """Score what is missing of ``subjects`` (all of setting ``seed``); the fixed-point
+    builds run in the loop (each distinct controller, realisation and word length once)."""
     import numpy as np
 
     from mu2e_ablate.deploy.cost import step_cost
@@ -110,7 +134,7 @@ def score_job(
     memo: dict[tuple[str, str], list[float]] = {}  # (spec/sim/episodes key, entry) -> SDFs
     ranges: dict[tuple[str, str], Any] = {}
     spills: dict[tuple[str, int], Any] = {}
-    written = 0
+    builds = 0
     for s in subjects:
         sim = evaluation_sim(s.run)
         n = int(s.record["eval_episodes"])
@@ -123,7 +147,7 @@ def score_job(
             if kind not in specs:
                 document = {
                     "schema_version": CACHE_SCHEMA,
-                    "key": {**_key(s, {}, n), "spec": None},
+                    "key": _key(s, None),
                     "controller": kind,
                     "exportable": False,
                     "entries": {},
@@ -135,7 +159,7 @@ def score_job(
                 continue
             spec = specs[kind]
             spec_json = json.loads(json.dumps(spec.to_json()))
-            key = _key(s, spec_json, n)
+            key = _key(s, spec_json)
             path = cache_path(results_dir, s.run_id, kind)
             entry = _valid(_read(path), key, reuse) or {"entries": {}}
             wanted = [
@@ -162,12 +186,16 @@ def score_job(
                     plan = ranges[(memo_key, realisation)].plan(word_lengths(s.run.deploy, bits))
                     trace = closed_loop(sim, disturbance, FixedStep(plan))
                     memo[(memo_key, name)] = trace.sdf(sim.fill_bins).tolist()
+                    builds += 1
                 entry["entries"][name] = float(np.mean(memo[(memo_key, name)]))
             # The cost of each realisation at the deploy config's own words (the words
             # change it only through the divider's width).
             cost = {
-                r: step_cost(ranges[(memo_key, r)].plan(word_lengths(s.run.deploy))).to_json()
-                for r in realisations
+                **entry.get("cost", {}),
+                **{
+                    r: step_cost(ranges[(memo_key, r)].plan(word_lengths(s.run.deploy))).to_json()
+                    for r in realisations
+                },
             }
             document = {
                 "schema_version": CACHE_SCHEMA,
@@ -182,8 +210,7 @@ def score_job(
                 "created": utc_now(),
             }
             write_text_atomic(path, json.dumps(document, indent=2) + "\n")
-            written += 1
-    return written
+    return builds
 
 
 def _program(spec: Any) -> Any:
@@ -207,23 +234,23 @@ class Quantization:
 
 
 def _missing(results_dir: str, s: Subject, reuse: bool) -> bool:
-    """Whether a controller of ``s`` lacks an entry of a realisation or word length (by the
-    entry files' record, settings and lists; the job checks each spec again)."""
+    """Whether a controller of ``s`` lacks an entry of a realisation or word length, or has
+    one of another record, ceiling, PID+R, build or spills (the job checks each spec too)."""
     for kind in KINDS:
         entry = _read(cache_path(results_dir, s.run_id, kind))
-        key = {} if entry is None else entry.get("key", {})
-        if entry is None or key.get("record") != record_key(s.record):
-            return True
-        if key.get("settings") != _settings(s.run.deploy):
+        if entry is None or not _of_subject(entry, s):
             return True
         if entry.get("code_fingerprint") != code_fingerprint() and not reuse:
             return True
-        if key.get("spec") is None:  # not exportable (an MLP, SAC's squashed mean)
+        spec = entry["key"].get("spec")
+        if spec is None:  # not exportable (an MLP, SAC's squashed mean)
             continue
-        reals = realisations_of(key["spec"], s.run.deploy.realisations)
+        reals = realisations_of(spec, s.run.deploy.realisations)
         if any(
             entry_name(r, b) not in entry["entries"] for r in reals for b in s.run.deploy.word_bits
         ):
+            return True
+        if any(r not in entry.get("cost", {}) for r in reals):
             return True
     return False
 
@@ -250,6 +277,7 @@ def score_quantization(args: Sequence[str]) -> Quantization:
         flush=True,
     )
     show = plan.runs[0].train.progress_bar
+    builds = 0
     if todo:
         pidr = _pidr_of(todo, show)
         jobs = [
@@ -260,7 +288,7 @@ def score_quantization(args: Sequence[str]) -> Quantization:
         with progress_bar(len(todo), "quantize: score", show) as bar:
             if n_jobs == 1 or len(jobs) == 1:
                 for job in jobs:
-                    score_job(results_dir, job.seed, job.subjects, pidr, reuse)
+                    builds += score_job(results_dir, job.seed, job.subjects, pidr, reuse)
                     bar.update(len(job.subjects))
             else:
                 from joblib import Parallel, delayed
@@ -269,7 +297,8 @@ def score_quantization(args: Sequence[str]) -> Quantization:
                 results = Parallel(n_jobs=min(workers, len(jobs)), return_as="generator_unordered")(
                     delayed(_job)(results_dir, job, pidr, reuse) for job in jobs
                 )
-                for count in results:
+                for count, scored in results:
+                    builds += scored
                     bar.update(count)
     entries: dict[tuple[str, str], dict[str, Any]] = {}
     for s in subjects:
@@ -277,7 +306,7 @@ def score_quantization(args: Sequence[str]) -> Quantization:
             entry = _read(cache_path(results_dir, s.run_id, kind))
             if entry is None or entry.get("exportable") is False:
                 continue
-            if entry.get("key", {}).get("record") != record_key(s.record):
+            if not _of_subject(entry, s):
                 raise RecordError(
                     f"quantization entry {cache_path(results_dir, s.run_id, kind)} is of another record after scoring"
                 )
@@ -294,6 +323,7 @@ def score_quantization(args: Sequence[str]) -> Quantization:
         {
             "wall_s": wall,
             "scored_records": len(todo),
+            "fixed_point_builds": builds,
             "records": len(subjects),
             "word_bits": list(deploy.word_bits),
             "realisations": list(deploy.realisations),
@@ -303,7 +333,10 @@ def score_quantization(args: Sequence[str]) -> Quantization:
             else None,
         },
     )
-    print(f"quantize: {len(todo)} records scored in {wall:.0f} s", flush=True)
+    print(
+        f"quantize: {len(todo)} records scored ({builds} fixed-point builds) in {wall:.0f} s",
+        flush=True,
+    )
     return Quantization(
         results_dir,
         request,
@@ -315,6 +348,5 @@ def score_quantization(args: Sequence[str]) -> Quantization:
     )
 
 
-def _job(results_dir: str, job: Job, pidr: dict[str, Any], reuse: bool) -> int:
-    score_job(results_dir, job.seed, job.subjects, pidr, reuse)
-    return len(job.subjects)
+def _job(results_dir: str, job: Job, pidr: dict[str, Any], reuse: bool) -> tuple[int, int]:
+    return len(job.subjects), score_job(results_dir, job.seed, job.subjects, pidr, reuse)

@@ -97,6 +97,10 @@ def cached_entry(
         return None
     if entry.get("deploy") != deploy_key(subject):
         return None
+    from mu2e_ablate.controllers.gains import pidr_path
+
+    if entry.get("pidr_file") != pidr_path(subject.run).name:  # PID+R tuned again
+        return None
     if entry.get("code_fingerprint") != code_fingerprint() and not reuse:
         return None
     return entry
