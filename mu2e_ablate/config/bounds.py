@@ -333,9 +333,9 @@ def check_bounds(config: Any, section: str) -> None:
         if isinstance(value, Sequence) and not isinstance(value, str):
             value = list(value)  # a tuple or an OmegaConf list is shown as the list it is
         key = f"{section}.{f.name}" if section else f.name
-        check_finite(key, value, field_bounds(f))
         for bound in field_bounds(f):
-            bound.check(key, value)
+            bound.check(key, value)  # first: a key whose own bounds refuse nan says so itself
+        check_finite(key, value, field_bounds(f))
 
 
 def _non_finite(value: Any) -> bool:
