@@ -7,6 +7,7 @@ rows alike, and each option's schema refuses keys it does not read); BPTT's budg
 ``TINY_SAC`` adds SAC's own.
 """
 
+import functools
 import os
 import shutil
 import subprocess
@@ -74,8 +75,34 @@ def tiny_run(tmp_path: Path, pid_results: Path, *overrides: str):
     return compose_run([f"results_dir={tmp_path}", *TINY, *overrides])[1]
 
 
+@functools.cache
+def _default_config() -> str:
+    """The default run's config as a record keeps it (JSON text: each record its own copy)."""
+    import json
+    from dataclasses import asdict
+
+    from mu2e_ablate.config.compose import compose_run
+    from mu2e_ablate.util.redact import redact_tree
+
+    return json.dumps(redact_tree(asdict(compose_run([])[1])))
+
+
+def run_keys() -> dict[str, Any]:
+    """What a made-up done record holds of its run beside its numbers, as a reader takes it
+    (``records.DONE_KEYS``): the default run's config, PID gains, its evaluation spills."""
+    import json
+
+    return {
+        "config": json.loads(_default_config()),
+        "eval_episodes": 4,
+        "pid_gains": {"kp": 0.1, "ki": 0.01, "kd": 0.0},
+        "curve_pid_sdf": 0.8,
+    }
+
+
 def fake_record(results: Path, rid: str, seed: int, vs_pid: float = 1.0) -> None:
-    """A done record of the current code at ``rid`` (with a model file, as done runs have)."""
+    """A done record of the current code at ``rid`` (with a model file, as done runs have),
+    with every key a reader takes from one (``run_keys``)."""
     import json
 
     from mu2e_ablate.experiment.records import RECORD_SCHEMA_VERSION
@@ -95,6 +122,7 @@ def fake_record(results: Path, rid: str, seed: int, vs_pid: float = 1.0) -> None
         "vs_pid": vs_pid,
         **{k: 0.0 for k in ("vs_noise", "vs_pidr", "vs_ceiling", "headroom")},
         "headroom_captured": None,
+        **run_keys(),
         "timesteps": 1,
         "train_seconds": 1.0,
         "versions": {"git_commit": "c0ffee"},

@@ -116,3 +116,72 @@ def test_a_run_dir_linked_outside_the_results_dir_is_neither_tabled_nor_skipped(
     assert main(["sweep", *args, SERIAL_ARG]) == EXIT_BAD_INPUT
     assert "leads outside" in _one_line(capsys)
     assert _tree(tmp_path) == before
+
+
+HAND_EDITS = {
+    "seed": ("seed", "3", "seed='3' (str): accepted an integer"),
+    "sdf_agent": ("sdf_agent", None, "sdf_agent=None (NoneType): accepted a finite number"),
+    "features": ("features", "P", "features='P' (str): accepted a list of strings"),
+    "config": ("config", ..., "missing ['config']"),
+    "eval_episodes": ("eval_episodes", ..., "missing ['eval_episodes']"),
+    "config.sim": ("config.sim", [], "config.sim=[] (list): accepted a mapping"),
+    "config.sim.n_steps": (
+        "config.sim.n_steps",
+        "x",
+        "config.sim.n_steps='x' (str): accepted an integer",
+    ),
+    "pid_gains.kp": ("pid_gains.kp", ..., "missing 'pid_gains.kp'"),
+}
+
+
+def _edit(record: dict, key: str, value: object) -> None:
+    """Set (``...``: delete) the dotted ``key`` of ``record``, as a hand edit would."""
+    *parents, name = key.split(".")
+    for parent in parents:
+        record = record[parent]
+    if value is ...:
+        del record[name]
+    else:
+        record[name] = value
+
+
+@pytest.mark.parametrize("edit", list(HAND_EDITS))
+@pytest.mark.parametrize("command", ["table", "figures", "robustness"])
+def test_a_hand_edited_done_record_is_one_line_naming_its_file_and_key(
+    tmp_path, capsys, command, edit
+):
+    """A done record with a key of the wrong type or without a key a reader takes (``config``
+    and ``eval_episodes`` among them, which figures and robustness read): one line naming
+    the file and the key, exit 2, nothing written; not a traceback."""
+    import json
+
+    args = ["-m", "experiment=headline", "seed=0", f"results_dir={tmp_path}"]
+    request, _ = requested_table(args)
+    (rid,) = request.rows[0].run_ids
+    fake_record(tmp_path, rid, 0)
+    path = tmp_path / "runs" / rid / "record.json"
+    record = json.loads(path.read_text())
+    key, value, said = HAND_EDITS[edit]
+    _edit(record, key, value)
+    path.write_text(json.dumps(record))
+    before = _tree(tmp_path)
+    assert main([command, *args]) == EXIT_BAD_INPUT
+    line = _one_line(capsys)
+    assert f"run record {path}" in line and said in line, line
+    assert _tree(tmp_path) == before
+
+
+def test_a_hand_edited_record_among_done_ones_is_named_and_counts_as_missing(tmp_path, capsys):
+    """Beside done records, the edited one is named in one line and its seed is missing."""
+    import json
+
+    args = ["-m", "experiment=headline", "seed=0,1", f"results_dir={tmp_path}"]
+    request, _ = requested_table(args)
+    for seed, rid in zip(request.rows[0].seeds, request.rows[0].run_ids):
+        fake_record(tmp_path, rid, seed)
+    path = tmp_path / "runs" / request.rows[0].run_ids[1] / "record.json"
+    path.write_text(json.dumps({**json.loads(path.read_text()), "seed": "1"}))
+    assert main(["table", *args]) == 0
+    out = capsys.readouterr().out
+    assert f"unreadable (counts as missing): run record {path} has seed='1'" in out, out
+    assert "missing: row headline seeds 1" in out, out

@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from budgets import run_keys
 from scipy import stats
 
 from mu2e_ablate.experiment.record_sets import load_records
@@ -53,6 +54,7 @@ def write_record(results: Path, run_id: str, seed: int, vs_pid: float, **extra) 
         "vs_ceiling": 100 * (sdf_agent - 0.9) / 0.9,
         "headroom": 0.1,
         "headroom_captured": (sdf_agent - sdf_pid) / 0.1,
+        **run_keys(),
         "timesteps": 1000,
         "train_seconds": 1.0,
         "versions": {"git_commit": "c0ffee"},

@@ -98,10 +98,19 @@ def check_models(results_dir: str | Path, request: TableRequest) -> None:
     anything, so a truncated file is one line naming it, not SB3's ``ValueError`` after
     some figures are written.
 
+    A request whose records are all unreadable (a hand-edited ``record.json``: a key of the
+    wrong type, a missing one) is refused here too, naming each file and key: nothing is
+    left to draw or score, and ``no done records`` would not say why.
+
     Raises:
-        RecordError: naming the record's model file and what is wrong with it.
+        RecordError: naming the record's model file and what is wrong with it, or the
+            unreadable records of a request with no readable done one.
     """
     records = load_records(results_dir, request)
+    if not records.done and records.corrupt:
+        raise RecordError(
+            f"no readable done run record of {request.name}: {' | '.join(records.corrupt)}"
+        )
     done = [records.done[rid] for rid in records.done]
     ceilings = {str(r["ceiling_run_id"]) for r in done if r.get("ceiling_run_id")}
     runs = Path(results_dir) / "runs"

@@ -25,12 +25,15 @@ experiment gets the same id wherever its results go.
 from __future__ import annotations
 
 import json
+import math
 import re
 import sys
+from collections.abc import Callable
 from dataclasses import asdict
 from pathlib import Path
 from typing import Any, Literal
 
+from mu2e_ablate.config.bounds import shown
 from mu2e_ablate.config.schema import RunConfig
 from mu2e_ablate.util.atomic import write_text_atomic
 from mu2e_ablate.util.provenance import code_fingerprint, stable_hash
@@ -45,11 +48,52 @@ SDF_KEYS = ("sdf_agent", "sdf_pid", "sdf_pidr", "sdf_noise", "sdf_ceiling")
 """Held-out SDFs of a done record: the agent and its baselines on the same spills."""
 COMPARISON_KEYS = ("vs_pid", "vs_noise", "vs_pidr", "vs_ceiling", "headroom", "headroom_captured")
 """The agent against them: relative improvements [%], headroom [SDF] and its captured share."""
-REQUIRED_KEYS = (
-    "run_id", "status", "seed", "policy", "reward", "alpha", "algo", "state",
-    *SDF_KEYS, *COMPARISON_KEYS,
-    "timesteps", "train_seconds", "versions", "created", "code_fingerprint",
-)  # fmt: skip
+
+
+def _integer(value: object) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
+def _number(value: object) -> bool:
+    return isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value)
+
+
+def _texts(value: object) -> bool:
+    return isinstance(value, list) and all(isinstance(v, str) for v in value)
+
+
+_INT = ("an integer", _integer)
+_NUMBER = ("a finite number", _number)
+_TEXT = ("a string", lambda v: isinstance(v, str))
+_MAPPING = ("a mapping", lambda v: isinstance(v, dict))
+_TEXTS = ("a list of strings", _texts)
+
+
+def _or_none(kind: tuple[str, Callable[[object], bool]]) -> tuple[str, Callable[[object], bool]]:
+    return f"{kind[0]} or null", lambda v: v is None or kind[1](v)
+
+
+DONE_KEYS: dict[str, tuple[str, Callable[[object], bool]]] = {
+    "run_id": _TEXT, "status": _TEXT, "seed": _INT,
+    "policy": _TEXT, "reward": _or_none(_TEXT), "alpha": _or_none(_NUMBER), "algo": _TEXT,
+    "state": _TEXT, "features": _TEXTS, "group_id": _TEXT,
+    # what figures, robustness and quantize read of the run's config
+    "config": _MAPPING, "config.sim": _MAPPING, "config.sim.n_steps": _INT,
+    "config.state": _MAPPING, "config.train": _MAPPING, "config.train.curve_episodes": _INT,
+    "config.policy": _MAPPING,
+    **{k: _NUMBER for k in SDF_KEYS},
+    **{k: _NUMBER for k in COMPARISON_KEYS if k != "headroom_captured"},
+    "headroom_captured": _or_none(_NUMBER),
+    "eval_episodes": _INT,
+    "pid_gains": _MAPPING, "pid_gains.kp": _NUMBER, "pid_gains.ki": _NUMBER, "pid_gains.kd": _NUMBER,
+    "timesteps": _INT, "train_seconds": _NUMBER,
+    "versions": _MAPPING, "created": _TEXT, "code_fingerprint": _TEXT,
+}  # fmt: skip
+"""Every key a reader of a done record takes from it (a dot: a key inside a mapping), with
+what it accepts: ``read_record`` checks each, so a hand-edited record is one line naming
+its file and key, not a traceback in the table, the figures or the robustness scoring."""
+REQUIRED_KEYS = tuple(k for k in DONE_KEYS if "." not in k)
+"""The top-level keys of a done record."""
 
 
 class RecordError(ValueError):
@@ -111,7 +155,7 @@ def check_results_dir(path: Path) -> None:
     Raises:
         ConfigError: naming the path and what is wrong with it.
     """
-    from mu2e_ablate.config.bounds import PATH_MAX, ConfigError, shown
+    from mu2e_ablate.config.bounds import PATH_MAX, ConfigError
     from mu2e_ablate.config.compose import check_output_dir, check_writable
 
     check_output_dir("results_dir", str(path))
@@ -162,11 +206,7 @@ def read_record(path: Path) -> dict[str, Any]:
             f"{record.get('schema_version', 1)}, this one reads {RECORD_SCHEMA_VERSION}); delete it (or its results dir) and rerun"
         )
     if record["status"] == "done":
-        missing = [k for k in REQUIRED_KEYS if k not in record]
-        if missing:
-            raise RecordError(
-                f"run record {path} is incomplete (missing {missing}); delete it to rerun the run"
-            )
+        check_done_keys(record, path)
     check_run_id(record.get("run_id"), path)
     if record.get("ceiling_run_id") is not None:
         check_run_id(record["ceiling_run_id"], path, key="ceiling_run_id")
@@ -176,6 +216,35 @@ def read_record(path: Path) -> dict[str, Any]:
             f"{Path(path).parent.name}: a record moved or edited by hand; delete it to rerun the run"
         )
     return record
+
+
+def check_done_keys(record: dict[str, Any], path: Path | str) -> None:
+    """Every key of ``DONE_KEYS`` is in the done ``record`` and of its accepted type.
+
+    Raises:
+        RecordError: naming the file and the first key missing or of a wrong type.
+    """
+    missing = [k for k in REQUIRED_KEYS if k not in record]
+    if missing:
+        raise RecordError(
+            f"run record {path} is incomplete (missing {missing}); delete it to rerun the run"
+        )
+    for key, (accepted, ok) in DONE_KEYS.items():
+        *parents, name = key.split(".")
+        holder: Any = record
+        for parent in parents:
+            holder = holder[parent]  # checked a mapping before (DONE_KEYS is in that order)
+        if name not in holder:
+            raise RecordError(
+                f"run record {path} is incomplete (missing {key!r}): accepted {accepted}; "
+                "a record edited by hand, delete it to rerun the run"
+            )
+        if not ok(holder[name]):
+            raise RecordError(
+                f"run record {path} has {key}={shown(repr(holder[name]), 40)} "
+                f"({type(holder[name]).__name__}): accepted {accepted}; a record edited by "
+                "hand, delete it to rerun the run"
+            )
 
 
 def check_run_id(value: object, path: Path | str, key: str = "run_id") -> str:
