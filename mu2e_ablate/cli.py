@@ -106,12 +106,10 @@ def _table(args: list[str]) -> int:
 
 
 def _figures(args: list[str]) -> int:
-    from mu2e_ablate.experiment.record_sets import check_models
     from mu2e_ablate.report.figures import write_figures
 
     request, results_dir = _requested_table(args)
-    check_models(results_dir, request)  # a truncated model.zip: one line, before any figure
-    write_figures(results_dir, request)
+    write_figures(results_dir, request)  # every file read before the first figure is written
     return EXIT_OK
 
 

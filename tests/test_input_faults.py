@@ -185,3 +185,50 @@ def test_a_hand_edited_record_among_done_ones_is_named_and_counts_as_missing(tmp
     out = capsys.readouterr().out
     assert f"unreadable (counts as missing): run record {path} has seed='1'" in out, out
     assert "missing: row headline seeds 1" in out, out
+
+
+def _break_curve(run: Path, outside: Path) -> str:
+    (run / "curve.csv").write_bytes(b"\x00\xff\x00 not a curve")
+    return f"curve file {run / 'curve.csv'} is no learning curve"
+
+
+def _curve_without_sdf(run: Path, outside: Path) -> str:
+    (run / "curve.csv").write_text("timesteps,eval\n1720,0.8\n")
+    return f"curve file {run / 'curve.csv'} is no learning curve (no numeric column eval_sdf)"
+
+
+def _curve_linked_out(run: Path, outside: Path) -> str:
+    (outside / "curve.csv").write_text("timesteps,eval_sdf\n1720,0.8\n")
+    (run / "curve.csv").unlink()
+    (run / "curve.csv").symlink_to(outside / "curve.csv")
+    return f"{run / 'curve.csv'} leads outside"
+
+
+def _model_missing(run: Path, outside: Path) -> str:
+    (run / "model.zip").unlink()
+    return f"model file {run / 'model.zip'} of done run {run.name} is missing"
+
+
+@pytest.mark.parametrize(
+    "fault", [_break_curve, _curve_without_sdf, _curve_linked_out, _model_missing]
+)
+def test_figures_that_refuse_leave_the_figures_as_they_were(tmp_path, capsys, fault):
+    """A fault ``figures`` finds only when it reads the reference row's curve or model (each
+    read after the forest plot is drawn) is one line, exit 2, and no figure is written or
+    replaced: every file is read and every figure drawn before the first write."""
+    results, outside = tmp_path / "results", tmp_path / "outside"
+    outside.mkdir()
+    args = ["alpha", "seed=0", f"results_dir={results}"]
+    _fake_rows(results, args)
+    request, _ = requested_table(args)
+    run = results / "runs" / request.row("reward.alpha=0.5").run_ids[0]
+    (run / "curve.csv").write_text("timesteps,eval_sdf\n1720,0.81\n3440,0.82\n")
+    said = fault(run, outside)
+    old = results / "figures" / "alpha" / "forest.png"
+    old.parent.mkdir(parents=True)
+    old.write_bytes(b"the forest plot of an earlier call")
+    before = {p: p.read_bytes() for p in results.rglob("*") if p.is_file()}
+    assert main(["figures", *args]) == EXIT_BAD_INPUT
+    line = _one_line(capsys)
+    assert said in line, line
+    assert {p: p.read_bytes() for p in results.rglob("*") if p.is_file()} == before

@@ -12,6 +12,11 @@ none.
 
 Every file is read through ``record_file``, which keeps it inside the results dir. Row
 labels are user text: they are drawn as plain text (``$`` is no mathtext here).
+
+``write_figures`` reads every file and draws every figure before it writes the first one: a
+refusal (a curve file that is not one, a model that is missing or corrupt, a link out of the
+results dir) leaves the figures as they were. Each ``<name>_figure`` draws; ``<name>`` draws
+and writes.
 """
 
 from __future__ import annotations
@@ -25,12 +30,14 @@ import numpy as np
 import pandas as pd
 from matplotlib.figure import Figure
 
-from mu2e_ablate.experiment.record_sets import Records, load_records
-from mu2e_ablate.experiment.records import record_file
+from mu2e_ablate.config.bounds import shown
+from mu2e_ablate.experiment.record_sets import Records, check_models, load_records
+from mu2e_ablate.experiment.records import RecordError, record_file
 from mu2e_ablate.experiment.requests import TableRequest
 from mu2e_ablate.report.spills import COLOURS, plot_spills, save_figure
 from mu2e_ablate.report.stats import curve_band
 from mu2e_ablate.report.table import aggregate
+from mu2e_ablate.task.closed_loop import SpillTrace
 
 
 def plain(text: str) -> str:
@@ -43,12 +50,47 @@ def spill_steps(record: dict) -> int:
     return int(record["config"]["sim"]["n_steps"])
 
 
+CURVE_COLUMNS = ("timesteps", "eval_sdf")
+"""The columns of a run's ``curve.csv`` the figures read."""
+
+
+def read_curve(results_dir: Path, record: dict) -> pd.DataFrame | None:
+    """The run's learning curve (``curve.csv``), None when it has none.
+
+    Raises:
+        RecordError: the file leads outside the results dir, or is no curve (not CSV text,
+            a column of ``CURVE_COLUMNS`` missing or not numbers), naming it.
+    """
+    path = record_file(results_dir, record, "curve.csv")
+    if not path.is_file():
+        return None
+    try:
+        curve = pd.read_csv(path)
+    except (ValueError, UnicodeDecodeError) as err:  # pandas' ParserError, EmptyDataError
+        why = str(err).splitlines()[0] if str(err) else type(err).__name__
+    else:
+        bad = [c for c in CURVE_COLUMNS if not pd.api.types.is_numeric_dtype(curve.get(c))]
+        if not bad:
+            return curve
+        why = f"no numeric column {', '.join(bad)}"
+    raise RecordError(
+        f"curve file {path} is no learning curve ({shown(why, 80)}): accepted the CSV its "
+        f"run wrote, with numeric columns {', '.join(CURVE_COLUMNS)}; delete {path.parent} "
+        "and rerun its sweep to train it again"
+    )
+
+
 def line_records(line: pd.Series, records: Records) -> list[dict]:
     """The done records of one line of the aggregated table (its ``run_ids``, space-separated)."""
     return records.done_of(str(line["run_ids"]).split())
 
 
 def forest(frame: pd.DataFrame, path: Path) -> list[Path]:
+    return save_figure(forest_figure(frame), path)
+
+
+def forest_figure(frame: pd.DataFrame) -> Figure:
+    """vs_pid and vs_noise with their 95 % CIs, one line per row, the reference in red."""
     fig = Figure(figsize=(9, 0.45 * len(frame) + 1.4))
     axes = fig.subplots(1, 2, sharey=True)
     y = np.arange(len(frame))[::-1]
@@ -73,19 +115,23 @@ def forest(frame: pd.DataFrame, path: Path) -> list[Path]:
     axes[0].set_yticks(y, [plain(f"{r} (n={n})") for r, n in zip(frame["row"], frame["n_seeds"])])
     fig.suptitle("Ablation: mean over seeds with 95 % bootstrap CI")
     fig.tight_layout()
-    return save_figure(fig, path)
+    return fig
 
 
 def learning_curves(results_dir: Path, records: list[dict], label: str, path: Path) -> list[Path]:
+    return save_figure(learning_curves_figure(results_dir, records, label), path)
+
+
+def learning_curves_figure(results_dir: Path, records: list[dict], label: str) -> Figure:
+    """The eval SDF of each seed's run against training spills, with its PID level."""
     fig = Figure(figsize=(8, 4.2))
     ax = fig.subplots()
     cmap = matplotlib.colormaps.get_cmap("viridis")
     seeds = sorted({r["seed"] for r in records})
     for record in sorted(records, key=lambda r: r["seed"]):
-        curve_path = record_file(results_dir, record, "curve.csv")
-        if not curve_path.is_file():
+        curve = read_curve(results_dir, record)
+        if curve is None:
             continue
-        curve = pd.read_csv(curve_path)
         colour = cmap(seeds.index(record["seed"]) / max(len(seeds) - 1, 1))
         ax.plot(
             curve["timesteps"] / spill_steps(record),
@@ -100,7 +146,7 @@ def learning_curves(results_dir: Path, records: list[dict], label: str, path: Pa
     ax.set_title(plain(f"{label}: learning curves (dashed: tuned PID, held-out spills)"))
     ax.legend(fontsize=7, ncol=3, frameon=False)
     fig.tight_layout()
-    return save_figure(fig, path)
+    return fig
 
 
 def _curve_pid_sdf(record: dict) -> float:
@@ -123,15 +169,19 @@ def _curve_pid_sdf(record: dict) -> float:
 def curves_by_row(
     results_dir: Path, frame: pd.DataFrame, records: Records, path: Path
 ) -> list[Path] | None:
+    fig = curves_by_row_figure(results_dir, frame, records)
+    return None if fig is None else save_figure(fig, path)
+
+
+def curves_by_row_figure(results_dir: Path, frame: pd.DataFrame, records: Records) -> Figure | None:
     """Every row's learning curve relative to its seed's PID on the same curve spills [%]:
     the mean over seeds with a 95 % bootstrap band, one panel per row."""
     by_row: dict[str, list[pd.Series]] = {}
     for _, line in frame.iterrows():
         for record in line_records(line, records):
-            curve_path = record_file(results_dir, record, "curve.csv")
-            reference = record.get("curve_pid_sdf") or _curve_pid_sdf(record)
-            if curve_path.is_file():
-                curve = pd.read_csv(curve_path)
+            curve = read_curve(results_dir, record)
+            if curve is not None:
+                reference = record.get("curve_pid_sdf") or _curve_pid_sdf(record)
                 # training spills, not env-steps: algorithms that count steps differently compare
                 curve.index = curve["timesteps"] / spill_steps(record)
                 values = curve["eval_sdf"]
@@ -161,10 +211,15 @@ def curves_by_row(
         fontsize=9,
     )
     fig.tight_layout()
-    return save_figure(fig, path)
+    return fig
 
 
 def sdf_vs_alpha(frame: pd.DataFrame, path: Path) -> list[Path] | None:
+    fig = sdf_vs_alpha_figure(frame)
+    return None if fig is None else save_figure(fig, path)
+
+
+def sdf_vs_alpha_figure(frame: pd.DataFrame) -> Figure | None:
     """Agent, PID and noise SDF against the EMA weight alpha of the neuralized PID's rows
     (state P, I, D, Act), one agent line per algorithm with two alphas or more; None when
     no algorithm has them."""
@@ -188,11 +243,33 @@ def sdf_vs_alpha(frame: pd.DataFrame, path: Path) -> list[Path] | None:
     ax.set_ylabel("mean held-out SDF over seeds")
     ax.legend(frameon=False)
     fig.tight_layout()
-    return save_figure(fig, path)
+    return fig
+
+
+@dataclass(frozen=True)
+class SpillFigure:
+    """What the spill figure draws (``plot_spills``'s arguments but the path)."""
+
+    traces: dict[str, SpillTrace]
+    step_ms: float
+    fill_bins: int
+    title: str
+
+    def save(self, path: Path) -> list[Path]:
+        return plot_spills(self.traces, self.step_ms, self.fill_bins, self.title, path)
 
 
 def spill_agent(results_dir: Path, record: dict, path: Path) -> list[Path]:
     """One figure spill of the record's seed: noise, the PID the run was scored against, its agent."""
+    return spill_figure(results_dir, record).save(path)
+
+
+def spill_figure(results_dir: Path, record: dict) -> SpillFigure:
+    """The spills of ``spill_agent``, simulated (the run's model loaded).
+
+    Raises:
+        RecordError: the run's model file is missing (or leads out of the results dir).
+    """
     from mu2e_ablate.agents.algorithms import load_agent
     from mu2e_ablate.agents.controller import PolicyController
     from mu2e_ablate.config.schema import SimConfig, StateConfig
@@ -205,7 +282,13 @@ def spill_agent(results_dir: Path, record: dict, path: Path) -> list[Path]:
 
     sim = SimConfig(**record["config"]["sim"])
     bank = resonator_bank(StateConfig(**record["config"]["state"]), sim)  # the run's resonators
-    model = load_agent(record, record_file(results_dir, record, "model.zip"))
+    model_path = record_file(results_dir, record, "model.zip")
+    if not model_path.is_file():
+        raise RecordError(
+            f"model file {model_path} of done run {record['run_id']} is missing: accepted the "
+            f"model.zip its run wrote; delete {model_path.parent} and rerun its sweep to train it again"
+        )
+    model = load_agent(record, model_path)
     episode = [Episode(record["seed"], Purpose.FIGURE, 0)]
     traces = {
         "Noise": simulate(sim, episode, unregulated),
@@ -213,7 +296,7 @@ def spill_agent(results_dir: Path, record: dict, path: Path) -> list[Path]:
         "Agent": simulate(sim, episode, PolicyController(model.policy, record["features"], bank)),
     }
     title = f"Held-out spill, setting seed {record['seed']}: {record['algo'].upper()} agent"
-    return plot_spills(traces, sim.step_ms, sim.fill_bins, title, path)
+    return SpillFigure(traces, sim.step_ms, sim.fill_bins, title)
 
 
 STRUCTURES: dict[str, dict[str, Any]] = {
@@ -324,6 +407,11 @@ FIXED_COLOUR = "0.45"
 
 
 def structure_by_optimiser(frame: pd.DataFrame, records: Records, path: Path) -> list[Path] | None:
+    fig = structure_by_optimiser_figure(frame, records)
+    return None if fig is None else save_figure(fig, path)
+
+
+def structure_by_optimiser_figure(frame: pd.DataFrame, records: Records) -> Figure | None:
     """Held-out SDF per seed (points) and mean (bar) of each actor structure under each
     optimiser, beside the fixed baseline of that structure (tuned PID, PID+R); None when the
     table has fewer than two of the cells (no optimisers to compare)."""
@@ -392,7 +480,7 @@ def structure_by_optimiser(frame: pd.DataFrame, records: Records, path: Path) ->
     ax.set_ylim(max(0.0, min(0.5, lowest - 0.03)), 1.0)  # every seed's point in view
     ax.set_title("Actor structure x optimiser", pad=16)
     fig.tight_layout()
-    return save_figure(fig, path)
+    return fig
 
 
 def reference_line(frame: pd.DataFrame, request: TableRequest) -> pd.Series:
@@ -404,25 +492,34 @@ def reference_line(frame: pd.DataFrame, request: TableRequest) -> pd.Series:
 
 def write_figures(results_dir: str | Path, request: TableRequest) -> list[Path]:
     """Draw the request's figures under ``figures/`` (``figures/<sweep>/`` for a named sweep
-    other than the paper's table); returns the files written."""
+    other than the paper's table); returns the files written.
+
+    Every record, curve and model is read, and every figure drawn, before the first file is
+    written: a refusal (``RecordError``) leaves the figures as they were."""
     results_dir = Path(results_dir)
+    check_models(results_dir, request)  # a truncated model.zip: one line, before any figure
     records = load_records(results_dir, request)
     frame = aggregate(records, request)
     out = results_dir / "figures"
     if request.stem != "ablation":
         out = out / request.stem
-    written = forest(frame, out / "forest")
+    drawn: dict[str, Figure | None] = {"forest": forest_figure(frame)}
     # The reference row's runs (the last row's without one): its curves and one spill.
     line = reference_line(frame, request)
     recs = line_records(line, records)
     if recs:
-        written += learning_curves(results_dir, recs, str(line["row"]), out / "learning_curves")
-    written += sdf_vs_alpha(frame, out / "sdf_vs_alpha") or []
-    written += structure_by_optimiser(frame, records, out / "structure_optimiser") or []
-    written += curves_by_row(results_dir, frame, records, out / "curves_by_row") or []
-    if recs:
-        first = min(recs, key=lambda r: r["seed"])
-        written += spill_agent(results_dir, first, out / "spill_agent")
+        drawn["learning_curves"] = learning_curves_figure(results_dir, recs, str(line["row"]))
+    drawn["sdf_vs_alpha"] = sdf_vs_alpha_figure(frame)
+    drawn["structure_optimiser"] = structure_by_optimiser_figure(frame, records)
+    drawn["curves_by_row"] = curves_by_row_figure(results_dir, frame, records)
+    spill = spill_figure(results_dir, min(recs, key=lambda r: r["seed"])) if recs else None
+    # Everything read and drawn: only now the first write.
+    written: list[Path] = []
+    for name, fig in drawn.items():
+        if fig is not None:
+            written += save_figure(fig, out / name)
+    if spill is not None:
+        written += spill.save(out / "spill_agent")
     print(
         f"wrote {len([w for w in written if w.suffix == '.png'])} figures (PNG + PDF) under {out}"
     )
