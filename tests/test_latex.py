@@ -126,3 +126,51 @@ def test_table_compiles_with_pdflatex(tmp_path: Path) -> None:
     )
     assert done.returncode == 0, done.stdout[-3000:]
     assert (tmp_path / "table.pdf").stat().st_size > 0
+
+
+def _body(tex: str) -> list[str]:
+    """The table's lines between the header and the bottom rule, rules included."""
+    lines = tex.splitlines()
+    return lines[lines.index(r"\midrule") : lines.index(r"\bottomrule")]
+
+
+def test_rows_labelled_by_overrides_are_told_apart_and_ruled_once() -> None:
+    """A ``-m`` table of one experiment run under two configs (every row beyond the paper):
+    the rows' axes are the same, so only the label column tells them apart; no second
+    ``\\midrule`` under the header's."""
+    frame = pd.DataFrame(
+        [_row(f"train.timesteps={n}", "g1", beyond_paper=True) for n in (1000, 2000)]
+    )
+    tex = to_latex(frame, FEATURES)
+    body = _body(tex)
+    assert body.count(r"\midrule") == 1 and body[0] == r"\midrule", body
+    rows = body[1:]
+    assert [row.split(" & ")[0] for row in rows] == ["train.timesteps=1000", "train.timesteps=2000"]
+    assert rows[0].split(" & ", 1)[1] == rows[1].split(" & ", 1)[1]  # the label alone differs
+    assert "second midrule" not in tex
+    header = tex.splitlines()[2]
+    assert header.startswith("Row & v.s. PID") and header.count("&") == rows[1].count("&")
+
+
+def test_paper_rows_then_rows_beyond_it_have_one_rule_between() -> None:
+    body = _body(to_latex(_frame(), FEATURES))
+    assert [i for i, line in enumerate(body) if line == r"\midrule"] == [0, 3]
+    assert body[4].startswith(r"beyond\_\# & ")
+    assert "second midrule" in to_latex(_frame(), FEATURES)
+
+
+def test_a_table_of_rows_labelled_by_overrides_has_its_labels(tmp_path: Path) -> None:
+    """End to end: the table of a ``-m`` sweep over a config key, from its records."""
+    from budgets import fake_record
+
+    from mu2e_ablate.experiment.named_sweeps import requested_table
+    from mu2e_ablate.report.table import write_tables
+
+    args = ["-m", "experiment=headline", "seed=0", "eval.episodes=4,8", f"results_dir={tmp_path}"]
+    request, _ = requested_table(args)
+    for row in request.rows:
+        fake_record(tmp_path, row.run_ids[0], 0)
+    write_tables(tmp_path, request)
+    body = _body((tmp_path / "tables" / "ablation.tex").read_text())
+    assert body.count(r"\midrule") == 1
+    assert [line.split(" & ")[0] for line in body[1:]] == ["eval.episodes=4", "eval.episodes=8"]

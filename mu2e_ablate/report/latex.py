@@ -1,5 +1,9 @@
-"""The ablation table as LaTeX (booktabs), in the paper's layout plus the PID+R, ceiling and
-headroom columns."""
+"""The ablation table as LaTeX (booktabs), in the paper's layout plus the row's label and the
+PID+R, ceiling and headroom columns.
+
+The label column names each row as the table request does (the experiment, or the overrides
+that differ): two rows whose axes are the same (a config edit between two runs of one
+experiment, ARS from the PID and from zero) are told apart by it."""
 
 from __future__ import annotations
 
@@ -69,27 +73,32 @@ def _significant(r: pd.Series) -> bool:
 
 
 def to_latex(frame: pd.DataFrame, features: dict[str, list[str]] | None = None) -> str:
-    """Booktabs table in the paper's layout plus the PID+R, ceiling and headroom columns;
-    the reference row (the paper's headline) in bold; rows beyond the paper after a midrule;
-    dagger = Holm-adjusted paired t-test against the reference row, p < 0.05."""
+    """Booktabs table in the paper's layout plus the row's label and the PID+R, ceiling and
+    headroom columns; the reference row (the paper's headline) in bold; rows beyond the paper
+    after a midrule (none when every row is: a ``-m`` table); dagger = Holm-adjusted paired
+    t-test against the reference row, p < 0.05."""
     features = features or {}
     lines = [
-        r"\begin{tabular}{lllllllll}",
+        r"\begin{tabular}{llllllllll}",
         r"\toprule",
-        r"v.s. PID (\%) & v.s. PID+R (\%) & v.s. ceiling (\%) & headroom captured & v.s. Noise (\%) & "
-        r"Policy Network & Reward Func. & Algorithm & State \\",
+        r"Row & v.s. PID (\%) & v.s. PID+R (\%) & v.s. ceiling (\%) & headroom captured & "
+        r"v.s. Noise (\%) & Policy Network & Reward Func. & Algorithm & State \\",
         r"\midrule",
     ]
-    beyond_started = False
+    beyond_started, second_rule, body = False, False, 0
     for _, r in frame.iterrows():
         if bool(r.get("beyond_paper", False)) and not beyond_started:
-            lines.append(r"\midrule")
+            if body:  # below paper rows; right under the header it would be a second rule
+                lines.append(r"\midrule")
+                second_rule = True
             beyond_started = True
+        body += 1
         bold = bool(r.get("reference", False))
         reward = _reward_name(r["reward"], r["alpha"])
         dagger = r"$^\dagger$" if _significant(r) else ""
         captured = r["headroom_captured_mean"]
         cells = [
+            latex_escape(str(r["row"])),
             ci_cell(r["vs_pid_mean"], r["vs_pid_ci_low"], r["vs_pid_ci_high"], bold) + dagger,
             ci_cell(r["vs_pidr_mean"], r["vs_pidr_ci_low"], r["vs_pidr_ci_high"], bold),
             ci_cell(r["vs_ceiling_mean"], r["vs_ceiling_ci_low"], r["vs_ceiling_ci_high"], bold),
@@ -101,7 +110,8 @@ def to_latex(frame: pd.DataFrame, features: dict[str, list[str]] | None = None) 
             _state_name(features.get(r["group_id"], [str(r["state"])])),
         ]
         if bold:
-            cells[5:] = [rf"\textbf{{{c}}}" for c in cells[5:]]
+            cells[0] = rf"\textbf{{{cells[0]}}}"
+            cells[6:] = [rf"\textbf{{{c}}}" for c in cells[6:]]
         lines.append(" & ".join(cells) + r" \\")
     n = int(frame["n_seeds"].max()) if len(frame) else 0
     lines += [
@@ -111,6 +121,9 @@ def to_latex(frame: pd.DataFrame, features: dict[str, list[str]] | None = None) 
         r"% row's own actor and seed; headroom captured = (SDF_agent - SDF_PID) / (SDF_ceiling - SDF_PID),",
         r"% -- where the headroom's CI reaches 0 or below; * an agent above its ceiling (not converged).",
         r"% $^\dagger$: paired t-test against the reference row (bold), Holm-adjusted p < 0.05.",
-        r"% Rows below the second midrule go beyond the paper (resonator actor, BPTT ceilings).",
     ]
+    if second_rule:
+        lines.append(
+            r"% Rows below the second midrule go beyond the paper (resonator actor, BPTT ceilings)."
+        )
     return "\n".join(lines) + "\n"
