@@ -174,3 +174,24 @@ def test_a_table_of_rows_labelled_by_overrides_has_its_labels(tmp_path: Path) ->
     body = _body((tmp_path / "tables" / "ablation.tex").read_text())
     assert body.count(r"\midrule") == 1
     assert [line.split(" & ")[0] for line in body[1:]] == ["eval.episodes=4", "eval.episodes=8"]
+
+
+def _reward_cells(tex: str) -> list[str]:
+    """The Reward Func. column of each body row."""
+    return [line.split(" & ")[7] for line in _body(tex) if " & " in line]
+
+
+def test_every_reward_is_named_by_one_rule() -> None:
+    """Its name in capitals, a minus where it is minus a penalty, its alpha in parentheses:
+    the SDF reward (ARS, PPO-SDF) reads SDF, not ``sdf``, beside -EMA(alpha) and -SUM."""
+    rewards = [("ema", 0.5), ("sum", NAN), ("sdf", None), (None, None), ("new_one", NAN)]
+    frame = pd.DataFrame(
+        [_row(f"r{i}", "g1", reward=r, alpha=a) for i, (r, a) in enumerate(rewards)]
+    )
+    assert _reward_cells(to_latex(frame, FEATURES)) == [
+        r"$-$EMA($\alpha=0.5$)",
+        r"$-$SUM",
+        "SDF",
+        "--",
+        r"NEW\_ONE",
+    ]

@@ -3,7 +3,9 @@ PID+R, ceiling and headroom columns.
 
 The label column names each row as the table request does (the experiment, or the overrides
 that differ): two rows whose axes are the same (a config edit between two runs of one
-experiment, ARS from the PID and from zero) are told apart by it."""
+experiment, ARS from the PID and from zero) are told apart by it. Every option of an axis is
+named by one rule: its name in capitals, the reward's parameter in parentheses and a minus
+sign where the reward is minus a penalty (``_reward_name``)."""
 
 from __future__ import annotations
 
@@ -54,15 +56,22 @@ def _state_name(features: str | list[str]) -> str:
     return ", ".join(latex_escape({"Over1": "Over-1", "Res": "R"}.get(n, n)) for n in names)
 
 
+PENALTY_REWARDS = ("ema", "sum")
+"""The rewards that are minus a penalty (``task.rewards``: -EMA_t, minus the running sum of
+|e|); the others (``sdf``, the spill's SDF) are the quantity itself."""
+
+
 def _reward_name(reward: object, alpha: object) -> str:
-    """The paper's name of a reward: -EMA(alpha), -SUM; ``--`` for none (BPTT rows)."""
+    """A reward by the rule of every option: its name in capitals, ``$-$`` before it where it
+    is minus a penalty, its weight alpha in parentheses where it has one: ``-EMA(alpha=0.5)``,
+    ``-SUM``, ``SDF``; ``--`` for none (BPTT rows)."""
     if reward is None or (isinstance(reward, float) and math.isnan(reward)):
         return "--"
-    if reward == "sum":
-        return r"$-$SUM"
-    if reward == "ema" and isinstance(alpha, int | float) and math.isfinite(alpha):
-        return rf"$-$EMA($\alpha={alpha:g}$)"
-    return latex_escape(str(reward))
+    sign = "$-$" if reward in PENALTY_REWARDS else ""
+    weight = ""
+    if isinstance(alpha, int | float) and not isinstance(alpha, bool) and math.isfinite(alpha):
+        weight = rf"($\alpha={alpha:g}$)"
+    return sign + latex_escape(str(reward).upper()) + weight
 
 
 def _significant(r: pd.Series) -> bool:
