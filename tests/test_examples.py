@@ -42,6 +42,10 @@ BUDGET = [
     "validate.episodes=1",
     "robustness.shifts=[nominal,latency_plus1]",  # robustness: two reduced-model shifts
     "robustness.n_jobs=1",  # in this process
+    "deploy.word_bits=[12,18]",  # quantize: two word lengths, one realisation, in this process
+    "deploy.realisations=[direct]",
+    "deploy.n_jobs=1",
+    "deploy.range_spills=2",
 ]
 """Tiny budgets of every command: keys every algorithm and command reads (``TINY``), the
 Optuna study's and the tracking validation's (outside a run's identity)."""
