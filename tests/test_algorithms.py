@@ -41,13 +41,21 @@ from mu2e_ablate.task.evaluate import heldout_sdfs, simulate
 from mu2e_ablate.task.features import resonator_bank
 
 
-def test_the_registry_refuses_an_unknown_algo_and_names_a_schema_without_an_entry(monkeypatch):
+def test_the_registry_refuses_an_unknown_algo_and_names_a_schema_without_an_entry():
     with pytest.raises(ConfigError, match="algo='nope' is unknown: accepted one of: ppo, trpo"):
         algorithm("nope")
     # an option whose schema is registered but which has no registry entry says so
-    monkeypatch.delitem(REGISTRY, "trpo")
-    with pytest.raises(ConfigError, match="algo='trpo' is unknown .it has a schema, but no entry"):
-        algorithm("trpo")
+    entries = dict(REGISTRY)
+    del REGISTRY["trpo"]
+    try:
+        with pytest.raises(
+            ConfigError, match="algo='trpo' is unknown .it has a schema, but no entry"
+        ):
+            algorithm("trpo")
+    finally:  # back in its place: the registry's order is the figures' (monkeypatch's
+        REGISTRY.clear()  # delitem would put it back last)
+        REGISTRY.update(entries)
+    assert list(REGISTRY) == list(entries)
 
 
 @pytest.mark.parametrize(
