@@ -15,6 +15,7 @@ from mu2e_ablate.util.provenance import NUMERIC_CODE, OUTSIDE_FINGERPRINT, PACKA
 
 MOVES_A_NUMBER = [
     "task/kernels.py",
+    "task/adjoint.py",
     "task/features.py",
     "sim/reduced.py",
     "controllers/gains.py",

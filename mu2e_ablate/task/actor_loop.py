@@ -14,7 +14,7 @@ Reverse mode needs one pass each way, whatever the number of parameters:
    whether the actor's command lay in [-1, 1], its input features);
 2. the actor's Jacobian d command / d features at every recorded input, by one batched
    autograd pass through the actor (n_spills x n_steps rows at once);
-3. backward: the loop's adjoint (``kernels.closed_loop_adjoint``) gives d SDF / d command
+3. backward: the loop's adjoint (``adjoint.closed_loop_adjoint``) gives d SDF / d command
    at every step;
 4. the parameters' gradient: one batched autograd pass through the actor with those
    command adjoints as the output's gradient.
@@ -36,7 +36,7 @@ from mu2e_ablate.sim import Disturbance, ReducedSpillModel
 from mu2e_ablate.task import features as feat
 from mu2e_ablate.task.compiled_spills import CompiledSpills
 from mu2e_ablate.task.kernel_inputs import loop_arguments
-from mu2e_ablate.task.kernels import closed_loop_adjoint
+from mu2e_ablate.task.adjoint import closed_loop_adjoint
 from mu2e_ablate.task.metrics import sdf_numpy
 
 Actor = Callable[[torch.Tensor], torch.Tensor]
