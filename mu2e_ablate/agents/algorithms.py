@@ -1,11 +1,11 @@
 """The algorithm registry: everything the project knows of each ``algo`` option, in one place.
 
-An entry holds the option's schema (``config.schema``), its library class, how its model
+An entry holds the option's schema (``config.algo_schema``), its library class, how its model
 is built for each actor (neuralized PID, MLP) and initialised from the tuned PID, which
 parameters are its actor's, its Optuna search space, its training env's layout, and how a
 saved model loads. Everything else asks the registry (``algorithm(name)``); adding an
-algorithm is an entry here, its schema (``@algo_option`` in ``config.schema``, whose name the
-entry takes) and ``conf/algo/<name>.yaml``. An SB3-style library needs no code of its own:
+algorithm is an entry here, its schema (``@algo_option`` in ``config.algo_schema``, whose
+name the entry takes) and ``conf/algo/<name>.yaml``. An SB3-style library needs no code of its own:
 ``sb3_builder`` passes the schema's fields (named as the library's arguments) to it, and
 puts the neuralized PID (``agents.policies.neuralized_pid``) on its policy class.
 
@@ -61,7 +61,7 @@ Builder = Callable[[RunConfig, VecEnv, PidGains | None, str | None], BaseAlgorit
 
 @dataclass(frozen=True)
 class Algorithm:
-    """One entry of the registry, named by its schema's ``name`` (``config.schema.algo_option``)."""
+    """One entry of the registry, named by its schema's ``name`` (``config.algo_schema.algo_option``)."""
 
     schema: type
     library: type[BaseAlgorithm]

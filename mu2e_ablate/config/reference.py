@@ -424,8 +424,8 @@ INTRO = f"""\
 {TITLE}
 
 Every key of a run's config, its type, default, accepted values and meaning. Generated from
-`mu2e_ablate/config/schema.py` (types, defaults, range checks, docstrings) and the YAML files
-of `mu2e_ablate/conf/`; do not edit by hand. Regenerate with `{REGENERATE}`
+`mu2e_ablate/config/schema.py`, `algo_schema.py` and `study_schema.py` (types, defaults, range
+checks, docstrings) and the YAML files of `mu2e_ablate/conf/`; do not edit by hand. Regenerate with `{REGENERATE}`
 (`python -m mu2e_ablate.config.reference docs/configuration.md`);
 `tests/test_configuration_reference.py` fails when this page is out of date.
 

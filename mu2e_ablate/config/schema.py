@@ -8,6 +8,11 @@ which each ``__post_init__`` calls; the few checks that relate several fields fo
 ``_require`` calls. They run when a composed config is turned into these objects
 (``to_run_config``) and raise ``ConfigError`` with a one-line message naming the key and
 what is accepted; ``docs/configuration.md`` shows the same texts (``config.reference``).
+
+The ``algo`` group's schemas are in ``config.algo_schema``, the settings of the commands
+beside a run (``tune``, ``validate``, ``robustness``, ``deploy``) in ``config.study_schema``;
+this module re-exports their names, so ``from mu2e_ablate.config.schema import PpoConfig``
+works as before.
 """
 
 from __future__ import annotations
@@ -15,11 +20,21 @@ from __future__ import annotations
 import dataclasses
 import re
 from dataclasses import dataclass, field
-from typing import Any, TypeVar
+from typing import Any
 
 from hydra.core.config_store import ConfigStore
 from omegaconf import MISSING, DictConfig, OmegaConf
 
+from mu2e_ablate.config.algo_schema import (  # noqa: F401 (re-exported)
+    ALGO_OPTIONS,
+    ArsConfig,
+    BpttConfig,
+    PpoConfig,
+    SacConfig,
+    TqcConfig,
+    TrpoConfig,
+    algo_option,
+)
 from mu2e_ablate.config.bounds import (
     SEED,
     SEED_LIST,
@@ -40,6 +55,13 @@ from mu2e_ablate.config.bounds import (
     bounds,
     check_bounds,
     discriminator,
+)
+from mu2e_ablate.config.study_schema import (  # noqa: F401 (re-exported)
+    MAX_STUDY_NAME,
+    DeployConfig,
+    RobustnessConfig,
+    TuneConfig,
+    ValidateConfig,
 )
 
 
@@ -308,221 +330,6 @@ class MlpPolicy(_ActorCritic):
     """Hidden layers of the actor."""
 
 
-ALGO_OPTIONS: dict[str, type] = {}
-"""The ``algo`` group's schemas by option (``GROUP_OPTIONS["algo"]``), in the order they are
-defined: each registers itself with ``@algo_option``, and the algorithm registry
-(``agents.algorithms``) names its entries by their schemas. Adding an algorithm is its schema
-here, its registry entry and ``conf/algo/<name>.yaml``."""
-
-_Schema = TypeVar("_Schema", bound=type)
-
-
-def algo_option(schema: _Schema) -> _Schema:
-    """Class decorator: ``schema`` is the ``algo`` option its ``name`` discriminator names."""
-    name = {f.name: f.default for f in dataclasses.fields(schema)}.get("name")
-    if not isinstance(name, str) or not name:
-        raise TypeError(f"{schema.__name__} has no name = discriminator(...) field")
-    if ALGO_OPTIONS.setdefault(name, schema) is not schema:
-        raise TypeError(f"algo={name} has a schema already: {ALGO_OPTIONS[name].__name__}")
-    return schema
-
-
-@dataclass
-class _RlAlgo:
-    """Fields both stable-baselines3 algorithms read."""
-
-    learning_rate: float = field(default=1e-4, metadata=bounds(Above(0)))
-    """Adam learning rate (the paper's 1e-4)."""
-    gamma: float = field(default=0.99, metadata=bounds(Between(0, 1, "(]")))
-    """Discount factor per control step."""
-
-    def __post_init__(self) -> None:
-        check_bounds(self, "algo")
-
-
-@dataclass
-class _OnPolicyAlgo(_RlAlgo):
-    """Fields of the on-policy actor-critic algorithms (PPO, TRPO). One rollout =
-    ``n_steps`` steps of each of the B spills."""
-
-    n_steps: int = field(default=430, metadata=bounds(AtLeast(1)))
-    """Steps per env per rollout (430 = one spill per env)."""
-    batch_size: int = field(default=1720, metadata=bounds(AtLeast(2)))
-    """Minibatch size of the rollout."""
-    gae_lambda: float = field(default=0.95, metadata=bounds(Between(0, 1)))
-    """GAE lambda."""
-
-
-@algo_option
-@dataclass
-class PpoConfig(_OnPolicyAlgo):
-    """PPO from stable-baselines3: the clipped policy ratio over ``n_epochs`` passes."""
-
-    name: str = discriminator("ppo")
-    """Discriminator of the algo group."""
-    n_epochs: int = field(default=10, metadata=bounds(AtLeast(1)))
-    """Passes over each rollout."""
-    clip_range: float = field(default=0.2, metadata=bounds(Above(0)))
-    """Policy-ratio clip."""
-    ent_coef: float = field(default=0.0, metadata=bounds(AtLeast(0, what="a value")))
-    """Entropy coefficient."""
-
-
-@algo_option
-@dataclass
-class SacConfig(_RlAlgo):
-    """SAC from stable-baselines3 with the entropy coefficient tuned automatically."""
-
-    name: str = discriminator("sac")
-    """Discriminator of the algo group."""
-    batch_size: int = field(default=256, metadata=bounds(AtLeast(2)))
-    """Minibatch size of the replay buffer."""
-    buffer_size: int = field(default=300000, metadata=bounds(AtLeast(1)))
-    """Replay buffer size [transitions]."""
-    learning_starts: int = field(default=4300, metadata=bounds(AtLeast(0)))
-    """Transitions collected before learning starts."""
-    tau: float = field(default=0.005, metadata=bounds(Between(0, 1, "(]")))
-    """Target-network soft-update coefficient."""
-    train_freq: int = field(default=1, metadata=bounds(AtLeast(1)))
-    """Vec-env steps between updates."""
-    gradient_steps: int = field(default=4, metadata=bounds(AtLeast(1)))
-    """Gradient steps per update."""
-    target_entropy: float = field(default=-4.0, metadata=bounds(Finite("[nats]")))
-    """Entropy target of the automatic entropy tuning [nats]; SB3's default -dim(A) = -1
-    asks for a command noise of ~0.1, which alone ruins the spill."""
-    ent_coef: float = field(
-        default=1e-3, metadata=bounds(Above(0, "(initial entropy coefficient)"))
-    )
-    """Initial value of the automatically tuned entropy coefficient (SB3 starts at 1.0,
-    which next to rewards of ~-0.4 per step swamps the reward)."""
-
-
-@algo_option
-@dataclass
-class TqcConfig(SacConfig):
-    """TQC from sb3-contrib (Kuznetsov et al. 2020): SAC's actor and entropy tuning, with
-    critics that learn quantiles of the return, the top ones of each dropped from the target
-    (truncation against the overestimation of Q)."""
-
-    name: str = discriminator("tqc")
-    """Discriminator of the algo group."""
-    top_quantiles_to_drop_per_net: int = field(default=2, metadata=bounds(AtLeast(0)))
-    """Quantiles of each critic dropped from the top of the target."""
-    n_quantiles: int = field(default=25, metadata=bounds(AtLeast(1)))
-    """Quantiles each critic learns."""
-    n_critics: int = field(default=2, metadata=bounds(AtLeast(1)))
-    """Critic networks."""
-
-    def __post_init__(self) -> None:
-        check_bounds(self, "algo")
-        _require(
-            self.top_quantiles_to_drop_per_net < self.n_quantiles,
-            "algo.top_quantiles_to_drop_per_net",
-            f"an integer in [0, algo.n_quantiles={self.n_quantiles})",
-            self.top_quantiles_to_drop_per_net,
-        )
-
-
-@algo_option
-@dataclass
-class BpttConfig:
-    """Back-propagation through time: gradient ascent of the mean SDF through the
-    differentiable simulator, on the run's actor (the analytic-gradient method; each actor
-    structure's ceiling). Needs ``sim.backend=reduced``; reads no reward."""
-
-    name: str = discriminator("bptt")
-    """Discriminator of the algo group."""
-    learning_rate: float = field(default=1e-2, metadata=bounds(FiniteAbove(0)))
-    """Adam learning rate of the neuralized PID's one linear layer (linear warm-up, then
-    halved at each plateau of the curve-spill score)."""
-    mlp_learning_rate: float = field(default=1e-3, metadata=bounds(FiniteAbove(0)))
-    """The same for the MLP actor: its many weights on order-1 features take steps ~10x
-    smaller (docs/experiments.md: why this value)."""
-    grad_clip: float = field(default=1.0, metadata=bounds(FiniteAbove(0)))
-    """Largest gradient norm of a step (the closed loop can ring; a clipped step stays sane)."""
-    warmup: int = field(default=15, metadata=bounds(AtLeast(0, "(steps)")))
-    """Steps over which the learning rate rises linearly to ``learning_rate``: Adam's first
-    steps are ~lr per weight whatever the gradient, which can throw a PID-started loop into
-    ringing (docs/experiments.md: why this value)."""
-    curve_every: int = field(default=5, metadata=bounds(AtLeast(1)))
-    """Steps between learning-curve points (curve spills, ``train.curve_episodes``); the
-    best point on the curve spills is the actor kept (never the held-out spills)."""
-    patience: int = field(default=4, metadata=bounds(AtLeast(1, "(curve points)")))
-    """Curve points in a row without a gain of ``min_improvement`` before the learning
-    rate halves (``agents.bptt.Plateau``)."""
-    min_improvement: float = field(default=2e-4, metadata=bounds(FiniteAtLeast(0, "[SDF]")))
-    """Smallest gain of the curve-spill SDF that counts as progress [SDF]."""
-    lr_reductions: int = field(default=2, metadata=bounds(AtLeast(0)))
-    """Halvings of the learning rate; the plateau after the last one stops the ascent (the
-    steps stop earlier than ``train.bptt_steps`` when it has converged)."""
-    start: str = field(default="better", metadata=bounds(OneOf("init", "better", "both")))
-    """Neuralized PID: where the ascent starts. ``init``: the run's ``policy.init``.
-    ``better``: the run's ``policy.init`` or zero weights, whichever scores higher on the
-    curve spills. ``both``: an ascent from each, on the same spills, and the better end on the
-    curve spills is kept (the strongest bound, about twice the time: docs/performance.md).
-    The MLP has one start."""
-
-    def __post_init__(self) -> None:
-        check_bounds(self, "algo")
-
-
-@algo_option
-@dataclass
-class TrpoConfig(_OnPolicyAlgo):
-    """TRPO from sb3-contrib: PPO's actor-critic family, with the policy step bounded by a
-    KL trust region (conjugate gradient and a line search) instead of a clipped ratio;
-    ``batch_size`` is the critic's minibatch."""
-
-    name: str = discriminator("trpo")
-    """Discriminator of the algo group."""
-    target_kl: float = field(default=0.01, metadata=bounds(FiniteAbove(0, "[nats]")))
-    """Largest KL divergence of one policy step (the trust region) [nats]."""
-    n_critic_updates: int = field(default=10, metadata=bounds(AtLeast(1)))
-    """Critic passes over each rollout (``learning_rate`` is the critic's)."""
-    cg_max_steps: int = field(default=15, metadata=bounds(AtLeast(1)))
-    """Conjugate-gradient steps of the natural-gradient direction."""
-    cg_damping: float = field(default=0.1, metadata=bounds(AtLeast(0, what="a value")))
-    """Damping of the Fisher-vector product."""
-
-
-@algo_option
-@dataclass
-class ArsConfig:
-    """Augmented random search (Mania, Guy & Recht 2018, sb3-contrib's ``ARS``): antithetic
-    random perturbations of the actor's weights, each candidate scored by its return over
-    whole spills; no critic and no gradient. Every candidate of an iteration runs at once on
-    the batched env (``agents.ars``)."""
-
-    name: str = discriminator("ars")
-    """Discriminator of the algo group."""
-    n_delta: int = field(default=8, metadata=bounds(AtLeast(1)))
-    """Random directions per iteration: 2 ``n_delta`` candidates, ``w + delta`` and ``w - delta``."""
-    n_top: int = 4
-    """Directions (the best by the larger return of their pair) that make the step."""
-    delta_std: float = field(default=0.005, metadata=bounds(FiniteAbove(0)))
-    """Exploration: rms perturbation of each weight [the weight's own unit: command per
-    unit of scaled feature]."""
-    learning_rate: float = field(default=0.005, metadata=bounds(FiniteAbove(0)))
-    """Step size, divided by ``n_top`` times the std of the top candidates' returns."""
-    n_eval_episodes: int = field(default=1, metadata=bounds(AtLeast(1)))
-    """Spills each candidate regulates per iteration."""
-    common_spills: bool = True
-    """Both members of a pair regulate the same spills (common random numbers), so their
-    difference is the actor's and not the spills'."""
-    keep_best: bool = True
-    """End with the actor of the best learning-curve point (on the curve spills, as BPTT
-    keeps its best), not the last iterate's."""
-
-    def __post_init__(self) -> None:
-        check_bounds(self, "algo")
-        _require(
-            1 <= self.n_top <= self.n_delta,
-            "algo.n_top",
-            f"an integer in [1, algo.n_delta={self.n_delta}]",
-            self.n_top,
-        )
-
-
 @dataclass
 class TrainConfig:
     """Training budget and data."""
@@ -553,188 +360,6 @@ class TrainConfig:
 
     def __post_init__(self) -> None:
         check_bounds(self, "train")
-
-
-MAX_STUDY_NAME = 512
-"""Longest Optuna study name: its RDB storage keeps names in a VARCHAR(512) column."""
-
-
-def _is_storage(url: str) -> bool:
-    """Empty (the default file), an RDB URL or a journal file (``TuneConfig.storage``)."""
-    return not url or url.startswith("journal:") or "://" in url
-
-
-@dataclass
-class TuneConfig:
-    """Optuna search (``python -m mu2e_ablate.studies.optuna``); not part of a run's identity."""
-
-    target: str = field(default="pid", metadata=bounds(OneOf("pid", "agent")))
-    """``pid``: K_P, K_I, K_D on closed-loop spills; ``agent``: RL hyperparameters."""
-    n_trials: int = field(default=50, metadata=bounds(AtLeast(1)))
-    """Trials this invocation adds to the study."""
-    total_trials: int = field(default=0, metadata=bounds(AtLeast(0)))
-    """If > 0: stop when the study holds this many complete trials (for several workers)."""
-    storage: str = field(
-        default="",
-        metadata=bounds(
-            Satisfies(_is_storage, "empty, an RDB URL (dialect://...) or journal:<path>")
-        ),
-    )
-    """Optuna storage: empty = SQLite file ``<results_dir>/tune/<target>/study.db``; an RDB URL
-    (``postgresql://...``, ``mysql://...``, ``sqlite:///...``) or ``journal:<path>``."""
-    study_name: str = field(
-        default="",
-        metadata=bounds(
-            Satisfies(
-                lambda name: len(name) <= MAX_STUDY_NAME,
-                f"a name of at most {MAX_STUDY_NAME} characters (Optuna's RDB column)",
-            )
-        ),
-    )
-    """Study name; empty = ``<target>-<hash of the base config>``."""
-    sampler_seed: int = field(default=0, metadata=bounds(SEED))
-    """Seed of the TPE sampler."""
-    pruner: str = field(default="median", metadata=bounds(OneOf("median", "hyperband", "none")))
-    """Agent target: ``median``, ``hyperband`` or ``none``."""
-    seeds: list[int] = field(default_factory=lambda: [0, 1], metadata=bounds(SEED_LIST))
-    """Agent target: setting seeds each trial trains on (its value is their mean)."""
-    reports: int = field(default=4, metadata=bounds(AtLeast(1)))
-    """Agent target: intermediate evaluations per trial (pruning points)."""
-    pid_episodes: int = field(default=8, metadata=bounds(AtLeast(1)))
-    """PID target: tuning spills per setting seed scored by each trial."""
-    heartbeat_s: int = field(default=10, metadata=bounds(AtLeast(1, "[s]")))
-    """Heartbeat interval on RDB storages: a trial whose worker died is failed and retried."""
-
-    def __post_init__(self) -> None:
-        check_bounds(self, "tune")
-
-
-@dataclass
-class ValidateConfig:
-    """Tracking validation (``mu2e-ablate validate``); not part of a run's identity."""
-
-    particles: int = field(default=100000, metadata=bounds(Between(1000, 10**7, what="an integer")))
-    """Macro-particles per tracked spill (counting noise per bin ~ 1/sqrt(particles/430))."""
-    setting_seed: int = field(default=0, metadata=bounds(SEED))
-    """Setting whose disturbance both backends get."""
-    episodes: int = field(default=3, metadata=bounds(AtLeast(1)))
-    """Spills of that setting compared (open loop), and run in closed loop with the PID."""
-
-    def __post_init__(self) -> None:
-        check_bounds(self, "validate")
-
-
-@dataclass
-class RobustnessConfig:
-    """``mu2e-ablate robustness``: which shifts the done records are scored on; not part of a
-    run's identity."""
-
-    shifts: list[str] = field(
-        default_factory=lambda: [
-            "nominal",
-            "latency_plus1",
-            "latency_plus2",
-            "ripple_x1.5",
-            "mains_minus0.5pct",
-            "mains_plus0.5pct",
-            "extra_line",
-            "monitor_noise_x2",
-            "pathological",
-            "tracking",
-        ],
-        metadata=bounds(
-            Satisfies(
-                lambda shifts: len(shifts) >= 1 and len(set(shifts)) == len(shifts),
-                "a non-empty list of distinct shift names or .yaml paths",
-            )
-        ),
-    )
-    """Shifts, each a name of ``conf/shift/*.yaml`` or a ``.yaml`` path."""
-    n_jobs: int = field(
-        default=-1,
-        metadata=bounds(
-            Satisfies(lambda n: n >= 1 or n == -1, "an integer >= 1, or -1 (one per core)")
-        ),
-    )
-    """Parallel scoring processes (-1: one per core), one torch thread each."""
-
-    def __post_init__(self) -> None:
-        check_bounds(self, "robustness")
-
-
-@dataclass
-class DeployConfig:
-    """Fixed-point builds of the exported controllers (``mu2e-ablate export``, ``quantize``;
-    ``mu2e_ablate.deploy``, docs/deployment.md); not part of a run's identity. Values live in
-    ``conf/deploy/<preset>.yaml``; the fraction bits of the states and coefficients follow
-    from their ranges (``deploy.plan``)."""
-
-    data_bits: int = field(metadata=bounds(Between(4, 64, what="an integer")))
-    """Input, state and command words [bits, sign included]."""
-    coef_bits: int = field(metadata=bounds(Between(4, 64, what="an integer")))
-    """Coefficient words [bits]."""
-    acc_bits: int = field(metadata=bounds(Between(8, 128, what="an integer")))
-    """Accumulator words [bits]."""
-    input_frac_bits: int = field(metadata=bounds(AtLeast(0)))
-    """Fraction bits of the monitor's sample x (data_bits - input_frac_bits integer bits)."""
-    output_frac_bits: int = field(metadata=bounds(AtLeast(0)))
-    """Fraction bits of the command word."""
-    rounding: str = field(metadata=bounds(OneOf("half_up", "truncate")))
-    """Rounding of every right shift: half_up, or truncate (toward -inf)."""
-    realisation: str = field(metadata=bounds(OneOf("direct", "coupled")))
-    """Resonator realisation: direct (r_t, r_{t-1}) or coupled (the normal form)."""
-    headroom_bits: int = field(metadata=bounds(Between(0, 8, what="an integer")))
-    """Integer bits of a state word over its measured peak (each doubles its range)."""
-    range_spills: int = field(metadata=bounds(AtLeast(1)))
-    """Training spills of the record's setting on which the float step's peaks are measured."""
-    word_bits: list[int] = field(
-        metadata=bounds(ListOf(Between(4, 64, what="an integer"), "word lengths", non_empty=True))
-    )
-    """``quantize``: the data and coefficient word lengths of the study [bits]; the input and
-    command keep the integer bits above, the accumulator max(acc_bits, 2 w + 8) up to 62."""
-    realisations: list[str] = field(
-        metadata=bounds(ListFrom(("direct", "coupled")), Distinct("realisations"))
-    )
-    """``quantize``: the realisations compared."""
-    n_jobs: int = field(
-        metadata=bounds(
-            Satisfies(lambda n: n >= 1 or n == -1, "an integer >= 1, or -1 (one per core)")
-        ),
-    )
-    """``quantize``: parallel scoring processes (-1: one per core), one torch thread each."""
-
-    def __post_init__(self) -> None:
-        check_bounds(self, "deploy")
-        _require(
-            self.input_frac_bits <= self.data_bits - 2,
-            "deploy.input_frac_bits",
-            f"an integer up to deploy.data_bits - 2 = {self.data_bits - 2} (the input holds the "
-            "setpoint 1 and a sign)",
-            self.input_frac_bits,
-        )
-        _require(
-            self.acc_bits >= self.data_bits + self.coef_bits,
-            "deploy.acc_bits",
-            f"at least deploy.data_bits + deploy.coef_bits = {self.data_bits + self.coef_bits} "
-            "(a product's width)",
-            self.acc_bits,
-        )
-        _require(
-            self.output_frac_bits < self.data_bits - 1,
-            "deploy.output_frac_bits",
-            f"an integer below deploy.data_bits - 1 = {self.data_bits - 1} (the command reaches 1)",
-            self.output_frac_bits,
-        )
-        # The study keeps the input's and the command's integer bits: each word must hold them.
-        integer_bits = max(
-            self.data_bits - self.input_frac_bits, self.data_bits - self.output_frac_bits
-        )
-        _require(
-            min(self.word_bits) > integer_bits,
-            "deploy.word_bits",
-            f"word lengths above {integer_bits} (the input's and command's integer bits) in [4, 64]",
-            list(self.word_bits),
-        )
 
 
 @dataclass

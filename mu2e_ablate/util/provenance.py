@@ -80,6 +80,8 @@ NUMERIC_CODE = (
     # the config's derived quantities (a property such as the spill's step count) and the
     # presets read outside Hydra (the env's, a ceiling's algo=bptt, the PID+R state)
     "config/schema.py",
+    "config/algo_schema.py",
+    "config/study_schema.py",
     "config/presets.py",
     # a run: training, the held-out evaluation, the record's figures; which BPTT run is a
     # record's ceiling (its sdf_ceiling, vs_ceiling, headroom)

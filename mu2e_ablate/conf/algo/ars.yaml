@@ -2,7 +2,7 @@
 # weights, each candidate scored by its return over whole spills; all candidates of an
 # iteration on the batched env at once.
 defaults:
-  - ars_schema   # the typed schema of this option (config/schema.py)
+  - ars_schema   # the typed schema of this option (config/algo_schema.py)
   - _self_
 name: ars
 n_delta: 8            # directions per iteration (16 candidates)

@@ -3,7 +3,7 @@
 # is train.bptt_steps x train.bptt_spills (a key of every run, so a sweep sets it for the
 # bptt rows and the RL rows' ceilings alike).
 defaults:
-  - bptt_schema   # the typed schema of this option (config/schema.py)
+  - bptt_schema   # the typed schema of this option (config/algo_schema.py)
   - _self_
 name: bptt
 learning_rate: 1.0e-2   # Adam on the neuralized PID: linear warm-up, then halved on each plateau

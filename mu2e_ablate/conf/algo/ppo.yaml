@@ -1,6 +1,6 @@
 # PPO (stable-baselines3). One rollout = one spill of each of the train.spills envs.
 defaults:
-  - ppo_schema   # the typed schema of this option (config/schema.py)
+  - ppo_schema   # the typed schema of this option (config/algo_schema.py)
   - _self_
 name: ppo
 learning_rate: 1.0e-4

@@ -1,6 +1,6 @@
 # SAC (stable-baselines3), entropy coefficient tuned automatically.
 defaults:
-  - sac_schema   # the typed schema of this option (config/schema.py)
+  - sac_schema   # the typed schema of this option (config/algo_schema.py)
   - _self_
 name: sac
 learning_rate: 1.0e-4

@@ -1,6 +1,6 @@
 # TQC (sb3-contrib): SAC's actor and entropy tuning, truncated quantile critics.
 defaults:
-  - tqc_schema   # the typed schema of this option (config/schema.py)
+  - tqc_schema   # the typed schema of this option (config/algo_schema.py)
   - _self_
 name: tqc
 learning_rate: 1.0e-4

@@ -1,6 +1,6 @@
 # TRPO (sb3-contrib): PPO's actor-critic, the policy step bounded by a KL trust region.
 defaults:
-  - trpo_schema   # the typed schema of this option (config/schema.py)
+  - trpo_schema   # the typed schema of this option (config/algo_schema.py)
   - _self_
 name: trpo
 learning_rate: 1.0e-3   # the critic's (the actor's step is set by target_kl)
