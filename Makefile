@@ -6,7 +6,7 @@ STAMP := $(VENV)/.installed-stamp
 OVERRIDES ?=
 
 .DEFAULT_GOAL := help
-.PHONY: help install test bench lint fingerprint table tune validate tune-pid figures baseline robustness export quantize docs clean
+.PHONY: help install test bench lint fingerprint mutation table tune validate tune-pid figures baseline robustness export quantize docs clean
 
 help: ## list the targets
 	@grep -E '^[a-zA-Z_-]+:.*?## ' $(MAKEFILE_LIST) | awk 'BEGIN {FS = ":.*?## "}; {printf "  make %-10s %s\n", $$1, $$2}'
@@ -33,6 +33,11 @@ lint: $(STAMP) ## ruff (lint + format check) and mypy on the package
 
 fingerprint: $(STAMP) ## hashes of the numerics: diff its output before and after a change that must not move a number
 	@$(PY) -W ignore tools/fingerprint.py
+
+MODULES ?=
+WORKERS ?= 1
+mutation: $(STAMP) ## mutation testing (mutmut, installed when missing) of the modules behind the numbers, outside CI (MODULES=stats,table WORKERS=1)
+	$(PY) tools/mutation.py $(if $(MODULES),--modules $(MODULES),) --workers $(WORKERS)
 
 SEEDS ?=
 SEED_ARG := $(if $(SEEDS),seed=$(SEEDS),)

@@ -4,12 +4,13 @@ textbook formula in numpy, by a bootstrap done by hand (scipy only for the sign-
 from __future__ import annotations
 
 import math
+import warnings
 
 import numpy as np
 from scipy import stats
 
 from mu2e_ablate.report.latex import _captured
-from mu2e_ablate.report.stats import holm, iqm, mean_ci, paired_p, sign_flip_p
+from mu2e_ablate.report.stats import curve_band, holm, iqm, mean_ci, paired_p, sign_flip_p
 
 
 def test_holm_adjusts_in_order_and_keeps_nan_out():
@@ -139,3 +140,96 @@ def test_headroom_captured_is_shown_only_over_a_headroom_clear_of_zero():
     assert _captured(0.5, 0.0) == "--"
     assert _captured(math.nan, 0.1) == "--"  # no ceiling
     assert _captured(1.3, 0.05, beats_ceiling=True) == r"$130\%^{*}$"  # above it: marked
+
+
+def test_mean_ci_is_scipys_bca_bootstrap_of_9999_resamples_from_generator_0():
+    # the documented recipe, so the interval is the same on every call: a table is a pure
+    # function of its records (fails with another generator, seed or resample count)
+    values = np.array([0.1, 0.2, 0.3, 0.4, 0.6, 0.9, 1.5, 2.8, 6.0])
+    want = stats.bootstrap(
+        (values,),
+        np.mean,
+        confidence_level=0.95,
+        n_resamples=9999,
+        method="BCa",
+        rng=np.random.default_rng(0),
+    ).confidence_interval
+    assert mean_ci(values) == (values.mean(), want.low, want.high)
+    assert mean_ci(values) == mean_ci(values.copy())
+
+
+def test_two_seeds_are_enough_for_a_ci_a_paired_t_test_and_a_sign_flip():
+    mean, low, high = mean_ci(np.array([1.0, 3.0]))
+    assert mean == 2.0 and 1.0 <= low < mean < high <= 3.0
+    # d = (1, 1.5): t = mean / (sd / sqrt 2) = 1.25 / (0.3536 / 1.414) = 5 on 1 dof
+    d = np.array([1.0, 1.5])
+    t = d.mean() / (d.std(ddof=1) / math.sqrt(2))
+    assert math.isclose(t, 5.0)
+    assert math.isclose(
+        paired_p({0: 1.0, 1: 3.0}, {0: 0.0, 1: 1.5}), _t_two_sided(t, 1), rel_tol=1e-6
+    )
+    # +-1 +-2: |mean| 1.5 for ++ and --, 0.5 for +- and -+; observed 1.5
+    assert sign_flip_p(np.array([1.0, 2.0])) == 0.5
+
+
+def test_holm_caps_an_adjusted_p_at_1():
+    assert holm([0.6, 0.9]) == [1.0, 1.0]  # 2 x 0.6 = 1.2, capped; 0.9 keeps the running 1
+    assert holm([0.9, 0.6, 0.01]) == [1.0, 1.0, 0.03]
+
+
+def test_a_spread_beyond_allclose_of_the_first_value_is_bootstrapped():
+    # 0, 1e-8, 2e-8: within numpy's atol (1e-8) of the middle value, not of the first: a
+    # sample with spread, so an interval of nonzero width
+    _, low, high = mean_ci(np.array([0.0, 1e-8, 2e-8]))
+    assert low < high
+
+
+def test_where_bca_is_undefined_the_ci_is_the_percentile_interval():
+    # values near 1e300: the jackknife's cubes overflow and BCa's bounds are NaN
+    values = np.array([1e300, 1e300, 1.1e300])
+    kwargs = {"n_resamples": 9999, "rng": np.random.default_rng(0)}
+    with warnings.catch_warnings():  # scipy says BCa cannot be calculated
+        warnings.simplefilter("ignore")
+        bca = stats.bootstrap((values,), np.mean, method="BCa", **kwargs).confidence_interval
+        kwargs["rng"] = np.random.default_rng(0)
+        pct = stats.bootstrap((values,), np.mean, method="percentile", **kwargs)
+    assert math.isnan(bca.low) and math.isnan(bca.high)
+    _, low, high = mean_ci(values)
+    assert (low, high) == (pct.confidence_interval.low, pct.confidence_interval.high)
+    assert math.isfinite(low) and math.isfinite(high)
+
+
+def test_a_ci_with_an_infinite_bound_is_no_ci():
+    # resampled means of 1.7e308 overflow: the percentile interval is (0, inf); no bound
+    # is finite on both sides, so both are NaN
+    mean, low, high = mean_ci(np.array([1.7e308, 0.0, 0.0]))
+    assert math.isfinite(mean) and math.isnan(low) and math.isnan(high)
+
+
+def test_no_values_give_nan_without_a_warning():
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert all(math.isnan(v) for v in mean_ci(np.array([])))
+        assert math.isnan(iqm(np.array([])))
+
+
+def test_curve_band_is_a_percentile_bootstrap_of_999_resamples_from_generator_0():
+    values = np.array([0.2, 0.5, 0.9, 1.4, 3.0])  # skewed: BCa's bounds would differ
+    boot = {"n_resamples": 999, "confidence_level": 0.95}
+    pct = stats.bootstrap(
+        (values,), np.mean, method="percentile", rng=np.random.default_rng(0), **boot
+    ).confidence_interval
+    bca = stats.bootstrap(
+        (values,), np.mean, method="BCa", rng=np.random.default_rng(0), **boot
+    ).confidence_interval
+    assert curve_band(values) == (values.mean(), pct.low, pct.high)
+    assert (pct.low, pct.high) != (bca.low, bca.high)
+    assert curve_band(values) == curve_band(values.copy())  # the same on every call
+    mean, low, high = curve_band(np.array([1.0, 2.0]))  # two seeds: a band
+    assert mean == 1.5 and 1.0 <= low < high <= 2.0
+
+
+def test_curve_band_of_one_seed_or_no_spread_is_the_point():
+    assert curve_band(np.array([0.7])) == (0.7, 0.7, 0.7)
+    flat = np.array([0.3, 0.3, 0.3])
+    assert curve_band(flat) == (float(flat.mean()),) * 3
