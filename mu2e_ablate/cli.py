@@ -210,6 +210,18 @@ def _reference(args: list[str]) -> int:
     return EXIT_OK
 
 
+def _calibrate(args: list[str]) -> int:
+    from mu2e_ablate.studies.calibrate import calibrate_command
+
+    return calibrate_command(args)
+
+
+def _spills(args: list[str]) -> int:
+    from mu2e_ablate.studies.spills import spills_command
+
+    return spills_command(args)
+
+
 def _bench(args: list[str]) -> int:
     from mu2e_ablate.studies.bench import run_bench
 
@@ -267,6 +279,18 @@ COMMANDS: dict[str, Command] = {
             _quantize,
         ),
         Command("validate", "reduced model vs macro-particle tracking -> validation/", _validate),
+        Command(
+            "calibrate",
+            "calibrate FILE... [--name NAME]: fit the sim keys to measured unregulated spills "
+            "-> conf/sim/NAME.yaml, figures/ and tables/calibration/NAME.*",
+            _calibrate,
+        ),
+        Command(
+            "spills",
+            "spills [overrides] --out FILE [--spills N] [--controller noise|pid]: simulated "
+            "spills in calibrate's file format",
+            _spills,
+        ),
         Command("bench", "performance benchmark -> bench/bench.json", _bench),
         Command(
             "reference",
@@ -357,11 +381,20 @@ HELP_EXAMPLES = (
 def _expected_errors() -> tuple[type[BaseException], ...]:
     """Failures a user can cause and fix: reported in one line with exit code 2."""
     from mu2e_ablate.config.bounds import ConfigError
-    from mu2e_ablate.errors import ExportError, GainsError, StudyError
+    from mu2e_ablate.errors import ExportError, GainsError, SpillFileError, StudyError
     from mu2e_ablate.experiment.locks import RunLocked
     from mu2e_ablate.experiment.records import RecordError
 
-    return (UsageError, ConfigError, GainsError, RecordError, RunLocked, StudyError, ExportError)
+    return (
+        UsageError,
+        ConfigError,
+        GainsError,
+        RecordError,
+        RunLocked,
+        StudyError,
+        ExportError,
+        SpillFileError,
+    )
 
 
 def dispatch(args: list[str]) -> int:

@@ -23,3 +23,8 @@ class RunFailed(RuntimeError):
 
 class ExportError(ValueError):
     """An export that cannot be written: a directory in the way, a build C cannot hold (one line)."""
+
+
+class SpillFileError(ValueError):
+    """A spill file or a calibration that cannot be used: one line naming the file, the line
+    and what is accepted."""

@@ -12,6 +12,7 @@ LAYERS = [
     "config",  # the schema, Hydra's composition, the user's and the package's conf/
     "sim",  # the spill models and their disturbance
     "task",  # the closed loop, its features, rewards, metrics and compiled kernels
+    "calibration",  # spill files, the unregulated spill in one pass, the fit of the sim keys
     "envs",  # the gymnasium env
     "controllers",  # the PID and PID+R, their tuning
     "agents",  # the RL and BPTT trainers

@@ -1,0 +1,243 @@
+"""``mu2e-ablate calibrate FILE... [--name NAME] [options] [overrides]``: fit the simulator's
+disturbance to measured unregulated spills, write the fitted preset and its report.
+
+The preset goes to ``<conf dir>/sim/NAME.yaml``, the project's own conf dir
+(``$MU2E_CONF_DIR``, else ``./conf``, made when missing), where the search path finds it:
+``sim=NAME`` then selects it in every command. The report goes under ``results_dir``:
+``figures/calibration/NAME.png`` (and .pdf) and ``tables/calibration/NAME.csv``. Every input
+is checked, the fit done and the report drawn before the first file is written, so a
+refusal writes nothing. The overrides (``sim=BASE`` and ``sim.*``, ``results_dir=``) choose
+the base preset whose other keys the fitted preset keeps.
+"""
+
+from __future__ import annotations
+
+import shlex
+import sys
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+from mu2e_ablate.calibration.fit import CalibrationFit, FitOptions, calibrate
+from mu2e_ablate.calibration.preset_writer import HEADER, NAME_PATTERN, preset_text
+from mu2e_ablate.calibration.spill_file import SpillFormat, read_spills
+from mu2e_ablate.config.paths import CONF_DIR, user_conf_dir
+from mu2e_ablate.errors import SpillFileError
+
+USAGE = (
+    "calibrate FILE... [--name NAME] [--force] [--time-unit ms|s|us] [--time-column N] "
+    "[--value-column N] [--quantity counts|rate] [--bin-ms W] [--mains-hz F] [--max-harmonic N] "
+    "[--sim-spills N] [--max-evaluations N] [--accept-unconverged] [overrides]"
+)
+
+_VALUE_FLAGS = {
+    "--name": str,
+    "--time-unit": str,
+    "--time-column": int,
+    "--value-column": int,
+    "--quantity": str,
+    "--bin-ms": float,
+    "--mains-hz": float,
+    "--max-harmonic": int,
+    "--sim-spills": int,
+    "--max-evaluations": int,
+}
+_SWITCHES = ("--force", "--accept-unconverged")
+
+
+@dataclass
+class CalibrateRequest:
+    """What the command line asks for."""
+
+    files: list[Path] = field(default_factory=list)
+    overrides: list[str] = field(default_factory=list)
+    values: dict[str, Any] = field(default_factory=dict)
+    switches: set[str] = field(default_factory=set)
+
+
+def parse_args(args: list[str]) -> CalibrateRequest:
+    request = CalibrateRequest()
+    i = 0
+    while i < len(args):
+        arg = args[i]
+        flag, eq, inline = arg.partition("=") if arg.startswith("--") else (arg, "", "")
+        if flag in _VALUE_FLAGS:
+            if eq:
+                raw = inline
+            elif i + 1 < len(args):
+                i += 1
+                raw = args[i]
+            else:
+                raise SpillFileError(f"calibrate: {flag} needs a value: accepted {USAGE}")
+            try:
+                request.values[flag] = _VALUE_FLAGS[flag](raw)
+            except ValueError:
+                kind = _VALUE_FLAGS[flag].__name__
+                raise SpillFileError(
+                    f"calibrate: {flag} {raw!r} is invalid: accepted a {kind}"
+                ) from None
+        elif flag in _SWITCHES and not eq:
+            request.switches.add(flag)
+        elif arg.startswith("-"):
+            raise SpillFileError(f"calibrate: unknown option {arg!r}: accepted {USAGE}")
+        elif "=" in arg:
+            request.overrides.append(arg)
+        else:
+            request.files.append(Path(arg))
+        i += 1
+    if not request.files:
+        raise SpillFileError(f"calibrate needs at least one spill file: accepted {USAGE}")
+    return request
+
+
+def preset_name(request: CalibrateRequest) -> str:
+    """``--name``, else the first file's name without its suffix, checked."""
+    raw = request.values.get("--name")
+    name = str(raw) if raw is not None else request.files[0].stem.lower()
+    if raw is None:
+        name = "".join(c if c.isalnum() or c in "_-" else "_" for c in name) or "calibrated"
+    if "/" in name or "\\" in name or name in (".", ".."):
+        raise SpillFileError(
+            f"calibrate: --name {name!r} holds a path: accepted a bare preset name "
+            "(letters, digits, _ and -); the preset goes to <conf dir>/sim/NAME.yaml"
+        )
+    if not NAME_PATTERN.fullmatch(name):
+        raise SpillFileError(
+            f"calibrate: --name {name!r} is invalid: accepted letters, digits, _ and - "
+            "(not starting with -)"
+        )
+    return name
+
+
+def preset_path(name: str, force: bool) -> Path:
+    """Where the preset goes; refuses to shadow a package preset or to replace a file that
+    ``calibrate`` did not write, unless ``force``."""
+    conf = user_conf_dir() or Path.cwd() / "conf"
+    path = conf / "sim" / f"{name}.yaml"
+    if (CONF_DIR / "sim" / f"{name}.yaml").is_file() and not force:
+        raise SpillFileError(
+            f"calibrate: --name {name} would shadow the package preset sim={name} "
+            f"({CONF_DIR / 'sim' / (name + '.yaml')}) in every command: accepted another name, "
+            "or --force to shadow it"
+        )
+    if path.is_file() and not force:
+        with path.open(errors="replace") as handle:
+            first = handle.readline()
+        if not first.startswith(HEADER):
+            raise SpillFileError(
+                f"calibrate: {path} exists and was not written by calibrate: accepted another "
+                "--name, or --force to replace it"
+            )
+    return path
+
+
+def fit_options(request: CalibrateRequest) -> FitOptions:
+    options = FitOptions()
+    mapping = {
+        "--mains-hz": "mains_hz",
+        "--max-harmonic": "max_harmonic",
+        "--sim-spills": "sim_spills",
+        "--max-evaluations": "max_evaluations",
+    }
+    changes = {key: request.values[flag] for flag, key in mapping.items() if flag in request.values}
+    for flag in mapping:
+        value = request.values.get(flag)
+        if value is not None and not value > 0:
+            raise SpillFileError(f"calibrate: {flag} {value} is invalid: accepted a value > 0")
+    if "sim_spills" in changes:
+        changes["detection_spills"] = max(changes["sim_spills"] // 2, 16)
+    return replace(options, **changes)
+
+
+def spill_format(request: CalibrateRequest) -> SpillFormat:
+    return SpillFormat(
+        time_unit=request.values.get("--time-unit", "ms"),
+        time_column=request.values.get("--time-column", 1),
+        value_column=request.values.get("--value-column"),
+        quantity=request.values.get("--quantity", "counts"),
+        bin_ms=request.values.get("--bin-ms"),
+    )
+
+
+def command_line(args: list[str]) -> str:
+    return "mu2e-ablate calibrate " + " ".join(shlex.quote(a) for a in args)
+
+
+def calibrate_command(args: list[str]) -> int:
+    """The command (see the module docstring); returns the exit code."""
+    from mu2e_ablate.config.compose import compose_run
+    from mu2e_ablate.experiment.records import check_results_dir
+    from mu2e_ablate.report.calibration import calibration_figure, calibration_table
+    from mu2e_ablate.report.spills import save_figure
+    from mu2e_ablate.util.atomic import write_text_atomic
+    from mu2e_ablate.util.progress import Progress
+
+    request = parse_args(args)
+    name = preset_name(request)
+    path = preset_path(name, "--force" in request.switches)
+    fmt = spill_format(request)
+    options = fit_options(request)
+    run = compose_run(request.overrides)[1]
+    results_dir = Path(run.results_dir)
+    check_results_dir(results_dir)
+    base = run.sim
+    spills = read_spills(request.files, fmt, base.step_ms)
+    n_bins = spills[0].rate.size
+    if n_bins <= base.fill_bins + 2:
+        raise SpillFileError(
+            f"{spills[0].path}: {n_bins} bins of {base.step_ms:g} ms: accepted more than "
+            f"sim.fill_bins + 2 = {base.fill_bins + 2}"
+        )
+    import numpy as np
+
+    rates = np.stack([s.rate for s in spills])
+    base = replace(base, n_steps=n_bins, backend="reduced")
+    # about 30 evaluations per fitted key over both stages: the bar's scale, not a limit
+    progress = Progress(30 * (options.max_harmonic + 8), "calibrate")
+    try:
+        fit = calibrate(
+            rates,
+            base,
+            options,
+            log=lambda line: print(line, file=sys.stderr, flush=True),
+            on_evaluation=progress.update,
+        )
+    finally:
+        progress.close()
+    if not fit.converged and "--accept-unconverged" not in request.switches:
+        raise SpillFileError(
+            f"calibrate: the fit of {name} did not converge ({fit.message}) after "
+            f"{fit.evaluations} simulations: chi2 {fit.chi2:.2f} for {fit.dof} degrees of "
+            "freedom; nothing written: accepted a larger --max-evaluations, or "
+            "--accept-unconverged to write it anyway"
+        )
+    sim = replace(fit.sim, name=name)
+    text = preset_text(name, sim, fit, spills, command_line(args), run.sim.name)
+    table = calibration_table(fit)
+    figure = calibration_figure(fit, name)
+    write_text_atomic(path, text)
+    csv = results_dir / "tables" / "calibration" / f"{name}.csv"
+    write_text_atomic(csv, table.to_csv(index=False))
+    figures = save_figure(figure, results_dir / "figures" / "calibration" / name)
+    _print_summary(fit, name)
+    print(f"wrote {path}, {csv} and {', '.join(str(f) for f in figures)}")
+    print(f"use it with sim={name} (e.g. mu2e-ablate baseline sim={name})")
+    return 0
+
+
+def _print_summary(fit: CalibrationFit, name: str) -> None:
+    lines = ", ".join(f"{f:g} Hz {a:.3g}" for f, a in zip(fit.sim.ripple_hz, fit.sim.ripple_tune))
+    sdf = fit.residual("median SDF")
+    shares = [r for r in fit.residuals if r.name.startswith("band share")]
+    print(
+        f"{name}: {'converged' if fit.converged else 'NOT converged'}, chi2 {fit.chi2:.2f} for "
+        f"{fit.dof} dof, {fit.evaluations} simulations in {fit.seconds:.0f} s; lines {lines}; "
+        f"noise rms {fit.sim.noise_tune_rms:.3g} tau {fit.sim.noise_tau_ms:.3g} ms; monitor "
+        f"noise {fit.sim.monitor_noise:.3g}"
+    )
+    print(
+        f"median SDF measured {sdf.measured:.3f}, fitted {sdf.fitted:.3f}; band shares measured "
+        + "/".join(f"{r.measured:.2f}" for r in shares)
+        + ", fitted "
+        + "/".join(f"{r.fitted:.2f}" for r in shares)
+    )
