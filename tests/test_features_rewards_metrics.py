@@ -8,7 +8,14 @@ import torch
 
 from mu2e_ablate.config.schema import EmaReward, SumReward
 from mu2e_ablate.task import features as feat
-from mu2e_ablate.task.metrics import band_variance_shares, sdf, vs_noise, vs_pid
+from mu2e_ablate.task.metrics import (
+    band_variance_shares,
+    headroom_captured,
+    sdf,
+    sdf_numpy,
+    vs_noise,
+    vs_pid,
+)
 from mu2e_ablate.task.rewards import initial_reward, reward_step
 
 RATES = [0.0, 0.5, 1.2, 0.9, 1.1, 1.0]
@@ -82,3 +89,60 @@ def test_band_shares_find_a_line():
     x = 1 + 0.3 * np.sin(2 * np.pi * 300 * t)
     shares = band_variance_shares(x, 0.1)
     assert shares.argmax() == 2 and shares.sum() == pytest.approx(1.0)
+
+
+def test_sdf_leaves_out_the_fill_bins_and_is_per_spill():
+    x = torch.tensor([[0.0, 0.1, 1.0, 3.0], [2.0, 2.0, 2.0, 2.0]], dtype=torch.float64)
+    # spill 0 from bin 2: (1, 3): <x>^2 / <x^2> = 4 / 5; from bin 1: (0.1, 1, 3)
+    assert sdf(x, fill_bins=2).tolist() == pytest.approx([0.8, 1.0])
+    body = np.array([0.1, 1.0, 3.0])
+    assert float(sdf(x, fill_bins=1)[0]) == pytest.approx(body.mean() ** 2 / (body**2).mean())
+    long = torch.cat([torch.zeros(5), torch.tensor([1.0, 3.0])])  # 5 fill bins unless told
+    assert float(sdf(long)) == pytest.approx(0.8)
+
+
+def test_sdf_numpy_is_sdf_of_a_float64_array():
+    rng = np.random.default_rng(1)
+    x = rng.gamma(2.0, 1.0, (3, 40)).astype(np.float32)
+    got = sdf_numpy(x.tolist(), 7)  # any array-like, in float64
+    assert isinstance(got, np.ndarray) and got.dtype == np.float64 and got.shape == (3,)
+    want = sdf(torch.tensor(x.astype(np.float64)), 7).numpy()
+    assert np.array_equal(got, want)
+    assert np.array_equal(
+        sdf_numpy(x.astype(np.float64)), sdf(torch.tensor(x, dtype=torch.float64)).numpy()
+    )
+
+
+def test_vs_pid_and_headroom_captured_worked_by_hand():
+    assert vs_pid(0.6, 0.8) == pytest.approx(-25.0)  # relative to the PID's SDF
+    assert vs_pid(0.9, 0.6) == pytest.approx(50.0)
+    # (agent - pid) / (ceiling - pid): 0.05 of a headroom of 0.1
+    assert headroom_captured(0.85, 0.8, 0.9) == pytest.approx(0.5)
+    assert headroom_captured(0.78, 0.8, 0.9) == pytest.approx(-0.2)  # below the PID
+    assert headroom_captured(0.95, 0.8, 0.9) == pytest.approx(1.5)  # above the ceiling
+    assert headroom_captured(0.85, 0.8, 0.8) is None  # no headroom
+    assert headroom_captured(0.85, 0.8, 0.7) is None  # a ceiling below the PID
+
+
+def test_band_shares_are_each_lines_power_in_its_band():
+    # 1000 bins of 0.1 ms: 10 Hz resolution, every line on a frequency bin, so the power of
+    # a line of amplitude A is A^2 (times a factor common to all) and none leaks
+    t = np.arange(1000) * 1e-4
+    amplitudes = {50.0: 0.1, 150.0: 0.2, 200.0: 0.05, 700.0: 0.3, 2000.0: 0.15}
+    x = 2.0 + sum(a * np.sin(2 * np.pi * f * t) for f, a in amplitudes.items())
+    bands = [[50.0], [150.0], [200.0], [700.0], [2000.0]]  # 200 Hz: [200, 500), lo included
+    power = np.array([sum(amplitudes[f] ** 2 for f in band) for band in bands])
+    shares = band_variance_shares(x, 0.1)
+    assert shares == pytest.approx(power / power.sum(), abs=1e-9)  # the mean of 2 is no line
+    assert band_variance_shares(3.0 * x, 0.1) == pytest.approx(shares, abs=1e-12)
+    # other edges; a batch of spills, shape (B, bands)
+    two = np.stack([x, 2.0 + 0.1 * np.sin(2 * np.pi * 2000.0 * t)])
+    got = band_variance_shares(two, 0.1, edges_hz=(160.0,))
+    low = (0.1**2 + 0.2**2) / power.sum()
+    assert got.shape == (2, 2)
+    assert got == pytest.approx(np.array([[low, 1 - low], [0.0, 1.0]]), abs=1e-9)
+    # another bin width: the same samples 0.2 ms apart are lines at half the frequencies
+    # (25, 75 | 100, 350 | 1000 Hz)
+    halved = band_variance_shares(x, 0.2, edges_hz=(90.0, 360.0))
+    want = np.array([power[0] + power[1], power[2] + power[3], power[4]]) / power.sum()
+    assert halved == pytest.approx(want, abs=1e-9)

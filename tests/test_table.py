@@ -18,7 +18,7 @@ from scipy import stats
 from mu2e_ablate.experiment.record_sets import load_records
 from mu2e_ablate.experiment.records import RECORD_SCHEMA_VERSION, RecordError
 from mu2e_ablate.experiment.requests import RowRequest, TableRequest
-from mu2e_ablate.report.table import aggregate, write_tables
+from mu2e_ablate.report.table import SHOWN, aggregate, write_tables
 from mu2e_ablate.util.provenance import code_fingerprint
 
 
@@ -279,3 +279,47 @@ def test_a_row_above_its_ceiling_is_flagged_from_its_records_and_marked(tmp_path
     assert " * |" in md["above"] and " * |" not in md["below"]
     tex = (tmp_path / "tables" / "made_up.tex").read_text()
     assert tex.count(r"\%^{*}$") == 1
+
+
+def test_write_tables_writes_four_files_and_prints_the_table_its_code_and_gaps(tmp_path, capsys):
+    import pandas as pd
+
+    from mu2e_ablate.report.latex import to_latex
+
+    machines = [{"cpu": "CPU B", "cpus": 2}, {"cpu": "CPU A"}, {"cpus": 4}, None]
+    for seed in range(2):
+        write_record(tmp_path, rid("ref", seed), seed, REF[seed], provenance=machines[0])
+        extra = {"provenance": machines[1 + seed]}
+        write_record(tmp_path, rid("b", seed), seed, REF[seed] + SHIFT[seed], **extra)
+    # row c: seed 0 of other code and no provenance, seed 1 missing
+    write_record(tmp_path, rid("c", 0), 0, 0.25, code_fingerprint="0ld", provenance=None)
+    rows = (row("b", range(2)), row("ref", range(2)), row("c", range(2)))
+    req = TableRequest("made_up", rows, reference="ref", paper_rows=1, reuse_records=True)
+    frame = write_tables(tmp_path, req)
+    out = tmp_path / "tables"
+    csv = pd.read_csv(out / "made_up.csv", keep_default_na=False)
+    assert list(csv.columns) == list(frame.columns)  # no index column
+    assert list(csv["row"]) == ["b", "ref", "c"]
+    assert (out / "made_up.tex").read_text() == to_latex(frame, {"g": ["P", "I", "D", "Act"]})
+    text = (out / "made_up.json").read_text()
+    provenance = json.loads(text)
+    assert text == json.dumps(provenance, indent=2) + "\n"
+    assert provenance["request"] == "made_up" and provenance["reference"] == "ref"
+    assert provenance["rows"] == ["b", "ref", "c"] and provenance["reuse_records"] is True
+    assert provenance["current_code"] == code_fingerprint()
+    assert provenance["code"] == {
+        code_fingerprint(): {"commits": ["c0ffee"], "runs": 4},
+        "0ld": {"commits": ["c0ffee"], "runs": 1},
+    }
+    # each machine once, '?' for what its record does not say; none without provenance
+    assert provenance["machines"] == ["?, 4 cores", "CPU A, ? cores", "CPU B, 2 cores"]
+    printed = capsys.readouterr().out.splitlines()
+    header = printed[0].split()
+    assert header == list(SHOWN)  # the shown columns, no index before them
+    ref_line = printed[2].split()
+    assert ref_line[:3] == ["ref", "2", f"{np.mean(REF[:2]):.3f}"]  # 3 decimals
+    assert f"code {code_fingerprint()} (the current code): 4 runs, commit c0ffee" in printed
+    assert "code 0ld: 1 runs, commit c0ffee" in printed
+    assert "reuse_records=true: this table mixes records of several code versions" in printed
+    assert "missing: row c seeds 1" in printed
+    assert printed[-1] == f"wrote {out / 'made_up'}.{{csv,tex,json,md}}"
