@@ -390,3 +390,167 @@ def test_every_package_shift_has_a_test_of_what_its_name_says():
         "tracking",  # test_the_tracking_shift_runs_the_tracking_backend
     }
     assert {p.stem for p in (CONF_DIR / "shift").glob("*.yaml")} == tested
+
+
+# -- what a shift file may hold, and what it is refused for ------------------------------
+
+
+def _sim_keys() -> list[str]:
+    from dataclasses import fields
+
+    from mu2e_ablate.config.schema import SimConfig
+
+    return sorted(f.name for f in fields(SimConfig) if f.name != "name")
+
+
+@pytest.mark.parametrize(
+    ("data", "message"),
+    [
+        ([1, 2], "the file holds list: accepted a mapping of ("),
+        ({"from_preset": "pathological"}, "from_preset is invalid: accepted {preset: NAME"),
+        ({"from_preset": {"preset": "pathological"}}, "from_preset is invalid: accepted"),
+        ({"from_preset": {"preset": "p", "keys": ["nope"]}}, "sim key 'nope' is unknown: accepted"),
+        ({"set": [1]}, "set is invalid: accepted a mapping of sim keys"),
+        ({"add": 2.0}, "add is invalid: accepted a mapping of sim keys"),
+        ({"set": {"name": "x"}}, "sim key 'name' is unknown: accepted"),
+        ({"scale": {"ripple_tune": True}}, "scale.ripple_tune=True is invalid: accepted a number"),
+        ({"add": {"latency_steps": "1"}}, "add.latency_steps='1' is invalid: accepted a number"),
+        ({"extra_lines": [{"hz": 90.0}]}, "extra_lines[0] is invalid: accepted {hz: Hz, tune:"),
+        ({"extra_lines": [{"hz": 90.0, "tune": 1e-5}, 3]}, "extra_lines[1] is invalid"),
+        ({"extra_lines": [{"hz": "90", "tune": 1e-5}]}, "extra_lines[0].hz='90' is invalid"),
+        ({"extra_lines": [{"hz": 90.0, "tune": None}]}, "extra_lines[0].tune=None is invalid"),
+        ({"episodes": True}, "episodes=True is invalid: accepted an integer >= 1"),
+        ({"episodes": 1.5}, "episodes=1.5 is invalid: accepted an integer >= 1"),
+    ],
+)
+def test_a_malformed_shift_is_refused_naming_the_operation(data, message):
+    with pytest.raises(ConfigError) as err:
+        parse_shift("mine", data)
+    assert str(err.value).startswith("shift mine: ") and message in str(err.value)
+    if "is unknown: accepted" in message:  # the keys a shift may name, all of them
+        assert str(err.value).endswith(f"accepted {_sim_keys()}")
+
+
+def test_an_unknown_operation_is_refused_with_the_accepted_ones():
+    from mu2e_ablate.sim.shifts import OPERATIONS
+
+    with pytest.raises(ConfigError) as err:
+        parse_shift("mine", {"tilt": 1, "set": {}, "bend": 2})
+    assert (
+        str(err.value)
+        == f"shift mine: unknown operations ['bend', 'tilt']: accepted {list(OPERATIONS)}"
+    )
+
+
+def test_a_shift_file_holds_each_operation_as_given():
+    from mu2e_ablate.sim.shifts import ExtraLine
+
+    shift = parse_shift(
+        "mine",
+        {
+            "description": "all of them",
+            "from_preset": {"preset": "pathological", "keys": ["noise_tune_rms"]},
+            "set": {"monitor_noise": 0.0},
+            "scale": {"ripple_tune": 2},
+            "add": {"latency_steps": 1},
+            "extra_lines": [{"hz": 90, "tune": 1e-5}, {"hz": 250.0, "tune": 0}],
+            "episodes": 3,
+        },
+    )
+    assert shift.name == "mine" and shift.description == "all of them"
+    assert shift.spec() == {
+        "from_preset": ("pathological", ("noise_tune_rms",)),
+        "set": {"monitor_noise": 0.0},
+        "scale": {"ripple_tune": 2.0},
+        "add": {"latency_steps": 1.0},
+        "extra_lines": ({"hz": 90.0, "tune": 1e-5}, {"hz": 250.0, "tune": 0.0}),
+        "episodes": 3,
+    }
+    assert shift.extra_lines == (ExtraLine(90.0, 1e-5), ExtraLine(250.0, 0.0))
+    assert isinstance(shift.extra_lines[0].hz, float)
+    # an empty file, and empty operations, are the nominal shift; the description is no
+    # part of its identity
+    empty = parse_shift("empty", None)
+    assert empty.spec() == parse_shift("x", {"set": None, "extra_lines": None}).spec()
+    assert empty.spec() == load_shift("nominal").spec() and empty.description == ""
+    described = parse_shift("empty", {"description": "says so"})
+    assert described.key == empty.key and described.description == "says so"
+
+
+def test_key_changes_on_the_integer_and_list_keys_follow_their_type(sim_cfg):
+    shifted = shifted_sim(sim_cfg, parse_shift("s", {"add": {"latency_steps": 2}}))
+    assert shifted.latency_steps == sim_cfg.latency_steps + 2
+    assert type(shifted.latency_steps) is int
+    shifted = shifted_sim(sim_cfg, parse_shift("s", {"scale": {"latency_steps": 2}}))
+    assert shifted.latency_steps == 2 * sim_cfg.latency_steps
+    assert type(shifted.latency_steps) is int
+    with pytest.raises(ConfigError) as err:
+        shifted_sim(sim_cfg, parse_shift("s", {"scale": {"latency_steps": 1.5}}))
+    assert str(err.value) == (
+        f"shift s: scale of sim.latency_steps: {1.5 * sim_cfg.latency_steps:g} is not an "
+        "integer: accepted integer results"
+    )
+    shifted = shifted_sim(sim_cfg, parse_shift("s", {"add": {"ripple_hz": 1}}))
+    assert shifted.ripple_hz == [f + 1.0 for f in sim_cfg.ripple_hz]
+    assert all(type(f) is float for f in shifted.ripple_hz)
+    shifted = shifted_sim(sim_cfg, parse_shift("s", {"set": {"monitor_noise": 0.125}}))
+    assert _changed(sim_cfg, shifted) == {"monitor_noise": (sim_cfg.monitor_noise, 0.125)}
+
+
+@pytest.mark.parametrize(
+    ("data", "message"),
+    [
+        (
+            {"extra_lines": [{"hz": 0.0, "tune": 1e-5}]},
+            "ripple lines [60.0, 120.0, 180.0, 360.0, 720.0, 0.0] Hz are invalid: accepted frequencies in (0, 5000) Hz",
+        ),
+        (
+            {"extra_lines": [{"hz": -5.0, "tune": 1e-5}]},
+            "ripple lines [60.0, 120.0, 180.0, 360.0, 720.0, -5.0] Hz are invalid",
+        ),
+        (  # the simulator's own check, named by the shift
+            {"add": {"ripple_hz": -60.0}},
+            "sim.ripple_hz=[0.0, 60.0, 120.0, 300.0, 660.0] is invalid: accepted frequencies > 0",
+        ),
+        (
+            {"extra_lines": [{"hz": 90.0, "tune": -1e-5}]},
+            "extra_lines' tune amplitudes are invalid: accepted values >= 0",
+        ),
+        ({"set": {"ripple_hz": "x"}}, "shift s: "),
+    ],
+)
+def test_a_line_at_zero_or_a_negative_amplitude_is_refused(sim_cfg, data, message):
+    with pytest.raises(ConfigError) as err:
+        shifted_sim(sim_cfg, parse_shift("s", data))
+    assert str(err.value).startswith("shift s: ") and message in str(err.value)
+
+
+def test_a_zero_amplitude_line_is_accepted(sim_cfg):
+    shift = parse_shift("s", {"extra_lines": [{"hz": 90.0, "tune": 0.0}]})
+    assert shifted_sim(sim_cfg, shift) == sim_cfg
+
+
+def test_a_shift_is_found_by_name_or_path_and_refused_in_one_line(tmp_path):
+    from mu2e_ablate.config.paths import CONF_DIR
+    from mu2e_ablate.sim.shifts import available_shifts
+
+    package = sorted(p.stem for p in (CONF_DIR / "shift").glob("*.yaml"))
+    assert sorted(available_shifts()) == package
+    with pytest.raises(ConfigError) as err:
+        load_shift("nope")
+    assert (
+        str(err.value) == f"shift 'nope' is unknown: accepted {available_shifts()} or a .yaml path"
+    )
+    missing = tmp_path / "gone.yaml"
+    with pytest.raises(ConfigError) as err:
+        load_shift(str(missing))
+    assert str(err.value) == (
+        f"shift file {missing} does not exist: accepted {available_shifts()} or a .yaml path"
+    )
+    broken = tmp_path / "broken.yml"  # .yml too
+    broken.write_text("scale: {ripple_tune: [\n")
+    with pytest.raises(ConfigError) as err:
+        load_shift(str(broken))
+    assert str(err.value) == f"shift broken: {broken} is unreadable (ParserError)"
+    broken.write_text("scale: {ripple_tune: 3}\n")
+    assert load_shift(str(broken)).scale == {"ripple_tune": 3.0}
