@@ -8,9 +8,11 @@ import hashlib
 import itertools
 import json
 import math
+import warnings
 from pathlib import Path
 
 import numpy as np
+import pandas as pd
 import pytest
 from budgets import run_keys
 from scipy import stats
@@ -282,8 +284,6 @@ def test_a_row_above_its_ceiling_is_flagged_from_its_records_and_marked(tmp_path
 
 
 def test_write_tables_writes_four_files_and_prints_the_table_its_code_and_gaps(tmp_path, capsys):
-    import pandas as pd
-
     from mu2e_ablate.report.latex import to_latex
 
     machines = [{"cpu": "CPU B", "cpus": 2}, {"cpu": "CPU A"}, {"cpus": 4}, None]
@@ -323,3 +323,81 @@ def test_write_tables_writes_four_files_and_prints_the_table_its_code_and_gaps(t
     assert "reuse_records=true: this table mixes records of several code versions" in printed
     assert "missing: row c seeds 1" in printed
     assert printed[-1] == f"wrote {out / 'made_up'}.{{csv,tex,json,md}}"
+
+
+def _described(results: Path) -> TableRequest:
+    """Rows ``d`` (seeds 0, 2, 3 done of 0..4; 1 failed, 4 missing) and ``empty`` (none)."""
+    for seed, vs in ((0, 0.5), (2, 0.0), (3, -0.2)):
+        write_record(
+            results, rid("d", seed), seed, REF[seed] + vs,
+            policy="nn", reward="sum", alpha=None, algo="sac", state="pid_res",
+            sdf_pidr=0.8 + 0.01 * seed, sdf_ceiling=0.9 + 0.02 * seed,
+        )  # fmt: skip
+    failed = results / "runs" / rid("d", 1) / "record.json"
+    failed.parent.mkdir(parents=True)
+    failed.write_text(
+        json.dumps(
+            {"run_id": rid("d", 1), "schema_version": RECORD_SCHEMA_VERSION, "status": "failed"}
+        )
+    )
+    rows = (row("d", range(5)), row("ref", range(4)), row("empty", range(2)))
+    return TableRequest("made_up", rows, reference="ref", paper_rows=1)
+
+
+def test_each_line_describes_its_row_and_its_seeds_from_its_records(results):
+    req = _described(results)
+    with warnings.catch_warnings():  # a row of no record is NaN, not a numpy warning
+        warnings.simplefilter("error")
+        frame = aggregate(load_records(results, req), req).set_index("row")
+    d, empty = frame.loc["d"], frame.loc["empty"]
+    assert (d["policy"], d["reward"], d["algo"], d["state"]) == ("nn", "sum", "sac", "pid_res")
+    assert pd.isna(d["alpha"])
+    assert frame.loc["ref", "policy"] == "pid" and frame.loc["ref", "alpha"] == 0.5
+    assert (d["seeds"], d["failed_seeds"], d["missing_seeds"]) == ("0 2 3", "1", "4")
+    assert (empty["seeds"], empty["missing_seeds"], empty["n_seeds"]) == ("", "0 1", 0)
+    assert pd.isna(empty["policy"]) and empty["timesteps"] == 0
+    # the row's SDFs averaged over its seeds, the IQM of its vs_pid (3 values: the middle
+    # half is the median's neighbourhood, scipy's trim_mean cuts none of 3 at 25 %)
+    assert d["sdf_pidr_mean"] == pytest.approx(0.8 + 0.01 * (0 + 2 + 3) / 3)
+    assert d["sdf_ceiling_mean"] == pytest.approx(0.9 + 0.02 * (0 + 2 + 3) / 3)
+    assert d["sdf_pid_mean"] == pytest.approx(0.8) and d["sdf_noise_mean"] == pytest.approx(0.6)
+    vs = [REF[0] + 0.5, REF[2], REF[3] - 0.2]
+    assert d["vs_pid_iqm"] == pytest.approx(stats.trim_mean(vs, 0.25))
+    assert d["sdf_agent_mean"] == pytest.approx(np.mean([0.8 * (1 + v / 100) for v in vs]))
+    assert all(math.isnan(empty[f"{k}_mean"]) for k in ("sdf_agent", "vs_pid", "headroom"))
+    # P(improve) counts a seed equal to the reference's as no improvement: 1 of 3
+    assert d["p_improve_vs_reference"] == pytest.approx(1 / 3)
+    # every column is one of the table's, none left out or misnamed (the CSV's header)
+    from mu2e_ablate.experiment.records import COMPARISON_KEYS, SDF_KEYS
+
+    described = ["row", "policy", "reward", "alpha", "algo", "state", "n_seeds"]
+    metrics = [f"{m}_{s}" for m in COMPARISON_KEYS for s in ("mean", "ci_low", "ci_high")]
+    versus = [
+        "p_vs_reference", "p_vs_reference_holm", "significant_vs_reference",
+        "diff_vs_reference_mean", "diff_vs_reference_ci_low", "diff_vs_reference_ci_high",
+        "p_signflip_vs_reference", "p_improve_vs_reference",
+    ]  # fmt: skip
+    rest = ["seeds", "missing_seeds", "failed_seeds", "beats_ceiling", "timesteps"]
+    rest += ["group_id", "reference", "beyond_paper", "run_ids", "vs_pid_iqm"]
+    columns = described + metrics + [f"{k}_mean" for k in SDF_KEYS] + versus + rest
+    assert sorted(frame.reset_index().columns) == sorted(columns)
+    assert frame.loc["ref", ["diff_vs_reference_mean", "p_signflip_vs_reference"]].isna().all()
+
+
+def test_a_table_of_no_done_record_says_what_was_found(results):
+    req = _described(results)
+    nothing = TableRequest("made_up", (row("empty", range(2)),), reference=None, paper_rows=1)
+    with pytest.raises(RecordError) as err:
+        aggregate(load_records(results, nothing), nothing)
+    assert str(err.value) == (
+        "no done run records of made_up to aggregate (0 failed): run the sweep first "
+        "(mu2e-ablate sweep made_up)"
+    )
+    (results / "runs" / rid("empty", 0)).mkdir()
+    (results / "runs" / rid("empty", 0) / "record.json").write_text("{not json")
+    records = load_records(results, nothing)
+    assert len(records.corrupt) == 1
+    with pytest.raises(RecordError) as err:
+        aggregate(records, nothing)
+    assert f"(0 failed; unreadable: {records.corrupt[0]}): run the sweep" in str(err.value)
+    assert req.rows  # the other rows' records are there, just not in this request
