@@ -554,3 +554,74 @@ def test_a_shift_is_found_by_name_or_path_and_refused_in_one_line(tmp_path):
     assert str(err.value) == f"shift broken: {broken} is unreadable (ParserError)"
     broken.write_text("scale: {ripple_tune: 3}\n")
     assert load_shift(str(broken)).scale == {"ripple_tune": 3.0}
+
+
+# -- an extra line's spread between settings and spills -----------------------------------
+
+_LINES = parse_shift(
+    "two", {"extra_lines": [{"hz": 90.0, "tune": 2e-5}, {"hz": 250.0, "tune": 2e-5}]}
+)
+
+
+def _fitted(sim, episodes, **spread) -> np.ndarray:
+    """(amplitude, phase) of each extra line in each spill, (B, 2 lines, 2), fitted by least
+    squares to the tune the shift adds; ``spread``: the sim's spread keys (others 0)."""
+    keys = {"ripple_line_sigma": 0.0, "episode_amplitude_jitter": 0.0, "episode_phase_jitter": 0.0}
+    still = replace(sim, **{**keys, **spread}, dtype="float64")
+    added = (
+        shifted_disturbance(still, _LINES, episodes).tune - draw_disturbance(still, episodes).tune
+    )
+    t_s = substep_times_ms(still) * 1e-3
+    basis = np.concatenate(
+        [
+            np.stack([np.sin(2 * np.pi * f * t_s), np.cos(2 * np.pi * f * t_s)], 1)
+            for f in (90.0, 250.0)
+        ],
+        axis=1,
+    )
+    out = []
+    for row in added.numpy():
+        coef, *_ = np.linalg.lstsq(basis, row, rcond=None)
+        assert np.abs(row - basis @ coef).max() < 1e-9 * np.abs(row).max()
+        pairs = coef.reshape(2, 2)  # A sin(wt + phi) = A cos(phi) sin(wt) + A sin(phi) cos(wt)
+        out.append(
+            np.stack([np.hypot(pairs[:, 0], pairs[:, 1]), np.arctan2(pairs[:, 1], pairs[:, 0])], 1)
+        )
+    return np.array(out)
+
+
+def test_an_extra_lines_amplitude_spreads_lognormally_between_settings(sim_cfg):
+    episodes = heldout_episodes([0, 3], 2)  # settings 0, 0, 3, 3
+    one, two = (
+        _fitted(sim_cfg, episodes, ripple_line_sigma=0.3),
+        _fitted(sim_cfg, episodes, ripple_line_sigma=0.6),
+    )
+    log_ratio = np.log(one[..., 0] / 2e-5)
+    assert np.allclose(np.log(two[..., 0] / 2e-5), 2 * log_ratio)  # tune * exp(sigma z)
+    assert np.allclose(one[..., 1], two[..., 1])  # the phase is no part of it
+    assert np.allclose(one[0], one[1]) and np.allclose(one[2], one[3])  # a setting's spills
+    assert not np.allclose(one[0], one[2])  # two settings
+    assert not np.isclose(one[0, 0, 0], one[0, 1, 0])  # two lines: streams of their own
+    assert np.abs(log_ratio).max() < 0.3 * 4  # a few sigma at most
+
+
+def test_an_extra_line_jitters_from_spill_to_spill(sim_cfg):
+    from mu2e_ablate.sim import Episode
+
+    episodes = [
+        Episode(0, Purpose.EVAL, 0), Episode(0, Purpose.EVAL, 1), Episode(0, Purpose.TRAIN, 0)
+    ]  # fmt: skip
+    still = _fitted(sim_cfg, episodes)
+    amp1 = _fitted(sim_cfg, episodes, episode_amplitude_jitter=0.05)
+    amp2 = _fitted(sim_cfg, episodes, episode_amplitude_jitter=0.1)
+    assert np.allclose(still[..., 0], 2e-5)  # no spread: the median amplitude
+    assert np.allclose(amp2[..., 0] / 2e-5 - 1, 2 * (amp1[..., 0] / 2e-5 - 1))  # 1 + j z
+    assert np.allclose(amp1[..., 1], still[..., 1])
+    ph1 = _fitted(sim_cfg, episodes, episode_phase_jitter=0.05)
+    ph2 = _fitted(sim_cfg, episodes, episode_phase_jitter=0.1)
+    assert np.allclose(ph1[..., 0], 2e-5)
+    assert np.allclose(ph2[..., 1] - still[..., 1], 2 * (ph1[..., 1] - still[..., 1]))
+    # each spill its own draw: another index, another purpose
+    jitter = amp1[..., 0]
+    assert not np.isclose(jitter[0, 0], jitter[1, 0]) and not np.isclose(jitter[0, 0], jitter[2, 0])
+    assert not np.isclose(ph1[0, 0, 1], ph1[2, 0, 1])
