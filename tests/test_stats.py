@@ -225,6 +225,12 @@ def test_curve_band_is_a_percentile_bootstrap_of_999_resamples_from_generator_0(
     assert curve_band(values) == (values.mean(), pct.low, pct.high)
     assert (pct.low, pct.high) != (bca.low, bca.high)
     assert curve_band(values) == curve_band(values.copy())  # the same on every call
+    # 12 distinct values: another resample count moves the percentiles
+    values = np.random.default_rng(5).normal(1.0, 0.5, 12)
+    pct = stats.bootstrap(
+        (values,), np.mean, method="percentile", rng=np.random.default_rng(0), **boot
+    ).confidence_interval
+    assert curve_band(values) == (values.mean(), pct.low, pct.high)
     mean, low, high = curve_band(np.array([1.0, 2.0]))  # two seeds: a band
     assert mean == 1.5 and 1.0 <= low < high <= 2.0
 
@@ -233,3 +239,8 @@ def test_curve_band_of_one_seed_or_no_spread_is_the_point():
     assert curve_band(np.array([0.7])) == (0.7, 0.7, 0.7)
     flat = np.array([0.3, 0.3, 0.3])
     assert curve_band(flat) == (float(flat.mean()),) * 3
+    # no spread is numpy's allclose to the first value: 1e-9 apart is none, 2e-8 is some
+    close = np.array([1.0, 1.0 + 1e-9])
+    assert curve_band(close) == (float(close.mean()),) * 3
+    mean, low, high = curve_band(np.array([0.0, 1e-8, 2e-8]))
+    assert low < high

@@ -87,7 +87,43 @@ MODULES = {
 """Each module's tests: the files (or node ids) that call it in process. A file missing from
 the snapshot (a test file newer than ``--rev``) is left out."""
 
-EQUIVALENT: dict[str, tuple[str, str]] = {}
+_STATS = "mu2e_ablate.report.stats."
+EQUIVALENT: dict[str, tuple[str, str]] = {
+    _STATS + "x_mean_ci__mutmut_3": (
+        "values = np.asarray(values, dtype=None)",
+        "every caller passes floats (table._metric builds float arrays); of integers the "
+        "bootstrap's means are the same floats",
+    ),
+    _STATS + "x_mean_ci__mutmut_5": (
+        "values = np.asarray(values, )",
+        "as mutmut_3: numpy's default dtype of a float array is float64",
+    ),
+    _STATS + "x_mean_ci__mutmut_18": (
+        '("bca", "percentile")',
+        "scipy.stats.bootstrap lower-cases its method (scipy/stats/_resampling.py)",
+    ),
+    _STATS + "x_mean_ci__mutmut_19": ('("BCA", "percentile")', "as mutmut_18"),
+    _STATS + "x_mean_ci__mutmut_21": ('("BCa", "PERCENTILE")', "as mutmut_18"),
+    _STATS + "x_mean_ci__mutmut_34": (
+        "-                confidence_level=0.95,\n                 n_resamples=9999,",
+        "drops confidence_level=0.95, scipy.stats.bootstrap's default",
+    ),
+    _STATS + "x_mean_ci__mutmut_35": (
+        "-                n_resamples=9999,\n                 method=method,",
+        "drops n_resamples=9999, scipy.stats.bootstrap's default",
+    ),
+    _STATS + "x_curve_band__mutmut_25": ('method="PERCENTILE"', "as x_mean_ci__mutmut_18"),
+    _STATS + "x_sign_flip_p__mutmut_15": (
+        ".reshape(n, -2)",
+        "numpy (2.4) takes any negative size as the one inferred dimension, as -1",
+    ),
+    _STATS + "x_sign_flip_p__mutmut_23": (
+        "means > abs(diff.mean()) - 1e-12",
+        "> and >= differ only for a pattern whose |mean| is exactly |observed| - 1e-12; the "
+        "tolerance exists so that the patterns equal to the observed one (up to rounding) "
+        "count, and they are above the threshold under both",
+    ),
+}
 """Mutants no test can tell from the original: mutmut's name -> (the mutated line as
 ``mutmut show`` prints it, why it is equivalent). A listed mutant whose line differs (the
 module was edited, mutmut numbers its mutants anew) is reported as stale, not counted."""
@@ -158,24 +194,43 @@ def run_module(name: str, target: Target, root: Path, args: argparse.Namespace) 
     workdir = root / name
     shutil.rmtree(workdir, ignore_errors=True)
     workdir.mkdir(parents=True)
+    commit = subprocess.run(
+        ["git", "rev-parse", "--short", args.rev or "HEAD"],
+        cwd=REPO, capture_output=True, text=True,
+    ).stdout.strip() + ("" if args.rev else " + working tree")  # fmt: skip
     snapshot(workdir, args.rev)
     (workdir / "setup.cfg").write_text(config(target, workdir))
-    env = {k: v for k, v in os.environ.items() if not k.startswith("MUTANT")}
     # subprocesses of a test import the mutated copy too, never the checkout; made before
     # mutmut starts, since Python skips a sys.path entry that did not exist at its start
     (workdir / "mutants").mkdir()
-    env["PYTHONPATH"] = str(workdir / "mutants")
     started = time.monotonic()
     command = [sys.executable, "-m", "mutmut", "run", "--max-children", str(args.workers)]
     with open(workdir / "mutmut.log", "wb") as log:
         try:
             code = subprocess.run(
-                command, cwd=workdir, env=env, stdout=log, stderr=subprocess.STDOUT,
-                timeout=args.timeout_min * 60,
+                command, cwd=workdir, env=environment(workdir), stdout=log,
+                stderr=subprocess.STDOUT, timeout=args.timeout_min * 60,
             ).returncode  # fmt: skip
         except subprocess.TimeoutExpired:
             code = -1
     seconds = time.monotonic() - started
+    run = {"mutmut_exit": code, "seconds": seconds, "commit": commit}
+    (workdir / "run.json").write_text(json.dumps(run))
+    return summarize(target, workdir)
+
+
+def environment(workdir: Path) -> dict[str, str]:
+    env = {k: v for k, v in os.environ.items() if not k.startswith("MUTANT")}
+    env["PYTHONPATH"] = str(workdir / "mutants")
+    return env
+
+
+def summarize(target: Target, workdir: Path) -> dict:
+    """The counts and survivors of a module's finished run in ``workdir``, with the mutants
+    of ``EQUIVALENT`` counted apart."""
+    env = environment(workdir)
+    run = json.loads((workdir / "run.json").read_text())
+    code, seconds, commit = run["mutmut_exit"], run["seconds"], run["commit"]
     meta = workdir / "mutants" / (target.path + ".meta")
     exit_codes = json.loads(meta.read_text())["exit_code_by_key"] if meta.is_file() else {}
     statuses = {
@@ -206,6 +261,7 @@ def run_module(name: str, target: Target, root: Path, args: argparse.Namespace) 
     score = (counts["killed"] + counts["timeout"]) / counted if counted else float("nan")
     return {
         "module": target.path,
+        "commit": commit,
         "tests": list(target.tests),
         "mutmut_exit": code,
         "seconds": round(seconds),
@@ -264,6 +320,9 @@ def main() -> int:
     )
     parser.add_argument("--workdir", type=Path, default=Path("/tmp/mu2e-mutation"))
     parser.add_argument(
+        "--summarize", action="store_true", help="count the finished runs in --workdir again"
+    )
+    parser.add_argument(
         "--timeout-min", type=float, default=30.0, help="a module's run is stopped after this"
     )
     args = parser.parse_args()
@@ -273,22 +332,20 @@ def main() -> int:
         parser.error(f"unknown modules {unknown}: accepted {list(MODULES)}")
     ensure_mutmut()
     args.workdir.mkdir(parents=True, exist_ok=True)
-    commit = subprocess.run(
-        ["git", "rev-parse", "--short", args.rev or "HEAD"],
-        cwd=REPO,
-        capture_output=True,
-        text=True,
-    ).stdout.strip()
     results = []
     for name in names:
-        result = run_module(name, MODULES[name], args.workdir, args)
+        if args.summarize:
+            result = summarize(MODULES[name], args.workdir / name)
+        else:
+            result = run_module(name, MODULES[name], args.workdir, args)
         results.append(result)
         print(
             f"{result['module']}: {result['mutants']} mutants, killed {result['killed']}, "
             f"timeout {result['timeout']}, survived {result['survived']}, no tests "
             f"{result['no tests']}, suspicious {result['suspicious']}, equivalent "
             f"{result['equivalent']}: score {100 * result['score']:.1f} % "
-            f"({result['seconds']} s, mutmut exit {result['mutmut_exit']})",
+            f"({result['seconds']} s, commit {result['commit']}, mutmut exit "
+            f"{result['mutmut_exit']})",
             flush=True,
         )
         for stale in result["stale_equivalents"]:
@@ -296,7 +353,7 @@ def main() -> int:
     for result in results:
         for survivor in result["survivors"]:
             print(f"\n# {survivor['mutant']}: {survivor['status']}\n{survivor['diff']}")
-    summary = {"rev": args.rev or "working tree", "commit": commit, "modules": results}
+    summary = {"modules": results}
     (args.workdir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     print(f"\nwrote {args.workdir / 'summary.json'}")
     return 0 if all(r["mutmut_exit"] == 0 for r in results) else 1
