@@ -146,3 +146,20 @@ def test_band_shares_are_each_lines_power_in_its_band():
     halved = band_variance_shares(x, 0.2, edges_hz=(90.0, 360.0))
     want = np.array([power[0] + power[1], power[2] + power[3], power[4]]) / power.sum()
     assert halved == pytest.approx(want, abs=1e-9)
+
+
+def test_metrics_of_float32_rates_are_computed_in_float64():
+    rng = np.random.default_rng(2)
+    x = rng.gamma(2.0, 1.0, (2, 430)).astype(np.float32)
+    wide = x.astype(np.float64)
+    assert np.array_equal(sdf_numpy(x), sdf(torch.tensor(wide)).numpy())
+    assert sdf_numpy(x).dtype == np.float64
+    shares = band_variance_shares(x, 0.1)
+    assert shares.dtype == np.float64 and np.array_equal(shares, band_variance_shares(wide, 0.1))
+
+
+def test_the_lowest_band_starts_at_0_hz():
+    # 2 s of 0.1 ms bins: a 0.5 Hz drift is in the band below the first edge
+    t = np.arange(20000) * 1e-4
+    shares = band_variance_shares(1.0 + 0.2 * np.sin(2 * np.pi * 0.5 * t), 0.1)
+    assert shares[0] == pytest.approx(1.0, abs=1e-9)

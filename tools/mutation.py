@@ -88,6 +88,7 @@ MODULES = {
 the snapshot (a test file newer than ``--rev``) is left out."""
 
 _STATS = "mu2e_ablate.report.stats."
+_METRICS = "mu2e_ablate.task.metrics."
 EQUIVALENT: dict[str, tuple[str, str]] = {
     _STATS + "x_mean_ci__mutmut_3": (
         "values = np.asarray(values, dtype=None)",
@@ -122,6 +123,32 @@ EQUIVALENT: dict[str, tuple[str, str]] = {
         "> and >= differ only for a pattern whose |mean| is exactly |observed| - 1e-12; the "
         "tolerance exists so that the patterns equal to the observed one (up to rounding) "
         "count, and they are above the threshold under both",
+    ),
+    _METRICS + "x_band_variance_shares__mutmut_7": (
+        "x = x * x.mean(axis=-1, keepdims=True)",
+        "a share is a ratio of one spill's band powers: any positive scale of the spill "
+        "cancels, so the division by the mean (x / mean) could be any scale",
+    ),
+    _METRICS + "x_band_variance_shares__mutmut_8": (
+        "x = x / x.mean(axis=None, keepdims=True)",
+        "as mutmut_7: the batch's mean is one positive scale of every spill",
+    ),
+    _METRICS + "x_band_variance_shares__mutmut_10": (
+        "x = x / x.mean(keepdims=True)",
+        "as mutmut_8",
+    ),
+    _METRICS + "x_band_variance_shares__mutmut_21": (
+        "keepdims=True), )) ** 2",
+        "rfft's default axis is -1",
+    ),
+    _METRICS + "x_band_variance_shares__mutmut_23": (
+        "x - x.mean(axis=None, keepdims=True)",
+        "after the division by its own mean every spill has mean 1, so the batch's mean is "
+        "each spill's",
+    ),
+    _METRICS + "x_band_variance_shares__mutmut_25": (
+        "x - x.mean(keepdims=True)",
+        "as mutmut_23",
     ),
 }
 """Mutants no test can tell from the original: mutmut's name -> (the mutated line as
