@@ -14,7 +14,7 @@ help: ## list the targets
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
-	$(PY) -m pip install --quiet -e '.[dev,ray,hls]'
+	$(PY) -m pip install --quiet -e '.[dev,ray,hls,sbx]'
 	touch $(STAMP)
 
 install: $(STAMP) ## make .venv and install the package into it (idempotent)

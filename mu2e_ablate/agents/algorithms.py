@@ -22,8 +22,10 @@ The actors:
 
 from __future__ import annotations
 
+import importlib.util
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, fields
+from functools import lru_cache
 from pathlib import Path
 from typing import Any, cast
 
@@ -39,6 +41,7 @@ from stable_baselines3.sac.policies import SACPolicy
 
 from mu2e_ablate.agents.ars import BatchedArs
 from mu2e_ablate.agents.policies import linear_actor, neuralized_pid, set_linear
+from mu2e_ablate.config.algo_schema import DEFAULT_BACKEND
 from mu2e_ablate.config.bounds import ConfigError
 from mu2e_ablate.config.schema import (
     ALGO_OPTIONS,
@@ -57,6 +60,31 @@ from mu2e_ablate.controllers.pid_weights import pid_feature_weights
 from mu2e_ablate.task.features import resonator_bank
 
 Builder = Callable[[RunConfig, VecEnv, PidGains | None, str | None], BaseAlgorithm]
+
+SBX_EXTRA = "pip install -e '.[sbx]' (make install installs it)"
+"""How to install the ``sbx`` extra (jax, flax, sbx-rl) that ``algo.backend=sbx`` needs."""
+
+
+@lru_cache(maxsize=1)
+def sbx_installed() -> bool:
+    """Whether jax, flax and sbx-rl are importable (the ``sbx`` extra), without importing them."""
+    try:
+        return all(importlib.util.find_spec(name) is not None for name in ("jax", "flax", "sbx"))
+    except (ImportError, ValueError):  # a module set to None in sys.modules: not importable
+        return False
+
+
+@dataclass(frozen=True)
+class Implementation:
+    """One library's implementation of an algorithm: the ``algo.backend`` it is."""
+
+    library: type[BaseAlgorithm]
+    """The class whose ``load`` reads its saved model."""
+    build: Builder | None
+    """Model of a run on its training env; None for BPTT (``agents.bptt`` trains it)."""
+    versions: Callable[[], dict[str, str]] = dict
+    """Versions of its libraries that a record names beyond ``util.provenance.versions``
+    (SBX's: jax, flax, sbx-rl)."""
 
 
 @dataclass(frozen=True)
@@ -81,15 +109,41 @@ class Algorithm:
     """The ``policy`` keys it reads (None: all); a run's id hashes only these."""
     train_keys: tuple[str, ...] | None = None
     """The ``train`` keys it reads (None: all but ``progress_bar``); likewise."""
+    sbx: Callable[[], Implementation] | None = None
+    """Its SBX (JAX) implementation, ``algo.backend=sbx``, imported only when asked (the
+    ``sbx`` extra is optional); None: the library above only (``sb3``)."""
 
     @property
     def name(self) -> str:
         """The option ``algo=`` takes: the schema's discriminator."""
         return next(str(f.default) for f in fields(self.schema) if f.name == "name")
 
-    def load(self, path: Path) -> BaseAlgorithm:
-        """The saved model at ``path`` (a ``model.zip``: pickles, load only what you trust)."""
-        return self.library.load(path, device="cpu")
+    def implementation(self, backend: str = DEFAULT_BACKEND) -> Implementation:
+        """The implementation ``algo.backend=<backend>`` names.
+
+        Raises:
+            ConfigError: the algorithm has none of that backend, or it needs the ``sbx``
+                extra and that is not installed (one line saying how to install it).
+        """
+        if backend == DEFAULT_BACKEND:
+            return Implementation(self.library, self.build)
+        if backend != "sbx" or self.sbx is None:
+            having = [name for name, entry in REGISTRY.items() if entry.sbx is not None]
+            raise ConfigError(
+                f"algo.backend={backend!r} is invalid with algo={self.name}: accepted "
+                f"{DEFAULT_BACKEND} (sbx with algo={', '.join(having)})"
+            )
+        if not sbx_installed():
+            raise ConfigError(
+                f"algo.backend=sbx needs the sbx extra (jax, flax, sbx-rl), which is not "
+                f"installed: accepted after {SBX_EXTRA}"
+            )
+        return self.sbx()
+
+    def load(self, path: Path, backend: str = DEFAULT_BACKEND) -> BaseAlgorithm:
+        """The saved model at ``path`` of the ``backend`` that trained it (a ``model.zip``:
+        pickles, load only what you trust)."""
+        return self.implementation(backend).library.load(path, device="cpu")
 
 
 def initial_weights(run: RunConfig, gains: PidGains | None) -> list[float] | None:
@@ -186,7 +240,9 @@ def sb3_builder(
     ) -> BaseAlgorithm:
         policy, kwargs = _policy_spec(run, gains, pid_policy, critic_key, mlp_kwargs or {})
         settings = {
-            k: v for k, v in asdict(run.algo).items() if k not in ("name", "learning_rate", "gamma")
+            k: v
+            for k, v in asdict(run.algo).items()
+            if k not in ("name", "learning_rate", "gamma", "backend")
         }
         kwargs.update({k: settings.pop(k) for k in policy_settings})
         if auto_entropy:
@@ -301,6 +357,19 @@ def _ars_space(trial: optuna.Trial, run: RunConfig) -> list[str]:
     ]
 
 
+def _sbx(name: str) -> Callable[[], Implementation]:
+    """The SBX implementation of algorithm ``name`` (``agents.sbx_backend``), imported when
+    first asked: JAX is configured for one CPU thread before it is imported."""
+
+    def implementation() -> Implementation:
+        from mu2e_ablate.agents import sbx_backend
+
+        made: Implementation = getattr(sbx_backend, name)()
+        return made
+
+    return implementation
+
+
 ACTOR_KEYS = ("kind", "init", "actor_hidden")
 """The ``policy`` keys of the actor alone (no critic, no exploration noise)."""
 
@@ -313,6 +382,7 @@ REGISTRY: dict[str, Algorithm] = {
             sb3_builder(PPO, ActorCriticPolicy, "vf", mlp_kwargs=ON_POLICY_MLP, adam_eps=1e-5),
             _actor_critic_actor_parameters,
             _ppo_space,
+            sbx=_sbx("ppo"),
         ),
         Algorithm(
             TrpoConfig,
@@ -327,6 +397,7 @@ REGISTRY: dict[str, Algorithm] = {
             sb3_builder(SAC, SACPolicy, "qf", auto_entropy=True),
             _actor_module_parameters,
             _off_policy_space,
+            sbx=_sbx("sac"),
         ),
         Algorithm(
             TqcConfig,
@@ -387,11 +458,14 @@ def build_model(
 ) -> BaseAlgorithm:
     """The model of the run's algorithm and actor on ``env``, seeded with ``run.seed``."""
     entry = algorithm(run.algo.name)
-    if entry.build is None:
+    build = entry.implementation(getattr(run.algo, "backend", DEFAULT_BACKEND)).build
+    if build is None:
         raise ValueError(f"algo={entry.name} is not an SB3 model: train it with its own trainer")
-    return entry.build(run, env, gains, tensorboard_log)
+    return build(run, env, gains, tensorboard_log)
 
 
 def load_agent(record: dict[str, Any], path: Path) -> BaseAlgorithm:
-    """The trained model of a run record, from its ``model.zip`` at ``path``."""
-    return algorithm(str(record["algo"])).load(path)
+    """The trained model of a run record, from its ``model.zip`` at ``path``, through the
+    implementation that trained it (the record's ``backend``; none named: ``sb3``)."""
+    backend = str(record.get("backend", DEFAULT_BACKEND))
+    return algorithm(str(record["algo"])).load(path, backend)

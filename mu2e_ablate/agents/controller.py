@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
+import numpy as np
 import torch
 from stable_baselines3.common.policies import ActorCriticPolicy, BasePolicy
 
@@ -19,8 +20,13 @@ def deterministic_action(policy: BasePolicy, obs: torch.Tensor) -> torch.Tensor:
     (with gSDE too), so the values are the same as ``_predict(obs, deterministic=True)``,
     and a learning curve or an evaluation no longer pays for a distribution (and its
     argument checks) at every step. Gradients flow (BPTT uses this). Other policies
-    (SAC's squashed actor) go through ``_predict``.
+    (SAC's squashed actor) go through ``_predict``; an SBX policy (``agents.flax_actors``)
+    through its jitted mean action, on numpy (no gradient).
     """
+    numpy_mean = getattr(policy, "numpy_mean_action", None)  # an SBX (JAX) policy's
+    if callable(numpy_mean):
+        mean = numpy_mean(obs.detach().cpu().numpy().astype(np.float32, copy=False))
+        return torch.from_numpy(np.array(mean, dtype=np.float32)).reshape(-1, 1)
     if isinstance(policy, ActorCriticPolicy):
         features = BasePolicy.extract_features(policy, obs, policy.pi_features_extractor)
         return policy.action_net(policy.mlp_extractor.forward_actor(features))

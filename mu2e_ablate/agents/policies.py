@@ -25,6 +25,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from typing import Any
 
+import numpy as np
 import torch
 from sb3_contrib.ars.policies import ARSPolicy
 from stable_baselines3.common.policies import ActorCriticPolicy, BasePolicy
@@ -74,6 +75,21 @@ def linear_actor(policy: BasePolicy) -> torch.nn.Linear | None:
         return None
     head = policy.action_net
     return head if isinstance(head, torch.nn.Linear) and head.out_features == 1 else None
+
+
+def linear_parameters(policy: BasePolicy) -> tuple[np.ndarray, float] | None:
+    """(K, b) when the policy's deterministic action is exactly a = K . f + b (``linear_actor``,
+    or an SBX policy's own ``linear_parameters``: ``agents.flax_actors``), K as float64; else None."""
+    own = getattr(policy, "linear_parameters", None)
+    if callable(own):
+        found: tuple[np.ndarray, float] | None = own()
+        return found
+    layer = linear_actor(policy)
+    if layer is None:
+        return None
+    return layer.weight.detach().double().numpy().reshape(-1), float(
+        layer.bias.detach().reshape(())
+    )
 
 
 class NeuralizedPid:

@@ -20,7 +20,7 @@ from stable_baselines3.common.policies import BasePolicy
 
 from mu2e_ablate.agents.algorithms import algorithm, build_model
 from mu2e_ablate.agents.controller import PolicyController
-from mu2e_ablate.agents.policies import linear_actor
+from mu2e_ablate.agents.policies import linear_parameters
 from mu2e_ablate.config.schema import RunConfig
 from mu2e_ablate.controllers.pid import PidGains
 from mu2e_ablate.envs import Mu2eSpillVecEnv
@@ -66,7 +66,7 @@ class LearningCurve(BaseCallback):
         self.run = run
         self.every = every
         self.keep_best = keep_best
-        self.best: tuple[int, float, dict[str, torch.Tensor]] | None = None
+        self.best: tuple[int, float, dict[str, Any]] | None = None
         """(timesteps, curve SDF, the policy's parameters) of the best point so far."""
         # The run's own backend: a tracking run's curve is scored on tracked spills too.
         self.model_sim = make_model(run.sim)
@@ -86,13 +86,11 @@ class LearningCurve(BaseCallback):
     def score(self, policy: BasePolicy | None = None) -> float:
         """Mean SDF of the curve spills under ``policy`` (default: the model's) [1]."""
         policy = self.model.policy if policy is None else policy
-        layer = linear_actor(policy)
-        if self.linear_loop is not None and layer is not None:
+        linear = linear_parameters(policy)
+        if self.linear_loop is not None and linear is not None:
+            weights, bias = linear
             sdf, _ = self.linear_loop.sdf_and_gradient(
-                self.disturbance,
-                layer.weight.detach().double().numpy().reshape(-1),
-                float(layer.bias.detach().reshape(())),
-                with_gradient=False,
+                self.disturbance, weights, bias, with_gradient=False
             )
             value = float(sdf.mean())
         else:
@@ -111,7 +109,12 @@ class LearningCurve(BaseCallback):
         self.points.append((int(self.num_timesteps), value))
         self.logger.record("eval/sdf", value)
         if self.keep_best and (self.best is None or value > self.best[1]):
-            state = {k: v.detach().clone() for k, v in self.model.policy.state_dict().items()}
+            snapshot = getattr(self.model.policy, "snapshot", None)  # an SBX policy's states
+            state = (
+                snapshot()
+                if callable(snapshot)
+                else {k: v.detach().clone() for k, v in self.model.policy.state_dict().items()}
+            )
             self.best = (int(self.num_timesteps), value, state)
 
     def restore_best(self) -> int | None:
@@ -119,6 +122,10 @@ class LearningCurve(BaseCallback):
         if not self.keep_best or self.best is None:
             return None
         timesteps, _, state = self.best
+        restore = getattr(self.model.policy, "restore", None)
+        if callable(restore):  # an SBX policy: its train states back
+            restore(state)
+            return timesteps
         self.model.policy.load_state_dict(state)
         if getattr(self.model, "weights", None) is not None:  # ARS's own flat copy of them
             flat = torch.nn.utils.parameters_to_vector(self.model.policy.parameters()).detach()
@@ -159,8 +166,12 @@ class ActorWarmup(BaseCallback):
         self.frozen = False
 
     def _set(self, frozen: bool) -> None:
-        for param in algorithm(self.model_name).actor_parameters(self.model.policy):
-            param.requires_grad_(not frozen)
+        freeze = getattr(self.model, "freeze_actor", None)  # an SBX model's own
+        if callable(freeze):
+            freeze(frozen)
+        else:
+            for param in algorithm(self.model_name).actor_parameters(self.model.policy):
+                param.requires_grad_(not frozen)
         self.frozen = frozen
 
     def _on_training_start(self) -> None:

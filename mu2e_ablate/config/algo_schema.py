@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
-from typing import TypeVar
+from typing import Any, TypeVar
 
 from mu2e_ablate.config.bounds import (
     Above,
@@ -33,6 +33,21 @@ defined: each registers itself with ``@algo_option``, and the algorithm registry
 (``agents.algorithms``) names its entries by their schemas. Adding an algorithm is its schema
 here, its registry entry and ``conf/algo/<name>.yaml``."""
 
+BACKENDS = ("sb3", "sbx")
+"""The implementations ``algo.backend`` names: stable-baselines3 (torch) and SBX (JAX). Which
+algorithm has which is the registry's (``agents.algorithms``: an entry's ``sbx``)."""
+DEFAULT_BACKEND = "sb3"
+"""The default backend: left out of a run's identity and its saved config (``default_backend_dropped``),
+so every run id and record of before the key stays as it was."""
+
+
+def default_backend_dropped(algo: dict[str, Any]) -> dict[str, Any]:
+    """An algo section (``asdict`` of its schema) without ``backend`` when that is the default."""
+    if algo.get("backend") == DEFAULT_BACKEND:
+        return {k: v for k, v in algo.items() if k != "backend"}
+    return algo
+
+
 _Schema = TypeVar("_Schema", bound=type)
 
 
@@ -48,12 +63,16 @@ def algo_option(schema: _Schema) -> _Schema:
 
 @dataclass
 class _RlAlgo:
-    """Fields both stable-baselines3 algorithms read."""
+    """Fields every stable-baselines3-style algorithm reads (PPO, SAC, TQC, TRPO)."""
 
     learning_rate: float = field(default=1e-4, metadata=bounds(Above(0)))
     """Adam learning rate (the paper's 1e-4)."""
     gamma: float = field(default=0.99, metadata=bounds(Between(0, 1, "(]")))
     """Discount factor per control step."""
+    backend: str = field(default=DEFAULT_BACKEND, metadata=bounds(OneOf(*BACKENDS)))
+    """Implementation of the algorithm: ``sb3`` (stable-baselines3, torch) or ``sbx`` (SBX,
+    the same algorithms in JAX: PPO and SAC, with the ``sbx`` extra installed). Part of a
+    run's identity when not ``sb3`` (an ``sb3`` run's id and record are as before the key)."""
 
     def __post_init__(self) -> None:
         check_bounds(self, "algo")

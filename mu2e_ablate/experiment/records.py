@@ -33,6 +33,7 @@ from dataclasses import asdict
 from pathlib import Path
 from typing import Any, Literal
 
+from mu2e_ablate.config.algo_schema import DEFAULT_BACKEND, default_backend_dropped
 from mu2e_ablate.config.bounds import shown
 from mu2e_ablate.config.schema import RunConfig
 from mu2e_ablate.util.atomic import write_text_atomic
@@ -121,10 +122,13 @@ def identity_payload(run: RunConfig) -> dict[str, Any]:
     ):
         payload.pop(key)
     payload["train"].pop("progress_bar")
+    # algo.backend=sb3 (the default) is left out: every run id of before the key stays
+    payload["algo"] = default_backend_dropped(payload["algo"])
     # Only what the algorithm reads (agents.algorithms): BPTT no reward, no critic and no
     # RL training settings. An RL run keeps train.bptt_*: its record's sdf_ceiling is the
     # BPTT run of that budget.
     entry = algorithm(run.algo.name)
+    entry.implementation(getattr(run.algo, "backend", DEFAULT_BACKEND))  # one it has, or one line
     if not entry.reads_reward:
         payload.pop("reward")
     if entry.train_keys is not None:

@@ -18,9 +18,11 @@ from typing import Any
 
 import yaml
 
+from mu2e_ablate.agents.algorithms import algorithm
 from mu2e_ablate.agents.bptt import train_bptt
 from mu2e_ablate.agents.controller import PolicyController
 from mu2e_ablate.agents.training import curve_episodes, train_agent
+from mu2e_ablate.config.algo_schema import DEFAULT_BACKEND, default_backend_dropped
 from mu2e_ablate.config.schema import BpttConfig, RunConfig, SimConfig
 from mu2e_ablate.controllers.gains import tuned_gains, tuned_pidr
 from mu2e_ablate.controllers.linear import LinearController
@@ -59,6 +61,8 @@ def _identity(cfg: RunConfig) -> dict[str, Any]:
         "reward": None if bptt else cfg.reward.kind,
         "alpha": None if bptt else getattr(cfg.reward, "alpha", None),
         "algo": cfg.algo.name,
+        # named only when not the default (sb3), so an sb3 record is as before the key
+        **({"backend": backend(cfg)} if backend(cfg) != DEFAULT_BACKEND else {}),
         "state": cfg.state.name,
         "features": list(cfg.state.features),
         "sim": cfg.sim.name,
@@ -67,9 +71,24 @@ def _identity(cfg: RunConfig) -> dict[str, Any]:
     }
 
 
+def backend(cfg: RunConfig) -> str:
+    """The run's ``algo.backend`` (``sb3`` for an algorithm without the key: ARS, BPTT)."""
+    return str(getattr(cfg.algo, "backend", DEFAULT_BACKEND))
+
+
+def run_versions(cfg: RunConfig) -> dict[str, str]:
+    """The versions behind a run's numbers: ``util.provenance.versions`` and, for
+    ``algo.backend=sbx``, those of jax, flax and sbx-rl (the registry's implementation)."""
+    extra = algorithm(cfg.algo.name).implementation(backend(cfg)).versions()
+    return {**versions(), **extra}
+
+
 def saved_config(cfg: RunConfig) -> dict[str, Any]:
-    """The resolved config as a record and ``config.yaml`` keep it: storage passwords as ``***``."""
-    return redact_tree(asdict(cfg))
+    """The resolved config as a record and ``config.yaml`` keep it: storage passwords as
+    ``***``, ``algo.backend`` only when not the default ``sb3`` (records as before the key)."""
+    config = asdict(cfg)
+    config["algo"] = default_backend_dropped(config["algo"])
+    return redact_tree(config)
 
 
 def evaluation_sim(cfg: RunConfig) -> SimConfig:
@@ -177,7 +196,7 @@ def _train_evaluate_record(
             "bptt_starts": result.bptt_starts,
             "curve_pid_sdf": curve_pid,
             "provenance": {**provenance(started), "sweep": cfg.sweep_id or None},
-            "versions": versions(),
+            "versions": run_versions(cfg),
             "created": utc_now(),
         }
         write_record(directory, record)
@@ -189,7 +208,7 @@ def _train_evaluate_record(
             "error": redact(f"{type(err).__name__}: {err}"),
             "traceback": redact(traceback.format_exc(limit=8)),
             "provenance": provenance(started),
-            "versions": versions(),
+            "versions": run_versions(cfg),
             "created": utc_now(),
         }
         try:

@@ -419,6 +419,13 @@ def run_bench(run: RunConfig) -> dict[str, Any]:
     print(
         f"tracking: one spill with {tracking['particles']:,} macro-particles in {tracking['one_spill_s']:.2f} s"
     )
+    from mu2e_ablate.agents.algorithms import sbx_installed
+    from mu2e_ablate.studies import bench_backend
+
+    backend = bench_backend.bench_backend(run) if sbx_installed() else None
+    if backend is not None:  # PPO and SAC through SB3 and SBX (the sbx extra)
+        write_bench(path, "backend", backend)
+        print(bench_backend.summary(backend))
     print(f"wrote {path}")
     return {
         **figures,
@@ -427,4 +434,5 @@ def run_bench(run: RunConfig) -> dict[str, Any]:
         "mlp_gradient": mlp,
         "tune": tune,
         "tracking": tracking,
+        "backend": backend,
     }

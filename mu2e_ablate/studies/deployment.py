@@ -43,7 +43,10 @@ def record_specs(results_dir: str, subject: Subject, pidr: Any) -> dict[str, Con
     bank = resonator_bank(subject.run.state, subject.run.sim)
     for kind, record in (("agent", subject.record), ("ceiling", subject.ceiling)):
         path = record_file(results_dir, record, "model.zip")
-        layer = linear_actor(_policy(str(path), str(record["algo"]), str(record["created"])))
+        backend = str(record.get("backend", "sb3"))
+        layer = linear_actor(
+            _policy(str(path), str(record["algo"]), str(record["created"]), backend)
+        )
         if layer is not None:
             out[kind] = layer_spec(layer, record["features"], bank, **common)
     out["pid"] = pid_spec(PidGains(**subject.record["pid_gains"]), **common)

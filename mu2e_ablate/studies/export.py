@@ -185,7 +185,8 @@ def _export_onnx(
     from mu2e_ablate.util.provenance import code_fingerprint
 
     path = record_file(results_dir, s.record, "model.zip")
-    policy = _policy(str(path), str(s.record["algo"]), str(s.record["created"]))
+    backend = str(s.record.get("backend", "sb3"))
+    policy = _policy(str(path), str(s.record["algo"]), str(s.record["created"]), backend)
     if not isinstance(policy, ActorCriticPolicy):
         return None
     bank = resonator_bank(s.run.state, s.run.sim)

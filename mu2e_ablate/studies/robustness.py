@@ -158,12 +158,13 @@ def subjects_of(
 
 
 @lru_cache(maxsize=512)
-def _policy(path: str, algo: str, created: str) -> Any:
+def _policy(path: str, algo: str, created: str, backend: str = "sb3") -> Any:
     """The trained policy in ``path`` (``created`` keys a retrained run apart), loaded once
-    per worker process: the jobs of one setting seed share its rows' actors."""
+    per worker process through the implementation that trained it (``backend``): the jobs
+    of one setting seed share its rows' actors."""
     from mu2e_ablate.agents.algorithms import load_agent
 
-    return load_agent({"algo": algo}, Path(path)).policy
+    return load_agent({"algo": algo, "backend": backend}, Path(path)).policy
 
 
 def _actor(results_dir: str, record: dict[str, Any], run: RunConfig) -> Callable[..., Any]:
@@ -172,7 +173,9 @@ def _actor(results_dir: str, record: dict[str, Any], run: RunConfig) -> Callable
     from mu2e_ablate.task.features import resonator_bank
 
     path = record_file(results_dir, record, "model.zip")
-    policy = _policy(str(path), str(record["algo"]), str(record["created"]))
+    policy = _policy(
+        str(path), str(record["algo"]), str(record["created"]), str(record.get("backend", "sb3"))
+    )
     return PolicyController(policy, record["features"], resonator_bank(run.state, run.sim))
 
 

@@ -126,6 +126,7 @@ OUTSIDE_FINGERPRINT = (
     # the benchmark's timings, and the studies' package
     "studies/__init__.py",
     "studies/bench.py",
+    "studies/bench_backend.py",
     # the calibration: its numbers land in a preset's YAML, and a preset's values are in the
     # run id of every run that uses it (spill files in and out, the fit, its command)
     "calibration",
