@@ -41,7 +41,7 @@ from mu2e_ablate.config.schema import SimConfig
 from mu2e_ablate.sim.disturbance import Episode
 from mu2e_ablate.sim.seeding import Purpose
 
-FEW_SPILLS_WEIGHT = 3.0
+FEW_SPILLS_WEIGHT = 10.0
 """Extra weight of the band shares and the median SDF when the spills are too few for a
 distribution (fewer than ``FitOptions.min_spills_for_spread``): then the preset must
 reproduce those spills' own figures, to a third of the spread the model gives them, and the
@@ -90,7 +90,7 @@ class FitOptions:
     statistic) from ``min_spills_for_spread`` spills on, ``FEW_SPILLS_WEIGHT`` below."""
     sdf_weight: float | None = None
     """Extra weight of the median SDF; None: as ``share_weight``."""
-    detection_spills: int = 128
+    detection_spills: int = 64
     """Simulated spills per evaluation in stage 1 (which harmonics are present)."""
 
 
@@ -166,7 +166,7 @@ class _Model:
         self.harmonics_hz = harmonics_hz
         self.fit_spreads = fit_spreads
         episodes = [Episode(FIT_SETTING_SEED + i, Purpose.TUNE, 0) for i in range(sim_spills)]
-        self.sampler = SpillSampler(self.base, episodes)
+        self.sampler = SpillSampler(self.base, episodes, moment_matched=True)
         self.analyser = SpectrumAnalyser(base.n_steps, base.step_ms, base.fill_bins, harmonics_hz)
         self.evaluations = 0
 

@@ -21,11 +21,22 @@ from dataclasses import replace
 
 import numba
 import numpy as np
+import torch
 
 from mu2e_ablate.config.schema import SimConfig
 from mu2e_ablate.sim.disturbance import Episode, _coloured_noise, substep_times_ms
 from mu2e_ablate.sim.reduced import _transit_weights
 from mu2e_ablate.sim.seeding import episode_rng, setting_rng
+
+
+def matmul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``a @ b`` in float64 through torch, on the one thread ``util.process`` gives it: numpy's
+    own BLAS starts a thread per core, and on a machine busy with other work those threads
+    wait on each other (measured: a (256, 425) x (425, 35) product 14 ms through numpy with
+    two threads, 0.5 ms with one)."""
+    return (
+        torch.from_numpy(np.ascontiguousarray(a)) @ torch.from_numpy(np.ascontiguousarray(b))
+    ).numpy()
 
 
 def ramp_tune(cfg: SimConfig) -> np.ndarray:
@@ -80,9 +91,17 @@ class SpillSampler:
     Args:
         cfg: the simulator; its ``ripple_hz`` fixes the number of lines (and so the draws).
         episodes: the spills, one row each.
+        moment_matched: standardise the settings' log-normal draws over the batch (each
+            line's and the common one: mean 0, rms 1), so the batch's line amplitudes have
+            the preset's median exactly; the fit's spills are then a sample of the preset's
+            distribution without the batch's own sampling error in the medians (a variance
+            reduction, "moment matching" of the draws). Off, the spills are
+            ``sim.draw_disturbance``'s.
     """
 
-    def __init__(self, cfg: SimConfig, episodes: Sequence[Episode]) -> None:
+    def __init__(
+        self, cfg: SimConfig, episodes: Sequence[Episode], *, moment_matched: bool = False
+    ) -> None:
         if len(episodes) == 0:
             raise ValueError("SpillSampler needs at least one episode")
         self.cfg, self.episodes = cfg, tuple(episodes)
@@ -112,6 +131,10 @@ class SpillSampler:
             self.xi[row] = rng.standard_normal(n_samples)
             self.zeta[row] = rng.standard_normal()
             self.monitor_draw[row] = rng.standard_normal(cfg.n_steps)
+        if moment_matched and batch > 2:
+            for draws in (self.z_lines, self.z_all):
+                draws -= draws.mean(axis=0)
+                draws /= draws.std(axis=0)
         t_ms = substep_times_ms(cfg)
         self.freqs_per_ms = np.asarray(cfg.ripple_hz) * 1e-3
         omega_t = 2.0 * np.pi * self.freqs_per_ms[:, None] * t_ms[None, :]
@@ -139,7 +162,7 @@ class SpillSampler:
         coefficients = np.concatenate(
             [amplitudes * np.cos(shift), amplitudes * np.sin(shift)], axis=1
         )
-        return coefficients @ self.tables
+        return matmul(coefficients, self.tables)
 
     def tune(self, cfg: SimConfig) -> np.ndarray:
         """Disturbance of ``cfg`` (ripple + coloured noise), as ``sim.draw_disturbance``'s."""

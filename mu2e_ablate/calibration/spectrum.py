@@ -27,6 +27,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from mu2e_ablate.calibration.forward import matmul
+
 BAND_EDGES_HZ = (100.0, 200.0, 500.0, 1000.0)
 """Edges of the variance-share bands [Hz] (the presets' and the reference spills')."""
 FLOOR_EDGES_HZ = (25.0, 100.0, 200.0, 400.0, 800.0, 1600.0, 3200.0)
@@ -86,6 +88,7 @@ class SpectrumAnalyser:
         for f in self.harmonics_hz:
             columns += [np.sin(2.0 * np.pi * f * t_s), np.cos(2.0 * np.pi * f * t_s)]
         self.design = np.stack(columns, axis=1)
+        self.design_t = np.ascontiguousarray(self.design.T)
         self.pseudo_inverse_t = np.ascontiguousarray(np.linalg.pinv(self.design).T)
         self.freqs_hz = np.fft.rfftfreq(m, d=step_ms * 1e-3)
         edges = (*FLOOR_EDGES_HZ, self.freqs_hz[-1] + 1.0)
@@ -113,8 +116,8 @@ class SpectrumAnalyser:
 
     def fit_lines(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(coefficients (N, 3 + 2K) of the joint fit, residual (N, m)) of normalised spills."""
-        coefficients = x @ self.pseudo_inverse_t
-        return coefficients, x - coefficients @ self.design.T
+        coefficients = matmul(x, self.pseudo_inverse_t)
+        return coefficients, x - matmul(coefficients, self.design_t)
 
     def periodogram(self, x: np.ndarray) -> np.ndarray:
         """Power per frequency of x - mean [nominal rate^2 per bin], shape (N, len(freqs_hz))."""
