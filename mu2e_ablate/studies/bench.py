@@ -344,6 +344,40 @@ def bench_tracking(run: RunConfig, particles: int = 20000) -> dict[str, Any]:
     return {"one_spill_s": seconds, "particles": particles}
 
 
+def bench_calibrate(run: RunConfig, spills: int = 32) -> dict[str, Any]:
+    """Wall time of ``calibrate`` on ``spills`` unregulated spills of the run's preset (32
+    spill files of distinct settings, the default fit budget, its preset and report written
+    in a temp dir); the target is 2 minutes."""
+    import os
+    import tempfile
+
+    from mu2e_ablate.calibration.forward import unregulated_spills
+    from mu2e_ablate.calibration.spill_file import spill_text
+    from mu2e_ablate.studies.calibrate import calibrate_command
+
+    rates = unregulated_spills(run.sim, [Episode(i, Purpose.BENCH, 0) for i in range(spills)])
+    with tempfile.TemporaryDirectory() as tmp:
+        files = []
+        for i, rate in enumerate(rates):
+            files.append(Path(tmp) / f"spill_{i:03d}.txt")
+            files[-1].write_text(spill_text(rate, run.sim.step_ms, ["bench"]))
+        (Path(tmp) / "conf").mkdir()
+        previous = os.environ.get("MU2E_CONF_DIR")
+        os.environ["MU2E_CONF_DIR"] = str(Path(tmp) / "conf")
+        try:
+            start = time.perf_counter()
+            calibrate_command(
+                [*map(str, files), "--name", "bench", f"sim={run.sim.name}", f"results_dir={tmp}"]
+            )
+            wall = time.perf_counter() - start
+        finally:
+            if previous is None:
+                os.environ.pop("MU2E_CONF_DIR", None)
+            else:
+                os.environ["MU2E_CONF_DIR"] = previous
+    return {"spills": spills, "preset": run.sim.name, "wall_s": wall, "target_s": 120.0}
+
+
 def run_bench(run: RunConfig) -> dict[str, Any]:
     figures: dict[str, Any] = {
         "simulator": {},
@@ -418,6 +452,12 @@ def run_bench(run: RunConfig) -> dict[str, Any]:
     write_bench(path, "tracking", tracking)
     print(
         f"tracking: one spill with {tracking['particles']:,} macro-particles in {tracking['one_spill_s']:.2f} s"
+    )
+    calibration = bench_calibrate(run)
+    write_bench(path, "calibrate", calibration)
+    print(
+        f"calibrate: {calibration['spills']} spills of {calibration['preset']} fitted in "
+        f"{calibration['wall_s']:.0f} s (target {calibration['target_s']:.0f} s)"
     )
     from mu2e_ablate.agents.algorithms import sbx_installed
     from mu2e_ablate.studies import bench_backend

@@ -27,7 +27,7 @@ from mu2e_ablate.errors import SpillFileError
 USAGE = (
     "calibrate FILE... [--name NAME] [--force] [--time-unit ms|s|us] [--time-column N] "
     "[--value-column N] [--quantity counts|rate] [--bin-ms W] [--mains-hz F] [--max-harmonic N] "
-    "[--sim-spills N] [--max-evaluations N] [--accept-unconverged] [overrides]"
+    "[--sim-spills N] [--max-evaluations N] [--bins N] [--accept-unconverged] [overrides]"
 )
 
 _VALUE_FLAGS = {
@@ -41,6 +41,7 @@ _VALUE_FLAGS = {
     "--max-harmonic": int,
     "--sim-spills": int,
     "--max-evaluations": int,
+    "--bins": int,
 }
 _SWITCHES = ("--force", "--accept-unconverged")
 
@@ -183,6 +184,15 @@ def calibrate_command(args: list[str]) -> int:
     base = run.sim
     spills = read_spills(request.files, fmt, base.step_ms)
     n_bins = spills[0].rate.size
+    wanted = request.values.get("--bins")
+    if wanted is not None:
+        if not 0 < wanted <= n_bins:
+            raise SpillFileError(
+                f"{spills[0].path}: --bins {wanted} is invalid: accepted 1 .. {n_bins}, the "
+                f"whole {base.step_ms:g} ms bins of the shortest spill"
+            )
+        spills = [replace(s, rate=s.rate[:wanted]) for s in spills]
+        n_bins = wanted
     if n_bins <= base.fill_bins + 2:
         raise SpillFileError(
             f"{spills[0].path}: {n_bins} bins of {base.step_ms:g} ms: accepted more than "
