@@ -210,3 +210,32 @@ def test_records_name_no_backend_by_default(tmp_path, pid_results):
     saved = json.loads((tmp_path / "runs" / record["run_id"] / "record.json").read_text())
     assert "backend" not in saved["config"]["algo"]
     shutil.rmtree(tmp_path / "runs")
+
+
+def test_the_backend_table_pairs_each_row_with_its_twin_by_seed(tmp_path):
+    """``report.backend``: each SBX row's paired difference is against its own SB3 twin, seed
+    by seed (a twin missing a seed pairs the rest, not by position), from the records alone;
+    the page's block is filled, the rest of it kept."""
+    from budgets import fake_record
+
+    from mu2e_ablate.experiment.named_sweeps import requested_table
+    from mu2e_ablate.report.backend import BEGIN, END, write_backend_table
+
+    for sweep, offset in (("backend", 1.0), ("backend_sb3", 0.0)):
+        request, _ = requested_table([sweep, f"results_dir={tmp_path}"])
+        for k, row in enumerate(request.rows):
+            for seed, rid in zip(row.seeds, row.run_ids):
+                if sweep == "backend_sb3" and k == 0 and seed == 0:
+                    continue  # the headline's twin lacks seed 0
+                # vs PID by row and seed; SBX is ahead of its twin by offset + k / 10 points
+                fake_record(tmp_path, rid, seed, vs_pid=10.0 * k + seed + offset * (1 + k / 10))
+    doc = tmp_path / "page.md"
+    doc.write_text(f"intro\n{BEGIN}\nold\n{END}\noutro\n")
+    frame = write_backend_table(str(tmp_path), doc)
+    assert list(frame["row"]) == ["headline", "resonator", "sac", "resonator_sac"]
+    assert list(frame["n_pairs"]) == [8, 9, 9, 9]
+    np.testing.assert_allclose(frame["diff_sbx_vs_sb3_mean"], [1.0, 1.1, 1.2, 1.3])
+    assert list(frame["p_improve_sbx_vs_sb3"]) == [1.0] * 4
+    page = doc.read_text()
+    assert page.startswith("intro\n") and page.endswith("outro\n") and "old" not in page
+    assert "| headline | 8 |" in page and (tmp_path / "tables" / "backend.csv").is_file()
