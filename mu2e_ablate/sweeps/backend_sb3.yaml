@@ -5,3 +5,5 @@ description: >-
 experiments: [headline, resonator, sac, resonator_sac]
 seeds: [0, 1, 2, 3, 4, 5, 6, 7, 8]
 overrides: []
+reference: headline   # this sweep's own table tests its rows against its headline; each
+                      # row against its twin: report/backend.py (docs/backend.md)
