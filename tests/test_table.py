@@ -288,19 +288,36 @@ def test_write_tables_writes_four_files_and_prints_the_table_its_code_and_gaps(t
 
     machines = [{"cpu": "CPU B", "cpus": 2}, {"cpu": "CPU A"}, {"cpus": 4}, None]
     for seed in range(2):
-        write_record(tmp_path, rid("ref", seed), seed, REF[seed], provenance=machines[0])
-        extra = {"provenance": machines[1 + seed]}
-        write_record(tmp_path, rid("b", seed), seed, REF[seed] + SHIFT[seed], **extra)
-    # row c: seed 0 of other code and no provenance, seed 1 missing
+        write_record(
+            tmp_path, rid("ref", seed), seed, REF[seed], provenance=machines[0], group_id="ref"
+        )
+        write_record(
+            tmp_path, rid("b", seed), seed, REF[seed] + SHIFT[seed], group_id="b",
+            provenance=machines[1 + seed], versions={"git_commit": ["c0ffee", "beef"][seed]},
+            features=["P", "I", "D", "Res"],
+        )  # fmt: skip
+    # row c: seed 0 of other code and no provenance, 1 failed, 2 unreadable, 3 failed silently
     write_record(tmp_path, rid("c", 0), 0, 0.25, code_fingerprint="0ld", provenance=None)
-    rows = (row("b", range(2)), row("ref", range(2)), row("c", range(2)))
+    for seed, error in ((1, {"error": "boom"}), (3, {})):
+        failed = {"run_id": rid("c", seed), "schema_version": RECORD_SCHEMA_VERSION}
+        path = tmp_path / "runs" / rid("c", seed) / "record.json"
+        path.parent.mkdir(parents=True)
+        path.write_text(json.dumps({**failed, "status": "failed", "seed": seed, **error}))
+    (tmp_path / "runs" / rid("c", 2)).mkdir()
+    (tmp_path / "runs" / rid("c", 2) / "record.json").write_text("{")
+    rows = (row("b", range(2)), row("ref", range(2)), row("c", range(4)))
+    # one code version, mixing allowed: nothing mixed to say
+    write_tables(tmp_path, TableRequest("two", rows[:2], "ref", 1, reuse_records=True))
+    assert "mixes" not in capsys.readouterr().out
     req = TableRequest("made_up", rows, reference="ref", paper_rows=1, reuse_records=True)
     frame = write_tables(tmp_path, req)
     out = tmp_path / "tables"
     csv = pd.read_csv(out / "made_up.csv", keep_default_na=False)
     assert list(csv.columns) == list(frame.columns)  # no index column
     assert list(csv["row"]) == ["b", "ref", "c"]
-    assert (out / "made_up.tex").read_text() == to_latex(frame, {"g": ["P", "I", "D", "Act"]})
+    tex = (out / "made_up.tex").read_text()
+    features = {"b": ["P", "I", "D", "Res"], "ref": ["P", "I", "D", "Act"]}
+    assert tex == to_latex(frame, features) and "P, I, D, R" in tex  # the records' features
     text = (out / "made_up.json").read_text()
     provenance = json.loads(text)
     assert text == json.dumps(provenance, indent=2) + "\n"
@@ -308,7 +325,7 @@ def test_write_tables_writes_four_files_and_prints_the_table_its_code_and_gaps(t
     assert provenance["rows"] == ["b", "ref", "c"] and provenance["reuse_records"] is True
     assert provenance["current_code"] == code_fingerprint()
     assert provenance["code"] == {
-        code_fingerprint(): {"commits": ["c0ffee"], "runs": 4},
+        code_fingerprint(): {"commits": ["c0ffee", "beef"], "runs": 4},
         "0ld": {"commits": ["c0ffee"], "runs": 1},
     }
     # each machine once, '?' for what its record does not say; none without provenance
@@ -318,10 +335,14 @@ def test_write_tables_writes_four_files_and_prints_the_table_its_code_and_gaps(t
     assert header == list(SHOWN)  # the shown columns, no index before them
     ref_line = printed[2].split()
     assert ref_line[:3] == ["ref", "2", f"{np.mean(REF[:2]):.3f}"]  # 3 decimals
-    assert f"code {code_fingerprint()} (the current code): 4 runs, commit c0ffee" in printed
-    assert "code 0ld: 1 runs, commit c0ffee" in printed
+    current = f"code {code_fingerprint()} (the current code): 4 runs, commit c0ffee, beef"
+    assert current in printed and "code 0ld: 1 runs, commit c0ffee" in printed
     assert "reuse_records=true: this table mixes records of several code versions" in printed
-    assert "missing: row c seeds 1" in printed
+    assert "missing: row c seeds 2" in printed
+    unreadable = [line for line in printed if line.startswith("unreadable (counts as missing): ")]
+    assert len(unreadable) == 1 and rid("c", 2) in unreadable[0]
+    assert f"failed: run {rid('c', 1)} seed 1: boom" in printed
+    assert f"failed: run {rid('c', 3)} seed 3: ?" in printed
     assert printed[-1] == f"wrote {out / 'made_up'}.{{csv,tex,json,md}}"
 
 
