@@ -89,6 +89,7 @@ the snapshot (a test file newer than ``--rev``) is left out."""
 
 _STATS = "mu2e_ablate.report.stats."
 _METRICS = "mu2e_ablate.task.metrics."
+_TABLE = "mu2e_ablate.report.table."
 EQUIVALENT: dict[str, tuple[str, str]] = {
     _STATS + "x_mean_ci__mutmut_3": (
         "values = np.asarray(values, dtype=None)",
@@ -149,6 +150,25 @@ EQUIVALENT: dict[str, tuple[str, str]] = {
     _METRICS + "x_band_variance_shares__mutmut_25": (
         "x - x.mean(keepdims=True)",
         "as mutmut_23",
+    ),
+    _TABLE + "x__metric__mutmut_2": (
+        "for r in recs], dtype=None)",
+        "a record's metrics are numbers (read_record checks DONE_KEYS) or None, and None "
+        "is turned into NaN before: numpy makes the same float array of them",
+    ),
+    _TABLE + "x__metric__mutmut_4": ("for r in recs], )", "as mutmut_2"),
+    _TABLE + "x__metric__mutmut_6": (
+        "if (r.get(key) is not None) or True else",
+        "every done record holds every metric key (DONE_KEYS), and a float array makes a "
+        "None NaN, as the branch it skips does",
+    ),
+    _TABLE + "x_write_tables__mutmut_29": (
+        "frame.to_csv(index=None)",
+        "pandas writes the index only when index is true; None is not",
+    ),
+    _TABLE + "x_write_tables__mutmut_50": (
+        "to_string(index=None,",
+        "as mutmut_29, for to_string",
     ),
 }
 """Mutants no test can tell from the original: mutmut's name -> (the mutated line as
