@@ -400,6 +400,16 @@ def main() -> int:
     for result in results:
         for survivor in result["survivors"]:
             print(f"\n# {survivor['mutant']}: {survivor['status']}\n{survivor['diff']}")
+    print(
+        "\n| module | commit | mutants | killed | timeout | survived | no tests | equivalent | score | time |"
+    )
+    print("|---|---|---:|---:|---:|---:|---:|---:|---:|---:|")
+    for r in results:
+        print(
+            f"| `{r['module'].removeprefix('mu2e_ablate/')}` | {r['commit']} | {r['mutants']} | "
+            f"{r['killed']} | {r['timeout']} | {r['survived'] + r['suspicious']} | "
+            f"{r['no tests']} | {r['equivalent']} | {100 * r['score']:.1f} % | {r['seconds']} s |"
+        )
     summary = {"modules": results}
     (args.workdir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     print(f"\nwrote {args.workdir / 'summary.json'}")
