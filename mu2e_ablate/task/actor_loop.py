@@ -34,9 +34,9 @@ import torch
 
 from mu2e_ablate.sim import Disturbance, ReducedSpillModel
 from mu2e_ablate.task import features as feat
+from mu2e_ablate.task.adjoint import closed_loop_adjoint
 from mu2e_ablate.task.compiled_spills import CompiledSpills
 from mu2e_ablate.task.kernel_inputs import loop_arguments
-from mu2e_ablate.task.adjoint import closed_loop_adjoint
 from mu2e_ablate.task.metrics import sdf_numpy
 
 Actor = Callable[[torch.Tensor], torch.Tensor]
