@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from budgets import TINY, TRAINED_ROWS, cli
+from budgets import TINY, TRAINED_ROWS
 
 from mu2e_ablate.config.bounds import ConfigError
 from mu2e_ablate.sim import draw_disturbance, make_model
@@ -30,8 +30,13 @@ def trained(trained_rows, tmp_path_factory) -> Path:
     return root
 
 
-def robustness(results: Path, *args: str):
-    return cli("robustness", *ROWS, f"results_dir={results}", *TINY, *args)
+SHIFTS = "robustness.shifts=[nominal,tracking]"
+"""The nominal simulator and another backend: the reduced model's shifts through the command
+line are test_deploy's (``latency_plus1``, the fixed-point builds on every shift) and
+test_examples' (README's ``robustness``)."""
+RANGE = "deploy.range_spills=1"
+"""The fixed-point builds' state words sized on one training spill, not 8: no assertion here
+reads their SDFs (test_deploy's robustness test does, at the preset's 8)."""
 
 
 def entries(results: Path) -> dict[tuple[str, str], dict]:
@@ -53,13 +58,18 @@ def records(results: Path) -> dict[str, dict]:
 def test_the_nominal_shift_reproduces_the_records_sdfs_and_a_rerun_scores_nothing_twice(
     trained, capsys
 ):
+    """In this process (``cli.main``): the first scoring in the study's process pool
+    (``robustness.n_jobs`` = -1, one worker per core), the reruns one job at a time."""
+    from mu2e_ablate.cli import main
+
     results = trained
     gains_before = {p.name: p.read_bytes() for p in (results / "pid").iterdir()}
-    proc = robustness(results, "robustness.shifts=[nominal,latency_plus1,tracking]")
-    assert proc.returncode == 0, proc.stderr[-2000:]
-    assert "4 records x 3 shifts, 0 scored before, 12 to score" in proc.stdout
+    first = ["robustness", *ROWS, f"results_dir={results}", *TINY, SHIFTS, RANGE]
+    capsys.readouterr()
+    assert main(first) == 0
+    assert "4 records x 2 shifts, 0 scored before, 8 to score" in capsys.readouterr().out
     scored = entries(results)
-    assert len(scored) == 12
+    assert len(scored) == 8
     by_id = records(results)
     for (shift, rid), entry in scored.items():
         record = by_id[rid]
@@ -67,7 +77,7 @@ def test_the_nominal_shift_reproduces_the_records_sdfs_and_a_rerun_scores_nothin
         if shift == "nominal":
             for name in ("agent", "pid", "pidr", "noise", "ceiling"):
                 assert entry[f"sdf_{name}"] == record[f"sdf_{name}"], (rid, name)
-        else:  # a slower loop or another backend moves every controller's SDF
+        else:  # another backend moves every controller's SDF
             assert entry["sdf_pid"] != record["sdf_pid"]
         if shift == "tracking":
             assert entry["evaluated_sim"]["backend"] == "tracking"
@@ -76,25 +86,21 @@ def test_the_nominal_shift_reproduces_the_records_sdfs_and_a_rerun_scores_nothin
     assert {p.name: p.read_bytes() for p in (results / "pid").iterdir()} == gains_before
 
     table = (results / "tables" / "robustness.csv").read_text().splitlines()
-    assert len(table) == 1 + (2 + 2) * 3  # (2 rows + PID+R + unregulated) x 3 shifts
+    assert len(table) == 1 + (2 + 2) * 2  # (2 rows + PID+R + unregulated) x 2 shifts
     assert (results / "figures" / "robustness.png").stat().st_size > 10_000
     md = (results / "tables" / "robustness.md").read_text()
-    assert "| row | nominal | latency_plus1 | tracking |" in md
+    assert "| row | nominal | tracking |" in md
 
-    # the reruns in this process (``cli.main``), one job at a time
-    from mu2e_ablate.cli import main
-
-    rerun = ["robustness", *ROWS, f"results_dir={results}", *TINY, "robustness.n_jobs=1"]
-    rerun.append("robustness.shifts=[nominal,latency_plus1,tracking]")
+    # the reruns, one job at a time
+    rerun = [*first, "robustness.n_jobs=1"]
     stamps = {p: p.stat().st_mtime_ns for p in (results / "robustness").glob("*/*.json")}
-    capsys.readouterr()
     assert main(rerun) == 0
-    assert "12 scored before, 0 to score" in capsys.readouterr().out
+    assert "8 scored before, 0 to score" in capsys.readouterr().out
     assert {p: p.stat().st_mtime_ns for p in stamps} == stamps
     victim = next(iter(stamps))
     victim.unlink()
     assert main(rerun) == 0
-    assert "11 scored before, 1 to score" in capsys.readouterr().out
+    assert "7 scored before, 1 to score" in capsys.readouterr().out
     assert victim.is_file()
 
 
@@ -625,3 +631,30 @@ def test_an_extra_line_jitters_from_spill_to_spill(sim_cfg):
     jitter = amp1[..., 0]
     assert not np.isclose(jitter[0, 0], jitter[1, 0]) and not np.isclose(jitter[0, 0], jitter[2, 0])
     assert not np.isclose(ph1[0, 0, 1], ph1[2, 0, 1])
+
+
+def test_an_extra_lines_draws_are_its_own_streams(sim_cfg):
+    """Keyed by (tag, setting, line) between settings and (tag, setting, purpose, index,
+    line) between spills: never the preset's streams, the same spill on every call."""
+    from mu2e_ablate.sim import Episode
+    from mu2e_ablate.sim.shifts import _LINE_TAG
+
+    spread = {"ripple_line_sigma": 0.3, "episode_amplitude_jitter": 0.05}
+    episodes = [Episode(2, Purpose.EVAL, 1), Episode(5, Purpose.TRAIN, 0)]
+    fitted = _fitted(sim_cfg, episodes, episode_phase_jitter=0.1, **spread)
+    for row, ep in enumerate(episodes):
+        for k in range(2):
+            setting = np.random.default_rng([_LINE_TAG, ep.setting_seed, k])
+            amplitude = 2e-5 * np.exp(0.3 * setting.standard_normal())
+            phase = setting.uniform(0.0, 2.0 * np.pi)
+            spill = np.random.default_rng(
+                [_LINE_TAG, ep.setting_seed, int(ep.purpose), ep.index, k]
+            )
+            amplitude *= 1.0 + 0.05 * spill.standard_normal()
+            phase += 0.1 * spill.standard_normal()
+            assert fitted[row, k, 0] == pytest.approx(amplitude, rel=1e-6)
+            turn = (fitted[row, k, 1] - phase) / (2 * np.pi)
+            assert turn == pytest.approx(round(turn), abs=1e-6)  # the same phase, mod 2 pi
+    # in the simulator's own precision
+    tune = shifted_disturbance(sim_cfg, _LINES, episodes).tune
+    assert tune.dtype == draw_disturbance(sim_cfg, episodes).tune.dtype
