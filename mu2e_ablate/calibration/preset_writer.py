@@ -55,6 +55,9 @@ def preset_text(
         f"simulations of {fit.simulated_rate.shape[0]} spills, {fit.seconds:.0f} s",
         "# residuals (statistic: measured, fitted, (fitted - measured) / standard error):",
         *(f"#   {r.name}: {r.measured:.4g}, {r.fitted:.4g}, {r.pull:+.2f}" for r in fit.residuals),
+        "# envelope, not fitted (the ramp keys stay the base preset's): relative slope of "
+        f"the rate over the spill, measured {float(fit.measured.envelope_slope.mean()):+.3f}, "
+        f"fitted {float(fit.fitted_statistics.envelope_slope.mean()):+.3f}",
         "# harmonics absent (removing each cost less than the line threshold): "
         + (", ".join(f"{f:g}" for f in fit.lines_dropped) + " Hz" if fit.lines_dropped else "none"),
         "# fixed at the base preset's values:",

@@ -7,7 +7,9 @@ The preset goes to ``<conf dir>/sim/NAME.yaml``, the project's own conf dir
 ``figures/calibration/NAME.png`` (and .pdf) and ``tables/calibration/NAME.csv``. Every input
 is checked, the fit done and the report drawn before the first file is written, so a
 refusal writes nothing. The overrides (``sim=BASE`` and ``sim.*``, ``results_dir=``) choose
-the base preset whose other keys the fitted preset keeps.
+the base preset whose other keys the fitted preset keeps. ``--bins N`` keeps the spills'
+first N control bins (the fitted preset's ``n_steps``). The input format and the method:
+docs/calibration.md.
 """
 
 from __future__ import annotations
