@@ -5,7 +5,7 @@ functions that return known gains, so each file's content is known beforehand.""
 from __future__ import annotations
 
 import io
-from dataclasses import asdict
+from dataclasses import asdict, replace
 from pathlib import Path
 
 import pytest
@@ -26,9 +26,22 @@ from mu2e_ablate.util.provenance import stable_hash
 TUNED = PidGains(0.25, 0.0625, -0.5)
 
 
+@pytest.fixture(scope="module")
+def composed():
+    """The run config, composed once (Hydra's composition is the slow part of a test)."""
+    return compose_run(["pid.tune_iterations=3"])[1]
+
+
 @pytest.fixture
-def run(tmp_path):
-    return compose_run([f"results_dir={tmp_path}", "pid.tune_iterations=3"])[1]
+def run(composed, tmp_path):
+    return replace(composed, results_dir=str(tmp_path))
+
+
+def named_run(composed, tmp_path, named: Path):
+    """The run with ``pid.gains_file=named``."""
+    return replace(
+        composed, results_dir=str(tmp_path), pid=replace(composed.pid, gains_file=str(named))
+    )
 
 
 @pytest.fixture
@@ -109,9 +122,9 @@ def test_the_tuning_key_is_what_the_pid_tuning_reads(run):
     assert gains.tuning_key(run) == want and len(want) == 10
 
 
-def test_a_named_gains_file_is_read_never_tuned(tmp_path, tunings):
+def test_a_named_gains_file_is_read_never_tuned(composed, tmp_path, tunings):
     named = tmp_path / "mine.yaml"
-    run = compose_run([f"results_dir={tmp_path}", f"pid.gains_file={named}"])[1]
+    run = named_run(composed, tmp_path, named)
     assert gains.gains_path(run) == named
     with pytest.raises(GainsError, match=r"mine\.yaml does not exist: run the study"):
         gains.tuned_gains(run, show_progress=False)
@@ -183,9 +196,9 @@ def test_pidr_is_tuned_from_the_tuned_pid_written_and_read_back(run, tunings):
         gains.tuned_pidr(run, show_progress=False)
 
 
-def test_pidr_of_a_named_gains_file_is_keyed_by_the_gains_in_it(tmp_path, tunings):
+def test_pidr_of_a_named_gains_file_is_keyed_by_the_gains_in_it(composed, tmp_path, tunings):
     named = tmp_path / "mine.yaml"
-    run = compose_run([f"results_dir={tmp_path}", f"pid.gains_file={named}"])[1]
+    run = named_run(composed, tmp_path, named)
     gains.write_gains(named, TUNED, {"sim_hash": gains.sim_hash(run.sim)})
     first = gains.pidr_path(run)
     gains.write_gains(named, PidGains(0.3, 0.0625, -0.5), {"sim_hash": gains.sim_hash(run.sim)})
