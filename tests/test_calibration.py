@@ -246,3 +246,32 @@ def test_a_fit_that_does_not_converge_says_so_and_writes_nothing_unless_asked(wo
     assert main(["calibrate", *args, "--accept-unconverged", f"results_dir={workdir / 'r'}"]) == 0
     written = (workdir / "conf" / "sim" / "short.yaml").read_text()
     assert "NOT converged" in written.splitlines()[0]
+
+
+def test_spills_regulated_by_the_tuned_pid_are_flatter(pid_results, tmp_path, capsys):
+    """``spills --controller pid`` regulates the same spills with the run's tuned PID (the
+    gains of ``pid_results``, tuned at the tiny budget): every spill's SDF rises."""
+    import shutil
+
+    from budgets import TINY
+
+    from mu2e_ablate.calibration.spill_file import read_spills
+    from mu2e_ablate.task.metrics import sdf_numpy
+
+    results = tmp_path / "results"
+    shutil.copytree(pid_results, results)
+    scores = {}
+    for controller in ("noise", "pid"):
+        out = tmp_path / controller / "s.txt"
+        out.parent.mkdir()
+        args = ["spills", f"results_dir={results}", *TINY, "--out", str(out), "--spills", "3"]
+        assert main([*args, "--controller", controller]) == 0
+        files = sorted(out.parent.glob("s_*.txt"))
+        assert [f.name for f in files] == ["s_000.txt", "s_001.txt", "s_002.txt"]
+        assert f"controller={controller}" in files[0].read_text()
+        rates = [s.rate for s in read_spills(files, SpillFormat(), 0.1)]
+        scores[controller] = sdf_numpy(np.stack(rates), 5)
+    assert np.all(scores["pid"] > scores["noise"] + 0.05), scores
+    capsys.readouterr()
+    assert main(["spills", "--out", str(tmp_path), "--spills", "2"]) == EXIT_BAD_INPUT
+    assert "is a directory" in capsys.readouterr().err
