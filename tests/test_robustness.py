@@ -58,13 +58,14 @@ def records(results: Path) -> dict[str, dict]:
 def test_the_nominal_shift_reproduces_the_records_sdfs_and_a_rerun_scores_nothing_twice(
     trained, capsys
 ):
-    """In this process (``cli.main``): the first scoring in the study's process pool
-    (``robustness.n_jobs`` = -1, one worker per core), the reruns one job at a time."""
+    """In this process (``cli.main``), one job at a time (the study's process pool is
+    test_deploy's robustness test's, beside the other worker of ``make test``)."""
     from mu2e_ablate.cli import main
 
     results = trained
     gains_before = {p.name: p.read_bytes() for p in (results / "pid").iterdir()}
     first = ["robustness", *ROWS, f"results_dir={results}", *TINY, SHIFTS, RANGE]
+    first.append("robustness.n_jobs=1")
     capsys.readouterr()
     assert main(first) == 0
     assert "4 records x 2 shifts, 0 scored before, 8 to score" in capsys.readouterr().out
@@ -91,8 +92,8 @@ def test_the_nominal_shift_reproduces_the_records_sdfs_and_a_rerun_scores_nothin
     md = (results / "tables" / "robustness.md").read_text()
     assert "| row | nominal | tracking |" in md
 
-    # the reruns, one job at a time
-    rerun = [*first, "robustness.n_jobs=1"]
+    # the reruns
+    rerun = first
     stamps = {p: p.stat().st_mtime_ns for p in (results / "robustness").glob("*/*.json")}
     assert main(rerun) == 0
     assert "8 scored before, 0 to score" in capsys.readouterr().out
