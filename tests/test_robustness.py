@@ -433,7 +433,7 @@ def _sim_keys() -> list[str]:
 def test_a_malformed_shift_is_refused_naming_the_operation(data, message):
     with pytest.raises(ConfigError) as err:
         parse_shift("mine", data)
-    assert str(err.value).startswith("shift mine: ") and message in str(err.value)
+    assert str(err.value).startswith(f"shift mine: {message}")
     if "is unknown: accepted" in message:  # the keys a shift may name, all of them
         assert str(err.value).endswith(f"accepted {_sim_keys()}")
 
@@ -456,22 +456,22 @@ def test_a_shift_file_holds_each_operation_as_given():
         "mine",
         {
             "description": "all of them",
-            "from_preset": {"preset": "pathological", "keys": ["noise_tune_rms"]},
+            "from_preset": {"preset": "pathological", "keys": ["noise_tune_rms", "backend"]},
             "set": {"monitor_noise": 0.0},
             "scale": {"ripple_tune": 2},
             "add": {"latency_steps": 1},
             "extra_lines": [{"hz": 90, "tune": 1e-5}, {"hz": 250.0, "tune": 0}],
-            "episodes": 3,
+            "episodes": 1,
         },
     )
     assert shift.name == "mine" and shift.description == "all of them"
     assert shift.spec() == {
-        "from_preset": ("pathological", ("noise_tune_rms",)),
+        "from_preset": ("pathological", ("noise_tune_rms", "backend")),  # any key, numeric or not
         "set": {"monitor_noise": 0.0},
         "scale": {"ripple_tune": 2.0},
         "add": {"latency_steps": 1.0},
         "extra_lines": ({"hz": 90.0, "tune": 1e-5}, {"hz": 250.0, "tune": 0.0}),
-        "episodes": 3,
+        "episodes": 1,  # the least
     }
     assert shift.extra_lines == (ExtraLine(90.0, 1e-5), ExtraLine(250.0, 0.0))
     assert isinstance(shift.extra_lines[0].hz, float)
@@ -523,18 +523,30 @@ def test_key_changes_on_the_integer_and_list_keys_follow_their_type(sim_cfg):
             {"extra_lines": [{"hz": 90.0, "tune": -1e-5}]},
             "extra_lines' tune amplitudes are invalid: accepted values >= 0",
         ),
-        ({"set": {"ripple_hz": "x"}}, "shift s: "),
+        (  # the simulator's own check of its lists
+            {"set": {"ripple_hz": [90.0]}},
+            "sim.ripple_tune=[0.00026, 3.5e-05, 2e-05, 1.5e-05, 5e-06] is invalid: accepted a "
+            "list as long as sim.ripple_hz (1)",
+        ),
     ],
 )
 def test_a_line_at_zero_or_a_negative_amplitude_is_refused(sim_cfg, data, message):
     with pytest.raises(ConfigError) as err:
         shifted_sim(sim_cfg, parse_shift("s", data))
-    assert str(err.value).startswith("shift s: ") and message in str(err.value)
+    assert str(err.value).startswith(f"shift s: {message}")
+    if "ripple lines" in message:
+        assert str(err.value).endswith(") Hz, below the control loop's Nyquist frequency")
+    if "tune amplitudes" in message:
+        assert str(err.value) == f"shift s: {message}"
 
 
-def test_a_zero_amplitude_line_is_accepted(sim_cfg):
+def test_a_zero_amplitude_line_a_line_below_1_hz_and_no_line_at_all_are_accepted(sim_cfg):
     shift = parse_shift("s", {"extra_lines": [{"hz": 90.0, "tune": 0.0}]})
     assert shifted_sim(sim_cfg, shift) == sim_cfg
+    slow = parse_shift("s", {"extra_lines": [{"hz": 0.5, "tune": 1e-5}]})  # a drift
+    assert shifted_sim(sim_cfg, slow) == sim_cfg
+    quiet = parse_shift("s", {"set": {"ripple_hz": [], "ripple_tune": []}})
+    assert shifted_sim(sim_cfg, quiet).ripple_hz == []
 
 
 def test_a_shift_is_found_by_name_or_path_and_refused_in_one_line(tmp_path):
