@@ -90,6 +90,7 @@ the snapshot (a test file newer than ``--rev``) is left out."""
 _STATS = "mu2e_ablate.report.stats."
 _METRICS = "mu2e_ablate.task.metrics."
 _TABLE = "mu2e_ablate.report.table."
+_SHIFTS = "mu2e_ablate.sim.shifts."
 EQUIVALENT: dict[str, tuple[str, str]] = {
     _STATS + "x_mean_ci__mutmut_3": (
         "values = np.asarray(values, dtype=None)",
@@ -169,6 +170,16 @@ EQUIVALENT: dict[str, tuple[str, str]] = {
     _TABLE + "x_write_tables__mutmut_50": (
         "to_string(index=None,",
         "as mutmut_29, for to_string",
+    ),
+    _SHIFTS + "x_shifted_sim__mutmut_44": (
+        "max(lines, default=1.0) >= nyquist",
+        "the default is the largest of no line at all: any value in (0, Nyquist) accepts "
+        "the empty list, and 1 Hz is below the Nyquist frequency of every step the "
+        "simulator takes (a fraction of the 43 ms spill)",
+    ),
+    _SHIFTS + "x_shifted_sim__mutmut_50": (
+        "min(lines, default=2.0) <= 0.0",
+        "as mutmut_44, for the smallest: any positive default accepts the empty list",
     ),
 }
 """Mutants no test can tell from the original: mutmut's name -> (the mutated line as
