@@ -68,7 +68,8 @@ def _cpuinfo(monkeypatch, tmp_path: Path, text: str | None) -> None:
     fake = tmp_path / "cpuinfo"
     if text is not None:
         fake.write_text(text)
-    monkeypatch.setattr(provenance, "Path", lambda _: fake)
+    real = Path
+    monkeypatch.setattr(provenance, "Path", lambda p: fake if p == "/proc/cpuinfo" else real(p))
 
 
 def test_cpu_model_is_the_first_model_name_of_proc_cpuinfo(monkeypatch, tmp_path):

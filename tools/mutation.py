@@ -181,6 +181,10 @@ EQUIVALENT: dict[str, tuple[str, str]] = {
         "min(lines, default=2.0) <= 0.0",
         "as mutmut_44, for the smallest: any positive default accepts the empty list",
     ),
+    "mu2e_ablate.util.provenance.x_provenance__mutmut_21": (
+        "stable_hash(dists, ),",
+        "12 digits is stable_hash's default length",
+    ),
 }
 """Mutants no test can tell from the original: mutmut's name -> (the mutated line as
 ``mutmut show`` prints it, why it is equivalent). A listed mutant whose line differs (the
