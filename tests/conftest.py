@@ -22,34 +22,49 @@ def sim_cfg():
     return load_sim_config("mu2e")
 
 
-@pytest.fixture(scope="module")
-def pid_results(tmp_path_factory):
-    """A results dir whose PID gains are already tuned (tiny budget), copied per test
-    (``budgets.tiny_run``)."""
+def _session_dir(tmp_path_factory: pytest.TempPathFactory, name: str) -> tuple[Path, Path, Path]:
+    """(the results dir ``name``, its completion mark, its lock file) in the session's temp
+    dir, which ``make test``'s workers share (each has a subdirectory of it)."""
+    base = tmp_path_factory.getbasetemp()
+    shared = base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base  # the session's
+    return shared / name, shared / f"{name}.complete", shared / f"{name}.lock"
+
+
+@pytest.fixture(scope="session")
+def pid_results(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A results dir whose PID gains are already tuned (tiny budget), tuned once per
+    ``make test`` for every worker that asks (the first under a file lock, the others wait and
+    read it). Read-only: a test copies its ``pid/`` (``budgets.tiny_run``)."""
     from budgets import TINY
 
     from mu2e_ablate.config.compose import compose_run
     from mu2e_ablate.controllers.gains import tuned_gains
 
-    root = tmp_path_factory.mktemp("pid")
-    _, run = compose_run([f"results_dir={root}", *TINY])
-    tuned_gains(run, show_progress=False)
+    root, complete, lock_path = _session_dir(tmp_path_factory, "pid_results")
+    with open(lock_path, "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)  # released when the file closes
+        if not complete.is_file():
+            _, run = compose_run([f"results_dir={root}", *TINY])
+            tuned_gains(run, show_progress=False)
+            complete.touch()
     return root
 
 
 @pytest.fixture(scope="session")
-def trained_rows(tmp_path_factory: pytest.TempPathFactory) -> Path:
+def trained_rows(tmp_path_factory: pytest.TempPathFactory, pid_results: Path) -> Path:
     """A results dir with the done records of ``TRAINED_ROWS``, trained once per ``make test``
     for every worker that asks (the first builds it under a file lock, the others wait and
-    read it). Read-only: a test that writes beside the records copies it first."""
+    read it), on ``pid_results``' PID gains. Read-only: a test that writes beside the records
+    copies it first."""
+    import shutil
+
     from budgets import SERIAL, TINY, TRAINED_ROWS, cli
 
-    base = tmp_path_factory.getbasetemp()
-    shared = base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base  # the session's
-    results, complete = shared / "trained_rows", shared / "trained_rows.complete"
-    with open(shared / "trained_rows.lock", "w") as lock:
+    results, complete, lock_path = _session_dir(tmp_path_factory, "trained_rows")
+    with open(lock_path, "w") as lock:
         fcntl.flock(lock, fcntl.LOCK_EX)  # released when the file closes
         if not complete.is_file():
+            shutil.copytree(pid_results / "pid", results / "pid", dirs_exist_ok=True)
             proc = cli(*TRAINED_ROWS, f"results_dir={results}", *TINY, SERIAL)
             assert proc.returncode == 0, proc.stderr[-3000:]
             complete.touch()

@@ -205,27 +205,22 @@ def test_env_runs_a_longer_spill_than_430_steps():
     assert steps == 500
 
 
-def test_a_run_writes_no_log_file_into_the_working_directory(tmp_path):
+def test_a_run_writes_no_log_file_into_the_working_directory(
+    tmp_path, monkeypatch, capsys, pid_results
+):
+    """In this process (``cli.main``, as the console script calls it), from another working
+    directory, on tuned PID gains: what Hydra writes goes under results_dir, if anywhere."""
+    import shutil
+
+    from mu2e_ablate.cli import main
+
     work = tmp_path / "cwd"
     work.mkdir()
-    proc = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "mu2e_ablate",
-            "run",
-            "experiment=bptt_headline",
-            f"results_dir={tmp_path / 'r'}",
-            *TINY,
-            "train.bptt_steps=1",
-            "train.bptt_spills=2",
-        ],
-        cwd=work,
-        capture_output=True,
-        text=True,
-        timeout=600,
-    )
-    assert proc.returncode == 0, proc.stderr[-2000:]
+    shutil.copytree(pid_results / "pid", tmp_path / "r" / "pid")
+    monkeypatch.chdir(work)
+    args = ["run", "experiment=bptt_headline", f"results_dir={tmp_path / 'r'}", *TINY]
+    code = main([*args, "train.bptt_steps=1", "train.bptt_spills=2"])
+    assert code == 0, capsys.readouterr().err[-2000:]
     assert list(work.iterdir()) == []
 
 

@@ -4,12 +4,20 @@ jobs, so such a sweep is launched once per experiment."""
 
 import json
 
-from budgets import SERIAL, TINY, cli
+from budgets import SERIAL, TINY
 
 from mu2e_ablate.experiment.planning import composable_launches
 
 
-def test_a_sweep_whose_master_config_does_not_compose_is_launched_per_experiment(tmp_path):
+def test_a_sweep_whose_master_config_does_not_compose_is_launched_per_experiment(
+    tmp_path, pid_results, capsys
+):
+    """The launches planned, then the sweep in this process (``cli.main``, as the console
+    script calls it) on tuned PID gains (``pid_results``): its two ARS runs trained."""
+    import shutil
+
+    from mu2e_ablate.cli import main
+
     args = ["experiment=ars_headline,ars_resonator", "algo.keep_best=true", "seed=0"]
     assert composable_launches(args) == [
         ["experiment=ars_headline", "algo.keep_best=true", "seed=0"],
@@ -17,9 +25,10 @@ def test_a_sweep_whose_master_config_does_not_compose_is_launched_per_experiment
     ]
     composable = ["experiment=headline,sum", "seed=0,1"]
     assert composable_launches(composable) == [composable]  # one launch where Hydra can
-    proc = cli("-m", *args, f"results_dir={tmp_path}", *TINY, SERIAL)
-    assert proc.returncode == 0, proc.stderr[-2000:]
-    assert "2 done (2 trained" in proc.stdout
+    shutil.copytree(pid_results / "pid", tmp_path / "pid")
+    capsys.readouterr()
+    assert main(["-m", *args, f"results_dir={tmp_path}", *TINY, SERIAL]) == 0
+    assert "2 done (2 trained" in capsys.readouterr().out
     records = [json.loads(p.read_text()) for p in tmp_path.glob("runs/*/record.json")]
     ars = [r for r in records if r["algo"] == "ars"]
     assert len(ars) == 2 and all(r["config"]["algo"]["keep_best"] for r in ars)
