@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -97,13 +98,21 @@ def done_records(results: Path) -> list[dict]:
     return out
 
 
+def tuned_pid(tiny_sweep: Path, results: Path) -> None:
+    """``results`` given the tiny sweep's tuned PID gains and PID+R weights (``pid/``, keyed by
+    what their tuning reads, the same budget here): the tests below train rows, not tunings."""
+    shutil.copytree(tiny_sweep / "pid", results / "pid")
+
+
 @pytest.fixture(scope="module")
-def tiny_sweep(tmp_path_factory) -> Path:
-    """An uninterrupted tiny sweep (``TINY_SWEEP``, named ``tiny``) over seeds 0 and 1."""
+def tiny_sweep(tmp_path_factory, pid_results) -> Path:
+    """An uninterrupted tiny sweep (``TINY_SWEEP``, named ``tiny``) over seeds 0 and 1, on
+    ``pid_results``' tuned PID gains (the session's: no tuning of its own)."""
     root = tmp_path_factory.mktemp("tiny")
     sweep = root / "tiny.yaml"
     sweep.write_text(TINY_SWEEP)
     results = root / "results"
+    shutil.copytree(pid_results / "pid", results / "pid")
     proc = cli("sweep", str(sweep), f"results_dir={results}", *TINY, SERIAL)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     return results
@@ -157,6 +166,8 @@ def test_tiny_sweep_writes_its_records_a_table_and_figures(tiny_sweep):
 KILL_ROWS = ["headline", "no_act"]
 """Rows of the kill -9 sweep: with their ceilings (the headline's is bptt_headline's run),
 8 runs, each one of the tiny sweep's."""
+CEILINGS = ("bptt_headline", "ceiling")
+"""The rows of the tiny sweep's records that are the kill -9 sweep's ceilings."""
 
 
 @pytest.mark.slow
@@ -164,6 +175,14 @@ def test_kill_9_then_rerun_trains_only_the_missing_runs(tiny_sweep, tmp_path):
     sweep = tmp_path / "kill.yaml"
     sweep.write_text(f"experiments: [{', '.join(KILL_ROWS)}]\nseeds: [0, 1]\n")
     results = tmp_path / "results"
+    tuned_pid(tiny_sweep, results)
+    # The ceilings (bptt_headline's runs and no_act's own) done before the sweep starts, as
+    # the uninterrupted sweep left them: the sweep trains the 4 rows' runs, and is killed
+    # after the first of them (a record of this sweep, not a copy) is done.
+    ceilings = [r["run_id"] for r in done_records(tiny_sweep) if r["config"]["row"] in CEILINGS]
+    assert len(ceilings) == 4
+    for rid in ceilings:
+        shutil.copytree(tiny_sweep / "runs" / rid, results / "runs" / rid)
     args = ["sweep", str(sweep), f"results_dir={results}", *TINY, SERIAL]
     proc = subprocess.Popen(
         [sys.executable, "-m", "mu2e_ablate", *args],
@@ -172,7 +191,7 @@ def test_kill_9_then_rerun_trains_only_the_missing_runs(tiny_sweep, tmp_path):
         start_new_session=True,
     )
     deadline = time.time() + 600
-    while len(done_records(results)) < 3 and time.time() < deadline and proc.poll() is None:
+    while len(done_records(results)) < 5 and time.time() < deadline and proc.poll() is None:
         time.sleep(0.2)
     try:
         os.killpg(proc.pid, signal.SIGKILL)  # the sweep and all its workers, as a crash would
@@ -181,12 +200,13 @@ def test_kill_9_then_rerun_trains_only_the_missing_runs(tiny_sweep, tmp_path):
     proc.wait()
     before = {r["run_id"]: r["created"] for r in done_records(results)}
     total = 4 * len(KILL_ROWS)  # rows x 2 seeds, and a ceiling for each
-    assert 3 <= len(before) < total
+    assert 5 <= len(before) < total
     rerun = cli(*args)
     assert rerun.returncode == 0, rerun.stderr[-3000:]
     after = {r["run_id"]: r for r in done_records(results)}
     # the summary counts the sweep's own runs (its rows x 2 seeds), not the extra ceilings
     planned = sum(1 for i in before if after[i]["config"]["row"] in KILL_ROWS)
+    assert planned >= 1
     rows = 2 * len(KILL_ROWS)
     assert f"{rows} done ({rows - planned} trained, {planned} skipped)" in rerun.stdout
     # the runs done before the kill were not trained again: their records are untouched
@@ -216,7 +236,11 @@ def test_corrupt_record_is_named_in_one_line(tmp_path, capsys):
 
 
 @pytest.mark.slow
-def test_a_failing_job_is_recorded_the_sweep_goes_on_and_exits_nonzero(tmp_path):
+def test_a_failing_job_is_recorded_the_sweep_goes_on_and_exits_nonzero(tiny_sweep, tmp_path, capfd):
+    """In this process (``cli.main``, the exit code the console script exits with)."""
+    from mu2e_ablate.cli import main
+
+    tuned_pid(tiny_sweep, tmp_path)
     # One spill with one step per rollout is a PPO configuration SB3 rejects at run time.
     args = [
         "-m",
@@ -231,21 +255,23 @@ def test_a_failing_job_is_recorded_the_sweep_goes_on_and_exits_nonzero(tmp_path)
         *[a for a in TINY if not a.startswith(("train.spills", "train.timesteps"))],
         SERIAL,
     ]
-    proc = cli(*args)
-    assert proc.returncode == 1
+    capfd.readouterr()
+    assert main(args) == 1
+    err = capfd.readouterr().err
     records = [json.loads(p.read_text()) for p in tmp_path.glob("runs/*/record.json")]
     records = [r for r in records if r["algo"] == "ppo"]  # not the ceiling the sweep trained first
     assert sorted(r["status"] for r in records) == ["done", "failed"]
     failed = next(r for r in records if r["status"] == "failed")
-    assert failed["run_id"] in proc.stderr and failed["error"]
-    again = cli(*args)  # a rerun retries the failed run only
-    assert again.returncode == 1 and "1 done (0 trained, 1 skipped), 1 failed" in again.stdout
+    assert failed["run_id"] in err and failed["error"]
+    assert main(args) == 1  # a rerun retries the failed run only
+    assert "1 done (0 trained, 1 skipped), 1 failed" in capfd.readouterr().out
 
 
 @pytest.mark.slow
-def test_submitit_local_launcher_runs_a_small_sweep(tmp_path):
+def test_submitit_local_launcher_runs_a_small_sweep(tiny_sweep, tmp_path):
     # one seed: one job, a process of its own, that trains the row's ceiling (no other run
     # needs it) and then the row
+    tuned_pid(tiny_sweep, tmp_path)
     proc = cli(
         "-m",
         "experiment=headline",
@@ -306,14 +332,15 @@ def test_the_paper_tables_shared_ceilings_are_one_launch_and_its_rows_train_thei
         ["nn", "no_act", "cd_over1"] * 2
     )
     assert all(run_id(ceiling_config(plan.runs[i])) == c for c, i in own.items())
-    launched = [run_id(r) for r in plan_sweep(launch).runs]
+    launched_runs = plan_sweep(launch).runs
+    launched = [run_id(r) for r in launched_runs]
     # each ceiling once: by the launch or by its one run, never both, never twice
     assert len(set(launched)) == len(launched) and not set(launched) & set(own)
     assert (
         set(launched) | set(own)
         == {run_id(r) for r in plan.runs if r.algo.name == "bptt"} | ceiling_ids
     )
-    assert all(r.algo.name == "bptt" for r in plan_sweep(launch).runs)
+    assert all(r.algo.name == "bptt" for r in launched_runs)
     # the rows' launch: the same runs, those three rows first (the MLP's, minutes long, at once)
     rows = own_ceilings_first(plan, args)
     swept = next(a for a in rows if a.startswith("experiment="))
