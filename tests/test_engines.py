@@ -6,6 +6,7 @@ from __future__ import annotations
 import importlib.util
 import json
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -23,12 +24,23 @@ def _records(results: Path) -> dict[str, dict]:
     return out
 
 
+RAY_ROWS = [*TRAINED_ROWS[:2], "seed=0"]
+"""``trained_rows``' two rows on seed 0: two jobs per launch (the ceilings', then the rows'),
+one per CPU of the Ray cluster."""
+
+
+def _tuned_pid(trained_rows: Path, results: Path) -> None:
+    """``results`` given ``trained_rows``' PID gains and PID+R weights (``pid/``, keyed by what
+    their tuning reads: the same budget): the launcher's jobs train, nothing is tuned again."""
+    shutil.copytree(trained_rows / "pid", results / "pid")
+
+
 def _sweep(results: Path, *extra: str) -> subprocess.CompletedProcess:
     args = [
         sys.executable,
         "-m",
         "mu2e_ablate",
-        *TRAINED_ROWS,
+        *RAY_ROWS,
         f"results_dir={results}",
         *TINY,
         *extra,
@@ -41,10 +53,12 @@ def _sweep(results: Path, *extra: str) -> subprocess.CompletedProcess:
 
 @pytest.mark.slow
 def test_ray_launcher_gives_the_joblib_launchers_results(request, tmp_path):
-    """The same sweep as ``trained_rows`` (joblib's launcher, its jobs in one process), on Ray."""
+    """Seed 0 of the sweep of ``trained_rows`` (joblib's launcher, its jobs in one process),
+    on Ray: the same records."""
     if importlib.util.find_spec("hydra_plugins.hydra_ray_launcher") is None:
         _missing("hydra-ray-launcher (the [ray] extra)")
     trained_rows = request.getfixturevalue("trained_rows")  # trained only when Ray is here
+    _tuned_pid(trained_rows, tmp_path / "ray")
     # A local Ray cluster of 2 CPUs, started by the launcher itself (no dashboard: faster).
     ray = _sweep(
         tmp_path / "ray",
@@ -53,18 +67,20 @@ def test_ray_launcher_gives_the_joblib_launchers_results(request, tmp_path):
         "+hydra.launcher.ray.init.include_dashboard=false",
     )
     assert ray.returncode == 0, ray.stderr[-3000:]
-    a, b = _records(trained_rows), _records(tmp_path / "ray")
-    assert set(a) == set(b) and len(a) == 2 * 2 + 2 * 2  # 2 rows x 2 seeds + their 2 x 2 ceilings
+    a = {i: r for i, r in _records(trained_rows).items() if r["seed"] == 0}
+    b = _records(tmp_path / "ray")
+    assert set(a) == set(b) and len(a) == 2 + 2  # 2 rows x seed 0 + their 2 ceilings
     for run_id, record in a.items():
         for key in ("sdf_agent", "sdf_pid", "sdf_pidr", "sdf_ceiling"):
             assert b[run_id][key] == record[key], (run_id, key)
 
 
 @pytest.mark.slow
-def test_submitit_slurm_launcher_on_a_single_node_cluster(tmp_path):
+def test_submitit_slurm_launcher_on_a_single_node_cluster(request, tmp_path):
     from engines import slurm_cluster
 
     with slurm_cluster() as env:
+        _tuned_pid(request.getfixturevalue("trained_rows"), tmp_path)  # only when SLURM is here
         args = [
             sys.executable,
             "-m",
@@ -98,7 +114,7 @@ def test_submitit_slurm_launcher_on_a_single_node_cluster(tmp_path):
 
 
 @pytest.mark.slow
-def test_a_plain_postgresql_url_opens_a_study_on_a_real_server(tmp_path):
+def test_a_plain_postgresql_url_opens_a_study_on_a_real_server(tmp_path, pid_results):
     """README's ``tune.storage=postgresql://user@host/db`` (no ``+driver``): SQLAlchemy then
     picks its default driver, psycopg 3, which the package depends on; the study opens and
     ``mu2e-ablate optuna`` adds a trial to it."""
@@ -107,6 +123,8 @@ def test_a_plain_postgresql_url_opens_a_study_on_a_real_server(tmp_path):
     from budgets import TINY
     from engines import postgres_server
 
+    # the gradient-tuned PID the study starts from, tuned already: the command adds a trial
+    shutil.copytree(pid_results / "pid", tmp_path / "pid")
     with postgres_server() as url:
         plain = url.replace("+psycopg2", "")
         assert plain.startswith("postgresql://")

@@ -23,6 +23,15 @@ from mu2e_ablate.config.compose import compose_run
 from mu2e_ablate.experiment.records import done_record, run_dir
 
 
+@pytest.fixture
+def tuned(tmp_path, pid_results) -> Path:
+    """``tmp_path`` with the session's tuned PID gains (``pid_results``): a run here trains."""
+    import shutil
+
+    shutil.copytree(pid_results / "pid", tmp_path / "pid")
+    return tmp_path
+
+
 def _tiny(tmp_path: Path, *extra: str):
     return compose_run(
         [
@@ -36,10 +45,10 @@ def _tiny(tmp_path: Path, *extra: str):
     )[1]
 
 
-def test_a_done_run_without_its_model_is_missing_and_trained_again(tmp_path):
+def test_a_done_run_without_its_model_is_missing_and_trained_again(tuned):
     from mu2e_ablate.experiment.run import execute
 
-    run = _tiny(tmp_path)
+    run = _tiny(tuned)
     first = execute(run)
     (run_dir(run) / "model.zip").unlink()
     assert done_record(run) is None
@@ -48,10 +57,10 @@ def test_a_done_run_without_its_model_is_missing_and_trained_again(tmp_path):
     assert again["sdf_agent"] == first["sdf_agent"]
 
 
-def test_a_corrupt_record_counts_as_missing_and_the_run_replaces_it(tmp_path, capsys):
+def test_a_corrupt_record_counts_as_missing_and_the_run_replaces_it(tuned, capsys):
     from mu2e_ablate.experiment.run import execute
 
-    run = _tiny(tmp_path)
+    run = _tiny(tuned)
     path = run_dir(run) / "record.json"
     path.parent.mkdir(parents=True)
     path.write_bytes(os.urandom(256))
@@ -61,11 +70,11 @@ def test_a_corrupt_record_counts_as_missing_and_the_run_replaces_it(tmp_path, ca
     assert record["status"] == "done" and json.loads(path.read_text())["run_id"] == record["run_id"]
 
 
-def test_a_full_disk_leaves_no_half_record_no_temp_and_no_lock(tmp_path, monkeypatch):
+def test_a_full_disk_leaves_no_half_record_no_temp_and_no_lock(tuned, monkeypatch):
     from mu2e_ablate.errors import RunFailed
     from mu2e_ablate.experiment.run import execute
 
-    run = _tiny(tmp_path)
+    run = _tiny(tuned)
     real_fsync = os.fsync
     hits = []
 
@@ -121,7 +130,10 @@ def test_a_failed_figure_write_leaves_no_file(tmp_path, monkeypatch):
     assert list(tmp_path.iterdir()) == []
 
 
-def test_sigterm_stops_the_sweep_in_one_line_and_its_workers_with_it(tmp_path):
+def test_sigterm_stops_the_sweep_in_one_line_and_its_workers_with_it(tmp_path, pid_results):
+    import shutil
+
+    shutil.copytree(pid_results / "pid", tmp_path / "pid")  # tuned gains: the workers start
     args = [
         sys.executable,
         "-m",
@@ -130,7 +142,7 @@ def test_sigterm_stops_the_sweep_in_one_line_and_its_workers_with_it(tmp_path):
         "experiment=headline",
         "seed=0,1,2,3",
         f"results_dir={tmp_path}",
-        # long runs to interrupt, after a tiny PID tuning and tiny ceilings
+        # long runs to interrupt, after tiny ceilings
         *[a for a in TINY if not a.startswith("train.timesteps")],
         "train.timesteps=2000000",
     ]

@@ -86,7 +86,9 @@ def test_validate_command_writes_the_comparison(tmp_path):
     assert (tmp_path / "validation" / "tracking.png").is_file()
 
 
-def test_a_run_can_be_scored_on_tracked_spills(tmp_path):
+def test_a_run_can_be_scored_on_tracked_spills(tmp_path, pid_results):
+    import shutil
+
     from budgets import TINY
 
     from mu2e_ablate.config.compose import compose_run
@@ -102,6 +104,7 @@ def test_a_run_can_be_scored_on_tracked_spills(tmp_path):
             "sim.tracking_particles=5000",
         ]
     )
+    shutil.copytree(pid_results / "pid", tmp_path / "pid")  # the tuned PID gains: it trains
     record = execute(run)
     assert record["status"] == "done" and record["eval_backend"] == "tracking"
     assert 0 < record["sdf_noise"] < record["sdf_pid"] <= 1

@@ -40,14 +40,16 @@ STORAGE = f"tune.storage=postgresql+psycopg2://alice:{SECRET}@127.0.0.1:1/db"
 
 
 @pytest.mark.slow
-def test_a_code_change_retrains_the_done_run_unless_reuse_records(tmp_path):
-    """In a copy of the package: train, change the ripple's physics, rerun."""
+def test_a_code_change_retrains_the_done_run_unless_reuse_records(tmp_path, pid_results):
+    """In a copy of the package: train (on ``pid_results``' PID gains, tuned by this code),
+    change the ripple's physics, rerun."""
     copy = tmp_path / "src"
     # __pycache__ too: numba's compiled kernels (valid while kernels.py is unchanged) and the
     # bytecode, not compiled again in the copy; an edited file's bytecode is rebuilt, and the
     # code fingerprint reads the sources, not the caches
     shutil.copytree(PACKAGE_DIR, copy / "mu2e_ablate")
     results = tmp_path / "results"
+    shutil.copytree(pid_results / "pid", results / "pid")
     args = ["experiment=headline", "seed=0", f"results_dir={results}", *TINY]
     env = {"PYTHONPATH": str(copy)}
     first = cli(*args, cwd=copy, env=env)
@@ -324,8 +326,11 @@ def test_a_record_copied_to_another_run_directory_is_refused(tmp_path):
 
 
 @pytest.mark.slow
-def test_a_storage_password_is_never_written_and_a_held_run_is_missing_not_an_error(tmp_path):
+def test_a_storage_password_is_never_written_and_a_held_run_is_missing_not_an_error(
+    tmp_path, pid_results
+):
     results = tmp_path / "results"
+    shutil.copytree(pid_results / "pid", results / "pid")  # tuned gains: the runs train
     run = cli("experiment=headline", "seed=0", f"results_dir={results}", STORAGE, *TINY)
     assert run.returncode == 0, run.stderr[-2000:]
     config = yaml.safe_load(next(results.glob("runs/*/config.yaml")).read_text())

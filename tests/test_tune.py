@@ -29,6 +29,16 @@ FAST = [
 ]
 
 
+def gains(tuned: Path, results: Path) -> Path:
+    """``results`` given the gradient-tuned PID gains of ``tuned`` (``pid_results``' ``pid/``:
+    ``FAST``'s PID budget is ``TINY``'s, one gains file), which every study tunes first as its
+    reference: the studies here tune once per ``make test``, not once each."""
+    import shutil
+
+    shutil.copytree(tuned / "pid", results / "pid", dirs_exist_ok=True)
+    return results
+
+
 def load(run) -> optuna.Study:
     return optuna.load_study(study_name=study_name(run), storage=make_storage(run))
 
@@ -40,7 +50,8 @@ def states(study: optuna.Study) -> dict[TrialState, int]:
     return out
 
 
-def test_pid_study_improves_on_the_starting_gains_and_reruns_add_trials(tmp_path):
+def test_pid_study_improves_on_the_starting_gains_and_reruns_add_trials(tmp_path, pid_results):
+    gains(pid_results, tmp_path)
     _, run = compose_run([f"results_dir={tmp_path}", *FAST, "tune.n_trials=25"])
     result = tune(run)
     objective = PidObjective(run)
@@ -67,11 +78,12 @@ def params_of(trials) -> list[tuple[tuple[str, float], ...]]:
     return [tuple(sorted(t.params.items())) for t in trials]
 
 
-def test_a_resumed_study_adds_new_trials_and_stays_reproducible(tmp_path):
+def test_a_resumed_study_adds_new_trials_and_stays_reproducible(tmp_path, pid_results):
     # 3 + 3 trials: all within TPE's 10 random start-up trials, which a sampler seeded the
     # same on every invocation would replay.
     studies = []
     for name in ("a", "b"):
+        gains(pid_results, tmp_path / name)
         _, run = compose_run([f"results_dir={tmp_path / name}", *FAST, "tune.n_trials=3"])
         tune(run)
         tune(run)
@@ -110,7 +122,8 @@ def test_a_password_quoted_by_the_storage_error_is_redacted_too(tmp_path, monkey
     assert "could not connect to postgresql+psycopg2://alice:***@127.0.0.1:1/db" in str(err.value)
 
 
-def test_best_pid_file_is_usable_by_runs(tmp_path):
+def test_best_pid_file_is_usable_by_runs(tmp_path, pid_results):
+    gains(pid_results, tmp_path)
     _, run = compose_run([f"results_dir={tmp_path}", *FAST, "tune.n_trials=3"])
     tune(run)
     from mu2e_ablate.controllers.gains import tuned_gains
@@ -137,7 +150,10 @@ def worker(tmp_path: Path, *extra: str) -> subprocess.Popen:
 
 @pytest.mark.slow
 @pytest.mark.parametrize("engine", ["sqlite", "postgresql"])
-def test_two_workers_on_one_storage_finish_n_trials_without_duplicates(tmp_path, engine, request):
+def test_two_workers_on_one_storage_finish_n_trials_without_duplicates(
+    tmp_path, engine, request, pid_results
+):
+    gains(pid_results, tmp_path)
     storage = (
         [] if engine == "sqlite" else [f"tune.storage={request.getfixturevalue('postgres_url')}"]
     )
@@ -178,8 +194,9 @@ def postgres_url():
 @pytest.mark.slow
 @pytest.mark.parametrize("engine", ["sqlite", "postgresql"])
 def test_kill_9_of_a_worker_leaves_a_failed_or_retried_trial_and_the_study_reaches_n(
-    tmp_path, engine, request
+    tmp_path, engine, request, pid_results
 ):
+    gains(pid_results, tmp_path)
     # Trials of ~1 s (7,200 spills): long enough that the killed one has surely recorded a heartbeat
     # (Optuna never marks stale a trial killed before its first beat: it would stay RUNNING).
     slow = ["tune.pid_episodes=800", "tune.heartbeat_s=1"]
@@ -190,7 +207,7 @@ def test_kill_9_of_a_worker_leaves_a_failed_or_retried_trial_and_the_study_reach
     study = load(run)
     first = worker(tmp_path, *slow, "tune.n_trials=100")
 
-    def mid_trial() -> bool:  # 3 trials complete and the 4th (or later) running for 0.3 s
+    def mid_trial() -> bool:  # a trial complete and the next (or later) running for 0.3 s
         if first.poll() is not None:
             pytest.fail(
                 f"the first worker ended before it was killed: {first.stderr.read()[-2000:]}"
@@ -198,14 +215,14 @@ def test_kill_9_of_a_worker_leaves_a_failed_or_retried_trial_and_the_study_reach
         trials = study.get_trials(deepcopy=False)
         complete = sum(1 for tr in trials if tr.state == TrialState.COMPLETE)
         now = datetime.datetime.now()
-        return complete >= 3 and any(
+        return complete >= 1 and any(
             tr.state == TrialState.RUNNING
             and tr.datetime_start is not None
             and (now - tr.datetime_start).total_seconds() > 0.3
             for tr in trials
         )
 
-    wait_until(mid_trial, "the first worker to be 0.3 s into a trial after 3 complete ones")
+    wait_until(mid_trial, "the first worker to be 0.3 s into a trial after a complete one")
     os.killpg(first.pid, signal.SIGKILL)
     first.wait()
     killed = [t.number for t in study.get_trials(deepcopy=False, states=(TrialState.RUNNING,))]
@@ -237,34 +254,27 @@ def wait_until(condition, what: str, ceiling_s: float = 600.0) -> None:
     while not condition():
         if time.monotonic() > deadline:
             pytest.fail(f"gave up after {ceiling_s:.0f} s waiting for {what}")
-        time.sleep(0.05)
+        time.sleep(0.1)  # each poll queries the storage; a slow trial runs ~1 s
 
 
-def test_bad_tune_input_is_one_line(tmp_path):
-    proc = subprocess.run(
-        [
-            sys.executable,
-            "-m",
-            "mu2e_ablate",
-            "optuna",
-            "target=pidd",
-            f"results_dir={tmp_path}/r",
-        ],
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
-    assert (
-        proc.returncode == 2
-        and "tune.target" in proc.stderr
-        and len(proc.stderr.strip().splitlines()) == 1
-    )
+def test_bad_tune_input_is_one_line(tmp_path, capsys):
+    """In this process (``cli.main``, as the console script calls it; a bad override through a
+    real process, its exit status and stderr, is test_cli's)."""
+    from mu2e_ablate.cli import main
+
+    code = main(["optuna", "target=pidd", f"results_dir={tmp_path}/r"])
+    err = capsys.readouterr().err
+    assert code == 2 and "tune.target" in err and len(err.strip().splitlines()) == 1, err
     assert not (tmp_path / "r").exists()
 
 
 @pytest.mark.slow
-def test_agent_study_trains_over_two_seeds_with_pruning_and_writes_usable_overrides(tmp_path):
+def test_agent_study_trains_over_two_seeds_with_pruning_and_writes_usable_overrides(
+    tmp_path, pid_results
+):
     from budgets import TINY
+
+    gains(pid_results, tmp_path)  # the tiny runs' tuned PID gains
 
     base = ["experiment=headline", f"results_dir={tmp_path}", *TINY]
     # Hyperband with max_resource = reports = 2 (below its reduction factor 3) is one
