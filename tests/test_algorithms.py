@@ -109,8 +109,14 @@ def test_each_new_algorithm_trains_saves_loads_and_draws_its_spill(
     assert any(p.suffix == ".png" and p.stat().st_size > 10_000 for p in written)
 
 
-TINY_TQC = [*TINY_SAC[len(TINY) :], "train.actor_warmup=860"]
-"""SAC's tiny budget (TQC reads SAC's keys), the actor frozen for the first 860 steps only."""
+TINY_TQC = [
+    *(a for a in TINY_SAC[len(TINY) :] if not a.startswith("algo.batch_size")),
+    "algo.batch_size=64",
+    "train.actor_warmup=860",
+]
+"""SAC's tiny budget (TQC reads SAC's keys) on minibatches of 64 transitions, not 430 (its
+~320 updates of 2 x 25 quantile critics are the test's cost; no assertion reads how well they
+learn), the actor frozen for the first 860 steps only."""
 
 
 @pytest.mark.slow

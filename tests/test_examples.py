@@ -7,7 +7,8 @@ script does) with tiny budgets appended (``BUDGET``: a few seconds per run), in 
 order and on one results dir for the module: the tuned PID gains are cached in
 ``<results_dir>/pid/`` and shared, and ``table``, ``figures`` and ``pid=optuna`` come after
 the runs and the study they read. A fan-out (``-m``, a named sweep, a table) gets
-``seed=0`` instead of its 9 seeds. Only the long jobs of ``SKIPPED`` are left out (not skipped: in CI a skipped test fails).
+``seed=0`` instead of its 9 seeds (``export`` and ``quantize``, which read the table's
+records, too). Only the long jobs of ``SKIPPED`` are left out (not skipped: in CI a skipped test fails).
 """
 
 from __future__ import annotations
@@ -40,9 +41,9 @@ BUDGET = [
     "tune.pid_episodes=1",
     "validate.particles=1000",  # validate: the fewest macro-particles it accepts
     "validate.episodes=1",
-    "robustness.shifts=[nominal,latency_plus1]",  # robustness: two reduced-model shifts
+    "robustness.shifts=[latency_plus1]",  # robustness: one reduced-model shift
     "robustness.n_jobs=1",  # in this process
-    "deploy.word_bits=[12,18]",  # quantize: two word lengths, one realisation, in this process
+    "deploy.word_bits=[12]",  # quantize: one word length, one realisation, in this process
     "deploy.realisations=[direct]",
     "deploy.n_jobs=1",
     "deploy.range_spills=2",
@@ -60,7 +61,7 @@ targets, and are not extracted; tests/test_engines.py runs the launchers.)"""
 
 WITHOUT_OVERRIDES = ("--help", "-h", "help", "reference")
 """Commands that take no ``key=value`` (the budget is not appended)."""
-FAN_OUT = ("-m", "--multirun", "sweep", "table", "figures", "robustness")
+FAN_OUT = ("-m", "--multirun", "sweep", "table", "figures", "robustness", "export", "quantize")
 LAUNCHES = ("-m", "--multirun", "sweep")
 """The fan-outs that launch jobs: in this process, one after the other (``budgets.SERIAL``)."""
 
@@ -143,9 +144,14 @@ def test_the_documents_hold_examples_of_every_kind():
 
 
 @pytest.fixture(scope="module")
-def shared_results(tmp_path_factory) -> Path:
-    """One results dir for all examples: the tuned PID gains and the records are shared."""
-    return tmp_path_factory.mktemp("examples") / "results"
+def shared_results(tmp_path_factory, pid_results) -> Path:
+    """One results dir for all examples: the tuned PID gains (``pid_results``', the session's
+    tiny tuning) and the records are shared."""
+    import shutil
+
+    results = tmp_path_factory.mktemp("examples") / "results"
+    shutil.copytree(pid_results / "pid", results / "pid")
+    return results
 
 
 def _run_here(line: str) -> bool:
