@@ -76,8 +76,10 @@ MODULES = {
     ),
     "gains": Target(
         "mu2e_ablate/controllers/gains.py",
+        # not test_pid.py, whose test of the tuned PID tunes for real (25 iterations) and
+        # scores it on held-out spills, 10 s and more a mutant under load: what it checks of
+        # the gains file test_gains.py checks with the tuning stood in for
         (
-            "tests/test_pid.py",
             "tests/test_gains.py",
             "tests/test_trust.py::test_gains_files_are_keyed_by_the_tuning_settings_and_the_code",
             "tests/test_trust.py::test_the_gains_keys_cover_every_input_of_the_pid_and_pidr_tunings",
