@@ -275,3 +275,31 @@ def test_spills_regulated_by_the_tuned_pid_are_flatter(pid_results, tmp_path, ca
     capsys.readouterr()
     assert main(["spills", "--out", str(tmp_path), "--spills", "2"]) == EXIT_BAD_INPUT
     assert "is a directory" in capsys.readouterr().err
+
+
+def test_spills_of_one_setting_give_its_jitter(tmp_path, monkeypatch):
+    """32 spills of one mu2e setting (``spills --setting 3``) through ``calibrate
+    --one-setting``: the spill-to-spill jitter estimated (amplitude 0.1, phase 0.2 rad,
+    timing 0.05 ms in the preset) within 40 %, each with an uncertainty; the spreads between
+    settings left at the base preset's, with the reason."""
+    torch.set_num_threads(1)
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.delenv("MU2E_CONF_DIR", raising=False)
+    results = f"results_dir={tmp_path / 'results'}"
+    out = tmp_path / "s.txt"
+    assert main(["spills", results, "--setting", "3", "--spills", "32", "--out", str(out)]) == 0
+    files = sorted(tmp_path.glob("s_*.txt"))
+    assert "setting_seed=3" in files[5].read_text()
+    args = ["calibrate", *map(str, files), "--one-setting", "--name", "day", results]
+    assert main([*args, "--sim-spills", "64", "--max-harmonic", "12"]) == 0
+    fitted, truth = load_sim_config("day"), load_sim_config("mu2e")
+    for key in ("episode_amplitude_jitter", "episode_phase_jitter", "episode_timing_jitter_ms"):
+        ratio = getattr(fitted, key) / getattr(truth, key)
+        print(f"{key}: {getattr(fitted, key):.4g} ({ratio:.2f} of the preset's)")
+        assert 0.6 <= ratio <= 1.4, (key, ratio)
+    table = (tmp_path / "results" / "tables" / "calibration" / "day.csv").read_text()
+    row = next(line for line in table.splitlines() if line.startswith("episode_phase_jitter"))
+    assert row.split(",")[4] == "fitted" and float(row.split(",")[2]) > 0
+    header = (tmp_path / "conf" / "sim" / "day.yaml").read_text()
+    assert "ripple_line_sigma: the spills are of one setting" in header
+    assert (fitted.ripple_line_sigma, fitted.ripple_overall_sigma) == (0.35, 0.3)

@@ -55,7 +55,8 @@ FIT_SETTING_SEED = 1_000_000
 
 FIXED_REASONS = {
     "episode_amplitude_jitter": "spill-to-spill jitter of one setting is not told apart from "
-    "the spread between settings by spills whose setting is unknown",
+    "the spread between settings by spills whose setting is unknown (--one-setting: spills "
+    "of one setting, whose spread is the jitter)",
     "episode_phase_jitter": "the same: it needs several spills of one setting, synchronised",
     "episode_timing_jitter_ms": "the same as the phase jitter",
     "initial_circulating": "the extracted fraction and the initial circulating fraction set "
@@ -90,6 +91,10 @@ class FitOptions:
     statistic) from ``min_spills_for_spread`` spills on, ``FEW_SPILLS_WEIGHT`` below."""
     sdf_weight: float | None = None
     """Extra weight of the median SDF; None: as ``share_weight``."""
+    one_setting: bool = False
+    """The spills are of one machine setting (consecutive spills of one day, say): the
+    spill-to-spill jitter is estimated from them (``jitter_estimates``) and the spreads
+    between settings stay the base preset's."""
     detection_spills: int = 64
     """Simulated spills per evaluation in stage 1 (which harmonics are present)."""
 
@@ -314,6 +319,97 @@ def _fit_stage(
     return model.config(result.x), result.x, errors, result
 
 
+JITTER_KEYS = ("episode_amplitude_jitter", "episode_phase_jitter", "episode_timing_jitter_ms")
+
+
+def jitter_estimates(
+    stats: SpillStatistics, harmonics_hz: tuple[float, ...], resamples: int = 200
+) -> dict[str, tuple[float, float]]:
+    """Spill-to-spill jitter of spills of one setting, key -> (value, bootstrap 1-sigma).
+
+    Direct estimates from the lines' amplitudes and phases across the spills, not matched
+    through the simulator: a line's phase varies by the per-line jitter and by the common
+    timing jitter times 2 pi f, so each line's circular variance -ln(R^2) (R the mean
+    resultant length, R^2 debiased for N spills) is fitted by sigma_phase^2 + (2 pi f tau)^2,
+    the lines weighted by their amplitude; the amplitude jitter is the relative spread of the
+    strongest line (the weaker ones carry more of the noise and of the other lines' harmonics).
+    """
+    amplitude = np.sqrt(stats.line_power)
+    f_per_ms = np.asarray(harmonics_hz) * 1e-3
+
+    def estimate(rows: np.ndarray) -> np.ndarray:
+        n = rows.size
+        phases, amps = stats.line_phase[rows], amplitude[rows]
+        resultant = np.abs(np.exp(1j * phases).mean(axis=0))
+        r2 = np.clip((n * resultant**2 - 1.0) / (n - 1.0), 1e-6, 1.0)
+        weights = amps.mean(axis=0)
+        design = np.stack([np.ones_like(f_per_ms), (2.0 * np.pi * f_per_ms) ** 2], axis=1)
+        if f_per_ms.size >= 2:
+            solution = np.linalg.lstsq(
+                design * weights[:, None], -np.log(r2) * weights, rcond=None
+            )[0]
+        else:
+            solution = np.array([-np.log(r2[0]), 0.0])
+        strongest = int(np.argmax(weights))
+        spread = amps[:, strongest].std(ddof=1) / amps[:, strongest].mean()
+        return np.array(
+            [spread, math.sqrt(max(solution[0], 0.0)), math.sqrt(max(solution[1], 0.0))]
+        )
+
+    n_spills = stats.line_phase.shape[0]
+    value = estimate(np.arange(n_spills))
+    rng = np.random.default_rng(0)
+    draws = np.stack(
+        [
+            estimate(np.asarray(rng.integers(0, n_spills, n_spills)))
+            for _ in range(max(resamples, 1))
+        ]
+    )
+    error = draws.std(axis=0) if resamples > 1 else np.full(value.shape, np.nan)
+    return {key: (float(v), float(e)) for key, v, e in zip(JITTER_KEYS, value, error)}
+
+
+def _values(estimates: dict[str, tuple[float, float]]) -> dict[str, Any]:
+    """key -> value of key -> (value, error), for ``dataclasses.replace``."""
+    return {key: value for key, (value, _) in estimates.items()}
+
+
+JITTER_SETTINGS = 8
+"""Settings simulated to debias the jitter estimates (each as many spills as measured)."""
+
+
+def _debiased_jitter(
+    cfg: SimConfig,
+    raw: dict[str, tuple[float, float]],
+    n_spills: int,
+    analyser: SpectrumAnalyser,
+    kept: list[int],
+) -> dict[str, tuple[float, float]]:
+    """The raw estimates corrected by the simulator: spills of ``JITTER_SETTINGS`` settings
+    of ``cfg`` with the raw jitter, ``n_spills`` each, estimated as the data were; each key
+    scaled by (jitter simulated) / (its mean estimate): the noise and the other lines' phases
+    add scatter that the direct estimate takes for jitter (measured: +30 % in phase)."""
+    from mu2e_ablate.calibration.forward import unregulated_spills
+
+    simulated = replace(cfg, **_values(raw))
+    estimates = []
+    for s in range(JITTER_SETTINGS):
+        episodes = [
+            Episode(FIT_SETTING_SEED + 7919 * (s + 1), Purpose.TUNE, i) for i in range(n_spills)
+        ]
+        stats = analyser.statistics(unregulated_spills(simulated, episodes))
+        lines_only = replace(
+            stats, line_power=stats.line_power[:, kept], line_phase=stats.line_phase[:, kept]
+        )
+        estimates.append(jitter_estimates(lines_only, tuple(cfg.ripple_hz), resamples=0))
+    out = {}
+    for key, (value, error) in raw.items():
+        mean = float(np.mean([e[key][0] for e in estimates]))
+        scale = value / mean if mean > 0 else 1.0
+        out[key] = (value * scale, error * scale)
+    return out
+
+
 def _global_scale(model: _Model, start: SimConfig, measured_sdf: float) -> SimConfig:
     """``start`` with every line and the noise scaled by one factor so its median SDF is the
     measured one (bisection in log scale): a start the least-squares fit cannot miss."""
@@ -365,15 +461,23 @@ def calibrate(
     n_measured = spills.shape[0]
     harmonics = tuple(options.mains_hz * n for n in range(1, options.max_harmonic + 1))
     fixed = dict(FIXED_REASONS)
-    fit_spreads = n_measured >= options.min_spills_for_spread
-    if not fit_spreads:
+    fit_spreads = n_measured >= options.min_spills_for_spread and not options.one_setting
+    if options.one_setting:
+        if n_measured < 3:
+            raise ValueError("one_setting needs at least 3 spills")
+        reason = "the spills are of one setting: a spread between settings needs spills of several"
+        fixed["ripple_line_sigma"] = reason
+        fixed["ripple_overall_sigma"] = reason
+        for key in JITTER_KEYS:
+            fixed.pop(key)
+    elif not fit_spreads:
         reason = (
             f"{n_measured} spill(s): a spread between settings needs at least "
             f"{options.min_spills_for_spread}"
         )
         fixed["ripple_line_sigma"] = reason
         fixed["ripple_overall_sigma"] = reason
-    weight = 1.0 if fit_spreads else FEW_SPILLS_WEIGHT
+    weight = 1.0 if n_measured >= options.min_spills_for_spread else FEW_SPILLS_WEIGHT
     options = replace(
         options,
         share_weight=weight if options.share_weight is None else options.share_weight,
@@ -421,6 +525,31 @@ def calibrate(
 
     # Stage 2: the present lines, with the spreads where the spills allow.
     kept_tune = [a for f, a in zip(harmonics, stage1.ripple_tune) if f in keep]
+    jitter: dict[str, tuple[float, float]] = {}
+    if options.one_setting:  # direct estimates from the present lines, kept through stage 2
+        kept = [harmonics.index(f) for f in keep]
+        lines_only = SpillStatistics(
+            sdf=measured.sdf,
+            shares=measured.shares,
+            line_power=measured.line_power[:, kept],
+            line_phase=measured.line_phase[:, kept],
+            floor_power=measured.floor_power,
+            envelope_slope=measured.envelope_slope,
+        )
+        raw = jitter_estimates(lines_only, tuple(keep))
+        jitter = _debiased_jitter(
+            replace(stage1, ripple_hz=list(keep), ripple_tune=kept_tune),
+            raw,
+            n_measured,
+            model.analyser,
+            [harmonics.index(f) for f in keep],
+        )
+        stage1 = replace(stage1, **_values(jitter))
+        base = replace(base, **_values(jitter))
+        note(
+            "  jitter of one setting: "
+            + ", ".join(f"{key} {v:.3g} +- {e:.2g}" for key, (v, e) in jitter.items())
+        )
     model2 = _Model(base, tuple(keep), fit_spreads, options.sim_spills, on_evaluation)
     start2 = replace(stage1, ripple_hz=list(keep), ripple_tune=kept_tune)
     measured2 = model2.analyser.statistics(spills)
@@ -439,6 +568,12 @@ def calibrate(
     chi2 = float(np.sum(((simulated - target) / errors) ** 2))
     dof = max(len(target) - len(theta), 1)
     keys = _fitted_keys(model2, fitted, theta, result, fixed)
+    units = {"episode_amplitude_jitter": "relative", "episode_phase_jitter": "rad"}
+    estimated = [
+        FittedKey(key, value, error, units.get(key, "ms"), "")
+        for key, (value, error) in jitter.items()
+    ]
+    keys = [k for k in keys if not k.note] + estimated + [k for k in keys if k.note]
     converged = bool(result1.status > 0 and result.status > 0)
     message = (
         result.message

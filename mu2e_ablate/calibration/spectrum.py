@@ -59,6 +59,8 @@ class SpillStatistics:
     sdf: np.ndarray
     shares: np.ndarray
     line_power: np.ndarray
+    line_phase: np.ndarray
+    """Phase of x at each candidate harmonic, x ~ A sin(2 pi f t + phase) [rad]."""
     floor_power: np.ndarray
     envelope_slope: np.ndarray
     """Relative change of the fitted envelope over the spill (its linear term times the
@@ -139,6 +141,7 @@ class SpectrumAnalyser:
             sdf=1.0 / (1.0 + x.var(axis=1)),
             shares=band_power / band_power.sum(axis=1, keepdims=True),
             line_power=sines**2 + cosines**2,
+            line_phase=np.arctan2(cosines, sines),
             floor_power=self.periodogram(residual) @ self.floor_matrix,
             envelope_slope=2.0 * coefficients[:, 1],
         )

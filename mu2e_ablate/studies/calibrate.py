@@ -8,7 +8,9 @@ The preset goes to ``<conf dir>/sim/NAME.yaml``, the project's own conf dir
 is checked, the fit done and the report drawn before the first file is written, so a
 refusal writes nothing. The overrides (``sim=BASE`` and ``sim.*``, ``results_dir=``) choose
 the base preset whose other keys the fitted preset keeps. ``--bins N`` keeps the spills'
-first N control bins (the fitted preset's ``n_steps``). The input format and the method:
+first N control bins (the fitted preset's ``n_steps``); ``--one-setting`` says the spills are
+of one machine setting, so their spread is the spill-to-spill jitter, which is then
+estimated. The input format and the method:
 docs/calibration.md.
 """
 
@@ -29,7 +31,8 @@ from mu2e_ablate.errors import SpillFileError
 USAGE = (
     "calibrate FILE... [--name NAME] [--force] [--time-unit ms|s|us] [--time-column N] "
     "[--value-column N] [--quantity counts|rate] [--bin-ms W] [--mains-hz F] [--max-harmonic N] "
-    "[--sim-spills N] [--max-evaluations N] [--bins N] [--accept-unconverged] [overrides]"
+    "[--sim-spills N] [--max-evaluations N] [--bins N] [--one-setting] [--accept-unconverged] "
+    "[overrides]"
 )
 
 _VALUE_FLAGS = {
@@ -45,7 +48,7 @@ _VALUE_FLAGS = {
     "--max-evaluations": int,
     "--bins": int,
 }
-_SWITCHES = ("--force", "--accept-unconverged")
+_SWITCHES = ("--force", "--accept-unconverged", "--one-setting")
 
 
 @dataclass
@@ -147,6 +150,8 @@ def fit_options(request: CalibrateRequest) -> FitOptions:
         value = request.values.get(flag)
         if value is not None and not value > 0:
             raise SpillFileError(f"calibrate: {flag} {value} is invalid: accepted a value > 0")
+    if "--one-setting" in request.switches:
+        changes["one_setting"] = True
     if "sim_spills" in changes:
         changes["detection_spills"] = max(changes["sim_spills"] // 2, 16)
     return replace(options, **changes)
@@ -202,6 +207,11 @@ def calibrate_command(args: list[str]) -> int:
         )
     import numpy as np
 
+    if "--one-setting" in request.switches and len(spills) < 3:
+        raise SpillFileError(
+            f"calibrate: --one-setting with {len(spills)} spill(s): accepted at least 3 spills "
+            "of the setting (its jitter is their spread)"
+        )
     rates = np.stack([s.rate for s in spills])
     base = replace(base, n_steps=n_bins, backend="reduced")
     # about 30 evaluations per fitted key over both stages: the bar's scale, not a limit
