@@ -23,7 +23,7 @@
 # envelope, not fitted (the ramp keys stay the base preset's): relative slope of the rate over the spill, measured +0.544, fitted -0.060
 # harmonics absent (removing each cost less than the line threshold): 60, 120, 180, 240, 300, 360, 480, 540, 600, 660, 720, 780, 840, 900 Hz
 # fixed at the base preset's values:
-#   episode_amplitude_jitter: spill-to-spill jitter of one setting is not told apart from the spread between settings by spills whose setting is unknown
+#   episode_amplitude_jitter: spill-to-spill jitter of one setting is not told apart from the spread between settings by spills whose setting is unknown (--one-setting: spills of one setting, whose spread is the jitter)
 #   episode_phase_jitter: the same: it needs several spills of one setting, synchronised
 #   episode_timing_jitter_ms: the same as the phase jitter
 #   initial_circulating: the extracted fraction and the initial circulating fraction set the ramp; a rate normalised to its mean does not fix them (the envelope's slope is reported as a residual instead)
