@@ -54,7 +54,8 @@ MODULES = {
     ),
     "table": Target(
         "mu2e_ablate/report/table.py",
-        ("tests/test_table.py", "tests/test_latex.py"),
+        # not the forest plot's labels (figures.py, 20 s a mutant under load)
+        ("tests/test_table.py", "tests/test_latex.py", "-k", "not figures_draw_row_labels"),
     ),
     "metrics": Target(
         "mu2e_ablate/task/metrics.py",
