@@ -287,7 +287,7 @@ COMMANDS: dict[str, Command] = {
         ),
         Command(
             "spills",
-            "spills [overrides] --out FILE [--spills N] [--controller noise|pid]: simulated "
+            "spills [overrides] --out FILE [--spills N] [--controller noise|pid|agent]: simulated "
             "spills in calibrate's file format",
             _spills,
         ),

@@ -6,7 +6,10 @@ in units of the nominal rate, with its identity in the file's comments. Spill i 
 held-out spill 0 of setting seed i (spills of distinct settings: a sample of the preset's
 distribution, as a record of many days of a machine would be), or with ``--setting S`` the
 held-out spills 0..N-1 of setting S. ``--controller pid`` regulates them with the run's
-tuned PID (tuned first when its gains file is missing). One spill goes to FILE; several to
+tuned PID (tuned first when its gains file is missing); ``--controller agent --record
+RUN_DIR`` with the trained actor of a done run record (``results/runs/<run_id>``: its
+model, features and resonators), on the record's own simulator unless a ``sim`` override is
+given. One spill goes to FILE; several to
 FILE's name with ``_000``, ``_001``, ... before its suffix, all written as one unit.
 """
 
@@ -14,14 +17,18 @@ from __future__ import annotations
 
 import shlex
 from pathlib import Path
+from typing import Any
 
 from mu2e_ablate.calibration.spill_file import spill_text
 from mu2e_ablate.errors import SpillFileError
 from mu2e_ablate.sim import Episode
 from mu2e_ablate.sim.seeding import Purpose
 
-USAGE = "spills [overrides] --out FILE [--spills N] [--setting S] [--controller noise|pid]"
-CONTROLLERS = ("noise", "pid")
+USAGE = (
+    "spills [overrides] --out FILE [--spills N] [--setting S] "
+    "[--controller noise|pid|agent --record RUN_DIR]"
+)
+CONTROLLERS = ("noise", "pid", "agent")
 
 
 def _parse(args: list[str]) -> tuple[list[str], dict[str, str]]:
@@ -31,7 +38,7 @@ def _parse(args: list[str]) -> tuple[list[str], dict[str, str]]:
     while i < len(args):
         arg = args[i]
         flag, eq, inline = arg.partition("=") if arg.startswith("--") else (arg, "", "")
-        if flag in ("--out", "--spills", "--setting", "--controller"):
+        if flag in ("--out", "--spills", "--setting", "--controller", "--record"):
             if not eq and i + 1 >= len(args):
                 raise SpillFileError(f"spills: {flag} needs a value: accepted {USAGE}")
             if not eq:
@@ -92,31 +99,75 @@ def spills_command(args: list[str]) -> int:
             f"spills: --controller {controller_name!r} is invalid: accepted {', '.join(CONTROLLERS)}"
         )
     run = compose_run(overrides)[1]
+    sim = run.sim
+    if controller_name == "agent":
+        sim, controller = _agent(
+            values, run, any(o.lstrip("+~").startswith("sim") for o in overrides)
+        )
+    elif "--record" in values:
+        raise SpillFileError("spills: --record reads an agent: accepted with --controller agent")
+    elif controller_name == "pid":
+        controller = PidController(tuned_gains(run))
+    else:
+        controller = unregulated
     if "--setting" in values:
         setting = _count(values, "--setting", 0, 0)
         episodes = [Episode(setting, Purpose.EVAL, i) for i in range(n)]
     else:
         episodes = [Episode(i, Purpose.EVAL, 0) for i in range(n)]
-    controller = unregulated if controller_name == "noise" else PidController(tuned_gains(run))
-    trace = simulate(run.sim, episodes, controller)
+    trace = simulate(sim, episodes, controller)
     observed = trace.observed.double().numpy()
     command = "mu2e-ablate spills " + " ".join(shlex.quote(a) for a in args)
     files = {}
     for path, episode, rate in zip(output_paths(out, n), episodes, observed):
         header = [
-            f"mu2e-ablate spills: sim={run.sim.name} controller={controller_name} "
+            f"mu2e-ablate spills: sim={sim.name} controller={controller_name} "
             f"setting_seed={episode.setting_seed} purpose={episode.purpose.name.lower()} "
             f"episode={episode.index}",
             f"command: {command}",
-            f"time_ms: start of each {run.sim.step_ms:g} ms bin; rate: the spill rate the "
+            f"time_ms: start of each {sim.step_ms:g} ms bin; rate: the spill rate the "
             "monitor reports in it [nominal rate]",
         ]
-        files[path] = spill_text(rate, run.sim.step_ms, header)
+        files[path] = spill_text(rate, sim.step_ms, header)
     write_files_atomic(files)
     shown = (
         str(out)
         if n == 1
         else f"{n} files {output_paths(out, n)[0].name} .. {output_paths(out, n)[-1].name} in {out.parent}"
     )
-    print(f"wrote {shown} ({run.sim.name}, {controller_name})")
+    print(f"wrote {shown} ({sim.name}, {controller_name})")
     return 0
+
+
+def _agent(values: dict[str, str], run: Any, sim_given: bool) -> tuple[Any, Any]:
+    """(simulator, controller) of ``--record RUN_DIR``'s trained actor."""
+    from mu2e_ablate.agents.algorithms import load_agent
+    from mu2e_ablate.agents.controller import PolicyController
+    from mu2e_ablate.config.schema import SimConfig, StateConfig
+    from mu2e_ablate.experiment.records import check_done_keys, read_record
+    from mu2e_ablate.task.features import resonator_bank
+
+    if not values.get("--record"):
+        raise SpillFileError(
+            "spills: --controller agent needs --record RUN_DIR: accepted a run "
+            "directory holding record.json and model.zip (results/runs/<run_id>)"
+        )
+    directory = Path(values["--record"])
+    record_path, model = directory / "record.json", directory / "model.zip"
+    if not record_path.is_file() or not model.is_file():
+        raise SpillFileError(
+            f"spills: {directory} holds no record.json and model.zip: accepted a run directory "
+            "of a done run (results/runs/<run_id>)"
+        )
+    record = read_record(record_path)
+    if record.get("status") != "done":
+        raise SpillFileError(
+            f"spills: {record_path} is no done run (status {record.get('status')!r})"
+        )
+    check_done_keys(record, record_path)
+    sim = run.sim if sim_given else SimConfig(**record["config"]["sim"])
+    state = StateConfig(**record["config"]["state"])
+    policy = load_agent(
+        {"algo": record["algo"], "backend": record.get("backend", "sb3")}, model
+    ).policy
+    return sim, PolicyController(policy, record["features"], resonator_bank(state, sim))
