@@ -303,3 +303,12 @@ def test_spills_of_one_setting_give_its_jitter(tmp_path, monkeypatch):
     header = (tmp_path / "conf" / "sim" / "day.yaml").read_text()
     assert "ripple_line_sigma: the spills are of one setting" in header
     assert (fitted.ripple_line_sigma, fitted.ripple_overall_sigma) == (0.35, 0.3)
+
+
+@pytest.mark.parametrize("command", ["calibrate", "spills"])
+def test_help_of_calibrate_and_spills_is_their_usage(command, workdir, capsys):
+    assert main([command, "--help"]) == 0
+    out = capsys.readouterr().out
+    assert out.startswith(f"usage: mu2e-ablate {command} ")
+    assert ("--out FILE" if command == "spills" else "--name NAME") in out
+    assert _tree(workdir) == []

@@ -180,6 +180,9 @@ def calibrate_command(args: list[str]) -> int:
     from mu2e_ablate.util.atomic import write_text_atomic
     from mu2e_ablate.util.progress import Progress
 
+    if any(a in ("-h", "--help") for a in args):
+        print(f"usage: mu2e-ablate {USAGE}\n{__doc__}")
+        return 0
     request = parse_args(args)
     name = preset_name(request)
     path = preset_path(name, "--force" in request.switches)

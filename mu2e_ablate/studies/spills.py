@@ -1,5 +1,6 @@
 """``mu2e-ablate spills [overrides] --out FILE [--spills N] [--setting S] [--controller
-noise|pid]``: spills out of the simulator, in the spill-file format ``calibrate`` reads.
+noise|pid|agent --record RUN_DIR]``: spills out of the simulator, in the spill-file format
+``calibrate`` reads.
 
 Each spill is the rate the spill monitor reports per control bin (monitor noise included),
 in units of the nominal rate, with its identity in the file's comments. Spill i is the
@@ -84,6 +85,9 @@ def spills_command(args: list[str]) -> int:
     from mu2e_ablate.task.evaluate import simulate
     from mu2e_ablate.util.atomic import write_files_atomic
 
+    if any(a in ("-h", "--help") for a in args):
+        print(f"usage: mu2e-ablate {USAGE}\n{__doc__}")
+        return 0
     overrides, values = _parse(args)
     if "--out" not in values or not values["--out"]:
         raise SpillFileError(f"spills needs --out FILE: accepted {USAGE}")
