@@ -303,7 +303,7 @@ def summarize(target: Target, workdir: Path) -> dict:
         for m, c in exit_codes.items()
     }
     listed = [m for m in EQUIVALENT if m.startswith(module_name(target.path) + ".")]
-    not_killed = [m for m, s in statuses.items() if s not in ("killed", "timeout")]
+    not_killed = [m for m, s in statuses.items() if s not in ("killed", "timeout", "not checked")]
     shown = diffs(workdir, sorted(set(not_killed) | {m for m in listed if m in statuses}), env)
     equivalent, stale = [], []
     for mutant in listed:
@@ -313,16 +313,18 @@ def summarize(target: Target, workdir: Path) -> dict:
                 equivalent.append(mutant)
         else:
             stale.append(mutant)
-    counts = {s: 0 for s in ("killed", "timeout", "survived", "no tests", "suspicious")}
+    kinds = ("killed", "timeout", "survived", "no tests", "suspicious", "not checked")
+    counts = {s: 0 for s in kinds}
     survivors = []
     for mutant, status in sorted(statuses.items()):
         if mutant in equivalent:
             continue
         counts[status if status in counts else "suspicious"] += 1
-        if status not in ("killed", "timeout"):
+        if status not in ("killed", "timeout", "not checked"):
             survivors.append({"mutant": mutant, "status": status, "diff": shown[mutant]})
     counts["equivalent"] = len(equivalent)
-    counted = len(statuses) - len(equivalent)
+    # a run stopped before its end (--timeout-min) scores the mutants it checked
+    counted = len(statuses) - len(equivalent) - counts["not checked"]
     score = (counts["killed"] + counts["timeout"]) / counted if counted else float("nan")
     return {
         "module": target.path,
@@ -407,7 +409,8 @@ def main() -> int:
         print(
             f"{result['module']}: {result['mutants']} mutants, killed {result['killed']}, "
             f"timeout {result['timeout']}, survived {result['survived']}, no tests "
-            f"{result['no tests']}, suspicious {result['suspicious']}, equivalent "
+            f"{result['no tests']}, suspicious {result['suspicious']}, not checked "
+            f"{result['not checked']}, equivalent "
             f"{result['equivalent']}: score {100 * result['score']:.1f} % "
             f"({result['seconds']} s, commit {result['commit']}, mutmut exit "
             f"{result['mutmut_exit']})",
@@ -419,14 +422,16 @@ def main() -> int:
         for survivor in result["survivors"]:
             print(f"\n# {survivor['mutant']}: {survivor['status']}\n{survivor['diff']}")
     print(
-        "\n| module | commit | mutants | killed | timeout | survived | no tests | equivalent | score | time |"
+        "\n| module | commit | mutants | killed | timeout | survived | no tests | equivalent "
+        "| not checked | score | time |"
     )
-    print("|---|---|---:|---:|---:|---:|---:|---:|---:|---:|")
+    print("|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     for r in results:
         print(
             f"| `{r['module'].removeprefix('mu2e_ablate/')}` | {r['commit']} | {r['mutants']} | "
             f"{r['killed']} | {r['timeout']} | {r['survived'] + r['suspicious']} | "
-            f"{r['no tests']} | {r['equivalent']} | {100 * r['score']:.1f} % | {r['seconds']} s |"
+            f"{r['no tests']} | {r['equivalent']} | {r['not checked']} | "
+            f"{100 * r['score']:.1f} % | {r['seconds']} s |"
         )
     summary = {"modules": results}
     (args.workdir / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
