@@ -128,6 +128,9 @@ def test_a_named_gains_file_is_read_never_tuned(composed, tmp_path, tunings):
     assert gains.gains_path(run) == named
     with pytest.raises(GainsError, match=r"mine\.yaml does not exist: run the study"):
         gains.tuned_gains(run, show_progress=False)
+    gains.write_gains(named, TUNED, {"sim_hash": "0123456789"})  # another simulator's
+    with pytest.raises(GainsError, match=r"mine\.yaml was tuned for another simulator"):
+        gains.tuned_gains(run, show_progress=False)
     gains.write_gains(named, TUNED, {"sim_hash": gains.sim_hash(run.sim)})
     assert gains.tuned_gains(run, show_progress=False) == TUNED
     assert tunings["pid"] == []
@@ -135,9 +138,15 @@ def test_a_named_gains_file_is_read_never_tuned(composed, tmp_path, tunings):
 
 def test_a_read_refuses_a_corrupt_file_and_another_simulators(run, tmp_path, sim_cfg):
     path = tmp_path / "g.yaml"
-    for text in ("gains: {kp: 1, ki: 2}\n", "gains: [", "[1, 2]\n", "gains: {kp: x, ki: 1, kd: 1}"):
+    corrupt = {  # the file, and the error its read met, named in the message
+        "gains: {kp: 1, ki: 2}\n": "KeyError",
+        "gains: [": "ParserError",
+        "[1, 2]\n": "TypeError",
+        "gains: {kp: x, ki: 1, kd: 1}": "ValueError",
+    }
+    for text, error in corrupt.items():
         path.write_text(text)
-        with pytest.raises(GainsError, match=r"g\.yaml is corrupt \(\w+\); delete it"):
+        with pytest.raises(GainsError, match=rf"g\.yaml is corrupt \({error}\); delete it"):
             gains.read_gains(path)
     other = {"name": "other_preset"}
     gains.write_gains(path, TUNED, {"sim_hash": "0123456789", "sim": other})
@@ -204,3 +213,11 @@ def test_pidr_of_a_named_gains_file_is_keyed_by_the_gains_in_it(composed, tmp_pa
     gains.write_gains(named, PidGains(0.3, 0.0625, -0.5), {"sim_hash": gains.sim_hash(run.sim)})
     assert gains.pidr_path(run) != first  # other gains in the file: another PID+R
     assert first.parent == tmp_path / "pid"
+
+
+def test_a_tuning_shows_its_progress_unless_told_not_to(run, tunings, capsys):
+    assert gains.tuned_gains(run, show_progress=False) == TUNED
+    assert capsys.readouterr().err == ""
+    gains.gains_path(run).unlink()
+    assert gains.tuned_gains(run) == TUNED  # shown by default: a line at the end in a log
+    assert f"tune PID: {run.pid.tune_iterations + 1}/" in capsys.readouterr().err

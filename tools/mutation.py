@@ -188,6 +188,10 @@ EQUIVALENT: dict[str, tuple[str, str]] = {
         "stable_hash(dists, ),",
         "12 digits is stable_hash's default length",
     ),
+    "mu2e_ablate.controllers.gains.x_write_gains__mutmut_6": (
+        "sort_keys=None))",
+        "PyYAML sorts the keys only when sort_keys is true; None is not",
+    ),
 }
 """Mutants no test can tell from the original: mutmut's name -> (the mutated line as
 ``mutmut show`` prints it, why it is equivalent). A listed mutant whose line differs (the
