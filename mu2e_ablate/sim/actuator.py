@@ -11,11 +11,13 @@ from __future__ import annotations
 import math
 from typing import TypeVar
 
+import numpy as np
 import torch
 
 from mu2e_ablate.config.schema import SimConfig
 
-Signal = TypeVar("Signal", torch.Tensor, float)
+Signal = TypeVar("Signal", torch.Tensor, np.ndarray, float)
+"""A command or state: a batch of spills (torch), a step's turns (numpy) or one value."""
 
 
 def screening_tau_ms(cfg: SimConfig) -> float:

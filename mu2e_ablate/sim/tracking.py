@@ -165,7 +165,8 @@ class TrackingSpillModel:
         xs, ps = list(state.x), list(state.p)
         for row in range(len(xs)):
             u, y0 = float(applied[row]), float(state.screened_command[row])
-            screened = screened_response(u, y0, decay)
+            # over the step's turns: u and y0 as 0-d arrays (the same IEEE operations as floats)
+            screened = screened_response(np.asarray(u), np.asarray(y0), decay)
             tunes = state.turn_tune[row, turns] + cfg.actuator_gain * screened
             xs[row], ps[row], counts = track(
                 xs[row], ps[row], tunes, cfg.sextupole_strength, cfg.septum_sigma
