@@ -347,21 +347,26 @@ def test_write_tables_writes_four_files_and_prints_the_table_its_code_and_gaps(t
 
 
 def _described(results: Path) -> TableRequest:
-    """Rows ``d`` (seeds 0, 2, 3 done of 0..4; 1 failed, 4 missing) and ``empty`` (none)."""
+    """Rows ``d`` (seeds 0, 2, 3 done of 0..5; 1 and 5 failed, 4 missing) and ``empty``."""
     for seed, vs in ((0, 0.5), (2, 0.0), (3, -0.2)):
         write_record(
             results, rid("d", seed), seed, REF[seed] + vs,
             policy="nn", reward="sum", alpha=None, algo="sac", state="pid_res",
             sdf_pidr=0.8 + 0.01 * seed, sdf_ceiling=0.9 + 0.02 * seed,
         )  # fmt: skip
-    failed = results / "runs" / rid("d", 1) / "record.json"
-    failed.parent.mkdir(parents=True)
-    failed.write_text(
-        json.dumps(
-            {"run_id": rid("d", 1), "schema_version": RECORD_SCHEMA_VERSION, "status": "failed"}
+    for seed in (1, 5):
+        failed = results / "runs" / rid("d", seed) / "record.json"
+        failed.parent.mkdir(parents=True)
+        failed.write_text(
+            json.dumps(
+                {
+                    "run_id": rid("d", seed),
+                    "schema_version": RECORD_SCHEMA_VERSION,
+                    "status": "failed",
+                }
+            )
         )
-    )
-    rows = (row("d", range(5)), row("ref", range(4)), row("empty", range(2)))
+    rows = (row("d", range(6)), row("ref", range(4)), row("empty", range(2)))
     return TableRequest("made_up", rows, reference="ref", paper_rows=1)
 
 
@@ -374,7 +379,7 @@ def test_each_line_describes_its_row_and_its_seeds_from_its_records(results):
     assert (d["policy"], d["reward"], d["algo"], d["state"]) == ("nn", "sum", "sac", "pid_res")
     assert pd.isna(d["alpha"])
     assert frame.loc["ref", "policy"] == "pid" and frame.loc["ref", "alpha"] == 0.5
-    assert (d["seeds"], d["failed_seeds"], d["missing_seeds"]) == ("0 2 3", "1", "4")
+    assert (d["seeds"], d["failed_seeds"], d["missing_seeds"]) == ("0 2 3", "1 5", "4")
     assert (empty["seeds"], empty["missing_seeds"], empty["n_seeds"]) == ("", "0 1", 0)
     assert pd.isna(empty["policy"]) and empty["timesteps"] == 0
     # the row's SDFs averaged over its seeds, the IQM of its vs_pid (3 values: the middle
@@ -422,3 +427,13 @@ def test_a_table_of_no_done_record_says_what_was_found(results):
         aggregate(records, nothing)
     assert f"(0 failed; unreadable: {records.corrupt[0]}): run the sweep" in str(err.value)
     assert req.rows  # the other rows' records are there, just not in this request
+
+
+def test_a_row_at_its_ceiling_is_not_above_it(tmp_path):
+    for seed in range(2):  # vs_ceiling exactly 0 on both seeds: level with it, not above
+        write_record(tmp_path, rid("at", seed), seed, 1.0, vs_ceiling=0.0)
+        write_record(tmp_path, rid("above", seed), seed, 1.0, vs_ceiling=0.5 * seed)
+    req = TableRequest("ceil", (row("at", range(2)), row("above", range(2))), None, 2)
+    frame = aggregate(load_records(tmp_path, req), req).set_index("row")
+    assert frame.loc["at", "vs_ceiling_mean"] == 0.0
+    assert not frame.loc["at", "beats_ceiling"] and frame.loc["above", "beats_ceiling"]
