@@ -382,6 +382,8 @@ def test_each_line_describes_its_row_and_its_seeds_from_its_records(results):
     assert (d["seeds"], d["failed_seeds"], d["missing_seeds"]) == ("0 2 3", "1 5", "4")
     assert (empty["seeds"], empty["missing_seeds"], empty["n_seeds"]) == ("", "0 1", 0)
     assert pd.isna(empty["policy"]) and empty["timesteps"] == 0
+    assert d["timesteps"] == 1000  # the records' mean
+    assert d["run_ids"] == " ".join(rid("d", s) for s in (0, 2, 3))
     # the row's SDFs averaged over its seeds, the IQM of its vs_pid (3 values: the middle
     # half is the median's neighbourhood, scipy's trim_mean cuts none of 3 at 25 %)
     assert d["sdf_pidr_mean"] == pytest.approx(0.8 + 0.01 * (0 + 2 + 3) / 3)
@@ -437,3 +439,15 @@ def test_a_row_at_its_ceiling_is_not_above_it(tmp_path):
     frame = aggregate(load_records(tmp_path, req), req).set_index("row")
     assert frame.loc["at", "vs_ceiling_mean"] == 0.0
     assert not frame.loc["at", "beats_ceiling"] and frame.loc["above", "beats_ceiling"]
+
+
+def test_holm_and_significance_stand_right_after_the_row_test(results):
+    frame = aggregate(load_records(results, request()), request())
+    columns = list(frame.columns)
+    at = columns.index("p_vs_reference")
+    assert columns[at + 1 : at + 3] == ["p_vs_reference_holm", "significant_vs_reference"]
+    by_row = frame.set_index("row")
+    # b: p = 0.02 (t = 4.4 on 3 dof), c: 1 % below on every seed (p = 0); Holm keeps both
+    # under 0.05; the reference row has no test
+    assert by_row["p_vs_reference_holm"]["b"] < 0.05 and by_row["p_vs_reference_holm"]["c"] < 0.05
+    assert by_row["significant_vs_reference"].to_dict() == {"b": True, "ref": False, "c": True}
