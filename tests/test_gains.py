@@ -201,7 +201,9 @@ def test_pidr_is_tuned_from_the_tuned_pid_written_and_read_back(run, tunings):
         and again.feature_names == controller.feature_names
     )
     path.write_text("weights: [1, x\n")
-    with pytest.raises(GainsError, match=r"PID\+R weights file .* is corrupt \(\w+\); delete it"):
+    with pytest.raises(
+        GainsError, match=r"PID\+R weights file .* is corrupt \(ParserError\); delete"
+    ):
         gains.tuned_pidr(run, show_progress=False)
 
 
@@ -221,3 +223,13 @@ def test_a_tuning_shows_its_progress_unless_told_not_to(run, tunings, capsys):
     gains.gains_path(run).unlink()
     assert gains.tuned_gains(run) == TUNED  # shown by default: a line at the end in a log
     assert f"tune PID: {run.pid.tune_iterations + 1}/" in capsys.readouterr().err
+
+
+def test_pidr_shows_both_tunings_progress_unless_told_not_to(run, tunings, capsys):
+    gains.tuned_pidr(run, show_progress=False)
+    assert capsys.readouterr().err == ""
+    gains.gains_path(run).unlink()
+    gains.pidr_path(run).unlink()
+    gains.tuned_pidr(run)  # shown by default, the PID's tuning and then PID+R's
+    shown = capsys.readouterr().err
+    assert "tune PID: " in shown and "tune PID+R: " in shown

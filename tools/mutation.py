@@ -166,6 +166,10 @@ EQUIVALENT: dict[str, tuple[str, str]] = {
         "every done record holds every metric key (DONE_KEYS), and a float array makes a "
         "None NaN, as the branch it skips does",
     ),
+    _TABLE + "x__with_holm__mutmut_33": (
+        "if (math.isfinite(p)) or True else False",
+        "the branch it skips gives False for a NaN p, and so does bool(nan < 0.05)",
+    ),
     _TABLE + "x_write_tables__mutmut_29": (
         "frame.to_csv(index=None)",
         "pandas writes the index only when index is true; None is not",
