@@ -87,6 +87,14 @@ whole files to its workers (``--dist loadfile``) in collection order: these go f
 short files fill the gaps and the workers finish together. Only the order changes."""
 
 
+def pytest_configure(config: pytest.Config) -> None:
+    """``make test``'s files in the order below: pytest-xdist (3.7 on) hands out the files of
+    ``--dist loadfile`` by their number of tests, most first, unless told not to, so the long
+    files of few tests (the sweeps, the engines) started last and one worker ran them alone."""
+    if hasattr(config.option, "loadscopereorder"):
+        config.option.loadscopereorder = False  # as --no-loadscope-reorder
+
+
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
     rank = {name: i for i, name in enumerate(LONG_FILES)}
     items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: file order kept
