@@ -383,6 +383,7 @@ def test_each_line_describes_its_row_and_its_seeds_from_its_records(results):
     assert (empty["seeds"], empty["missing_seeds"], empty["n_seeds"]) == ("", "0 1", 0)
     assert pd.isna(empty["policy"]) and empty["timesteps"] == 0
     assert d["timesteps"] == 1000  # the records' mean
+    assert d["p_vs_reference_holm"] > 0.05 and not d["significant_vs_reference"]
     assert d["run_ids"] == " ".join(rid("d", s) for s in (0, 2, 3))
     # the row's SDFs averaged over its seeds, the IQM of its vs_pid (3 values: the middle
     # half is the median's neighbourhood, scipy's trim_mean cuts none of 3 at 25 %)
@@ -428,6 +429,17 @@ def test_a_table_of_no_done_record_says_what_was_found(results):
     with pytest.raises(RecordError) as err:
         aggregate(records, nothing)
     assert f"(0 failed; unreadable: {records.corrupt[0]}): run the sweep" in str(err.value)
+    (results / "runs" / rid("empty", 1)).mkdir()
+    (results / "runs" / rid("empty", 1) / "record.json").write_text("[]")
+    records = load_records(results, nothing)
+    with pytest.raises(RecordError) as err:
+        aggregate(records, nothing)
+    assert f"unreadable: {records.corrupt[0]} | {records.corrupt[1]})" in str(err.value)
+    # a -m table's request is named multirun: rerun the command, there is no sweep file
+    multirun = TableRequest("multirun", (row("empty", range(2)),), reference=None, paper_rows=1)
+    with pytest.raises(RecordError) as err:
+        aggregate(load_records(results, multirun), multirun)
+    assert str(err.value).endswith("): rerun the same -m command")
     assert req.rows  # the other rows' records are there, just not in this request
 
 

@@ -170,6 +170,11 @@ EQUIVALENT: dict[str, tuple[str, str]] = {
         "if (math.isfinite(p)) or True else False",
         "the branch it skips gives False for a NaN p, and so does bool(nan < 0.05)",
     ),
+    _TABLE + "x__with_holm__mutmut_35": (
+        "bool(p <= 0.05)",
+        "< and <= differ only for an adjusted p of exactly 0.05, which a t-test's p-value "
+        "times a whole number reaches by no input a table holds (as sign_flip_p's mutmut_23)",
+    ),
     _TABLE + "x_write_tables__mutmut_29": (
         "frame.to_csv(index=None)",
         "pandas writes the index only when index is true; None is not",
