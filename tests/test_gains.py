@@ -58,6 +58,7 @@ def tunings(monkeypatch):
 
     def tune_linear(sim, features, bank, start, seeds, episodes, iterations, lr, progress):
         calls["pidr"].append((features, start, tuple(seeds), episodes, iterations, lr))
+        calls["pidr_sim"] = [sim, bank]
         progress(0, 0.6)
         weights = [0.5 / 2**i for i in range(len(start))]
         return weights, -0.125, 0.6, 0.7
@@ -181,6 +182,8 @@ def test_pidr_is_tuned_from_the_tuned_pid_written_and_read_back(run, tunings):
     state = resolve_state(gains.PIDR_STATE)
     assert start == pid_feature_weights(TUNED, state.features, resonator_bank(state, run.sim))
     assert list(features) == list(state.features)
+    sim, bank = tunings["pidr_sim"]  # on the run's simulator, with the state's resonators
+    assert sim == run.sim and bank == resonator_bank(state, run.sim)
     weights = [0.5 / 2**i for i in range(len(start))]
     assert controller.weights.tolist() == weights and float(controller.bias) == -0.125
     path = gains.pidr_path(run)
@@ -232,4 +235,5 @@ def test_pidr_shows_both_tunings_progress_unless_told_not_to(run, tunings, capsy
     gains.pidr_path(run).unlink()
     gains.tuned_pidr(run)  # shown by default, the PID's tuning and then PID+R's
     shown = capsys.readouterr().err
-    assert "tune PID: " in shown and "tune PID+R: " in shown
+    assert "tune PID: " in shown
+    assert f"tune PID+R: 1/{run.pid.pidr_iterations + 1} " in shown  # one unit an iteration

@@ -201,6 +201,10 @@ EQUIVALENT: dict[str, tuple[str, str]] = {
         "sort_keys=None))",
         "PyYAML sorts the keys only when sort_keys is true; None is not",
     ),
+    "mu2e_ablate.controllers.gains.x_tuned_pidr__mutmut_86": (
+        "**meta}, sort_keys=None)",
+        "as write_gains' mutmut_6",
+    ),
 }
 """Mutants no test can tell from the original: mutmut's name -> (the mutated line as
 ``mutmut show`` prints it, why it is equivalent). A listed mutant whose line differs (the
