@@ -238,4 +238,4 @@ def test_the_backend_table_pairs_each_row_with_its_twin_by_seed(tmp_path):
     assert list(frame["p_improve_sbx_vs_sb3"]) == [1.0] * 4
     page = doc.read_text()
     assert page.startswith("intro\n") and page.endswith("outro\n") and "old" not in page
-    assert "| headline | 8 |" in page and (tmp_path / "tables" / "backend.csv").is_file()
+    assert "| headline | 8 |" in page and (tmp_path / "tables" / "backend_twins.csv").is_file()

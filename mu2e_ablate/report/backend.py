@@ -9,8 +9,8 @@ twin's CI, and the training time per seed of each. Then each sweep's wall time f
 ``bench.json`` (``sweep_backend``, ``sweep_backend_sb3``).
 
 ``python -m mu2e_ablate.report.backend [RESULTS_DIR] [--doc docs/backend.md]`` writes
-``<RESULTS_DIR>/tables/backend.{csv,md}`` and, with ``--doc``, the table into the page
-between its ``<!-- backend-table -->`` markers.
+``<RESULTS_DIR>/tables/backend_twins.{csv,md}`` (beside the sweep's own ``backend.*``)
+and, with ``--doc``, the table into the page between its ``<!-- backend-table -->`` markers.
 """
 
 from __future__ import annotations
@@ -34,6 +34,8 @@ from mu2e_ablate.util.atomic import write_files_atomic, write_text_atomic
 
 SWEEPS = {"sbx": "backend", "sb3": "backend_sb3"}
 """The sweep of each backend: the rows, and their twins in the same order."""
+STEM = "backend_twins"
+"""``tables/<STEM>.{csv,md}``: beside the backend sweep's own table (``tables/backend.*``)."""
 BEGIN, END = "<!-- backend-table -->", "<!-- /backend-table -->"
 """The markers of the generated block in the docs page."""
 
@@ -127,7 +129,7 @@ def to_markdown(frame: pd.DataFrame, times: dict[str, dict[str, Any]]) -> str:
 
 
 def write_backend_table(results_dir: str, doc: Path | None = None) -> pd.DataFrame:
-    """Write ``tables/backend.{csv,md}`` (and the block of ``doc``) from the records alone."""
+    """Write ``tables/backend_twins.{csv,md}`` (and the block of ``doc``) from the records alone."""
     frame = backend_table(results_dir)
     markdown = to_markdown(frame, sweep_times(results_dir))
     out = Path(results_dir) / "tables"
@@ -138,7 +140,7 @@ def write_backend_table(results_dir: str, doc: Path | None = None) -> pd.DataFra
             raise ValueError(f"{doc} has no {BEGIN} ... {END} block to fill")
         page = block.sub(lambda _: f"{BEGIN}\n{markdown}{END}", doc.read_text())
     write_files_atomic(
-        {out / "backend.csv": frame.to_csv(index=False), out / "backend.md": markdown}
+        {out / f"{STEM}.csv": frame.to_csv(index=False), out / f"{STEM}.md": markdown}
     )
     if doc is not None and page is not None:
         write_text_atomic(doc, page)
