@@ -13,6 +13,7 @@ records, too). Only the long jobs of ``SKIPPED`` are left out (not skipped: in C
 
 from __future__ import annotations
 
+import glob
 import re
 import shlex
 from pathlib import Path
@@ -160,11 +161,28 @@ def _run_here(line: str) -> bool:
     return not (args and args[0] in SKIPPED)
 
 
+@pytest.fixture(scope="module")
+def working_dir(tmp_path_factory) -> Path:
+    """One working directory for all examples, as a user's shell has: what one example
+    writes there (spill files, ``conf/sim/<name>.yaml``) the next one reads."""
+    return tmp_path_factory.mktemp("examples_cwd")
+
+
+def shell_globbed(args: list[str]) -> list[str]:
+    """``args`` with each pattern (``*``, ``?``, ``[``) expanded in the working directory as
+    a shell would: sorted matches, the pattern itself when nothing matches."""
+    out: list[str] = []
+    for arg in args:
+        matches = sorted(glob.glob(arg)) if "=" not in arg and any(c in arg for c in "*?[") else []
+        out += matches or [arg]
+    return out
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("line", [line for line in examples() if _run_here(line)])
-def test_documented_example_exits_0(line, shared_results, tmp_path, monkeypatch, capfd):
-    args = shlex.split(line)[1:]
-    monkeypatch.chdir(tmp_path)  # anything written beside results_dir lands in a temp dir
+def test_documented_example_exits_0(line, shared_results, working_dir, monkeypatch, capfd):
+    monkeypatch.chdir(working_dir)  # anything written beside results_dir lands in a temp dir
+    args = shell_globbed(shlex.split(line)[1:])
     if args and args[0] in WITHOUT_OVERRIDES:
         full = args
     else:
