@@ -123,6 +123,33 @@ def test_the_tuning_key_is_what_the_pid_tuning_reads(run):
     assert gains.tuning_key(run) == want and len(want) == 10
 
 
+def test_the_pidr_key_is_what_the_pidr_tuning_reads(composed, tmp_path, run):
+    """The PID+R file's name: the hash of the simulator, every pid key (pidr_* among them),
+    the PID it starts from (a tuned file by its key, a named file by its gains), the
+    resonator state, the setting seeds and the code."""
+
+    def want(start: object, of: object) -> str:
+        key = stable_hash(
+            {
+                "sim": asdict(of.sim),
+                "pid": asdict(of.pid),
+                "start": start,
+                "state": asdict(resolve_state(gains.PIDR_STATE)),
+                "seeds": list(of.eval.setting_seeds),
+                "code": gains.code_fingerprint(),
+            },
+            10,
+        )
+        return f"pidr-{of.sim.name}-{key}.yaml"
+
+    path = gains.pidr_path(run)
+    assert path == Path(run.results_dir) / "pid" / want(gains.tuning_key(run), run)
+    named = tmp_path / "mine.yaml"
+    gains.write_gains(named, TUNED, {"sim_hash": gains.sim_hash(run.sim)})
+    mine = named_run(composed, tmp_path, named)
+    assert gains.pidr_path(mine).name == want(asdict(TUNED), mine)
+
+
 def test_a_named_gains_file_is_read_never_tuned(composed, tmp_path, tunings):
     named = tmp_path / "mine.yaml"
     run = named_run(composed, tmp_path, named)
