@@ -105,13 +105,21 @@ def build_ppo(run: RunConfig, env: VecEnv, gains: PidGains | None, log: str | No
             optimizer_kwargs={"eps": ADAM_EPS["ppo"]},
             **actor,
         ),
+        **_learner_kwargs(run, log),
+        **settings,
+    )
+
+
+def _learner_kwargs(run: RunConfig, log: str | None) -> dict[str, Any]:
+    """What SBX's PPO and SAC both take beside the policy and the algorithm's settings: the
+    exploration noise, the seed, the CPU, the log dir."""
+    return dict(
         use_sde=run.policy.sde,
         sde_sample_freq=run.policy.sde_sample_freq,
         seed=run.seed,
         device="cpu",
         verbose=0,
         tensorboard_log=log,
-        **settings,
     )
 
 
@@ -131,12 +139,7 @@ def build_sac(run: RunConfig, env: VecEnv, gains: PidGains | None, log: str | No
             optimizer_kwargs={"eps": ADAM_EPS["sac"]},
             **actor,
         ),
-        use_sde=run.policy.sde,
-        sde_sample_freq=run.policy.sde_sample_freq,
-        seed=run.seed,
-        device="cpu",
-        verbose=0,
-        tensorboard_log=log,
+        **_learner_kwargs(run, log),
         **settings,
     )
 
