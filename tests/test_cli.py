@@ -6,6 +6,7 @@ import subprocess
 import sys
 
 import pytest
+from budgets import HUNG_S
 
 BAD = [
     (["foo=1"], "foo"),
@@ -55,7 +56,7 @@ def test_bad_override_is_one_line_exit_2_and_writes_nothing(tmp_path, args, key)
         capture_output=True,
         text=True,
         cwd=tmp_path,
-        timeout=120,
+        timeout=HUNG_S,
     )
     assert proc.returncode == 2, proc.stderr
     lines = proc.stderr.strip().splitlines()
@@ -93,7 +94,7 @@ def test_bad_override_of_a_subcommand(tmp_path):
         ],
         capture_output=True,
         text=True,
-        timeout=120,
+        timeout=HUNG_S,
     )
     assert proc.returncode == 2 and "reward.alpha" in proc.stderr
     assert not (tmp_path / "r").exists()
@@ -101,7 +102,7 @@ def test_bad_override_of_a_subcommand(tmp_path):
 
 def test_unknown_subcommand(tmp_path):
     proc = subprocess.run(
-        [sys.executable, "-m", "mu2e_ablate", "tabel"], capture_output=True, text=True, timeout=120
+        [sys.executable, "-m", "mu2e_ablate", "tabel"], capture_output=True, text=True, timeout=HUNG_S
     )
     assert proc.returncode == 2 and "tabel" in proc.stderr and "accepted" in proc.stderr
 
@@ -303,7 +304,7 @@ HYDRA_OVERRIDE_FIRST = [
     ["table", "-m", "experiment=headline", "seed=0"],
     ["figures", "-m", "experiment=headline", "seed=0"],
     ["robustness", "-m", "experiment=headline", "seed=0"],
-    ["table", "paper_table", "seed=0"],  # a named sweep
+    ["table", "alpha", "seed=0"],  # a named sweep (the smallest shipped: 5 runs to plan)
 ]
 
 
@@ -326,7 +327,7 @@ def test_a_hydra_override_composes_in_a_fresh_process(tmp_path, args):
         capture_output=True,
         text=True,
         cwd=tmp_path,
-        timeout=120,
+        timeout=HUNG_S,
     )
     lines = proc.stderr.strip().splitlines()
     assert proc.returncode == 2, proc.stderr

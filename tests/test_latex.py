@@ -10,6 +10,7 @@ from pathlib import Path
 
 import pandas as pd
 import pytest
+from budgets import HUNG_S
 
 from mu2e_ablate.report.latex import latex_escape, to_latex
 
@@ -122,7 +123,7 @@ def test_table_compiles_with_pdflatex(tmp_path: Path) -> None:
         cwd=tmp_path,
         capture_output=True,
         text=True,
-        timeout=120,
+        timeout=HUNG_S,  # a hang's ceiling, not a deadline on pdflatex's work
     )
     assert done.returncode == 0, done.stdout[-3000:]
     assert (tmp_path / "table.pdf").stat().st_size > 0
