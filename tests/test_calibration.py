@@ -18,6 +18,7 @@ from mu2e_ablate.calibration.forward import unregulated_spills
 from mu2e_ablate.calibration.spectrum import SpectrumAnalyser
 from mu2e_ablate.calibration.spill_file import SpillFormat, read_spill, spill_text
 from mu2e_ablate.cli import EXIT_BAD_INPUT, main
+from mu2e_ablate.config.compose import compose_run
 from mu2e_ablate.config.presets import load_sim_config
 from mu2e_ablate.sim import Episode, ReducedSpillModel, draw_disturbance
 from mu2e_ablate.sim.seeding import Purpose
@@ -118,6 +119,12 @@ def test_spills_calibrated_back_give_the_preset(preset, tmp_path, monkeypatch, c
     fitted = load_sim_config(name)  # found by the search path, a valid preset
     truth = load_sim_config(preset)
     assert fitted.ripple_hz == truth.ripple_hz
+    # the override that moves the resonator rows onto the fitted lines, in the header and
+    # said by the command; it composes to exactly those lines
+    override = next(w for w in header.split() if w.startswith("state.resonator_hz="))
+    assert f"sim={name} {override}" in capsys.readouterr().out
+    _, run = compose_run([f"sim={name}", "experiment=resonator", override])
+    assert run.state.resonator_hz == fitted.ripple_hz and run.sim.ripple_hz == fitted.ripple_hz
     ratio = np.asarray(fitted.ripple_tune) / np.asarray(truth.ripple_tune)
     print(f"{preset}: fitted / preset line amplitudes {np.round(ratio, 3)}")
     assert np.all(np.abs(ratio - 1.0) <= 0.15), ratio

@@ -34,6 +34,15 @@ def _value(value: Any) -> str:
     return str(value)
 
 
+def resonator_override(sim: SimConfig) -> str:
+    """The override that puts the resonator rows' bank on this machine's lines
+    (``state.resonator_hz=[...]`` [Hz]): the state presets sit at the mains harmonics, which a
+    fitted machine need not have; empty when the fit found no line."""
+    if not sim.ripple_hz:
+        return ""
+    return "state.resonator_hz=[" + ",".join(_value(float(f)) for f in sim.ripple_hz) + "]"
+
+
 def preset_text(
     name: str,
     sim: SimConfig,
@@ -60,6 +69,13 @@ def preset_text(
         f"fitted {float(fit.fitted_statistics.envelope_slope.mean()):+.3f}",
         "# harmonics absent (removing each cost less than the line threshold): "
         + (", ".join(f"{f:g}" for f in fit.lines_dropped) + " Hz" if fit.lines_dropped else "none"),
+        "# the resonator rows on this machine's lines: "
+        + (
+            f"{resonator_override(sim)} (the state presets sit at the mains harmonics; "
+            "docs/calibration.md, the study on a fitted machine)"
+            if sim.ripple_hz
+            else "no line found, nothing for a resonator to take"
+        ),
         "# fixed at the base preset's values:",
         *(f"#   {key}: {reason}" for key, reason in fit.fixed.items()),
     ]

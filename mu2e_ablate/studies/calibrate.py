@@ -23,7 +23,12 @@ from pathlib import Path
 from typing import Any
 
 from mu2e_ablate.calibration.fit import CalibrationFit, FitOptions, calibrate
-from mu2e_ablate.calibration.preset_writer import HEADER, NAME_PATTERN, preset_text
+from mu2e_ablate.calibration.preset_writer import (
+    HEADER,
+    NAME_PATTERN,
+    preset_text,
+    resonator_override,
+)
 from mu2e_ablate.calibration.spill_file import SpillFormat, read_spills
 from mu2e_ablate.config.paths import CONF_DIR, user_conf_dir
 from mu2e_ablate.errors import SpillFileError
@@ -247,6 +252,8 @@ def calibrate_command(args: list[str]) -> int:
     _print_summary(fit, name)
     print(f"wrote {path}, {csv} and {', '.join(str(f) for f in figures)}")
     print(f"use it with sim={name} (e.g. mu2e-ablate baseline sim={name})")
+    if sim.ripple_hz:
+        print(f"the resonator rows on its lines: sim={name} {resonator_override(sim)}")
     return 0
 
 

@@ -1,9 +1,9 @@
 # mu2e-ablate calibrate: werkema_normal, fitted to 1 unregulated spill(s) (converged)
-# command: mu2e-ablate calibrate ../shared/data/werkema-spills/Normal.txt --name werkema_normal --bins 430 results_dir=/tmp/wkres
+# command: mu2e-ablate calibrate ../shared/data/werkema-spills/Normal.txt --name werkema_normal --bins 430 results_dir=/tmp/wkres --force
 # sources (sha256):
 #   69ad06a68ef0cfd85b1b3b161cf8bf41b94d92c2fa63b978887f8f850407d0c3  ../shared/data/werkema-spills/Normal.txt
 # keys not fitted are the base preset's (mu2e); the method: docs/calibration.md
-# fit: chi2 37.25 for 10 degrees of freedom, 244 simulations of 256 spills, 17 s
+# fit: chi2 37.25 for 10 degrees of freedom, 244 simulations of 256 spills, 4 s
 # residuals (statistic: measured, fitted, (fitted - measured) / standard error):
 #   log line power 60 Hz: -3.174, -0.2425, +3.54
 #   log noise floor 47-94 Hz: -3.292, -5.347, -2.89
@@ -21,6 +21,7 @@
 #   median SDF: 0.5999, 0.611, +0.73
 # envelope, not fitted (the ramp keys stay the base preset's): relative slope of the rate over the spill, measured -0.286, fitted -0.098
 # harmonics absent (removing each cost less than the line threshold): 120, 180, 240, 300, 360, 420, 480, 540, 600, 660, 720, 780, 840, 900, 960 Hz
+# the resonator rows on this machine's lines: state.resonator_hz=[60.0] (the state presets sit at the mains harmonics; docs/calibration.md, the study on a fitted machine)
 # fixed at the base preset's values:
 #   episode_amplitude_jitter: spill-to-spill jitter of one setting is not told apart from the spread between settings by spills whose setting is unknown (--one-setting: spills of one setting, whose spread is the jitter)
 #   episode_phase_jitter: the same: it needs several spills of one setting, synchronised
