@@ -102,7 +102,10 @@ def test_bad_override_of_a_subcommand(tmp_path):
 
 def test_unknown_subcommand(tmp_path):
     proc = subprocess.run(
-        [sys.executable, "-m", "mu2e_ablate", "tabel"], capture_output=True, text=True, timeout=HUNG_S
+        [sys.executable, "-m", "mu2e_ablate", "tabel"],
+        capture_output=True,
+        text=True,
+        timeout=HUNG_S,
     )
     assert proc.returncode == 2 and "tabel" in proc.stderr and "accepted" in proc.stderr
 
