@@ -213,6 +213,7 @@ def test_pidr_is_tuned_from_the_tuned_pid_written_and_read_back(run, tunings):
     assert sim == run.sim and bank == resonator_bank(state, run.sim)
     weights = [0.5 / 2**i for i in range(len(start))]
     assert controller.weights.tolist() == weights and float(controller.bias) == -0.125
+    assert controller.resonators == bank  # its Res features are the state's resonators
     path = gains.pidr_path(run)
     assert path.parent == gains.gains_path(run).parent
     assert path.name.startswith(f"pidr-{run.sim.name}-") and path.suffix == ".yaml"
@@ -229,6 +230,7 @@ def test_pidr_is_tuned_from_the_tuned_pid_written_and_read_back(run, tunings):
     assert (
         torch.equal(again.weights, controller.weights)
         and again.feature_names == controller.feature_names
+        and again.resonators == bank
     )
     path.write_text("weights: [1, x\n")
     with pytest.raises(
@@ -245,6 +247,10 @@ def test_pidr_of_a_named_gains_file_is_keyed_by_the_gains_in_it(composed, tmp_pa
     gains.write_gains(named, PidGains(0.3, 0.0625, -0.5), {"sim_hash": gains.sim_hash(run.sim)})
     assert gains.pidr_path(run) != first  # other gains in the file: another PID+R
     assert first.parent == tmp_path / "pid"
+    # a named file tuned for another simulator is refused, not hashed into a key
+    gains.write_gains(named, TUNED, {"sim_hash": "0123456789"})
+    with pytest.raises(GainsError, match=r"mine\.yaml was tuned for another simulator"):
+        gains.pidr_path(run)
 
 
 def test_a_tuning_shows_its_progress_unless_told_not_to(run, tunings, capsys):
@@ -252,7 +258,13 @@ def test_a_tuning_shows_its_progress_unless_told_not_to(run, tunings, capsys):
     assert capsys.readouterr().err == ""
     gains.gains_path(run).unlink()
     assert gains.tuned_gains(run) == TUNED  # shown by default: a line at the end in a log
-    assert f"tune PID: {run.pid.tune_iterations + 1}/" in capsys.readouterr().err
+    done = run.pid.tune_iterations + 1  # the start and each iteration: one unit each
+    lines = capsys.readouterr().err.splitlines()
+    # the total from the start (a short one would grow only as the count passes it)
+    assert lines[0].startswith(f"tune PID: 1/{done} ") and f"{done}/{done} (100 %)" in lines[-1]
+    gains.gains_path(run).unlink()
+    gains.tune_and_write(run)  # its own default too
+    assert f"tune PID: {done}/{done} (100 %)" in capsys.readouterr().err
 
 
 def test_pidr_shows_both_tunings_progress_unless_told_not_to(run, tunings, capsys):

@@ -205,6 +205,10 @@ EQUIVALENT: dict[str, tuple[str, str]] = {
         "**meta}, sort_keys=None)",
         "as write_gains' mutmut_6",
     ),
+    "mu2e_ablate.controllers.gains.x__show_sdf__mutmut_4": (
+        "bar.update(sdf=",
+        "Progress.update's n defaults to 1: update(1, sdf=...) is update(sdf=...)",
+    ),
 }
 """Mutants no test can tell from the original: mutmut's name -> (the mutated line as
 ``mutmut show`` prints it, why it is equivalent). A listed mutant whose line differs (the
