@@ -209,6 +209,8 @@ def test_the_markdown_page_has_the_rows_in_order_and_says_where_it_came_from(res
     rows = [line.split(" | ")[0].strip("| ") for line in page.splitlines() if line.startswith("| ")]
     assert rows == ["row", "b", "**ref**", "c"]  # the header, then the request's order
     assert "`c0ffee`" in page and code_fingerprint() in page  # the commit and code it came from
+    # and the simulator its records were made on (the made-up records' config: the default's)
+    assert page.splitlines()[0] == "# `made_up` on `sim=mu2e`: held-out SDF over setting seeds"
     assert "Missing seeds: c (3)." in page
 
 

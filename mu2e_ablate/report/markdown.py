@@ -46,8 +46,11 @@ def records_stamp(command: str, provenance: dict[str, Any]) -> str:
 def to_markdown(frame: pd.DataFrame, provenance: dict[str, Any]) -> str:
     """The table with its CIs, the reference row in bold, and a stamp of its making."""
     machines = provenance.get("machines", [])
+    # The simulator its rows were trained and scored on: a table of a fitted machine
+    # (``sim=NAME``) looks like the nominal one otherwise.
+    sims = ", ".join(f"`sim={s}`" for s in provenance.get("simulators", []))
     lines = [
-        f"# `{provenance['request']}`: held-out SDF over setting seeds",
+        f"# `{provenance['request']}`{' on ' + sims if sims else ''}: held-out SDF over setting seeds",
         "",
         records_stamp("table", provenance)
         + f", made on {'; '.join(machines) or 'an unrecorded machine'}.",

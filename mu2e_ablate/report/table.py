@@ -214,7 +214,8 @@ def aggregate(records: Records, request: TableRequest) -> pd.DataFrame:
 
 def table_provenance(request: TableRequest, records: Records) -> dict[str, Any]:
     """What a table was made of: the request, its reference row, the code versions of its
-    records, whether a mix was accepted, and when."""
+    records, the machines and simulator presets they were made on, whether a mix was
+    accepted, and when."""
     present = list(records.done.values())
     return {
         "request": request.name,
@@ -227,6 +228,13 @@ def table_provenance(request: TableRequest, records: Records) -> dict[str, Any]:
                 f"{r['provenance'].get('cpu', '?')}, {r['provenance'].get('cpus', '?')} cores"
                 for r in present
                 if isinstance(r.get("provenance"), dict)
+            }
+        ),
+        "simulators": sorted(
+            {
+                str(r["config"]["sim"]["name"])
+                for r in present
+                if isinstance(r.get("config"), dict) and isinstance(r["config"].get("sim"), dict)
             }
         ),
         "reuse_records": request.reuse_records,
