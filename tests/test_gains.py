@@ -259,7 +259,7 @@ def test_a_tuning_shows_its_progress_unless_told_not_to(run, tunings, capsys):
     gains.gains_path(run).unlink()
     assert gains.tuned_gains(run) == TUNED  # shown by default: a line at the end in a log
     done = run.pid.tune_iterations + 1  # the start and each iteration: one unit each
-    lines = capsys.readouterr().err.splitlines()
+    lines = [line for line in capsys.readouterr().err.splitlines() if line.startswith("tune PID:")]
     # the total from the start (a short one would grow only as the count passes it)
     assert lines[0].startswith(f"tune PID: 1/{done} ") and f"{done}/{done} (100 %)" in lines[-1]
     gains.gains_path(run).unlink()
