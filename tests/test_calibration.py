@@ -8,6 +8,8 @@ whole default."""
 
 from __future__ import annotations
 
+import shlex
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -15,6 +17,7 @@ import pytest
 import torch
 
 from mu2e_ablate.calibration.forward import unregulated_spills
+from mu2e_ablate.calibration.preset_writer import resonator_override
 from mu2e_ablate.calibration.spectrum import SpectrumAnalyser
 from mu2e_ablate.calibration.spill_file import SpillFormat, read_spill, spill_text
 from mu2e_ablate.cli import EXIT_BAD_INPUT, main
@@ -121,8 +124,9 @@ def test_spills_calibrated_back_give_the_preset(preset, tmp_path, monkeypatch, c
     assert fitted.ripple_hz == truth.ripple_hz
     # the override that moves the resonator rows onto the fitted lines, in the header and
     # said by the command; it composes to exactly those lines
-    override = next(w for w in header.split() if w.startswith("state.resonator_hz="))
-    assert f"sim={name} {override}" in capsys.readouterr().out
+    quoted = next(w for w in header.split() if w.startswith("'state.resonator_hz="))
+    assert f"sim={name} {quoted}" in capsys.readouterr().out  # quoted: [..] is a shell glob
+    override = shlex.split(quoted)[0]
     _, run = compose_run([f"sim={name}", "experiment=resonator", override])
     assert run.state.resonator_hz == fitted.ripple_hz and run.sim.ripple_hz == fitted.ripple_hz
     ratio = np.asarray(fitted.ripple_tune) / np.asarray(truth.ripple_tune)
@@ -140,6 +144,17 @@ def test_spills_calibrated_back_give_the_preset(preset, tmp_path, monkeypatch, c
     table = tmp_path / "results" / "tables" / "calibration" / f"{name}.csv"
     assert "ripple_tune[60 Hz]" in table.read_text()
     assert (tmp_path / "results" / "figures" / "calibration" / f"{name}.png").stat().st_size > 0
+
+
+def test_the_resonator_override_names_the_fitted_lines_not_the_states():
+    """On lines the state presets do not have (the reference pathological spill's), the
+    override composes the resonator rows' bank onto exactly them."""
+    sim = replace(load_sim_config("mu2e"), ripple_hz=[420.0, 960.0], ripple_tune=[2e-5, 8e-6])
+    override = resonator_override(sim)
+    assert override == "state.resonator_hz=[420.0,960.0]"
+    _, run = compose_run(["experiment=resonator", override])
+    assert run.state.resonator_hz == [420.0, 960.0]
+    assert resonator_override(replace(sim, ripple_hz=[], ripple_tune=[])) == ""
 
 
 # ------------------------------------------------------------------------- bad input

@@ -307,7 +307,7 @@ HYDRA_OVERRIDE_FIRST = [
     ["table", "-m", "experiment=headline", "seed=0"],
     ["figures", "-m", "experiment=headline", "seed=0"],
     ["robustness", "-m", "experiment=headline", "seed=0"],
-    ["table", "alpha", "seed=0"],  # a named sweep (the smallest shipped: 5 runs to plan)
+    ["table", "alpha", "seed=0"],  # a named sweep (5 runs to plan; backend needs the sbx extra)
 ]
 
 

@@ -63,7 +63,8 @@ def test_rows_are_paired_by_name_and_ranked_by_vs_pid():
         for line in lines
         if line.startswith("| ") and "vs PID" not in line
     }
-    assert set(body) == {"x", "y"}  # z is on one page only
+    assert set(body) == {"x", "y"}  # z is on one page only: named, not compared
+    assert "Not compared: z (B: on this page only)." in lines
     assert body["x"].endswith(
         "| +1.00 [+0.00, +2.00] | +2.00 [+1.00, +3.00] | 0.800 | 0.600 | 2 | 1 |"
     )
@@ -83,3 +84,25 @@ def test_a_page_that_is_not_a_table_is_one_line_naming_it(tmp_path):
     with pytest.raises(SystemExit) as stop:
         tool.read_page(tmp_path / "missing.md")
     assert "missing.md is missing" in str(stop.value)
+
+
+def test_a_row_without_a_ci_or_an_sdf_is_named_not_compared(tmp_path):
+    """One seed gives a mean without a CI, a row without records ``--``: the page is still
+    read, and the row is named as not compared."""
+    tool = _tool()
+    text = (ROOT / "docs" / "results.md").read_text().splitlines()
+    rows = [
+        i for i, line in enumerate(text) if line.startswith("| ") and not line.startswith("| row |")
+    ]
+    cells = text[rows[0]].split(" | ")
+    cells[2] = "+1.23"  # vs PID [%]: a bare mean
+    text[rows[0]] = " | ".join(cells)
+    cells = text[rows[1]].split(" | ")
+    cells[8] = "--"  # SDF: no record
+    text[rows[1]] = " | ".join(cells)
+    page = tmp_path / "one_seed.md"
+    page.write_text("\n".join(text) + "\n")
+    got = tool.read_page(page)
+    first, second = (text[i].split("|")[1].strip().strip("*") for i in rows[:2])
+    assert set(got.uncompared) == {first, second} and first not in got.vs_pid
+    assert len(got.vs_pid) == len(rows) - 2

@@ -13,9 +13,10 @@ this machine, and the pages name the commit, code fingerprint and machine they c
 from __future__ import annotations
 
 import argparse
+import math
 import re
 import sys
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -54,6 +55,8 @@ class Page:
     vs_pid: dict[str, Estimate]
     sdf: dict[str, float]
     baselines: str  # "Tuned PID 0.815, PID+R 0.893, unregulated 0.635 ..."
+    uncompared: dict[str, str] = field(default_factory=dict)
+    """Rows of the page without a CI or an SDF (one seed, no record): row -> what it shows."""
 
 
 def read_page(path: Path) -> Page:
@@ -70,19 +73,25 @@ def read_page(path: Path) -> Page:
             f"preset_comparison: {path} is not a page of `mu2e-ablate table` (no table, stamp or baselines)"
         )
     names = [c.strip() for c in lines[header].strip("|").split("|")]
-    vs_pid, sdf = {}, {}
+    if not {"row", "vs PID [%]", "SDF"} <= set(names):
+        sys.exit(f"preset_comparison: {path}'s table has no row, vs PID [%] or SDF column: {names}")
+    vs_pid, sdf, uncompared = {}, {}, {}
     for line in lines[header + 2 :]:
         if not line.startswith("|"):
             break
         cells = dict(zip(names, (c.strip() for c in line.strip("|").split("|"))))
         row = cells["row"].strip("*")
         estimate = Estimate.parse(cells["vs PID [%]"])
-        if estimate is None:
-            sys.exit(
-                f"preset_comparison: {path}: row {row}'s vs PID is {cells['vs PID [%]']!r}: accepted 'mean [low, high]'"
-            )
-        vs_pid[row], sdf[row] = estimate, float(cells["SDF"])
-    return Page(stamp, vs_pid, sdf, baselines)
+        try:
+            value = float(cells["SDF"])
+        except ValueError:
+            value = math.nan
+        if estimate is None or not math.isfinite(value):
+            # one seed (a mean without a CI) or no record (--): shown, not compared
+            uncompared[row] = f"vs PID {cells['vs PID [%]']}, SDF {cells['SDF']}"
+        else:
+            vs_pid[row], sdf[row] = estimate, value
+    return Page(stamp, vs_pid, sdf, baselines, uncompared)
 
 
 def _rank(values: dict[str, float]) -> dict[str, int]:
@@ -112,6 +121,20 @@ def section(pages: dict[str, Page]) -> str:
             f"{eb.mean:+.2f} [{eb.low:+.2f}, {eb.high:+.2f}] | {a.sdf[row]:.3f} | {b.sdf[row]:.3f} | "
             f"{rank_a[row]} | {rank_b[row]} |"
         )
+    left = [
+        f"{row} ({label}: {why})"
+        for label, page, other in ((label_a, a, b), (label_b, b, a))
+        for row, why in [
+            *page.uncompared.items(),
+            *(
+                (r, "on this page only")
+                for r in page.vs_pid
+                if r not in other.vs_pid and r not in other.uncompared
+            ),
+        ]
+    ]
+    if left:
+        out += ["", "Not compared: " + "; ".join(left) + "."]
     out += ["", f"- {label_a}: {a.baselines}", f"- {label_b}: {b.baselines}", ""]
     out += [f"- {label}: {page.stamp}" for label, page in pages.items()]
     return "\n".join(out)

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import dataclasses
 import re
+import shlex
 from collections.abc import Sequence
 from typing import Any
 
@@ -71,7 +72,7 @@ def preset_text(
         + (", ".join(f"{f:g}" for f in fit.lines_dropped) + " Hz" if fit.lines_dropped else "none"),
         "# the resonator rows on this machine's lines: "
         + (
-            f"{resonator_override(sim)} (the state presets sit at the mains harmonics; "
+            f"{shlex.quote(resonator_override(sim))} (the state presets sit at the mains harmonics; "
             "docs/calibration.md, the study on a fitted machine)"
             if sim.ripple_hz
             else "no line found, nothing for a resonator to take"

@@ -253,7 +253,7 @@ def calibrate_command(args: list[str]) -> int:
     print(f"wrote {path}, {csv} and {', '.join(str(f) for f in figures)}")
     print(f"use it with sim={name} (e.g. mu2e-ablate baseline sim={name})")
     if sim.ripple_hz:
-        print(f"the resonator rows on its lines: sim={name} {resonator_override(sim)}")
+        print(f"the resonator rows on its lines: sim={name} {shlex.quote(resonator_override(sim))}")
     return 0
 
 

@@ -21,7 +21,7 @@
 #   median SDF: 0.5999, 0.611, +0.73
 # envelope, not fitted (the ramp keys stay the base preset's): relative slope of the rate over the spill, measured -0.286, fitted -0.098
 # harmonics absent (removing each cost less than the line threshold): 120, 180, 240, 300, 360, 420, 480, 540, 600, 660, 720, 780, 840, 900, 960 Hz
-# the resonator rows on this machine's lines: state.resonator_hz=[60.0] (the state presets sit at the mains harmonics; docs/calibration.md, the study on a fitted machine)
+# the resonator rows on this machine's lines: 'state.resonator_hz=[60.0]' (the state presets sit at the mains harmonics; docs/calibration.md, the study on a fitted machine)
 # fixed at the base preset's values:
 #   episode_amplitude_jitter: spill-to-spill jitter of one setting is not told apart from the spread between settings by spills whose setting is unknown (--one-setting: spills of one setting, whose spread is the jitter)
 #   episode_phase_jitter: the same: it needs several spills of one setting, synchronised

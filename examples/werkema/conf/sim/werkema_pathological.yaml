@@ -3,7 +3,7 @@
 # sources (sha256):
 #   dce9c359138ecfecef2f0e45f2196bead9743bd01ace4ae30132994f57061c26  ../shared/data/werkema-spills/Pathological.txt
 # keys not fitted are the base preset's (mu2e); the method: docs/calibration.md
-# fit: chi2 15.99 for 10 degrees of freedom, 310 simulations of 256 spills, 4 s
+# fit: chi2 15.99 for 10 degrees of freedom, 310 simulations of 256 spills, 3 s
 # residuals (statistic: measured, fitted, (fitted - measured) / standard error):
 #   log line power 420 Hz: -3.355, -1.982, +1.28
 #   log line power 960 Hz: -4.256, -3.202, +0.89
@@ -22,7 +22,7 @@
 #   median SDF: 0.4939, 0.4968, +0.48
 # envelope, not fitted (the ramp keys stay the base preset's): relative slope of the rate over the spill, measured +0.544, fitted -0.060
 # harmonics absent (removing each cost less than the line threshold): 60, 120, 180, 240, 300, 360, 480, 540, 600, 660, 720, 780, 840, 900 Hz
-# the resonator rows on this machine's lines: state.resonator_hz=[420.0,960.0] (the state presets sit at the mains harmonics; docs/calibration.md, the study on a fitted machine)
+# the resonator rows on this machine's lines: 'state.resonator_hz=[420.0,960.0]' (the state presets sit at the mains harmonics; docs/calibration.md, the study on a fitted machine)
 # fixed at the base preset's values:
 #   episode_amplitude_jitter: spill-to-spill jitter of one setting is not told apart from the spread between settings by spills whose setting is unknown (--one-setting: spills of one setting, whose spread is the jitter)
 #   episode_phase_jitter: the same: it needs several spills of one setting, synchronised
