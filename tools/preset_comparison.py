@@ -105,13 +105,15 @@ def section(pages: dict[str, Page]) -> str:
     rows = [row for row in a.vs_pid if row in b.vs_pid]
     rank_a = _rank({r: a.vs_pid[r].mean for r in rows})
     rank_b = _rank({r: b.vs_pid[r].mean for r in rows})
+    short_a, short_b = (label.split(" (")[0] for label in (label_a, label_b))
     out = [
         f"Each row on the two simulators, from their generated pages ([results.md](results.md), "
         f"[results-werkema-pathological.md](results-werkema-pathological.md)); vs PID is against "
         f"each simulator's own tuned PID, the rank is by vs PID among these {len(rows)} rows. "
         "Written by `tools/preset_comparison.py`; do not edit by hand.",
         "",
-        f"| row | vs PID [%], {label_a} | vs PID [%], {label_b} | SDF, nominal | SDF, fitted | rank, nominal | rank, fitted |",
+        f"| row | vs PID [%], {label_a} | vs PID [%], {label_b} | SDF, {short_a} | SDF, {short_b} "
+        f"| rank, {short_a} | rank, {short_b} |",
         "|---|---|---|---|---|---|---|",
     ]
     for row in rows:
@@ -172,7 +174,7 @@ def draw(pages: dict[str, Page], path: Path) -> None:
     ax.axvline(0.0, color="0.4", lw=0.8)
     ax.set_yticks(range(len(rows)), rows)
     ax.invert_yaxis()
-    ax.set_xlabel("held-out SDF vs the simulator's own tuned PID [%] (mean, 95 % CI over 9 seeds)")
+    ax.set_xlabel("held-out SDF vs the simulator's own tuned PID [%] (mean, 95 % CI over seeds)")
     ax.legend(loc="lower left", fontsize=8)
     ax.grid(axis="x", alpha=0.3)
     fig.tight_layout()
