@@ -70,11 +70,13 @@ def read_page(path: Path) -> Page:
     baselines = next((line for line in lines if line.startswith("Tuned PID")), None)
     if header is None or stamp is None or baselines is None:
         sys.exit(
-            f"preset_comparison: {path} is not a page of `mu2e-ablate table` (no table, stamp or baselines)"
+            f"preset_comparison: {path} is not a page of `mu2e-ablate table` (no table, stamp or baselines): accepted the tables/ablation.md a table command wrote, copied unchanged"
         )
     names = [c.strip() for c in lines[header].strip("|").split("|")]
     if not {"row", "vs PID [%]", "SDF"} <= set(names):
-        sys.exit(f"preset_comparison: {path}'s table has no row, vs PID [%] or SDF column: {names}")
+        sys.exit(
+            f"preset_comparison: {path}'s table has no row, vs PID [%] or SDF column: {names}: accepted a page of `mu2e-ablate table`; regenerate it with the current code"
+        )
     vs_pid, sdf, uncompared = {}, {}, {}
     for line in lines[header + 2 :]:
         if not line.startswith("|"):

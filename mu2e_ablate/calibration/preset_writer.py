@@ -54,6 +54,7 @@ def preset_text(
 ) -> str:
     """The whole file."""
     fitted = {k.key.split("[")[0]: k for k in fit.keys if not k.note}
+    override = resonator_override(sim)
     lines = [
         f"{HEADER} {name}, fitted to {len(sources)} unregulated spill(s) "
         f"({'converged' if fit.converged else 'NOT converged: ' + fit.message})",
@@ -72,9 +73,9 @@ def preset_text(
         + (", ".join(f"{f:g}" for f in fit.lines_dropped) + " Hz" if fit.lines_dropped else "none"),
         "# the resonator rows on this machine's lines: "
         + (
-            f"{shlex.quote(resonator_override(sim))} (the state presets sit at the mains harmonics; "
+            f"{shlex.quote(override)} (the state presets sit at the mains harmonics; "
             "docs/calibration.md, the study on a fitted machine)"
-            if sim.ripple_hz
+            if override
             else "no line found, nothing for a resonator to take"
         ),
         "# fixed at the base preset's values:",

@@ -90,10 +90,6 @@ def sweep_times(results_dir: str) -> dict[str, dict[str, Any]]:
     return {backend: data.get(f"sweep_{sweep}", {}) for backend, sweep in SWEEPS.items()}
 
 
-def _p(value: float) -> str:
-    return _number(value, 3)
-
-
 def _number(value: float, digits: int) -> str:
     """A figure of the table, ``–`` where a row has none (no seeds of one backend yet)."""
     return "–" if not math.isfinite(value) else f"{value:.{digits}f}"
@@ -112,7 +108,7 @@ def to_markdown(frame: pd.DataFrame, times: dict[str, dict[str, Any]]) -> str:
             f"| {ci_text(r['sb3_vs_pid_mean'], r['sb3_vs_pid_ci_low'], r['sb3_vs_pid_ci_high'])} "
             f"| {ci_text(r['sbx_vs_pid_mean'], r['sbx_vs_pid_ci_low'], r['sbx_vs_pid_ci_high'])} "
             f"| {ci_text(r['diff_sbx_vs_sb3_mean'], r['diff_sbx_vs_sb3_ci_low'], r['diff_sbx_vs_sb3_ci_high'])} "
-            f"| {_p(r['p_sbx_vs_sb3_holm'])} | {_p(r['p_signflip_sbx_vs_sb3'])} "
+            f"| {_number(r['p_sbx_vs_sb3_holm'], 3)} | {_number(r['p_signflip_sbx_vs_sb3'], 3)} "
             f"| {_number(r['p_improve_sbx_vs_sb3'], 2)} "
             f"| {('yes' if r['sbx_inside_sb3_ci'] else 'no') if r['sbx_seeds'] else '–'} "
             f"| {_number(r['sb3_train_s_per_seed'], 1)} | {_number(r['sbx_train_s_per_seed'], 1)} |"

@@ -212,13 +212,6 @@ def aggregate(records: Records, request: TableRequest) -> pd.DataFrame:
     return _with_holm(pd.DataFrame(lines))
 
 
-def _sim_name(record: dict[str, Any]) -> str | None:
-    """The simulator preset a record was made on (``config.sim.name``), None where a
-    hand-edited record lacks it: the page then names the presets it can."""
-    sim = record.get("config", {}).get("sim", {})
-    return sim.get("name") if isinstance(sim, dict) else None
-
-
 def table_provenance(request: TableRequest, records: Records) -> dict[str, Any]:
     """What a table was made of: the request, its reference row, the code versions of its
     records, the machines and simulator presets they were made on, whether a mix was
@@ -237,7 +230,11 @@ def table_provenance(request: TableRequest, records: Records) -> dict[str, Any]:
                 if isinstance(r.get("provenance"), dict)
             }
         ),
-        "simulators": sorted({name for r in present if isinstance(name := _sim_name(r), str)}),
+        # config.sim is a mapping in every done record (DONE_KEYS); a hand-edited one without
+        # a name leaves it out of the title
+        "simulators": sorted(
+            {s for r in present if isinstance(s := r["config"]["sim"].get("name"), str)}
+        ),
         "reuse_records": request.reuse_records,
         "created": utc_now(),
     }

@@ -252,8 +252,9 @@ def calibrate_command(args: list[str]) -> int:
     _print_summary(fit, name)
     print(f"wrote {path}, {csv} and {', '.join(str(f) for f in figures)}")
     print(f"use it with sim={name} (e.g. mu2e-ablate baseline sim={name})")
-    if sim.ripple_hz:
-        print(f"the resonator rows on its lines: sim={name} {shlex.quote(resonator_override(sim))}")
+    override = resonator_override(sim)
+    if override:
+        print(f"the resonator rows on its lines: sim={name} {shlex.quote(override)}")
     return 0
 
 

@@ -148,7 +148,7 @@ def _agent(values: dict[str, str], run: Any, sim_given: bool) -> tuple[Any, Any]
     from mu2e_ablate.agents.algorithms import load_agent
     from mu2e_ablate.agents.controller import PolicyController
     from mu2e_ablate.config.schema import SimConfig, StateConfig
-    from mu2e_ablate.experiment.records import check_done_keys, read_record
+    from mu2e_ablate.experiment.records import read_record
     from mu2e_ablate.task.features import resonator_bank
 
     if not values.get("--record"):
@@ -163,12 +163,12 @@ def _agent(values: dict[str, str], run: Any, sim_given: bool) -> tuple[Any, Any]
             f"spills: {directory} holds no record.json and model.zip: accepted a run directory "
             "of a done run (results/runs/<run_id>)"
         )
-    record = read_record(record_path)
+    record = read_record(record_path)  # a done record's keys checked there
     if record.get("status") != "done":
         raise SpillFileError(
-            f"spills: {record_path} is no done run (status {record.get('status')!r})"
+            f"spills: {record_path} is no done run (status {record.get('status')!r}): accepted "
+            "the directory of a done run; rerun its sweep to finish it"
         )
-    check_done_keys(record, record_path)
     sim = run.sim if sim_given else SimConfig(**record["config"]["sim"])
     state = StateConfig(**record["config"]["state"])
     policy = load_agent(
