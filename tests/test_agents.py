@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import tempfile
 
 import numpy as np
 import pytest
@@ -92,9 +93,14 @@ def test_save_load_round_trip(tmp_path, pid_results, algo, policy):
 
 @pytest.mark.slow
 @pytest.mark.parametrize("experiment", EXPERIMENTS)
-def test_each_experiment_writes_a_valid_record(tmp_path, pid_results, experiment):
+def test_each_experiment_writes_a_valid_record(tmp_path, pid_results, experiment, monkeypatch):
     run = tiny_run(tmp_path, pid_results, f"experiment={experiment}", "seed=1")
+    system_temp = tmp_path / "system_temp"  # what tempfile.gettempdir() names during the run
+    system_temp.mkdir()
+    monkeypatch.setattr(tempfile, "tempdir", str(system_temp))
     record = execute(run)
+    # nothing outside the run's directory: SB3's default logger makes an SB3-<time> dir there
+    assert list(system_temp.iterdir()) == []
     directory = run_dir(run)
     stored = read_record(directory / "record.json")
     assert stored["status"] == "done" and all(k in stored for k in REQUIRED_KEYS)

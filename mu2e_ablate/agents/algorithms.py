@@ -35,6 +35,7 @@ from sb3_contrib import TQC, TRPO
 from sb3_contrib.tqc.policies import TQCPolicy
 from stable_baselines3 import PPO, SAC
 from stable_baselines3.common.base_class import BaseAlgorithm
+from stable_baselines3.common.logger import Logger
 from stable_baselines3.common.policies import ActorCriticPolicy, BasePolicy
 from stable_baselines3.common.vec_env import VecEnv
 from stable_baselines3.sac.policies import SACPolicy
@@ -461,7 +462,17 @@ def build_model(
     build = entry.implementation(getattr(run.algo, "backend", DEFAULT_BACKEND)).build
     if build is None:
         raise ValueError(f"algo={entry.name} is not an SB3 model: train it with its own trainer")
-    return build(run, env, gains, tensorboard_log)
+    model = build(run, env, gains, tensorboard_log)
+    if tensorboard_log is None:
+        model.set_logger(silent_logger())
+    return model
+
+
+def silent_logger() -> Logger:
+    """A logger that keeps its values in memory and writes nothing: SB3's own default
+    (``configure_logger`` at ``learn``) makes an empty ``SB3-<time>`` directory in the system's
+    temp dir for every model it trains, thousands of them over a table."""
+    return Logger(folder=None, output_formats=[])
 
 
 def load_agent(record: dict[str, Any], path: Path) -> BaseAlgorithm:

@@ -122,7 +122,7 @@ def bench_training(run: RunConfig, plain_timesteps: int = 4096) -> dict[str, Any
     from stable_baselines3 import PPO
     from stable_baselines3.common.env_util import make_vec_env
 
-    from mu2e_ablate.agents.algorithms import build_model
+    from mu2e_ablate.agents.algorithms import build_model, silent_logger
     from mu2e_ablate.agents.training import make_training_env
     from mu2e_ablate.config.compose import compose_run
     from mu2e_ablate.controllers.gains import tuned_gains
@@ -144,6 +144,7 @@ def bench_training(run: RunConfig, plain_timesteps: int = 4096) -> dict[str, Any
 
     def plain_rate_once() -> float:
         plain = PPO("MlpPolicy", plain_env, seed=0, device="cpu", verbose=0)
+        plain.set_logger(silent_logger())
         start = time.perf_counter()
         plain.learn(total_timesteps=plain_timesteps)
         return plain.num_timesteps / (time.perf_counter() - start)
@@ -180,6 +181,7 @@ def bench_ars(run: RunConfig, iterations: int = 4) -> dict[str, Any]:
     same settings and ``iterations`` updates each, PID gains already tuned."""
     from sb3_contrib import ARS
 
+    from mu2e_ablate.agents.algorithms import silent_logger
     from mu2e_ablate.agents.training import start_training
     from mu2e_ablate.config.compose import compose_run
     from mu2e_ablate.controllers.gains import tuned_gains
@@ -212,6 +214,7 @@ def bench_ars(run: RunConfig, iterations: int = 4) -> dict[str, Any]:
         seed=0,
         device="cpu",
     )
+    plain.set_logger(silent_logger())
     start = time.perf_counter()
     plain.learn(steps)
     plain_rate = steps / (time.perf_counter() - start)
