@@ -111,3 +111,19 @@ def test_latency_delays_the_command(latency):
     kicked = run_closed_loop(model, dist, kick).delivered[0]
     moved = torch.nonzero((kicked - base).abs() > 1e-3).flatten()
     assert int(moved[0]) == kick_at + latency
+
+
+def test_the_noise_filter_is_scipys_lfilter_to_the_last_bit():
+    """``ar1_filter`` stands in for ``scipy.signal.lfilter([1], [1, -a], x, axis=1)`` (whose
+    import costs a second of every process's start): the same bits on batches of every
+    shape, poles and scales, so the spills drawn are the ones the records were made on."""
+    from scipy.signal import lfilter
+
+    from mu2e_ablate.sim.disturbance import ar1_filter
+
+    rng = np.random.default_rng(7)
+    for _ in range(50):
+        batch, samples = int(rng.integers(1, 70)), int(rng.integers(1, 5000))
+        a = float(np.exp(-rng.uniform(1e-3, 5.0)))
+        x = rng.standard_normal((batch, samples)) * rng.uniform(1e-6, 10.0)
+        assert np.array_equal(ar1_filter(x, a), lfilter([1.0], [1.0, -a], x, axis=1))

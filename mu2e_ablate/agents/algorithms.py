@@ -27,9 +27,8 @@ from collections.abc import Callable
 from dataclasses import asdict, dataclass, fields
 from functools import lru_cache
 from pathlib import Path
-from typing import Any, cast
+from typing import TYPE_CHECKING, Any, cast
 
-import optuna
 import torch
 from sb3_contrib import TQC, TRPO
 from sb3_contrib.tqc.policies import TQCPolicy
@@ -59,6 +58,9 @@ from mu2e_ablate.config.schema import (
 from mu2e_ablate.controllers.pid import PidGains
 from mu2e_ablate.controllers.pid_weights import pid_feature_weights
 from mu2e_ablate.task.features import resonator_bank
+
+if TYPE_CHECKING:  # the search spaces' signatures only: the studies that sample import optuna
+    import optuna
 
 Builder = Callable[[RunConfig, VecEnv, PidGains | None, str | None], BaseAlgorithm]
 

@@ -34,7 +34,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
-from scipy.signal import lfilter
+from numba import njit
 
 from mu2e_ablate.config.schema import SimConfig
 from mu2e_ablate.sim.seeding import Purpose, episode_rng, setting_rng
@@ -90,6 +90,21 @@ def setting_ripple(cfg: SimConfig, setting_seed: int) -> tuple[np.ndarray, np.nd
     return amplitudes, phases
 
 
+@njit(cache=True)
+def ar1_filter(x: np.ndarray, a: float) -> np.ndarray:
+    """The first-order recursion y[:, n] = x[:, n] + a y[:, n - 1], y[:, 0] = x[:, 0], along
+    the last axis of ``x`` (B, n): ``scipy.signal.lfilter([1], [1, -a], x, axis=1)`` to the
+    last bit (its direct form II transposed adds ``a y`` to ``x`` as this does), without
+    importing ``scipy.signal`` (a second of every process's start)."""
+    y = np.empty_like(x)
+    for row in range(x.shape[0]):
+        previous = 0.0
+        for n in range(x.shape[1]):
+            previous = x[row, n] + a * previous
+            y[row, n] = previous
+    return y
+
+
 def _coloured_noise(cfg: SimConfig, xi: np.ndarray, zeta: np.ndarray) -> np.ndarray:
     """Second-order coloured noise (OU then low-pass), stationary from sample 0 [unit tune].
 
@@ -103,7 +118,7 @@ def _coloured_noise(cfg: SimConfig, xi: np.ndarray, zeta: np.ndarray) -> np.ndar
     sigma_u = cfg.noise_tune_rms * (1.0 + a) / np.sqrt(1.0 + a * a)
     drive = np.sqrt(1.0 - a * a) * sigma_u * xi
     drive[:, 0] = sigma_u * xi[:, 0]
-    u = lfilter([1.0], [1.0, -a], drive, axis=1)
+    u = ar1_filter(drive, a)
     var_v = sigma_u**2 * (1.0 + a * a) / (1.0 + a) ** 2
     cov_uv = a * sigma_u**2 / (1.0 + a)
     lowpass_in = np.empty_like(u)
@@ -111,7 +126,7 @@ def _coloured_noise(cfg: SimConfig, xi: np.ndarray, zeta: np.ndarray) -> np.ndar
         cov_uv / sigma_u**2 * u[:, 0] + np.sqrt(max(var_v - cov_uv**2 / sigma_u**2, 0.0)) * zeta
     )
     lowpass_in[:, 1:] = (1.0 - a) * u[:, :-1]
-    return lfilter([1.0], [1.0, -a], lowpass_in, axis=1)
+    return ar1_filter(lowpass_in, a)
 
 
 def draw_disturbance(

@@ -6,24 +6,66 @@ project runs with, set where a process starts.
 
 from __future__ import annotations
 
+import importlib.abc
+import importlib.machinery
+import importlib.util
 import os
+import sys
+from collections.abc import Sequence
 from pathlib import Path
-
-import torch
+from types import ModuleType
 
 
 def configure_process() -> None:
-    """One torch thread, and no argument checks in ``torch.distributions``.
+    """One torch thread, and no argument checks in ``torch.distributions``, from the moment
+    torch is imported (now, if it already is); JAX on one CPU thread (``configure_jax``).
 
     - One thread per process: parallel jobs (joblib, SLURM, Ray, Optuna workers) share the
       cores without oversubscription.
     - SB3 builds a Gaussian for every rollout step and minibatch; checking its arguments
       costs time at each of them and changes no value. A non-finite action is still caught
       where it matters: the env refuses a non-finite command (``NonFiniteError``).
+
+    torch is not imported here: its import is ~1.5 s of CPU, and a command that only checks
+    its input (a typo'd override, ``--help``) or reads records never needs it.
     """
+    configure_jax()  # before anything imports jax (agents.sbx_backend does when asked)
+    torch = sys.modules.get("torch")
+    if torch is not None:
+        configure_torch(torch)
+    elif not any(isinstance(f, _ConfigureTorchOnImport) for f in sys.meta_path):
+        sys.meta_path.insert(0, _ConfigureTorchOnImport())
+
+
+def configure_torch(torch: ModuleType) -> None:
+    """The settings of ``configure_process`` applied to the imported ``torch``."""
     torch.set_num_threads(1)
     torch.distributions.Distribution.set_default_validate_args(False)
-    configure_jax()  # before anything imports jax (agents.sbx_backend does when asked)
+
+
+class _ConfigureTorchOnImport(importlib.abc.MetaPathFinder):
+    """Finds ``torch`` as the other finders do and has ``configure_torch`` run as soon as its
+    module has executed, before the importer gets it; then leaves ``sys.meta_path``."""
+
+    def find_spec(
+        self,
+        fullname: str,
+        path: Sequence[str] | None,
+        target: ModuleType | None = None,
+    ) -> importlib.machinery.ModuleSpec | None:
+        if fullname != "torch":
+            return None
+        sys.meta_path.remove(self)  # once, and not asked again for the find below
+        spec = importlib.util.find_spec(fullname)
+        if spec is not None and spec.loader is not None:
+            execute = spec.loader.exec_module
+
+            def exec_module(module: ModuleType) -> None:
+                execute(module)
+                configure_torch(module)
+
+            spec.loader.exec_module = exec_module  # type: ignore[method-assign]
+        return spec
 
 
 JAX_ONE_THREAD = "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
