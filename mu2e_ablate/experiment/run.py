@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import csv
 import io
+import json
 import math
 import traceback
 from dataclasses import asdict, replace
@@ -96,6 +97,57 @@ def evaluation_sim(cfg: RunConfig) -> SimConfig:
     return cfg.sim if cfg.eval.backend == "sim" else replace(cfg.sim, backend=cfg.eval.backend)
 
 
+BASELINE_CACHE_SIZE = 256
+"""Entries of ``baseline_scores``' memo: a sweep's settings times its PID tunings, and more."""
+_baselines: dict[str, dict[str, float]] = {}
+
+
+def baseline_scores(
+    cfg: RunConfig, sim: SimConfig, gains: PidGains, pidr: LinearController
+) -> dict[str, float]:
+    """Mean held-out SDF of the PID, the PID+R and the unregulated spill on the run's
+    held-out spills of ``sim``, and the PID's on its learning curve's spills (``curve_pid``,
+    the curve's reference level).
+
+    They depend on the simulator, the spills and the baselines' own numbers, not on the
+    agent, so a process that runs several rows of one setting (a launcher's worker, a
+    sweep run in place) simulates them once: memoised in the process under all of those,
+    the same floats as simulating them again (the closed loops are deterministic)."""
+    bank = pidr.resonators
+    key = json.dumps(
+        [
+            asdict(sim),
+            cfg.seed,
+            cfg.eval.episodes,
+            asdict(cfg.sim),
+            [(e.setting_seed, e.purpose.value, e.index) for e in curve_episodes(cfg)],
+            asdict(gains),
+            pidr.weights.tolist(),
+            pidr.bias.tolist(),
+            pidr.feature_names,
+            None if bank is None else asdict(bank),
+        ],
+        sort_keys=True,
+    )
+    if key not in _baselines:
+        controllers: dict[str, Controller] = {
+            "pid": PidController(gains),
+            "pidr": pidr,
+            "noise": unregulated,
+        }
+        sdfs = heldout_sdfs(sim, [cfg.seed], cfg.eval.episodes, controllers)
+        scores = {k: float(v.mean()) for k, v in sdfs.items()}
+        scores["curve_pid"] = float(
+            simulate(cfg.sim, curve_episodes(cfg), PidController(gains))
+            .sdf(cfg.sim.fill_bins)
+            .mean()
+        )
+        if len(_baselines) >= BASELINE_CACHE_SIZE:
+            _baselines.clear()
+        _baselines[key] = scores
+    return dict(_baselines[key])
+
+
 def _curve_csv(points: list[tuple[int, float]]) -> str:
     out = io.StringIO()
     writer = csv.writer(out)
@@ -153,19 +205,11 @@ def _train_evaluate_record(
         agent = PolicyController(
             result.model.policy, cfg.state.features, resonator_bank(cfg.state, cfg.sim)
         )
-        controllers: dict[str, Controller] = {
-            "agent": agent,
-            "pid": PidController(gains),
-            "pidr": pidr,
-            "noise": unregulated,
+        scores = {
+            "agent": float(heldout_sdfs(sim, seeds, n, {"agent": agent})["agent"].mean()),
+            **baseline_scores(cfg, sim, gains, pidr),
         }
-        scores = {k: float(v.mean()) for k, v in heldout_sdfs(sim, seeds, n, controllers).items()}
-        # The PID on the learning curve's own spills: the curve's reference level.
-        curve_pid = float(
-            simulate(cfg.sim, curve_episodes(cfg), PidController(gains))
-            .sdf(cfg.sim.fill_bins)
-            .mean()
-        )
+        curve_pid = scores.pop("curve_pid")
         if not all(math.isfinite(v) for v in scores.values()):
             raise FloatingPointError(f"non-finite SDF: {scores}")
         sdf_agent, sdf_pid = scores["agent"], scores["pid"]
