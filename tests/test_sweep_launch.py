@@ -50,3 +50,33 @@ def test_two_sweeps_in_one_process_each_count_what_they_trained(tmp_path, pid_re
         assert "1 done (1 trained, 0 skipped)" in out, out[-2000:]
         records = [json.loads(p.read_text()) for p in results.glob("runs/*/record.json")]
         assert len({r["provenance"]["sweep"] for r in records}) == 1
+
+
+def test_hydra_composes_each_job_of_a_sweep_once(tmp_path, pid_results, monkeypatch):
+    """The sweep composed and checked every job before its launch (``plan_sweep``), so
+    Hydra's sweeper does not compose them all again before a batch: a job is composed once
+    per launch, by the launcher that runs it (in this process: ``SERIAL``); the sweeper's
+    check is back after the sweep. A BPTT row is in two launches: the BPTT runs first (they
+    are ceilings too), then the rows' (which finds it done)."""
+    import shutil
+
+    from hydra._internal.config_loader_impl import ConfigLoaderImpl
+    from hydra._internal.core_plugins.basic_sweeper import BasicSweeper
+    from hydra.plugins.sweeper import Sweeper
+
+    from mu2e_ablate.cli import main
+
+    jobs_composed: list[list[str]] = []
+    compose_job = ConfigLoaderImpl.load_sweep_config
+
+    def counted(self, master_config, sweep_overrides):
+        jobs_composed.append(list(sweep_overrides))
+        return compose_job(self, master_config, sweep_overrides)
+
+    monkeypatch.setattr(ConfigLoaderImpl, "load_sweep_config", counted)
+    shutil.copytree(pid_results / "pid", tmp_path / "pid")
+    args = ["-m", "experiment=bptt_headline", "seed=0,1", f"results_dir={tmp_path}"]
+    assert main([*args, *TINY, SERIAL]) == 0
+    seeds = sorted(o for job in jobs_composed for o in job if o.startswith("seed="))
+    assert seeds == ["seed=0", "seed=0", "seed=1", "seed=1"], jobs_composed
+    assert BasicSweeper.validate_batch_is_legal is Sweeper.validate_batch_is_legal

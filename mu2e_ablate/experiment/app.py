@@ -89,14 +89,42 @@ def _pinned_user_conf() -> Iterator[None]:
             os.environ[CONF_ENV] = saved
 
 
-def launch(args: Sequence[str], multirun: bool) -> int:
-    """Run the Hydra app on ``args`` (``-m``: through the configured launcher); exit code."""
+@contextmanager
+def _jobs_not_composed_twice(composed: bool) -> Iterator[None]:
+    """With ``composed``, Hydra's basic sweeper launches its batches without composing each
+    job first: it does so to fail early (its own comment: "This can be a bit slow for large
+    jobs"), and the launcher composes every job again to run it. A sweep's launches have
+    had every job composed and checked already (``plan_sweep``, ``ceiling_launches``): the
+    check would be a third composition per job, most of a tiny sweep's time."""
+    if not composed:
+        yield
+        return
+    from hydra._internal.core_plugins.basic_sweeper import BasicSweeper
+
+    own = vars(BasicSweeper).get("validate_batch_is_legal")
+    BasicSweeper.validate_batch_is_legal = lambda self, batch: None  # type: ignore[method-assign]
+    try:
+        yield
+    finally:
+        if own is None:
+            del BasicSweeper.validate_batch_is_legal
+        else:
+            BasicSweeper.validate_batch_is_legal = own  # type: ignore[method-assign]
+
+
+def launch(args: Sequence[str], multirun: bool, composed: bool = False) -> int:
+    """Run the Hydra app on ``args`` (``-m``: through the configured launcher); exit code.
+    ``composed``: every job of the multirun has been composed and checked by the caller."""
     register()  # the schemas, and the plugins an earlier launch's job in this process reset
     # Hydra sees no storage password: not its multirun.yaml, a job's config, nor its line
     # "Error executing job with overrides: [...]". No job opens ``tune.storage`` (``optuna``
     # does, in its own process), and ``tune`` is no part of a run's identity.
     args = [redact(a) for a in args]
-    with _pinned_user_conf(), _hydra_argv(["-m", *args] if multirun else list(args)):
+    with (
+        _pinned_user_conf(),
+        _jobs_not_composed_twice(composed and multirun),
+        _hydra_argv(["-m", *args] if multirun else list(args)),
+    ):
         try:
             app()
         except SystemExit as stop:

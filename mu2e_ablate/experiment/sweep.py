@@ -113,9 +113,9 @@ def run_sweep(
     with SweepMonitor(plan):
         for group in ceiling_launches(plan):
             for part in composable_launches([*group, *hydra_args]):
-                launch([*part, *own], multirun=True)
+                launch([*part, *own], multirun=True, composed=True)
         for part in composable_launches(own_ceilings_first(plan, sweep)):
-            launch([*part, *own], multirun=True)
+            launch([*part, *own], multirun=True, composed=True)
     after = status_of(plan)
     trained = len(trained_by(plan, sweep_id))
     elsewhere = len(after.done) - trained - len(before.done)
