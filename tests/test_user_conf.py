@@ -95,8 +95,8 @@ def test_a_users_sweep_runs_its_ceilings_then_its_rows_in_this_process(
     after_each: list[dict[str, dict]] = []  # the done records after each of Hydra's launches
     real_launch = app.launch
 
-    def launch(args, multirun):
-        code = real_launch(args, multirun)
+    def launch(args, multirun, composed=False):
+        code = real_launch(args, multirun, composed)
         after_each.append(done())
         return code
 
