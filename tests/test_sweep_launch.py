@@ -80,3 +80,31 @@ def test_hydra_composes_each_job_of_a_sweep_once(tmp_path, pid_results, monkeypa
     seeds = sorted(o for job in jobs_composed for o in job if o.startswith("seed="))
     assert seeds == ["seed=0", "seed=0", "seed=1", "seed=1"], jobs_composed
     assert BasicSweeper.validate_batch_is_legal is Sweeper.validate_batch_is_legal
+
+
+def test_a_single_run_is_composed_by_hydra_once(tmp_path, pid_results, monkeypatch):
+    """Hydra's app composes a run to run it, not a second time to read ``hydra.mode`` first
+    (no conf sets it); ``Hydra.get_mode`` is back after the launch."""
+    import shutil
+
+    from hydra._internal.config_loader_impl import ConfigLoaderImpl
+    from hydra._internal.hydra import Hydra
+
+    from mu2e_ablate.cli import main
+
+    own_get_mode = Hydra.get_mode
+    composed: list[list[str]] = []
+    compose = ConfigLoaderImpl.load_configuration
+
+    def counted(self, config_name, overrides, *args, **kwargs):
+        composed.append(list(overrides))
+        return compose(self, config_name, overrides, *args, **kwargs)
+
+    shutil.copytree(pid_results / "pid", tmp_path / "pid")
+    run = ["experiment=bptt_headline", "seed=0", f"results_dir={tmp_path}", *TINY]
+    assert main(run) == 0  # trained: the second call below only finds it done
+    monkeypatch.setattr(ConfigLoaderImpl, "load_configuration", counted)
+    assert main(run) == 0
+    by_hydra = [o for o in composed if any(x.startswith("hydra.mode=") for x in o)]
+    assert len(by_hydra) == 1 and len(composed) == 2, composed  # the run's, compose_run's check
+    assert Hydra.get_mode is own_get_mode

@@ -112,6 +112,25 @@ def _jobs_not_composed_twice(composed: bool) -> Iterator[None]:
             BasicSweeper.validate_batch_is_legal = own  # type: ignore[method-assign]
 
 
+@contextmanager
+def _mode_not_composed_for(args: Sequence[str]) -> Iterator[None]:
+    """Hydra's app composes the whole config once before its run only to read ``hydra.mode``
+    (``Hydra.get_mode``: None unless a config sets it), then takes the mode from ``-m``. No
+    conf of the package sets it: without a ``hydra.mode`` override in ``args`` the answer is
+    None without that composition, a third of a single run's."""
+    if any(a.lstrip("+~").startswith("hydra.mode") for a in args):
+        yield
+        return
+    from hydra._internal.hydra import Hydra
+
+    own = vars(Hydra)["get_mode"]
+    Hydra.get_mode = lambda self, config_name, overrides: None  # type: ignore[method-assign]
+    try:
+        yield
+    finally:
+        Hydra.get_mode = own  # type: ignore[method-assign]
+
+
 def launch(args: Sequence[str], multirun: bool, composed: bool = False) -> int:
     """Run the Hydra app on ``args`` (``-m``: through the configured launcher); exit code.
     ``composed``: every job of the multirun has been composed and checked by the caller."""
@@ -123,6 +142,7 @@ def launch(args: Sequence[str], multirun: bool, composed: bool = False) -> int:
     with (
         _pinned_user_conf(),
         _jobs_not_composed_twice(composed and multirun),
+        _mode_not_composed_for(args),
         _hydra_argv(["-m", *args] if multirun else list(args)),
     ):
         try:
