@@ -19,8 +19,11 @@ $(STAMP): pyproject.toml
 
 install: $(STAMP) ## make .venv and install the package into it (idempotent)
 
-TEST_JOBS ?= 2
-test: $(STAMP) ## run the test suite, one test file per worker process (TEST_JOBS=2)
+# Three workers on two cores: the suite's workers wait on their subprocesses, locks and
+# files part of the time, and on a shared machine a third keeps both cores busy
+# (docs/performance.md, "The test suite").
+TEST_JOBS ?= 3
+test: $(STAMP) ## run the test suite, one test file per worker process (TEST_JOBS=3)
 	$(PY) -m pytest -q -n $(TEST_JOBS) --dist loadfile
 
 bench: $(STAMP) ## performance benchmark -> results/bench/bench.json
