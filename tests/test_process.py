@@ -24,18 +24,31 @@ def _python(code: str) -> str:
     return proc.stdout.strip()
 
 
-@pytest.mark.parametrize("torch_first", [False, True], ids=["torch after", "torch before"])
-def test_one_torch_thread_and_no_argument_checks_whenever_torch_is_imported(torch_first):
-    before = "import torch; " if torch_first else ""
+PROBE = "importlib.util.find_spec('torch'); "
+HOOKS = "sum(type(f).__name__ == '_ConfigureTorchOnImport' for f in sys.meta_path)"
+
+
+@pytest.mark.parametrize(
+    "torch_first, probe",
+    [(False, False), (True, False), (False, True)],
+    ids=["torch after", "torch before", "a probe of torch between"],
+)
+def test_one_torch_thread_and_no_argument_checks_whenever_torch_is_imported(torch_first, probe):
+    """A probe (``importlib.util.find_spec``, as some packages make) between the call and the
+    import does not use up the hook."""
     code = (
-        f"{before}import sys; from mu2e_ablate.util.process import configure_process; "
-        "configure_process(); configure_process(); "  # twice: the settings once, no second hook
-        "print('torch' in sys.modules); "
-        f"{SETTINGS}"
+        f"{'import torch; ' if torch_first else ''}import importlib.util, sys; "
+        "from mu2e_ablate.util.process import configure_process; "
+        "configure_process(); configure_process(); "  # twice: the settings once, one hook
+        f"{PROBE if probe else ''}"
+        f"print('torch' in sys.modules, {HOOKS}); "
+        f"{SETTINGS}; print({HOOKS})"
     )
-    imported, settings = _python(code).splitlines()
-    assert imported == str(torch_first)  # the call itself imports nothing
+    imported, settings, hooks_after = _python(code).splitlines()
+    # the call itself imports nothing; a hook waits for torch unless it is there
+    assert imported == f"{torch_first} {0 if torch_first else 1}"
     assert settings == "1 False"
+    assert hooks_after == "0"  # gone once torch is imported
 
 
 def test_an_input_check_exits_without_importing_torch():

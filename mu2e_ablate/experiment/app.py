@@ -94,8 +94,9 @@ def _jobs_not_composed_twice(composed: bool) -> Iterator[None]:
     """With ``composed``, Hydra's basic sweeper launches its batches without composing each
     job first: it does so to fail early (its own comment: "This can be a bit slow for large
     jobs"), and the launcher composes every job again to run it. A sweep's launches have
-    had every job composed and checked already (``plan_sweep``, ``ceiling_launches``): the
-    check would be a third composition per job, most of a tiny sweep's time."""
+    had every job composed and checked already (``plan_sweep``, ``ceiling_launches``; the
+    ``sweep_id=<hex>`` they add is a plain value of a string key): the check would be a
+    third composition per job, most of a tiny sweep's time."""
     if not composed:
         yield
         return
@@ -117,7 +118,8 @@ def _mode_not_composed_for(args: Sequence[str]) -> Iterator[None]:
     """Hydra's app composes the whole config once before its run only to read ``hydra.mode``
     (``Hydra.get_mode``: None unless a config sets it), then takes the mode from ``-m``. No
     conf of the package sets it: without a ``hydra.mode`` override in ``args`` the answer is
-    None without that composition, a third of a single run's."""
+    None without that composition, a third of a single run's. (A user's conf that set
+    ``hydra.mode`` would no longer be read: the mode is ``-m``'s, as the CLI says.)"""
     if any(a.lstrip("+~").startswith("hydra.mode") for a in args):
         yield
         return

@@ -45,7 +45,12 @@ def configure_torch(torch: ModuleType) -> None:
 
 class _ConfigureTorchOnImport(importlib.abc.MetaPathFinder):
     """Finds ``torch`` as the other finders do and has ``configure_torch`` run as soon as its
-    module has executed, before the importer gets it; then leaves ``sys.meta_path``."""
+    module has executed, before the importer gets it; then leaves ``sys.meta_path``. Only
+    an import that executes torch makes it leave: a probe (``importlib.util.find_spec``, as
+    some packages make) or a failed import leaves it in place for the real one."""
+
+    def __init__(self) -> None:
+        self._finding = False
 
     def find_spec(
         self,
@@ -53,15 +58,20 @@ class _ConfigureTorchOnImport(importlib.abc.MetaPathFinder):
         path: Sequence[str] | None,
         target: ModuleType | None = None,
     ) -> importlib.machinery.ModuleSpec | None:
-        if fullname != "torch":
+        if fullname != "torch" or self._finding:
             return None
-        sys.meta_path.remove(self)  # once, and not asked again for the find below
-        spec = importlib.util.find_spec(fullname)
+        self._finding = True  # the other finders answer the find below
+        try:
+            spec = importlib.util.find_spec(fullname)
+        finally:
+            self._finding = False
         if spec is not None and spec.loader is not None:
             execute = spec.loader.exec_module
 
             def exec_module(module: ModuleType) -> None:
                 execute(module)
+                if self in sys.meta_path:
+                    sys.meta_path.remove(self)
                 configure_torch(module)
 
             spec.loader.exec_module = exec_module  # type: ignore[method-assign]
