@@ -61,7 +61,19 @@ def _variants(cfg, gains, pidr):
         pidr.feature_names,
         pidr.resonators,
     )
+    reordered = LinearController(
+        pidr.weights, pidr.bias, list(reversed(pidr.feature_names)), pidr.resonators
+    )
+    assert pidr.resonators is not None  # the PID+R's bank: its lines' resonators
+    sharper = LinearController(
+        pidr.weights,
+        pidr.bias,
+        pidr.feature_names,
+        replace(pidr.resonators, pole=0.5 * (1.0 + pidr.resonators.pole)),
+    )
     return [
+        ("PID+R features", cfg, sim, gains, reordered),
+        ("PID+R bank", cfg, sim, gains, sharper),
         ("seed", replace(cfg, seed=3), sim, gains, pidr),
         ("held-out episodes", replace(cfg, eval=replace(cfg.eval, episodes=2)), sim, gains, pidr),
         (
