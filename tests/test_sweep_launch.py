@@ -52,6 +52,25 @@ def test_two_sweeps_in_one_process_each_count_what_they_trained(tmp_path, pid_re
         assert len({r["provenance"]["sweep"] for r in records}) == 1
 
 
+def _overrides_composed(monkeypatch, method: str, argument: str) -> list[list[str]]:
+    """The overrides of every call of Hydra's ``ConfigLoaderImpl.<method>`` from now on (its
+    ``argument``), the call itself unchanged."""
+    import inspect
+
+    from hydra._internal.config_loader_impl import ConfigLoaderImpl
+
+    calls: list[list[str]] = []
+    compose = getattr(ConfigLoaderImpl, method)
+    signature = inspect.signature(compose)
+
+    def counted(*args, **kwargs):
+        calls.append(list(signature.bind(*args, **kwargs).arguments[argument]))
+        return compose(*args, **kwargs)
+
+    monkeypatch.setattr(ConfigLoaderImpl, method, counted)
+    return calls
+
+
 def test_hydra_composes_each_job_of_a_sweep_once(tmp_path, pid_results, monkeypatch):
     """The sweep composed and checked every job before its launch (``plan_sweep``), so
     Hydra's sweeper does not compose them all again before a batch: a job is composed once
@@ -60,20 +79,12 @@ def test_hydra_composes_each_job_of_a_sweep_once(tmp_path, pid_results, monkeypa
     are ceilings too), then the rows' (which finds it done)."""
     import shutil
 
-    from hydra._internal.config_loader_impl import ConfigLoaderImpl
     from hydra._internal.core_plugins.basic_sweeper import BasicSweeper
     from hydra.plugins.sweeper import Sweeper
 
     from mu2e_ablate.cli import main
 
-    jobs_composed: list[list[str]] = []
-    compose_job = ConfigLoaderImpl.load_sweep_config
-
-    def counted(self, master_config, sweep_overrides):
-        jobs_composed.append(list(sweep_overrides))
-        return compose_job(self, master_config, sweep_overrides)
-
-    monkeypatch.setattr(ConfigLoaderImpl, "load_sweep_config", counted)
+    jobs_composed = _overrides_composed(monkeypatch, "load_sweep_config", "sweep_overrides")
     shutil.copytree(pid_results / "pid", tmp_path / "pid")
     args = ["-m", "experiment=bptt_headline", "seed=0,1", f"results_dir={tmp_path}"]
     assert main([*args, *TINY, SERIAL]) == 0
@@ -87,23 +98,15 @@ def test_a_single_run_is_composed_by_hydra_once(tmp_path, pid_results, monkeypat
     (no conf sets it); ``Hydra.get_mode`` is back after the launch."""
     import shutil
 
-    from hydra._internal.config_loader_impl import ConfigLoaderImpl
     from hydra._internal.hydra import Hydra
 
     from mu2e_ablate.cli import main
 
     own_get_mode = Hydra.get_mode
-    composed: list[list[str]] = []
-    compose = ConfigLoaderImpl.load_configuration
-
-    def counted(self, config_name, overrides, *args, **kwargs):
-        composed.append(list(overrides))
-        return compose(self, config_name, overrides, *args, **kwargs)
-
     shutil.copytree(pid_results / "pid", tmp_path / "pid")
     run = ["experiment=bptt_headline", "seed=0", f"results_dir={tmp_path}", *TINY]
     assert main(run) == 0  # trained: the second call below only finds it done
-    monkeypatch.setattr(ConfigLoaderImpl, "load_configuration", counted)
+    composed = _overrides_composed(monkeypatch, "load_configuration", "overrides")
     assert main(run) == 0
     by_hydra = [o for o in composed if any(x.startswith("hydra.mode=") for x in o)]
     assert len(by_hydra) == 1 and len(composed) == 2, composed  # the run's, compose_run's check

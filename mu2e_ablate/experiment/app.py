@@ -11,7 +11,8 @@ from __future__ import annotations
 import os
 import sys
 from collections.abc import Iterator, Sequence
-from contextlib import contextmanager
+from contextlib import ExitStack, contextmanager
+from unittest.mock import patch
 
 import hydra
 from hydra.core.hydra_config import HydraConfig
@@ -89,48 +90,34 @@ def _pinned_user_conf() -> Iterator[None]:
             os.environ[CONF_ENV] = saved
 
 
-@contextmanager
-def _jobs_not_composed_twice(composed: bool) -> Iterator[None]:
-    """With ``composed``, Hydra's basic sweeper launches its batches without composing each
-    job first: it does so to fail early (its own comment: "This can be a bit slow for large
-    jobs"), and the launcher composes every job again to run it. A sweep's launches have
-    had every job composed and checked already (``plan_sweep``, ``ceiling_launches``; the
-    ``sweep_id=<hex>`` they add is a plain value of a string key): the check would be a
-    third composition per job, most of a tiny sweep's time."""
-    if not composed:
-        yield
-        return
+def _compositions_spared(args: Sequence[str], multirun: bool, composed: bool) -> ExitStack:
+    """Two compositions Hydra makes beyond the one that runs a job, spared for the call
+    (``patch.object`` puts Hydra's own methods back on every exit path):
+
+    - its basic sweeper composes every job of a batch before launching it, to fail early
+      (its comment: "This can be a bit slow for large jobs"). With ``composed`` (a sweep's
+      launches: ``plan_sweep`` and ``ceiling_launches`` composed and checked every job; the
+      ``sweep_id=<hex>`` a launch adds is a plain value of a string key) that would be a
+      second composition of each job before the launcher's;
+    - its app composes the whole config once before the run only to read ``hydra.mode``
+      (``Hydra.get_mode``: None unless a config sets it), then takes the mode from ``-m``. No
+      conf of the package sets it: without a ``hydra.mode`` override in ``args`` the answer is
+      None without that composition, a third of a single run's. (A user's conf that set
+      ``hydra.mode`` would no longer be read: the mode is ``-m``'s, as the CLI says.)
+    """
     from hydra._internal.core_plugins.basic_sweeper import BasicSweeper
-
-    own = vars(BasicSweeper).get("validate_batch_is_legal")
-    BasicSweeper.validate_batch_is_legal = lambda self, batch: None  # type: ignore[method-assign]
-    try:
-        yield
-    finally:
-        if own is None:
-            del BasicSweeper.validate_batch_is_legal
-        else:
-            BasicSweeper.validate_batch_is_legal = own  # type: ignore[method-assign]
-
-
-@contextmanager
-def _mode_not_composed_for(args: Sequence[str]) -> Iterator[None]:
-    """Hydra's app composes the whole config once before its run only to read ``hydra.mode``
-    (``Hydra.get_mode``: None unless a config sets it), then takes the mode from ``-m``. No
-    conf of the package sets it: without a ``hydra.mode`` override in ``args`` the answer is
-    None without that composition, a third of a single run's. (A user's conf that set
-    ``hydra.mode`` would no longer be read: the mode is ``-m``'s, as the CLI says.)"""
-    if any(a.lstrip("+~").startswith("hydra.mode") for a in args):
-        yield
-        return
     from hydra._internal.hydra import Hydra
 
-    own = vars(Hydra)["get_mode"]
-    Hydra.get_mode = lambda self, config_name, overrides: None  # type: ignore[method-assign]
-    try:
-        yield
-    finally:
-        Hydra.get_mode = own  # type: ignore[method-assign]
+    stack = ExitStack()
+    if composed and multirun:
+        stack.enter_context(
+            patch.object(BasicSweeper, "validate_batch_is_legal", lambda self, batch: None)
+        )
+    if not any(a.lstrip("+~").startswith("hydra.mode") for a in args):
+        stack.enter_context(
+            patch.object(Hydra, "get_mode", lambda self, config_name, overrides: None)
+        )
+    return stack
 
 
 def launch(args: Sequence[str], multirun: bool, composed: bool = False) -> int:
@@ -143,8 +130,7 @@ def launch(args: Sequence[str], multirun: bool, composed: bool = False) -> int:
     args = [redact(a) for a in args]
     with (
         _pinned_user_conf(),
-        _jobs_not_composed_twice(composed and multirun),
-        _mode_not_composed_for(args),
+        _compositions_spared(args, multirun, composed),
         _hydra_argv(["-m", *args] if multirun else list(args)),
     ):
         try:

@@ -42,7 +42,7 @@ from mu2e_ablate.experiment.records import (
     write_record,
 )
 from mu2e_ablate.task.closed_loop import Controller, unregulated
-from mu2e_ablate.task.evaluate import heldout_sdfs, simulate
+from mu2e_ablate.task.evaluate import heldout_sdf, heldout_sdfs, simulate
 from mu2e_ablate.task.features import resonator_bank
 from mu2e_ablate.task.metrics import headroom_captured, vs_noise, vs_pid
 from mu2e_ablate.util.atomic import write_text_atomic
@@ -113,14 +113,14 @@ def baseline_scores(
     agent, so a process that runs several rows of one setting (a launcher's worker, a
     sweep run in place) simulates them once: memoised in the process under all of those,
     the same floats as simulating them again (the closed loops are deterministic)."""
-    bank = pidr.resonators
+    bank, curve = pidr.resonators, curve_episodes(cfg)
     key = json.dumps(
         [
             asdict(sim),
             cfg.seed,
             cfg.eval.episodes,
             asdict(cfg.sim),
-            [(e.setting_seed, e.purpose.value, e.index) for e in curve_episodes(cfg)],
+            [(e.setting_seed, e.purpose.value, e.index) for e in curve],
             asdict(gains),
             pidr.weights.tolist(),
             pidr.bias.tolist(),
@@ -138,9 +138,7 @@ def baseline_scores(
         sdfs = heldout_sdfs(sim, [cfg.seed], cfg.eval.episodes, controllers)
         scores = {k: float(v.mean()) for k, v in sdfs.items()}
         scores["curve_pid"] = float(
-            simulate(cfg.sim, curve_episodes(cfg), PidController(gains))
-            .sdf(cfg.sim.fill_bins)
-            .mean()
+            simulate(cfg.sim, curve, PidController(gains)).sdf(cfg.sim.fill_bins).mean()
         )
         if len(_baselines) >= BASELINE_CACHE_SIZE:
             _baselines.clear()
@@ -206,7 +204,7 @@ def _train_evaluate_record(
             result.model.policy, cfg.state.features, resonator_bank(cfg.state, cfg.sim)
         )
         scores = {
-            "agent": float(heldout_sdfs(sim, seeds, n, {"agent": agent})["agent"].mean()),
+            "agent": float(heldout_sdf(sim, seeds, n, agent).mean()),
             **baseline_scores(cfg, sim, gains, pidr),
         }
         curve_pid = scores.pop("curve_pid")
