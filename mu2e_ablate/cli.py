@@ -381,7 +381,13 @@ HELP_EXAMPLES = (
 def _expected_errors() -> tuple[type[BaseException], ...]:
     """Failures a user can cause and fix: reported in one line with exit code 2."""
     from mu2e_ablate.config.bounds import ConfigError
-    from mu2e_ablate.errors import ExportError, GainsError, SpillFileError, StudyError
+    from mu2e_ablate.errors import (
+        ExportError,
+        GainsError,
+        ModelFileError,
+        SpillFileError,
+        StudyError,
+    )
     from mu2e_ablate.experiment.locks import RunLocked
     from mu2e_ablate.experiment.records import RecordError
 
@@ -394,6 +400,7 @@ def _expected_errors() -> tuple[type[BaseException], ...]:
         StudyError,
         ExportError,
         SpillFileError,
+        ModelFileError,
     )
 
 

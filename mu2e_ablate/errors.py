@@ -28,3 +28,8 @@ class ExportError(ValueError):
 class SpillFileError(ValueError):
     """A spill file or a calibration that cannot be used: one line naming the file, the line
     and what is accepted."""
+
+
+class ModelFileError(ValueError):
+    """A trained model file (``model.zip``) that cannot be loaded: truncated, overwritten or
+    not a model of the algorithm its record names (one line naming the file)."""

@@ -98,6 +98,43 @@ def test_a_truncated_model_is_one_line_before_anything_is_written(tmp_path, caps
     assert _tree(tmp_path) == before
 
 
+@pytest.mark.parametrize("command", ["figures", "robustness"])
+def test_a_foreign_zip_as_model_is_one_line_before_anything_is_written(tmp_path, capsys, command):
+    """A whole zip that is no saved model (no ``data`` member, as SB3 writes in every one):
+    one line naming it, as a truncated one is."""
+    args = ["alpha", "seed=0", f"results_dir={tmp_path}"]
+    model = _fake_rows(tmp_path, args)[-1]
+    with zipfile.ZipFile(model, "w") as archive:
+        archive.writestr("notes.txt", "a user's own archive")
+    before = _tree(tmp_path)
+    assert main([command, *args]) == EXIT_BAD_INPUT
+    line = _one_line(capsys)
+    assert f"model file {model} is not a saved model" in line and "accepted the model.zip" in line
+    assert _tree(tmp_path) == before
+
+
+@pytest.mark.parametrize("content", ["truncated", "foreign", "unpicklable"])
+def test_load_agent_names_the_model_file_it_cannot_load(tmp_path, content):
+    """Every command loads a trained model through ``load_agent``: a file cut short, a zip
+    of someone else's and a zip whose ``data`` SB3 cannot read are each a ``ModelFileError``
+    naming the file (the CLI's one line), never the library's own traceback."""
+    from mu2e_ablate.agents.algorithms import load_agent
+    from mu2e_ablate.errors import ModelFileError
+
+    model = tmp_path / "model.zip"
+    with zipfile.ZipFile(model, "w") as archive:
+        archive.writestr("notes.txt" if content == "foreign" else "data", "{}" * 500)
+    if content == "truncated":
+        model.write_bytes(model.read_bytes()[:100])
+    expected = {
+        "truncated": "is corrupt",
+        "foreign": "is not a saved model",
+        "unpicklable": "cannot be loaded as a ppo model",
+    }[content]
+    with pytest.raises(ModelFileError, match=f"model file {model} {expected}.*accepted the model"):
+        load_agent({"algo": "ppo"}, model)
+
+
 def test_a_run_dir_linked_outside_the_results_dir_is_neither_tabled_nor_skipped(tmp_path, capsys):
     """``runs/<id>`` a symbolic link to a done run elsewhere: ``table`` refuses it, a run
     refuses to skip it as done, a sweep refuses before launching; one line each."""

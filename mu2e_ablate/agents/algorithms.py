@@ -40,6 +40,7 @@ from stable_baselines3.common.vec_env import VecEnv
 from stable_baselines3.sac.policies import SACPolicy
 
 from mu2e_ablate.agents.ars import BatchedArs
+from mu2e_ablate.agents.model_file import check_model_file, foreign_model
 from mu2e_ablate.agents.policies import linear_actor, neuralized_pid, set_linear
 from mu2e_ablate.config.algo_schema import DEFAULT_BACKEND
 from mu2e_ablate.config.bounds import ConfigError
@@ -479,6 +480,15 @@ def silent_logger() -> Logger:
 
 def load_agent(record: dict[str, Any], path: Path) -> BaseAlgorithm:
     """The trained model of a run record, from its ``model.zip`` at ``path``, through the
-    implementation that trained it (the record's ``backend``; none named: ``sb3``)."""
+    implementation that trained it (the record's ``backend``; none named: ``sb3``).
+
+    Raises:
+        ModelFileError: ``path`` is truncated, overwritten, or a zip the library cannot load
+            as the record's algorithm (``agents.model_file``).
+    """
     backend = str(record.get("backend", DEFAULT_BACKEND))
-    return algorithm(str(record["algo"])).load(path, backend)
+    check_model_file(path)
+    try:
+        return algorithm(str(record["algo"])).load(path, backend)
+    except Exception as err:  # a whole zip the library cannot unpickle: one line, not its traceback
+        raise foreign_model(path, str(record["algo"]), err) from err

@@ -8,12 +8,12 @@ read records through here.
 
 from __future__ import annotations
 
-import zipfile
 from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from mu2e_ablate.agents.model_file import check_model_file
 from mu2e_ablate.experiment.records import (
     RECORD,
     RecordError,
@@ -103,8 +103,8 @@ def check_models(results_dir: str | Path, request: TableRequest) -> None:
     left to draw or score, and ``no done records`` would not say why.
 
     Raises:
-        RecordError: naming the record's model file and what is wrong with it, or the
-            unreadable records of a request with no readable done one.
+        ModelFileError: naming the record's model file and what is wrong with it.
+        RecordError: the unreadable records of a request with no readable done one.
     """
     records = load_records(results_dir, request)
     if not records.done and records.corrupt:
@@ -127,24 +127,3 @@ def check_models(results_dir: str | Path, request: TableRequest) -> None:
         path = record_file(results_dir, record, "model.zip")
         if path.is_file():
             check_model_file(path)
-
-
-def check_model_file(path: Path) -> None:
-    """``path`` is a whole zip archive (SB3's model format), each member's CRC as stored.
-
-    Raises:
-        RecordError: naming ``path``, what is wrong and what to do.
-    """
-    try:
-        with zipfile.ZipFile(path) as archive:
-            bad = archive.testzip()
-    except (zipfile.BadZipFile, EOFError, OSError) as err:
-        why = err.strerror if isinstance(err, OSError) and err.strerror else "not a zip archive"
-        bad, reason = None, f"corrupt ({why}: truncated or overwritten)"
-    else:
-        reason = f"corrupt (member {bad} fails its CRC)" if bad is not None else ""
-    if reason:
-        raise RecordError(
-            f"model file {path} is {reason}: accepted the model.zip its run wrote; delete "
-            f"{path.parent} and rerun its sweep to train it again"
-        )
