@@ -3,11 +3,13 @@ files are read as documented; spills simulated from a preset and calibrated back
 preset again; every bad input is one line, exit 2, nothing written.
 
 The round trip runs at the default budget but with the candidate harmonics cut at 720 Hz
-(the presets' highest line), so the file stays well under a minute; ``make bench`` times the
+(the presets' highest line), so the file stays well under a minute; its tolerances are
+standard errors of the measured spills' statistics (``SDF_PULLS``); ``make bench`` times the
 whole default."""
 
 from __future__ import annotations
 
+import math
 import shlex
 from dataclasses import replace
 from pathlib import Path
@@ -100,20 +102,39 @@ def _tree(root: Path) -> list[str]:
     return sorted(str(p.relative_to(root)) for p in root.rglob("*") if p.is_file())
 
 
+ROUND_TRIP_SPILLS = 64
+"""Measured spills of the round trip (settings 0..63)."""
+SDF_PULLS, SHARE_PULLS = 3.0, 4.0
+"""The round trip's tolerances in standard errors of N measured spills' statistic (issue
+35): measured over 15 round trips of other settings (32, 64 and 128 spills), the median
+SDF's gap to the preset had an rms of 0.7 of its standard error (at most 1.5), the band
+shares' up to 3.1 of theirs; a fixed 0.01 on the SDF was 0.4 of one standard error at 32
+spills, failed 4 of 7 such draws and passed the test's own by a gap of 0.0095."""
+
+
+def _fitted_pull(header: str, statistic: str) -> float:
+    """The pull the header lists for ``statistic`` ((fitted - measured) / standard error)."""
+    line = next(line for line in header.splitlines() if line.startswith(f"#   {statistic}:"))
+    return float(line.rsplit(",", 1)[1])
+
+
 @pytest.mark.parametrize("preset", ["mu2e", "pathological"])
 def test_spills_calibrated_back_give_the_preset(preset, tmp_path, monkeypatch, capsys):
-    """32 spills of distinct settings out of ``spills``, through ``calibrate``: the fitted
-    preset's median SDF within 0.01 and its band shares within 0.02 of the preset's (both
-    simulated on the same 512 spills of other settings, so their difference is the fit's),
+    """64 spills of distinct settings out of ``spills``, through ``calibrate``: the fit
+    reproduces their median SDF within 3 of its standard errors, and the fitted preset's
+    median SDF is within ``SDF_PULLS`` and its band shares within ``SHARE_PULLS`` standard
+    errors (of 64 spills' statistic: the sampling error of the measured spills, which the fit
+    cannot remove) of the preset's, both simulated on the same 512 spills of other settings;
     each line found and its median amplitude within 15 %."""
     torch.set_num_threads(1)
     monkeypatch.chdir(tmp_path)
     results = f"results_dir={tmp_path / 'results'}"
     out = tmp_path / "spills" / "spill.txt"
     out.parent.mkdir()
-    assert main(["spills", f"sim={preset}", results, "--out", str(out), "--spills", "32"]) == 0
+    n = ROUND_TRIP_SPILLS
+    assert main(["spills", f"sim={preset}", results, "--out", str(out), "--spills", str(n)]) == 0
     files = sorted(out.parent.glob("spill_*.txt"))
-    assert len(files) == 32
+    assert len(files) == n
     name = f"rt_{preset}"
     assert main(["calibrate", *map(str, files), "--name", name, results, *SHRUNK]) == 0
     fitted_path = tmp_path / "conf" / "sim" / f"{name}.yaml"
@@ -138,9 +159,18 @@ def test_spills_calibrated_back_give_the_preset(preset, tmp_path, monkeypatch, c
     b = analyser.statistics(unregulated_spills(fitted, episodes))
     sdf_gap = float(np.median(b.sdf) - np.median(a.sdf))
     share_gap = b.shares.mean(axis=0) - a.shares.mean(axis=0)
-    print(f"{preset}: median SDF gap {sdf_gap:+.4f}, band share gaps {np.round(share_gap, 4)}")
-    assert abs(sdf_gap) <= 0.01
-    assert np.all(np.abs(share_gap) <= 0.02)
+    # standard errors of n spills' median SDF (sqrt(pi / 2) sigma / sqrt(n)) and mean shares
+    sdf_error = math.sqrt(math.pi / 2.0) * float(a.sdf.std()) / math.sqrt(n)
+    share_error = a.shares.std(axis=0) / math.sqrt(n)
+    pull = _fitted_pull(header, "median SDF")
+    print(
+        f"{preset}: median SDF gap {sdf_gap:+.4f} = {sdf_gap / sdf_error:+.2f} standard errors "
+        f"({sdf_error:.4f}), band share gaps {np.round(share_gap / share_error, 2)} standard "
+        f"errors; the fit's own median SDF pull {pull:+.2f}"
+    )
+    assert abs(pull) <= 3.0
+    assert abs(sdf_gap) <= SDF_PULLS * sdf_error
+    assert np.all(np.abs(share_gap) <= SHARE_PULLS * share_error)
     table = tmp_path / "results" / "tables" / "calibration" / f"{name}.csv"
     assert "ripple_tune[60 Hz]" in table.read_text()
     assert (tmp_path / "results" / "figures" / "calibration" / f"{name}.png").stat().st_size > 0

@@ -152,8 +152,12 @@ BAD_IN_PROCESS = [
     (["-m", "seed=0", "results_dir=A,B"], "results_dir=A,B", "accepted one directory"),
     # nan or inf for a float key: refused before the run starts, not inside the job
     (["pid.kp=nan"], "pid.kp=nan", "a finite number"),
-    (["sim.step_ms=inf"], "sim.step_ms=inf", "a finite number"),
-    (["sim.noise_tau_ms=-inf"], "sim.noise_tau_ms=-inf", "accepted a value > 0"),  # its own bound
+    (["sim.step_ms=inf"], "sim.step_ms=inf", "accepted a value in [0.001, 10] [ms]"),
+    (
+        ["sim.noise_tau_ms=-inf"],
+        "sim.noise_tau_ms=-inf",
+        "accepted a value in [0.001, 1000] [ms]",
+    ),  # its own bound
     (["algo.learning_rate=inf"], "algo.learning_rate=inf", "a finite number"),
     (["algo.ent_coef=inf"], "algo.ent_coef=inf", "a finite number"),
     (["state.resonator_hz=[60,inf]"], "state.resonator_hz", "a finite number"),

@@ -78,7 +78,9 @@ def test_ranges_are_read_from_the_bounds_and_the_checks():
     # a check of RunConfig's across sections lands on the key it names, after the bounds
     assert "one of: reduced, tracking; reduced with algo=bptt" in _row(page, "sim.backend")
     # a check that runs before the bounds is listed before them
-    assert "sim.ripple_hz ({len(ripple_hz)}); amplitudes >= 0" in _row(page, "sim.ripple_tune")
+    assert "sim.ripple_hz ({len(ripple_hz)}); amplitudes 0 or in [1e-12, 1]" in _row(
+        page, "sim.ripple_tune"
+    )
     # a sibling option's check never does: PPO's learning rate is "> 0", BPTT's "finite"
     ppo = page.split("### algo=ppo")[1].split("###")[0]
     assert "a finite value" not in _row(ppo, "algo.learning_rate")

@@ -158,7 +158,17 @@ def test_a_run_dir_linked_outside_the_results_dir_is_neither_tabled_nor_skipped(
 HAND_EDITS = {
     "seed": ("seed", "3", "seed='3' (str): accepted an integer"),
     "sdf_agent": ("sdf_agent", None, "sdf_agent=None (NoneType): accepted a finite number"),
-    "features": ("features", "P", "features='P' (str): accepted a list of strings"),
+    "features": ("features", "P", "features='P' (str): accepted a list of the state features"),
+    "unknown feature": (
+        "features",
+        ["P", "Bogus"],
+        "features=['P', 'Bogus'] (list): accepted a list of the state features P, I, D, Act,",
+    ),
+    "config.state.features": (
+        "config.state.features",
+        ["Bogus"],
+        "config.state.features=['Bogus'] (list): accepted a list of the state features",
+    ),
     "config": ("config", ..., "missing ['config']"),
     "eval_episodes": ("eval_episodes", ..., "missing ['eval_episodes']"),
     "config.sim": ("config.sim", [], "config.sim=[] (list): accepted a mapping"),

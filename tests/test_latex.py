@@ -91,6 +91,9 @@ def test_latex_escape_each_special() -> None:
     assert latex_escape("~^") == r"\textasciitilde{}\textasciicircum{}"
     assert latex_escape("&%$#_{}") == r"\&\%\$\#\_\{\}"
     assert latex_escape("plain Over-1") == "plain Over-1"
+    assert latex_escape("<|>") == r"\textless{}\textbar{}\textgreater{}"  # OT1 misprints them
+    # a line break, a blank line (a paragraph's end: an error in a cell), any control: a space
+    assert latex_escape("a\nb\n\nc\r\x00d\te") == "a b  c  d e"
 
 
 def test_table_escapes_record_strings() -> None:

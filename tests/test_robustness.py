@@ -517,7 +517,7 @@ def test_key_changes_on_the_integer_and_list_keys_follow_their_type(sim_cfg):
         ),
         (  # the simulator's own check, named by the shift
             {"add": {"ripple_hz": -60.0}},
-            "sim.ripple_hz=[0.0, 60.0, 120.0, 300.0, 660.0] is invalid: accepted frequencies > 0",
+            "sim.ripple_hz=[0.0, 60.0, 120.0, 300.0, 660.0] is invalid: accepted frequencies in [1, 100000] [Hz]",
         ),
         (
             {"extra_lines": [{"hz": 90.0, "tune": -1e-5}]},

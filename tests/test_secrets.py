@@ -105,3 +105,101 @@ def test_no_password_on_disk_or_in_any_output_for_every_command_and_failure(
     assert [p for p in written if PW.encode() in p.read_bytes()] == []
     assert [p for p in tmp_path.rglob("*") if PW in p.name] == []
     assert list(tmp.iterdir()) == []  # no temporary multirun file left behind
+
+
+# ------------------------------------------- secrets by kind: libpq's connection parameters
+
+LIBPQ_KEYWORDS = (
+    "host", "hostaddr", "port", "dbname", "user", "password", "passfile", "require_auth",
+    "channel_binding", "connect_timeout", "client_encoding", "options", "application_name",
+    "fallback_application_name", "keepalives", "keepalives_idle", "keepalives_interval",
+    "keepalives_count", "tcp_user_timeout", "replication", "gssencmode", "sslmode",
+    "requiressl", "sslnegotiation", "sslcompression", "sslcert", "sslkey", "sslkeylogfile",
+    "sslpassword", "sslcertmode", "sslrootcert", "sslcrl", "sslcrldir", "sslsni",
+    "requirepeer", "ssl_min_protocol_version", "ssl_max_protocol_version",
+    "min_protocol_version", "max_protocol_version", "krbsrvname", "gsslib", "gssdelegation",
+    "scram_client_key", "scram_server_key", "service", "target_session_attrs",
+    "load_balance_hosts", "oauth_issuer", "oauth_client_id", "oauth_client_secret",
+    "oauth_scope",
+)  # fmt: skip
+"""Every connection keyword of libpq, as its documentation lists them: PostgreSQL 18,
+section 32.1.2 "Parameter Key Words" (https://www.postgresql.org/docs/18/libpq-connect.html
+#LIBPQ-PARAMKEYWORDS), with ``requiressl`` of the older versions."""
+LIBPQ_SECRETS = {
+    "password", "sslpassword", "oauth_client_secret",  # secret values (libpq's own '*')
+    "scram_client_key", "scram_server_key",  # keys that authenticate without the password
+    "passfile", "sslkey", "sslkeylogfile",  # paths of files holding secrets
+}  # fmt: skip
+"""Which of them ``redact`` masks, and why: ``util/redact.py``'s comment above SECRET_KEY."""
+VALUE = "Vq8rTm2Lx"
+
+
+@pytest.mark.parametrize("keyword", LIBPQ_KEYWORDS)
+def test_every_secret_libpq_keyword_is_masked_and_no_other(keyword):
+    """In a URL's query and in libpq's ``keyword=value`` text, beside parameters that stay:
+    the value of each secret keyword is masked; every other keyword's text is kept whole
+    (host, port, dbname: what a message needs to say which storage failed)."""
+    url = f"postgresql://alice@db.example:5432/study?sslmode=require&{keyword}={VALUE}&port=1"
+    conninfo = f"host=db.example port=5432 {keyword}={VALUE} dbname=study"
+    quoted = f"dbname=study {keyword} = '{VALUE} x\\'y' host=h"  # libpq's quoting
+    if keyword in LIBPQ_SECRETS:
+        assert redact(url).endswith(f"&{keyword}=***&port=1"), redact(url)
+        assert redact(conninfo) == f"host=db.example port=5432 {keyword}=*** dbname=study"
+        assert redact(quoted) == f"dbname=study {keyword} = *** host=h"
+    else:
+        assert redact(url) == url and redact(conninfo) == conninfo and redact(quoted) == quoted
+
+
+def test_the_documented_list_is_the_installed_libpq_s_and_its_secrets_are_masked():
+    """The keywords of the libpq the PostgreSQL driver runs on (``PQconndefaults``) are all
+    in ``LIBPQ_KEYWORDS`` (a new one must be classified there), and every keyword libpq
+    itself marks secret (its display character ``*``) is in ``LIBPQ_SECRETS``."""
+    pq = pytest.importorskip("psycopg.pq")
+    options = {o.keyword.decode(): o.dispchar for o in pq.Conninfo.get_defaults()}
+    assert set(options) - set(LIBPQ_KEYWORDS) == set()
+    assert {k for k, shown in options.items() if shown == b"*"} <= LIBPQ_SECRETS
+
+
+@pytest.mark.parametrize("special", ["@", ":", "/", "?", "#", "%40", "'", '"', "@:/?#"])
+def test_a_url_password_is_masked_whatever_it_holds(special):
+    """The user info's password, whatever characters it holds, in the URL and in the
+    quoted list Hydra's job-error line shows: the user, host and database stay."""
+    password = f"Zq7x{special}VbNw3Kp"
+    url = f"postgresql://alice:{password}@db.example:5432/study"
+    for text in (url, f"['tune.storage={url}', 'seed=0']"):
+        shown = redact(text)
+        assert "Zq7x" not in shown and "VbNw3Kp" not in shown, shown
+        assert "postgresql://alice:***@db.example:5432/study" in shown
+
+
+@pytest.mark.parametrize("special", ["@", ":", "?", "#"])
+def test_the_storage_error_shows_no_piece_of_the_password(tmp_path, capsys, special):
+    """``optuna`` on a storage that cannot be opened: one line, exit 2, the URL masked; a
+    password holding ``@`` (which SQLAlchemy and libpq end the password at) is refused
+    before the driver reads the rest of it as the host and says so in its error."""
+    password = f"Zq7x{special}VbNw3Kp"
+    url = f"postgresql://alice:{password}@127.0.0.1:1/db"  # nothing listens on port 1
+    code, out = _run(
+        capsys, "optuna", f"results_dir={tmp_path}", "pid.tune_episodes=1", f"tune.storage='{url}'"
+    )
+    assert code == 2 and out.startswith("mu2e-ablate: error: tune.storage="), out
+    assert len(out.strip().splitlines()) == 1, out
+    assert "Zq7x" not in out and "VbNw3Kp" not in out, out
+    assert "postgresql://alice:***@127.0.0.1:1/db" in out
+    if special == "@":
+        assert "percent-encoded: @ as %40" in out, out
+    else:
+        assert "Connection refused" in out or "cannot be opened" in out, out
+
+
+def test_a_remembered_secret_is_masked_as_the_driver_reads_it():
+    """A percent-encoded password is masked decoded too (``p%40ss``: the driver reads and
+    may echo ``p@ss``), and a libpq value without its quotes and escapes."""
+    try:
+        remember_secrets(
+            [f"tune.storage=postgresql://alice:{PW}%40x@h/db", "host=h sslpassword='Lk9 q\\'w3'"]
+        )
+        assert redact(f"no login with '{PW}@x'") == "no login with '***'"
+        assert redact("bad passphrase Lk9 q'w3 for the key") == "bad passphrase *** for the key"
+    finally:
+        forget_secrets()

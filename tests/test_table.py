@@ -465,3 +465,97 @@ def test_holm_and_significance_stand_right_after_the_row_test(results):
     # under 0.05; the reference row has no test
     assert by_row["p_vs_reference_holm"]["b"] < 0.05 and by_row["p_vs_reference_holm"]["c"] < 0.05
     assert by_row["significant_vs_reference"].to_dict() == {"b": True, "ref": False, "c": True}
+
+
+CSV_HEADER = [
+    "row", "policy", "reward", "alpha", "algo", "state", "n_seeds",
+    "vs_pid_mean", "vs_pid_ci_low", "vs_pid_ci_high",
+    "vs_noise_mean", "vs_noise_ci_low", "vs_noise_ci_high",
+    "vs_pidr_mean", "vs_pidr_ci_low", "vs_pidr_ci_high",
+    "vs_ceiling_mean", "vs_ceiling_ci_low", "vs_ceiling_ci_high",
+    "headroom_mean", "headroom_ci_low", "headroom_ci_high",
+    "headroom_captured_mean", "headroom_captured_ci_low", "headroom_captured_ci_high",
+    "vs_pid_iqm",
+    "sdf_agent_mean", "sdf_pid_mean", "sdf_pidr_mean", "sdf_noise_mean", "sdf_ceiling_mean",
+    "p_vs_reference", "p_vs_reference_holm", "significant_vs_reference",
+    "diff_vs_reference_mean", "diff_vs_reference_ci_low", "diff_vs_reference_ci_high",
+    "p_signflip_vs_reference", "p_improve_vs_reference",
+    "seeds", "missing_seeds", "failed_seeds",
+    "beats_ceiling", "timesteps", "group_id", "reference", "beyond_paper", "run_ids",
+]  # fmt: skip
+"""The CSV's columns in their order: what a script reading ``tables/<stem>.csv`` by position
+(or a spreadsheet) relies on. A new column goes here on purpose, never by accident."""
+
+
+def _csv_lines(path: Path) -> tuple[list[str], dict[str, dict[str, str]]]:
+    """The header of a table's CSV and its lines by row label, as ``csv.reader`` reads them."""
+    import csv
+
+    with open(path, newline="") as handle:
+        header, *lines = list(csv.reader(handle))
+    return header, {line[0]: dict(zip(header, line)) for line in lines}
+
+
+def test_the_csv_columns_are_pinned_and_each_ci_is_its_low_then_its_high_bound(results):
+    """The header row, exactly; and per row and metric whose seeds differ (every comparison
+    but the constant headroom, the paired difference of row b), the CI columns hold the
+    lower bound, then the upper one, around the mean: low < mean < high."""
+    write_tables(results, request())
+    header, lines = _csv_lines(results / "tables" / "made_up.csv")
+    assert header == CSV_HEADER
+    varying = ["vs_pid", "vs_noise", "vs_pidr", "vs_ceiling", "headroom_captured"]
+    checked = [(label, metric) for label in ("b", "ref", "c") for metric in varying]
+    for label, metric in [*checked, ("b", "diff_vs_reference")]:
+        low, mean, high = (
+            float(lines[label][f"{metric}_{k}"]) for k in ("ci_low", "mean", "ci_high")
+        )
+        assert low < mean < high, (label, metric, low, mean, high)
+    for label in ("b", "ref", "c"):  # the same headroom on every seed: a CI of no width
+        assert float(lines[label]["headroom_ci_low"]) == pytest.approx(0.1)
+        assert float(lines[label]["headroom_ci_high"]) == pytest.approx(0.1)
+
+
+def test_a_record_without_headroom_captured_is_left_out_of_its_mean(tmp_path):
+    """A run with no ceiling headroom to capture (``headroom_captured: null``) is dropped from
+    that column's mean and CI, not counted as 0; the other columns still count its seed."""
+    captured = {0: 0.2, 1: 0.4, 2: None}
+    for seed, value in captured.items():
+        write_record(tmp_path, rid("r", seed), seed, REF[seed], headroom_captured=value)
+    req = TableRequest("captured", (row("r", range(3)),), reference=None, paper_rows=0)
+    write_tables(tmp_path, req)
+    _, lines = _csv_lines(tmp_path / "tables" / "captured.csv")
+    line = lines["r"]
+    assert line["n_seeds"] == "3" and float(line["vs_pid_mean"]) == pytest.approx(np.mean(REF[:3]))
+    assert float(line["headroom_captured_mean"]) == pytest.approx(0.3)
+    low, high = float(line["headroom_captured_ci_low"]), float(line["headroom_captured_ci_high"])
+    assert 0.2 <= low < 0.3 < high <= 0.4  # a bootstrap over the two values it has
+
+
+@pytest.mark.parametrize("content", ["", "# a sweep of nothing yet\n\n# (comments only)\n"])
+def test_a_blank_sweep_file_labels_its_row_by_the_sweep_s_name(tmp_path, content):
+    """A blank named sweep (empty, or comments only) runs one row of the command line's
+    overrides: its label is the sweep's name, not the whole override list with
+    ``results_dir``; a ``reference:`` may name it, and any other is refused naming it."""
+    from budgets import TINY, fake_record
+
+    from mu2e_ablate.config.bounds import ConfigError
+    from mu2e_ablate.experiment.named_sweeps import requested_table
+
+    sweep = tmp_path / "mine.yaml"
+    sweep.write_text(content)
+    results = tmp_path / "results"
+    args = [str(sweep), f"results_dir={results}", "seed=0,1", *TINY]
+    req, _ = requested_table(args)
+    assert [r.label for r in req.rows] == ["mine"] and req.rows[0].seeds == (0, 1)
+    for seed, run in zip(req.rows[0].seeds, req.rows[0].run_ids):
+        fake_record(results, run, seed)
+    write_tables(results, req)
+    _, lines = _csv_lines(results / "tables" / "mine.csv")
+    assert list(lines) == ["mine"]
+    for suffix in ("csv", "tex", "md", "json"):
+        assert str(results) not in (results / "tables" / f"mine.{suffix}").read_text()
+    sweep.write_text(content + "reference: mine\n")
+    assert requested_table(args)[0].reference == "mine"
+    sweep.write_text(content + "reference: other\n")
+    with pytest.raises(ConfigError, match=r"reference row 'other' is not a row .*\['mine'\]"):
+        requested_table(args)

@@ -1,7 +1,12 @@
 """The fitted preset as a YAML file of the config tree: every key of ``SimConfig``, none
 inherited, so the file alone is the simulator, and a header that says where it came from
 (the source files and their sha256, the command) and how well it fits (chi^2, every
-matched statistic measured and fitted)."""
+matched statistic measured and fitted).
+
+Text from outside (the files' names, the command line, the base preset's name, the
+optimiser's message) stays text: each header line is one comment, its characters that
+could end it escaped (``spill_file.comment_text``), so a file named ``a\nname: x`` neither
+breaks the preset nor sets a key."""
 
 from __future__ import annotations
 
@@ -12,7 +17,7 @@ from collections.abc import Sequence
 from typing import Any
 
 from mu2e_ablate.calibration.fit import CalibrationFit
-from mu2e_ablate.calibration.spill_file import MeasuredSpill
+from mu2e_ablate.calibration.spill_file import MeasuredSpill, comment_text
 from mu2e_ablate.config.schema import SimConfig
 
 HEADER = "# mu2e-ablate calibrate:"
@@ -81,6 +86,7 @@ def preset_text(
         "# fixed at the base preset's values:",
         *(f"#   {key}: {reason}" for key, reason in fit.fixed.items()),
     ]
+    lines = [comment_text(line) for line in lines]  # each a comment: see the module docstring
     for field in dataclasses.fields(SimConfig):
         value = name if field.name == "name" else getattr(sim, field.name)
         comment = ""

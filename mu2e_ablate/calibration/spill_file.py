@@ -17,24 +17,51 @@ is a header. Two forms:
 ``spills`` writes the first form: the bin start time [ms] and the spill rate per bin (in
 units of the nominal rate), which ``calibrate`` reads back with its defaults.
 Every refusal is a ``SpillFileError``: one line naming the file, the line and what is accepted.
+Only regular files are read (a FIFO, a device or a directory is refused from its ``stat``,
+without a read that could block), each to a bound: ``MAX_FILE_BYTES`` bytes, lines of
+``MAX_LINE_CHARS`` characters, values of magnitude ``MAX_VALUE``, ``MAX_SPILL_BINS`` bins,
+``MAX_SPILL_FILES`` files a calibration.
 """
 
 from __future__ import annotations
 
 import hashlib
 import math
+import os
 import re
+import stat
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from mu2e_ablate.config.bounds import shown
 from mu2e_ablate.errors import SpillFileError
 
 TIME_UNITS_MS = {"ms": 1.0, "s": 1000.0, "us": 1e-3}
 """Accepted time units and their size [ms]."""
 MIN_SPILL_MS = 10.0
 """Shortest spill accepted [ms]: the lowest mains harmonic needs a few periods."""
+MAX_FILE_BYTES = 64 * 2**20
+"""Largest spill file read [bytes]: 64 MiB, a million samples of 64 characters a line (a
+43 ms Mu2e spill is 25,400 turns; a monitor at 1 MHz writes 43,000 samples)."""
+MAX_LINE_CHARS = 4096
+"""Longest line read [characters]: a few numbers and a comment fit many times over."""
+MAX_VALUE = 1e15
+"""Largest magnitude of a time or a value in a spill file: a thousand times the protons of
+a Mu2e spill (~1e12 protons), a year in microseconds (3e13); beyond it sums and
+differences of the samples lose the digits the binning needs."""
+MAX_SPILL_BINS = 100_000
+"""Most control bins per spill (10 s of 0.1 ms bins, 230 Mu2e spills of 43 ms): the fit
+simulates every bin of every spill."""
+MAX_COLUMN = 256
+"""Highest column number read (``--time-column``, ``--value-column``)."""
+MAX_SPILL_FILES = 1024
+"""Most spill files one calibration reads: four times the fit's simulated batch (256
+spills), whose own sampling error then dominates the fit's; 1024 spills of
+``MAX_SPILL_BINS`` bins are 0.8 GB of rates."""
+MIN_BIN_MS, MAX_BIN_MS = 1e-6, MIN_SPILL_MS
+"""Range of a one-column file's sample width ``bin_ms`` [ms]."""
 _SEPARATOR = re.compile(r"[,;\s]+")
 
 
@@ -59,16 +86,20 @@ class SpillFormat:
         if self.quantity not in ("counts", "rate"):
             raise SpillFileError(f"quantity {self.quantity!r} is invalid: accepted counts, rate")
         if (
-            self.time_column < 1
-            or self.column < 1
+            not 1 <= self.time_column <= MAX_COLUMN
+            or not 1 <= self.column <= MAX_COLUMN
             or (self.bin_ms is None and self.time_column == self.column)
         ):
             raise SpillFileError(
-                f"columns time={self.time_column}, value={self.column} are invalid: "
-                "accepted two different column numbers from 1"
+                f"columns --time-column {self.time_column}, --value-column {self.column} are "
+                "invalid: "
+                f"accepted two different column numbers in [1, {MAX_COLUMN}]"
             )
-        if self.bin_ms is not None and not (math.isfinite(self.bin_ms) and self.bin_ms > 0):
-            raise SpillFileError(f"bin width {self.bin_ms} ms is invalid: accepted a width > 0")
+        if self.bin_ms is not None and not MIN_BIN_MS <= self.bin_ms <= MAX_BIN_MS:
+            raise SpillFileError(
+                f"--bin-ms {self.bin_ms:g} is invalid: accepted a sample width in "
+                f"[{MIN_BIN_MS:g}, {MAX_BIN_MS:g}] ms (a sample of 1 ns to a whole minimal spill)"
+            )
 
     @property
     def column(self) -> int:
@@ -89,27 +120,89 @@ class MeasuredSpill:
     samples: int
 
 
-def sha256_of(path: Path) -> str:
-    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+def printable(path: Path) -> str:
+    """``path`` for a one-line message: as it is when printable, else its quoted repr (a
+    newline in a file's name must not split the line), shortened when long."""
+    text = str(path)
+    return shown(text if text.isprintable() else repr(text), 200)
 
 
 def _fail(path: Path, line: int | None, what: str) -> SpillFileError:
-    where = f"{path}:{line}" if line is not None else f"{path}"
+    where = printable(path) + (f":{line}" if line is not None else "")
     return SpillFileError(f"{where}: {what}")
 
 
-def _rows(path: Path, min_columns: int) -> tuple[list[int], np.ndarray]:
-    """(line numbers, values (rows, columns)) of the numeric lines of ``path``."""
+def _kind(mode: int) -> str:
+    """What a file that is not regular is, for the message."""
+    for test, name in (
+        (stat.S_ISDIR, "a directory"),
+        (stat.S_ISFIFO, "a FIFO"),
+        (stat.S_ISCHR, "a character device"),
+        (stat.S_ISBLK, "a block device"),
+        (stat.S_ISSOCK, "a socket"),
+    ):
+        if test(mode):
+            return name
+    return "not a regular file"
+
+
+def _regular(path: Path, mode: int) -> None:
+    if not stat.S_ISREG(mode):
+        raise _fail(path, None, f"is {_kind(mode)}: accepted a regular spill file")
+
+
+def read_bounded(path: Path, limit: int = MAX_FILE_BYTES) -> bytes:
+    """The bytes of the regular file ``path``, at most ``limit`` of them.
+
+    A FIFO, a device, a socket or a directory is refused from its ``stat``, before any
+    read; the file is opened with ``O_NONBLOCK`` (so one swapped for a FIFO after the
+    ``stat`` cannot block the open) and checked again on the open descriptor; at most
+    ``limit + 1`` bytes are read, so a file that grew past its size is refused too.
+
+    Raises:
+        SpillFileError: naming the file and what is accepted.
+    """
     try:
-        text = path.read_text(errors="replace")
+        _regular(path, os.stat(path).st_mode)
+        descriptor = os.open(path, os.O_RDONLY | os.O_NONBLOCK | getattr(os, "O_CLOEXEC", 0))
     except FileNotFoundError:
         raise _fail(path, None, "no such file: accepted an existing spill file") from None
-    except IsADirectoryError:
-        raise _fail(path, None, "is a directory: accepted a spill file") from None
+    except OSError as err:  # permission denied, a name too long, a loop of links, ...
+        raise _fail(
+            path, None, f"cannot be read ({err.strerror or err}): accepted a readable spill file"
+        ) from None
+    with os.fdopen(descriptor, "rb") as handle:
+        info = os.fstat(handle.fileno())
+        _regular(path, info.st_mode)
+        if info.st_size > limit:
+            raise _too_large(path, info.st_size, limit)
+        data = handle.read(limit + 1)
+    if len(data) > limit:
+        raise _too_large(path, len(data), limit)
+    return data
+
+
+def _too_large(path: Path, size: int, limit: int) -> SpillFileError:
+    return _fail(
+        path,
+        None,
+        f"holds {size} bytes or more: accepted a spill file of at most {limit} bytes "
+        f"({limit / 2**20:g} MiB; cut a longer record into spills)",
+    )
+
+
+def _rows(path: Path, text: str, min_columns: int) -> tuple[list[int], np.ndarray]:
+    """(line numbers, values (rows, columns)) of the numeric lines of ``text``, ``path``'s."""
     numbers: list[int] = []
     rows: list[list[float]] = []
     width: int | None = None
     for number, raw in enumerate(text.splitlines(), start=1):
+        if len(raw) > MAX_LINE_CHARS:
+            raise _fail(
+                path,
+                number,
+                f"a line of {len(raw)} characters: accepted lines of at most {MAX_LINE_CHARS}",
+            )
         line = raw.strip()
         if not line or line.startswith("#"):
             continue
@@ -128,6 +221,13 @@ def _rows(path: Path, min_columns: int) -> tuple[list[int], np.ndarray]:
         if not all(math.isfinite(v) for v in values):
             raise _fail(
                 path, number, f"{line[:60]!r} holds a non-finite value: accepted finite numbers"
+            )
+        if not all(abs(v) <= MAX_VALUE for v in values):
+            raise _fail(
+                path,
+                number,
+                f"{line[:60]!r} holds a value beyond +-{MAX_VALUE:g}: accepted finite numbers "
+                f"of magnitude at most {MAX_VALUE:g}",
             )
         if width is None:
             width = len(values)
@@ -166,10 +266,13 @@ def _is_name(field: str) -> bool:
 
 
 def read_spill(path: Path, fmt: SpillFormat, step_ms: float) -> MeasuredSpill:
-    """Read one spill file and bin it into control bins of ``step_ms``."""
+    """Read one spill file (``read_bounded``) and bin it into control bins of ``step_ms``."""
     path = Path(path)
+    data = read_bounded(path)
+    sha256 = hashlib.sha256(data).hexdigest()
+    text = data.decode(errors="replace")
     if fmt.bin_ms is not None:
-        _, values = _rows(path, fmt.column)
+        _, values = _rows(path, text, fmt.column)
         column = values[:, fmt.column - 1]
         group = step_ms / fmt.bin_ms
         if abs(group - round(group)) > 1e-6 * max(group, 1.0) or round(group) < 1:
@@ -181,10 +284,10 @@ def read_spill(path: Path, fmt: SpillFormat, step_ms: float) -> MeasuredSpill:
             )
         k = int(round(group))
         n_bins = column.size // k
-        _check_length(path, n_bins * step_ms)
+        _check_length(path, n_bins, step_ms)
         rate = column[: n_bins * k].reshape(n_bins, k).sum(axis=1)
-        return MeasuredSpill(path, sha256_of(path), rate, column.size)
-    numbers, values = _rows(path, max(fmt.time_column, fmt.column))
+        return MeasuredSpill(path, sha256, rate, column.size)
+    numbers, values = _rows(path, text, max(fmt.time_column, fmt.column))
     t_ms = values[:, fmt.time_column - 1] * TIME_UNITS_MS[fmt.time_unit]
     signal = values[:, fmt.column - 1]
     steps = np.diff(t_ms)
@@ -200,8 +303,8 @@ def read_spill(path: Path, fmt: SpillFormat, step_ms: float) -> MeasuredSpill:
         raise _fail(path, numbers[0], "one sample: accepted a spill of samples at increasing times")
     interval = float(np.median(steps))
     span_ms = t_ms[-1] - t_ms[0] + interval  # each sample stands for the interval after it
-    n_bins = int(math.floor(span_ms / step_ms + 1e-9))
-    _check_length(path, n_bins * step_ms)
+    n_bins = math.floor(span_ms / step_ms + 1e-9)
+    _check_length(path, n_bins, step_ms)  # before the bins are allocated
     index = np.floor((t_ms - t_ms[0]) / step_ms + 1e-9).astype(int)
     inside = index < n_bins
     sums = np.bincount(index[inside], weights=signal[inside], minlength=n_bins)
@@ -222,15 +325,24 @@ def read_spill(path: Path, fmt: SpillFormat, step_ms: float) -> MeasuredSpill:
             None,
             "holds no positive spill (its bins sum to <= 0): accepted counts or an intensity > 0",
         )
-    return MeasuredSpill(path, sha256_of(path), rate, t_ms.size)
+    return MeasuredSpill(path, sha256, rate, t_ms.size)
 
 
-def _check_length(path: Path, spill_ms: float) -> None:
-    if spill_ms < MIN_SPILL_MS:
+def _check_length(path: Path, n_bins: int, step_ms: float) -> None:
+    """A spill of ``n_bins`` control bins of ``step_ms`` is long enough to fit and short
+    enough to simulate (``MIN_SPILL_MS``, ``MAX_SPILL_BINS``)."""
+    if n_bins * step_ms < MIN_SPILL_MS:
         raise _fail(
             path,
             None,
-            f"a spill of {spill_ms:g} ms: accepted at least {MIN_SPILL_MS:g} ms of samples",
+            f"a spill of {n_bins * step_ms:g} ms: accepted at least {MIN_SPILL_MS:g} ms of samples",
+        )
+    if n_bins > MAX_SPILL_BINS:
+        raise _fail(
+            path,
+            None,
+            f"a spill of {n_bins} bins of {step_ms:g} ms: accepted at most {MAX_SPILL_BINS} "
+            f"({MAX_SPILL_BINS * step_ms:g} ms; the fit simulates every bin): cut the record",
         )
 
 
@@ -238,13 +350,27 @@ def read_spills(paths: list[Path], fmt: SpillFormat, step_ms: float) -> list[Mea
     """Every file, read and binned; spills of different lengths are cut to the shortest."""
     if not paths:
         raise SpillFileError("calibrate needs at least one spill file: accepted FILE...")
+    if len(paths) > MAX_SPILL_FILES:
+        raise SpillFileError(
+            f"calibrate: {len(paths)} spill files: accepted at most {MAX_SPILL_FILES} "
+            "(the fit's statistics of so many spills are already exact to its simulated batch)"
+        )
     spills = [read_spill(p, fmt, step_ms) for p in paths]
     shortest = min(s.rate.size for s in spills)
     return [MeasuredSpill(s.path, s.sha256, s.rate[:shortest], s.samples) for s in spills]
 
 
+def comment_text(text: str) -> str:
+    """``text`` safe inside one comment line: every character that is not printable (a
+    newline, a carriage return, YAML's other line breaks U+0085, U+2028, U+2029, a NUL, a
+    lone surrogate of an undecodable file name) written as its Python escape, and ``\\`` as
+    ``\\\\`` so the escapes read back unambiguously: text from outside (a file's name, a
+    command line) can never end the comment and become data."""
+    return "".join("\\\\" if c == "\\" else c if c.isprintable() else repr(c)[1:-1] for c in text)
+
+
 def spill_text(rate: np.ndarray, step_ms: float, header: list[str]) -> str:
     """The text of a spill file: comment lines ``header``, then ``time_ms rate`` per bin."""
-    lines = [f"# {h}" for h in header] + ["time_ms,rate"]
+    lines = [f"# {comment_text(h)}" for h in header] + ["time_ms,rate"]
     lines += [f"{k * step_ms:.6f},{v:.9g}" for k, v in enumerate(np.asarray(rate, dtype=float))]
     return "\n".join(lines) + "\n"

@@ -61,10 +61,14 @@ class Bound(ABC):
             raise _invalid(key, repr(value) if self.quoted else value, self.accepted)
 
 
-def _number(x: int) -> str:
+def _number(x: float) -> str:
     """A bound as the texts write it: a power of ten from 1e6 as ``1e9`` (as a budget is
-    written on the command line), any other number whole."""
-    digits = str(x)
+    written on the command line), any other whole number whole, a fraction in the shortest
+    of ``%g``'s forms without its exponent's padding (``1e-06`` as ``1e-6``)."""
+    if isinstance(x, float) and not x.is_integer():
+        mantissa, _, exponent = f"{x:g}".partition("e")
+        return mantissa + (f"e{int(exponent)}" if exponent else "")
+    digits = str(int(x))
     if x >= 10**6 and x == 10 ** (len(digits) - 1):
         return f"1e{len(digits) - 1}"
     return digits
@@ -146,20 +150,31 @@ class FiniteAbove(Above):
 @dataclass(frozen=True)
 class Between(Comparison):
     """``value`` in the interval from ``lo`` to ``hi``, each end closed (``[``, ``]``) or
-    open (``(``, ``)``) as ``ends`` writes it."""
+    open (``(``, ``)``) as ``ends`` writes it; with ``or_zero``, 0 as well (a physical key
+    that is either off or at least its resolution: a jitter of 1e-320 is no jitter but a
+    denormal the numerics should not meet). nan and +-inf are outside every interval."""
 
-    lo: int
-    hi: int
+    lo: float
+    hi: float
     ends: str = "[]"
     note: str = ""
     what: str = "a value"
+    or_zero: bool = False
 
     @property
     def condition(self) -> str:
         interval = f"{self.ends[0]}{_number(self.lo)}, {_number(self.hi)}{self.ends[1]}"
-        return _noted(f"in {interval}", self.note)
+        return _noted(f"{'0 or ' if self.or_zero else ''}in {interval}", self.note)
+
+    @property
+    def accepted(self) -> str:
+        if self.or_zero:  # "0 or a value in [..]", not "a value 0 or in [..]"
+            return f"0 or {self.what} {self.condition.removeprefix('0 or ')}"
+        return super().accepted
 
     def test(self, value: Any) -> bool:
+        if self.or_zero and value == 0:
+            return True
         above = value >= self.lo if self.ends[0] == "[" else value > self.lo
         return bool(above and (value <= self.hi if self.ends[1] == "]" else value < self.hi))
 

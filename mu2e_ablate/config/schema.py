@@ -18,6 +18,7 @@ works as before.
 from __future__ import annotations
 
 import dataclasses
+import math
 import re
 from dataclasses import dataclass, field
 from typing import Any
@@ -46,7 +47,6 @@ from mu2e_ablate.config.bounds import (
     FilePath,
     Finite,
     FiniteAbove,
-    FiniteAtLeast,
     ListFrom,
     ListOf,
     OneOf,
@@ -64,6 +64,10 @@ from mu2e_ablate.config.study_schema import (  # noqa: F401 (re-exported)
     ValidateConfig,
 )
 
+_SPREAD = Between(1e-6, 3, note="[ln units]", or_zero=True)
+"""A log-normal spread between settings: 0 (none) or up to 3 (a factor e^3 = 20 at one
+sigma; the fit's own bound is 1.5)."""
+
 
 @dataclass
 class SimConfig:
@@ -79,59 +83,86 @@ class SimConfig:
     (macro-particles through a Henon-type one-turn map; slower, for validation)."""
     n_steps: int = field(metadata=bounds(AtLeast(2)))
     """Control steps per spill (one step = ``step_ms``)."""
-    step_ms: float = field(metadata=bounds(Above(0, "[ms]")))
-    """Control step and spill-rate bin width [ms] (10 kHz loop)."""
+    step_ms: float = field(metadata=bounds(Between(0.001, 10, note="[ms]")))
+    """Control step and spill-rate bin width [ms] (10 kHz loop); from 1 us (finer than one
+    Delivery Ring turn, 1.7 us, the reduced model means nothing) to 10 ms (a 100 Hz loop)."""
     substeps: int = field(metadata=bounds(AtLeast(1)))
     """Integration sub-steps per control step."""
-    initial_circulating: float = field(metadata=bounds(Between(0, 1, "()", what="a fraction")))
+    initial_circulating: float = field(metadata=bounds(Between(0.01, 1, "[)", what="a fraction")))
     """F0: beam fraction inside the stable triangle at the start of the spill."""
-    extracted_fraction: float
-    """Fraction of the beam the ramp extracts, linearly in time, over the spill."""
-    triangle_factor: float = field(metadata=bounds(Above(0)))
-    """c: stable-triangle size per unit tune distance, R = c * |delta| [sigma per unit tune]."""
-    ripple_hz: list[float] = field(metadata=bounds(ListOf(Above(0, "[Hz]"), "frequencies")))
-    """Frequencies of the power-supply ripple lines [Hz]."""
-    ripple_tune: list[float] = field(metadata=bounds(ListOf(AtLeast(0), "amplitudes")))
-    """Median tune amplitude of each ripple line [unit tune]."""
-    ripple_line_sigma: float = field(metadata=bounds(FiniteAtLeast(0)))
+    extracted_fraction: float = field(metadata=bounds(Between(0.01, 1, "[)", what="a fraction")))
+    """Fraction of the beam the ramp extracts, linearly in time, over the spill (below
+    ``initial_circulating``; from 1 %: the rate is normalised by it)."""
+    triangle_factor: float = field(metadata=bounds(Between(1, 1e5, note="[sigma per unit tune]")))
+    """c: stable-triangle size per unit tune distance, R = c * |delta| [sigma per unit tune]
+    (372 in the Delivery Ring: the triangle holds a few sigma at tune distances of 1e-3)."""
+    ripple_hz: list[float] = field(
+        metadata=bounds(ListOf(Between(1, 1e5, note="[Hz]"), "frequencies"))
+    )
+    """Frequencies of the power-supply ripple lines [Hz] (mains harmonics; up to 100 kHz, the
+    Nyquist frequency of the finest sub-step grid worth integrating)."""
+    ripple_tune: list[float] = field(
+        metadata=bounds(ListOf(Between(1e-12, 1, note="[unit tune]", or_zero=True), "amplitudes"))
+    )
+    """Median tune amplitude of each ripple line [unit tune]; 0 (off) or up to a whole unit of
+    tune (the fractional tune lives in [0, 1); the ramp crosses 1e-2 to 8.5e-4 of it)."""
+    ripple_line_sigma: float = field(metadata=bounds(_SPREAD))
     """Log-normal spread of each line's amplitude between setting seeds [ln units]."""
-    ripple_overall_sigma: float = field(metadata=bounds(FiniteAtLeast(0)))
+    ripple_overall_sigma: float = field(metadata=bounds(_SPREAD))
     """Log-normal spread common to all lines between setting seeds [ln units]."""
-    episode_amplitude_jitter: float = field(metadata=bounds(FiniteAtLeast(0)))
-    """Relative rms jitter of each line's amplitude from spill to spill."""
-    episode_phase_jitter: float = field(metadata=bounds(FiniteAtLeast(0)))
-    """Rms jitter of each line's phase from spill to spill [rad]."""
-    episode_timing_jitter_ms: float = field(metadata=bounds(FiniteAtLeast(0)))
-    """Rms jitter of the spill start relative to the mains phase, common to all lines [ms]."""
-    noise_tune_rms: float = field(metadata=bounds(FiniteAtLeast(0)))
-    """Rms of the coloured tune noise [unit tune]."""
-    noise_tau_ms: float = field(metadata=bounds(Above(0, "[ms]")))
-    """Correlation time of the coloured noise (OU process, then a first-order low-pass) [ms]."""
-    actuator_gain: float = field(metadata=bounds(Above(0, "[unit tune]")))
-    """g: tune shift per unit normalised quad-current command [unit tune]."""
-    screening_cutoff_hz: float = field(metadata=bounds(Above(0, "[Hz]")))
-    """f_c: first-order cutoff of the beam-pipe eddy-current screening [Hz]."""
+    episode_amplitude_jitter: float = field(
+        metadata=bounds(Between(1e-6, 1, note="(relative)", or_zero=True))
+    )
+    """Relative rms jitter of each line's amplitude from spill to spill (up to 100 %)."""
+    episode_phase_jitter: float = field(
+        metadata=bounds(Between(1e-6, 2 * math.pi, note="[rad]", or_zero=True))
+    )
+    """Rms jitter of each line's phase from spill to spill [rad] (up to 2 pi: a uniform phase)."""
+    episode_timing_jitter_ms: float = field(
+        metadata=bounds(Between(1e-6, 100, note="[ms]", or_zero=True))
+    )
+    """Rms jitter of the spill start relative to the mains phase, common to all lines [ms]
+    (up to 100 ms, six mains periods: beyond one the phase is uniform anyway)."""
+    noise_tune_rms: float = field(
+        metadata=bounds(Between(1e-12, 1, note="[unit tune]", or_zero=True))
+    )
+    """Rms of the coloured tune noise [unit tune]; 0 (off) or up to a whole unit of tune (the
+    calibration's sampler draws noise of rms 1 and scales it)."""
+    noise_tau_ms: float = field(metadata=bounds(Between(0.001, 1000, note="[ms]")))
+    """Correlation time of the coloured noise (OU process, then a first-order low-pass) [ms];
+    from 1 us (white at any sub-step) to 1 s (a constant over a spill)."""
+    actuator_gain: float = field(metadata=bounds(Between(1e-6, 0.1, note="[unit tune]")))
+    """g: tune shift per unit normalised quad-current command [unit tune] (8e-4 at Mu2e; up to
+    ten times the ramp's whole tune distance)."""
+    screening_cutoff_hz: float = field(metadata=bounds(Between(1, 1e7, note="[Hz]")))
+    """f_c: first-order cutoff of the beam-pipe eddy-current screening [Hz] (2 kHz; 10 MHz is
+    no screening at any sub-step)."""
     latency_steps: int = field(metadata=bounds(AtLeast(0)))
     """L: control steps between a command and its application."""
-    transit_delay_ms: float = field(metadata=bounds(FiniteAtLeast(0)))
-    """Pure delay from the septum to the spill monitor [ms]."""
-    transit_tail_ms: float = field(metadata=bounds(Above(0, "[ms]")))
+    transit_delay_ms: float = field(metadata=bounds(Between(1e-6, 100, note="[ms]", or_zero=True)))
+    """Pure delay from the septum to the spill monitor [ms] (0.15 ms: a hundred turns; up to
+    100 ms, two spills)."""
+    transit_tail_ms: float = field(metadata=bounds(Between(0.001, 100, note="[ms]")))
     """Time constant of the exponential tail of the transit-time kernel [ms]."""
-    monitor_noise: float = field(metadata=bounds(FiniteAtLeast(0)))
-    """Rms additive noise of the spill monitor, in units of the nominal spill rate."""
+    monitor_noise: float = field(
+        metadata=bounds(Between(1e-9, 1, note="[nominal rate]", or_zero=True))
+    )
+    """Rms additive noise of the spill monitor, in units of the nominal spill rate (0.02; up
+    to the rate itself)."""
     fill_bins: int
     """Bins at the spill start excluded from the SDF and from the error signal (transit fill-up)."""
     dtype: str = field(
         metadata=bounds(Satisfies(lambda d: d in ("float32", "float64"), "float32 or float64"))
     )
     """Torch dtype of the simulation: ``float32`` or ``float64``."""
-    revolution_us: float = field(metadata=bounds(Above(0, "[us]")))
-    """Tracking: Delivery Ring revolution period [us]."""
+    revolution_us: float = field(metadata=bounds(Between(0.1, 30, note="[us]")))
+    """Tracking: Delivery Ring revolution period [us] (1.695; 0.1 to 30 us spans rings of
+    30 m to 9 km, the Tevatron's 21 us among them)."""
     tracking_particles: int = field(metadata=bounds(AtLeast(1)))
     """Tracking: macro-particles per spill."""
-    sextupole_strength: float = field(metadata=bounds(Above(0)))
+    sextupole_strength: float = field(metadata=bounds(Between(1e-4, 10, note="[1 / sigma]")))
     """Tracking: normalised thin-sextupole kick S, p <- p + S x^2 [1 / sigma]."""
-    septum_sigma: float = field(metadata=bounds(Above(0, "[sigma]")))
+    septum_sigma: float = field(metadata=bounds(Between(0.1, 100, note="[sigma]")))
     """Tracking: septum position; a particle with x beyond it is extracted [sigma]."""
     tracking_prep_turns: int = field(metadata=bounds(AtLeast(0)))
     """Tracking: turns at the initial tune before the spill, to let the unstable tail leave."""

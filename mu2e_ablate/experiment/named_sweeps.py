@@ -10,6 +10,7 @@ first rows are the paper's; see ``SWEEP_KEYS``.
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
+from dataclasses import replace
 from pathlib import Path
 
 import yaml
@@ -148,4 +149,37 @@ def requested_plan(args: Sequence[str]) -> tuple[TableRequest, SweepPlan]:
         sweep, reference, paper_rows = sweep_request_args(name, args)
         name = Path(name).stem
     plan = plan_sweep(with_default_seeds(sweep))
-    return table_request(plan.overrides, plan.runs, name, reference, paper_rows), plan
+    return sweep_table_request(plan, name, reference, paper_rows), plan
+
+
+def sweep_table_request(
+    plan: SweepPlan, name: str, reference: str | None = None, paper_rows: int = 0
+) -> TableRequest:
+    """``requests.table_request`` of a planned sweep, but the one row of a named sweep that
+    names no experiment (``_one_unnamed_row``: a blank sweep file) is labelled by the
+    sweep's name, not by every override of the command line (``results_dir`` among them).
+
+    Raises:
+        ConfigError: ``reference`` names no row (the message lists the labels).
+    """
+    if name == "multirun" or not _one_unnamed_row(plan):
+        return table_request(plan.overrides, plan.runs, name, reference, paper_rows)
+    request = table_request(plan.overrides, plan.runs, name, None, paper_rows)
+    if reference is not None and reference != name:
+        raise ConfigError(
+            f"reference row {reference!r} is not a row of sweep {name}: accepted one of {[name]}"
+        )
+    return replace(request, rows=(replace(request.rows[0], label=name),), reference=reference)
+
+
+def _one_unnamed_row(plan: SweepPlan) -> bool:
+    """The plan's runs make one row and name no experiment: a blank sweep file (empty or
+    comments only), or one of constant overrides. ``requests.table_request`` would label
+    that row with every override of the command line, ``results_dir`` and the training
+    budget among them; the sweep's name is the label a user expects."""
+    rows = {
+        tuple(o for o in over if o.partition("=")[0].lstrip("+~") != "seed")
+        for over in plan.overrides
+    }
+    named = any(o.lstrip("+~").startswith("experiment=") for over in plan.overrides for o in over)
+    return len(rows) == 1 and not named

@@ -31,11 +31,11 @@ import sys
 from collections.abc import Callable
 from dataclasses import asdict
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, cast
 
 from mu2e_ablate.config.algo_schema import DEFAULT_BACKEND, default_backend_dropped
 from mu2e_ablate.config.bounds import shown
-from mu2e_ablate.config.schema import RunConfig
+from mu2e_ablate.config.schema import STATE_FEATURES, RunConfig
 from mu2e_ablate.util.atomic import write_text_atomic
 from mu2e_ablate.util.provenance import code_fingerprint, stable_hash
 
@@ -68,6 +68,12 @@ _NUMBER = ("a finite number", _number)
 _TEXT = ("a string", lambda v: isinstance(v, str))
 _MAPPING = ("a mapping", lambda v: isinstance(v, dict))
 _TEXTS = ("a list of strings", _texts)
+_FEATURES = (
+    f"a list of the state features {', '.join(STATE_FEATURES)}",
+    lambda v: _texts(v) and all(name in STATE_FEATURES for name in cast(list, v)),
+)
+"""The features a controller is rebuilt from (``figures``, ``robustness``, ``export``,
+``spills --record``): an unknown name is the record's one line, not a ``KeyError`` there."""
 
 
 def _or_none(kind: tuple[str, Callable[[object], bool]]) -> tuple[str, Callable[[object], bool]]:
@@ -77,10 +83,10 @@ def _or_none(kind: tuple[str, Callable[[object], bool]]) -> tuple[str, Callable[
 DONE_KEYS: dict[str, tuple[str, Callable[[object], bool]]] = {
     "run_id": _TEXT, "status": _TEXT, "seed": _INT,
     "policy": _TEXT, "reward": _or_none(_TEXT), "alpha": _or_none(_NUMBER), "algo": _TEXT,
-    "state": _TEXT, "features": _TEXTS, "group_id": _TEXT,
+    "state": _TEXT, "features": _FEATURES, "group_id": _TEXT,
     # what figures, robustness and quantize read of the run's config
     "config": _MAPPING, "config.sim": _MAPPING, "config.sim.n_steps": _INT,
-    "config.state": _MAPPING, "config.train": _MAPPING, "config.train.curve_episodes": _INT,
+    "config.state": _MAPPING, "config.state.features": _FEATURES, "config.train": _MAPPING, "config.train.curve_episodes": _INT,
     "config.policy": _MAPPING,
     **{k: _NUMBER for k in SDF_KEYS},
     **{k: _NUMBER for k in COMPARISON_KEYS if k != "headroom_captured"},

@@ -26,6 +26,7 @@ from mu2e_ablate.experiment.ceilings import (
 from mu2e_ablate.experiment.monitor import SweepMonitor, stale_lines, status_of
 from mu2e_ablate.experiment.named_sweeps import (
     sweep_request_args,
+    sweep_table_request,
 )
 from mu2e_ablate.experiment.planning import (
     SweepPlan,
@@ -35,7 +36,7 @@ from mu2e_ablate.experiment.planning import (
     with_default_seeds,
 )
 from mu2e_ablate.experiment.records import check_results_dir, record_state
-from mu2e_ablate.experiment.requests import TableRequest, table_request
+from mu2e_ablate.experiment.requests import TableRequest
 from mu2e_ablate.util.atomic import clean_stale_temps
 from mu2e_ablate.util.bench_file import bench_path, write_bench
 
@@ -89,7 +90,7 @@ def run_sweep(
 
     sweep = with_default_seeds(args)
     plan = plan_sweep(sweep)
-    request = table_request(plan.overrides, plan.runs, name, reference, paper_rows)
+    request = sweep_table_request(plan, name, reference, paper_rows)
     for results_dir in {r.results_dir for r in plan.runs}:
         check_results_dir(Path(results_dir))
         if Path(results_dir).is_dir():  # what killed writers left: temp files, pending tables

@@ -23,21 +23,24 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import matplotlib
 import numpy as np
 import pandas as pd
 from matplotlib.figure import Figure
 
-from mu2e_ablate.config.bounds import shown
+from mu2e_ablate.config.bounds import ConfigError, shown
 from mu2e_ablate.experiment.record_sets import Records, check_models, load_records
-from mu2e_ablate.experiment.records import RecordError, record_file
+from mu2e_ablate.experiment.records import RECORD, RecordError, record_file
 from mu2e_ablate.experiment.requests import TableRequest
 from mu2e_ablate.report.spills import COLOURS, plot_spills, save_figure
 from mu2e_ablate.report.stats import curve_band
 from mu2e_ablate.report.table import aggregate
 from mu2e_ablate.task.closed_loop import SpillTrace
+
+if TYPE_CHECKING:
+    from mu2e_ablate.config.schema import StateConfig
 
 
 def plain(text: str) -> str:
@@ -259,6 +262,35 @@ class SpillFigure:
         return plot_spills(self.traces, self.step_ms, self.fill_bins, self.title, path)
 
 
+def checked_state(results_dir: Path, record: dict) -> StateConfig:
+    """The record's ``StateConfig``, its feature names checked: the run's ``features`` (what
+    its policy reads) and its config's ``state`` (what its resonators are built from).
+
+    Raises:
+        RecordError: a feature name outside ``task.features.FEATURE_CODES``, or a state config
+            the schema refuses, in one line naming the record file, the key and what is
+            accepted (not the policy's ``KeyError`` traceback).
+    """
+    from mu2e_ablate.config.schema import StateConfig
+    from mu2e_ablate.task.features import FEATURE_CODES
+
+    path = record_file(results_dir, record, RECORD)
+    unknown = [n for n in record["features"] if n not in FEATURE_CODES]
+    if unknown:
+        raise RecordError(
+            f"run record {path} has features={shown(repr(record['features']))} with "
+            f"{', '.join(map(repr, unknown))}, no state feature: accepted names from "
+            f"{', '.join(FEATURE_CODES)}; a record edited by hand, delete it to rerun the run"
+        )
+    try:
+        return StateConfig(**record["config"]["state"])
+    except (ConfigError, TypeError) as err:  # a refused value, or a key the schema has not
+        raise RecordError(
+            f"run record {path} has a config.state its schema refuses ({shown(str(err), 200)}); "
+            "a record edited by hand, delete it to rerun the run"
+        ) from None
+
+
 def spill_agent(results_dir: Path, record: dict, path: Path) -> list[Path]:
     """One figure spill of the record's seed: noise, the PID the run was scored against, its agent."""
     return spill_figure(results_dir, record).save(path)
@@ -268,11 +300,12 @@ def spill_figure(results_dir: Path, record: dict) -> SpillFigure:
     """The spills of ``spill_agent``, simulated (the run's model loaded).
 
     Raises:
-        RecordError: the run's model file is missing (or leads out of the results dir).
+        RecordError: the run's model file is missing (or leads out of the results dir), or
+            its record names a feature the policy cannot read (``checked_state``).
     """
     from mu2e_ablate.agents.algorithms import load_agent
     from mu2e_ablate.agents.controller import PolicyController
-    from mu2e_ablate.config.schema import SimConfig, StateConfig
+    from mu2e_ablate.config.schema import SimConfig
     from mu2e_ablate.controllers.pid import PidController, PidGains
     from mu2e_ablate.sim import Episode
     from mu2e_ablate.sim.seeding import Purpose
@@ -280,8 +313,9 @@ def spill_figure(results_dir: Path, record: dict) -> SpillFigure:
     from mu2e_ablate.task.evaluate import simulate
     from mu2e_ablate.task.features import resonator_bank
 
+    state = checked_state(results_dir, record)  # before the model: its features name columns
     sim = SimConfig(**record["config"]["sim"])
-    bank = resonator_bank(StateConfig(**record["config"]["state"]), sim)  # the run's resonators
+    bank = resonator_bank(state, sim)  # the run's resonators
     model_path = record_file(results_dir, record, "model.zip")
     if not model_path.is_file():
         raise RecordError(

@@ -16,12 +16,19 @@ import pandas as pd
 
 # LaTeX's special characters in text mode and what prints each one literally. Applied in one
 # pass (str.translate), so the backslashes and braces of a replacement are not escaped again.
+# A line break or any other control character is a space: two newlines would end the
+# paragraph inside a tabular cell (an error), and the default font encoding (OT1) prints
+# < > | as other glyphs, so they are named.
 _LATEX_SPECIALS = str.maketrans(
     {
         "\\": r"\textbackslash{}",
         "~": r"\textasciitilde{}",
         "^": r"\textasciicircum{}",
+        "<": r"\textless{}",
+        ">": r"\textgreater{}",
+        "|": r"\textbar{}",
         **{c: "\\" + c for c in "&%$#_{}"},
+        **{chr(c): " " for c in (*range(0x20), 0x7F)},
     }
 )
 

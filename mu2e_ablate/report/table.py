@@ -16,6 +16,7 @@ and refuses records of several code versions unless ``reuse_records=true``.
 
 from __future__ import annotations
 
+import csv
 import json
 import math
 from pathlib import Path
@@ -258,6 +259,19 @@ SHOWN = (
 """The columns the table command prints (the CSV has them all)."""
 
 
+def to_csv(frame: pd.DataFrame) -> str:
+    """The table as CSV text that ``csv.reader`` reads back cell for cell, whatever a row
+    label holds (a comma, a quote, a newline: the csv module quotes them, QUOTE_MINIMAL).
+
+    A bare carriage return is the exception: Python's csv writer quotes only the characters
+    of its line terminator (``\\n`` here) before 3.11.9 (CPython gh-67044), and a reader
+    would split the row at it. A table with one has every text cell quoted
+    (QUOTE_NONNUMERIC); every other table is written as it always was."""
+    bare_cr = any(isinstance(v, str) and "\r" in v for c in frame.columns for v in frame[c])
+    quoting = csv.QUOTE_NONNUMERIC if bare_cr else csv.QUOTE_MINIMAL
+    return frame.to_csv(index=False, quoting=quoting, lineterminator="\n")
+
+
 def write_tables(results_dir: str | Path, request: TableRequest) -> pd.DataFrame:
     """Write ``tables/<stem>.csv``, ``.tex``, ``.json`` (provenance) and ``.md`` (the page
     ``docs/results.md`` is) of the request, as one unit;
@@ -270,7 +284,7 @@ def write_tables(results_dir: str | Path, request: TableRequest) -> pd.DataFrame
     # One unit: a kill never leaves a new CSV beside an old LaTeX table or provenance.
     write_files_atomic(
         {
-            out / f"{request.stem}.csv": frame.to_csv(index=False),
+            out / f"{request.stem}.csv": to_csv(frame),
             out / f"{request.stem}.tex": to_latex(frame, features),
             out / f"{request.stem}.json": json.dumps(provenance, indent=2) + "\n",
             out / f"{request.stem}.md": to_markdown(frame, provenance),

@@ -10,13 +10,18 @@ refusal writes nothing. The overrides (``sim=BASE`` and ``sim.*``, ``results_dir
 the base preset whose other keys the fitted preset keeps. ``--bins N`` keeps the spills'
 first N control bins (the fitted preset's ``n_steps``); ``--one-setting`` says the spills are
 of one machine setting, so their spread is the spill-to-spill jitter, which is then
-estimated. The input format and the method:
+estimated. Every numeric option has a range (``_RANGES``; the harmonics stay below the
+loop's Nyquist frequency) and the fit's simulated batch a size (``MAX_FIT_SAMPLES``), the
+files the bounds of ``calibration.spill_file``. The input format and the method:
 docs/calibration.md.
 """
 
 from __future__ import annotations
 
+import math
+import os
 import shlex
+import stat
 import sys
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -29,7 +34,7 @@ from mu2e_ablate.calibration.preset_writer import (
     preset_text,
     resonator_override,
 )
-from mu2e_ablate.calibration.spill_file import SpillFormat, read_spills
+from mu2e_ablate.calibration.spill_file import SpillFormat, printable, read_spills
 from mu2e_ablate.config.paths import CONF_DIR, user_conf_dir
 from mu2e_ablate.errors import SpillFileError
 
@@ -54,6 +59,22 @@ _VALUE_FLAGS = {
     "--bins": int,
 }
 _SWITCHES = ("--force", "--accept-unconverged", "--one-setting")
+
+MAX_HARMONICS = 64
+"""Most candidate harmonics (``--max-harmonic``): each is a fitted key, which costs one
+simulation of the batch per Jacobian (64 x 60 Hz = 3.84 kHz; they must also stay below the
+loop's Nyquist frequency)."""
+MAX_FIT_SAMPLES = 2**22
+"""Most tune samples of the fit's simulated batch (``--sim-spills`` x (bins x
+``sim.substeps`` + 1)): the sampler keeps up to 65 noise tables of the batch, 65 x 8 bytes
+a sample, 2.2 GB at this bound; the default batch is 256 x 4,301 = 1.1e6."""
+_RANGES: dict[str, tuple[float, float, str]] = {
+    "--mains-hz": (10.0, 1000.0, "[Hz] (the lines' fundamental: 50 or 60 Hz mains)"),
+    "--max-harmonic": (1, MAX_HARMONICS, "(each harmonic is a fitted key)"),
+    "--sim-spills": (16, 4096, "(the fit's simulated batch; 16: a spread to match)"),
+    "--max-evaluations": (1, 10_000, "(least-squares steps per stage)"),
+}
+"""Range of each numeric fit option, ends included, and why."""
 
 
 @dataclass
@@ -131,18 +152,30 @@ def preset_path(name: str, force: bool) -> Path:
             f"({CONF_DIR / 'sim' / (name + '.yaml')}) in every command: accepted another name, "
             "or --force to shadow it"
         )
-    if path.is_file() and not force:
-        with path.open(errors="replace") as handle:
-            first = handle.readline()
-        if not first.startswith(HEADER):
-            raise SpillFileError(
-                f"calibrate: {path} exists and was not written by calibrate: accepted another "
-                "--name, or --force to replace it"
-            )
+    if os.path.lexists(path) and not force and not _written_by_calibrate(path):
+        raise SpillFileError(
+            f"calibrate: {printable(path)} exists and was not written by calibrate: accepted "
+            "another --name, or --force to replace it"
+        )
     return path
 
 
-def fit_options(request: CalibrateRequest) -> FitOptions:
+def _written_by_calibrate(path: Path) -> bool:
+    """``path`` is a regular file whose first bytes are ``HEADER``: read without blocking (a
+    FIFO or a device in its place is no preset this command wrote) and no further."""
+    try:
+        if not stat.S_ISREG(os.stat(path).st_mode):
+            return False
+        descriptor = os.open(path, os.O_RDONLY | os.O_NONBLOCK)
+    except OSError:  # a dangling link, no permission: not ours to replace either
+        return False
+    with os.fdopen(descriptor, "rb") as handle:
+        return handle.read(len(HEADER.encode())) == HEADER.encode()
+
+
+def fit_options(request: CalibrateRequest, step_ms: float) -> FitOptions:
+    """The fit's settings from the command line, each within its range (``_RANGES``), the
+    candidate harmonics below the Nyquist frequency of the control step ``step_ms`` [ms]."""
     options = FitOptions()
     mapping = {
         "--mains-hz": "mains_hz",
@@ -153,13 +186,40 @@ def fit_options(request: CalibrateRequest) -> FitOptions:
     changes = {key: request.values[flag] for flag, key in mapping.items() if flag in request.values}
     for flag in mapping:
         value = request.values.get(flag)
-        if value is not None and not value > 0:
-            raise SpillFileError(f"calibrate: {flag} {value} is invalid: accepted a value > 0")
+        lo, hi, why = _RANGES[flag]
+        if value is not None and not lo <= value <= hi:  # nan fails too
+            raise SpillFileError(
+                f"calibrate: {flag} {value} is invalid: accepted a value in [{lo:g}, {hi:g}] {why}"
+            )
+    nyquist = 0.5e3 / step_ms
+    mains = changes.get("mains_hz", options.mains_hz)
+    highest = changes.get("max_harmonic", options.max_harmonic)
+    if mains * highest >= nyquist:
+        raise SpillFileError(
+            f"calibrate: --max-harmonic {highest} of --mains-hz {mains:g} is invalid: accepted "
+            f"harmonics below the loop's Nyquist frequency {nyquist:g} Hz (--max-harmonic up to "
+            f"{math.ceil(nyquist / mains) - 1})"
+        )
     if "--one-setting" in request.switches:
         changes["one_setting"] = True
     if "sim_spills" in changes:
         changes["detection_spills"] = max(changes["sim_spills"] // 2, 16)
     return replace(options, **changes)
+
+
+def check_fit_size(options: FitOptions, n_bins: int, substeps: int, n_spills: int) -> None:
+    """The fit's simulated batches fit in memory (``MAX_FIT_SAMPLES``): the batch of
+    ``options.sim_spills`` and, with ``--one-setting``, the jitter's settings of ``n_spills``
+    each, each spill ``n_bins * substeps + 1`` samples."""
+    per_spill = n_bins * substeps + 1
+    batch = max(options.sim_spills, n_spills if options.one_setting else 0)
+    if batch * per_spill > MAX_FIT_SAMPLES:
+        raise SpillFileError(
+            f"calibrate: a simulated batch of {batch} spills of {n_bins} bins x sim.substeps="
+            f"{substeps} is {batch * per_spill:.3g} samples: accepted at most "
+            f"{MAX_FIT_SAMPLES:.3g} (memory: the fit keeps 65 noise tables of its batch); "
+            "fewer --sim-spills, --bins or sim.substeps"
+        )
 
 
 def spill_format(request: CalibrateRequest) -> SpillFormat:
@@ -192,11 +252,11 @@ def calibrate_command(args: list[str]) -> int:
     name = preset_name(request)
     path = preset_path(name, "--force" in request.switches)
     fmt = spill_format(request)
-    options = fit_options(request)
     run = compose_run(request.overrides)[1]
     results_dir = Path(run.results_dir)
     check_results_dir(results_dir)
     base = run.sim
+    options = fit_options(request, base.step_ms)
     spills = read_spills(request.files, fmt, base.step_ms)
     n_bins = spills[0].rate.size
     wanted = request.values.get("--bins")
@@ -213,6 +273,7 @@ def calibrate_command(args: list[str]) -> int:
             f"{spills[0].path}: {n_bins} bins of {base.step_ms:g} ms: accepted more than "
             f"sim.fill_bins + 2 = {base.fill_bins + 2}"
         )
+    check_fit_size(options, n_bins, base.substeps, len(spills))
     import numpy as np
 
     if "--one-setting" in request.switches and len(spills) < 3:

@@ -47,7 +47,7 @@ from mu2e_ablate.errors import StudyError
 from mu2e_ablate.experiment.records import identity_payload
 from mu2e_ablate.util.atomic import write_text_atomic
 from mu2e_ablate.util.provenance import stable_hash, utc_now, versions
-from mu2e_ablate.util.redact import redact
+from mu2e_ablate.util.redact import redact, url_password
 
 PID_SPACE = {"kp": (-0.02, 0.02), "ki": (0.0, 0.04), "kd": (-0.01, 0.05)}
 """Search box of the PID gains (units of ``PidGains``); the gradient optimum lies inside."""
@@ -294,10 +294,31 @@ def sampler_seed(base: int, trials_so_far: int) -> int:
     return int(np.random.SeedSequence([base, trials_so_far]).generate_state(1)[0])
 
 
+def check_storage_url(url: str) -> None:
+    """Refuse an RDB URL whose password holds an ``@`` not percent-encoded.
+
+    SQLAlchemy and libpq both end a URL's password at its first ``@`` and read the rest as
+    the host: ``alice:p@ss@db`` would try host ``ss@db``, and the driver's error (``failed to
+    resolve host 'ss@db'``) would show the password's tail, which no pattern can tell from a
+    host name. ``redact`` masks up to the last ``@``, so the message shows none of it.
+
+    Raises:
+        StudyError: one line, the URL masked, saying how to write the password.
+    """
+    password = url_password(url)
+    if password is not None and "@" in password:
+        raise StudyError(
+            f"tune.storage={redact(url)} has an '@' inside its password (a URL's password "
+            "ends at its first '@', the rest would be read as the host): accepted the "
+            "password percent-encoded: @ as %40, : as %3A, / as %2F, ? as %3F, # as %23, % as %25"
+        )
+
+
 def open_study(run: RunConfig, pruner: optuna.pruners.BasePruner) -> optuna.Study:
     """Create or load the study, its sampler seeded by ``sampler_seed``; an unreachable,
     unwritable or corrupt storage raises ``StudyError`` with one line naming it (a
     password in the storage URL or the error shown as ``***``)."""
+    check_storage_url(run.tune.storage)
     where = redact(run.tune.storage or f"sqlite:///{tune_dir(run) / 'study.db'}")
     try:
         study = optuna.create_study(

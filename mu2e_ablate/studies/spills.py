@@ -12,6 +12,8 @@ RUN_DIR`` with the trained actor of a done run record (``results/runs/<run_id>``
 model, features and resonators), on the record's own simulator unless a ``sim`` override is
 given. One spill goes to FILE; several to
 FILE's name with ``_000``, ``_001``, ... before its suffix, all written as one unit.
+``--spills`` is at most ``MAX_SPILLS`` (1000) and ``MAX_SAMPLES`` simulated samples,
+``--setting`` a seed in [0, 2**32 - 1] as ``seed=`` is.
 """
 
 from __future__ import annotations
@@ -21,6 +23,7 @@ from pathlib import Path
 from typing import Any
 
 from mu2e_ablate.calibration.spill_file import spill_text
+from mu2e_ablate.config.bounds import MAX_SEED, shown
 from mu2e_ablate.errors import SpillFileError
 from mu2e_ablate.sim import Episode
 from mu2e_ablate.sim.seeding import Purpose
@@ -30,6 +33,14 @@ USAGE = (
     "[--controller noise|pid|agent --record RUN_DIR]"
 )
 CONTROLLERS = ("noise", "pid", "agent")
+MAX_SPILLS = 1000
+"""Most spills one call writes: the files are named ``_000`` .. ``_999``, so that their
+names sort in the order of their settings."""
+MAX_SAMPLES = 2**25
+"""Most samples one call simulates (spills x (sim.n_steps x sim.substeps + 1) tune
+samples of the reduced model, spills x sim.tracking_particles particles of the tracking
+one): measured, about 40 bytes a sample (1000 spills of the mu2e preset, 4.3e6 samples,
+peak at 640 MB of which 470 MB are the imports), so 1.3 GB more at this bound."""
 
 
 def _parse(args: list[str]) -> tuple[list[str], dict[str, str]]:
@@ -57,17 +68,37 @@ def _parse(args: list[str]) -> tuple[list[str], dict[str, str]]:
     return overrides, values
 
 
-def _count(values: dict[str, str], flag: str, default: int, least: int) -> int:
+def _count(values: dict[str, str], flag: str, default: int, least: int, most: int, why: str) -> int:
+    """The integer option ``flag`` in [``least``, ``most``] (``why`` says what the upper
+    end is), else ``default`` when it is not given."""
     raw = values.get(flag)
     if raw is None:
         return default
     try:
         value = int(raw)
-    except ValueError:
+    except ValueError:  # a word, a fraction, a number of more digits than int() reads
         value = least - 1
-    if value < least:
-        raise SpillFileError(f"spills: {flag} {raw!r} is invalid: accepted an integer >= {least}")
+    if not least <= value <= most:
+        raise SpillFileError(
+            f"spills: {flag} {shown(raw)!r} is invalid: accepted an integer in "
+            f"[{least}, {most}] ({why})"
+        )
     return value
+
+
+def check_samples(sim: Any, n: int) -> None:
+    """``n`` spills of ``sim`` are at most ``MAX_SAMPLES`` samples (memory bounded)."""
+    if sim.backend == "tracking":
+        samples, what = n * sim.tracking_particles, "sim.tracking_particles"
+    else:
+        samples = n * (sim.n_steps * sim.substeps + 1)
+        what = "(sim.n_steps x sim.substeps + 1)"
+    if samples > MAX_SAMPLES:
+        raise SpillFileError(
+            f"spills: {n} spills x {what} = {samples:.3g} samples: accepted at most "
+            f"{MAX_SAMPLES:.3g} (memory: the simulated batch holds arrays of that size); "
+            "fewer --spills, or a shorter or coarser sim"
+        )
 
 
 def output_paths(out: Path, n: int) -> list[Path]:
@@ -96,7 +127,8 @@ def spills_command(args: list[str]) -> int:
         raise SpillFileError(f"spills: --out {out} is a directory: accepted a file path")
     if not out.parent.is_dir():
         raise SpillFileError(f"spills: no directory {out.parent} to write {out.name} into")
-    n = _count(values, "--spills", 1, 1)
+    n = _count(values, "--spills", 1, 1, MAX_SPILLS, "the files' names _000 .. _999")
+    setting = _count(values, "--setting", 0, 0, MAX_SEED, "numpy's seed range, as seed=")
     controller_name = values.get("--controller", "noise")
     if controller_name not in CONTROLLERS:
         raise SpillFileError(
@@ -104,6 +136,7 @@ def spills_command(args: list[str]) -> int:
         )
     run = compose_run(overrides)[1]
     sim = run.sim
+    check_samples(sim, n)  # before a PID is tuned or an agent loaded
     if controller_name == "agent":
         sim, controller = _agent(
             values, run, any(o.lstrip("+~").startswith("sim") for o in overrides)
@@ -114,8 +147,8 @@ def spills_command(args: list[str]) -> int:
         controller = PidController(tuned_gains(run))
     else:
         controller = unregulated
+    check_samples(sim, n)  # the record's own simulator
     if "--setting" in values:
-        setting = _count(values, "--setting", 0, 0)
         episodes = [Episode(setting, Purpose.EVAL, i) for i in range(n)]
     else:
         episodes = [Episode(i, Purpose.EVAL, 0) for i in range(n)]
