@@ -60,7 +60,7 @@ tune: $(STAMP) ## Optuna search over the PID gains (TARGET=agent OVERRIDES="expe
 robustness: $(STAMP) ## score the table's trained controllers on shifted simulators -> results/tables/robustness.*, figures/robustness.png
 	$(PY) -m mu2e_ablate robustness $(SEED_ARG) $(OVERRIDES)
 
-export: $(STAMP) ## the table's linear controllers as C99 fixed point, checked bit for bit -> results/exports/<run_id>/
+export: $(STAMP) ## the table's controllers: linear ones as C99 fixed point checked bit for bit, MLPs as ONNX -> results/exports/<run_id>/
 	$(PY) -m mu2e_ablate export $(SEED_ARG) $(OVERRIDES)
 
 quantize: $(STAMP) ## the SDF each exported controller loses per word length -> results/tables/quantization.*, figures/quantization.png

@@ -60,6 +60,9 @@ def _run(args: list[str]) -> int:
 
     record_state(_compose(args))  # validate first: one line and exit 2 on a bad override,
     # or on a run directory linked outside the results dir
+    from mu2e_ablate.experiment.locks import lock_wait_s
+
+    lock_wait_s()  # a bad $MU2E_LOCK_WAIT_S: one line before the PID is tuned
     check_hydra_dirs(args, multirun=False)
     from mu2e_ablate.experiment.app import launch  # the numerics: imported only for a run
 
@@ -268,8 +271,9 @@ COMMANDS: dict[str, Command] = {
         ),
         Command(
             "export",
-            "export [SWEEP] [overrides] [--run ID]: each done record's linear controllers "
-            "(agent, ceiling, PID, PID+R) as C99 fixed point checked bit for bit -> exports/",
+            "export [SWEEP] [overrides] [--run ID]: each done record's controllers (agent, "
+            "ceiling, PID, PID+R): linear ones as C99 fixed point checked bit for bit, MLPs as "
+            "ONNX checked by onnxruntime; each one not written named -> exports/",
             _export,
         ),
         Command(

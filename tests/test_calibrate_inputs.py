@@ -156,12 +156,12 @@ def test_calibrates_counts_and_ranges_are_bounded(workdir, capsys, option, needl
 
 
 def test_the_fits_batch_is_bounded_in_memory(workdir, capsys):
-    """sim.substeps is the schema's to bound from below only: the fit's batch of spills x
-    samples is what memory holds, and is bounded."""
+    """Each key within its own range (sim.substeps at the schema's 1000), their product not:
+    the fit's batch of spills x samples is what memory holds, and is bounded."""
     _refused(
         capsys,
         "calibrate",
-        [str(_good(workdir / "s.txt")), "sim.substeps=1000000000"],
+        [str(_good(workdir / "s.txt")), "sim.substeps=1000"],
         workdir,
         "samples",
         "sim.substeps",

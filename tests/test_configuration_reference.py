@@ -72,7 +72,7 @@ def test_ranges_are_read_from_the_bounds_and_the_checks():
     page = render()
     # declared bounds: a field's own; one of a base class; a seed list; two on one field
     assert "a value in [0, 1]" in _row(page, "reward.alpha")
-    assert "a non-empty list of widths >= 1" in _row(page, "policy.critic_hidden")
+    assert "a non-empty list of widths in [1, 4096]" in _row(page, "policy.critic_hidden")
     assert "[0, 4294967295]" in _row(page, "eval.setting_seeds")
     assert "a non-empty directory path; a path without NUL" in _row(page, "results_dir")
     # a check of RunConfig's across sections lands on the key it names, after the bounds

@@ -2,6 +2,7 @@
 the float step and the torch controllers, the generated C checked bit for bit, the export
 and quantize commands on trained records, and their refusals."""
 
+import dataclasses
 import json
 import math
 import shutil
@@ -143,15 +144,80 @@ def test_the_coupled_form_needs_smaller_state_words_and_errs_less(sim, pidr):
 # --------------------------------------------------------------- the C, bit for bit
 
 
-def _export(tmp: Path, sim, spec, realisation: str, bits: int) -> Path:
+META = {"run_id": "0" * 12, "controller": "pidr", "code_fingerprint": "test"}
+
+
+def ranged_plan(sim, spec, realisation: str, word_lengths: WordLengths):
+    """``spec``'s fixed-point build, its state words sized on 2 spills (as ``export`` does)."""
     step = FloatStep(build_program(spec, realisation))
     closed_loop(sim, draw_disturbance(sim, [*heldout_episodes([1], 2)]), step)
-    plan = fixed_plan(step.program, step.peaks, words(bits))
-    trace = closed_loop(sim, draw_disturbance(sim, heldout_episodes([0], 1)), FixedStep(plan))
-    meta = {"run_id": "0" * 12, "controller": "pidr", "code_fingerprint": "test"}
-    return write_bundle(
-        tmp / f"{realisation}{bits}", plan, meta, trace.sample_codes[0], trace.command_codes[0]
-    )
+    return fixed_plan(step.program, step.peaks, word_lengths)
+
+
+def replay(plan, codes: np.ndarray) -> np.ndarray:
+    """The emulation's command words open loop on the sample words ``codes`` (as check.c)."""
+    step = FixedStep(plan)
+    step.reset(1)
+    commands = []
+    for t in range(len(codes)):
+        if t:
+            step.observe(np.array([codes[t - 1]]))
+        commands.append(int(step.command()[0]))
+    return np.array(commands)
+
+
+def rail_codes(plan, seed: int, n: int = 430) -> np.ndarray:
+    """Sample words drawn over the whole input word, 20 % each at its lowest and highest
+    code: every saturation and clip of the step is reached."""
+    x = plan.formats["x"]
+    rng = np.random.default_rng(seed)
+    codes = rng.integers(x.lo, x.hi, n, endpoint=True)
+    codes[rng.random(n) < 0.2] = x.lo
+    codes[rng.random(n) < 0.2] = x.hi
+    return codes
+
+
+def _export(
+    tmp: Path, sim, spec, realisation: str, bits: int, *, rails: bool = False, meta=None, **kw
+) -> Path:
+    """A bundle of ``spec`` at ``bits``: its trace one held-out spill in the loop, or with
+    ``rails`` the emulation open loop on ``rail_codes``; ``kw``: other word settings."""
+    plan = ranged_plan(sim, spec, realisation, dataclasses.replace(words(bits), **kw))
+    if rails:
+        samples = rail_codes(plan, bits)
+        commands = replay(plan, samples)
+    else:
+        trace = closed_loop(sim, draw_disturbance(sim, heldout_episodes([0], 1)), FixedStep(plan))
+        assert trace.sample_codes is not None and trace.command_codes is not None
+        assert trace.sample_codes.shape == trace.command_codes.shape == (1, sim.n_steps)
+        samples, commands = trace.sample_codes[0], trace.command_codes[0]
+    return write_bundle(tmp / f"{realisation}{bits}", plan, meta or META, samples, commands)
+
+
+def every_kind_spec(sim):
+    """A linear controller over every feature kind: P, I, D, Act, CD, Over1 and the five
+    resonators (PID+R's weights, CD's and Over1's of the size of the cd_over1 rows')."""
+    bank = feat.resonator_bank(resolve_state("pid_act_res"), sim)
+    names = ["P", "I", "D", "Act", "CD", "Over1", feat.RESONATOR_TOKEN]
+    weights = PIDR_WEIGHTS[:4] + [0.021, -0.047] + PIDR_WEIGHTS[4:]
+    return linear_spec(weights, -0.068, names, bank, **_common(sim))
+
+
+def state_specs(sim) -> dict[str, object]:
+    """A controller of each state set of conf/state (pid as the tuned PID's form, the
+    others linear), and ``every_kind_spec``."""
+    pidr_state = resolve_state("pid_act_res")
+    bank = feat.resonator_bank(pidr_state, sim)
+    cd = resolve_state("cd_over1").features  # CD, Over1, P, Act
+    return {
+        "pid": pid_spec(GAINS, **_common(sim)),
+        "pid_act": linear_spec(
+            PIDR_WEIGHTS[:4], -0.068, resolve_state("pid_act").features, None, **_common(sim)
+        ),
+        "cd_over1": linear_spec([0.021, -0.047, -0.011, 0.039], 0.02, cd, None, **_common(sim)),
+        "pid_act_res": linear_spec(PIDR_WEIGHTS, -0.068, pidr_state.features, bank, **_common(sim)),
+        "every": every_kind_spec(sim),
+    }
 
 
 def _check(directory: Path, flags: str = "") -> subprocess.CompletedProcess:
@@ -200,6 +266,128 @@ def test_an_export_directory_written_by_someone_else_is_refused(tmp_path, sim, p
     (first / "stale.txt").write_text("old")
     again = _export(tmp_path / "x", sim, pidr[0], "direct", 18)
     assert not (again / "stale.txt").exists() and (again / "controller.c").is_file()
+
+
+def _not_json(value, path: str = "") -> list[str]:
+    """The paths in ``value`` that JSON cannot hold as they are (json.dumps would raise)."""
+    if isinstance(value, dict):
+        return [f"{path}/{k!r}" for k in value if not isinstance(k, str)] + [
+            p for k, v in value.items() for p in _not_json(v, f"{path}/{k}")
+        ]
+    if isinstance(value, list):
+        return [p for i, v in enumerate(value) for p in _not_json(v, f"{path}/{i}")]
+    return [] if value is None or type(value) in (bool, int, float, str) else [path]
+
+
+def test_every_controller_kind_has_every_word_state_and_json_field(sim):
+    """What a bundle is made of, asserted before it is used (each of these, missing, made
+    the C and interpreter tests crash rather than fail): a word for every signal, a zero
+    for every state word the step reads, controller.json's sections JSON as they are, the
+    loop's words, and Python integers for the words of a wide build."""
+    from mu2e_ablate.deploy.cost import step_cost
+    from mu2e_ablate.deploy.plan import step_section
+
+    for name, spec in state_specs(sim).items():
+        for realisation in ("direct", "coupled"):
+            plan = ranged_plan(sim, spec, realisation, words(18))
+            signals = {"x", "e", "prev_e", "rate", "prev_rate", "D", "CD", "Over1", "act"}
+            read = {t.signal for d in plan.dots for t in d.terms}
+            assert signals | read <= set(plan.formats), (name, set(plan.formats))
+            kept = read - {"D", "CD", "Over1"}
+            for step in (FixedStep(plan), FloatStep(plan.program)):
+                step.reset(2)
+                assert kept | {"e", "prev_e", "rate", "prev_rate", "act"} <= set(step.v), name
+            for section in (plan.describe(), step_section(plan), step_cost(plan).to_json()):
+                assert _not_json(section) == [], (name, _not_json(section))
+    trace = closed_loop(sim, draw_disturbance(sim, heldout_episodes([0], 2)), FixedStep(plan))
+    assert trace.sample_codes is not None and trace.command_codes is not None
+    assert trace.sample_codes.shape == trace.command_codes.shape == (2, sim.n_steps)
+    wide = QFormat(64, 40).codes(np.array([1.5, -1e30, 2.0**-41]), object)
+    assert [type(v) for v in wide] == [int] * 3 and wide.tolist() == [3 << 39, -(1 << 63), 1]
+
+
+def test_the_cost_of_a_step_is_the_documented_one(sim):
+    """docs/deployment.md's table: multiplies, adds, divides, state words and latency."""
+    from mu2e_ablate.deploy.cost import step_cost
+
+    specs = state_specs(sim)
+    want = {
+        # (controller, realisation): (multiplies, adds, divides, state words, pipelined ns)
+        ("pid", "direct"): (3, 5, 0, 3, 36.0),
+        ("pid_act", "direct"): (4, 7, 0, 4, 40.0),
+        ("cd_over1", "direct"): (4, 8, 1, 6, 104.0),
+        ("pid_act_res", "direct"): (24, 27, 0, 14, 52.0),
+        ("pid_act_res", "coupled"): (34, 32, 0, 14, 52.0),
+    }
+    for (name, realisation), expected in want.items():
+        c = step_cost(ranged_plan(sim, specs[name], realisation, words(18)))
+        got = (c.multiplies, c.adds, c.divides, c.state_words, c.pipelined_ns)
+        assert got == expected, (name, realisation, got)
+        assert c.serial_ns >= c.pipelined_ns and c.loop_period_us == 100.0
+
+
+HOSTILE = {
+    "run_id": 'ab*/ int x; /* "q" \\ \n#define N 1',
+    "controller": "pidr*/\r\n`code` ??/ é",
+    "code_fingerprint": "f*/\\",
+}
+"""Outside text that would end a C comment, start a line, splice one or break the README."""
+
+
+def test_write_bundle_refuses_a_trace_that_is_not_the_emulations_own(tmp_path, sim, pidr):
+    plan = ranged_plan(sim, pidr[0], "direct", words(18))
+    codes = rail_codes(plan, 18)
+    commands = replay(plan, codes)
+    commands[200] += 1
+    with pytest.raises(AssertionError, match="trace step 200: replay gives"):
+        write_bundle(tmp_path / "bundle", plan, META, codes, commands)
+    assert not (tmp_path / "bundle").exists()
+
+
+def test_every_signal_kind_of_the_c_is_the_emulation_and_outside_text_stays_in_its_comment(
+    tmp_path, sim
+):
+    """P, I, D, Act, CD, Over1 and the resonators in one controller, at the input's rails
+    (CD and D saturate, Over1 moves), with a name and run id that would break a comment or
+    the README: the C compiles without a warning and agrees bit for bit; its float build
+    agrees to 1e-12 and refuses a trace whose float command is off by 1e-9."""
+    directory = _export(
+        tmp_path, sim, every_kind_spec(sim), "coupled", 18, rails=True, meta=HOSTILE
+    )
+    for name in ("controller.c", "controller.h"):
+        text = (directory / name).read_text()
+        first, second = text.splitlines()[:2]
+        assert first.startswith("/* mu2e-ablate export: run ab*\\/ int x;") and first.endswith(
+            " */"
+        )
+        assert first.count("*/") == 1 and "/*" not in first[2:], first
+        assert not second.startswith("#define N")
+    lines = (directory / "README.md").read_text().splitlines()
+    assert lines[0] == (
+        '# Exported spill regulator: run ` ab*/ int x; /* "q" \\\\ \\n#define N 1 `, '
+        "`` pidr*/\\r\\n`code` ??/ \\xe9 ``"
+    )
+    assert lines[1] == "" and lines[2].startswith("Written by `mu2e-ablate export`")
+    proc = _check(directory)
+    assert proc.returncode == 0 and "430 commands identical" in proc.stdout, (
+        proc.stdout + proc.stderr
+    )
+    # The float build, compiled once, on its trace and on one float command moved by 1e-9.
+    flags = CHECK_COMMAND.split(" && ")[0].replace("-Wall", "-Wall -Werror -DMU2E_CTL_FLOAT")
+    build = subprocess.run(flags, shell=True, cwd=directory, capture_output=True, text=True)
+    assert build.returncode == 0, build.stderr
+    rows = (directory / "trace.csv").read_text().splitlines()
+    step, sample, code, command, flt = rows[301].split(",")
+    rows[301] = ",".join([step, sample, code, command, repr(float(flt) + 1e-9)])
+    (directory / "moved.csv").write_text("\n".join(rows) + "\n")
+    runs = [
+        subprocess.run(["./check", trace], cwd=directory, capture_output=True, text=True)
+        for trace in ("trace.csv", "moved.csv")
+    ]
+    assert runs[0].returncode == 0 and "430 commands identical" in runs[0].stdout, runs[0].stdout
+    assert runs[1].returncode == 1 and runs[1].stdout.startswith(
+        f"step {step} differs: float command "
+    ), runs[1].stdout
 
 
 # --------------------------------------------------------------- the commands on records
@@ -269,7 +457,7 @@ def test_quantize_tables_every_controller_and_a_rerun_scores_nothing(trained, ca
     builds = int(first.split("(")[-1].split(" fixed-point builds")[0])
     import pandas as pd
 
-    frame = pd.read_csv(trained / "tables" / "quantization.csv")
+    frame = pd.read_csv(trained / "tables" / "multirun_quantization.csv")
     needed = {
         "row",
         "controller",
@@ -288,7 +476,7 @@ def test_quantize_tables_every_controller_and_a_rerun_scores_nothing(trained, ca
     assert set(frame[frame["controller"] == "PID"]["realisation"]) == {"direct"}
     loss = 100 * (frame["sdf_float_mean"] - frame["sdf_fixed_mean"]) / frame["sdf_float_mean"]
     assert np.allclose(loss, frame["loss_pct_mean"], rtol=0.1, atol=1e-3)  # a mean of ratios
-    assert (trained / "figures" / "quantization.png").is_file()
+    assert (trained / "figures" / "multirun" / "quantization.png").is_file()
     assert main(args) == 0
     assert "4 records scored before, 0 to score" in capsys.readouterr().out
     # A longer list scores only what is missing: one word length of three.
@@ -366,22 +554,9 @@ def test_the_c_step_is_the_emulation_at_the_edges_of_the_input(tmp_path, sim, pi
         step = FloatStep(build_program(spec, realisation))
         closed_loop(sim, draw_disturbance(sim, heldout_episodes([1], 2)), step)
         plan = fixed_plan(step.program, step.peaks, words(bits))
-        x = plan.formats["x"]
-        rng = np.random.default_rng(bits)
-        codes = rng.integers(x.lo, x.hi, 430, endpoint=True)
-        codes[rng.random(430) < 0.2] = x.lo
-        codes[rng.random(430) < 0.2] = x.hi
-        replay = FixedStep(plan)
-        replay.reset(1)
-        commands = []
-        for t in range(430):
-            if t:
-                replay.observe(np.array([codes[t - 1]]))
-            commands.append(int(replay.command()[0]))
+        codes = rail_codes(plan, bits)
+        commands = replay(plan, codes)
         assert {min(commands), max(commands)} & {-plan.clip, plan.clip}  # a clip is reached
-        meta = {"run_id": "0" * 12, "controller": "pidr", "code_fingerprint": "test"}
-        directory = write_bundle(
-            tmp_path / f"{realisation}{bits}", plan, meta, codes, np.array(commands)
-        )
+        directory = write_bundle(tmp_path / f"{realisation}{bits}", plan, META, codes, commands)
         proc = _check(directory)
         assert proc.returncode == 0, proc.stdout + proc.stderr

@@ -51,7 +51,8 @@ def _rid(label: str, seed: int) -> str:
 @pytest.fixture(scope="module")
 def tables(tmp_path_factory) -> Path:
     """The four table files of a request whose every row label is hostile (the last row's
-    second seed missing), its records naming a hostile simulator, machine and feature."""
+        second seed missing), its records naming a hostile simulator and machine (a record's feature names are refused
+    unless they are the state features, ``records.DONE_KEYS``)."""
     results = tmp_path_factory.mktemp("hostile")
     rows = []
     for i, label in enumerate(HOSTILE):
@@ -65,7 +66,7 @@ def tables(tmp_path_factory) -> Path:
             path = results / "runs" / rid / "record.json"
             record = json.loads(path.read_text())
             record["group_id"] = f"g{i}"
-            record["features"] = ["P", "x_y#z"]
+            record["features"] = ["P", "Over1"]  # a record's features are only these names
             record["config"]["sim"]["name"] = SIM
             record["provenance"] = {"cpu": CPU, "cpus": 2}
             path.write_text(json.dumps(record))
@@ -174,7 +175,9 @@ def test_the_latex_table_escapes_every_label_and_name(tables):
     labels = [c[0] for c in cells]
     labels[3] = labels[3].removeprefix(r"\textbf{").removesuffix("}")
     assert [_latex_text(label) for label in labels] == [_as_typed(label) for label in HOSTILE]
-    assert {c[9].removeprefix(r"\textbf{").removesuffix("}") for c in cells} == {r"P, x\_y\#z"}
+    assert {c[9].removeprefix(r"\textbf{").removesuffix("}") for c in cells} == {
+        "P, Over-1"
+    }  # the table's display name of the feature
 
 
 def test_the_latex_table_compiles(tables, tmp_path):

@@ -109,7 +109,10 @@ def test_a_foreign_zip_as_model_is_one_line_before_anything_is_written(tmp_path,
     before = _tree(tmp_path)
     assert main([command, *args]) == EXIT_BAD_INPUT
     line = _one_line(capsys)
-    assert f"model file {model} is not a saved model" in line and "accepted the model.zip" in line
+    assert (
+        f"model file {model} is not a whole saved model" in line
+        and "accepted the model.zip" in line
+    )
     assert _tree(tmp_path) == before
 
 
@@ -128,7 +131,7 @@ def test_load_agent_names_the_model_file_it_cannot_load(tmp_path, content):
         model.write_bytes(model.read_bytes()[:100])
     expected = {
         "truncated": "is corrupt",
-        "foreign": "is not a saved model",
+        "foreign": "is not a whole saved model",
         "unpicklable": "cannot be loaded as a ppo model",
     }[content]
     with pytest.raises(ModelFileError, match=f"model file {model} {expected}.*accepted the model"):

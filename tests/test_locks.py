@@ -1,5 +1,6 @@
-"""The per-run lock (``experiment.locks.RunLock``): one owner at a time, and a dead owner's
-lock goes with it (the kernel drops a flock when its process dies, kill -9 included).
+"""The per-run lock (``experiment.locks.RunLock``): one owner at a time, a dead owner's lock
+goes with it (the kernel drops a flock when its process dies, kill -9 included), and a second
+process waits for a live owner (at most ``MU2E_LOCK_WAIT_S``), saying so, then takes it.
 
 Every wait is on a condition (a line on a pipe, a queue item, an event) with a generous
 ceiling, never a sleep that a loaded machine could outlast."""
@@ -17,7 +18,8 @@ from pathlib import Path
 
 import pytest
 
-from mu2e_ablate.experiment.locks import RunLock, RunLocked
+from mu2e_ablate.config.bounds import ConfigError
+from mu2e_ablate.experiment.locks import LOCK_WAIT_ENV, LockWaitInvalid, RunLock, RunLocked
 
 CEILING_S = 300  # a generous ceiling for every wait: only a hung child reaches it
 
@@ -56,7 +58,7 @@ def test_a_live_owner_refuses_a_second_and_kill_9_frees_its_lock(tmp_path):
     child = hold_in_child(tmp_path)
     try:
         with pytest.raises(RunLocked, match=f"another process \\(pid {child.pid} on "):
-            RunLock(tmp_path).acquire()
+            RunLock(tmp_path, wait_s=0).acquire()
         os.kill(child.pid, signal.SIGKILL)
         child.wait(timeout=CEILING_S)
         assert child.returncode == -signal.SIGKILL
@@ -65,7 +67,7 @@ def test_a_live_owner_refuses_a_second_and_kill_9_frees_its_lock(tmp_path):
         with RunLock(tmp_path):
             assert owner_pid(tmp_path) == os.getpid()
             with pytest.raises(RunLocked, match=f"pid {os.getpid()} on "):
-                RunLock(tmp_path).acquire()  # and this process now owns it for everyone
+                RunLock(tmp_path, wait_s=0).acquire()  # and this process now owns it for everyone
         assert not (tmp_path / ".lock").exists()  # released: the owner removed its file
     finally:
         child.kill()
@@ -76,7 +78,7 @@ def test_a_lock_held_here_refuses_another_process(tmp_path):
     probe = (
         "import sys\nfrom pathlib import Path\n"
         "from mu2e_ablate.experiment.locks import RunLock, RunLocked\n"
-        "try:\n    RunLock(Path(sys.argv[1])).acquire()\nexcept RunLocked as err:\n"
+        "try:\n    RunLock(Path(sys.argv[1]), wait_s=0).acquire()\nexcept RunLocked as err:\n"
         "    print('refused:', err)\nelse:\n    print('acquired')\n"
     )
     with RunLock(tmp_path):
@@ -100,7 +102,7 @@ def _race(directory: str, barrier, results, release) -> None:
     """Take the lock when the barrier falls; the winner holds it until ``release`` is set."""
     barrier.wait(timeout=CEILING_S)
     try:
-        lock = RunLock(Path(directory))
+        lock = RunLock(Path(directory), wait_s=0)
         lock.acquire()
     except RunLocked:
         results.put(("refused", os.getpid()))
@@ -168,6 +170,90 @@ def test_a_lock_taken_on_a_file_its_owner_just_removed_is_taken_again_on_the_new
         assert second._fd is not None
         assert os.fstat(second._fd).st_ino == os.stat(tmp_path / ".lock").st_ino
         with pytest.raises(RunLocked):  # so a third process is refused: one owner
-            RunLock(tmp_path).acquire()
+            RunLock(tmp_path, wait_s=0).acquire()
     finally:
         second.release()
+
+
+# -- a second process waits for a live owner -------------------------------------------------
+
+WAITER = """
+import os, sys
+from pathlib import Path
+from mu2e_ablate.experiment.locks import RunLock
+with RunLock(Path(sys.argv[1]), wait_s=float(sys.argv[2])):
+    print("acquired", os.getpid(), flush=True)
+"""
+
+
+def _stderr_until(child: subprocess.Popen, needle: str) -> list[str]:
+    """``child``'s stderr lines up to the first holding ``needle`` (every line if it exits first)."""
+    lines = []
+    for line in child.stderr:
+        lines.append(line)
+        if needle in line:
+            break
+    return lines
+
+
+def test_a_second_process_waits_for_a_live_owner_with_a_line_and_takes_the_lock_after_it(
+    tmp_path,
+):
+    holder = hold_in_child(tmp_path)
+    waiter = subprocess.Popen(
+        [sys.executable, "-c", WAITER, str(tmp_path), str(CEILING_S)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        # Its first line says whom it waits for; then a progress line (no TTY: a plain line)
+        # after its first try, naming the owner. Both come while the holder holds the lock.
+        said = _stderr_until(waiter, "waited for its lock [s]: ")
+        text = "".join(said)
+        assert (
+            f"run {tmp_path.name} is being trained by another process (pid {holder.pid} on" in text
+        )
+        assert f"waiting for it (at most {CEILING_S} s, {LOCK_WAIT_ENV})" in text
+        assert f"held_by=pid {holder.pid} on " in said[-1], text
+        assert waiter.poll() is None  # still waiting: the holder has not let go
+        holder.stdin.close()  # the holder releases (it removes its file) and exits
+        out, err = waiter.communicate(timeout=CEILING_S)
+        assert waiter.returncode == 0, err
+        assert out.split() == ["acquired", str(waiter.pid)]
+        assert err.splitlines()[-1].startswith(f"run {tmp_path.name}: took its lock after waiting")
+        assert not (tmp_path / ".lock").exists()  # and released it in turn
+    finally:
+        for child in (holder, waiter):
+            child.kill()
+            child.wait(timeout=CEILING_S)
+
+
+def test_a_wait_that_runs_out_refuses_and_zero_refuses_at_once(tmp_path, monkeypatch, capsys):
+    holder = hold_in_child(tmp_path)
+    try:
+        monkeypatch.setenv(LOCK_WAIT_ENV, "0.6")  # the default wait_s=None reads it
+        with pytest.raises(RunLocked, match=f"pid {holder.pid} on .*: refused after waiting"):
+            RunLock(tmp_path).acquire()
+        assert "waiting for it (at most 1 s" in capsys.readouterr().err
+        monkeypatch.setenv(LOCK_WAIT_ENV, "0")
+        with pytest.raises(RunLocked, match=f"pid {holder.pid} on .*: refused \\({LOCK_WAIT_ENV}"):
+            RunLock(tmp_path).acquire()
+        assert "waiting" not in capsys.readouterr().err  # refused without a wait
+        assert owner_pid(tmp_path) == holder.pid  # the holder's lock is untouched
+    finally:
+        holder.kill()
+        holder.wait(timeout=CEILING_S)
+
+
+@pytest.mark.parametrize("value", ["soon", "-1", "nan", "inf", "1e999"])
+def test_a_bad_lock_wait_is_one_line_naming_the_variable(tmp_path, monkeypatch, value):
+    monkeypatch.setenv(LOCK_WAIT_ENV, value)
+    with pytest.raises(LockWaitInvalid) as caught:
+        RunLock(tmp_path / "run").acquire()
+    message = str(caught.value)
+    assert message.startswith(f"{LOCK_WAIT_ENV}={value} is invalid: accepted a number of seconds")
+    assert "\n" not in message
+    # bad input (a ConfigError), reported by a run's job as it reports a held lock
+    assert isinstance(caught.value, ConfigError) and isinstance(caught.value, RunLocked)
+    assert not (tmp_path / "run").exists()  # checked before anything is made

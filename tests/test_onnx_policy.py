@@ -1,6 +1,8 @@
-"""The ``nn`` row's per-step network as ONNX (issue 27, item 3): onnxruntime equals torch to
-1e-6 on the features of a real rollout, the clip stays outside the graph, a changed weight is
-caught, the file is written atomically; hls4ml's C simulation where the extra is installed."""
+"""The agents' per-step networks as ONNX (issue 27, item 3; issue 35): onnxruntime equals the
+agent to 1e-6 on the features of a real rollout, the clip stays outside the graph, a changed
+weight is caught, the file is written atomically; every MLP actor (PPO's, SAC's and TQC's
+squashed, ARS's, SBX's) is the agent's own deterministic action; hls4ml's C simulation where
+the extra is installed."""
 
 from __future__ import annotations
 
@@ -124,7 +126,9 @@ def test_the_export_replaces_a_file_whole_and_a_refused_one_writes_nothing(nn_ro
         export_policy_onnx(policy, 4, path, opset=13)
     with pytest.raises(ValueError, match=r"n_features=5 is not the policy's: accepted \(4,\)"):
         export_policy_onnx(policy, 5, path)
-    with pytest.raises(TypeError, match="ActorCriticPolicy"):
+    with pytest.raises(
+        TypeError, match="takes a PPO, TRPO, BPTT, SAC, TQC or ARS policy, not Linear"
+    ):
         export_policy_onnx(torch.nn.Linear(4, 1), 4, path)  # type: ignore[arg-type]
     assert path.read_bytes() == before and len(list(path.parent.iterdir())) == 1
 
@@ -143,14 +147,86 @@ def test_hls_error_without_hls4ml_says_in_one_line_how_to_install_it(nn_row, mon
     assert "\n" not in message and "pip install 'hls4ml" in message
 
 
-def test_hls4ml_c_simulation_follows_torch(nn_row, tmp_path):
+def test_hls4ml_c_simulation_follows_torch_and_its_words_are_what_bounds_it(nn_row, tmp_path):
     """hls4ml's bit-accurate C simulation (``compile()``, ``predict()``: g++, no vendor tool)
-    of the mean action: its error shrinks as the words widen."""
+    of the mean action at the per-layer words; a smaller tanh table (its step is what bounds
+    the error: ``hls_policy``) makes it worse, and the project written where asked."""
     if importlib.util.find_spec("hls4ml") is None:
         pytest.skip("hls4ml is not installed (pip install 'hls4ml>=1.3,<2')")
-    from mu2e_ablate.deploy.hls_policy import hls_error
+    from mu2e_ablate.deploy.hls_policy import hls_check
 
     policy, features = nn_row
-    narrow = hls_error(policy, features, precision="ap_fixed<16,6>", output_dir=tmp_path / "a")
-    wide = hls_error(policy, features, precision="ap_fixed<24,8>", table_size=4096)
-    assert wide < 1e-3 and wide < narrow
+    chosen = hls_check(policy, features[:430], output_dir=tmp_path / "prj")
+    assert (tmp_path / "prj").is_dir()
+    assert 0 < chosen.max_abs_error < 0.02 * chosen.max_abs_action  # untrained: tiny actions
+
+    def small_table(config):
+        for layer in config["LayerName"].values():
+            if "TableSize" in layer:
+                layer["TableSize"] = 1024
+
+    coarse = hls_check(policy, features[:430], adjust=small_table)
+    assert coarse.max_abs_error > 3 * chosen.max_abs_error
+
+
+@pytest.mark.parametrize(
+    "bits,expected", [(0.004, -6), (0.0054, -6), (0.49, 0), (0.5, 1), (1.0, 2), (3.9, 3), (0.0, 1)]
+)
+def test_integer_bits_hold_the_peak_with_the_sign(bits, expected):
+    from mu2e_ablate.deploy.hls_policy import integer_bits
+
+    assert integer_bits(bits) == expected
+    if bits > 0:
+        assert 2.0 ** (expected - 1) > bits >= 2.0 ** (expected - 2)
+
+
+# ------------------------------------------- every actor: the network is the agent's own action
+
+
+def _actor(overrides):
+    """An untrained model of ``overrides`` at the tiny budget (its policy)."""
+    from budgets import TINY_PPO, TINY_SAC
+
+    budget = TINY_SAC if any(o in ("algo=sac", "algo=tqc") for o in overrides) else TINY_PPO
+    if "algo=ars" in overrides:
+        budget = TINY
+    _, run = compose_run(["experiment=headline", "policy=nn", *overrides, *budget, "seed=0"])
+    return build_model(run, make_training_env(run), None).policy
+
+
+@pytest.mark.parametrize(
+    "overrides,last",
+    [
+        (["algo=sac"], "Tanh"),  # gSDE: Hardtanh(-2, 2) on the mean, then the squash
+        (["algo=sac", "policy.sde=false"], "Tanh"),
+        (["algo=tqc"], "Tanh"),
+        (["algo=ars", "policy.sde=false"], "Tanh"),
+        (["algo.backend=sbx"], "Linear"),
+        (["algo=sac", "algo.backend=sbx"], "Tanh"),
+    ],
+)
+def test_every_mlp_actor_is_its_agents_deterministic_action_in_onnx(
+    nn_row, tmp_path, overrides, last
+):
+    from mu2e_ablate.deploy.onnx_policy import mean_action_network, torch_actions
+
+    _, features = nn_row
+    policy = _actor(overrides)
+    network = mean_action_network(policy)
+    assert type(network[-1]).__name__ == last
+    if "policy.sde=false" not in overrides and "algo=sac" in overrides:
+        assert any(isinstance(m, torch.nn.Hardtanh) for m in network)
+    path = tmp_path / "policy.onnx"
+    export_policy_onnx(policy, features.shape[1], path)
+    # the rollout's features, and spread 30 times so that the squash and the clip are reached
+    wide = 30 * features[:512]
+    # SBX's reference is JAX's float32 (XLA orders the sums otherwise): a few ulps of 0.9
+    spread = 4e-6 if "algo.backend=sbx" in overrides else TOLERANCE
+    for rows, tolerance in ((features, TOLERANCE), (wide, spread)):
+        agent = torch_actions(policy, rows)
+        with torch.no_grad():
+            ours = network(torch.from_numpy(rows.astype(np.float32))).numpy()
+        assert np.max(np.abs(ours - agent)) <= tolerance
+        assert max_onnx_error(policy, path, rows) <= tolerance
+    if "algo=sac" in overrides or "algo=tqc" in overrides:  # the squash reached indeed
+        assert np.max(np.abs(torch_actions(policy, wide))) > 0.5

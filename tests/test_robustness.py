@@ -155,7 +155,10 @@ def test_the_tracking_shift_runs_the_tracking_backend(sim_cfg):
 @pytest.mark.parametrize(
     ("text", "message"),
     [
-        ("add: {latency_steps: -2}", "sim.latency_steps=-1 is invalid: accepted an integer >= 0"),
+        (
+            "add: {latency_steps: -2}",
+            "sim.latency_steps=-1 is invalid: accepted an integer in [0, 1000]",
+        ),
         ("extra_lines: [{hz: 5000.0, tune: 1.0e-5}]", "below the control loop's Nyquist frequency"),
         ("scale: {ripple_hz: 9.0}", "below the control loop's Nyquist frequency"),
         ("set: {latency: 3}", "sim key 'latency' is unknown"),

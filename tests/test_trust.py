@@ -339,8 +339,15 @@ def test_a_storage_password_is_never_written_and_a_held_run_is_missing_not_an_er
     # reports the run missing (exit 1), and Hydra's bookkeeping keeps no copy of the URL.
     _, cfg = compose_run(["experiment=headline", "seed=1", f"results_dir={results}", *TINY])
     with RunLock(results / "runs" / run_id(cfg)):
-        sweep = cli(
-            "-m", "experiment=headline", "seed=1", f"results_dir={results}", STORAGE, *TINY, SERIAL
+        sweep = cli(  # refused at once, not waited for (experiment.locks)
+            "-m",
+            "experiment=headline",
+            "seed=1",
+            f"results_dir={results}",
+            STORAGE,
+            *TINY,
+            SERIAL,
+            env={"MU2E_LOCK_WAIT_S": "0"},
         )
     assert sweep.returncode == 1, sweep.stderr[-2000:]
     assert (

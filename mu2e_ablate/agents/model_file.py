@@ -46,8 +46,8 @@ def check_model_file(path: Path) -> None:
         # a zip without it is someone else's archive, which SB3's load would fail on deep in
         # its unpickling.
         raise ModelFileError(
-            f"model file {path} is not a saved model (a zip without the 'data' member "
-            f"stable-baselines3 writes): {_fix(path)}"
+            f"model file {path} is not a whole saved model (truncated, or a zip without the "
+            f"'data' member stable-baselines3 writes): {_fix(path)}"
         )
 
 

@@ -83,9 +83,9 @@ class _OnPolicyAlgo(_RlAlgo):
     """Fields of the on-policy actor-critic algorithms (PPO, TRPO). One rollout =
     ``n_steps`` steps of each of the B spills."""
 
-    n_steps: int = field(default=430, metadata=bounds(AtLeast(1)))
+    n_steps: int = field(default=430, metadata=bounds(Between(1, 10**6, what="an integer")))
     """Steps per env per rollout (430 = one spill per env)."""
-    batch_size: int = field(default=1720, metadata=bounds(AtLeast(2)))
+    batch_size: int = field(default=1720, metadata=bounds(Between(2, 10**7, what="an integer")))
     """Minibatch size of the rollout."""
     gae_lambda: float = field(default=0.95, metadata=bounds(Between(0, 1)))
     """GAE lambda."""
@@ -98,7 +98,7 @@ class PpoConfig(_OnPolicyAlgo):
 
     name: str = discriminator("ppo")
     """Discriminator of the algo group."""
-    n_epochs: int = field(default=10, metadata=bounds(AtLeast(1)))
+    n_epochs: int = field(default=10, metadata=bounds(Between(1, 1000, what="an integer")))
     """Passes over each rollout."""
     clip_range: float = field(default=0.2, metadata=bounds(Above(0)))
     """Policy-ratio clip."""
@@ -113,17 +113,19 @@ class SacConfig(_RlAlgo):
 
     name: str = discriminator("sac")
     """Discriminator of the algo group."""
-    batch_size: int = field(default=256, metadata=bounds(AtLeast(2)))
+    batch_size: int = field(default=256, metadata=bounds(Between(2, 10**7, what="an integer")))
     """Minibatch size of the replay buffer."""
-    buffer_size: int = field(default=300000, metadata=bounds(AtLeast(1)))
+    buffer_size: int = field(default=300000, metadata=bounds(Between(1, 10**7, what="an integer")))
     """Replay buffer size [transitions]."""
-    learning_starts: int = field(default=4300, metadata=bounds(AtLeast(0)))
+    learning_starts: int = field(
+        default=4300, metadata=bounds(Between(0, 10**9, what="an integer"))
+    )
     """Transitions collected before learning starts."""
     tau: float = field(default=0.005, metadata=bounds(Between(0, 1, "(]")))
     """Target-network soft-update coefficient."""
-    train_freq: int = field(default=1, metadata=bounds(AtLeast(1)))
+    train_freq: int = field(default=1, metadata=bounds(Between(1, 10**6, what="an integer")))
     """Vec-env steps between updates."""
-    gradient_steps: int = field(default=4, metadata=bounds(AtLeast(1)))
+    gradient_steps: int = field(default=4, metadata=bounds(Between(1, 10**4, what="an integer")))
     """Gradient steps per update."""
     target_entropy: float = field(default=-4.0, metadata=bounds(Finite("[nats]")))
     """Entropy target of the automatic entropy tuning [nats]; SB3's default -dim(A) = -1
@@ -144,11 +146,13 @@ class TqcConfig(SacConfig):
 
     name: str = discriminator("tqc")
     """Discriminator of the algo group."""
-    top_quantiles_to_drop_per_net: int = field(default=2, metadata=bounds(AtLeast(0)))
+    top_quantiles_to_drop_per_net: int = field(
+        default=2, metadata=bounds(Between(0, 1000, what="an integer"))
+    )
     """Quantiles of each critic dropped from the top of the target."""
-    n_quantiles: int = field(default=25, metadata=bounds(AtLeast(1)))
+    n_quantiles: int = field(default=25, metadata=bounds(Between(1, 1000, what="an integer")))
     """Quantiles each critic learns."""
-    n_critics: int = field(default=2, metadata=bounds(AtLeast(1)))
+    n_critics: int = field(default=2, metadata=bounds(Between(1, 100, what="an integer")))
     """Critic networks."""
 
     def __post_init__(self) -> None:
@@ -178,19 +182,23 @@ class BpttConfig:
     smaller (docs/experiments.md: why this value)."""
     grad_clip: float = field(default=1.0, metadata=bounds(FiniteAbove(0)))
     """Largest gradient norm of a step (the closed loop can ring; a clipped step stays sane)."""
-    warmup: int = field(default=15, metadata=bounds(AtLeast(0, "(steps)")))
+    warmup: int = field(
+        default=15, metadata=bounds(Between(0, 10**6, what="an integer", note="(steps)"))
+    )
     """Steps over which the learning rate rises linearly to ``learning_rate``: Adam's first
     steps are ~lr per weight whatever the gradient, which can throw a PID-started loop into
     ringing (docs/experiments.md: why this value)."""
-    curve_every: int = field(default=5, metadata=bounds(AtLeast(1)))
+    curve_every: int = field(default=5, metadata=bounds(Between(1, 10**6, what="an integer")))
     """Steps between learning-curve points (curve spills, ``train.curve_episodes``); the
     best point on the curve spills is the actor kept (never the held-out spills)."""
-    patience: int = field(default=4, metadata=bounds(AtLeast(1, "(curve points)")))
+    patience: int = field(
+        default=4, metadata=bounds(Between(1, 10**6, what="an integer", note="(curve points)"))
+    )
     """Curve points in a row without a gain of ``min_improvement`` before the learning
     rate halves (``agents.bptt.Plateau``)."""
     min_improvement: float = field(default=2e-4, metadata=bounds(FiniteAtLeast(0, "[SDF]")))
     """Smallest gain of the curve-spill SDF that counts as progress [SDF]."""
-    lr_reductions: int = field(default=2, metadata=bounds(AtLeast(0)))
+    lr_reductions: int = field(default=2, metadata=bounds(Between(0, 100, what="an integer")))
     """Halvings of the learning rate; the plateau after the last one stops the ascent (the
     steps stop earlier than ``train.bptt_steps`` when it has converged)."""
     start: str = field(default="better", metadata=bounds(OneOf("init", "better", "both")))
@@ -215,9 +223,9 @@ class TrpoConfig(_OnPolicyAlgo):
     """Discriminator of the algo group."""
     target_kl: float = field(default=0.01, metadata=bounds(FiniteAbove(0, "[nats]")))
     """Largest KL divergence of one policy step (the trust region) [nats]."""
-    n_critic_updates: int = field(default=10, metadata=bounds(AtLeast(1)))
+    n_critic_updates: int = field(default=10, metadata=bounds(Between(1, 1000, what="an integer")))
     """Critic passes over each rollout (``learning_rate`` is the critic's)."""
-    cg_max_steps: int = field(default=15, metadata=bounds(AtLeast(1)))
+    cg_max_steps: int = field(default=15, metadata=bounds(Between(1, 1000, what="an integer")))
     """Conjugate-gradient steps of the natural-gradient direction."""
     cg_damping: float = field(default=0.1, metadata=bounds(AtLeast(0, what="a value")))
     """Damping of the Fisher-vector product."""
@@ -233,16 +241,16 @@ class ArsConfig:
 
     name: str = discriminator("ars")
     """Discriminator of the algo group."""
-    n_delta: int = field(default=8, metadata=bounds(AtLeast(1)))
+    n_delta: int = field(default=8, metadata=bounds(Between(1, 4096, what="an integer")))
     """Random directions per iteration: 2 ``n_delta`` candidates, ``w + delta`` and ``w - delta``."""
-    n_top: int = 4
+    n_top: int = field(default=4, metadata=bounds(Between(1, 4096, what="an integer")))
     """Directions (the best by the larger return of their pair) that make the step."""
     delta_std: float = field(default=0.005, metadata=bounds(FiniteAbove(0)))
     """Exploration: rms perturbation of each weight [the weight's own unit: command per
     unit of scaled feature]."""
     learning_rate: float = field(default=0.005, metadata=bounds(FiniteAbove(0)))
     """Step size, divided by ``n_top`` times the std of the top candidates' returns."""
-    n_eval_episodes: int = field(default=1, metadata=bounds(AtLeast(1)))
+    n_eval_episodes: int = field(default=1, metadata=bounds(Between(1, 4096, what="an integer")))
     """Spills each candidate regulates per iteration."""
     common_spills: bool = True
     """Both members of a pair regulate the same spills (common random numbers), so their

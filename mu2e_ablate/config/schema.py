@@ -40,7 +40,6 @@ from mu2e_ablate.config.bounds import (
     SEED,
     SEED_LIST,
     Above,
-    AtLeast,
     Between,
     ConfigError,
     Distinct,
@@ -81,12 +80,12 @@ class SimConfig:
     backend: str = field(metadata=bounds(OneOf("reduced", "tracking")))
     """Simulator backend: ``reduced`` (differentiable torch model) or ``tracking``
     (macro-particles through a Henon-type one-turn map; slower, for validation)."""
-    n_steps: int = field(metadata=bounds(AtLeast(2)))
+    n_steps: int = field(metadata=bounds(Between(2, 100_000, what="an integer")))
     """Control steps per spill (one step = ``step_ms``)."""
     step_ms: float = field(metadata=bounds(Between(0.001, 10, note="[ms]")))
     """Control step and spill-rate bin width [ms] (10 kHz loop); from 1 us (finer than one
     Delivery Ring turn, 1.7 us, the reduced model means nothing) to 10 ms (a 100 Hz loop)."""
-    substeps: int = field(metadata=bounds(AtLeast(1)))
+    substeps: int = field(metadata=bounds(Between(1, 1000, what="an integer")))
     """Integration sub-steps per control step."""
     initial_circulating: float = field(metadata=bounds(Between(0.01, 1, "[)", what="a fraction")))
     """F0: beam fraction inside the stable triangle at the start of the spill."""
@@ -137,7 +136,7 @@ class SimConfig:
     screening_cutoff_hz: float = field(metadata=bounds(Between(1, 1e7, note="[Hz]")))
     """f_c: first-order cutoff of the beam-pipe eddy-current screening [Hz] (2 kHz; 10 MHz is
     no screening at any sub-step)."""
-    latency_steps: int = field(metadata=bounds(AtLeast(0)))
+    latency_steps: int = field(metadata=bounds(Between(0, 1000, what="an integer")))
     """L: control steps between a command and its application."""
     transit_delay_ms: float = field(metadata=bounds(Between(1e-6, 100, note="[ms]", or_zero=True)))
     """Pure delay from the septum to the spill monitor [ms] (0.15 ms: a hundred turns; up to
@@ -158,13 +157,13 @@ class SimConfig:
     revolution_us: float = field(metadata=bounds(Between(0.1, 30, note="[us]")))
     """Tracking: Delivery Ring revolution period [us] (1.695; 0.1 to 30 us spans rings of
     30 m to 9 km, the Tevatron's 21 us among them)."""
-    tracking_particles: int = field(metadata=bounds(AtLeast(1)))
+    tracking_particles: int = field(metadata=bounds(Between(1, 10**7, what="an integer")))
     """Tracking: macro-particles per spill."""
     sextupole_strength: float = field(metadata=bounds(Between(1e-4, 10, note="[1 / sigma]")))
     """Tracking: normalised thin-sextupole kick S, p <- p + S x^2 [1 / sigma]."""
     septum_sigma: float = field(metadata=bounds(Between(0.1, 100, note="[sigma]")))
     """Tracking: septum position; a particle with x beyond it is extracted [sigma]."""
-    tracking_prep_turns: int = field(metadata=bounds(AtLeast(0)))
+    tracking_prep_turns: int = field(metadata=bounds(Between(0, 10**6, what="an integer")))
     """Tracking: turns at the initial tune before the spill, to let the unstable tail leave."""
 
     def __post_init__(self) -> None:
@@ -224,11 +223,19 @@ class StateConfig:
         check_bounds(self, "state")
 
 
+MAX_BATCH_SAMPLES = 2**27
+"""Integration sub-steps of the largest batch of spills a run simulates at once (spills x
+sim.n_steps x sim.substeps): 134 M, about 1 GiB per float64 array of the batch, a few of them
+at once, within this machine's 24 GiB (the default run's largest batch is 0.28 M)."""
+BATCH_FITS = f"at most {MAX_BATCH_SAMPLES:.3g} sub-steps a batch with sim.n_steps x sim.substeps"
+"""What a batch's spill count accepts (``RunConfig._check_batch_memory``)."""
+
+
 @dataclass
 class EvalConfig:
     """Held-out evaluation."""
 
-    episodes: int = field(default=32, metadata=bounds(AtLeast(1)))
+    episodes: int = field(default=32, metadata=bounds(Between(1, 4096, what="an integer")))
     """Held-out spills per setting seed."""
     setting_seeds: list[int] = field(
         default_factory=lambda: list(range(9)), metadata=bounds(SEED_LIST)
@@ -259,13 +266,13 @@ class PidConfig:
     """Gains file that ``tune-pid`` writes and evaluation reads; ``auto`` =
     ``<results_dir>/pid/<sim.name>-<hash of the sim config>.yaml``, so a changed simulator
     never reuses gains tuned for another."""
-    tune_iterations: int = field(metadata=bounds(AtLeast(1)))
+    tune_iterations: int = field(metadata=bounds(Between(1, 10**6, what="an integer")))
     """Adam iterations of the gradient tuning."""
-    tune_episodes: int = field(metadata=bounds(AtLeast(1)))
+    tune_episodes: int = field(metadata=bounds(Between(1, 4096, what="an integer")))
     """Spills per setting seed in each tuning batch (fresh tuning episodes every iteration)."""
     tune_lr: float = field(metadata=bounds(Above(0)))
     """Adam learning rate on the scaled gains."""
-    pidr_iterations: int = field(metadata=bounds(AtLeast(1)))
+    pidr_iterations: int = field(metadata=bounds(Between(1, 10**6, what="an integer")))
     """Adam iterations of the PID+R baseline's tuning (PID plus the resonators of the
     ``pid_act_res`` state preset, one gain set for all settings, on the same tuning spills)."""
     pidr_lr: float = field(metadata=bounds(Above(0)))
@@ -321,7 +328,7 @@ class _ActorCritic:
 
     critic_hidden: list[int] = field(
         default_factory=lambda: [64, 64],
-        metadata=bounds(ListOf(AtLeast(1), "widths", non_empty=True)),
+        metadata=bounds(ListOf(Between(1, 4096, what="an integer"), "widths", non_empty=True)),
     )
     """Hidden layers of the critic (value function for PPO, Q-functions for SAC)."""
     log_std_init: float = field(default=-2.5, metadata=bounds(Finite()))
@@ -330,7 +337,10 @@ class _ActorCritic:
     sde: bool = False
     """Generalised state-dependent exploration: noise = features . W_noise, W_noise drawn
     every ``sde_sample_freq`` steps; for the linear actor this is noise on the gains."""
-    sde_sample_freq: int = -1
+    sde_sample_freq: int = field(
+        default=-1,
+        metadata=bounds(Between(-1, 10**6, what="an integer", note="(-1: once a rollout)")),
+    )
     """Steps between redraws of W_noise (-1: once per rollout, i.e. per spill with PPO)."""
 
     def __post_init__(self) -> None:
@@ -356,7 +366,7 @@ class MlpPolicy(_ActorCritic):
     """Discriminator of the policy group."""
     actor_hidden: list[int] = field(
         default_factory=lambda: [64, 64],
-        metadata=bounds(ListOf(AtLeast(1), "widths", non_empty=True)),
+        metadata=bounds(ListOf(Between(1, 4096, what="an integer"), "widths", non_empty=True)),
     )
     """Hidden layers of the actor."""
 
@@ -368,15 +378,17 @@ class TrainConfig:
     timesteps: int = field(default=550_400, metadata=bounds(Between(1, 10**9, what="an integer")))
     """Budget in env-steps (control steps summed over all spills); 550,400 = 1,280 spills = 20
     PPO rollouts of 64 spills (docs/experiments.md: why this budget)."""
-    spills: int = field(default=64, metadata=bounds(AtLeast(1, "(B)")))
+    spills: int = field(
+        default=64, metadata=bounds(Between(1, 4096, what="an integer", note="(B)"))
+    )
     """B: spills stepped together by the batched VecEnv."""
-    episode_reuse: int = field(default=1, metadata=bounds(AtLeast(1)))
+    episode_reuse: int = field(default=1, metadata=bounds(Between(1, 10**6, what="an integer")))
     """Spills that share one disturbance episode (the paper rotated its seed every 1000)."""
-    curve_every: int = field(default=27520, metadata=bounds(AtLeast(1)))
+    curve_every: int = field(default=27520, metadata=bounds(Between(1, 10**9, what="an integer")))
     """Env-steps between learning-curve points (eval SDF on ``curve_episodes`` spills)."""
-    curve_episodes: int = field(default=16, metadata=bounds(AtLeast(1)))
+    curve_episodes: int = field(default=16, metadata=bounds(Between(1, 4096, what="an integer")))
     """Spills of the curve stream (disjoint from the held-out evaluation spills)."""
-    actor_warmup: int = field(default=0, metadata=bounds(AtLeast(0)))
+    actor_warmup: int = field(default=0, metadata=bounds(Between(0, 10**9, what="an integer")))
     """Env-steps at the start during which only the critic learns (the actor is frozen), so
     a PID-initialised actor is not pushed around by an untrained critic."""
     bptt_steps: int = field(default=400, metadata=bounds(Between(1, 100_000, what="an integer")))
@@ -457,6 +469,8 @@ class RunConfig:
                 f"frequencies below the loop's Nyquist frequency {nyquist:g} Hz",
                 list(self.state.resonator_hz),
             )
+        if isinstance(self.sim, SimConfig) and isinstance(self.train, TrainConfig):
+            self._check_batch_memory()
         if isinstance(self.algo, BpttConfig) and isinstance(self.sim, SimConfig):
             _require(
                 self.sim.backend == "reduced",
@@ -471,6 +485,28 @@ class RunConfig:
                 "policy.sde",
                 "false with algo=ars (ARS explores by perturbing the weights: add policy.sde=false)",
                 self.policy.sde,
+            )
+
+    def _check_batch_memory(self) -> None:
+        """Each batch of spills the run simulates at once (training, BPTT, the curve, the
+        held-out evaluation, the PID's tuning) holds at most ``MAX_BATCH_SAMPLES``
+        integration sub-steps: each key has its own bound, but their product with the spill's
+        length would let a run allocate until the kernel ends it."""
+        fits = MAX_BATCH_SAMPLES // (self.sim.n_steps * self.sim.substeps)
+        train = self.train
+        _require(train.spills <= fits, "train.spills", BATCH_FITS, train.spills)
+        _require(train.bptt_spills <= fits, "train.bptt_spills", BATCH_FITS, train.bptt_spills)
+        _require(
+            train.curve_episodes <= fits, "train.curve_episodes", BATCH_FITS, train.curve_episodes
+        )
+        if isinstance(self.eval, EvalConfig):
+            _require(self.eval.episodes <= fits, "eval.episodes", BATCH_FITS, self.eval.episodes)
+        if isinstance(self.pid, PidConfig):
+            _require(
+                self.pid.tune_episodes <= fits,
+                "pid.tune_episodes",
+                BATCH_FITS,
+                self.pid.tune_episodes,
             )
 
 

@@ -11,7 +11,6 @@ from dataclasses import dataclass, field
 from mu2e_ablate.config.bounds import (
     SEED,
     SEED_LIST,
-    AtLeast,
     Between,
     Distinct,
     ListFrom,
@@ -38,9 +37,9 @@ class TuneConfig:
 
     target: str = field(default="pid", metadata=bounds(OneOf("pid", "agent")))
     """``pid``: K_P, K_I, K_D on closed-loop spills; ``agent``: RL hyperparameters."""
-    n_trials: int = field(default=50, metadata=bounds(AtLeast(1)))
+    n_trials: int = field(default=50, metadata=bounds(Between(1, 10**6, what="an integer")))
     """Trials this invocation adds to the study."""
-    total_trials: int = field(default=0, metadata=bounds(AtLeast(0)))
+    total_trials: int = field(default=0, metadata=bounds(Between(0, 10**6, what="an integer")))
     """If > 0: stop when the study holds this many complete trials (for several workers)."""
     storage: str = field(
         default="",
@@ -66,11 +65,13 @@ class TuneConfig:
     """Agent target: ``median``, ``hyperband`` or ``none``."""
     seeds: list[int] = field(default_factory=lambda: [0, 1], metadata=bounds(SEED_LIST))
     """Agent target: setting seeds each trial trains on (its value is their mean)."""
-    reports: int = field(default=4, metadata=bounds(AtLeast(1)))
+    reports: int = field(default=4, metadata=bounds(Between(1, 10**4, what="an integer")))
     """Agent target: intermediate evaluations per trial (pruning points)."""
-    pid_episodes: int = field(default=8, metadata=bounds(AtLeast(1)))
+    pid_episodes: int = field(default=8, metadata=bounds(Between(1, 4096, what="an integer")))
     """PID target: tuning spills per setting seed scored by each trial."""
-    heartbeat_s: int = field(default=10, metadata=bounds(AtLeast(1, "[s]")))
+    heartbeat_s: int = field(
+        default=10, metadata=bounds(Between(1, 86400, what="an integer", note="[s]"))
+    )
     """Heartbeat interval on RDB storages: a trial whose worker died is failed and retried."""
 
     def __post_init__(self) -> None:
@@ -85,7 +86,7 @@ class ValidateConfig:
     """Macro-particles per tracked spill (counting noise per bin ~ 1/sqrt(particles/430))."""
     setting_seed: int = field(default=0, metadata=bounds(SEED))
     """Setting whose disturbance both backends get."""
-    episodes: int = field(default=3, metadata=bounds(AtLeast(1)))
+    episodes: int = field(default=3, metadata=bounds(Between(1, 4096, what="an integer")))
     """Spills of that setting compared (open loop), and run in closed loop with the PID."""
 
     def __post_init__(self) -> None:
@@ -121,7 +122,9 @@ class RobustnessConfig:
     n_jobs: int = field(
         default=-1,
         metadata=bounds(
-            Satisfies(lambda n: n >= 1 or n == -1, "an integer >= 1, or -1 (one per core)")
+            Satisfies(
+                lambda n: 1 <= n <= 1024 or n == -1, "an integer in [1, 1024], or -1 (one per core)"
+            )
         ),
     )
     """Parallel scoring processes (-1: one per core), one torch thread each."""
@@ -143,9 +146,9 @@ class DeployConfig:
     """Coefficient words [bits]."""
     acc_bits: int = field(metadata=bounds(Between(8, 128, what="an integer")))
     """Accumulator words [bits]."""
-    input_frac_bits: int = field(metadata=bounds(AtLeast(0)))
+    input_frac_bits: int = field(metadata=bounds(Between(0, 128, what="an integer")))
     """Fraction bits of the monitor's sample x (data_bits - input_frac_bits integer bits)."""
-    output_frac_bits: int = field(metadata=bounds(AtLeast(0)))
+    output_frac_bits: int = field(metadata=bounds(Between(0, 128, what="an integer")))
     """Fraction bits of the command word."""
     rounding: str = field(metadata=bounds(OneOf("half_up", "truncate")))
     """Rounding of every right shift: half_up, or truncate (toward -inf)."""
@@ -153,7 +156,7 @@ class DeployConfig:
     """Resonator realisation: direct (r_t, r_{t-1}) or coupled (the normal form)."""
     headroom_bits: int = field(metadata=bounds(Between(0, 8, what="an integer")))
     """Integer bits of a state word over its measured peak (each doubles its range)."""
-    range_spills: int = field(metadata=bounds(AtLeast(1)))
+    range_spills: int = field(metadata=bounds(Between(1, 4096, what="an integer")))
     """Training spills of the record's setting on which the float step's peaks are measured."""
     word_bits: list[int] = field(
         metadata=bounds(ListOf(Between(4, 64, what="an integer"), "word lengths", non_empty=True))

@@ -5,13 +5,18 @@ of a replacement, the old one sits beside the path as ``.NAME.old`` and the path
 rerun writes it again).
 
 A directory is replaced only when it holds this module's ``MARKER`` (written by
-``export``); anything else at that path is refused.
+``export``); anything else at that path is refused. The trace is replayed through the
+emulation before anything is written (``check_trace``): a bundle whose trace.csv is not the
+emulation's own is never written. Outside text (the run id, the controller's name, the
+fingerprint) reaches the README only inside a code span (``markdown_code``) and the C only
+through ``c_source.comment_text``.
 """
 
 from __future__ import annotations
 
 import json
 import os
+import re
 import shutil
 import tempfile
 from pathlib import Path
@@ -22,12 +27,13 @@ import numpy as np
 from mu2e_ablate.deploy import c_source
 from mu2e_ablate.deploy.cost import step_cost
 from mu2e_ablate.deploy.emulate import FixedStep, FloatStep
-from mu2e_ablate.deploy.plan import FixedPlan
+from mu2e_ablate.deploy.plan import FixedPlan, step_section
 from mu2e_ablate.errors import ExportError
 
 MARKER = ".mu2e-export"
 """The file that says a directory was written by ``export``."""
-SCHEMA = 1
+SCHEMA = 2
+"""Version of controller.json (2: the ``step`` section)."""
 
 
 def trace_csv(plan: FixedPlan, sample_codes: np.ndarray, command_codes: np.ndarray) -> str:
@@ -62,12 +68,24 @@ def check_trace(plan: FixedPlan, sample_codes: np.ndarray, command_codes: np.nda
             )
 
 
+def markdown_code(text: object) -> str:
+    """``text`` as one Markdown code span, shown literally whatever it holds: on one line
+    (control characters, the backslash and non-ASCII as Python's escapes) between backtick
+    fences longer than any run of backticks inside (CommonMark's rule), padded by a space."""
+    safe = str(text).encode("unicode_escape").decode("ascii")
+    fence = "`" * (max((len(run) for run in re.findall("`+", safe)), default=0) + 1)
+    return f"{fence} {safe} {fence}"
+
+
 def readme(meta: dict[str, Any]) -> str:
-    return f"""# Exported spill regulator: run {meta["run_id"]}, {meta["controller"]}
+    run, controller = markdown_code(meta["run_id"]), markdown_code(meta["controller"])
+    return f"""# Exported spill regulator: run {run}, {controller}
 
-Written by `mu2e-ablate export` (code fingerprint {meta["code_fingerprint"]}).
+Written by `mu2e-ablate export` (code fingerprint {markdown_code(meta["code_fingerprint"])}).
 
-- `controller.json`: every number of the step with its unit, the formats, the cost.
+- `controller.json`: every number of the step with its unit, the formats, the cost, and
+  `step`: the fixed-point step operation by operation, in order, enough to reimplement it
+  bit for bit (docs/deployment.md of mu2e-ablate, "The step section").
 - `controller.h`, `controller.c`: C99, no dynamic memory; the fixed-point build by default,
   the float build with `-DMU2E_CTL_FLOAT`.
 - `trace.csv`: one held-out spill of the emulation in the loop, per step (columns `step,
@@ -118,6 +136,7 @@ def write_bundle(
         "realisation": plan.program.realisation,
         "state_words": list(plan.program.state_words),
         "fixed_point": plan.describe(),
+        "step": step_section(plan),
         "cost": cost.to_json(),
     }
     files: dict[str, str | bytes] = {

@@ -15,6 +15,8 @@ bit-identical to the emulation's, else prints the first step that differs and ex
 
 from __future__ import annotations
 
+import re
+
 from mu2e_ablate.deploy.plan import FixedDot, FixedPlan
 from mu2e_ablate.deploy.program import Dot, Program
 
@@ -36,6 +38,16 @@ def c_int(value: int, wide: bool) -> str:
         raise ValueError(f"integer {value} needs a wide accumulator")
     hi, lo = value >> 64, value & ((1 << 64) - 1)
     return f"((acc_t)INT64_C({hi}) * MU2E_TWO32 * MU2E_TWO32 + (acc_t)UINT64_C({lo}))"
+
+
+def comment_text(text: str) -> str:
+    """``text`` made safe inside one line of a C block comment: control characters, the
+    backslash and non-ASCII as Python's escapes (a newline is the two characters ``\\n``),
+    and ``*/``, ``/*`` and trigraph-forming ``??`` broken by a backslash, so outside text
+    (a run id, a name, a path) can neither end the comment nor start another line."""
+    safe = text.encode("unicode_escape").decode("ascii")
+    safe = safe.replace("*/", "*\\/").replace("/*", "/\\*")
+    return re.sub(r"\?(?=\?)", r"?\\", safe)
 
 
 def _float(value: float) -> str:
@@ -89,7 +101,7 @@ def header(plan: FixedPlan, banner: str) -> str:
     program, f = plan.program, plan.formats
     word = "__int128" if plan.words.wide else "int64_t"
     fields = "\n".join(f"    mu2e_word {name};" for name in _fields(program))
-    return f"""/* {banner} */
+    return f"""/* {comment_text(banner)} */
 #ifndef MU2E_CTL_H
 #define MU2E_CTL_H
 #include <stdint.h>
@@ -165,7 +177,7 @@ def source(plan: FixedPlan, banner: str) -> str:
     zero = "\n".join(f"    s->{name} = 0;" for name in fields)
     lo, hi = c_int(-(1 << (w.data_bits - 1)), w.wide), c_int((1 << (w.data_bits - 1)) - 1, w.wide)
     over1 = plan.formats["Over1"].frac
-    return f"""/* {banner} */
+    return f"""/* {comment_text(banner)} */
 #include "controller.h"
 
 #ifndef MU2E_CTL_FLOAT

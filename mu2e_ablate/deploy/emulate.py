@@ -16,8 +16,8 @@ import numpy as np
 import torch
 
 from mu2e_ablate.config.schema import SimConfig
-from mu2e_ablate.deploy.formats import saturate, shift_round
-from mu2e_ablate.deploy.plan import FixedDot, FixedPlan
+from mu2e_ablate.deploy.formats import AccumulatorOverflow, saturate, shift_round, signed_bits
+from mu2e_ablate.deploy.plan import FixedDot, FixedPlan, acc_bound
 from mu2e_ablate.deploy.program import Dot, Program
 from mu2e_ablate.sim import Disturbance, ReducedSpillModel, make_model
 from mu2e_ablate.task.metrics import sdf_numpy
@@ -91,11 +91,27 @@ class FloatStep:
 
 
 class FixedStep:
-    """The program's fixed-point build, integer for integer as the generated C."""
+    """The program's fixed-point build, integer for integer as the generated C.
 
-    def __init__(self, plan: FixedPlan) -> None:
+    Every partial sum is exact (int64 while the accumulator has at most 62 bits, Python
+    integers beyond). A dot whose ``plan.acc_bound`` fits ``acc_bits`` cannot overflow for
+    any input (``fixed_plan`` refuses a plan with any other); every other dot, and every dot
+    when ``audit``, has each partial sum held to ``acc_bits`` on every step, and one that
+    leaves it raises ``AccumulatorOverflow``: the emulation computes at the accumulator's
+    width, not wider."""
+
+    def __init__(self, plan: FixedPlan, audit: bool = False) -> None:
         self.plan = plan
         self.dtype: Any = object if plan.words.wide else np.int64
+        self.watched = frozenset(
+            d.target
+            for d in plan.dots
+            if audit
+            or signed_bits(acc_bound(d, plan.formats, plan.words.rounding)) > plan.words.acc_bits
+        )
+        """The dots whose partial sums are checked on every step (targets)."""
+        self.acc_used: dict[str, int] = {}
+        """Per watched dot (its target): its widest partial sum so far [bits, signed]."""
 
     def _zeros(self, batch: int) -> np.ndarray:
         return np.zeros(batch, dtype=np.int64).astype(self.dtype)
@@ -117,11 +133,31 @@ class FixedStep:
 
     def _dot(self, dot: FixedDot, env: dict[str, np.ndarray]) -> np.ndarray:
         rounding = self.plan.words.rounding
-        acc = self._zeros(len(env["e"])) + dot.constant
+        parts = [self._zeros(len(env["e"])) + dot.constant]
         for t in dot.terms:
             product = env[t.signal] if t.code is None else env[t.signal] * t.code
-            acc = acc + shift_round(product, t.shift, rounding)
+            parts.append(shift_round(product, t.shift, rounding))
+        if dot.target in self.watched:
+            sums = np.cumsum(np.stack(parts), axis=0)  # every partial sum, in the terms' order
+            acc = sums[-1]
+            self._hold(dot, sums, acc)
+        else:
+            acc = sum(parts[1:], parts[0])
         return saturate(shift_round(acc, dot.out_shift, rounding), dot.out.bits)
+
+    def _hold(self, dot: FixedDot, sums: np.ndarray, acc: np.ndarray) -> None:
+        """Record the widest partial sum of ``dot`` and raise if it leaves the accumulator
+        (the result's half-LSB rounding is added in the accumulator too)."""
+        lo, hi = int(sums.min()), int(sums.max())
+        if dot.out_shift > 0 and self.plan.words.rounding == "half_up":
+            hi = max(hi, int(acc.max()) + (1 << (dot.out_shift - 1)))
+        used = max(signed_bits(lo), signed_bits(hi))
+        self.acc_used[dot.target] = max(self.acc_used.get(dot.target, 0), used)
+        if used > self.plan.words.acc_bits:
+            raise AccumulatorOverflow(
+                f"the sum {dot.target} reached {used} bits ({lo} to {hi}) in an accumulator "
+                f"of {self.plan.words.acc_bits}"
+            )
 
     def observe(self, codes: np.ndarray) -> None:
         """The input words of the samples x_t (B,)."""

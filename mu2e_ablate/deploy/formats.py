@@ -103,6 +103,16 @@ def shift_round(v: Any, shift: int, rounding: str) -> Any:
     return v >> shift
 
 
+class AccumulatorOverflow(OverflowError):
+    """A sum left its accumulator's word: the plan's binary points are wrong for its width."""
+
+
+def signed_bits(value: int) -> int:
+    """The width of the smallest two's-complement word holding ``value`` [bits, sign
+    included]: 0 and -1 need 1, 127 and -128 need 8, 128 needs 9."""
+    return (value if value >= 0 else ~value).bit_length() + 1
+
+
 def saturate(v: Any, bits: int) -> Any:
     """Clamp to the range of a ``bits``-bit two's-complement word."""
     lo, hi = -(1 << (bits - 1)), (1 << (bits - 1)) - 1

@@ -18,6 +18,13 @@ The rules (docs/deployment.md):
   overflow: then as fine as that allows, and the finer products are rounded into it. So no
   sum can overflow, whatever the inputs, and the order of the terms does not matter.
 - The result is rounded (``rounding``) to its target's format and saturated.
+
+``fixed_plan`` proves the accumulator's width, in integers: every signal is held in its word
+(saturated or clipped), ``shift_round`` is monotone, so |constant| + the sum over the terms of
+the largest |rounded product| at either end of the signal's word, + the half LSB the result's
+rounding adds, bounds every partial sum of a dot (``acc_bound``); a plan whose bound needs
+more than ``acc_bits`` is refused. ``step_section`` writes the step, operation by operation,
+for controller.json (docs/deployment.md, "The step section").
 """
 
 from __future__ import annotations
@@ -31,7 +38,9 @@ from mu2e_ablate.deploy.formats import (
     QFormat,
     coefficient_format,
     int_bits_for,
+    shift_round,
     signal_format,
+    signed_bits,
 )
 from mu2e_ablate.deploy.program import INPUTS, Dot, Program
 
@@ -98,6 +107,20 @@ class FixedDot:
         return self.acc_frac - self.out.frac
 
 
+def acc_bound(d: FixedDot, formats: dict[str, QFormat], rounding: str) -> int:
+    """The largest |partial sum| of ``d`` over every input in its word [accumulator LSBs]:
+    |constant| + sum over the terms of the largest |shift_round(signal * code)| at either
+    end of the signal's word (the rounding is monotone), + the half LSB of the result's
+    rounding (``half_up``: added in the accumulator before the shift)."""
+    bound = abs(d.constant)
+    for t in d.terms:
+        sig, code = formats[t.signal], 1 if t.code is None else t.code
+        bound += max(abs(shift_round(end * code, t.shift, rounding)) for end in (sig.lo, sig.hi))
+    if d.out_shift > 0 and rounding == "half_up":
+        bound += 1 << (d.out_shift - 1)
+    return bound
+
+
 @dataclass(frozen=True)
 class FixedPlan:
     """Every integer of a fixed-point build of ``program``."""
@@ -113,6 +136,12 @@ class FixedPlan:
     clip: int
     """The clip in the output's format."""
     ranges: dict[str, float] = field(default_factory=dict)
+
+    @property
+    def dots(self) -> tuple[FixedDot, ...]:
+        """Every sum of the step, in the order computed (resonators, integrator, command)."""
+        middle = [d for pair in self.resonator_updates for d in pair]
+        return (*middle, *([self.integrator] if self.integrator else []), self.output)
 
     def describe(self) -> dict[str, Any]:
         """Every number of the build, for controller.json."""
@@ -176,7 +205,14 @@ def fixed_plan(program: Program, ranges: dict[str, float], words: WordLengths) -
         acc_frac = min(finest, w.acc_bits - int_bits_for(worst, 0) - slack)
         terms = tuple(FixedTerm(s, c, f, pf - acc_frac) for s, c, f, pf in coded)
         constant = math.floor(math.ldexp(d.constant, acc_frac) + 0.5)
-        return FixedDot(d.target, terms, acc_frac, constant, target)
+        fixed = FixedDot(d.target, terms, acc_frac, constant, target)
+        need = signed_bits(acc_bound(fixed, formats, w.rounding))
+        if need > w.acc_bits:  # the float worst case above is meant to make this impossible
+            raise ValueError(
+                f"the sum {d.target} can reach {need} bits: accepted an accumulator of "
+                f"acc_bits >= {need} (acc_bits={w.acc_bits})"
+            )
+        return fixed
 
     updates = tuple(
         (fix(r.updates[0], formats[r.states[0]]), fix(r.updates[1], formats[r.states[1]]))
@@ -194,3 +230,152 @@ def fixed_plan(program: Program, ranges: dict[str, float], words: WordLengths) -
         clip=out.code(program.spec.clip),
         ranges=dict(ranges),
     )
+
+
+# --------------------------------------------------------------- controller.json's step
+
+
+OPERATIONS = {
+    "gate": "target = 1 if counter >= fill_bins else 0; then counter = counter + 1",
+    "sub": "target = sat(a - b, saturate_bits) (b a word's name or an integer); "
+    "with gate: 0 when the gate is 0",
+    "copy": "target = a; with gate: 0 when the gate is 0",
+    "count": "target = target + 1 when the gate is 1 (and, with if_ge [a, b], a >= b)",
+    "ratio": "target = floor(num * 2^frac / max(den, 1))",
+    "dot": "acc = constant; for each term in order: acc = acc + shift_round(signal * code, "
+    "shift) (code null: the signal itself); every partial sum, and acc + 2^(out_shift-1) "
+    "under half_up, fits acc_bound_bits <= acc_bits signed; "
+    "target = sat(shift_round(acc, out_shift), saturate_bits)",
+    "clip": "target = min(max(a, lo), hi)",
+}
+"""What each operation of the ``step`` section does (integers; ``sat``, ``shift_round``:
+the section's ``saturate`` and ``rounding``)."""
+
+
+def _dot_op(
+    plan: FixedPlan, d: FixedDot, float_dot: Dot, target: str, reads: dict[str, str]
+) -> dict[str, Any]:
+    """One ``dot`` operation: its terms in order, each with its coefficient's code, the
+    shift that rounds its product into the accumulator, and the float it stands for."""
+    return {
+        "op": "dot",
+        "target": target,
+        "constant": d.constant,
+        "terms": [
+            {
+                "signal": reads.get(t.signal, t.signal),
+                "code": t.code,
+                "frac": t.frac,
+                "shift": t.shift,
+                "coefficient": ft.coefficient,
+            }
+            for t, ft in zip(d.terms, float_dot.terms)
+        ],
+        "acc_frac": d.acc_frac,
+        "acc_bits": plan.words.acc_bits,
+        "acc_bound_bits": signed_bits(acc_bound(d, plan.formats, plan.words.rounding)),
+        "out_shift": d.out_shift,
+        "saturate_bits": d.out.bits,
+        "out": d.out.spec(),
+    }
+
+
+def _observe_ops(plan: FixedPlan) -> list[dict[str, Any]]:
+    """The operations of one sample x, in ``FixedStep.observe``'s order."""
+    program, bits = plan.program, plan.words.data_bits
+    # The updates read the new error (``e_new``), the old state words, as the C's locals.
+    reads = {"e": "e_new"}
+    ops: list[dict[str, Any]] = [
+        {"op": "gate", "target": "live", "counter": "n", "fill_bins": program.spec.fill_bins},
+        {
+            "op": "sub",
+            "target": "e_new",
+            "a": "x",
+            "b": plan.one_in,
+            "saturate_bits": bits,
+            "gate": "live",
+        },
+        {"op": "copy", "target": "rate_new", "a": "x", "gate": "live"},
+        {"op": "count", "target": "counted", "gate": "live"},
+        {"op": "count", "target": "over", "gate": "live", "if_ge": ["x", plan.one_in]},
+    ]
+    for res, dots in zip(program.resonators, plan.resonator_updates):
+        for state, d, fd in zip(res.states, res.updates, dots):
+            ops.append(_dot_op(plan, fd, d, f"{state}_new", reads))
+        ops += [{"op": "copy", "target": state, "a": f"{state}_new"} for state in res.states]
+    if program.integrator is not None and plan.integrator is not None:
+        ops.append(_dot_op(plan, plan.integrator, program.integrator, "I", reads))
+    for old, new in (("prev_e", "e"), ("e", "e_new"), ("prev_rate", "rate"), ("rate", "rate_new")):
+        ops.append({"op": "copy", "target": old, "a": new})
+    return ops
+
+
+def _command_ops(plan: FixedPlan) -> list[dict[str, Any]]:
+    """The operations of one command, in ``FixedStep.command``'s order."""
+    program, bits = plan.program, plan.words.data_bits
+    ops: list[dict[str, Any]] = []
+    if program.reads("D"):
+        ops.append({"op": "sub", "target": "D", "a": "e", "b": "prev_e", "saturate_bits": bits})
+    if program.reads("CD"):
+        ops.append(
+            {"op": "sub", "target": "CD", "a": "rate", "b": "prev_rate", "saturate_bits": bits}
+        )
+    if program.reads("Over1"):
+        ops.append(
+            {
+                "op": "ratio",
+                "target": "Over1",
+                "num": "over",
+                "den": "counted",
+                "frac": plan.formats["Over1"].frac,
+            }
+        )
+    ops.append(_dot_op(plan, plan.output, program.output, "command", {}))
+    ops.append({"op": "clip", "target": "act", "a": "command", "lo": -plan.clip, "hi": plan.clip})
+    return ops
+
+
+def step_section(plan: FixedPlan) -> dict[str, Any]:
+    """controller.json's ``step``: the fixed-point step as operations on named integers,
+    in order, enough to reimplement it bit for bit (docs/deployment.md, "The step section")."""
+    program, w = plan.program, plan.words
+    inp = plan.formats["x"]
+    names: dict[str, QFormat] = dict(plan.formats)
+    names.update({"e_new": inp, "rate_new": inp, "command": plan.formats["act"]})
+    for res in program.resonators:
+        names.update({f"{s}_new": plan.formats[s] for s in res.states})
+    # Every word read before it is written in a step (FixedStep.reset's), 0 at a spill's start.
+    state = ["n", "counted", "over", "e", "prev_e", "rate", "prev_rate", "act"]
+    state += ["I"] * (program.integrator is not None) + [
+        s for r in program.resonators for s in r.states
+    ]
+    # [v, s, shift_round(v, s)] by the emulation's own function: the negative cases settle
+    # which way a tie and a truncation go.
+    examples = [
+        [v, s, int(shift_round(v, s, w.rounding))] for s in (1, 2) for v in (-5, -3, -2, -1, 1, 3)
+    ]
+    return {
+        "sequence": {
+            "init": "every state word 0",
+            "first": "command",
+            "per_sample": ["observe", "command"],
+        },
+        "input": {
+            "signal": "x",
+            "format": inp.spec(),
+            "code": "min(max(floor(x * 2^frac + 1/2), -2^(bits-1)), 2^(bits-1) - 1)",
+        },
+        "result": "act",
+        "rounding": {
+            "rule": w.rounding,
+            "shift_round": "s > 0: half_up floor((v + 2^(s-1)) / 2^s), truncate floor(v / 2^s), "
+            "floor toward -infinity for negative v too; s <= 0: v * 2^(-s) exactly",
+            "examples": examples,
+        },
+        "saturate": "sat(v, bits) = min(max(v, -2^(bits-1)), 2^(bits-1) - 1)",
+        "operations": OPERATIONS,
+        "state": state,
+        "formats": {k: v.spec() for k, v in sorted(names.items())},
+        "observe": _observe_ops(plan),
+        "command": _command_ops(plan),
+    }

@@ -14,8 +14,6 @@ from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from typing import Any
 
-import torch
-
 from mu2e_ablate.controllers.pid import PidGains
 from mu2e_ablate.controllers.pid_weights import pid_feature_weights
 from mu2e_ablate.task import features as feat
@@ -132,29 +130,6 @@ def pid_spec(
         0.0,
         PID_FEATURES,
         None,
-        step_ms=step_ms,
-        fill_bins=fill_bins,
-        latency_steps=latency_steps,
-    )
-
-
-def layer_spec(
-    layer: torch.nn.Linear,
-    feature_names: Sequence[str],
-    bank: feat.ResonatorBank | None,
-    *,
-    step_ms: float,
-    fill_bins: int,
-    latency_steps: int,
-) -> ControllerSpec:
-    """The spec of a trained linear actor's layer (one output), its float32 weights exactly."""
-    weights = layer.weight.detach().double().reshape(-1).tolist()
-    bias = float(layer.bias.detach().double().reshape(-1)[0])
-    return linear_spec(
-        weights,
-        bias,
-        feature_names,
-        bank,
         step_ms=step_ms,
         fill_bins=fill_bins,
         latency_steps=latency_steps,

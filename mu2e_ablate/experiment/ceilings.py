@@ -14,6 +14,11 @@ training (``experiment.run.execute``, as for a run started on its own), and thos
 first in the rows' launch (``own_ceilings_first``): such a ceiling, the MLP's above all,
 then overlaps the other jobs instead of ending the ceilings' launch alone on one core.
 Once trained, a record's ceiling is read back by ``ceiling_record``.
+
+Runs started apart into one results dir (several commands at once, two sweeps) plan nothing
+together: those that share a ceiling meet at its run lock (``experiment.locks``). The first
+trains it; the others wait for its lock (``MU2E_LOCK_WAIT_S`` at most) and then read its done
+record, so each ceiling is trained once and every run finishes.
 """
 
 from __future__ import annotations

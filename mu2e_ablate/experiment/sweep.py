@@ -23,6 +23,7 @@ from mu2e_ablate.experiment.ceilings import (
     ceiling_only_train_seconds,
     own_ceilings_first,
 )
+from mu2e_ablate.experiment.locks import lock_wait_s
 from mu2e_ablate.experiment.monitor import SweepMonitor, stale_lines, status_of
 from mu2e_ablate.experiment.named_sweeps import (
     sweep_request_args,
@@ -90,6 +91,7 @@ def run_sweep(
 
     sweep = with_default_seeds(args)
     plan = plan_sweep(sweep)
+    lock_wait_s()  # a bad $MU2E_LOCK_WAIT_S: one line before any job, not a warning per job
     request = sweep_table_request(plan, name, reference, paper_rows)
     for results_dir in {r.results_dir for r in plan.runs}:
         check_results_dir(Path(results_dir))

@@ -263,31 +263,22 @@ class SpillFigure:
 
 
 def checked_state(results_dir: Path, record: dict) -> StateConfig:
-    """The record's ``StateConfig``, its feature names checked: the run's ``features`` (what
-    its policy reads) and its config's ``state`` (what its resonators are built from).
+    """The record's ``StateConfig`` (what its resonators are built from); its feature names
+    were checked by ``read_record`` (``records.DONE_KEYS``).
 
     Raises:
-        RecordError: a feature name outside ``task.features.FEATURE_CODES``, or a state config
-            the schema refuses, in one line naming the record file, the key and what is
-            accepted (not the policy's ``KeyError`` traceback).
+        RecordError: a state config the schema refuses, in one line naming the record file
+            and what is wrong (not a traceback from the policy's resonator bank).
     """
     from mu2e_ablate.config.schema import StateConfig
-    from mu2e_ablate.task.features import FEATURE_CODES
 
-    path = record_file(results_dir, record, RECORD)
-    unknown = [n for n in record["features"] if n not in FEATURE_CODES]
-    if unknown:
-        raise RecordError(
-            f"run record {path} has features={shown(repr(record['features']))} with "
-            f"{', '.join(map(repr, unknown))}, no state feature: accepted names from "
-            f"{', '.join(FEATURE_CODES)}; a record edited by hand, delete it to rerun the run"
-        )
     try:
         return StateConfig(**record["config"]["state"])
     except (ConfigError, TypeError) as err:  # a refused value, or a key the schema has not
         raise RecordError(
-            f"run record {path} has a config.state its schema refuses ({shown(str(err), 200)}); "
-            "a record edited by hand, delete it to rerun the run"
+            f"run record {record_file(results_dir, record, RECORD)} has a config.state its "
+            f"schema refuses ({shown(str(err), 200)}); a record edited by hand, delete it to "
+            "rerun the run"
         ) from None
 
 
@@ -301,7 +292,7 @@ def spill_figure(results_dir: Path, record: dict) -> SpillFigure:
 
     Raises:
         RecordError: the run's model file is missing (or leads out of the results dir), or
-            its record names a feature the policy cannot read (``checked_state``).
+            its record's state config is refused (``checked_state``).
     """
     from mu2e_ablate.agents.algorithms import load_agent
     from mu2e_ablate.agents.controller import PolicyController

@@ -5,6 +5,10 @@ loss_pct = 100 (SDF_float - SDF_fixed) / SDF_float per seed (the mean over the r
 held-out spills of each), then its mean over seeds and the 95 % bootstrap CI of
 ``report.stats.mean_ci``. ``min_bits`` is the smallest word length of the study at which
 the mean loss is at most ``LOSS_TARGET_PCT`` and stays so at every longer word.
+
+The files are the request's (``quantization_stem``): the paper table's are
+``tables/quantization.*`` and ``figures/quantization.*``, every other request's (a named
+sweep, a ``-m`` multirun) are named after it, so no request overwrites another's.
 """
 
 from __future__ import annotations
@@ -18,8 +22,10 @@ from typing import Any
 import matplotlib
 import numpy as np
 import pandas as pd
+from matplotlib.figure import Figure
 
 from mu2e_ablate.experiment.record_sets import code_versions
+from mu2e_ablate.experiment.requests import PAPER_TABLE, TableRequest
 from mu2e_ablate.report.markdown import records_stamp
 from mu2e_ablate.report.spills import save_figure
 from mu2e_ablate.report.stats import mean_ci
@@ -28,6 +34,17 @@ from mu2e_ablate.util.provenance import code_fingerprint, cpu_model, utc_now
 
 LOSS_TARGET_PCT = 0.1
 """The loss a build may have and still count as enough bits [% of the float SDF]."""
+LOSS_FLOOR_PCT = 1e-4
+"""Where the figure's log axis draws a loss at or below zero [%], with its own marker."""
+NO_CI = "[--]"
+"""The CI of a loss that has none (one seed: ``report.stats.mean_ci`` gives NaN bounds)."""
+REQUEST_FILES = (
+    "Each request has its own files: the paper table's are "
+    "`tables/quantization.*` and `figures/quantization.png`, a named sweep's "
+    "`tables/<sweep>_quantization.*` and `figures/<sweep>/quantization.png`, a `-m` multirun's "
+    "`tables/multirun_quantization.*` and `figures/multirun/quantization.png`."
+)
+"""The generated page's note of where each request's table and figure go."""
 KIND_LABELS = {"agent": "agent", "ceiling": "ceiling", "pid": "PID", "pidr": "PID+R"}
 COLUMNS = [
     "row", "controller", "realisation", "word_bits", "n_seeds", "sdf_float_mean",
@@ -124,26 +141,45 @@ def quantization_markdown(frame: pd.DataFrame, provenance: dict[str, Any]) -> st
         "",
         f"Loss = 100 (SDF float - SDF fixed) / SDF float on each record's held-out spills, mean over "
         f"seeds with its 95 % CI; min bits: the shortest word of {provenance['word_bits']} "
-        f"from which every longer one loses at most {LOSS_TARGET_PCT} %. Cost per control step at "
-        "the deploy config's build; latency pipelined at 250 MHz, against the 100 us loop.",
+        f"from which every longer one loses at most {LOSS_TARGET_PCT} %; `{NO_CI}`: no CI (one "
+        "seed), `--`: not scored at 18 bits. Cost per control step at the deploy config's "
+        "build; latency pipelined at 250 MHz, against the 100 us loop.",
         "",
         "| row | controller | realisation | min bits | loss at 18 bits [%] | multiplies | state words | latency [ns] |",
         "|---|---|---|---|---|---|---|---|",
     ]
     for _, r in summary.iterrows():
         mb = f"> {longest}" if not math.isfinite(r["min_bits"]) else f"{int(r['min_bits'])}"
-        loss = r["loss_pct_mean_18"]
-        at18 = (
-            "--"
-            if not math.isfinite(loss)
-            else f"{loss:+.3f} [{r['loss_pct_ci_low_18']:+.3f}, {r['loss_pct_ci_high_18']:+.3f}]"
-        )
+        at18 = _loss_text(r["loss_pct_mean_18"], r["loss_pct_ci_low_18"], r["loss_pct_ci_high_18"])
         lines.append(
             f"| {r['row']} | {r['controller']} | {r['realisation']} | {mb} | {at18} | "
             f"{int(r['multiplies'])} | {int(r['state_words'])} | {r['pipelined_ns']:.0f} |"
         )
-    lines += ["", "Every word length: `tables/quantization.csv`.", ""]
+    lines += ["", f"Every word length: `tables/{provenance['stem']}.csv`. {REQUEST_FILES}", ""]
     return "\n".join(lines)
+
+
+def _printed(summary: pd.DataFrame) -> pd.DataFrame:
+    """The summary as the command prints it: the loss at 18 bits as the page writes it
+    (``_loss_text``: no ``nan`` for a CI that one seed cannot give)."""
+    loss = [
+        _loss_text(r["loss_pct_mean_18"], r["loss_pct_ci_low_18"], r["loss_pct_ci_high_18"])
+        for _, r in summary.iterrows()
+    ]
+    out = summary[["row", "controller", "realisation", "min_bits"]].copy()
+    out["loss_pct_18"] = loss
+    for col in ("multiplies", "state_words", "pipelined_ns"):
+        out[col] = summary[col]
+    return out
+
+
+def _loss_text(mean: float, low: float, high: float) -> str:
+    """``+0.012 [+0.003, +0.021]``; ``+0.012 [--]`` without a CI (one seed); ``--`` unscored."""
+    if not math.isfinite(mean):
+        return "--"
+    if not (math.isfinite(low) and math.isfinite(high)):
+        return f"{mean:+.3f} {NO_CI}"
+    return f"{mean:+.3f} [{low:+.3f}, {high:+.3f}]"
 
 
 def quantization_latex(frame: pd.DataFrame) -> str:
@@ -166,9 +202,11 @@ def quantization_latex(frame: pd.DataFrame) -> str:
     return "\n".join(out)
 
 
-def loss_figure(frame: pd.DataFrame, path: Path) -> list[Path]:
+def loss_plot(frame: pd.DataFrame) -> Figure:
     """SDF lost against word length, one panel per controller, a line per (row,
-    realisation) with its CI band over seeds."""
+    realisation) with its CI band over seeds, on a log axis. A loss at or below zero (the
+    build as good as the float step, or better) has no place on it: it is drawn at
+    ``LOSS_FLOOR_PCT`` with a hollow down-triangle, which the legend names."""
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
@@ -178,25 +216,40 @@ def loss_figure(frame: pd.DataFrame, path: Path) -> list[Path]:
     )
     for ax, kind in zip(axes[0], kinds):
         part = frame[frame["controller"] == kind]
+        floored = False
         for (row, realisation), g in part.groupby(["row", "realisation"], sort=False):
             g = g.sort_values("word_bits")
-            label = f"{row} ({realisation})"
-            style = "-" if realisation == "direct" else "--"
+            bits, loss = g["word_bits"].to_numpy(), g["loss_pct_mean"].to_numpy()
+            above = loss > 0
             (line,) = ax.plot(
-                g["word_bits"],
-                g["loss_pct_mean"].clip(lower=1e-4),
-                style,
+                bits,
+                np.maximum(loss, LOSS_FLOOR_PCT),
+                "-" if realisation == "direct" else "--",
                 marker="o",
+                markevery=list(np.flatnonzero(above)),
                 ms=3,
-                label=label,
+                label=f"{row} ({realisation})",
             )
+            if not above.all():
+                floored = True
+                ax.plot(
+                    bits[~above],
+                    np.full((~above).sum(), LOSS_FLOOR_PCT),
+                    ls="none",
+                    marker="v",
+                    ms=6,
+                    mfc="none",
+                    color=line.get_color(),  # given, so the next line keeps its own colour
+                )
             ax.fill_between(
-                g["word_bits"],
-                g["loss_pct_ci_low"].clip(lower=1e-4),
-                g["loss_pct_ci_high"].clip(lower=1e-4),
+                bits,
+                g["loss_pct_ci_low"].clip(lower=LOSS_FLOOR_PCT),
+                g["loss_pct_ci_high"].clip(lower=LOSS_FLOOR_PCT),
                 color=line.get_color(),
                 alpha=0.15,
             )
+        if floored:  # one legend entry for every such point of the panel
+            ax.plot([], [], ls="none", marker="v", ms=6, mfc="none", color="k", label=FLOOR_LABEL)
         ax.axhline(LOSS_TARGET_PCT, color="k", lw=0.8, ls=":")
         ax.axvline(18, color="grey", lw=0.8, ls=":")
         ax.set_yscale("log")
@@ -205,17 +258,44 @@ def loss_figure(frame: pd.DataFrame, path: Path) -> list[Path]:
         ax.set_ylabel("SDF lost to fixed point [%]")
         ax.legend(fontsize=6)
     fig.tight_layout()
-    return save_figure(fig, path)
+    return fig
+
+
+FLOOR_LABEL = f"loss at or below 0 (drawn at {LOSS_FLOOR_PCT:g} %)"
+"""The legend's name of the points ``loss_plot`` draws at the floor."""
+
+
+def loss_figure(frame: pd.DataFrame, path: Path) -> list[Path]:
+    """``loss_plot`` of ``frame`` written as ``path``.png and .pdf."""
+    import matplotlib.pyplot as plt
+
+    fig = loss_plot(frame)
+    try:
+        return save_figure(fig, path)
+    finally:
+        plt.close(fig)
+
+
+def quantization_stem(request: TableRequest) -> tuple[str, str | None]:
+    """Where a request's study goes: its tables' stem (``tables/<stem>.*``) and its figure's
+    folder under ``figures/`` (None: ``figures/`` itself). The paper table's are
+    ``quantization`` and ``figures/``; every other request's are named after it as a named
+    sweep's are (``alpha_quantization``, ``figures/alpha/``), a ``-m`` multirun's after its
+    name ``multirun``: never the paper table's files."""
+    if request.name == PAPER_TABLE:
+        return "quantization", None
+    return f"{request.name}_quantization", request.name
 
 
 def write_quantization(q: Any) -> pd.DataFrame:
-    """Write ``tables/quantization.{csv,md,tex,json}`` (``tables/<sweep>_quantization.*``
-    for another sweep) as one unit, and ``figures/quantization.png``."""
+    """Write ``tables/<stem>.{csv,md,tex,json}`` (``quantization_stem``) as one unit, and
+    the figure ``quantization.{png,pdf}`` in the request's figures folder."""
     results_dir = Path(q.results_dir)
     frame = quantization_frame(q)
-    stem = "quantization" if q.request.stem == "ablation" else f"{q.request.stem}_quantization"
+    stem, folder = quantization_stem(q.request)
     provenance = {
         "request": q.request.name,
+        "stem": stem,
         "rows": [r.label for r in q.request.rows],
         "word_bits": q.word_bits,
         "realisations": q.realisations,
@@ -235,9 +315,9 @@ def write_quantization(q: Any) -> pd.DataFrame:
         }
     )
     figures = results_dir / "figures"
-    if q.request.stem != "ablation":
-        figures = figures / q.request.stem
+    if folder is not None:
+        figures = figures / folder
     loss_figure(frame, figures / "quantization")
-    print(_summary(frame).to_string(index=False, float_format=lambda v: f"{v:.3f}"))
+    print(_printed(_summary(frame)).to_string(index=False))
     print(f"wrote {out / stem}.{{csv,md,tex,json}} and {figures / 'quantization'}.{{png,pdf}}")
     return frame

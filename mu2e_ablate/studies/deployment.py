@@ -2,7 +2,8 @@
 
 Per record: its PID (the record's gains), PID+R (as tuned on its nominal simulator), its
 agent and its ceiling's actor when they are linear over the features (a PPO, TRPO or ARS
-neuralized PID, a BPTT actor; not SAC's tanh-squashed mean, not an MLP). A state word's
+neuralized PID, a BPTT actor, through SB3 or SBX; not SAC's tanh-squashed mean, not an MLP:
+those leave as ONNX, ``studies.export``). A state word's
 format follows the float step's peak on ``deploy.range_spills`` training spills of the
 record's setting (never its held-out spills, on which the builds are scored).
 """
@@ -17,7 +18,7 @@ from mu2e_ablate.controllers.pid import PidGains
 from mu2e_ablate.deploy.emulate import FloatStep, closed_loop
 from mu2e_ablate.deploy.plan import FixedPlan, WordLengths, fixed_plan
 from mu2e_ablate.deploy.program import Program, build_program
-from mu2e_ablate.deploy.spec import ControllerSpec, layer_spec, linear_spec, pid_spec
+from mu2e_ablate.deploy.spec import ControllerSpec, linear_spec, pid_spec
 from mu2e_ablate.experiment.records import record_file
 from mu2e_ablate.studies.robustness import Subject
 from mu2e_ablate.util.provenance import stable_hash
@@ -28,7 +29,7 @@ KINDS = ("agent", "ceiling", "pid", "pidr")
 
 def record_specs(results_dir: str, subject: Subject, pidr: Any) -> dict[str, ControllerSpec]:
     """The exportable controllers of ``subject`` (kind -> spec); ``pidr`` its PID+R."""
-    from mu2e_ablate.agents.policies import linear_actor
+    from mu2e_ablate.agents.policies import linear_parameters
     from mu2e_ablate.experiment.run import evaluation_sim
     from mu2e_ablate.studies.robustness import _policy
     from mu2e_ablate.task.features import resonator_bank
@@ -44,11 +45,12 @@ def record_specs(results_dir: str, subject: Subject, pidr: Any) -> dict[str, Con
     for kind, record in (("agent", subject.record), ("ceiling", subject.ceiling)):
         path = record_file(results_dir, record, "model.zip")
         backend = str(record.get("backend", "sb3"))
-        layer = linear_actor(
+        linear = linear_parameters(
             _policy(str(path), str(record["algo"]), str(record["created"]), backend)
         )
-        if layer is not None:
-            out[kind] = layer_spec(layer, record["features"], bank, **common)
+        if linear is not None:  # SB3's linear layer or SBX's Flax parameters, float32 exactly
+            weights, bias = linear
+            out[kind] = linear_spec(weights.tolist(), bias, record["features"], bank, **common)
     out["pid"] = pid_spec(PidGains(**subject.record["pid_gains"]), **common)
     out["pidr"] = linear_spec(
         pidr.weights.detach().double().tolist(),

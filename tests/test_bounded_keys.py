@@ -1,0 +1,71 @@
+"""Every count a user can give has an upper bound (issue 35, item 1): a key at 10^9 is one
+line naming its range before any work, not an allocation the kernel ends at 14 GB."""
+
+from __future__ import annotations
+
+import dataclasses
+import typing
+
+import pytest
+
+from mu2e_ablate.cli import EXIT_BAD_INPUT, main
+from mu2e_ablate.config import algo_schema, schema, study_schema
+from mu2e_ablate.config.bounds import AtLeast, Between, ListOf, Satisfies, field_bounds
+
+SCHEMA_MODULES = (schema, algo_schema, study_schema)
+
+
+def _integer_fields() -> list[tuple[str, dataclasses.Field]]:
+    """(class.field, field) of every int or list[int] field of every config schema."""
+    out = []
+    for module in SCHEMA_MODULES:
+        for cls in vars(module).values():
+            if not (dataclasses.is_dataclass(cls) and cls.__module__ == module.__name__):
+                continue
+            hints = typing.get_type_hints(cls)
+            for f in dataclasses.fields(cls):
+                if hints[f.name] in (int, list[int]):
+                    out.append((f"{cls.__name__}.{f.name}", f))
+    return out
+
+
+def _bounded_above(bound: object) -> bool:
+    if isinstance(bound, ListOf):
+        return _bounded_above(bound.element)
+    return isinstance(bound, Between | Satisfies) and not isinstance(bound, AtLeast)
+
+
+BOUNDED_BY_ANOTHER_KEY = {"SimConfig.fill_bins": "below sim.n_steps - 1"}
+"""Integer keys whose upper bound is a check against a bounded key (``_require``), each
+exercised from the command line below."""
+
+
+def test_every_integer_key_of_every_schema_has_an_upper_bound():
+    """A new integer key with ``AtLeast`` alone (or no bound) fails here, by name."""
+    fields = _integer_fields()
+    assert len(fields) > 40  # the walk finds the schemas' keys (a broken walk passes nothing)
+    unbounded = [name for name, f in fields if not any(_bounded_above(b) for b in field_bounds(f))]
+    assert unbounded == list(BOUNDED_BY_ANOTHER_KEY)
+
+
+@pytest.mark.parametrize(
+    "override,said",
+    [
+        (["sim.n_steps=1000000000"], "sim.n_steps=1000000000 is invalid: accepted an integer in"),
+        (["sim.latency_steps=5000"], "sim.latency_steps=5000 is invalid: accepted an integer in"),
+        (["algo=sac", "algo.buffer_size=1e9"], "algo.buffer_size=1000000000 is invalid"),
+        (["policy=nn", "policy.actor_hidden=[100000]"], "policy.actor_hidden=[100000] is inv"),
+        (["sim.fill_bins=1000000"], "sim.fill_bins=1000000 is invalid: accepted an integer in"),
+        (["eval.episodes=1000000"], "eval.episodes=1000000 is invalid: accepted an integer in"),
+        # each within its own range, their product not: the batch's memory
+        (["train.spills=4096", "sim.substeps=1000"], "train.spills=4096 is invalid: accepted at"),
+        (["eval.episodes=4096", "sim.n_steps=40000"], "eval.episodes=4096 is invalid: accepted"),
+    ],
+)
+def test_a_count_past_its_bound_is_one_line_before_any_work(tmp_path, capsys, override, said):
+    results = tmp_path / "results"
+    assert main([f"results_dir={results}", *override]) == EXIT_BAD_INPUT
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("mu2e-ablate: error: "), lines
+    assert said in lines[0], lines[0]
+    assert not results.exists()
