@@ -4,13 +4,22 @@ line naming its range before any work, not an allocation the kernel ends at 14 G
 from __future__ import annotations
 
 import dataclasses
+import re
 import typing
 
 import pytest
 
 from mu2e_ablate.cli import EXIT_BAD_INPUT, main
 from mu2e_ablate.config import algo_schema, schema, study_schema
-from mu2e_ablate.config.bounds import AtLeast, Between, ListOf, Satisfies, field_bounds
+from mu2e_ablate.config.bounds import (
+    AtLeast,
+    Between,
+    ConfigError,
+    ListOf,
+    Satisfies,
+    field_bounds,
+)
+from mu2e_ablate.config.compose import compose_run
 
 SCHEMA_MODULES = (schema, algo_schema, study_schema)
 
@@ -63,7 +72,11 @@ def test_every_integer_key_of_every_schema_has_an_upper_bound():
     ],
 )
 def test_a_count_past_its_bound_is_one_line_before_any_work(tmp_path, capsys, override, said):
+    """Refused by the composition itself (a dropped check fails here, not by a run that
+    allocates), then as the command's one line."""
     results = tmp_path / "results"
+    with pytest.raises(ConfigError, match=re.escape(said.split(" is invalid")[0])):
+        compose_run([f"results_dir={results}", *override])
     assert main([f"results_dir={results}", *override]) == EXIT_BAD_INPUT
     lines = capsys.readouterr().err.strip().splitlines()
     assert len(lines) == 1 and lines[0].startswith("mu2e-ablate: error: "), lines
