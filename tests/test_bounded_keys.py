@@ -69,6 +69,10 @@ def test_every_integer_key_of_every_schema_has_an_upper_bound():
         # each within its own range, their product not: the batch's memory
         (["train.spills=4096", "sim.substeps=1000"], "train.spills=4096 is invalid: accepted at"),
         (["eval.episodes=4096", "sim.n_steps=40000"], "eval.episodes=4096 is invalid: accepted"),
+        # a tuning simulates every setting seed at once: 4096 x 9 spills of 4300 sub-steps
+        (["pid.tune_episodes=4096"], "pid.tune_episodes=4096 is invalid: accepted at most"),
+        (["tune.pid_episodes=4096"], "tune.pid_episodes=4096 is invalid: accepted at most"),
+        (["deploy.range_spills=4096", "sim.substeps=100"], "deploy.range_spills=4096 is inval"),
     ],
 )
 def test_a_count_past_its_bound_is_one_line_before_any_work(tmp_path, capsys, override, said):
@@ -82,3 +86,29 @@ def test_a_count_past_its_bound_is_one_line_before_any_work(tmp_path, capsys, ov
     assert len(lines) == 1 and lines[0].startswith("mu2e-ablate: error: "), lines
     assert said in lines[0], lines[0]
     assert not results.exists()
+
+
+def test_the_sim_ranges_hold_every_value_the_calibration_tries():
+    """The fit keeps its trial points strictly inside its own bounds (spreads in [0, 1.5],
+    so ~1e-10 from 0; line amplitudes from 1e-8; the noise from 1e-9): each is a value the
+    schema takes, or a calibration of spreads near 0 fails mid-fit."""
+    from dataclasses import replace
+
+    from mu2e_ablate.config.presets import load_sim_config
+
+    sim = load_sim_config("mu2e")
+    near_zero = {
+        "ripple_line_sigma": 1e-10,
+        "ripple_overall_sigma": 1e-10,
+        "episode_amplitude_jitter": 1e-10,
+        "episode_phase_jitter": 1e-10,
+        "episode_timing_jitter_ms": 1e-10,
+        "noise_tune_rms": 1e-9,
+        "monitor_noise": 1e-5,
+        "ripple_tune": [1e-8] * len(sim.ripple_tune),
+    }
+    for key, value in near_zero.items():
+        replace(sim, **{key: value})  # raises ConfigError if refused
+    replace(sim, ripple_line_sigma=1.5, ripple_overall_sigma=1.5)
+    with pytest.raises(ConfigError, match="ripple_line_sigma"):
+        replace(sim, ripple_line_sigma=1e-320)  # a denormal is still refused

@@ -14,6 +14,7 @@ import shutil
 import subprocess
 from pathlib import Path
 
+import pandas as pd
 import pytest
 from budgets import HUNG_S, TINY, fake_record
 
@@ -258,3 +259,47 @@ def test_write_tables_csv_is_unchanged_for_ordinary_labels(tmp_path):
     frame = pd.DataFrame({"row": ["no_act", "reward.alpha=0.5", "a, b"], "x": [0.1, 2.0, None]})
     assert to_csv(frame) == frame.to_csv(index=False)
     assert list(csv.reader(io.StringIO(to_csv(frame), newline="")))[3] == ["a, b", ""]
+
+
+# ------------------------------------- the quantize tables: the same labels, the same rules
+
+
+def _quantization_frame() -> pd.DataFrame:
+    """One controller per hostile row label, scored at 12 and 18 bits (as ``quantize`` gives)."""
+    rows = []
+    for label in HOSTILE:
+        for bits in (12, 18):
+            rows.append(
+                {
+                    "row": label, "controller": "agent", "realisation": "direct",
+                    "word_bits": bits, "min_bits": 12.0, "multiplies": 14, "state_words": 4,
+                    "pipelined_ns": 40.0, "loss_pct_mean": 0.01, "loss_pct_ci_low": 0.0,
+                    "loss_pct_ci_high": 0.02,
+                }
+            )  # fmt: skip
+    return pd.DataFrame(rows)
+
+
+def test_the_quantize_markdown_and_latex_keep_every_label_in_its_cell():
+    """The quantize page's table has one row of eight cells per label, and its LaTeX one line
+    of six cells: a label's ``|``, newline, ``&`` or ``%`` is escaped as the ablation table's."""
+    from mu2e_ablate.report.quantization import quantization_latex, quantization_markdown
+
+    frame = _quantization_frame()
+    provenance = {
+        "code": {"abc": {"commits": ["c0ffee"]}},
+        "created": "now",
+        "word_bits": [12, 18],
+        "stem": "quantization",
+    }
+    page = quantization_markdown(frame, provenance).splitlines()
+    start = page.index("|---|---|---|---|---|---|---|---|") + 1
+    body = page[start : start + len(HOSTILE)]
+    assert all(line.startswith("| ") for line in body) and page[start + len(HOSTILE)] == ""
+    assert [len(re.split(r"(?<!\\)\|", line)) - 2 for line in body] == [8] * len(HOSTILE)
+    tex = quantization_latex(frame).splitlines()
+    lines = tex[tex.index(r"\midrule") + 1 : tex.index(r"\bottomrule")]
+    assert len(lines) == len(HOSTILE)
+    assert [len(re.split(r"(?<!\\)&", line)) for line in lines] == [6] * len(HOSTILE)
+    labels = [re.split(r"(?<!\\)&", line)[0] for line in lines]
+    assert not any(re.search(r"(?<!\\)[%#$_]", label) for label in labels), labels

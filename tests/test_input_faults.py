@@ -282,3 +282,16 @@ def test_figures_that_refuse_leave_the_figures_as_they_were(tmp_path, capsys, fa
     line = _one_line(capsys)
     assert said in line, line
     assert {p: p.read_bytes() for p in results.rglob("*") if p.is_file()} == before
+
+
+def test_load_agent_on_a_backend_not_here_is_not_called_a_bad_model_file(tmp_path):
+    """A sound model of a backend this machine cannot load (an unknown one here; the sbx
+    extra missing elsewhere) is that backend's one line, not advice to delete the run."""
+    from mu2e_ablate.agents.algorithms import load_agent
+    from mu2e_ablate.config.bounds import ConfigError
+
+    model = tmp_path / "model.zip"
+    with zipfile.ZipFile(model, "w") as archive:
+        archive.writestr("data", "{}")
+    with pytest.raises(ConfigError, match="algo.backend='jaxx' is invalid with algo=ppo"):
+        load_agent({"algo": "ppo", "backend": "jaxx"}, model)

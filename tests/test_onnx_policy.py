@@ -169,6 +169,27 @@ def test_hls4ml_c_simulation_follows_torch_and_its_words_are_what_bounds_it(nn_r
     assert coarse.max_abs_error > 3 * chosen.max_abs_error
 
 
+def test_a_sac_actor_of_a_trained_actors_size_meets_the_hls_target(nn_row):
+    """SAC's output squash stays out of hls4ml's tanh table (``hls_policy``): with the few-
+    percent commands a trained actor gives, the table's input step (4.9e-4) alone would
+    exceed 1 % of the largest action."""
+    if importlib.util.find_spec("hls4ml") is None:
+        pytest.skip("hls4ml is not installed (pip install 'hls4ml>=1.3,<2')")
+    from mu2e_ablate.deploy.hls_policy import hls_check
+    from mu2e_ablate.deploy.onnx_policy import torch_actions
+
+    _, features = nn_row
+    policy = _actor(["algo=sac"])
+    with torch.no_grad():  # the mean scaled to commands of 0.04 at most, as trained ones are
+        scale = 0.04 / float(np.max(np.abs(torch_actions(policy, features[:430]))))
+        (mean,) = [m for m in policy.actor.mu.modules() if isinstance(m, torch.nn.Linear)]
+        mean.weight.mul_(scale)
+        mean.bias.mul_(scale)
+    check = hls_check(policy, features[:430])
+    assert check.max_abs_action < 0.05
+    assert check.ok, check
+
+
 @pytest.mark.parametrize(
     "bits,expected", [(0.004, -6), (0.0054, -6), (0.49, 0), (0.5, 1), (1.0, 2), (3.9, 3), (0.0, 1)]
 )

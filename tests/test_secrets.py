@@ -203,3 +203,14 @@ def test_a_remembered_secret_is_masked_as_the_driver_reads_it():
         assert redact("bad passphrase Lk9 q'w3 for the key") == "bad passphrase *** for the key"
     finally:
         forget_secrets()
+
+
+def test_an_at_sign_in_the_query_is_no_password_s():
+    """Only the user info's password is checked for a bare '@': one in the query
+    (``application_name=a@b``) is the driver's to read, not a refused password."""
+    from mu2e_ablate.errors import StudyError
+    from mu2e_ablate.studies.optuna import check_storage_url
+
+    check_storage_url("postgresql://alice:pw@db/study?application_name=a@b")
+    with pytest.raises(StudyError, match="has an '@' inside its password"):
+        check_storage_url("postgresql://alice:p@w@db/study?application_name=a@b")

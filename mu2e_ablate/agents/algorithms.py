@@ -483,12 +483,17 @@ def load_agent(record: dict[str, Any], path: Path) -> BaseAlgorithm:
     implementation that trained it (the record's ``backend``; none named: ``sb3``).
 
     Raises:
+        ConfigError: the record's algorithm or backend is not available here (the ``sbx``
+            extra missing, say).
         ModelFileError: ``path`` is truncated, overwritten, or a zip the library cannot load
             as the record's algorithm (``agents.model_file``).
     """
     backend = str(record.get("backend", DEFAULT_BACKEND))
+    # The library first, outside the model's try: an unknown algorithm or a backend whose
+    # extra is missing is its own one line (ConfigError), not advice to delete a sound run.
+    library = algorithm(str(record["algo"])).implementation(backend).library
     check_model_file(path)
     try:
-        return algorithm(str(record["algo"])).load(path, backend)
+        return library.load(path, device="cpu")
     except Exception as err:  # a whole zip the library cannot unpickle: one line, not its traceback
         raise foreign_model(path, str(record["algo"]), err) from err

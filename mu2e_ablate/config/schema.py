@@ -63,7 +63,11 @@ from mu2e_ablate.config.study_schema import (  # noqa: F401 (re-exported)
     ValidateConfig,
 )
 
-_SPREAD = Between(1e-6, 3, note="[ln units]", or_zero=True)
+RESOLUTION = 1e-15
+"""The smallest non-zero spread or jitter a key takes: far below anything physical, far above
+the denormals (1e-320) the numerics should not meet, and below the values the calibration's
+least squares tries (it keeps its trial points strictly inside its bounds, ~1e-10 from 0)."""
+_SPREAD = Between(RESOLUTION, 3, note="[ln units]", or_zero=True)
 """A log-normal spread between settings: 0 (none) or up to 3 (a factor e^3 = 20 at one
 sigma; the fit's own bound is 1.5)."""
 
@@ -110,15 +114,15 @@ class SimConfig:
     ripple_overall_sigma: float = field(metadata=bounds(_SPREAD))
     """Log-normal spread common to all lines between setting seeds [ln units]."""
     episode_amplitude_jitter: float = field(
-        metadata=bounds(Between(1e-6, 1, note="(relative)", or_zero=True))
+        metadata=bounds(Between(RESOLUTION, 1, note="(relative)", or_zero=True))
     )
     """Relative rms jitter of each line's amplitude from spill to spill (up to 100 %)."""
     episode_phase_jitter: float = field(
-        metadata=bounds(Between(1e-6, 2 * math.pi, note="[rad]", or_zero=True))
+        metadata=bounds(Between(RESOLUTION, 2 * math.pi, note="[rad]", or_zero=True))
     )
     """Rms jitter of each line's phase from spill to spill [rad] (up to 2 pi: a uniform phase)."""
     episode_timing_jitter_ms: float = field(
-        metadata=bounds(Between(1e-6, 100, note="[ms]", or_zero=True))
+        metadata=bounds(Between(RESOLUTION, 100, note="[ms]", or_zero=True))
     )
     """Rms jitter of the spill start relative to the mains phase, common to all lines [ms]
     (up to 100 ms, six mains periods: beyond one the phase is uniform anyway)."""
@@ -229,6 +233,13 @@ sim.n_steps x sim.substeps): 134 M, about 1 GiB per float64 array of the batch, 
 at once, within this machine's 24 GiB (the default run's largest batch is 0.28 M)."""
 BATCH_FITS = f"at most {MAX_BATCH_SAMPLES:.3g} sub-steps a batch with sim.n_steps x sim.substeps"
 """What a batch's spill count accepts (``RunConfig._check_batch_memory``)."""
+TUNING_BATCH_FITS = (
+    f"at most {MAX_BATCH_SAMPLES:.3g} sub-steps a batch with len(eval.setting_seeds) x "
+    "sim.n_steps x sim.substeps (the tuning simulates every setting at once)"
+)
+"""What a PID tuning's spills per setting accept (``RunConfig._check_batch_memory``)."""
+MAX_SETTINGS = 4096
+"""Setting seeds of one evaluation at most (each tuning batch holds spills of all of them)."""
 
 
 @dataclass
@@ -238,7 +249,11 @@ class EvalConfig:
     episodes: int = field(default=32, metadata=bounds(Between(1, 4096, what="an integer")))
     """Held-out spills per setting seed."""
     setting_seeds: list[int] = field(
-        default_factory=lambda: list(range(9)), metadata=bounds(SEED_LIST)
+        default_factory=lambda: list(range(9)),
+        metadata=bounds(
+            SEED_LIST,
+            Satisfies(lambda s: len(s) <= MAX_SETTINGS, f"at most {MAX_SETTINGS} setting seeds"),
+        ),
     )
     """Setting seeds evaluated by ``make table`` and used to tune the PID."""
     backend: str = field(default="sim", metadata=bounds(OneOf("sim", "reduced", "tracking")))
@@ -488,10 +503,12 @@ class RunConfig:
             )
 
     def _check_batch_memory(self) -> None:
-        """Each batch of spills the run simulates at once (training, BPTT, the curve, the
-        held-out evaluation, the PID's tuning) holds at most ``MAX_BATCH_SAMPLES``
-        integration sub-steps: each key has its own bound, but their product with the spill's
-        length would let a run allocate until the kernel ends it."""
+        """Each batch of spills the run simulates at once holds at most
+        ``MAX_BATCH_SAMPLES`` integration sub-steps: training, BPTT and the curve per setting;
+        the PID's tunings (gradient and Optuna) over every setting of ``eval.setting_seeds``
+        at once; the held-out evaluation; the spills that size an export's words. Each key
+        has its own bound, but their product with the spill's length would let a run
+        allocate until the kernel ends it."""
         fits = MAX_BATCH_SAMPLES // (self.sim.n_steps * self.sim.substeps)
         train = self.train
         _require(train.spills <= fits, "train.spills", BATCH_FITS, train.spills)
@@ -501,12 +518,27 @@ class RunConfig:
         )
         if isinstance(self.eval, EvalConfig):
             _require(self.eval.episodes <= fits, "eval.episodes", BATCH_FITS, self.eval.episodes)
-        if isinstance(self.pid, PidConfig):
+            settings = len(self.eval.setting_seeds)
+            if isinstance(self.pid, PidConfig):
+                _require(
+                    self.pid.tune_episodes * settings <= fits,
+                    "pid.tune_episodes",
+                    TUNING_BATCH_FITS,
+                    self.pid.tune_episodes,
+                )
+            if isinstance(self.tune, TuneConfig):
+                _require(
+                    self.tune.pid_episodes * settings <= fits,
+                    "tune.pid_episodes",
+                    TUNING_BATCH_FITS,
+                    self.tune.pid_episodes,
+                )
+        if isinstance(self.deploy, DeployConfig):
             _require(
-                self.pid.tune_episodes <= fits,
-                "pid.tune_episodes",
+                self.deploy.range_spills <= fits,
+                "deploy.range_spills",
                 BATCH_FITS,
-                self.pid.tune_episodes,
+                self.deploy.range_spills,
             )
 
 

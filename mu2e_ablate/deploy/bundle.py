@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import json
 import os
-import re
 import shutil
 import tempfile
 from pathlib import Path
@@ -29,6 +28,7 @@ from mu2e_ablate.deploy.cost import step_cost
 from mu2e_ablate.deploy.emulate import FixedStep, FloatStep
 from mu2e_ablate.deploy.plan import FixedPlan, step_section
 from mu2e_ablate.errors import ExportError
+from mu2e_ablate.util.text import code_span
 
 MARKER = ".mu2e-export"
 """The file that says a directory was written by ``export``."""
@@ -72,9 +72,8 @@ def markdown_code(text: object) -> str:
     """``text`` as one Markdown code span, shown literally whatever it holds: on one line
     (control characters, the backslash and non-ASCII as Python's escapes) between backtick
     fences longer than any run of backticks inside (CommonMark's rule), padded by a space."""
-    safe = str(text).encode("unicode_escape").decode("ascii")
-    fence = "`" * (max((len(run) for run in re.findall("`+", safe)), default=0) + 1)
-    return f"{fence} {safe} {fence}"
+    # padded on both sides always (CommonMark strips one space of each): the README's form
+    return code_span(" " + str(text).encode("unicode_escape").decode("ascii") + " ")
 
 
 def readme(meta: dict[str, Any]) -> str:

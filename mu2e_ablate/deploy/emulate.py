@@ -95,10 +95,10 @@ class FixedStep:
 
     Every partial sum is exact (int64 while the accumulator has at most 62 bits, Python
     integers beyond). A dot whose ``plan.acc_bound`` fits ``acc_bits`` cannot overflow for
-    any input (``fixed_plan`` refuses a plan with any other); every other dot, and every dot
-    when ``audit``, has each partial sum held to ``acc_bits`` on every step, and one that
-    leaves it raises ``AccumulatorOverflow``: the emulation computes at the accumulator's
-    width, not wider."""
+    any input (``fixed_plan`` refuses a plan with any other, so only a plan built by hand, as
+    the tests build one, has others); every other dot, and every dot when ``audit``, has each
+    partial sum held to ``acc_bits`` on every step, and one that leaves it raises
+    ``AccumulatorOverflow``: the emulation computes at the accumulator's width, not wider."""
 
     def __init__(self, plan: FixedPlan, audit: bool = False) -> None:
         self.plan = plan

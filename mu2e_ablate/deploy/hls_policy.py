@@ -28,7 +28,13 @@ its error reached 3.1e-2 against actions of 0.043 (issue 35). Here every word is
   (36 bits) plus log2 of the terms (at most 43 bits for 64 inputs, inside a DSP's 48);
 - SAC's gSDE clip of its mean to [-2, 2] (a ``Hardtanh``, which hls4ml's PyTorch frontend
   does not take) is the saturation of the mean's result word, ``ap_fixed<18,2>`` over
-  [-2, 2 - 2^-16].
+  [-2, 2 - 2^-16];
+- SAC's and TQC's output squash (the ``Tanh`` that ends their network) is applied to the C
+  simulation's output in float, outside the network, as the command's clip is: a table's
+  input step of 8 / ``TABLE_SIZE`` = 4.9e-4 is an error of up to 4.9e-4 at the squash's
+  unit slope, more than 1 % of the few-percent commands a trained actor gives; the
+  firmware squashes (or clips) the command with its own resolution. tanh is 1-Lipschitz, so
+  the check's error of the squashed action is at most the network's own.
 """
 
 from __future__ import annotations
@@ -106,6 +112,9 @@ class HlsNetwork:
     input_peak: float
     clips: dict[int, float] = field(default_factory=dict)
     """Per layer index of ``mlp``: the clip its result word saturates at."""
+    squash: bool = False
+    """The network's output ``Tanh`` (SAC's, TQC's) left out of ``mlp``: applied to its
+    output in float."""
 
 
 def hls_network(policy: BasePolicy, features: np.ndarray) -> HlsNetwork:
@@ -119,6 +128,9 @@ def hls_network(policy: BasePolicy, features: np.ndarray) -> HlsNetwork:
             layers.append(module)
         else:
             clips[len(layers) - 1] = clip
+    squash = bool(layers) and isinstance(layers[-1], torch.nn.Tanh)
+    if squash:  # the output squash, outside the network (module docstring)
+        layers.pop()
     mlp = torch.nn.Sequential(*layers).eval()
     x = torch.from_numpy(np.ascontiguousarray(features, dtype=np.float32))
     peaks = {}
@@ -128,7 +140,7 @@ def hls_network(policy: BasePolicy, features: np.ndarray) -> HlsNetwork:
             if i in clips:
                 x = x.clamp(-clips[i], clips[i])
             peaks[i] = float(x.abs().max())
-    return HlsNetwork(mlp, peaks, float(np.abs(features).max()), clips)
+    return HlsNetwork(mlp, peaks, float(np.abs(features).max()), clips, squash)
 
 
 def layer_precisions(net: HlsNetwork, config: dict[str, Any]) -> dict[str, dict[str, str]]:
@@ -239,6 +251,8 @@ def hls_actions(
         model.compile()
         seconds = time.perf_counter() - start
         actions = np.asarray(model.predict(x), dtype=np.float64).reshape(len(x), 1)
+    if net.squash:
+        actions = np.tanh(actions)
     return actions, chosen, max(tables, default=None), seconds
 
 

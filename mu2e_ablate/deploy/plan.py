@@ -43,6 +43,7 @@ from mu2e_ablate.deploy.formats import (
     signed_bits,
 )
 from mu2e_ablate.deploy.program import INPUTS, Dot, Program
+from mu2e_ablate.errors import ExportError
 
 
 @dataclass(frozen=True)
@@ -208,7 +209,7 @@ def fixed_plan(program: Program, ranges: dict[str, float], words: WordLengths) -
         fixed = FixedDot(d.target, terms, acc_frac, constant, target)
         need = signed_bits(acc_bound(fixed, formats, w.rounding))
         if need > w.acc_bits:  # the float worst case above is meant to make this impossible
-            raise ValueError(
+            raise ExportError(  # a build C cannot hold: the command's one line, not a traceback
                 f"the sum {d.target} can reach {need} bits: accepted an accumulator of "
                 f"acc_bits >= {need} (acc_bits={w.acc_bits})"
             )

@@ -27,9 +27,9 @@ import pandas as pd
 
 from mu2e_ablate.experiment.named_sweeps import requested_table
 from mu2e_ablate.experiment.record_sets import load_records
-from mu2e_ablate.report.markdown import ci_text
+from mu2e_ablate.report.markdown import ci_text, md_text
 from mu2e_ablate.report.stats import holm, mean_ci
-from mu2e_ablate.report.table import _versus_reference, _vs_pid_by_seed
+from mu2e_ablate.report.table import _versus_reference, _vs_pid_by_seed, to_csv
 from mu2e_ablate.util.atomic import write_files_atomic, write_text_atomic
 
 SWEEPS = {"sbx": "backend", "sb3": "backend_sb3"}
@@ -104,7 +104,7 @@ def to_markdown(frame: pd.DataFrame, times: dict[str, dict[str, Any]]) -> str:
     ]
     for _, r in frame.iterrows():
         out.append(
-            f"| {r['row']} | {r['n_pairs']} "
+            f"| {md_text(r['row'])} | {r['n_pairs']} "
             f"| {ci_text(r['sb3_vs_pid_mean'], r['sb3_vs_pid_ci_low'], r['sb3_vs_pid_ci_high'])} "
             f"| {ci_text(r['sbx_vs_pid_mean'], r['sbx_vs_pid_ci_low'], r['sbx_vs_pid_ci_high'])} "
             f"| {ci_text(r['diff_sbx_vs_sb3_mean'], r['diff_sbx_vs_sb3_ci_low'], r['diff_sbx_vs_sb3_ci_high'])} "
@@ -135,9 +135,7 @@ def write_backend_table(results_dir: str, doc: Path | None = None) -> pd.DataFra
         if not block.search(doc.read_text()):
             raise ValueError(f"{doc} has no {BEGIN} ... {END} block to fill")
         page = block.sub(lambda _: f"{BEGIN}\n{markdown}{END}", doc.read_text())
-    write_files_atomic(
-        {out / f"{STEM}.csv": frame.to_csv(index=False), out / f"{STEM}.md": markdown}
-    )
+    write_files_atomic({out / f"{STEM}.csv": to_csv(frame), out / f"{STEM}.md": markdown})
     if doc is not None and page is not None:
         write_text_atomic(doc, page)
     print(markdown, end="")

@@ -13,6 +13,8 @@ from typing import Any
 
 import pandas as pd
 
+from mu2e_ablate.util.text import code_span
+
 _MD_SPECIAL = re.compile(r"[\\`*\[\]<>|&~]|(?<![A-Za-z0-9])_|_(?![A-Za-z0-9])")
 """What CommonMark (and GitHub's tables) would read as markup in a table cell: a backslash,
 a backtick, ``*``, brackets (links), ``<`` ``>`` (HTML, autolinks), ``|`` (a cell's end),
@@ -31,10 +33,7 @@ def md_text(text: object) -> str:
 def md_code(text: object) -> str:
     """``text`` as one inline code span on one line: fenced by one backtick more than its
     longest run of them, padded by a space where it starts or ends with one (CommonMark)."""
-    body = _LINE_BREAK.sub(" ", str(text))
-    fence = "`" * (1 + max((len(run) for run in re.findall("`+", body)), default=0))
-    pad = " " if body.startswith("`") or body.endswith("`") else ""
-    return f"{fence}{pad}{body}{pad}{fence}"
+    return code_span(_LINE_BREAK.sub(" ", str(text)))
 
 
 def ci_text(mean: float, low: float, high: float, digits: int = 2) -> str:

@@ -26,9 +26,11 @@ from matplotlib.figure import Figure
 
 from mu2e_ablate.experiment.record_sets import code_versions
 from mu2e_ablate.experiment.requests import PAPER_TABLE, TableRequest
-from mu2e_ablate.report.markdown import records_stamp
+from mu2e_ablate.report.latex import latex_escape
+from mu2e_ablate.report.markdown import md_text, records_stamp
 from mu2e_ablate.report.spills import save_figure
 from mu2e_ablate.report.stats import mean_ci
+from mu2e_ablate.report.table import to_csv
 from mu2e_ablate.util.atomic import write_files_atomic
 from mu2e_ablate.util.provenance import code_fingerprint, cpu_model, utc_now
 
@@ -152,7 +154,7 @@ def quantization_markdown(frame: pd.DataFrame, provenance: dict[str, Any]) -> st
         mb = f"> {longest}" if not math.isfinite(r["min_bits"]) else f"{int(r['min_bits'])}"
         at18 = _loss_text(r["loss_pct_mean_18"], r["loss_pct_ci_low_18"], r["loss_pct_ci_high_18"])
         lines.append(
-            f"| {r['row']} | {r['controller']} | {r['realisation']} | {mb} | {at18} | "
+            f"| {md_text(r['row'])} | {r['controller']} | {r['realisation']} | {mb} | {at18} | "
             f"{int(r['multiplies'])} | {int(r['state_words'])} | {r['pipelined_ns']:.0f} |"
         )
     lines += ["", f"Every word length: `tables/{provenance['stem']}.csv`. {REQUEST_FILES}", ""]
@@ -194,7 +196,7 @@ def quantization_latex(frame: pd.DataFrame) -> str:
         mb = "$>32$" if not math.isfinite(r["min_bits"]) else f"{int(r['min_bits'])}"
         loss = r["loss_pct_mean_18"]
         cell = "--" if not math.isfinite(loss) else f"${loss:+.3f}$"
-        row = str(r["row"]).replace("_", r"\_")
+        row = latex_escape(str(r["row"]))
         out.append(
             f"{row} & {r['controller']} & {r['realisation']} & {mb} & {cell} & {int(r['multiplies'])} \\\\"
         )
@@ -308,7 +310,7 @@ def write_quantization(q: Any) -> pd.DataFrame:
     out = results_dir / "tables"
     write_files_atomic(
         {
-            out / f"{stem}.csv": frame.to_csv(index=False),
+            out / f"{stem}.csv": to_csv(frame),
             out / f"{stem}.md": quantization_markdown(frame, provenance),
             out / f"{stem}.tex": quantization_latex(frame),
             out / f"{stem}.json": json.dumps(provenance, indent=2, default=list) + "\n",

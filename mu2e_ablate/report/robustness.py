@@ -24,9 +24,10 @@ import pandas as pd
 from mu2e_ablate.experiment.record_sets import code_versions
 from mu2e_ablate.experiment.requests import TableRequest
 from mu2e_ablate.report.latex import ci_cell, latex_escape
-from mu2e_ablate.report.markdown import ci_text, records_stamp
+from mu2e_ablate.report.markdown import ci_text, md_text, records_stamp
 from mu2e_ablate.report.spills import save_figure
 from mu2e_ablate.report.stats import mean_ci
+from mu2e_ablate.report.table import to_csv
 from mu2e_ablate.task.metrics import vs_pid
 from mu2e_ablate.util.atomic import write_files_atomic
 from mu2e_ablate.util.provenance import code_fingerprint, cpu_model, utc_now
@@ -175,7 +176,8 @@ def robustness_markdown(
         names,
         lambda r: ci_text(r["vs_pid_mean"], r["vs_pid_ci_low"], r["vs_pid_ci_high"], 1),
     ):
-        lines.append("| " + " | ".join([*cells, worst.get(cells[0], "")]) + " |")
+        cells = [md_text(cells[0]), *cells[1:], worst.get(cells[0], "")]
+        lines.append("| " + " | ".join(cells) + " |")
     pid = frame.drop_duplicates("shift").set_index("shift")["sdf_pid_mean"]
     lines += [
         "",
@@ -204,7 +206,7 @@ def robustness_markdown(
                 r["fixed_loss_mean"], r["fixed_loss_ci_low"], r["fixed_loss_ci_high"], 3
             ),
         ):
-            lines.append("| " + " | ".join(cells) + " |")
+            lines.append("| " + " | ".join([md_text(cells[0]), *cells[1:]]) + " |")
     lines += ["", "Shifts:", ""]
     lines += [f"- `{s.name}`: {s.description}" for s in shifts]
     return "\n".join(lines) + "\n"
@@ -326,7 +328,7 @@ def write_robustness(
     out = results_dir / "tables"
     write_files_atomic(
         {
-            out / f"{stem}.csv": frame.to_csv(index=False),
+            out / f"{stem}.csv": to_csv(frame),
             out / f"{stem}.tex": robustness_latex(frame, shifts),
             out / f"{stem}.md": robustness_markdown(frame, shifts, provenance),
             out / f"{stem}.json": json.dumps(provenance, indent=2, default=list) + "\n",

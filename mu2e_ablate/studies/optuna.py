@@ -305,7 +305,8 @@ def check_storage_url(url: str) -> None:
     Raises:
         StudyError: one line, the URL masked, saying how to write the password.
     """
-    password = url_password(url)
+    # Before the query: an '@' there (?application_name=a@b) is no part of the password.
+    password = url_password(url.split("?", 1)[0])
     if password is not None and "@" in password:
         raise StudyError(
             f"tune.storage={redact(url)} has an '@' inside its password (a URL's password "
