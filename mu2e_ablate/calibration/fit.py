@@ -17,6 +17,14 @@ spectra; with common random numbers that map is smooth and a Jacobian costs one 
 key. Gradient descent through the torch simulator was the other option (docs/calibration.md
 compares them).
 
+Like with like: the candidate harmonics are those of the mains frequency found from the
+spills (``spectrum.search_mains``, the model's own offset removed), each line started from the
+power measured at it; a monitor sampled coarser than the control step has its sampling
+(``spill_file.Sampling``) applied to every simulated spill before any statistic; the shares
+and the SDF are of the spills less a quadratic trend each (measured and simulated alike), and
+the slow power that trend and the residual below the lowest line carry is reported against
+the model's (``DriftCheck``), not fitted.
+
 Two stages: every candidate harmonic is fitted with the spreads fixed; a harmonic whose
 removal costs less than ``FitOptions.line_chi2`` in chi^2 is absent; the present ones are
 refitted, with the log-normal spreads between settings when there are at least
@@ -35,8 +43,17 @@ from typing import Any
 import numpy as np
 from scipy.optimize import least_squares
 
-from mu2e_ablate.calibration.forward import SpillSampler
-from mu2e_ablate.calibration.spectrum import SpectrumAnalyser, SpillStatistics, band_names
+from mu2e_ablate.calibration.forward import SpillSampler, matmul
+from mu2e_ablate.calibration.spectrum import (
+    MainsEstimate,
+    SpectrumAnalyser,
+    SpillStatistics,
+    band_names,
+    mains_estimate,
+    not_searched,
+    search_mains,
+)
+from mu2e_ablate.calibration.spill_file import Sampling
 from mu2e_ablate.config.schema import SimConfig
 from mu2e_ablate.sim.disturbance import Episode
 from mu2e_ablate.sim.seeding import Purpose
@@ -72,7 +89,15 @@ class FitOptions:
     """Settings of one calibration."""
 
     mains_hz: float = 60.0
-    """Mains frequency [Hz]: the candidate lines are its harmonics."""
+    """Nominal mains frequency [Hz]: the candidate lines are the harmonics of the frequency
+    found near it (``mains_search``)."""
+    mains_search: float = 0.0
+    """Half-width of the mains search, relative to ``mains_hz`` (0, the default: the lines at
+    harmonics of ``mains_hz`` itself; ``MAINS_SEARCH`` = 0.02 the width the search is made
+    for). Opt-in: on round trips of data at exactly 60 Hz the search put the mains at
+    60.16-60.23 Hz in 7 of 20 (mu2e, 32 spills; ``tools/judge_threshold.py``), which the
+    judgement rightly refuses; at 0 a mains off its nominal value is refused by the
+    judgement on the lines' common frequency offset, whose message names this option."""
     max_harmonic: int = 16
     """Candidate harmonics 1 .. max_harmonic (60 .. 960 Hz at 60 Hz mains)."""
     sim_spills: int = 256
@@ -148,13 +173,71 @@ class CalibrationFit:
     simulated_rate: np.ndarray
     """The fitted preset's simulated spills (the fit's own batch), shape (B, n_steps)."""
     history: list[str] = field(default_factory=list)
+    mains: MainsEstimate | None = None
+    """The mains frequency found from the spills (the lines sit at its harmonics)."""
+    sampling: Sampling | None = None
+    """The monitor's sampling applied to the simulated spills (None: binned as recorded)."""
+    drift: DriftCheck | None = None
+    """The measured power below the lowest line against the fitted model's."""
 
     def residual(self, name: str) -> Residual:
         return next(r for r in self.residuals if r.name == name)
 
 
+@dataclass(frozen=True)
+class DriftCheck:
+    """The spills' power below the lowest candidate line (``SpillStatistics.slow_power``: a
+    slow drift of the rate, lines removed) against the fitted model's. The fit's statistics
+    are of the spills less a quadratic trend each, so such a drift does not move the keys;
+    the preset has no drift, and this says how much of one the data had."""
+
+    below_hz: float
+    ratio: float
+    """Mean measured slow power / the model's mean."""
+    error: float
+    """1-sigma of ``ratio`` for as many spills as measured, from the model's spread."""
+    sdf_measured: float
+    """Median SDF of the spills as they are (drift included)."""
+    sdf_model: float
+    """The model's, alike."""
+
+    @property
+    def misfit(self) -> bool:
+        """The measured slow power exceeds the model's by more than 3 of its errors."""
+        return self.ratio - 1.0 > 3.0 * self.error
+
+    def describe(self) -> str:
+        verdict = (
+            "a slow drift the preset does not have: the fit's statistics are of the spills "
+            f"less a quadratic trend each; as they are, their median SDF is "
+            f"{self.sdf_measured:.3f}, the model's {self.sdf_model:.3f}"
+            if self.misfit
+            else "within the model's"
+        )
+        return (
+            f"drift: the power below {self.below_hz:.4g} Hz is {self.ratio:.2f} times the "
+            f"model's (+- {self.error:.2f}): {verdict}"
+        )
+
+
+def drift_check(
+    measured: SpillStatistics, simulated: SpillStatistics, below_hz: float
+) -> DriftCheck:
+    """``DriftCheck`` of measured spills against the model's simulated ones (analysed with
+    and without the trend: ``sdf`` here is taken as it is, so pass raw-SDF statistics)."""
+    n = measured.slow_power.size
+    mean = float(simulated.slow_power.mean())
+    ratio = float(measured.slow_power.mean()) / mean
+    error = float(simulated.slow_power.std()) / mean / math.sqrt(n)
+    return DriftCheck(
+        below_hz, ratio, error, float(np.median(measured.sdf)), float(np.median(simulated.sdf))
+    )
+
+
 class _Model:
-    """Statistics of the simulated spills as a function of a parameter vector."""
+    """Statistics of the simulated spills as a function of a parameter vector, the spills
+    observed as the monitor samples them (``observation``: the (n_steps, n_steps) map of
+    ``Sampling.matrix``, None for a monitor binned as the control step)."""
 
     def __init__(
         self,
@@ -163,8 +246,11 @@ class _Model:
         fit_spreads: bool,
         sim_spills: int,
         on_evaluation: Callable[[], None] | None = None,
+        observation: np.ndarray | None = None,
     ) -> None:
         self.on_evaluation = on_evaluation
+        self.observation = observation
+        self.observation_t = None if observation is None else np.ascontiguousarray(observation.T)
         self.base = replace(
             base, ripple_hz=list(harmonics_hz), ripple_tune=[0.0] * len(harmonics_hz)
         )
@@ -172,8 +258,19 @@ class _Model:
         self.fit_spreads = fit_spreads
         episodes = [Episode(FIT_SETTING_SEED + i, Purpose.TUNE, 0) for i in range(sim_spills)]
         self.sampler = SpillSampler(self.base, episodes, moment_matched=True)
-        self.analyser = SpectrumAnalyser(base.n_steps, base.step_ms, base.fill_bins, harmonics_hz)
+        self.analyser = SpectrumAnalyser(
+            base.n_steps, base.step_ms, base.fill_bins, harmonics_hz, detrend=True
+        )
         self.evaluations = 0
+
+    def observed(self, rate: np.ndarray) -> np.ndarray:
+        """Simulated spills (B, n_steps) as the monitor records them."""
+        return rate if self.observation_t is None else matmul(rate, self.observation_t)
+
+    def spills(self, cfg: SimConfig, *, observed: bool = True) -> np.ndarray:
+        """The batch's spills under ``cfg`` as the monitor records them (``observed``: with
+        its noise)."""
+        return self.observed(self.sampler.spills(cfg, observed=observed))
 
     @property
     def names(self) -> list[str]:
@@ -218,7 +315,7 @@ class _Model:
         self.evaluations += 1
         if self.on_evaluation is not None:
             self.on_evaluation()
-        return self.analyser.statistics(self.sampler.spills(cfg))
+        return self.analyser.statistics(self.spills(cfg))
 
 
 def summary(stats: SpillStatistics, fit_spreads: bool) -> np.ndarray:
@@ -384,6 +481,7 @@ def _debiased_jitter(
     n_spills: int,
     analyser: SpectrumAnalyser,
     kept: list[int],
+    observed: Callable[[np.ndarray], np.ndarray],
 ) -> dict[str, tuple[float, float]]:
     """The raw estimates corrected by the simulator: spills of ``JITTER_SETTINGS`` settings
     of ``cfg`` with the raw jitter, ``n_spills`` each, estimated as the data were; each key
@@ -397,7 +495,7 @@ def _debiased_jitter(
         episodes = [
             Episode(FIT_SETTING_SEED + 7919 * (s + 1), Purpose.TUNE, i) for i in range(n_spills)
         ]
-        stats = analyser.statistics(unregulated_spills(simulated, episodes))
+        stats = analyser.statistics(observed(unregulated_spills(simulated, episodes)))
         lines_only = replace(
             stats, line_power=stats.line_power[:, kept], line_phase=stats.line_phase[:, kept]
         )
@@ -429,14 +527,155 @@ def _global_scale(model: _Model, start: SimConfig, measured_sdf: float) -> SimCo
     return scaled(math.exp(0.5 * (lo + hi)))
 
 
-def _start(base: SimConfig, harmonics_hz: tuple[float, ...]) -> SimConfig:
-    """The base preset's lines where a candidate harmonic is one of them, a small line else."""
-    known = dict(zip(base.ripple_hz, base.ripple_tune))
-    tune = [
-        known.get(f, min(base.ripple_tune) * 0.3 if base.ripple_tune else 3e-6)
-        for f in harmonics_hz
-    ]
+def _base_start(base: SimConfig, harmonics_hz: tuple[float, ...], mains_hz: float) -> SimConfig:
+    """The base preset's lines by harmonic number (its line at n x its own mains, taken as
+    ``round(f / mains_hz)``, starts the candidate n x ``mains_hz``), a small line elsewhere:
+    matched by number, not by frequency, so an off-nominal mains keeps the base's lines."""
+    known = {round(f / mains_hz): a for f, a in zip(base.ripple_hz, base.ripple_tune)}
+    small = min(base.ripple_tune) * 0.3 if base.ripple_tune else 3e-6
+    tune = [known.get(round(f / mains_hz), small) for f in harmonics_hz]
     return replace(base, ripple_hz=list(harmonics_hz), ripple_tune=tune)
+
+
+def _better_start(
+    model: _Model,
+    measured: SpillStatistics,
+    starts: list[SimConfig],
+    n_measured: int,
+    options: FitOptions,
+) -> SimConfig:
+    """The start of lower chi^2 (the first one's standard errors for both): the lines from
+    their measured power find lines the base preset does not have, the base preset's
+    lines a start where one clipped spill's line powers mislead the linear response
+    (measured: the reference Normal spill's 60 Hz line started 10 times too weak)."""
+    target = summary(measured, False)
+    simulated = [model.statistics(cfg) for cfg in starts]
+    errors = standard_errors(
+        simulated[0],
+        n_measured,
+        model.sampler.xi.shape[0],
+        False,
+        float(options.share_weight or 1.0),
+        float(options.sdf_weight or 1.0),
+    )
+    chi2 = [float(np.sum(((summary(s, False) - target) / errors) ** 2)) for s in simulated]
+    return starts[int(np.argmin(chi2))]
+
+
+PROBE_TUNE = 1e-6
+"""Amplitude of the probe lines that measure the spill's response to a line [unit tune]:
+far below the ramp's velocity at every harmonic, so the response is linear."""
+
+
+def _measured_start(model: _Model, measured: SpillStatistics, base: SimConfig) -> SimConfig:
+    """Every candidate line started from the power measured at it, not from the base
+    preset's value (whose lines need not sit at these harmonics): the simulated spill's
+    response to a small line at each harmonic (one batch, no noise, through the monitor's
+    sampling) converts the measured median line power, less the noise's expected share
+    (4 times its floor band's periodogram level: a line's sine and cosine take the noise
+    of the bins around it), into a tune amplitude."""
+    probe = replace(
+        model.base,
+        ripple_tune=[PROBE_TUNE] * len(model.harmonics_hz),
+        noise_tune_rms=0.0,
+        monitor_noise=0.0,
+    )
+    model.evaluations += 1
+    response = model.analyser.statistics(model.spills(probe, observed=False))
+    gain = np.sqrt(np.median(response.line_power, axis=0)) / PROBE_TUNE
+    floors = np.median(measured.floor_power, axis=0)
+    noise = 4.0 * np.array([floors[model.analyser.floor_band(f)] for f in model.harmonics_hz])
+    power = np.median(measured.line_power, axis=0)
+    signal = np.maximum(power - noise, 0.01 * power)
+    tune = np.clip(np.sqrt(signal) / np.maximum(gain, 1e-12), MIN_LINE_TUNE, 1e-3)
+    return replace(base, ripple_hz=list(model.harmonics_hz), ripple_tune=[float(a) for a in tune])
+
+
+@dataclass
+class _Detection:
+    """Stage 1's outcome at one set of candidate harmonics."""
+
+    model: _Model
+    measured: SpillStatistics
+    fitted: SimConfig
+    result: Any
+    keep: list[float]
+    dropped: list[float]
+
+    def lines_only(self) -> SimConfig:
+        """The fitted keys with the absent lines at 0."""
+        tune = [
+            a if f in self.keep else 0.0
+            for f, a in zip(self.model.harmonics_hz, self.fitted.ripple_tune)
+        ]
+        return replace(self.fitted, ripple_tune=tune)
+
+
+def _present_lines(
+    model: _Model,
+    measured: SpillStatistics,
+    fitted: SimConfig,
+    errors: np.ndarray,
+    line_chi2: float,
+) -> tuple[list[float], list[float]]:
+    """(present, absent) candidate harmonics [Hz]: a line is absent when setting it to 0
+    in ``fitted`` raises chi^2 by less than ``line_chi2``; the strongest is kept at least (a
+    spill without any line is no ripple model)."""
+    target = summary(measured, False)
+
+    def chi2(cfg: SimConfig) -> float:
+        return float(np.sum(((summary(model.statistics(cfg), False) - target) / errors) ** 2))
+
+    chi2_all = chi2(fitted)
+    keep: list[float] = []
+    dropped: list[float] = []
+    for k, f in enumerate(model.harmonics_hz):
+        without = list(fitted.ripple_tune)
+        without[k] = 0.0
+        cost = chi2(replace(fitted, ripple_tune=without)) - chi2_all
+        (keep if cost >= line_chi2 else dropped).append(f)
+    if not keep:
+        keep = [model.harmonics_hz[int(np.argmax(fitted.ripple_tune))]]
+        dropped = [f for f in model.harmonics_hz if f not in keep]
+    return keep, dropped
+
+
+def _hz(frequencies: list[float]) -> str:
+    return ", ".join(f"{f:g}" for f in frequencies)
+
+
+def _harmonics(mains_hz: float, max_harmonic: int, step_ms: float) -> tuple[float, ...]:
+    """Candidate lines: the harmonics 1 .. ``max_harmonic`` of ``mains_hz`` [Hz] below the
+    loop's Nyquist frequency (control step ``step_ms`` [ms])."""
+    nyquist = 0.5e3 / step_ms
+    return tuple(
+        round(mains_hz * n, 4) for n in range(1, max_harmonic + 1) if mains_hz * n < nyquist
+    )
+
+
+def _find_mains(
+    spills: np.ndarray,
+    model: _Model,
+    fitted: SimConfig,
+    options: FitOptions,
+    sampling: Sampling | None,
+) -> MainsEstimate:
+    """The mains frequency of the measured ``spills``: the peak of their harmonics' power
+    (``spectrum.search_mains``) less the peak's offset on spills the model simulates at the
+    nominal frequency (``model`` at its harmonics, under the keys ``fitted``), as the monitor
+    records them; only harmonics below the monitor's Nyquist frequency take part."""
+    cfg = model.base
+    nyquist = 0.5e3 / (cfg.step_ms if sampling is None else sampling.interval_ms)
+    search = (cfg.step_ms, cfg.fill_bins, options.mains_hz, options.max_harmonic)
+    data = search_mains(spills, *search, options.mains_search, nyquist)
+    # the offset from the stage-2 batch: 64 spills leave it uncertain by half its size
+    batch = _Model(
+        cfg, model.harmonics_hz, False, options.sim_spills, model.on_evaluation, model.observation
+    )
+    simulated = search_mains(batch.spills(fitted), *search, options.mains_search, nyquist)
+    model.evaluations += 1
+    span_ms = (cfg.n_steps - cfg.fill_bins) * cfg.step_ms
+    return mains_estimate(data, simulated, options.mains_hz, options.max_harmonic, span_ms)
 
 
 def calibrate(
@@ -445,11 +684,14 @@ def calibrate(
     options: FitOptions = FitOptions(),
     log: Callable[[str], None] = print,
     on_evaluation: Callable[[], None] | None = None,
+    sampling: Sampling | None = None,
 ) -> CalibrationFit:
     """Fit the disturbance keys of ``base`` to measured unregulated spills.
 
     Args:
         spills: spill rate per control step of N spills, shape (N, base.n_steps) [any scale].
+        sampling: the monitor's sampling where it is coarser than the control step
+            (``MeasuredSpill.sampling``): the simulated spills are sampled alike.
         base: the preset every key not fitted is taken from (its ``n_steps``, ``step_ms``
             and ``fill_bins`` must be the spills').
         options: see ``FitOptions``.
@@ -459,7 +701,7 @@ def calibrate(
     started = time.perf_counter()
     spills = np.atleast_2d(np.asarray(spills, dtype=float))
     n_measured = spills.shape[0]
-    harmonics = tuple(options.mains_hz * n for n in range(1, options.max_harmonic + 1))
+    observation = None if sampling is None else sampling.matrix(base.n_steps, base.step_ms)
     fixed = dict(FIXED_REASONS)
     fit_spreads = n_measured >= options.min_spills_for_spread and not options.one_setting
     if options.one_setting:
@@ -489,75 +731,79 @@ def calibrate(
         history.append(line)
         log(line)
 
-    # Stage 1: every candidate harmonic, the spreads at the base preset's values.
-    model = _Model(base, harmonics, False, options.detection_spills, on_evaluation)
-    measured = model.analyser.statistics(spills)
-    start = _global_scale(model, _start(base, harmonics), float(np.median(measured.sdf)))
-    note(f"calibrate: stage 1, {len(harmonics)} candidate harmonics, {n_measured} spill(s)")
-    stage1, theta1, errors1, result1 = _fit_stage(model, measured, start, options, n_measured, note)
-    target1 = summary(measured, False)
-    chi2_all = float(np.sum(((summary(model.statistics(stage1), False) - target1) / errors1) ** 2))
-    keep: list[float] = []
-    dropped: list[float] = []
-    for k, f in enumerate(harmonics):
-        without = list(stage1.ripple_tune)
-        without[k] = 0.0
-        chi2 = float(
-            np.sum(
-                (
-                    (
-                        summary(model.statistics(replace(stage1, ripple_tune=without)), False)
-                        - target1
-                    )
-                    / errors1
-                )
-                ** 2
-            )
-        )
-        (keep if chi2 - chi2_all >= options.line_chi2 else dropped).append(f)
-    if not keep:  # at least the strongest line: a spill without any line is no ripple model
-        keep = [harmonics[int(np.argmax(stage1.ripple_tune))]]
-        dropped = [f for f in harmonics if f not in keep]
-    note(
-        f"  lines kept {', '.join(f'{f:g}' for f in keep)} Hz; absent {', '.join(f'{f:g}' for f in dropped) or 'none'}"
-    )
-    evaluations = model.evaluations
+    def stage1(mains_hz: float) -> _Detection:
+        """Stage 1 at the harmonics of ``mains_hz`` [Hz]: every candidate, the spreads at
+        the base preset's values, from the lines' measured power; then which are present."""
+        harmonics = _harmonics(mains_hz, options.max_harmonic, base.step_ms)
+        model = _Model(base, harmonics, False, options.detection_spills, on_evaluation, observation)
+        measured = model.analyser.statistics(spills)
+        sdf = float(np.median(measured.sdf))
+        starts = [
+            _global_scale(model, _measured_start(model, measured, base), sdf),
+            _global_scale(model, _base_start(base, model.harmonics_hz, mains_hz), sdf),
+        ]
+        start = _better_start(model, measured, starts, n_measured, options)
+        note(f"calibrate: stage 1, {len(harmonics)} candidate harmonics, {n_measured} spill(s)")
+        fitted, _, errors, result = _fit_stage(model, measured, start, options, n_measured, note)
+        keep, dropped = _present_lines(model, measured, fitted, errors, options.line_chi2)
+        note(f"  lines kept {_hz(keep)} Hz; absent {_hz(dropped) or 'none'}")
+        return _Detection(model, measured, fitted, result, keep, dropped)
+
+    # The mains frequency: the spills' harmonics' power peaks off the mains where the flux
+    # clips, so the same search on the model's spills (stage 1's present lines, at the
+    # nominal frequency) gives the offset to remove; stage 1 again at the found harmonics.
+    detection = stage1(options.mains_hz)
+    evaluations = detection.model.evaluations
+    mains = not_searched(options.mains_hz)
+    if options.mains_search > 0.0:
+        present = detection.lines_only()
+        mains = _find_mains(spills, detection.model, present, options, sampling)
+        note(mains.describe())
+        if mains.used_hz != options.mains_hz:
+            detection = stage1(mains.used_hz)
+            evaluations += detection.model.evaluations
+    model, measured, stage1_fit = detection.model, detection.measured, detection.fitted
+    result1, keep, dropped = detection.result, detection.keep, detection.dropped
+    harmonics = model.harmonics_hz
 
     # Stage 2: the present lines, with the spreads where the spills allow.
-    kept_tune = [a for f, a in zip(harmonics, stage1.ripple_tune) if f in keep]
+    kept_tune = [a for f, a in zip(harmonics, stage1_fit.ripple_tune) if f in keep]
     jitter: dict[str, tuple[float, float]] = {}
     if options.one_setting:  # direct estimates from the present lines, kept through stage 2
         kept = [harmonics.index(f) for f in keep]
-        lines_only = SpillStatistics(
-            sdf=measured.sdf,
-            shares=measured.shares,
+        lines_only = replace(
+            measured,
             line_power=measured.line_power[:, kept],
             line_phase=measured.line_phase[:, kept],
-            floor_power=measured.floor_power,
-            envelope_slope=measured.envelope_slope,
         )
         raw = jitter_estimates(lines_only, tuple(keep))
         jitter = _debiased_jitter(
-            replace(stage1, ripple_hz=list(keep), ripple_tune=kept_tune),
+            replace(stage1_fit, ripple_hz=list(keep), ripple_tune=kept_tune),
             raw,
             n_measured,
             model.analyser,
             [harmonics.index(f) for f in keep],
+            model.observed,
         )
-        stage1 = replace(stage1, **_values(jitter))
+        stage1_fit = replace(stage1_fit, **_values(jitter))
         base = replace(base, **_values(jitter))
         note(
             "  jitter of one setting: "
             + ", ".join(f"{key} {v:.3g} +- {e:.2g}" for key, (v, e) in jitter.items())
         )
-    model2 = _Model(base, tuple(keep), fit_spreads, options.sim_spills, on_evaluation)
-    start2 = replace(stage1, ripple_hz=list(keep), ripple_tune=kept_tune)
+    model2 = _Model(base, tuple(keep), fit_spreads, options.sim_spills, on_evaluation, observation)
+    start2 = replace(stage1_fit, ripple_hz=list(keep), ripple_tune=kept_tune)
     measured2 = model2.analyser.statistics(spills)
     note("calibrate: stage 2, the present lines" + (" and the spreads" if fit_spreads else ""))
     fitted, theta, errors, result = _fit_stage(model2, measured2, start2, options, n_measured, note)
     evaluations += model2.evaluations
-    simulated_rate = model2.sampler.spills(fitted)
+    simulated_rate = model2.spills(fitted)
     fitted_stats = model2.analyser.statistics(simulated_rate)
+    as_they_are = SpectrumAnalyser(base.n_steps, base.step_ms, base.fill_bins, tuple(keep))
+    drift = drift_check(
+        as_they_are.statistics(spills), as_they_are.statistics(simulated_rate), min(keep)
+    )
+    note(drift.describe())
     names = summary_names(model2.analyser, fit_spreads)
     target = summary(measured2, fit_spreads)
     simulated = summary(fitted_stats, fit_spreads)
@@ -599,7 +845,19 @@ def calibrate(
         measured_rate=spills,
         simulated_rate=simulated_rate,
         history=history,
+        mains=mains,
+        sampling=sampling,
+        drift=drift,
     )
+
+
+def model_lines(fit: CalibrationFit) -> list[str]:
+    """What the fit found of the measurement itself, one line each (the command prints them,
+    the preset's header holds them): the mains frequency, the monitor's sampling, the drift."""
+    lines = [] if fit.mains is None else [fit.mains.describe()]
+    if fit.sampling is not None:
+        lines.append(f"sampling: {fit.sampling.describe()}; the simulated spills sampled alike")
+    return lines + ([] if fit.drift is None else [fit.drift.describe()])
 
 
 def _fitted_keys(

@@ -1,7 +1,8 @@
 """The fitted preset as a YAML file of the config tree: every key of ``SimConfig``, none
 inherited, so the file alone is the simulator, and a header that says where it came from
 (the source files and their sha256, the command) and how well it fits (chi^2, every
-matched statistic measured and fitted).
+matched statistic measured and fitted, and the judgement against the fit's own null: its
+p-value, its verdict and the statistics farthest off, ``calibration.judge``).
 
 Text from outside (the files' names, the command line, the base preset's name, the
 optimiser's message) stays text: each header line is one comment, its characters that
@@ -16,7 +17,8 @@ import shlex
 from collections.abc import Sequence
 from typing import Any
 
-from mu2e_ablate.calibration.fit import CalibrationFit
+from mu2e_ablate.calibration.fit import CalibrationFit, model_lines
+from mu2e_ablate.calibration.judge import Judgement
 from mu2e_ablate.calibration.spill_file import MeasuredSpill, comment_text
 from mu2e_ablate.config.schema import SimConfig
 
@@ -49,6 +51,16 @@ def resonator_override(sim: SimConfig) -> str:
     return "state.resonator_hz=[" + ",".join(_value(float(f)) for f in sim.ripple_hz) + "]"
 
 
+def _verdict(judgement: Judgement) -> str:
+    """The first line's words on the judgement: the p-value, and a poor fit said so."""
+    if judgement.passed:
+        return f", p = {judgement.p_value:.3g}"
+    return (
+        f", POOR FIT written with --accept-poor-fit: p = {judgement.p_value:.3g} below "
+        f"{judgement.threshold:g}"
+    )
+
+
 def preset_text(
     name: str,
     sim: SimConfig,
@@ -56,13 +68,18 @@ def preset_text(
     sources: Sequence[MeasuredSpill],
     command: str,
     base_name: str,
+    judgement: Judgement | None = None,
 ) -> str:
-    """The whole file."""
+    """The whole file; ``judgement``: the fit judged against its own null
+    (``calibration.judge``), its p-value and verdict in the first line and its own line."""
     fitted = {k.key.split("[")[0]: k for k in fit.keys if not k.note}
     override = resonator_override(sim)
     lines = [
         f"{HEADER} {name}, fitted to {len(sources)} unregulated spill(s) "
-        f"({'converged' if fit.converged else 'NOT converged: ' + fit.message})",
+        f"({'converged' if fit.converged else 'NOT converged: ' + fit.message}"
+        + ("" if judgement is None else _verdict(judgement))
+        + ")",
+        *([] if judgement is None else [f"# {judgement.line()}"]),
         f"# command: {command}",
         "# sources (sha256):",
         *(f"#   {s.sha256}  {s.path}" for s in sources),
@@ -74,6 +91,7 @@ def preset_text(
         "# envelope, not fitted (the ramp keys stay the base preset's): relative slope of "
         f"the rate over the spill, measured {float(fit.measured.envelope_slope.mean()):+.3f}, "
         f"fitted {float(fit.fitted_statistics.envelope_slope.mean()):+.3f}",
+        *(f"# {line}" for line in model_lines(fit)),
         "# harmonics absent (removing each cost less than the line threshold): "
         + (", ".join(f"{f:g}" for f in fit.lines_dropped) + " Hz" if fit.lines_dropped else "none"),
         "# the resonator rows on this machine's lines: "

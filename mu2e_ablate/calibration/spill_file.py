@@ -10,7 +10,10 @@ is a header. Two forms:
   by default), bin k holding the samples at times in [t0 + k dt, t0 + (k+1) dt) from the first
   sample's time t0; an intensity is averaged there. Sampling coarser than the bin (no sample
   in some bin) is resampled: the rate (counts per interval, or the intensity) interpolated
-  linearly at the bin centres. Only whole bins are kept.
+  linearly at the bin centres, and the spill keeps its ``Sampling`` so that the fit samples
+  its simulated spills alike; such a sampling must be regular, of at most ``MAX_SAMPLE_MS``,
+  and one for all the files of a calibration. Counts at a sampling that fills the bins
+  unevenly (``UNEVEN_BINS``) are refused. Only whole bins are kept.
 - one column at a stated bin width ``bin_ms``: consecutive samples are summed in groups of
   step / bin_ms, which must be a whole number.
 
@@ -30,7 +33,7 @@ import math
 import os
 import re
 import stat
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -110,6 +113,60 @@ class SpillFormat:
 
 
 @dataclass(frozen=True)
+class Sampling:
+    """A monitor's sampling coarser than the control bin, as ``read_spill`` resampled it:
+    samples every ``interval_ms`` from the first, each the mean rate over the interval after
+    it (a count divided by its interval; an intensity taken as the mean over its interval),
+    interpolated linearly at the bin centres from the intervals' middles (counts) or starts
+    (an intensity), as ``read_spill`` does."""
+
+    interval_ms: float
+    """The sampling interval [ms]."""
+    quantity: str
+    """``counts`` or ``rate`` (``SpillFormat.quantity``): where a sample's value sits."""
+
+    def describe(self) -> str:
+        return f"sampled every {self.interval_ms:g} ms ({self.quantity}), coarser than the bin"
+
+    def matrix(self, n_bins: int, step_ms: float) -> np.ndarray:
+        """The linear map of a rate per control bin of ``step_ms`` [ms], shape (n_bins,), to
+        what ``read_spill`` gives for it recorded by this monitor: ``matrix @ rate``, shape
+        (n_bins, n_bins). Each sample averages the bins it overlaps (by their overlap; the
+        last one over its part inside the spill), then the samples are interpolated at the
+        bin centres as the file's are."""
+        w, span = self.interval_ms, n_bins * step_ms
+        starts = np.arange(math.ceil(span / w - 1e-9)) * w
+        edges = np.arange(n_bins + 1) * step_ms
+        # overlap [ms] of sample j's interval with bin k: (samples, bins)
+        overlap = np.clip(
+            np.minimum(starts[:, None] + w, edges[None, 1:])
+            - np.maximum(starts[:, None], edges[None, :-1]),
+            0.0,
+            None,
+        )
+        average = overlap / overlap.sum(axis=1, keepdims=True)
+        positions = starts + (0.5 * w if self.quantity == "counts" else 0.0)
+        centres = (np.arange(n_bins) + 0.5) * step_ms
+        interpolate = np.stack(
+            [np.interp(centres, positions, column) for column in np.eye(starts.size)], axis=1
+        )
+        return interpolate @ average
+
+
+SAMPLING_TOLERANCE = 0.01
+"""Relative spread of a coarse sampling's intervals accepted as regular (and between the
+files of one calibration): the fit simulates one monitor's sampling for every spill."""
+MAX_SAMPLE_MS = 2.0
+"""Coarsest sampling interval accepted [ms]: its Nyquist frequency, 250 Hz, keeps the
+first four harmonics of 60 Hz mains (five of 50 Hz) below it; coarser, the lines reach the
+monitor only as aliases (measured: docs/calibration.md, the sampling rule)."""
+UNEVEN_BINS = 0.1
+"""Largest relative spread of the samples a control bin holds (counts only): counts summed
+into bins that hold 1 or 2 (3 or 4) samples put a 100 % (33 %) modulation at the bin rate;
+a sampling that divides the step, or one of 10 samples a bin or more, stays within it."""
+
+
+@dataclass(frozen=True)
 class MeasuredSpill:
     """One spill file, binned into control steps."""
 
@@ -118,6 +175,9 @@ class MeasuredSpill:
     rate: np.ndarray
     """Counts (or mean intensity) per control bin, shape (n_bins,)."""
     samples: int
+    sampling: Sampling | None = None
+    """The monitor's sampling where it is coarser than the control bin (the rate was
+    resampled, and the fit samples its simulated spills alike); None: binned as recorded."""
 
 
 def printable(path: Path) -> str:
@@ -309,9 +369,20 @@ def read_spill(path: Path, fmt: SpillFormat, step_ms: float) -> MeasuredSpill:
     inside = index < n_bins
     sums = np.bincount(index[inside], weights=signal[inside], minlength=n_bins)
     hits = np.bincount(index[inside], minlength=n_bins)
+    sampling = None
     if (hits > 0).all():
+        if fmt.quantity == "counts" and np.ptp(hits) > UNEVEN_BINS * hits.mean():
+            raise _fail(
+                path,
+                None,
+                f"sampled every {interval:g} ms, which puts {hits.min()} to {hits.max()} "
+                f"counts in a {step_ms:g} ms bin: accepted a sampling that divides the bin "
+                f"({step_ms:g} ms / a whole number), one of {1 / UNEVEN_BINS:g} samples a bin "
+                f"or more, or one coarser than the bin (at most {MAX_SAMPLE_MS:g} ms)",
+            )
         rate = sums if fmt.quantity == "counts" else sums / hits
     else:  # sampling coarser than the bin: the rate interpolated at the bin centres
+        sampling = _coarse_sampling(path, steps, interval, step_ms, fmt.quantity)
         widths = np.append(steps, interval)
         if fmt.quantity == "counts":  # a count covers [t, t + width): its rate sits mid-way
             sample_ms, per_ms = t_ms + 0.5 * widths, signal / widths
@@ -325,7 +396,36 @@ def read_spill(path: Path, fmt: SpillFormat, step_ms: float) -> MeasuredSpill:
             None,
             "holds no positive spill (its bins sum to <= 0): accepted counts or an intensity > 0",
         )
-    return MeasuredSpill(path, sha256, rate, t_ms.size)
+    return MeasuredSpill(path, sha256, rate, t_ms.size, sampling)
+
+
+def _coarse_sampling(
+    path: Path, steps: np.ndarray, interval: float, step_ms: float, quantity: str
+) -> Sampling:
+    """The ``Sampling`` of a file sampled coarser than the control bin ``step_ms`` [ms]
+    (intervals ``steps``, median ``interval`` [ms]), refused unless regular and at most
+    ``MAX_SAMPLE_MS``."""
+    accepted = (
+        f"accepted a regular sampling (every interval within {SAMPLING_TOLERANCE:.0%} of the "
+        f"median) of at most {MAX_SAMPLE_MS:g} ms, or one at least as fine as the "
+        f"{step_ms:g} ms bin"
+    )
+    if np.abs(steps - interval).max() > SAMPLING_TOLERANCE * interval:
+        raise _fail(
+            path,
+            None,
+            f"sampled at intervals of {steps.min():g} to {steps.max():g} ms, coarser than the "
+            f"{step_ms:g} ms bin and irregular (the fit samples its simulated spills as the "
+            f"monitor did): {accepted}",
+        )
+    if interval > MAX_SAMPLE_MS:
+        raise _fail(
+            path,
+            None,
+            f"sampled every {interval:g} ms: its Nyquist frequency {0.5e3 / interval:g} Hz "
+            f"leaves too few mains harmonics below it: {accepted}",
+        )
+    return Sampling(float(interval), quantity)
 
 
 def _check_length(path: Path, n_bins: int, step_ms: float) -> None:
@@ -356,8 +456,59 @@ def read_spills(paths: list[Path], fmt: SpillFormat, step_ms: float) -> list[Mea
             "(the fit's statistics of so many spills are already exact to its simulated batch)"
         )
     spills = [read_spill(p, fmt, step_ms) for p in paths]
+    first = spills[0].sampling
+    for spill in spills[1:]:
+        if not _same_sampling(first, spill.sampling):
+            raise _fail(
+                spill.path,
+                None,
+                f"{_sampling_text(spill.sampling, step_ms)} where {printable(spills[0].path)} "
+                f"is {_sampling_text(first, step_ms)}: accepted spill files of one sampling "
+                "(the fit simulates one monitor)",
+            )
     shortest = min(s.rate.size for s in spills)
-    return [MeasuredSpill(s.path, s.sha256, s.rate[:shortest], s.samples) for s in spills]
+    return [replace(s, rate=s.rate[:shortest]) for s in spills]
+
+
+def check_harmonics_seen(
+    spill: MeasuredSpill, mains_hz: float, max_harmonic: int, search: float
+) -> None:
+    """Refuse a coarse sampling whose Nyquist frequency is not above every candidate line
+    (harmonics up to ``max_harmonic`` of ``mains_hz`` [Hz], searched +- ``search``): a line
+    above it reaches the monitor only as an alias, which the fit cannot tell from noise
+    (measured: a 720 Hz line of spills sampled every 1 ms was lost)."""
+    if spill.sampling is None:
+        return
+    nyquist = 0.5e3 / spill.sampling.interval_ms
+    top = mains_hz * (1.0 + search)
+    if top * max_harmonic < nyquist:
+        return
+    harmonics = int(nyquist / top)
+    raise _fail(
+        spill.path,
+        None,
+        f"sampled every {spill.sampling.interval_ms:g} ms: its Nyquist frequency {nyquist:g} Hz "
+        f"is below the candidate lines (up to {top * max_harmonic:.0f} Hz: --max-harmonic "
+        f"{max_harmonic} of --mains-hz {mains_hz:g}, searched +-{search:.0%}): accepted "
+        + (
+            f"--max-harmonic up to {harmonics} (no line above {harmonics * mains_hz:g} Hz), or "
+            if harmonics
+            else ""
+        )
+        + f"a sampling of at most {0.5e3 / (top * max_harmonic):.3g} ms",
+    )
+
+
+def _same_sampling(a: Sampling | None, b: Sampling | None) -> bool:
+    if a is None or b is None:
+        return a is b
+    return abs(a.interval_ms - b.interval_ms) <= SAMPLING_TOLERANCE * a.interval_ms
+
+
+def _sampling_text(sampling: Sampling | None, step_ms: float) -> str:
+    if sampling is None:
+        return f"sampled at least as finely as the {step_ms:g} ms bin"
+    return f"sampled every {sampling.interval_ms:g} ms"
 
 
 def comment_text(text: str) -> str:

@@ -2,8 +2,11 @@
 
 ``calibration_figure``: the measured and the fitted spectrum (mean periodogram of the
 normalised spills) with the harmonics found present marked, the band shares side by side,
-and a measured spill with a fitted one overlaid. ``calibration_table``: every key of the
-fit, its value, its 1-sigma uncertainty where the fit gives one, or why it was not fitted.
+and a measured spill with a fitted one overlaid, its title with the judgement's p-value.
+``calibration_table``: every key of the fit, its value, its 1-sigma uncertainty where the fit
+gives one, or why it was not fitted; then, with a judgement (``calibration.judge``), a row
+``judgement p-value`` (its status the verdict, ``good`` or ``poor (accepted)``, its note the
+threshold, the chi^2 against its null and the worst statistics).
 """
 
 from __future__ import annotations
@@ -13,12 +16,14 @@ import pandas as pd
 from matplotlib.figure import Figure
 
 from mu2e_ablate.calibration.fit import CalibrationFit
+from mu2e_ablate.calibration.judge import Judgement
 from mu2e_ablate.calibration.spectrum import band_names, normalised
 
 
-def calibration_table(fit: CalibrationFit) -> pd.DataFrame:
-    """One row per key: key, value, uncertainty (empty where none), unit, status, note."""
-    return pd.DataFrame(
+def calibration_table(fit: CalibrationFit, judgement: Judgement | None = None) -> pd.DataFrame:
+    """One row per key: key, value, uncertainty (empty where none), unit, status, note; and
+    the judgement's row last (see the module docstring)."""
+    table = pd.DataFrame(
         {
             "key": [k.key for k in fit.keys],
             "value": [k.value for k in fit.keys],
@@ -28,6 +33,18 @@ def calibration_table(fit: CalibrationFit) -> pd.DataFrame:
             "note": [k.note.removeprefix("fixed: ") for k in fit.keys],
         }
     )
+    if judgement is None:
+        return table
+    row = {
+        "key": "judgement p-value",
+        "value": judgement.p_value,
+        "uncertainty": np.nan,
+        "unit": "",
+        "status": judgement.verdict if judgement.passed else "poor (accepted)",
+        "note": f"threshold {judgement.threshold:g}; {judgement.null_text()}; worst "
+        f"statistics: {judgement.worst_text()}",
+    }
+    return pd.concat([table, pd.DataFrame([row])], ignore_index=True)
 
 
 def _mean_periodogram(rate: np.ndarray, fit: CalibrationFit) -> np.ndarray:
@@ -35,7 +52,9 @@ def _mean_periodogram(rate: np.ndarray, fit: CalibrationFit) -> np.ndarray:
     return fit.analyser.periodogram(x).mean(axis=0)
 
 
-def calibration_figure(fit: CalibrationFit, name: str) -> Figure:
+def calibration_figure(
+    fit: CalibrationFit, name: str, judgement: Judgement | None = None
+) -> Figure:
     """The three panels of the module docstring, drawn, not saved."""
     fig = Figure(figsize=(9, 8.4))
     ax_psd, ax_shares, ax_spill = fig.subplots(3, 1, gridspec_kw={"height_ratios": [3, 2, 2.4]})
@@ -65,6 +84,11 @@ def calibration_figure(fit: CalibrationFit, name: str) -> Figure:
     ax_psd.set_title(
         f"calibration {name}: chi2 {fit.chi2:.1f} for {fit.dof} dof"
         + ("" if fit.converged else " (NOT converged)")
+        + (
+            ""
+            if judgement is None
+            else f", p = {judgement.p_value:.3g}" + ("" if judgement.passed else " (POOR FIT)")
+        )
     )
     ax_psd.legend(fontsize=8, frameon=False, loc="lower left")
 

@@ -349,8 +349,8 @@ def bench_tracking(run: RunConfig, particles: int = 20000) -> dict[str, Any]:
 
 def bench_calibrate(run: RunConfig, spills: int = 32) -> dict[str, Any]:
     """Wall time of ``calibrate`` on ``spills`` unregulated spills of the run's preset (32
-    spill files of distinct settings, the default fit budget, its preset and report written
-    in a temp dir); the target is 2 minutes."""
+    spill files of distinct settings, the default fit budget, the fit's judgement against its
+    null, its preset and report written in a temp dir); the target is 2 minutes."""
     import os
     import tempfile
 
@@ -369,9 +369,9 @@ def bench_calibrate(run: RunConfig, spills: int = 32) -> dict[str, Any]:
         os.environ["MU2E_CONF_DIR"] = str(Path(tmp) / "conf")
         try:
             start = time.perf_counter()
-            calibrate_command(
-                [*map(str, files), "--name", "bench", f"sim={run.sim.name}", f"results_dir={tmp}"]
-            )
+            # the judgement included; a fit it would refuse is timed all the same
+            args = [*map(str, files), "--name", "bench", f"sim={run.sim.name}", "--accept-poor-fit"]
+            calibrate_command([*args, f"results_dir={tmp}"])
             wall = time.perf_counter() - start
         finally:
             if previous is None:

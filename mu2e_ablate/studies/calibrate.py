@@ -10,10 +10,12 @@ refusal writes nothing. The overrides (``sim=BASE`` and ``sim.*``, ``results_dir
 the base preset whose other keys the fitted preset keeps. ``--bins N`` keeps the spills'
 first N control bins (the fitted preset's ``n_steps``); ``--one-setting`` says the spills are
 of one machine setting, so their spread is the spill-to-spill jitter, which is then
-estimated. Every numeric option has a range (``_RANGES``; the harmonics stay below the
-loop's Nyquist frequency) and the fit's simulated batch a size (``MAX_FIT_SAMPLES``), the
-files the bounds of ``calibration.spill_file``. The input format and the method:
-docs/calibration.md.
+estimated. The fit is judged against its own null distribution (``calibration.judge``: the
+fitted machine simulated as many spills as measured, many times): below the threshold the
+command refuses, writing nothing, unless ``--accept-poor-fit``. Every numeric option has a
+range (``_RANGES``; the harmonics stay below the loop's Nyquist frequency) and the fit's
+simulated batch a size (``MAX_FIT_SAMPLES``), the files the bounds of
+``calibration.spill_file``. The input format and the method: docs/calibration.md.
 """
 
 from __future__ import annotations
@@ -27,22 +29,29 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
-from mu2e_ablate.calibration.fit import CalibrationFit, FitOptions, calibrate
+from mu2e_ablate.calibration.fit import CalibrationFit, FitOptions, calibrate, model_lines
+from mu2e_ablate.calibration.judge import Judgement, judge_fit
 from mu2e_ablate.calibration.preset_writer import (
     HEADER,
     NAME_PATTERN,
     preset_text,
     resonator_override,
 )
-from mu2e_ablate.calibration.spill_file import SpillFormat, printable, read_spills
+from mu2e_ablate.calibration.spill_file import (
+    SpillFormat,
+    check_harmonics_seen,
+    printable,
+    read_spills,
+)
 from mu2e_ablate.config.paths import CONF_DIR, user_conf_dir
 from mu2e_ablate.errors import SpillFileError
 
 USAGE = (
     "calibrate FILE... [--name NAME] [--force] [--time-unit ms|s|us] [--time-column N] "
-    "[--value-column N] [--quantity counts|rate] [--bin-ms W] [--mains-hz F] [--max-harmonic N] "
+    "[--value-column N] [--quantity counts|rate] [--bin-ms W] [--mains-hz F] [--mains-search R] "
+    "[--max-harmonic N] "
     "[--sim-spills N] [--max-evaluations N] [--bins N] [--one-setting] [--accept-unconverged] "
-    "[overrides]"
+    "[--accept-poor-fit] [overrides]"
 )
 
 _VALUE_FLAGS = {
@@ -53,12 +62,13 @@ _VALUE_FLAGS = {
     "--quantity": str,
     "--bin-ms": float,
     "--mains-hz": float,
+    "--mains-search": float,
     "--max-harmonic": int,
     "--sim-spills": int,
     "--max-evaluations": int,
     "--bins": int,
 }
-_SWITCHES = ("--force", "--accept-unconverged", "--one-setting")
+_SWITCHES = ("--force", "--accept-unconverged", "--accept-poor-fit", "--one-setting")
 
 MAX_HARMONICS = 64
 """Most candidate harmonics (``--max-harmonic``): each is a fitted key, which costs one
@@ -70,6 +80,11 @@ MAX_FIT_SAMPLES = 2**22
 a sample, 2.2 GB at this bound; the default batch is 256 x 4,301 = 1.1e6."""
 _RANGES: dict[str, tuple[float, float, str]] = {
     "--mains-hz": (10.0, 1000.0, "[Hz] (the lines' fundamental: 50 or 60 Hz mains)"),
+    "--mains-search": (
+        0.0,
+        0.05,
+        "(relative half-width of the mains search; 0: --mains-hz as given)",
+    ),
     "--max-harmonic": (1, MAX_HARMONICS, "(each harmonic is a fitted key)"),
     "--sim-spills": (16, 4096, "(the fit's simulated batch; 16: a spread to match)"),
     "--max-evaluations": (1, 10_000, "(least-squares steps per stage)"),
@@ -179,6 +194,7 @@ def fit_options(request: CalibrateRequest, step_ms: float) -> FitOptions:
     options = FitOptions()
     mapping = {
         "--mains-hz": "mains_hz",
+        "--mains-search": "mains_search",
         "--max-harmonic": "max_harmonic",
         "--sim-spills": "sim_spills",
         "--max-evaluations": "max_evaluations",
@@ -258,6 +274,7 @@ def calibrate_command(args: list[str]) -> int:
     base = run.sim
     options = fit_options(request, base.step_ms)
     spills = read_spills(request.files, fmt, base.step_ms)
+    check_harmonics_seen(spills[0], options.mains_hz, options.max_harmonic, options.mains_search)
     n_bins = spills[0].rate.size
     wanted = request.values.get("--bins")
     if wanted is not None:
@@ -292,6 +309,7 @@ def calibrate_command(args: list[str]) -> int:
             options,
             log=lambda line: print(line, file=sys.stderr, flush=True),
             on_evaluation=progress.update,
+            sampling=spills[0].sampling,
         )
     finally:
         progress.close()
@@ -302,15 +320,18 @@ def calibrate_command(args: list[str]) -> int:
             "freedom; nothing written: accepted a larger --max-evaluations, or "
             "--accept-unconverged to write it anyway"
         )
+    judgement = _judged(fit, name, request)
     sim = replace(fit.sim, name=name)
-    text = preset_text(name, sim, fit, spills, command_line(args), run.sim.name)
-    table = calibration_table(fit)
-    figure = calibration_figure(fit, name)
+    text = preset_text(
+        name, sim, fit, spills, command_line(args), run.sim.name, judgement=judgement
+    )
+    table = calibration_table(fit, judgement)
+    figure = calibration_figure(fit, name, judgement)
     write_text_atomic(path, text)
     csv = results_dir / "tables" / "calibration" / f"{name}.csv"
     write_text_atomic(csv, table.to_csv(index=False))
     figures = save_figure(figure, results_dir / "figures" / "calibration" / name)
-    _print_summary(fit, name)
+    _print_summary(fit, name, judgement)
     print(f"wrote {path}, {csv} and {', '.join(str(f) for f in figures)}")
     print(f"use it with sim={name} (e.g. mu2e-ablate baseline sim={name})")
     override = resonator_override(sim)
@@ -319,12 +340,30 @@ def calibrate_command(args: list[str]) -> int:
     return 0
 
 
-def _print_summary(fit: CalibrationFit, name: str) -> None:
+def _judged(fit: CalibrationFit, name: str, request: CalibrateRequest) -> Judgement:
+    """The fit judged against its own null (``calibration.judge``), its line on stderr;
+    a poor fit refused (nothing written yet) unless ``--accept-poor-fit``."""
+    judgement = judge_fit(fit, one_setting="--one-setting" in request.switches)
+    print(judgement.line(), file=sys.stderr, flush=True)
+    if not judgement.passed and "--accept-poor-fit" not in request.switches:
+        raise SpillFileError(
+            f"calibrate: the fit of {name} is poor: p = {judgement.p_value:.3g} below the "
+            f"threshold {judgement.threshold:g} ({judgement.null_text()}); worst statistics: "
+            f"{judgement.worst_text()}; nothing written: accepted spills the model can make "
+            "(docs/calibration.md, is the fit good?; a mains off its nominal value: "
+            "--mains-search 0.02), or --accept-poor-fit to write it anyway"
+        )
+    return judgement
+
+
+def _print_summary(fit: CalibrationFit, name: str, judgement: Judgement) -> None:
     lines = ", ".join(f"{f:g} Hz {a:.3g}" for f, a in zip(fit.sim.ripple_hz, fit.sim.ripple_tune))
     sdf = fit.residual("median SDF")
     shares = [r for r in fit.residuals if r.name.startswith("band share")]
     print(
-        f"{name}: {'converged' if fit.converged else 'NOT converged'}, chi2 {fit.chi2:.2f} for "
+        f"{name}: {'converged' if fit.converged else 'NOT converged'}, p = "
+        f"{judgement.p_value:.3g}{'' if judgement.passed else ' (POOR FIT, accepted)'}, "
+        f"chi2 {fit.chi2:.2f} for "
         f"{fit.dof} dof, {fit.evaluations} simulations in {fit.seconds:.0f} s; lines {lines}; "
         f"noise rms {fit.sim.noise_tune_rms:.3g} tau {fit.sim.noise_tau_ms:.3g} ms; monitor "
         f"noise {fit.sim.monitor_noise:.3g}"
@@ -335,3 +374,5 @@ def _print_summary(fit: CalibrationFit, name: str) -> None:
         + ", fitted "
         + "/".join(f"{r.fitted:.2f}" for r in shares)
     )
+    for line in model_lines(fit):
+        print(line)
