@@ -324,3 +324,15 @@ def test_spills_of_a_truncated_model_is_one_line(trained_rows, workdir, capsys):
     model.write_bytes(model.read_bytes()[: model.stat().st_size // 2])
     args = ["--out", str(workdir / "s.txt"), "--controller", "agent", "--record", str(run)]
     _refused(capsys, "spills", args, workdir, "model.zip")
+
+
+@pytest.mark.parametrize("value", ["198", "10000", "-1"])
+def test_the_judgements_replicates_are_bounded(workdir, capsys, value):
+    _refused(
+        capsys,
+        "calibrate",
+        [str(_good(workdir / "s.txt")), "--judge-replicates", value],
+        workdir,
+        "--judge-replicates",
+        "[199, 9999]",
+    )

@@ -30,8 +30,9 @@ from mu2e_ablate.sim.seeding import Purpose
 from mu2e_ablate.task.closed_loop import run_closed_loop, unregulated
 from mu2e_ablate.task.metrics import band_variance_shares
 
-SHRUNK = ["--max-harmonic", "12"]
-"""The test's fit budget (see the module docstring)."""
+SHRUNK = ["--max-harmonic", "12", "--judge-replicates", "199"]
+"""The test's fit budget (see the module docstring), and the judgement's null at its fewest
+samples (a fit is refused when none of 199 reaches its T): a fifth of the default's cost."""
 
 
 @pytest.mark.parametrize("preset", ["mu2e", "pathological"])

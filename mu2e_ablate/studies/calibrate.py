@@ -30,7 +30,7 @@ from pathlib import Path
 from typing import Any
 
 from mu2e_ablate.calibration.fit import CalibrationFit, FitOptions, calibrate, model_lines
-from mu2e_ablate.calibration.judge import Judgement, judge_fit
+from mu2e_ablate.calibration.judge import MIN_REPLICATES, Judgement, judge_fit
 from mu2e_ablate.calibration.preset_writer import (
     HEADER,
     NAME_PATTERN,
@@ -48,7 +48,7 @@ from mu2e_ablate.errors import SpillFileError
 
 USAGE = (
     "calibrate FILE... [--name NAME] [--force] [--time-unit ms|s|us] [--time-column N] "
-    "[--value-column N] [--quantity counts|rate] [--bin-ms W] [--mains-hz F] [--mains-search R] "
+    "[--value-column N] [--quantity counts|rate] [--bin-ms W] [--mains-hz F] [--mains-search R] [--judge-replicates R] "
     "[--max-harmonic N] "
     "[--sim-spills N] [--max-evaluations N] [--bins N] [--one-setting] [--accept-unconverged] "
     "[--accept-poor-fit] [overrides]"
@@ -67,6 +67,7 @@ _VALUE_FLAGS = {
     "--sim-spills": int,
     "--max-evaluations": int,
     "--bins": int,
+    "--judge-replicates": int,
 }
 _SWITCHES = ("--force", "--accept-unconverged", "--accept-poor-fit", "--one-setting")
 
@@ -88,6 +89,11 @@ _RANGES: dict[str, tuple[float, float, str]] = {
     "--max-harmonic": (1, MAX_HARMONICS, "(each harmonic is a fitted key)"),
     "--sim-spills": (16, 4096, "(the fit's simulated batch; 16: a spread to match)"),
     "--max-evaluations": (1, 10_000, "(least-squares steps per stage)"),
+    "--judge-replicates": (
+        MIN_REPLICATES,
+        9_999,
+        "(the judgement's null samples; default 999 up to 65 spills: p in steps of 1/(R+1))",
+    ),
 }
 """Range of each numeric fit option, ends included, and why."""
 
@@ -119,9 +125,9 @@ def parse_args(args: list[str]) -> CalibrateRequest:
             try:
                 request.values[flag] = _VALUE_FLAGS[flag](raw)
             except ValueError:
-                kind = _VALUE_FLAGS[flag].__name__
+                kind = {int: "an integer", float: "a number"}.get(_VALUE_FLAGS[flag], "a word")
                 raise SpillFileError(
-                    f"calibrate: {flag} {raw!r} is invalid: accepted a {kind}"
+                    f"calibrate: {flag} {raw!r} is invalid: accepted {kind}"
                 ) from None
         elif flag in _SWITCHES and not eq:
             request.switches.add(flag)
@@ -200,7 +206,7 @@ def fit_options(request: CalibrateRequest, step_ms: float) -> FitOptions:
         "--max-evaluations": "max_evaluations",
     }
     changes = {key: request.values[flag] for flag, key in mapping.items() if flag in request.values}
-    for flag in mapping:
+    for flag in [*mapping, "--judge-replicates"]:
         value = request.values.get(flag)
         lo, hi, why = _RANGES[flag]
         if value is not None and not lo <= value <= hi:  # nan fails too
@@ -280,14 +286,14 @@ def calibrate_command(args: list[str]) -> int:
     if wanted is not None:
         if not 0 < wanted <= n_bins:
             raise SpillFileError(
-                f"{spills[0].path}: --bins {wanted} is invalid: accepted 1 .. {n_bins}, the "
+                f"{printable(spills[0].path)}: --bins {wanted} is invalid: accepted 1 .. {n_bins}, the "
                 f"whole {base.step_ms:g} ms bins of the shortest spill"
             )
         spills = [replace(s, rate=s.rate[:wanted]) for s in spills]
         n_bins = wanted
     if n_bins <= base.fill_bins + 2:
         raise SpillFileError(
-            f"{spills[0].path}: {n_bins} bins of {base.step_ms:g} ms: accepted more than "
+            f"{printable(spills[0].path)}: {n_bins} bins of {base.step_ms:g} ms: accepted more than "
             f"sim.fill_bins + 2 = {base.fill_bins + 2}"
         )
     check_fit_size(options, n_bins, base.substeps, len(spills))
@@ -343,7 +349,11 @@ def calibrate_command(args: list[str]) -> int:
 def _judged(fit: CalibrationFit, name: str, request: CalibrateRequest) -> Judgement:
     """The fit judged against its own null (``calibration.judge``), its line on stderr;
     a poor fit refused (nothing written yet) unless ``--accept-poor-fit``."""
-    judgement = judge_fit(fit, one_setting="--one-setting" in request.switches)
+    judgement = judge_fit(
+        fit,
+        one_setting="--one-setting" in request.switches,
+        replicates=request.values.get("--judge-replicates"),
+    )
     print(judgement.line(), file=sys.stderr, flush=True)
     if not judgement.passed and "--accept-poor-fit" not in request.switches:
         raise SpillFileError(
