@@ -48,6 +48,7 @@ BUDGET = [
     "deploy.realisations=[direct]",
     "deploy.n_jobs=1",
     "deploy.range_spills=2",
+    "deploy.hls_check=false",  # export: ONNX checked, no g++ build of hls4ml's C simulation
 ]
 """Tiny budgets of every command: keys every algorithm and command reads (``TINY``), the
 Optuna study's and the tracking validation's (outside a run's identity)."""

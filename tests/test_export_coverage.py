@@ -338,3 +338,20 @@ def test_records_not_done_names_a_run_not_run_and_a_failed_one(tmp_path):
     assert "has not run yet" in out[0].why and out[0].pending and not out[1].pending
     assert "failed (NonFiniteError: nan at step 3)" in out[1].why
     assert out[1].line().startswith("mu2e-ablate: export: run bbbbbbbbbbbb record not written: ")
+
+
+def test_without_the_hls_check_the_mlp_is_exported_checked_by_onnxruntime_alone(
+    nn_export, tmp_path
+):
+    """``deploy.hls_check=false``: no g++ build; the ONNX policy is written and checked as
+    before, and its controller.json says the hls check was not asked for."""
+    results, rid, *_ = nn_export
+    copy = tmp_path / "results"
+    shutil.copytree(results, copy)
+    code, _, err = _main("export", *NN, f"results_dir={copy}", *TINY, "deploy.hls_check=false")
+    assert code == 0, err
+    for kind in ("agent", "ceiling"):
+        doc = json.loads((copy / "exports" / rid / kind / "controller.json").read_text())
+        assert doc["hls"] == {"skipped": "not asked for (deploy.hls_check=false)"}, doc["hls"]
+        assert doc["max_abs_error_onnxruntime_vs_torch"] <= ONNX_TOLERANCE
+    assert "hls4ml not checked: not asked for" in err

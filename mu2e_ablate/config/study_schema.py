@@ -169,10 +169,16 @@ class DeployConfig:
     """``quantize``: the realisations compared."""
     n_jobs: int = field(
         metadata=bounds(
-            Satisfies(lambda n: n >= 1 or n == -1, "an integer >= 1, or -1 (one per core)")
+            Satisfies(
+                lambda n: 1 <= n <= 1024 or n == -1, "an integer in [1, 1024], or -1 (one per core)"
+            )
         ),
     )
     """``quantize``: parallel scoring processes (-1: one per core), one torch thread each."""
+    hls_check: bool = True
+    """``export``: run each MLP actor through hls4ml's C simulation (a g++ build, 3.5-16 s a
+    network) and refuse it above 1 % of its largest action; false: ONNX and onnxruntime's
+    check alone, the bundle saying the hls check was not asked for."""
 
     def __post_init__(self) -> None:
         check_bounds(self, "deploy")

@@ -454,7 +454,11 @@ def _export_onnx(
             f"its ONNX policy differs from the agent by {error:.2e} on its trace features: "
             f"accepted at most {ONNX_TOLERANCE:g}"
         )
-    hls, refused = _hls(policy, features)
+    hls, refused = (
+        _hls(policy, features)
+        if s.run.deploy.hls_check
+        else ({"skipped": "not asked for (deploy.hls_check=false)"}, None)
+    )
     if refused is not None:
         return refused
     if hls is not None and "skipped" in hls:

@@ -12,3 +12,4 @@ range_spills: 8
 word_bits: [10, 12, 14, 16, 18, 20, 24, 32]
 realisations: [direct, coupled]
 n_jobs: -1
+hls_check: true         # export: MLP actors through hls4ml's C simulation (a g++ build each)
