@@ -225,12 +225,20 @@ def doctored(trained_rows, tmp_path_factory):
     truncated = results / "runs" / rows[("resonator", 0)]["ceiling_run_id"] / "model.zip"
     truncated.write_bytes(truncated.read_bytes()[: truncated.stat().st_size // 2])
     (results / "runs" / rows[("resonator", 1)]["run_id"] / "record.json").write_text("{not json")
-    code, out, err = _main("export", *TRAINED_ROWS, f"results_dir={results}", *TINY)
+    # without hls4ml's g++ builds: the nn row's export and test_onnx_policy's SAC actor hold them
+    code, out, err = _main(
+        "export", *TRAINED_ROWS, f"results_dir={results}", *TINY, "deploy.hls_check=false"
+    )
     return results, rows, sbx, code, out, err
 
 
 def _lines(err: str) -> list[str]:
-    return [line for line in err.splitlines() if line.startswith("mu2e-ablate:")]
+    """The export's lines of what it did not write and its error (not its notes)."""
+    return [
+        line
+        for line in err.splitlines()
+        if line.startswith("mu2e-ablate:") and "hls4ml not checked" not in line
+    ]
 
 
 def test_a_truncated_model_and_an_unreadable_record_are_each_one_line_and_exit_2(doctored):
@@ -288,7 +296,7 @@ def test_sac_mlp_agent_is_exported_as_onnx_with_its_squash_in_the_graph(doctored
         <= ONNX_TOLERANCE
     )
     assert doc["max_abs_error_onnxruntime_vs_torch"] <= ONNX_TOLERANCE
-    assert doc["hls"]["max_abs_error"] <= doc["hls"]["tolerance"], doc["hls"]
+    assert doc["hls"] == {"skipped": "not asked for (deploy.hls_check=false)"}  # the fixture's
     # its ceiling (a linear BPTT actor) stays C
     assert (results / "exports" / rid / "ceiling" / "controller.c").is_file()
 
