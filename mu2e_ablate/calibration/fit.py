@@ -43,7 +43,14 @@ from typing import Any
 import numpy as np
 from scipy.optimize import least_squares
 
-from mu2e_ablate.calibration.forward import SpillSampler, matmul
+from mu2e_ablate.calibration.drift import DriftCheck, drift_check
+from mu2e_ablate.calibration.forward import FIT_SETTING_SEED, SpillSampler, matmul
+from mu2e_ablate.calibration.jitter import (
+    JITTER_KEYS,
+    debiased_jitter,
+    jitter_estimates,
+    jitter_values,
+)
 from mu2e_ablate.calibration.spectrum import (
     MainsEstimate,
     SpectrumAnalyser,
@@ -67,9 +74,6 @@ statistic has its own standard error, and an extra weight would pull the lines t
 sampling error of the few statistics it favours (measured: docs/calibration.md)."""
 MIN_LINE_TUNE = 1e-8
 """Lower bound of a line's fitted amplitude [unit tune] (the fit runs in log amplitude)."""
-FIT_SETTING_SEED = 1_000_000
-"""First setting seed of the fit's simulated spills: far from the seeds a study uses."""
-
 FIXED_REASONS = {
     "episode_amplitude_jitter": "spill-to-spill jitter of one setting is not told apart from "
     "the spread between settings by spills whose setting is unknown (--one-setting: spills "
@@ -182,56 +186,6 @@ class CalibrationFit:
 
     def residual(self, name: str) -> Residual:
         return next(r for r in self.residuals if r.name == name)
-
-
-@dataclass(frozen=True)
-class DriftCheck:
-    """The spills' power below the lowest candidate line (``SpillStatistics.slow_power``: a
-    slow drift of the rate, lines removed) against the fitted model's. The fit's statistics
-    are of the spills less a quadratic trend each, so such a drift does not move the keys;
-    the preset has no drift, and this says how much of one the data had."""
-
-    below_hz: float
-    ratio: float
-    """Mean measured slow power / the model's mean."""
-    error: float
-    """1-sigma of ``ratio`` for as many spills as measured, from the model's spread."""
-    sdf_measured: float
-    """Median SDF of the spills as they are (drift included)."""
-    sdf_model: float
-    """The model's, alike."""
-
-    @property
-    def misfit(self) -> bool:
-        """The measured slow power exceeds the model's by more than 3 of its errors."""
-        return self.ratio - 1.0 > 3.0 * self.error
-
-    def describe(self) -> str:
-        verdict = (
-            "a slow drift the preset does not have: the fit's statistics are of the spills "
-            f"less a quadratic trend each; as they are, their median SDF is "
-            f"{self.sdf_measured:.3f}, the model's {self.sdf_model:.3f}"
-            if self.misfit
-            else "within the model's"
-        )
-        return (
-            f"drift: the power below {self.below_hz:.4g} Hz is {self.ratio:.2f} times the "
-            f"model's (+- {self.error:.2f}): {verdict}"
-        )
-
-
-def drift_check(
-    measured: SpillStatistics, simulated: SpillStatistics, below_hz: float
-) -> DriftCheck:
-    """``DriftCheck`` of measured spills against the model's simulated ones (analysed with
-    and without the trend: ``sdf`` here is taken as it is, so pass raw-SDF statistics)."""
-    n = measured.slow_power.size
-    mean = float(simulated.slow_power.mean())
-    ratio = float(measured.slow_power.mean()) / mean
-    error = float(simulated.slow_power.std()) / mean / math.sqrt(n)
-    return DriftCheck(
-        below_hz, ratio, error, float(np.median(measured.sdf)), float(np.median(simulated.sdf))
-    )
 
 
 class _Model:
@@ -414,98 +368,6 @@ def _fit_stage(
     )
     log(f"  {result.nfev} evaluations, chi2 {2.0 * result.cost:.1f}: {result.message}")
     return model.config(result.x), result.x, errors, result
-
-
-JITTER_KEYS = ("episode_amplitude_jitter", "episode_phase_jitter", "episode_timing_jitter_ms")
-
-
-def jitter_estimates(
-    stats: SpillStatistics, harmonics_hz: tuple[float, ...], resamples: int = 200
-) -> dict[str, tuple[float, float]]:
-    """Spill-to-spill jitter of spills of one setting, key -> (value, bootstrap 1-sigma).
-
-    Direct estimates from the lines' amplitudes and phases across the spills, not matched
-    through the simulator: a line's phase varies by the per-line jitter and by the common
-    timing jitter times 2 pi f, so each line's circular variance -ln(R^2) (R the mean
-    resultant length, R^2 debiased for N spills) is fitted by sigma_phase^2 + (2 pi f tau)^2,
-    the lines weighted by their amplitude; the amplitude jitter is the relative spread of the
-    strongest line (the weaker ones carry more of the noise and of the other lines' harmonics).
-    """
-    amplitude = np.sqrt(stats.line_power)
-    f_per_ms = np.asarray(harmonics_hz) * 1e-3
-
-    def estimate(rows: np.ndarray) -> np.ndarray:
-        n = rows.size
-        phases, amps = stats.line_phase[rows], amplitude[rows]
-        resultant = np.abs(np.exp(1j * phases).mean(axis=0))
-        r2 = np.clip((n * resultant**2 - 1.0) / (n - 1.0), 1e-6, 1.0)
-        weights = amps.mean(axis=0)
-        design = np.stack([np.ones_like(f_per_ms), (2.0 * np.pi * f_per_ms) ** 2], axis=1)
-        if f_per_ms.size >= 2:
-            solution = np.linalg.lstsq(
-                design * weights[:, None], -np.log(r2) * weights, rcond=None
-            )[0]
-        else:
-            solution = np.array([-np.log(r2[0]), 0.0])
-        strongest = int(np.argmax(weights))
-        spread = amps[:, strongest].std(ddof=1) / amps[:, strongest].mean()
-        return np.array(
-            [spread, math.sqrt(max(solution[0], 0.0)), math.sqrt(max(solution[1], 0.0))]
-        )
-
-    n_spills = stats.line_phase.shape[0]
-    value = estimate(np.arange(n_spills))
-    rng = np.random.default_rng(0)
-    draws = np.stack(
-        [
-            estimate(np.asarray(rng.integers(0, n_spills, n_spills)))
-            for _ in range(max(resamples, 1))
-        ]
-    )
-    error = draws.std(axis=0) if resamples > 1 else np.full(value.shape, np.nan)
-    return {key: (float(v), float(e)) for key, v, e in zip(JITTER_KEYS, value, error)}
-
-
-def _values(estimates: dict[str, tuple[float, float]]) -> dict[str, Any]:
-    """key -> value of key -> (value, error), for ``dataclasses.replace``."""
-    return {key: value for key, (value, _) in estimates.items()}
-
-
-JITTER_SETTINGS = 8
-"""Settings simulated to debias the jitter estimates (each as many spills as measured)."""
-
-
-def _debiased_jitter(
-    cfg: SimConfig,
-    raw: dict[str, tuple[float, float]],
-    n_spills: int,
-    analyser: SpectrumAnalyser,
-    kept: list[int],
-    observed: Callable[[np.ndarray], np.ndarray],
-) -> dict[str, tuple[float, float]]:
-    """The raw estimates corrected by the simulator: spills of ``JITTER_SETTINGS`` settings
-    of ``cfg`` with the raw jitter, ``n_spills`` each, estimated as the data were; each key
-    scaled by (jitter simulated) / (its mean estimate): the noise and the other lines' phases
-    add scatter that the direct estimate takes for jitter (measured: +30 % in phase)."""
-    from mu2e_ablate.calibration.forward import unregulated_spills
-
-    simulated = replace(cfg, **_values(raw))
-    estimates = []
-    for s in range(JITTER_SETTINGS):
-        episodes = [
-            Episode(FIT_SETTING_SEED + 7919 * (s + 1), Purpose.TUNE, i) for i in range(n_spills)
-        ]
-        stats = analyser.statistics(observed(unregulated_spills(simulated, episodes)))
-        lines_only = replace(
-            stats, line_power=stats.line_power[:, kept], line_phase=stats.line_phase[:, kept]
-        )
-        estimates.append(jitter_estimates(lines_only, tuple(cfg.ripple_hz), resamples=0))
-    out = {}
-    for key, (value, error) in raw.items():
-        mean = float(np.mean([e[key][0] for e in estimates]))
-        scale = value / mean if mean > 0 else 1.0
-        out[key] = (value * scale, error * scale)
-    return out
 
 
 def _global_scale(model: _Model, start: SimConfig, measured_sdf: float) -> SimConfig:
@@ -777,7 +639,7 @@ def calibrate(
             line_phase=measured.line_phase[:, kept],
         )
         raw = jitter_estimates(lines_only, tuple(keep))
-        jitter = _debiased_jitter(
+        jitter = debiased_jitter(
             replace(stage1_fit, ripple_hz=list(keep), ripple_tune=kept_tune),
             raw,
             n_measured,
@@ -785,8 +647,8 @@ def calibrate(
             [harmonics.index(f) for f in keep],
             model.observed,
         )
-        stage1_fit = replace(stage1_fit, **_values(jitter))
-        base = replace(base, **_values(jitter))
+        stage1_fit = replace(stage1_fit, **jitter_values(jitter))
+        base = replace(base, **jitter_values(jitter))
         note(
             "  jitter of one setting: "
             + ", ".join(f"{key} {v:.3g} +- {e:.2g}" for key, (v, e) in jitter.items())

@@ -28,6 +28,9 @@ from mu2e_ablate.sim.disturbance import Episode, _coloured_noise, substep_times_
 from mu2e_ablate.sim.reduced import _transit_weights
 from mu2e_ablate.sim.seeding import episode_rng, setting_rng
 
+FIT_SETTING_SEED = 1_000_000
+"""First setting seed of the fit's simulated spills: far from the seeds a study uses."""
+
 
 def matmul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """``a @ b`` in float64 through torch, on the one thread ``util.process`` gives it: numpy's
