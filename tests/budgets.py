@@ -132,3 +132,28 @@ def fake_record(results: Path, rid: str, seed: int, vs_pid: float = 1.0) -> None
     directory.mkdir(parents=True, exist_ok=True)
     (directory / "record.json").write_text(json.dumps(record))
     (directory / "model.zip").write_bytes(b"")
+
+
+def compile_latex(body: str, directory: Path) -> subprocess.CompletedProcess:
+    """``body`` (a table) in a booktabs/amsmath article, through pdflatex in ``directory``
+    (``table.tex`` -> ``table.pdf``). CI (``MU2E_REQUIRE_ENGINES=1``) fails without
+    pdflatex, elsewhere the test skips."""
+    import pytest
+
+    pdflatex = shutil.which("pdflatex")
+    if pdflatex is None:
+        if os.environ.get("MU2E_REQUIRE_ENGINES") == "1":
+            pytest.fail("pdflatex is required in CI (.ci/run installs texlive-latex-base)")
+        pytest.skip("pdflatex is not installed (.ci/run installs texlive-latex-base)")
+    document = (
+        "\\documentclass{article}\n\\usepackage{booktabs}\n\\usepackage{amsmath}\n"
+        "\\begin{document}\n" + body + "\\end{document}\n"
+    )
+    (directory / "table.tex").write_text(document)
+    return subprocess.run(
+        [pdflatex, "-interaction=nonstopmode", "-halt-on-error", "table.tex"],
+        cwd=directory,
+        capture_output=True,
+        text=True,
+        timeout=HUNG_S,  # a hang's ceiling, not a deadline on pdflatex's work
+    )

@@ -11,12 +11,11 @@ import io
 import json
 import re
 import shutil
-import subprocess
 from pathlib import Path
 
 import pandas as pd
 import pytest
-from budgets import HUNG_S, TINY, fake_record
+from budgets import TINY, compile_latex, fake_record
 
 from mu2e_ablate.cli import EXIT_BAD_INPUT, main
 from mu2e_ablate.experiment.requests import RowRequest, TableRequest
@@ -182,21 +181,7 @@ def test_the_latex_table_escapes_every_label_and_name(tables):
 
 
 def test_the_latex_table_compiles(tables, tmp_path):
-    pdflatex = shutil.which("pdflatex")
-    if pdflatex is None:
-        pytest.skip("pdflatex is not installed (.ci/run installs texlive-latex-base)")
-    document = (
-        "\\documentclass{article}\n\\usepackage{booktabs}\n\\usepackage{amsmath}\n"
-        "\\begin{document}\n" + (tables / "hostile`name.tex").read_text() + "\\end{document}\n"
-    )
-    (tmp_path / "table.tex").write_text(document)
-    done = subprocess.run(
-        [pdflatex, "-interaction=nonstopmode", "-halt-on-error", "table.tex"],
-        cwd=tmp_path,
-        capture_output=True,
-        text=True,
-        timeout=HUNG_S,  # a hang's ceiling, not a deadline on pdflatex's work
-    )
+    done = compile_latex((tables / "hostile`name.tex").read_text(), tmp_path)
     assert done.returncode == 0, done.stdout[-3000:]
 
 

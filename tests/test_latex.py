@@ -5,12 +5,11 @@ from __future__ import annotations
 import math
 import os
 import shutil
-import subprocess
 from pathlib import Path
 
 import pandas as pd
 import pytest
-from budgets import HUNG_S
+from budgets import compile_latex
 
 from mu2e_ablate.report.latex import latex_escape, to_latex
 
@@ -114,20 +113,7 @@ def test_only_the_reference_row_is_bold_and_the_dagger_marks_significant_rows() 
 
 
 def test_table_compiles_with_pdflatex(tmp_path: Path) -> None:
-    pdflatex = _pdflatex()
-    body = to_latex(_frame(), FEATURES)
-    document = (
-        "\\documentclass{article}\n\\usepackage{booktabs}\n\\usepackage{amsmath}\n"
-        "\\begin{document}\n" + body + "\\end{document}\n"
-    )
-    (tmp_path / "table.tex").write_text(document)
-    done = subprocess.run(
-        [pdflatex, "-interaction=nonstopmode", "-halt-on-error", "table.tex"],
-        cwd=tmp_path,
-        capture_output=True,
-        text=True,
-        timeout=HUNG_S,  # a hang's ceiling, not a deadline on pdflatex's work
-    )
+    done = compile_latex(to_latex(_frame(), FEATURES), tmp_path)
     assert done.returncode == 0, done.stdout[-3000:]
     assert (tmp_path / "table.pdf").stat().st_size > 0
 
